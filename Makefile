@@ -1,0 +1,33 @@
+# tunnel-marl: `make demo` runs the main job, `make test` the tests.
+# Each target installs what it needs into .venv by itself.
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-slow bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) experiments/compare_protocols.py --out runs/demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q -n 2
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -n 2 -m slow
+
+bench: $(STAMP)
+	$(VENV)/bin/tunnel-marl bench
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check tunnel_marl tests baselines experiments
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,77 @@
+"""The vectorized core equals the slow reference implementation, tick for tick."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from tunnel_marl import core
+from tunnel_marl.params import TunnelParams
+from tunnel_marl.reference import ReferenceTunnel
+
+
+def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:
+    """Parameters drawn over wide ranges, so that every mechanism fires in a short run."""
+    fixed = None if rng.random() < 0.6 else float(rng.uniform(1.0, 8.0))
+    return TunnelParams(
+        n_robots=n_robots,
+        dt=float(rng.choice([0.5, 1.0, 2.0])) if rng.random() < 0.5 else 1.0,
+        trial_duration=3600.0,
+        fixed_length=fixed,
+        face_capacity=int(rng.integers(1, 3)),
+        grams_per_bl=float(rng.uniform(20.0, 300.0)),
+        speed_in=float(rng.uniform(0.05, 0.25)),
+        speed_out=float(rng.uniform(0.05, 0.25)),
+        dig_time=float(rng.uniform(2.0, 40.0)),
+        grab_success=float(rng.uniform(0.3, 1.0)),
+        load_mean=float(rng.uniform(5.0, 40.0)),
+        exit_face_time=float(rng.uniform(1.0, 20.0)),
+        dump_time=float(rng.uniform(1.0, 20.0)),
+        exit_home_time=float(rng.uniform(1.0, 20.0)),
+        turn_time=float(rng.uniform(0.5, 10.0)),
+        rest_time=float(rng.uniform(5.0, 60.0)),
+        contact_time=float(rng.uniform(1.0, 20.0)),
+        pass_success=float(rng.uniform(0.2, 1.0)),
+        jam_factor=float(rng.uniform(1.0, 5.0)),
+        wall_rate_move=float(rng.uniform(0.0, 0.1)),
+        wall_rate_maneuver=float(rng.uniform(0.0, 0.5)),
+        odometry_noise=float(rng.uniform(0.0, 0.2)),
+        slip_noise=float(rng.uniform(0.0, 0.3)),
+    )
+
+
+def assert_same(state: core.TunnelState, row: int, ref: ReferenceTunnel, when: str) -> None:
+    expect = ref.to_state()
+    for f in fields(core.TunnelState):
+        got = getattr(state, f.name)[row]
+        want = getattr(expect, f.name)[0]
+        assert np.array_equal(got, want), f"{f.name} differs {when}: core {got} vs reference {want}"
+
+
+@pytest.mark.parametrize("n_robots", [1, 3, 7, 16])
+@pytest.mark.parametrize("case", range(3))
+def test_core_matches_reference(n_robots: int, case: int) -> None:
+    rng = np.random.default_rng(1000 * n_robots + case)
+    params = random_params(rng, n_robots)
+    B = 4
+    state = core.init_state(params, B)
+    refs = [ReferenceTunnel(params) for _ in range(B)]
+    p_yield = rng.uniform(0.0, 0.9, size=B)   # each tunnel its own policy
+    ticks = 1500 if n_robots < 16 else 600
+    for k in range(ticks):
+        u = core.draw_random(rng, B, n_robots)
+        actions = (rng.random((B, n_robots)) < p_yield[:, None]).astype(np.int64)
+        core.tick(params, state, actions, u)
+        for b in range(B):
+            refs[b].tick(actions[b], u[b])
+        if k % 50 == 0 or k == ticks - 1:
+            for b in range(B):
+                assert_same(state, b, refs[b], f"at tick {k + 1}, tunnel {b}")
+    # the comparison is meaningful only if the mechanisms fired
+    assert state.successes.sum() > 0 and state.rests.sum() > 0
+    if n_robots >= 2:
+        assert state.time_contact.sum() > 0 and state.give_ups.sum() > 0
+    if n_robots >= 3:
+        assert state.jam_count[:, 3:].sum() > 0, "no jam of 3+ robots happened"

@@ -1,0 +1,306 @@
+"""PettingZoo adapter: one tunnel of :mod:`tunnel_marl.core` as a ``ParallelEnv``.
+
+Contract
+--------
+* Thin adapter: every rule of the model lives in :mod:`tunnel_marl.core`; this module
+  only translates between its ``(B=1, N, ...)`` arrays and PettingZoo's dicts.
+* Agents ``robot_0 .. robot_{N-1}``; ``possible_agents`` never changes. All agents
+  leave together when the trial ends.
+* Observation per agent: ``{"observation": (OBS_DIM,) float32, "action_mask": (2,) int8}``.
+  The layout of ``"observation"`` is :data:`tunnel_marl.spaces.OBS_FIELDS` (names,
+  widths, units), sliced by :data:`tunnel_marl.spaces.OBS`. The mask is ``[1, 1]``
+  exactly when the robot has a decision pending (the ``decision`` field is set),
+  ``[1, 0]`` otherwise.
+* Actions: ``Discrete(2)``, :class:`tunnel_marl.spaces.Action`: ``0 = GO`` (at home:
+  enter the tunnel; on contact: continue to the face), ``1 = YIELD`` (at home: rest
+  for ``rest_time``; on contact: give up and go home empty). Actions are read only
+  where a decision is pending. An agent missing from the action dict plays ``GO``.
+  An action must be an integer (Python or numpy) in {0, 1}; anything else, or an
+  unknown agent name, raises ``ValueError``.
+* Stepping: with ``event_driven=True`` (default) one ``step`` applies the actions and
+  advances the tunnel until some robot must decide or the trial ends
+  (:func:`core.step_until_decision`); with ``event_driven=False`` one ``step`` is one
+  tick of ``dt`` seconds (:func:`core.tick`).
+* Rewards, grams deposited on the scale during the step: ``reward="team"`` gives every
+  agent the group's grams; ``reward="individual"`` gives each robot the grams it
+  dumped itself. Over an episode the team reward sums to the final scale mass.
+* Terminations are always False (a trial ends by time only). Truncations are True for
+  every agent when the trial's time is up (:func:`core.truncated`) or when
+  ``max_cycles`` steps have been taken (read from ``self.max_cycles`` at each step);
+  then ``agents`` becomes ``[]`` and ``reset`` must be called before stepping again.
+* Infos per agent: ``{"decision": Decision pending (int), "ticks": ticks advanced by
+  this step, "time_s": elapsed robot time, s}``.
+* ``state()`` is :func:`core.global_state` of the tunnel, within ``state_space``.
+* Randomness: ``reset(seed=s)`` starts ``np.random.default_rng(s)``; a reset without a
+  seed continues the current generator (an unseeded one on the first reset).
+  ``options`` of ``reset`` are accepted and ignored.
+* Rendering (``render_mode``): ``"ansi"`` returns a text view, ``"rgb_array"`` an
+  ``(H, W, 3)`` uint8 image; both drawn by :mod:`tunnel_marl.render`.
+
+Keyword arguments of :func:`parallel_env` / :func:`env` / :class:`TunnelParallelEnv`:
+any :class:`tunnel_marl.params.TunnelParams` field, ``params`` (a base
+``TunnelParams`` the field overrides apply to), and the options ``event_driven``,
+``reward``, ``render_mode``, ``max_cycles``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils import wrappers
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from . import core
+from .params import PARAM_NAMES, TunnelParams, make_params
+from .render import render_ansi, render_rgb
+from .spaces import N_ACTIONS, OBS_DIM, OBS_FIELDS, Action
+
+ENV_OPTIONS: tuple[str, ...] = ("params", "event_driven", "reward", "render_mode", "max_cycles")
+"""Keyword arguments that are options of the adapter rather than model parameters."""
+REWARD_MODES: tuple[str, ...] = ("team", "individual")
+RENDER_MODES: tuple[str, ...] = ("ansi", "rgb_array")
+
+_UNIT = (0.0, 1.0)
+_REAL = (-np.inf, np.inf)
+_COUNT = (0.0, np.inf)
+OBS_BOUNDS: dict[str, tuple[float, float]] = {
+    "mode": _UNIT, "decision": _UNIT, "robot_contact": _UNIT, "wall_contact": _UNIT,
+    "carrying": _UNIT,
+    "odometry": _REAL,            # noisy: may be slightly negative or exceed the length
+    "length_measurement": _REAL,  # derived from noisy odometry
+    "measured_this_trip": _UNIT, "last_outcome": _UNIT,
+    "trips": _COUNT, "successful_trips": _COUNT, "rests": _COUNT,
+    "time": _UNIT,
+}
+"""(low, high) of each observation field; a field not listed here is unbounded."""
+
+STATE_BOUNDS: dict[str, tuple[float, float]] = {
+    "time_fraction": _UNIT, "tunnel_length": (0.0, np.inf), "mass_kg": (0.0, np.inf),
+    "x": (core.OUTSIDE, np.inf), "carrying": _UNIT, "in_contact": _UNIT,
+}
+"""(low, high) of each global-state field; ``mode_*`` one-hots are in [0, 1], others unbounded."""
+
+
+def _field_bounds(names_widths: list[tuple[str, int]], table: dict[str, tuple[float, float]],
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    low, high = [], []
+    for name, width in names_widths:
+        lo, hi = table.get(name, _UNIT if name.startswith("mode_") else _REAL)
+        low += [lo] * width
+        high += [hi] * width
+    return np.array(low, np.float32), np.array(high, np.float32)
+
+
+def observation_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """(low, high), each (OBS_DIM,) float32, of the local observation."""
+    low, high = _field_bounds([(name, width) for name, width, _ in OBS_FIELDS], OBS_BOUNDS)
+    assert low.shape == (OBS_DIM,)
+    return low, high
+
+
+def state_bounds(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high), each (global_state_dim(N),) float32, of the global state."""
+    layout = [(name, 1) for name in core.GLOBAL_PER_TUNNEL]
+    layout += [(name, 1) for _ in range(n_robots) for name in core.GLOBAL_PER_ROBOT]
+    low, high = _field_bounds(layout, STATE_BOUNDS)
+    assert low.shape == (core.global_state_dim(n_robots),)
+    return low, high
+
+
+def _as_action(agent: str, value: Any) -> int:
+    """One agent's action as an int in {0, 1}; ValueError naming the agent otherwise."""
+    allowed = ", ".join(f"{int(a)} ({a.name})" for a in Action)
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if not ok and isinstance(value, np.ndarray) and value.shape == ():
+        ok = bool(np.issubdtype(value.dtype, np.integer))
+    if not ok or not 0 <= int(value) < N_ACTIONS:
+        raise ValueError(f"invalid action {value!r} for agent {agent}; allowed: {allowed}")
+    return int(value)
+
+
+class TunnelParallelEnv(ParallelEnv):
+    """One tunnel with N robots as a PettingZoo ``ParallelEnv`` (contract: module docstring)."""
+
+    metadata = {
+        "name": "tunnel_marl_v0",
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 10,
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, *, params: TunnelParams | None = None, event_driven: bool = True,
+                 reward: str = "team", render_mode: str | None = None,
+                 max_cycles: int | None = None, **overrides: Any) -> None:
+        unknown = sorted(set(overrides) - set(PARAM_NAMES))
+        if unknown:
+            raise ValueError(
+                f"unknown argument(s) {', '.join(unknown)}; allowed: env options "
+                f"{', '.join(ENV_OPTIONS)} and model parameters {', '.join(PARAM_NAMES)}")
+        if params is not None and not isinstance(params, TunnelParams):
+            raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
+        if not isinstance(event_driven, (bool, np.bool_)):
+            raise ValueError(f"event_driven must be True or False, got {event_driven!r}")
+        if reward not in REWARD_MODES:
+            raise ValueError(f"reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(
+                f"render_mode must be None or one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
+        self._check_max_cycles(max_cycles)
+
+        self.params: TunnelParams = make_params(params, **overrides)
+        self.event_driven = bool(event_driven)
+        self.reward_mode = reward
+        self.render_mode = render_mode
+        self.max_cycles = max_cycles
+
+        n = self.params.n_robots
+        self.possible_agents: list[str] = [f"robot_{i}" for i in range(n)]
+        self.agents: list[str] = []
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+        low, high = observation_bounds()
+        self.observation_spaces = {
+            agent: gymnasium.spaces.Dict({
+                "observation": gymnasium.spaces.Box(low, high, (OBS_DIM,), np.float32),
+                "action_mask": gymnasium.spaces.Box(0, 1, (N_ACTIONS,), np.int8),
+            }) for agent in self.possible_agents}
+        self.action_spaces = {agent: gymnasium.spaces.Discrete(N_ACTIONS) for agent in self.possible_agents}
+        s_low, s_high = state_bounds(n)
+        self.state_space = gymnasium.spaces.Box(s_low, s_high, s_low.shape, np.float32)
+
+        self._rng: np.random.Generator | None = None
+        self._state: core.TunnelState | None = None
+        self._steps = 0
+        self._ticks = 0
+
+    # ---- spaces ---------------------------------------------------------
+    def _check_agent(self, agent: Any) -> int:
+        if agent not in self._index:
+            raise ValueError(f"unknown agent {agent!r}; allowed: {', '.join(self.possible_agents)}")
+        return self._index[agent]
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Dict:
+        self._check_agent(agent)
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Discrete:
+        self._check_agent(agent)
+        return self.action_spaces[agent]
+
+    @staticmethod
+    def _check_max_cycles(max_cycles: Any) -> None:
+        if max_cycles is None:
+            return
+        if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 1:
+            raise ValueError(f"max_cycles must be None or an integer >= 1, got {max_cycles!r}")
+
+    @property
+    def core_state(self) -> core.TunnelState:
+        """The underlying core state (B = 1); read it, do not change it."""
+        if self._state is None:
+            raise RuntimeError("call reset() first")
+        return self._state
+
+    # ---- episode --------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None,
+              ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        elif self._rng is None:
+            self._rng = np.random.default_rng()
+        self._state = core.init_state(self.params, num_envs=1)
+        self._steps = 0
+        self._ticks = 0
+        self.agents = list(self.possible_agents)
+        return self._observations(), self._infos()
+
+    def step(self, actions: dict[str, Any]) -> tuple[
+            dict[str, dict[str, np.ndarray]], dict[str, float], dict[str, bool],
+            dict[str, bool], dict[str, dict[str, Any]]]:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError("the episode is over (all agents truncated); call reset() before step()")
+        a = self._action_array(actions)
+        s = self._state
+        before = s.deposited[0].copy()
+        if self.event_driven:
+            self._ticks = int(core.step_until_decision(self.params, s, a, self._rng)[0])
+        else:
+            core.tick(self.params, s, a, core.draw_random(self._rng, 1, s.n_robots))
+            self._ticks = 1
+        self._steps += 1
+
+        gained = s.deposited[0] - before  # (N,) float64, g dumped by each robot this step
+        team = float(gained.sum())
+        if self.reward_mode == "team":
+            rewards = {agent: team for agent in self.agents}
+        else:
+            rewards = {agent: float(gained[self._index[agent]]) for agent in self.agents}
+        self._check_max_cycles(self.max_cycles)
+        done = bool(core.truncated(self.params, s)[0])
+        done |= self.max_cycles is not None and self._steps >= self.max_cycles
+        terminations = dict.fromkeys(self.agents, False)
+        truncations = dict.fromkeys(self.agents, done)
+        observations, infos = self._observations(), self._infos()
+        if done:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+    def _action_array(self, actions: dict[str, Any]) -> np.ndarray:
+        """(1, N) int64 actions; missing agents play GO."""
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict keyed by agent, got {type(actions).__name__}")
+        a = np.full((1, len(self.possible_agents)), int(Action.GO), np.int64)
+        for agent, value in actions.items():
+            a[0, self._check_agent(agent)] = _as_action(agent, value)
+        return core.check_actions(a, a.shape)
+
+    # ---- views ----------------------------------------------------------
+    def _observations(self) -> dict[str, dict[str, np.ndarray]]:
+        obs, mask = core.observe(self.params, self._state)
+        return {agent: {"observation": obs[0, i].copy(), "action_mask": mask[0, i].copy()}
+                for i, agent in enumerate(self.possible_agents)}
+
+    def _infos(self) -> dict[str, dict[str, Any]]:
+        s = self._state
+        return {agent: {"decision": int(s.decision[0, i]), "ticks": self._ticks, "time_s": float(s.t[0])}
+                for i, agent in enumerate(self.possible_agents)}
+
+    def state(self) -> np.ndarray:
+        """Global state, (global_state_dim(N),) float32 (see :func:`core.global_state`)."""
+        if self._state is None:
+            raise RuntimeError("call reset() before state()")
+        return core.global_state(self.params, self._state)[0]
+
+    def render(self) -> str | np.ndarray | None:
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode; "
+                                  f"pass render_mode={'|'.join(RENDER_MODES)} to the env")
+            return None
+        if self._state is None:
+            raise RuntimeError("call reset() before render()")
+        if self.render_mode == "ansi":
+            return render_ansi(self.params, self._state, 0)
+        return render_rgb(self.params, self._state, 0)
+
+    def close(self) -> None:
+        """Nothing to release (rendering keeps no window)."""
+
+
+def parallel_env(**kwargs: Any) -> TunnelParallelEnv:
+    """The native ParallelEnv; keyword arguments as in the module docstring."""
+    return TunnelParallelEnv(**kwargs)
+
+
+def env(**kwargs: Any) -> AECEnv:
+    """The AEC env: PettingZoo's conversion of :func:`parallel_env`, with its usual wrappers.
+
+    Agents act in turn; the parallel step runs when the last live agent has acted. An
+    action outside ``Discrete(2)`` fails at once (``AssertOutOfBoundsWrapper``).
+    """
+    aec = parallel_to_aec(parallel_env(**kwargs))
+    aec = wrappers.AssertOutOfBoundsWrapper(aec)
+    return wrappers.OrderEnforcingWrapper(aec)

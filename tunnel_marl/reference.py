@@ -1,0 +1,367 @@
+"""Slow reference implementation: one tunnel, plain Python loops, written to be read.
+
+It is the executable statement of the model in ``docs/model.md`` ("One tick"). Given
+the same random block ``u`` (shape ``(N, N_RANDOM)``, columns named by
+:class:`tunnel_marl.core.R`) it produces exactly the trajectory of the vectorized
+core (:func:`tunnel_marl.core.tick`) for one row. The tests check that tick for tick.
+Arithmetic goes through numpy float64 scalars so the two agree to the last bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core import OUTSIDE, SQRT12, TOUCH, R, TunnelState
+from .params import TunnelParams
+from .spaces import Action, Decision, Mode, Outcome
+
+f64 = np.float64
+
+
+@dataclass
+class Robot:
+    mode: Mode = Mode.HOME
+    decision: Decision = Decision.ENTER
+    x: float = OUTSIDE
+    timer: float = 0.0
+    stall: float = 0.0
+    partner: int = -1
+    carrying: bool = False
+    load: float = 0.0
+    odo: float = 0.0
+    length_meas: float = 1.0
+    measured_trip: bool = False
+    contact: bool = False
+    wall: bool = False
+    cluster: int = 0
+    last_outcome: Outcome = Outcome.NONE
+    trips: int = 0
+    successes: int = 0
+    rests: int = 0
+    give_ups: int = 0
+    contact_decisions: int = 0
+    deposited: float = 0.0
+    time_outside: float = 0.0
+    time_in_tunnel: float = 0.0
+    time_contact: float = 0.0
+
+    @property
+    def in_tunnel(self) -> bool:
+        return self.mode in (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, Mode.GOING_OUT)
+
+    @property
+    def at_face(self) -> bool:
+        return self.mode in (Mode.DIGGING, Mode.EXIT_FACE)
+
+    @property
+    def free(self) -> bool:
+        """Not in a turn or a head-on maneuver."""
+        return self.stall <= 0.0 and self.partner < 0
+
+
+@dataclass
+class ReferenceTunnel:
+    """One tunnel with N robots."""
+
+    params: TunnelParams
+    t: float = 0.0
+    length: float = 0.0
+    mass: float = 0.0
+    robots: list[Robot] = field(default_factory=list)
+    jam_count: list[int] = field(default_factory=list)
+    jam_time: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        n = self.params.n_robots
+        self.length = f64(self.params.start_length)
+        self.t = f64(0.0)
+        self.mass = f64(0.0)
+        self.robots = [Robot(length_meas=f64(self.params.initial_length), x=f64(OUTSIDE)) for _ in range(n)]
+        self.jam_count = [0] * (n + 1)
+        self.jam_time = [f64(0.0)] * (n + 1)
+
+    # ------------------------------------------------------------------
+    def tick(self, actions, u) -> None:
+        """Advance one tick. ``actions``: N ints; ``u``: (N, N_RANDOM) uniforms."""
+        p = self.params
+        dt = f64(p.dt)
+        self._decide(actions, u)
+        self._timers(u)
+        self._enter()
+        order = self._move(u)
+        self._contacts(u, order)
+        for r in self.robots:
+            if r.in_tunnel:
+                r.time_in_tunnel += dt
+            else:
+                r.time_outside += dt
+            if r.contact:
+                r.time_contact += dt
+        self._grow()
+        self.t += dt
+
+    # Phase 1 ----------------------------------------------------------
+    def _decide(self, actions, u) -> None:
+        p = self.params
+        for i, r in enumerate(self.robots):
+            if r.decision == Decision.NONE:
+                continue
+            a = int(actions[i])
+            if r.decision == Decision.ENTER:
+                if a == Action.YIELD:
+                    r.mode = Mode.RESTING
+                    r.timer = f64(p.rest_time)
+                else:
+                    r.mode = Mode.ENTERING
+            else:  # contact decision, going in without pellets
+                r.contact_decisions += 1
+                if a == Action.YIELD:
+                    r.give_ups += 1
+                    r.mode = Mode.GOING_OUT
+                    r.stall = f64(p.turn_time) * (f64(0.5) + u[i, R.MANEUVER])
+            r.decision = Decision.NONE
+
+    # Phase 2 ----------------------------------------------------------
+    def _timers(self, u) -> None:
+        p = self.params
+        dt = f64(p.dt)
+        start_modes = [r.mode for r in self.robots]
+        for i, r in enumerate(self.robots):
+            mode = start_modes[i]
+            if mode not in (Mode.RESTING, Mode.DIGGING, Mode.EXIT_FACE, Mode.DUMPING, Mode.EXIT_HOME):
+                continue
+            r.timer -= dt
+            if r.timer > 1e-9:
+                continue
+            ud = u[i, R.DURATION]
+            if mode == Mode.RESTING:
+                r.rests += 1
+                r.last_outcome = Outcome.RESTED
+                r.mode, r.decision, r.timer = Mode.HOME, Decision.ENTER, 0.0
+            elif mode == Mode.EXIT_HOME:
+                r.mode, r.decision, r.timer = Mode.HOME, Decision.ENTER, 0.0
+            elif mode == Mode.DIGGING:
+                if u[i, R.GRAB] < p.grab_success:
+                    r.carrying = True
+                    r.load = f64(p.load_mean) * (f64(1.0) + f64(p.load_spread) * (f64(2.0) * u[i, R.LOAD] - 1.0))
+                    r.length_meas = r.odo + f64(0.5)
+                    r.measured_trip = True
+                    r.mode = Mode.EXIT_FACE
+                    r.timer = f64(p.exit_face_time) * (f64(0.5) + ud)
+                else:
+                    r.timer = f64(p.dig_time) * (f64(0.5) + ud)
+            elif mode == Mode.EXIT_FACE:
+                r.mode, r.timer = Mode.GOING_OUT, 0.0
+            elif mode == Mode.DUMPING:
+                self.mass += r.load
+                r.deposited += r.load
+                r.successes += 1
+                r.last_outcome = Outcome.SUCCESS
+                r.carrying, r.load = False, 0.0
+                r.mode = Mode.EXIT_HOME
+                r.timer = f64(p.exit_home_time) * (f64(0.5) + ud)
+        # in-tunnel maneuvers
+        for r in self.robots:
+            if r.stall > 0.0 or r.partner >= 0:
+                r.stall -= dt
+                if r.stall <= 1e-9:
+                    r.stall = f64(0.0)
+        for i, r in enumerate(self.robots):
+            if r.partner < 0 or r.mode != Mode.GOING_IN or r.stall > 0.0:
+                continue
+            j = r.partner
+            q = self.robots[j]
+            if u[i, R.PASS] < p.pass_success:   # they squeeze past each other
+                xi, xj = r.x, q.x
+                r.x, q.x = xj, xi
+                r.odo += xj - xi
+                q.odo += xi - xj
+                r.partner = q.partner = -1
+            else:                               # retry the maneuver
+                d = self._maneuver_duration(r.cluster, u[i, R.MANEUVER])
+                r.stall = q.stall = d
+
+    def _maneuver_duration(self, size: int, ui: float) -> float:
+        p = self.params
+        mean = f64(p.contact_time) * np.power(f64(p.jam_factor), max(size, 2) - 2)
+        return -mean * np.log1p(-ui)
+
+    # Phase 3 ----------------------------------------------------------
+    def _enter(self) -> None:
+        if any(r.in_tunnel and r.x < 1.0 - TOUCH for r in self.robots):
+            return
+        for r in self.robots:  # lowest index first
+            if r.mode == Mode.ENTERING:
+                r.mode, r.x, r.odo = Mode.GOING_IN, f64(0.0), f64(0.0)
+                r.trips += 1
+                r.measured_trip = False
+                return
+
+    # Phase 4 ----------------------------------------------------------
+    def _order(self) -> list[int]:
+        """Robots in the chain by position (ties: index), then those at the face, then outside."""
+        def key(i: int):
+            r = self.robots[i]
+            group = 0 if (r.in_tunnel and not r.at_face) else (1 if r.at_face else 2)
+            return (group, r.x if group == 0 else 0.0, i)
+        return sorted(range(len(self.robots)), key=key)
+
+    def _move(self, u) -> list[int]:
+        p = self.params
+        rs = self.robots
+        order = self._order()
+        chain = [i for i in order if rs[i].in_tunnel and not rs[i].at_face]
+        xf = self.length - f64(0.5)
+        room = sum(r.at_face for r in rs) < p.face_capacity
+        vin, vout = f64(p.speed_in) * f64(p.dt), f64(p.speed_out) * f64(p.dt)
+        x0 = {i: rs[i].x for i in chain}
+        new = dict(x0)
+        inward = {i for i in chain if rs[i].mode == Mode.GOING_IN and rs[i].free}
+        outward = {i for i in chain if rs[i].mode == Mode.GOING_OUT and rs[i].free}
+        arrived, exited = set(), set()
+        # pass A: inward movers, the one nearest the face first
+        for k in range(len(chain) - 1, -1, -1):
+            i = chain[k]
+            if i not in inward:
+                continue
+            x = x0[i]
+            if k + 1 < len(chain):
+                a = chain[k + 1]
+                if a in inward:
+                    limit = new[a] - 1.0
+                elif a in outward:   # head-on: each may close half the gap
+                    limit = x + max(x0[a] - x - 1.0, 0.0) * 0.5
+                else:
+                    limit = x0[a] - 1.0
+                has = True
+            else:
+                limit = xf if room else xf - 1.0
+                has = False
+            cand = max(x, min(x + vin, limit))
+            new[i] = cand
+            if not has and room and cand >= xf - TOUCH:
+                new[i] = xf
+                arrived.add(i)
+        # pass B: outward movers, the one nearest the entrance first
+        for k in range(len(chain)):
+            i = chain[k]
+            if i not in outward:
+                continue
+            x = x0[i]
+            if k >= 1 and chain[k - 1] not in exited:
+                a = chain[k - 1]
+                if a in outward:
+                    limit = new[a] + 1.0
+                elif a in inward:
+                    limit = x - max(x - x0[a] - 1.0, 0.0) * 0.5
+                else:
+                    limit = x0[a] + 1.0
+            else:
+                limit = -np.inf
+            cand = min(x, max(x - vout, limit))
+            new[i] = cand
+            if cand <= TOUCH:
+                exited.add(i)
+        for i in chain:
+            r = rs[i]
+            if i in inward or i in outward:
+                dx = new[i] - x0[i]
+                r.odo = r.odo + dx * (f64(1.0) + f64(p.odometry_noise) * SQRT12 * (u[i, R.ODOMETRY] - 0.5))
+                r.x = new[i]
+            if i in arrived:
+                r.mode = Mode.DIGGING
+                r.timer = f64(p.dig_time) * (f64(0.5) + u[i, R.DURATION])
+            if i in exited:
+                if r.carrying:
+                    r.mode = Mode.DUMPING
+                    r.timer = f64(p.dump_time) * (f64(0.5) + u[i, R.DURATION])
+                else:
+                    r.mode = Mode.EXIT_HOME
+                    r.timer = f64(p.exit_home_time) * (f64(0.5) + u[i, R.DURATION])
+                    r.last_outcome = Outcome.UNSUCCESSFUL
+                r.x, r.odo = f64(OUTSIDE), f64(0.0)
+        return order
+
+    # Phase 5 ----------------------------------------------------------
+    def _contacts(self, u, order: list[int]) -> None:
+        p = self.params
+        rs = self.robots
+        dt = f64(p.dt)
+        inside = [i for i in order if rs[i].in_tunnel]   # same order as the move phase
+        n = len(inside)
+        touch = [rs[inside[k + 1]].x - rs[inside[k]].x <= 1.0 + TOUCH for k in range(n - 1)]
+        contact = {i: False for i in range(len(rs))}
+        for k in range(n - 1):
+            if touch[k]:
+                contact[inside[k]] = contact[inside[k + 1]] = True
+        # clusters: runs of touching robots
+        clusters: list[list[int]] = []
+        for k, i in enumerate(inside):
+            if k > 0 and touch[k - 1]:
+                clusters[-1].append(i)
+            else:
+                clusters.append([i])
+        onset = {i: contact[i] and not rs[i].contact for i in range(len(rs))}
+        size = {i: 0 for i in range(len(rs))}
+        for c in clusters:
+            for i in c:
+                size[i] = len(c)
+            if len(c) >= 2:
+                self.jam_time[len(c)] += dt
+                if any(onset[i] for i in c):
+                    self.jam_count[len(c)] += 1
+        ask = {i: onset[i] and rs[i].mode == Mode.GOING_IN and rs[i].free for i in range(len(rs))}
+        starts = []
+        for k in range(n - 1):
+            lo, hi = rs[inside[k]], rs[inside[k + 1]]
+            if (touch[k] and lo.mode == Mode.GOING_IN and lo.free and not ask[inside[k]]
+                    and hi.mode == Mode.GOING_OUT and hi.free):
+                starts.append((inside[k], inside[k + 1]))
+        for i, r in enumerate(rs):
+            r.contact = contact[i]
+            r.cluster = size[i]
+            if ask[i]:
+                r.decision = Decision.CONTACT
+        for i, j in starts:
+            d = self._maneuver_duration(size[i], u[i, R.MANEUVER])
+            rs[i].partner, rs[j].partner = j, i
+            rs[i].stall = rs[j].stall = d
+        for i, r in enumerate(rs):
+            maneuvering = r.stall > 0.0 or r.partner >= 0 or r.mode == Mode.EXIT_FACE
+            rate = p.wall_rate_maneuver if maneuvering else p.wall_rate_move
+            r.wall = bool(r.in_tunnel and u[i, R.WALL] < -np.expm1(-f64(rate) * dt))
+            if r.wall:
+                r.odo += f64(p.slip_noise) * SQRT12 * (u[i, R.SLIP] - 0.5)
+
+    # Phase 6 ----------------------------------------------------------
+    def _grow(self) -> None:
+        p = self.params
+        if not p.growing:
+            return
+        new = f64(p.initial_length) + np.floor(self.mass / f64(p.grams_per_bl) + 1e-9)
+        grown = new - self.length
+        if grown > 0:
+            for r in self.robots:
+                if r.at_face:
+                    r.x += grown
+                    r.odo += grown
+            self.length = new
+
+    # ------------------------------------------------------------------
+    def to_state(self) -> TunnelState:
+        """This tunnel as a one-row core state (for comparison with the vectorized core)."""
+        from .core import init_state
+
+        s = init_state(self.params, 1)
+        s.t[0], s.length[0], s.mass[0] = self.t, self.length, self.mass
+        names = ["mode", "decision", "x", "timer", "stall", "partner", "carrying", "load", "odo",
+                 "length_meas", "measured_trip", "contact", "wall", "cluster", "last_outcome", "trips",
+                 "successes", "rests", "give_ups", "contact_decisions", "deposited", "time_outside",
+                 "time_in_tunnel", "time_contact"]
+        for name in names:
+            getattr(s, name)[0] = [getattr(r, name) for r in self.robots]
+        s.jam_count[0] = self.jam_count
+        s.jam_time[0] = self.jam_time
+        return s
