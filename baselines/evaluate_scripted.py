@@ -75,7 +75,7 @@ def format_table(summaries: list[dict[str, Any]]) -> str:
             _pm(s["give_ups_per_trial"], "{:.1f}"),
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
 

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from pettingzoo.test import api_test, parallel_api_test
 
+from tunnel_marl import core, parallel_env
 from tunnel_marl import env as aec_env
-from tunnel_marl import parallel_env
 from tunnel_marl.core import GLOBAL_PER_TUNNEL
-from tunnel_marl.render import MODE_LETTERS
+from tunnel_marl.params import make_params
+from tunnel_marl.render import MODE_LETTERS, render_ansi, render_rgb
 from tunnel_marl.spaces import OBS, Action, Decision, Mode
 
 SHORT = {"trial_duration": 1800.0}
@@ -48,7 +49,7 @@ def assert_same(a, b) -> None:
             assert_same(a[k], b[k])
     elif isinstance(a, (list, tuple)):
         assert len(a) == len(b)
-        for x, y in zip(a, b):
+        for x, y in zip(a, b, strict=True):
             assert_same(x, y)
     elif isinstance(a, np.ndarray):
         assert a.dtype == b.dtype and np.array_equal(a, b)
@@ -58,6 +59,11 @@ def assert_same(a, b) -> None:
 
 def observations_of(records) -> list[np.ndarray]:
     return [np.stack([o["observation"] for o in r[1].values()]) for r in records]
+
+
+def trajectories_differ(a, b) -> bool:
+    """True if the observations of two equally long rollouts differ at some step."""
+    return any(not np.array_equal(x, y) for x, y in zip(observations_of(a), observations_of(b), strict=True))
 
 
 # ---------------------------------------------------------------------------
@@ -97,7 +103,7 @@ def test_same_seed_same_trajectory(event_driven: bool, steps: int) -> None:
     assert_same(a, b)
     c = rollout(parallel_env(event_driven=event_driven, **SHORT), seed=12, action_seed=5, max_steps=steps)
     n = min(len(a), len(c))
-    assert any(not np.array_equal(x, y) for x, y in zip(observations_of(a[:n]), observations_of(c[:n])))
+    assert trajectories_differ(a[:n], c[:n])
 
 
 def test_reset_seed_reproduces_and_unseeded_reset_continues() -> None:
@@ -106,7 +112,7 @@ def test_reset_seed_reproduces_and_unseeded_reset_continues() -> None:
     again = rollout(env, seed=3, action_seed=1, max_steps=500)
     assert_same(first, again)
     continued = rollout(env, seed=None, action_seed=1, max_steps=500)
-    assert any(not np.array_equal(x, y) for x, y in zip(observations_of(first), observations_of(continued)))
+    assert trajectories_differ(first, continued)
     # a reset without a seed continues the generator: a second env repeats the same sequence
     other = parallel_env(event_driven=False, **SHORT)
     rollout(other, seed=3, action_seed=1, max_steps=500)
@@ -118,10 +124,11 @@ def test_reset_seed_reproduces_and_unseeded_reset_continues() -> None:
 # ---------------------------------------------------------------------------
 @pytest.mark.parametrize("event_driven, steps", [(False, 1200), (True, 10_000)])
 def test_observations_in_space_and_mask_matches_decision(event_driven: bool, steps: int) -> None:
-    env = parallel_env(event_driven=event_driven, trial_duration=1200.0)
+    # a 3 BL tunnel from the start, so that robots meet and contact decisions arise
+    env = parallel_env(event_driven=event_driven, trial_duration=1200.0, initial_length=3.0)
     records = rollout(env, seed=0, action_seed=0, max_steps=steps)
     assert all(records[-1][4].values())  # the trial ended
-    saw_contact_decision = False
+    saw_contact_decision, total_ticks, max_ticks = False, 0, 0
     for rec in records:
         obs, infos = (rec[1], rec[2]) if rec[0] == "reset" else (rec[1], rec[5])
         for agent, o in obs.items():
@@ -135,6 +142,9 @@ def test_observations_in_space_and_mask_matches_decision(event_driven: bool, ste
             assert env.state_space.contains(rec[-1])
             any_pending = any(o["action_mask"][1] for o in obs.values())
             ticks = next(iter(infos.values()))["ticks"]
+            total_ticks, max_ticks = total_ticks + ticks, max(max_ticks, ticks)
+            elapsed = pytest.approx(total_ticks * env.params.dt)
+            assert all(info["time_s"] == elapsed for info in infos.values())
             if event_driven:
                 assert ticks >= 1
                 # every step but the last stops because some robot must decide
@@ -142,6 +152,8 @@ def test_observations_in_space_and_mask_matches_decision(event_driven: bool, ste
             else:
                 assert ticks == 1
     assert saw_contact_decision
+    assert total_ticks == env.params.max_ticks
+    assert (max_ticks > 1) == event_driven
 
 
 def test_spaces_are_cached_and_shaped() -> None:
@@ -257,7 +269,7 @@ def test_team_reward_is_sum_of_individual_and_final_mass() -> None:
     ind = rollout(ind_env, seed=21, action_seed=2, max_steps=10_000)
     assert len(team) == len(ind) and all(team[-1][4].values())
     team_total, ind_total, differs = 0.0, 0.0, False
-    for t, i in zip(team[1:], ind[1:]):
+    for t, i in zip(team[1:], ind[1:], strict=True):
         assert_same(t[1], i[1])  # the reward mode does not change the dynamics
         r_team, r_ind = t[2], i[2]
         assert len(set(r_team.values())) == 1 and all(isinstance(r, float) for r in r_team.values())
@@ -302,8 +314,22 @@ def test_render_rgb_array_changes_when_robots_move() -> None:
         env.step({})  # everyone enters, one robot at a time, and travels in
         frames.append(env.render())
     assert all(f.shape == first.shape for f in frames)
-    changed = [not np.array_equal(a, b) for a, b in zip(frames, frames[1:])]
+    changed = [not np.array_equal(a, b) for a, b in zip(frames[:-1], frames[1:], strict=True)]
     assert sum(changed) >= 10
+
+
+def test_render_functions_draw_one_row_of_a_batch() -> None:
+    params = make_params(n_robots=3, trial_duration=1800.0)
+    batch = core.init_state(params, num_envs=3)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        core.tick(params, batch, np.zeros((3, 3), np.int64), core.draw_random(rng, 3, 3))
+    images = [render_rgb(params, batch, r) for r in range(3)]
+    for r in range(3):
+        alone = batch.rows(r)
+        assert np.array_equal(images[r], render_rgb(params, alone, 0))
+        assert render_ansi(params, batch, r) == render_ansi(params, alone, 0)
+    assert any(not np.array_equal(images[0], im) for im in images[1:])
 
 
 def test_render_without_mode_returns_none() -> None:

@@ -34,7 +34,7 @@ def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:
         rest_time=float(rng.uniform(5.0, 60.0)),
         contact_time=float(rng.uniform(1.0, 20.0)),
         pass_success=float(rng.uniform(0.2, 1.0)),
-        jam_factor=float(rng.uniform(1.0, 5.0)),
+        jam_exponent=float(rng.uniform(0.0, 3.0)),
         wall_rate_move=float(rng.uniform(0.0, 0.1)),
         wall_rate_maneuver=float(rng.uniform(0.0, 0.5)),
         odometry_noise=float(rng.uniform(0.0, 0.2)),

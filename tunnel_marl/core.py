@@ -59,7 +59,7 @@ class TunnelState:
     mode: np.ndarray           # (B, N) int8, Mode
     decision: np.ndarray       # (B, N) int8, Decision pending for the next tick
     x: np.ndarray              # (B, N) float64, BL, centre position (OUTSIDE when not in the tunnel)
-    timer: np.ndarray          # (B, N) float64, s left in the current timed mode
+    timer: np.ndarray          # (B, N) float64, s left in the current timed mode (s waited, if ENTERING)
     stall: np.ndarray          # (B, N) float64, s left of an in-tunnel maneuver (turn or head-on)
     partner: np.ndarray        # (B, N) int64, robot in a head-on maneuver with this one, -1 if none
     carrying: np.ndarray       # (B, N) bool, gripper holds pellets
@@ -192,17 +192,30 @@ def tick(params: TunnelParams, state: TunnelState, actions: np.ndarray, u: np.nd
     _tick(params, state, actions, u)
 
 
+# Plain ints and lookup tables for the hot path (IntEnum attribute access is slow).
+_HOME, _RESTING, _ENTERING, _GOING_IN, _DIGGING, _EXIT_FACE, _GOING_OUT, _DUMPING, _EXIT_HOME = (
+    int(m) for m in Mode)
+_D_NONE, _D_ENTER, _D_CONTACT = (int(d) for d in Decision)
+_YIELD = int(Action.YIELD)
+_O_SUCCESS, _O_UNSUCCESSFUL, _O_RESTED = int(Outcome.SUCCESS), int(Outcome.UNSUCCESSFUL), int(Outcome.RESTED)
+assert [_GOING_IN, _DIGGING, _EXIT_FACE, _GOING_OUT] == list(range(_GOING_IN, _GOING_OUT + 1))
+assert _DUMPING + 1 == _EXIT_HOME == N_MODES - 1
+_R_DUR, _R_GRAB, _R_LOAD, _R_MAN, _R_PASS, _R_WALL, _R_ODO, _R_SLIP = (int(c) for c in R)
+_BIG_FACE = 1e12   # sort key of robots at the face: after the chain
+_BIG_OUT = 2e12    # sort key of robots outside: last
+
+
 def _tick(params: TunnelParams, s: TunnelState, actions: np.ndarray, u: np.ndarray) -> None:
     """One tick on every row of ``s``; the phases follow docs/model.md "One tick"."""
     p = params
     B, N = s.mode.shape
+    uf = np.ascontiguousarray(u).reshape(B * N, N_RANDOM)
+    _decide(p, s, np.ascontiguousarray(actions).reshape(-1), uf)
+    _timers(p, s, uf)
+    _enter(p, s, uf)
+    _contacts(p, s, uf, *_move(p, s, uf))
+    # Phase 6: time accounting, by where the robot is at the end of the tick
     dt = p.dt
-    _decide(p, s, actions, u)
-    _timers(p, s, u)
-    _enter(s)
-    order, xs, nx, exited_s, arrived_s = _move(p, s, u)
-    _contacts(p, s, u, order, nx, exited_s)
-    # time accounting (end-of-tick location)
     inside = _in_tunnel(s.mode)
     s.time_in_tunnel += np.where(inside, dt, 0.0)
     s.time_outside += np.where(inside, 0.0, dt)
@@ -212,11 +225,38 @@ def _tick(params: TunnelParams, s: TunnelState, actions: np.ndarray, u: np.ndarr
 
 
 def _in_tunnel(mode: np.ndarray) -> np.ndarray:
-    return (mode >= Mode.GOING_IN) & (mode <= Mode.GOING_OUT)
+    """Bool mask: the robot is in the tunnel (going in, at the face, going out)."""
+    return (mode >= _GOING_IN) & (mode <= _GOING_OUT)
 
 
 def _at_face(mode: np.ndarray) -> np.ndarray:
-    return (mode == Mode.DIGGING) | (mode == Mode.EXIT_FACE)
+    """Bool mask: the robot is at the face (digging or turning to leave)."""
+    return (mode >= _DIGGING) & (mode <= _EXIT_FACE)
+
+
+def _timed(mode: np.ndarray) -> np.ndarray:
+    """Bool mask: the robot is in a mode that ends when its timer runs out."""
+    return (mode == _RESTING) | _at_face(mode) | (mode >= _DUMPING)
+
+
+def _row_any(a: np.ndarray) -> np.ndarray:
+    """(B, N) bool -> (B,): any along robots (column loop: numpy's short-axis reductions are slow)."""
+    if a.shape[1] > 8:
+        return a.any(axis=1)
+    out = a[:, 0].copy()
+    for i in range(1, a.shape[1]):
+        out |= a[:, i]
+    return out
+
+
+def _row_sum(a: np.ndarray) -> np.ndarray:
+    """(B, N) bool -> (B,) int64: count along robots."""
+    if a.shape[1] > 8:
+        return a.sum(axis=1)
+    out = a[:, 0].astype(np.int64)
+    for i in range(1, a.shape[1]):
+        out += a[:, i]
+    return out
 
 
 def _uniform_duration(mean: float, u: np.ndarray) -> np.ndarray:
@@ -225,283 +265,318 @@ def _uniform_duration(mean: float, u: np.ndarray) -> np.ndarray:
 
 
 def _maneuver_duration(p: TunnelParams, size: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Head-on maneuver attempt: exponential, mean contact_time x jam_factor^(size - 2)."""
-    mean = p.contact_time * np.power(p.jam_factor, np.maximum(size, 2) - 2)
+    """Head-on maneuver attempt: exponential, mean contact_time x (size - 1)^jam_exponent."""
+    mean = p.contact_time * np.power(np.maximum(size, 2) - 1.0, p.jam_exponent)
     return -mean * np.log1p(-u)
 
 
-def _decide(p: TunnelParams, s: TunnelState, actions: np.ndarray, u: np.ndarray) -> None:
+def _decide(p: TunnelParams, s: TunnelState, actions: np.ndarray, uf: np.ndarray) -> None:
     """Phase 1: pending decisions take the robots' actions."""
-    pending = s.decision != Decision.NONE
-    if not pending.any():
+    dec = s.decision.reshape(-1)
+    k = np.flatnonzero(dec)
+    if k.size == 0:
         return
-    yield_ = actions == Action.YIELD
-    enter = s.decision == Decision.ENTER
-    contact = s.decision == Decision.CONTACT
-    s.mode[enter & ~yield_] = Mode.ENTERING
-    rest = enter & yield_
-    s.mode[rest] = Mode.RESTING
-    s.timer[rest] = p.rest_time
-    s.contact_decisions += contact
-    give_up = contact & yield_
-    s.give_ups += give_up
-    s.mode[give_up] = Mode.GOING_OUT
-    s.stall[give_up] = _uniform_duration(p.turn_time, u[..., R.MANEUVER][give_up])
-    s.decision[pending] = Decision.NONE
+    mode = s.mode.reshape(-1)
+    yield_ = actions[k] == _YIELD
+    enter = dec[k] == _D_ENTER
+    go = k[enter & ~yield_]
+    mode[go] = _ENTERING
+    s.timer.reshape(-1)[go] = 0.0   # the timer of an entering robot counts its wait
+    rest = k[enter & yield_]
+    mode[rest] = _RESTING
+    s.timer.reshape(-1)[rest] = p.rest_time
+    kc = k[~enter]
+    s.contact_decisions.reshape(-1)[kc] += 1
+    give_up = k[~enter & yield_]
+    if give_up.size:
+        s.give_ups.reshape(-1)[give_up] += 1
+        mode[give_up] = _GOING_OUT
+        s.stall.reshape(-1)[give_up] = _uniform_duration(p.turn_time, uf[give_up, _R_MAN])
+    dec[k] = _D_NONE
 
 
-def _timers(p: TunnelParams, s: TunnelState, u: np.ndarray) -> None:
+def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
     """Phase 2: timed modes count down and end; in-tunnel maneuvers count down and resolve."""
     dt = p.dt
-    mode = s.mode.copy()  # modes at the start of the phase
-    timed = (mode == Mode.RESTING) | _at_face(mode) | (mode == Mode.DUMPING) | (mode == Mode.EXIT_HOME)
-    s.timer -= np.where(timed, dt, 0.0)
-    done = timed & (s.timer <= 1e-9)
-    if done.any():
-        ud = u[..., R.DURATION]
-        rested = done & (mode == Mode.RESTING)
-        s.rests += rested
-        s.last_outcome[rested] = Outcome.RESTED
-        home = rested | (done & (mode == Mode.EXIT_HOME))
-        s.mode[home] = Mode.HOME
-        s.decision[home] = Decision.ENTER
-        s.timer[home] = 0.0
+    B, N = s.mode.shape
+    mode = s.mode.reshape(-1)
+    timer = s.timer.reshape(-1)
+    timed = _timed(mode)
+    timer -= np.where(timed, dt, 0.0)
+    k = np.flatnonzero(timed & (timer <= 1e-9))
+    if k.size:
+        m = mode[k]                     # modes at the start of the phase
+        ud = uf[k, _R_DUR]
+        rested = m == _RESTING
+        kr = k[rested]
+        s.rests.reshape(-1)[kr] += 1
+        s.last_outcome.reshape(-1)[kr] = _O_RESTED
+        home = k[rested | (m == _EXIT_HOME)]
+        mode[home] = _HOME
+        s.decision.reshape(-1)[home] = _D_ENTER
+        timer[home] = 0.0
 
-        dig = done & (mode == Mode.DIGGING)
-        grab = dig & (u[..., R.GRAB] < p.grab_success)
-        retry = dig & ~grab
-        s.timer[retry] = _uniform_duration(p.dig_time, ud[retry])
-        s.carrying[grab] = True
-        s.load[grab] = p.load_mean * (1.0 + p.load_spread * (2.0 * u[..., R.LOAD][grab] - 1.0))
-        s.length_meas[grab] = s.odo[grab] + 0.5
-        s.measured_trip[grab] = True
-        s.timer[grab] = _uniform_duration(p.exit_face_time, ud[grab])
+        dig = m == _DIGGING
+        if dig.any():
+            grab = dig & (uf[k, _R_GRAB] < p.grab_success)
+            retry = dig & ~grab
+            timer[k[retry]] = _uniform_duration(p.dig_time, ud[retry])
+            kg = k[grab]
+            s.carrying.reshape(-1)[kg] = True
+            s.load.reshape(-1)[kg] = p.load_mean * (1.0 + p.load_spread * (2.0 * uf[kg, _R_LOAD] - 1.0))
+            s.length_meas.reshape(-1)[kg] = s.odo.reshape(-1)[kg] + 0.5
+            s.measured_trip.reshape(-1)[kg] = True
+            timer[kg] = _uniform_duration(p.exit_face_time, ud[grab])
+            mode[kg] = _EXIT_FACE
 
-        left_face = done & (mode == Mode.EXIT_FACE)
-        s.mode[left_face] = Mode.GOING_OUT
-        s.timer[left_face] = 0.0
-        s.mode[grab] = Mode.EXIT_FACE
+        left_face = k[m == _EXIT_FACE]
+        mode[left_face] = _GOING_OUT
+        timer[left_face] = 0.0
 
-        dumped = done & (mode == Mode.DUMPING)
+        dumped = m == _DUMPING
         if dumped.any():
-            for i in range(mode.shape[1]):  # robot order: the scale adds loads in index order
-                s.mass += np.where(dumped[:, i], s.load[:, i], 0.0)
-            s.deposited += np.where(dumped, s.load, 0.0)
-            s.successes += dumped
-            s.last_outcome[dumped] = Outcome.SUCCESS
-            s.carrying[dumped] = False
-            s.load[dumped] = 0.0
-            s.mode[dumped] = Mode.EXIT_HOME
-            s.timer[dumped] = _uniform_duration(p.exit_home_time, ud[dumped])
+            kd = k[dumped]
+            load = s.load.reshape(-1)
+            np.add.at(s.mass, kd // N, load[kd])   # in robot order, as the scale adds them
+            s.deposited.reshape(-1)[kd] += load[kd]
+            s.successes.reshape(-1)[kd] += 1
+            s.last_outcome.reshape(-1)[kd] = _O_SUCCESS
+            s.carrying.reshape(-1)[kd] = False
+            load[kd] = 0.0
+            mode[kd] = _EXIT_HOME
+            timer[kd] = _uniform_duration(p.exit_home_time, ud[dumped])
 
-    stalled = s.stall > 0.0
-    paired = s.partner >= 0
-    if not (stalled.any() or paired.any()):
+    stall = s.stall.reshape(-1)
+    partner = s.partner.reshape(-1)
+    ka = np.flatnonzero((stall > 0.0) | (partner >= 0))
+    if ka.size == 0:
         return
-    s.stall -= np.where(stalled | paired, dt, 0.0)
-    over = (stalled | paired) & (s.stall <= 1e-9)
-    s.stall[over] = 0.0
-    resolve = over & paired & (s.mode == Mode.GOING_IN)   # the lower robot of each pair
-    if resolve.any():
-        b, i = np.nonzero(resolve)
-        j = s.partner[b, i]
-        passed = u[b, i, R.PASS] < p.pass_success
-        bp, ip, jp = b[passed], i[passed], j[passed]
-        xi, xj = s.x[bp, ip].copy(), s.x[bp, jp].copy()
-        s.x[bp, ip], s.x[bp, jp] = xj, xi
-        s.odo[bp, ip] += xj - xi
-        s.odo[bp, jp] += xi - xj
-        s.partner[bp, ip] = -1
-        s.partner[bp, jp] = -1
-        bf, if_, jf = b[~passed], i[~passed], j[~passed]
-        again = _maneuver_duration(p, s.cluster[bf, if_], u[bf, if_, R.MANEUVER])
-        s.stall[bf, if_] = again
-        s.stall[bf, jf] = again
+    stall[ka] -= dt
+    over = ka[stall[ka] <= 1e-9]
+    stall[over] = 0.0
+    res = over[(partner[over] >= 0) & (mode[over] == _GOING_IN)]   # the lower robot of each pair
+    if res.size:
+        j = (res // N) * N + partner[res]
+        passed = uf[res, _R_PASS] < p.pass_success
+        x = s.x.reshape(-1)
+        odo = s.odo.reshape(-1)
+        ip, jp = res[passed], j[passed]
+        xi, xj = x[ip], x[jp]
+        x[ip], x[jp] = xj, xi
+        odo[ip] += xj - xi
+        odo[jp] += xi - xj
+        partner[ip] = -1
+        partner[jp] = -1
+        fi, fj = res[~passed], j[~passed]
+        again = _maneuver_duration(p, s.cluster.reshape(-1)[fi], uf[fi, _R_MAN])
+        stall[fi] = again
+        stall[fj] = again
 
 
-def _enter(s: TunnelState) -> None:
-    """Phase 3: the lowest-index waiting robot enters if the first BL of the tunnel is free."""
-    waiting = s.mode == Mode.ENTERING
+def _enter(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
+    """Phase 3: if the first BL of the tunnel is free, the robot that has waited longest enters.
+
+    Equal waits are broken at random (half a tick of jitter from the DURATION column).
+    """
+    waiting = s.mode == _ENTERING
     if not waiting.any():
         return
-    inside = _in_tunnel(s.mode)
-    free = ~(inside & (s.x < 1.0 - TOUCH)).any(axis=1)
-    first = np.argmax(waiting, axis=1)
-    rows = np.flatnonzero(free & waiting.any(axis=1))
-    i = first[rows]
-    s.mode[rows, i] = Mode.GOING_IN
-    s.x[rows, i] = 0.0
-    s.odo[rows, i] = 0.0
-    s.trips[rows, i] += 1
-    s.measured_trip[rows, i] = False
-
-
-_BIG_FACE = 1e12
-_BIG_OUT = 2e12
-
-
-def _move(p: TunnelParams, s: TunnelState, u: np.ndarray):
-    """Phase 4: travel along the tunnel with single-file blocking (docs/model.md)."""
     B, N = s.mode.shape
-    mode = s.mode
-    inside = _in_tunnel(mode)
-    face = _at_face(mode)
-    chain = inside & ~face
-    key = np.where(chain, s.x, np.where(face, _BIG_FACE, _BIG_OUT))
+    rows = np.flatnonzero(_row_any(waiting))
+    blocked = _row_any(_in_tunnel(s.mode[rows]) & (s.x[rows] < 1.0 - TOUCH))
+    rows = rows[~blocked]
+    if rows.size:
+        jitter = 0.5 * p.dt * uf[:, _R_DUR].reshape(B, N)[rows]
+        score = np.where(waiting[rows], s.timer[rows] + jitter, -np.inf)
+        i = np.argmax(score, axis=1)
+        s.mode[rows, i] = _GOING_IN
+        s.timer[rows, i] = 0.0
+        s.x[rows, i] = 0.0
+        s.odo[rows, i] = 0.0
+        s.trips[rows, i] += 1
+        s.measured_trip[rows, i] = False
+    s.timer += np.where(s.mode == _ENTERING, p.dt, 0.0)
+
+
+def _sorted_index(s: TunnelState) -> np.ndarray:
+    """(N, B) flat indices of the robots by rank: the chain by position, then the face, then outside.
+
+    The chain is the robots travelling in the tunnel (going in or out); ties keep robot order.
+    """
+    B, N = s.mode.shape
+    chain = (s.mode == _GOING_IN) | (s.mode == _GOING_OUT)
+    key = np.where(chain, s.x, np.where(_at_face(s.mode), _BIG_FACE, _BIG_OUT))
     order = np.argsort(key, axis=1, kind="stable")
-    take = lambda a: np.take_along_axis(a, order, axis=1)  # noqa: E731
-    xs = take(s.x)
-    ms = take(mode)
-    free = (s.stall <= 0.0) & (s.partner < 0)
-    chain_s = take(chain)
-    inward_s = chain_s & (ms == Mode.GOING_IN) & take(free)
-    outward_s = chain_s & (ms == Mode.GOING_OUT) & take(free)
-    xf = face_position(s.length)
-    n_face = face.sum(axis=1)
-    room = n_face < p.face_capacity
+    order += (np.arange(B) * N)[:, None]
+    return np.ascontiguousarray(order.T)
+
+
+def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
+    """Phase 4: travel along the tunnel with single-file blocking (docs/model.md).
+
+    Returns, for the contact phase, the (N, B) rank-ordered flat robot indices and, in
+    rank order, the robots' modes and positions after the move and whether they are free
+    (not in a turn or a head-on maneuver).
+    """
+    B, N = s.mode.shape
+    fo = _sorted_index(s)
+    x = s.x.reshape(-1)
+    mode = s.mode.reshape(-1)
+    ms = mode[fo]
+    xs = x[fo]
+    free = ((s.stall <= 0.0) & (s.partner < 0)).reshape(-1)[fo]
+    going_in = ms == _GOING_IN
+    going_out = ms == _GOING_OUT
+    chain = going_in | going_out
+    inward = going_in & free
+    outward = going_out & free
+    if not (inward.any() or outward.any()):
+        return fo, ms, xs, free
+    xf = s.length - 0.5
+    room = _row_sum(_at_face(s.mode)) < p.face_capacity
+    face_limit = np.where(room, xf, xf - 1.0)
+    arrive_at = xf - TOUCH
     vin, vout = p.speed_in * p.dt, p.speed_out * p.dt
     nx = xs.copy()
-    arrived_s = np.zeros((B, N), bool)
-    exited_s = np.zeros((B, N), bool)
+    arrived = np.zeros(B, bool)
+    exited = np.zeros(B, bool)
+    arrived_rank = np.zeros(B, np.int64)
     # pass A: inward movers, from the face towards the entrance (ahead = next rank up)
     for r in range(N - 1, -1, -1):
-        sel = inward_s[:, r]
+        sel = inward[r]
         if not sel.any():
             continue
-        x = xs[:, r]
+        xr = xs[r]
         if r + 1 < N:
-            has = chain_s[:, r + 1]
-            xa = xs[:, r + 1]
-            head_on = x + np.maximum(xa - x - 1.0, 0.0) * 0.5
-            lim_ahead = np.where(inward_s[:, r + 1], nx[:, r + 1] - 1.0,
-                                 np.where(outward_s[:, r + 1], head_on, xa - 1.0))
+            has = chain[r + 1]
+            xa = xs[r + 1]
+            lim = np.where(inward[r + 1], nx[r + 1] - 1.0, xa - 1.0)
+            if outward[r + 1].any():   # head-on: each may close half the gap
+                np.copyto(lim, xr + np.maximum(xa - xr - 1.0, 0.0) * 0.5, where=outward[r + 1])
+            limit = np.where(has, lim, face_limit)
+            cand = np.maximum(xr, np.minimum(xr + vin, limit))
+            arrive = sel & ~has & room & (cand >= arrive_at)
         else:
-            has = np.zeros(B, bool)
-            lim_ahead = xf
-        limit = np.where(has, lim_ahead, np.where(room, xf, xf - 1.0))
-        cand = np.maximum(x, np.minimum(x + vin, limit))
-        nx[:, r] = np.where(sel, cand, nx[:, r])
-        arrive = sel & ~has & room & (cand >= xf - TOUCH)
-        nx[:, r] = np.where(arrive, xf, nx[:, r])
-        arrived_s[:, r] = arrive
+            cand = np.maximum(xr, np.minimum(xr + vin, face_limit))
+            arrive = sel & room & (cand >= arrive_at)
+        nx[r] = np.where(sel, np.where(arrive, xf, cand), nx[r])
+        if arrive.any():
+            arrived |= arrive
+            arrived_rank[arrive] = r
     # pass B: outward movers, from the entrance towards the face (ahead = next rank down)
     for r in range(N):
-        sel = outward_s[:, r]
+        sel = outward[r]
         if not sel.any():
             continue
-        x = xs[:, r]
+        xr = xs[r]
         if r >= 1:
-            has = chain_s[:, r - 1] & ~exited_s[:, r - 1]
-            xa = xs[:, r - 1]
-            head_on = x - np.maximum(x - xa - 1.0, 0.0) * 0.5
-            lim_ahead = np.where(outward_s[:, r - 1], nx[:, r - 1] + 1.0,
-                                 np.where(inward_s[:, r - 1], head_on, xa + 1.0))
+            has = chain[r - 1] & ~exited if r == 1 else chain[r - 1]   # only rank 0 can leave
+            xa = xs[r - 1]
+            lim = np.where(outward[r - 1], nx[r - 1] + 1.0, xa + 1.0)
+            if inward[r - 1].any():
+                np.copyto(lim, xr - np.maximum(xr - xa - 1.0, 0.0) * 0.5, where=inward[r - 1])
+            cand = np.minimum(xr, np.where(has, np.maximum(xr - vout, lim), xr - vout))
         else:
-            has = np.zeros(B, bool)
-            lim_ahead = np.zeros(B)
-        limit = np.where(has, lim_ahead, -np.inf)
-        cand = np.minimum(x, np.maximum(x - vout, limit))
-        nx[:, r] = np.where(sel, cand, nx[:, r])
-        exited_s[:, r] = sel & (cand <= TOUCH)
-    moved_s = (inward_s | outward_s)
-    if moved_s.any():
-        dx = np.where(moved_s, nx - xs, 0.0)
-        noise = 1.0 + p.odometry_noise * SQRT12 * (take(u[..., R.ODOMETRY]) - 0.5)
-        odo_s = take(s.odo) + dx * noise
-        np.put_along_axis(s.odo, order, odo_s, axis=1)
-        np.put_along_axis(s.x, order, nx, axis=1)
-        arrived = np.zeros((B, N), bool)
-        exited = np.zeros((B, N), bool)
-        np.put_along_axis(arrived, order, arrived_s, axis=1)
-        np.put_along_axis(exited, order, exited_s, axis=1)
-        if arrived.any():
-            s.mode[arrived] = Mode.DIGGING
-            s.timer[arrived] = _uniform_duration(p.dig_time, u[..., R.DURATION][arrived])
-        if exited.any():
-            loaded = exited & s.carrying
-            empty = exited & ~s.carrying
-            s.mode[loaded] = Mode.DUMPING
-            s.timer[loaded] = _uniform_duration(p.dump_time, u[..., R.DURATION][loaded])
-            s.mode[empty] = Mode.EXIT_HOME
-            s.timer[empty] = _uniform_duration(p.exit_home_time, u[..., R.DURATION][empty])
-            s.last_outcome[empty] = Outcome.UNSUCCESSFUL
-            s.x[exited] = OUTSIDE
-            s.odo[exited] = 0.0
-    return order, xs, nx, exited_s, arrived_s
+            cand = xr - vout
+            exited = sel & (cand <= TOUCH)
+        nx[r] = np.where(sel, cand, nx[r])
+    # odometry registers each mover's displacement with a multiplicative error
+    x_old = s.x.copy()
+    x[fo] = nx
+    noise = 1.0 + p.odometry_noise * SQRT12 * (uf[:, _R_ODO].reshape(B, N) - 0.5)
+    s.odo += (s.x - x_old) * noise
+    if arrived.any():
+        rows = np.flatnonzero(arrived)
+        k = fo[arrived_rank[rows], rows]
+        mode[k] = _DIGGING
+        ms[arrived_rank[rows], rows] = _DIGGING
+        s.timer.reshape(-1)[k] = _uniform_duration(p.dig_time, uf[k, _R_DUR])
+    if exited.any():
+        k = fo[0, exited]
+        carrying = s.carrying.reshape(-1)[k]
+        timer = s.timer.reshape(-1)
+        kl, ke = k[carrying], k[~carrying]
+        mode[kl] = _DUMPING
+        timer[kl] = _uniform_duration(p.dump_time, uf[kl, _R_DUR])
+        mode[ke] = _EXIT_HOME
+        timer[ke] = _uniform_duration(p.exit_home_time, uf[ke, _R_DUR])
+        s.last_outcome.reshape(-1)[ke] = _O_UNSUCCESSFUL
+        ms[0, exited] = mode[k]
+        x[k] = OUTSIDE
+        s.odo.reshape(-1)[k] = 0.0
+    return fo, ms, nx, free
 
 
-def _contacts(p: TunnelParams, s: TunnelState, u: np.ndarray, order: np.ndarray,
-              nx: np.ndarray, exited_s: np.ndarray) -> None:
-    """Phase 5: contact flags, clusters, jams, contact decisions, head-on maneuvers, wall contacts."""
+def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, ms: np.ndarray,
+              xs: np.ndarray, free: np.ndarray) -> None:
+    """Phase 5: contact flags, clusters, jams, contact decisions, head-on maneuvers, wall contacts.
+
+    ``fo``, ``ms``, ``xs``, ``free``: (N, B) rank order, modes, positions, free flags from the move.
+    """
     B, N = s.mode.shape
     dt = p.dt
-    take = lambda a: np.take_along_axis(a, order, axis=1)  # noqa: E731
-    ms = take(s.mode)
+    contact = s.contact.reshape(-1)
+    stall = s.stall.reshape(-1)
+    partner = s.partner.reshape(-1)
     in_s = _in_tunnel(ms)
-    xpos = take(s.x)
-    touch = in_s[:, :-1] & in_s[:, 1:] & (xpos[:, 1:] - xpos[:, :-1] <= 1.0 + TOUCH)
-    false_col = np.zeros((B, 1), bool)
-    left = np.concatenate([false_col, touch], axis=1)    # touching the robot below
-    right = np.concatenate([touch, false_col], axis=1)   # touching the robot above
-    contact_s = left | right
-    prev_s = take(s.contact)
-    onset_s = contact_s & ~prev_s
-    start_s = in_s & ~left
-    cid = np.cumsum(start_s, axis=1)
-    same = (cid[:, :, None] == cid[:, None, :]) & in_s[:, None, :] & in_s[:, :, None]
-    size_s = same.sum(axis=2)
-    jam_start = start_s & (size_s >= 2)
-    if jam_start.any():
-        rows = np.broadcast_to(np.arange(B)[:, None], (B, N))
-        flat = (rows * (N + 1) + size_s)[jam_start]
-        s.jam_time += np.bincount(flat, minlength=B * (N + 1)).reshape(B, N + 1) * dt
-        grew = jam_start & (same & onset_s[:, None, :]).any(axis=2)
-        if grew.any():
-            s.jam_count += np.bincount((rows * (N + 1) + size_s)[grew],
-                                       minlength=B * (N + 1)).reshape(B, N + 1)
-    # contact decision: going in (never loaded), just touched another robot, not maneuvering
-    stall_s = take(s.stall)
-    partner_s = take(s.partner)
-    free_s = (stall_s <= 0.0) & (partner_s < 0)
-    ask_s = onset_s & (ms == Mode.GOING_IN) & free_s
-    # head-on maneuvers start between a free inward robot and the free outward robot just above it
-    lower_ok = (ms[:, :-1] == Mode.GOING_IN) & free_s[:, :-1] & ~ask_s[:, :-1]
-    upper_ok = (ms[:, 1:] == Mode.GOING_OUT) & free_s[:, 1:]
-    start = touch & lower_ok & upper_ok
-    np.put_along_axis(s.contact, order, contact_s, axis=1)
-    np.put_along_axis(s.cluster, order, np.where(in_s, size_s, 0), axis=1)
-    decision = take(s.decision)
-    decision[ask_s] = Decision.CONTACT
-    np.put_along_axis(s.decision, order, decision, axis=1)
-    if start.any():
-        b, r = np.nonzero(start)
-        i, j = order[b, r], order[b, r + 1]
-        dur = _maneuver_duration(p, size_s[b, r], u[b, i, R.MANEUVER])
-        s.partner[b, i] = j
-        s.partner[b, j] = i
-        s.stall[b, i] = dur
-        s.stall[b, j] = dur
+    touch = in_s[:-1] & in_s[1:] & (xs[1:] - xs[:-1] <= 1.0 + TOUCH)     # (N-1, B)
+    if touch.any():
+        false_row = np.zeros((1, B), bool)
+        left = np.concatenate([false_row, touch])     # touching the robot one rank down
+        contact_s = left | np.concatenate([touch, false_row])
+        onset = contact_s & ~contact[fo]
+        start = in_s & ~left
+        cid = np.cumsum(start, axis=0)                # cluster number within the tunnel, 1..N
+        cell = cid * B + np.arange(B)
+        size_s = np.bincount(cell[in_s], minlength=(N + 1) * B)[cell] * in_s
+        jam = start & (size_s >= 2)
+        if jam.any():
+            r, b = np.nonzero(jam)
+            jam_cell = b * (N + 1) + size_s[r, b]
+            np.add.at(s.jam_time.reshape(-1), jam_cell, dt)
+            grew = np.bincount(cell[onset], minlength=(N + 1) * B)[cell[r, b]] > 0
+            np.add.at(s.jam_count.reshape(-1), jam_cell[grew], 1)
+        going_in = ms == _GOING_IN
+        ask = onset & going_in & free
+        starts = touch & going_in[:-1] & free[:-1] & ~ask[:-1] & (ms[1:] == _GOING_OUT) & free[1:]
+        contact[fo] = contact_s
+        s.cluster.reshape(-1)[fo] = size_s
+        s.decision.reshape(-1)[fo[ask]] = _D_CONTACT
+        if starts.any():
+            r, b = np.nonzero(starts)
+            i, j = fo[r, b], fo[r + 1, b]
+            dur = _maneuver_duration(p, size_s[r, b], uf[i, _R_MAN])
+            partner[i] = j - b * N
+            partner[j] = i - b * N
+            stall[i] = dur
+            stall[j] = dur
+    else:
+        contact[:] = False
+        s.cluster.reshape(-1)[fo] = in_s
     # robot-wall contacts and wheel slip
     inside = _in_tunnel(s.mode)
-    maneuvering = (s.stall > 0.0) | (s.partner >= 0) | (s.mode == Mode.EXIT_FACE)
-    rate = np.where(maneuvering, p.wall_rate_maneuver, p.wall_rate_move)
-    s.wall = inside & (u[..., R.WALL] < -np.expm1(-rate * dt))
+    maneuvering = (s.stall > 0.0) | (s.partner >= 0) | (s.mode == _EXIT_FACE)
+    p_man = -np.expm1(-np.float64(p.wall_rate_maneuver) * dt)
+    p_move = -np.expm1(-np.float64(p.wall_rate_move) * dt)
+    uw = uf[:, _R_WALL].reshape(B, N)
+    s.wall[...] = inside & (uw < np.where(maneuvering, p_man, p_move))
     if s.wall.any():
-        s.odo += np.where(s.wall, p.slip_noise * SQRT12 * (u[..., R.SLIP] - 0.5), 0.0)
+        slip = p.slip_noise * SQRT12 * (uf[:, _R_SLIP].reshape(B, N) - 0.5)
+        s.odo += np.where(s.wall, slip, 0.0)
 
 
 def _grow(p: TunnelParams, s: TunnelState) -> None:
-    """Phase 6: the face moves back 1 BL per grams_per_bl deposited; diggers follow it."""
+    """Phase 7: the face moves back 1 BL per grams_per_bl deposited; diggers follow it."""
     if not p.growing:
         return
     new = p.initial_length + np.floor(s.mass / p.grams_per_bl + 1e-9)
-    grown = new - s.length
-    if (grown > 0).any():
-        follow = _at_face(s.mode) & (grown > 0)[:, None]
-        shift = np.broadcast_to(grown[:, None], follow.shape)
-        s.x[follow] += shift[follow]
-        s.odo[follow] += shift[follow]
-        s.length[:] = new
+    rows = np.flatnonzero(new > s.length)
+    if rows.size:
+        grown = (new[rows] - s.length[rows])[:, None]
+        follow = _at_face(s.mode[rows])
+        s.x[rows] += np.where(follow, grown, 0.0)
+        s.odo[rows] += np.where(follow, grown, 0.0)
+        s.length[rows] = new[rows]
 
 
 # ---------------------------------------------------------------------------

@@ -230,7 +230,7 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
                    unit="tick")
     try:
         chunks = [_run_chunk(policy, params, B, ss, n_ticks, record_ticks, hour_ticks, bar)
-                  for B, ss in zip(sizes, children)]
+                  for B, ss in zip(sizes, children, strict=True)]
     finally:
         if bar is not None:
             bar.close()

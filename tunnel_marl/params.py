@@ -62,8 +62,8 @@ class TunnelParams:
     """Mean duration of one head-on maneuver attempt between two robots, s (exponential)."""
     pass_success: float = 0.6
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
-    jam_factor: float = 4.0
-    """Each robot in the jam beyond two multiplies the mean maneuver time by this (>= 1)."""
+    jam_exponent: float = 2.0
+    """Jam cost: a maneuver in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
 
     wall_rate_move: float = 0.01
     """Rate of robot-wall contacts while travelling, 1/s."""
@@ -89,9 +89,7 @@ class TunnelParams:
             if getattr(self, name) == 0.0:
                 raise ValueError(f"{name} must be in (0, 1] (0 would never end the task), got 0")
         _check_real(self, "load_spread", positive=False, high=1.0)
-        _check_real(self, "jam_factor", positive=True)
-        if self.jam_factor < 1.0:
-            raise ValueError(f"jam_factor must be >= 1 (jams cost more than pairs), got {self.jam_factor}")
+        _check_real(self, "jam_exponent", positive=False)
         if self.initial_length < 1.0:
             raise ValueError(f"initial_length must be >= 1 BL (a robot is 1 BL long), got {self.initial_length}")
         if self.fixed_length is not None:

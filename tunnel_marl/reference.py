@@ -89,7 +89,7 @@ class ReferenceTunnel:
         dt = f64(p.dt)
         self._decide(actions, u)
         self._timers(u)
-        self._enter()
+        self._enter(u)
         order = self._move(u)
         self._contacts(u, order)
         for r in self.robots:
@@ -115,6 +115,7 @@ class ReferenceTunnel:
                     r.timer = f64(p.rest_time)
                 else:
                     r.mode = Mode.ENTERING
+                    r.timer = f64(0.0)   # counts the wait at the entrance
             else:  # contact decision, going in without pellets
                 r.contact_decisions += 1
                 if a == Action.YIELD:
@@ -185,19 +186,24 @@ class ReferenceTunnel:
 
     def _maneuver_duration(self, size: int, ui: float) -> float:
         p = self.params
-        mean = f64(p.contact_time) * np.power(f64(p.jam_factor), max(size, 2) - 2)
+        mean = f64(p.contact_time) * np.power(f64(max(size, 2) - 1.0), f64(p.jam_exponent))
         return -mean * np.log1p(-ui)
 
     # Phase 3 ----------------------------------------------------------
-    def _enter(self) -> None:
-        if any(r.in_tunnel and r.x < 1.0 - TOUCH for r in self.robots):
-            return
-        for r in self.robots:  # lowest index first
+    def _enter(self, u) -> None:
+        dt = f64(self.params.dt)
+        waiting = [i for i, r in enumerate(self.robots) if r.mode == Mode.ENTERING]
+        if waiting and not any(r.in_tunnel and r.x < 1.0 - TOUCH for r in self.robots):
+            # longest wait first; equal waits broken by half a tick of random jitter
+            score = {i: self.robots[i].timer + f64(0.5) * dt * u[i, R.DURATION] for i in waiting}
+            best = max(waiting, key=lambda i: (score[i], -i))
+            r = self.robots[best]
+            r.mode, r.x, r.odo, r.timer = Mode.GOING_IN, f64(0.0), f64(0.0), f64(0.0)
+            r.trips += 1
+            r.measured_trip = False
+        for r in self.robots:
             if r.mode == Mode.ENTERING:
-                r.mode, r.x, r.odo = Mode.GOING_IN, f64(0.0), f64(0.0)
-                r.trips += 1
-                r.measured_trip = False
-                return
+                r.timer += dt
 
     # Phase 4 ----------------------------------------------------------
     def _order(self) -> list[int]:

@@ -1,0 +1,196 @@
+"""The evaluation loop on the real core: short trials of every controller."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tunnel_marl import core
+from tunnel_marl.evaluate import ON_TRIP_MODES, EvalResult, evaluate, unsuccessful_trips
+from tunnel_marl.metrics import gini
+from tunnel_marl.params import make_params
+from tunnel_marl.policies import POLICY_NAMES, Adaptive, Reversal, make_policy
+from tunnel_marl.spaces import Mode
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = make_params(trial_duration=1800.0)
+K = 4
+SEED = 5
+
+
+@pytest.fixture(scope="module")
+def results() -> dict[str, EvalResult]:
+    return {name: evaluate(make_policy(name), PARAMS, num_trials=K, seed=SEED, record_every=60.0)
+            for name in POLICY_NAMES}
+
+
+@pytest.mark.parametrize("name", POLICY_NAMES)
+def test_shapes(results, name):
+    r = results[name]
+    N, T, H = PARAMS.n_robots, 31, 1
+    assert r.policy_name == name and r.num_trials == K
+    np.testing.assert_allclose(r.times, np.arange(T) * 60.0)
+    assert r.mass.shape == r.length.shape == (K, T)
+    for f in ("trips", "successful_trips", "unsuccessful_trips", "rests", "give_ups",
+              "contact_decisions", "fraction_outside", "fraction_contact", "deposited"):
+        assert getattr(r, f).shape == (K, N), f
+    assert r.mass_g.shape == r.tunnel_length_bl.shape == r.gini_trips.shape == (K,)
+    assert r.trips_per_hour.shape == (K, H, N) and r.gini_trips_per_hour.shape == (K, H)
+    assert r.jam_count.shape == r.jam_time.shape == (K, N + 1)
+    if name == "adaptive":
+        assert set(r.traces) == {"length_estimate", "p_reverse", "p_enter"}
+        assert all(v.shape == (K, T, N) for v in r.traces.values())
+    else:
+        assert r.traces is None
+
+
+@pytest.mark.parametrize("name", POLICY_NAMES)
+def test_records_are_consistent(results, name):
+    r = results[name]
+    for f in ("fraction_outside", "fraction_in_tunnel", "fraction_contact"):
+        v = getattr(r, f)
+        assert np.all((v >= 0) & (v <= 1)), f
+    np.testing.assert_allclose(r.fraction_outside + r.fraction_in_tunnel, 1.0)
+    # every robot is somewhere at every tick
+    np.testing.assert_allclose(r.time_outside + r.time_in_tunnel, r.times[-1])
+    assert np.all(r.time_contact <= r.time_in_tunnel + 1e-9)
+    np.testing.assert_allclose(r.deposited.sum(axis=1), r.mass_g)
+    np.testing.assert_allclose(r.mass[:, -1], r.mass_g)
+    assert np.all(np.diff(r.mass, axis=1) >= 0)
+    np.testing.assert_allclose(r.length, 1.0 + np.floor(r.mass / PARAMS.grams_per_bl + 1e-9))
+    assert np.all(r.unsuccessful_trips >= 0)
+    assert np.all(r.successful_trips + r.unsuccessful_trips <= r.trips)
+    assert np.all(r.trips - r.successful_trips - r.unsuccessful_trips <= 1)  # at most the current trip
+    assert np.all(r.give_ups <= r.contact_decisions)
+    assert np.all(r.unsuccessful_trips <= r.give_ups)  # only give-ups end a trip empty here
+    np.testing.assert_array_equal(r.trips_per_hour.sum(axis=1), r.trips)
+    np.testing.assert_allclose(r.gini_trips, gini(r.trips))
+    assert np.all(r.successful_trips.sum(axis=1) > 0)  # the controllers do the task
+    assert np.all(r.mass_g > 0)
+
+
+def test_protocol_signatures(results):
+    active, reversal, lorenz = results["active"], results["reversal"], results["lorenz"]
+    assert active.give_ups.sum() == 0 and active.rests.sum() == 0
+    assert reversal.rests.sum() == 0 and reversal.give_ups.sum() > 0
+    # the core counts the give-ups the policy chose: P_r = 0.8 of the contact decisions
+    n, g = reversal.contact_decisions.sum(), reversal.give_ups.sum()
+    assert abs(g - 0.8 * n) <= 4 * math.sqrt(n * 0.8 * 0.2)
+    assert lorenz.give_ups.sum() == 0
+    assert lorenz.rests[:, 0].sum() == 0 and lorenz.rests[:, 2].sum() > lorenz.rests[:, 1].sum()
+    assert lorenz.trips[:, 0].sum() > lorenz.trips[:, 2].sum()
+
+
+def test_adaptive_traces_follow_eq1_and_stay_probabilities(results):
+    r = results["adaptive"]
+    policy = Adaptive()
+    L, pr, pe = (r.traces[k] for k in ("length_estimate", "p_reverse", "p_enter"))
+    np.testing.assert_allclose(pr, 0.6 * np.sqrt(1.0 / np.maximum(L, 1.0)))  # Eq. 1
+    assert np.all((pe >= policy.pe_floor - 1e-12) & (pe <= 1.0))
+    np.testing.assert_allclose(L[:, 0], 1.0)
+    np.testing.assert_allclose(pe[:, 0], 1.0)
+    assert np.any(L[:, -1] > 1.2)  # the robots measured a grown tunnel
+
+
+def test_same_seed_identical_other_seed_differs():
+    a = evaluate(make_policy("adaptive"), PARAMS, num_trials=3, seed=11, duration=900.0)
+    b = evaluate(make_policy("adaptive"), PARAMS, num_trials=3, seed=11, duration=900.0)
+    c = evaluate(make_policy("adaptive"), PARAMS, num_trials=3, seed=12, duration=900.0)
+    for f in ("mass", "trips", "give_ups", "time_contact", "jam_time"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    for k in a.traces:
+        np.testing.assert_array_equal(a.traces[k], b.traces[k])
+    assert not np.array_equal(a.mass, c.mass)
+
+
+def test_batch_size_chunks_are_deterministic_and_complete():
+    full = evaluate("reversal", PARAMS, num_trials=5, seed=3, duration=600.0)
+    same = evaluate("reversal", PARAMS, num_trials=5, seed=3, duration=600.0, batch_size=5)
+    chunked = evaluate("reversal", PARAMS, num_trials=5, seed=3, duration=600.0, batch_size=2)
+    again = evaluate("reversal", PARAMS, num_trials=5, seed=3, duration=600.0, batch_size=2)
+    np.testing.assert_array_equal(full.mass, same.mass)
+    np.testing.assert_array_equal(chunked.trips, again.trips)
+    assert chunked.mass.shape == (5, full.times.size) and chunked.batch_size == 2
+    # trials within a chunk and across chunks are different tunnels
+    assert len({tuple(row) for row in chunked.trips.tolist()}) > 1
+
+
+def test_per_hour_windows_and_irregular_recording():
+    r = evaluate("active", make_params(trial_duration=5400.0), num_trials=2, seed=0, record_every=700.0)
+    np.testing.assert_allclose(r.hour_edges, [0.0, 3600.0, 5400.0])
+    assert r.trips_per_hour.shape == (2, 2, 3)
+    np.testing.assert_allclose(r.times, [0, 700, 1400, 2100, 2800, 3500, 4200, 4900, 5400])
+    np.testing.assert_array_equal(r.trips_per_hour.sum(axis=1), r.trips)
+    assert np.all(r.trips_per_hour[:, 1] > 0)
+
+
+def test_unsuccessful_trips_counts_only_ended_trips():
+    state = core.init_state(PARAMS, 1)
+    state.trips[:] = [[3, 2, 1]]
+    state.successes[:] = [[1, 1, 0]]  # successes count when the dump ends
+    state.mode[:] = [[Mode.GOING_IN, Mode.EXIT_HOME, Mode.DUMPING]]
+    np.testing.assert_array_equal(unsuccessful_trips(state), [[1, 1, 0]])
+    assert Mode.ENTERING not in ON_TRIP_MODES and Mode.DUMPING in ON_TRIP_MODES
+
+
+def test_json_views(results):
+    for r in results.values():
+        s = r.summary()
+        text = json.dumps(s, allow_nan=False)
+        assert s["mass_g"]["mean"] == pytest.approx(float(r.mass_g.mean()))
+        assert s["policy"] == r.policy_name and json.loads(text)["num_trials"] == K
+        recs = r.trial_records()
+        json.dumps(recs, allow_nan=False)
+        assert len(recs) == K
+        for k, rec in enumerate(recs):
+            assert rec["mass_g"] == pytest.approx(float(r.mass_g[k]))
+            assert rec["trips"] == r.trips[k].tolist()
+            assert rec["give_ups"] == int(r.give_ups[k].sum()) and isinstance(rec["give_ups"], int)
+            assert len(rec["fraction_outside"]) == len(rec["fraction_contact"]) == PARAMS.n_robots
+
+
+def test_single_trial_summary_has_no_nan():
+    r = evaluate(Reversal(), PARAMS, num_trials=1, seed=0, duration=300.0)
+    s = r.summary()
+    assert s["mass_g"]["ci95"] is None
+    json.dumps(s, allow_nan=False)
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"duration": 0.0}, "duration"),
+    ({"duration": 1800.5}, "duration"),
+    ({"record_every": 0.0}, "record_every"),
+    ({"num_trials": 0}, "num_trials"),
+    ({"batch_size": 0}, "batch_size"),
+    ({"seed": -1}, "seed"),
+])
+def test_bad_arguments(kwargs, word):
+    args = {"num_trials": 2, "seed": 0, **kwargs}
+    with pytest.raises(ValueError, match=word):
+        evaluate("active", PARAMS, **args)
+
+
+def test_progress_bar_runs(capsys):
+    r = evaluate("random", PARAMS, num_trials=2, seed=0, duration=450.0, progress=True)
+    assert r.times[-1] == 450.0
+    assert "evaluate random" in capsys.readouterr().err
+
+
+def test_baseline_script_quick_end_to_end(tmp_path):
+    out = tmp_path / "scripted.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "evaluate_scripted.py"), "--quick",
+                           "--output", str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    for name in POLICY_NAMES:
+        assert name in proc.stdout
+    payload = json.loads(out.read_text())
+    assert payload["config"]["quick"] is True and payload["config"]["seed"] == 0
+    assert [s["policy"] for s in payload["summaries"]] == list(POLICY_NAMES)
+    assert all(s["num_trials"] == 3 and s["duration_s"] == 1800.0 for s in payload["summaries"])
+    assert set(payload["trials"]) == set(POLICY_NAMES)
