@@ -24,6 +24,7 @@ def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:
         grams_per_bl=float(rng.uniform(20.0, 300.0)),
         speed_in=float(rng.uniform(0.05, 0.25)),
         speed_out=float(rng.uniform(0.05, 0.25)),
+        follow_gap=float(rng.uniform(0.0, 0.5)),
         dig_time=float(rng.uniform(2.0, 40.0)),
         grab_success=float(rng.uniform(0.3, 1.0)),
         load_mean=float(rng.uniform(5.0, 40.0)),
@@ -73,5 +74,6 @@ def test_core_matches_reference(n_robots: int, case: int) -> None:
     assert state.successes.sum() > 0 and state.rests.sum() > 0
     if n_robots >= 2:
         assert state.time_contact.sum() > 0 and state.give_ups.sum() > 0
-    if n_robots >= 3:
+        assert state.jam_count[:, 2:].sum() > 0, "no jam happened"
+    if n_robots >= 7:
         assert state.jam_count[:, 3:].sum() > 0, "no jam of 3+ robots happened"

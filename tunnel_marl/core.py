@@ -437,6 +437,7 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
     face_limit = np.where(room, xf, xf - 1.0)
     arrive_at = xf - TOUCH
     vin, vout = p.speed_in * p.dt, p.speed_out * p.dt
+    fg = p.follow_gap
     nx = xs.copy()
     arrived = np.zeros(B, bool)
     exited = np.zeros(B, bool)
@@ -450,7 +451,8 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
         if r + 1 < N:
             has = chain[r + 1]
             xa = xs[r + 1]
-            lim = np.where(inward[r + 1], nx[r + 1] - 1.0, xa - 1.0)
+            # behind a robot moving the same way keep follow_gap; behind a stopped one, touch
+            lim = np.where(inward[r + 1], nx[r + 1] - 1.0 - np.where(nx[r + 1] > xa, fg, 0.0), xa - 1.0)
             if outward[r + 1].any():   # head-on: each may close half the gap
                 np.copyto(lim, xr + np.maximum(xa - xr - 1.0, 0.0) * 0.5, where=outward[r + 1])
             limit = np.where(has, lim, face_limit)
@@ -472,7 +474,7 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
         if r >= 1:
             has = chain[r - 1] & ~exited if r == 1 else chain[r - 1]   # only rank 0 can leave
             xa = xs[r - 1]
-            lim = np.where(outward[r - 1], nx[r - 1] + 1.0, xa + 1.0)
+            lim = np.where(outward[r - 1], nx[r - 1] + 1.0 + np.where(nx[r - 1] < xa, fg, 0.0), xa + 1.0)
             if inward[r - 1].any():
                 np.copyto(lim, xr - np.maximum(xr - xa - 1.0, 0.0) * 0.5, where=inward[r - 1])
             cand = np.minimum(xr, np.where(has, np.maximum(xr - vout, lim), xr - vout))

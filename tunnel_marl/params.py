@@ -37,6 +37,8 @@ class TunnelParams:
     """Travel speed into the tunnel, BL/s."""
     speed_out: float = 0.2
     """Travel speed out of the tunnel, BL/s."""
+    follow_gap: float = 0.25
+    """Distance a robot keeps behind a robot moving the same way, BL (it touches only a stopped one)."""
 
     dig_time: float = 30.0
     """Mean duration of one grab attempt at the face, s (uniform on [0.5, 1.5] x mean)."""
@@ -82,6 +84,7 @@ class TunnelParams:
                      "exit_face_time", "dump_time", "exit_home_time", "turn_time",
                      "rest_time", "contact_time"):
             _check_real(self, name, positive=True)
+        _check_real(self, "follow_gap", positive=False, high=1.0)
         for name in ("wall_rate_move", "wall_rate_maneuver", "odometry_noise", "slip_noise"):
             _check_real(self, name, positive=False)
         for name in ("grab_success", "pass_success"):

@@ -222,6 +222,7 @@ class ReferenceTunnel:
         xf = self.length - f64(0.5)
         room = sum(r.at_face for r in rs) < p.face_capacity
         vin, vout = f64(p.speed_in) * f64(p.dt), f64(p.speed_out) * f64(p.dt)
+        fg = f64(p.follow_gap)
         x0 = {i: rs[i].x for i in chain}
         new = dict(x0)
         inward = {i for i in chain if rs[i].mode == Mode.GOING_IN and rs[i].free}
@@ -235,8 +236,8 @@ class ReferenceTunnel:
             x = x0[i]
             if k + 1 < len(chain):
                 a = chain[k + 1]
-                if a in inward:
-                    limit = new[a] - 1.0
+                if a in inward:    # keep follow_gap behind a robot moving the same way
+                    limit = new[a] - 1.0 - (fg if new[a] > x0[a] else 0.0)
                 elif a in outward:   # head-on: each may close half the gap
                     limit = x + max(x0[a] - x - 1.0, 0.0) * 0.5
                 else:
@@ -259,7 +260,7 @@ class ReferenceTunnel:
             if k >= 1 and chain[k - 1] not in exited:
                 a = chain[k - 1]
                 if a in outward:
-                    limit = new[a] + 1.0
+                    limit = new[a] + 1.0 + (fg if new[a] < x0[a] else 0.0)
                 elif a in inward:
                     limit = x - max(x - x0[a] - 1.0, 0.0) * 0.5
                 else:
