@@ -75,5 +75,5 @@ def test_core_matches_reference(n_robots: int, case: int) -> None:
     if n_robots >= 2:
         assert state.time_contact.sum() > 0 and state.give_ups.sum() > 0
         assert state.jam_count[:, 2:].sum() > 0, "no jam happened"
-    if n_robots >= 7:
+    if n_robots >= 7 and state.length.min() >= 3.0:   # a shorter tunnel cannot hold three
         assert state.jam_count[:, 3:].sum() > 0, "no jam of 3+ robots happened"
