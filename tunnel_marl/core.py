@@ -18,6 +18,7 @@ same order in :func:`tick` and in the reference implementation.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields
 from enum import IntEnum
 
@@ -69,7 +70,7 @@ class TunnelState:
     measured_trip: np.ndarray  # (B, N) bool, L' measured on the current/most recent trip
     contact: np.ndarray        # (B, N) bool, touching another robot (end of last tick)
     wall: np.ndarray           # (B, N) bool, robot-wall contact during the last tick
-    cluster: np.ndarray        # (B, N) int64, size of the contact cluster the robot is in (1 alone, 0 outside)
+    cluster: np.ndarray        # (B, N) int64, size of the robot's contact cluster (1 alone, 0 outside)
     last_outcome: np.ndarray   # (B, N) int8, Outcome of the last completed cycle
     trips: np.ndarray          # (B, N) int64, entries into the tunnel
     successes: np.ndarray      # (B, N) int64, trips that dumped pellets
@@ -91,16 +92,16 @@ class TunnelState:
     def n_robots(self) -> int:
         return self.mode.shape[1]
 
-    def copy(self) -> "TunnelState":
+    def copy(self) -> TunnelState:
         return TunnelState(**{f.name: getattr(self, f.name).copy() for f in fields(self)})
 
-    def rows(self, index: np.ndarray | slice | int) -> "TunnelState":
+    def rows(self, index: np.ndarray | slice | int) -> TunnelState:
         """A copy of some tunnels (rows) as a new state."""
         if isinstance(index, (int, np.integer)):
             index = slice(int(index), int(index) + 1)
         return TunnelState(**{f.name: getattr(self, f.name)[index].copy() for f in fields(self)})
 
-    def set_rows(self, index: np.ndarray | slice, other: "TunnelState") -> None:
+    def set_rows(self, index: np.ndarray | slice, other: TunnelState) -> None:
         """Overwrite some rows with the rows of ``other`` (same order)."""
         for f in fields(self):
             getattr(self, f.name)[index] = getattr(other, f.name)
@@ -217,9 +218,9 @@ def _tick(params: TunnelParams, s: TunnelState, actions: np.ndarray, u: np.ndarr
     # Phase 6: time accounting, by where the robot is at the end of the tick
     dt = p.dt
     inside = _in_tunnel(s.mode)
-    s.time_in_tunnel += np.where(inside, dt, 0.0)
-    s.time_outside += np.where(inside, 0.0, dt)
-    s.time_contact += np.where(s.contact, dt, 0.0)
+    s.time_in_tunnel += inside * dt
+    s.time_outside += ~inside * dt
+    s.time_contact += s.contact * dt
     _grow(p, s)
     s.t += dt
 
@@ -246,16 +247,6 @@ def _row_any(a: np.ndarray) -> np.ndarray:
     out = a[:, 0].copy()
     for i in range(1, a.shape[1]):
         out |= a[:, i]
-    return out
-
-
-def _row_sum(a: np.ndarray) -> np.ndarray:
-    """(B, N) bool -> (B,) int64: count along robots."""
-    if a.shape[1] > 8:
-        return a.sum(axis=1)
-    out = a[:, 0].astype(np.int64)
-    for i in range(1, a.shape[1]):
-        out += a[:, i]
     return out
 
 
@@ -302,7 +293,7 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
     mode = s.mode.reshape(-1)
     timer = s.timer.reshape(-1)
     timed = _timed(mode)
-    timer -= np.where(timed, dt, 0.0)
+    timer -= timed * dt
     k = np.flatnonzero(timed & (timer <= 1e-9))
     if k.size:
         m = mode[k]                     # modes at the start of the phase
@@ -376,26 +367,44 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
 def _enter(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
     """Phase 3: if the first BL of the tunnel is free, the robot that has waited longest enters.
 
-    Equal waits are broken at random (half a tick of jitter from the DURATION column).
+    Equal waits are broken at random (half a tick of jitter from the DURATION column), then
+    by robot index. The timer of a robot waiting at the entrance counts its wait.
     """
-    waiting = s.mode == _ENTERING
-    if not waiting.any():
-        return
     B, N = s.mode.shape
-    rows = np.flatnonzero(_row_any(waiting))
-    blocked = _row_any(_in_tunnel(s.mode[rows]) & (s.x[rows] < 1.0 - TOUCH))
-    rows = rows[~blocked]
-    if rows.size:
-        jitter = 0.5 * p.dt * uf[:, _R_DUR].reshape(B, N)[rows]
-        score = np.where(waiting[rows], s.timer[rows] + jitter, -np.inf)
-        i = np.argmax(score, axis=1)
-        s.mode[rows, i] = _GOING_IN
-        s.timer[rows, i] = 0.0
-        s.x[rows, i] = 0.0
-        s.odo[rows, i] = 0.0
-        s.trips[rows, i] += 1
-        s.measured_trip[rows, i] = False
-    s.timer += np.where(s.mode == _ENTERING, p.dt, 0.0)
+    waiting = np.flatnonzero(s.mode == _ENTERING)
+    if waiting.size == 0:
+        return
+    occupied = _row_any(_in_tunnel(s.mode) & (s.x < 1.0 - TOUCH))
+    cand = waiting[~occupied[waiting // N]]
+    timer = s.timer.reshape(-1)
+    chosen = cand
+    if cand.size:
+        rows = cand // N
+        score = timer[cand] + 0.5 * p.dt * uf[cand, _R_DUR]
+        o = np.lexsort((cand, -score, rows))          # by tunnel, longest wait first
+        first = np.ones(o.size, bool)
+        first[1:] = rows[o][1:] != rows[o][:-1]
+        chosen = cand[o[first]]
+    timer[waiting] += p.dt
+    if chosen.size:
+        s.mode.reshape(-1)[chosen] = _GOING_IN
+        timer[chosen] = 0.0
+        s.x.reshape(-1)[chosen] = 0.0
+        s.odo.reshape(-1)[chosen] = 0.0
+        s.trips.reshape(-1)[chosen] += 1
+        s.measured_trip.reshape(-1)[chosen] = False
+
+
+@functools.lru_cache(maxsize=16)
+def _rank_constants(B: int, N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-shape constants of the rank sort: row offsets of flat indices and the sort keys
+    of robots at the face and outside (read-only)."""
+    offsets = np.repeat((np.arange(B, dtype=np.int64) * N)[:, None], N, axis=1)
+    face_key = np.full((B, N), _BIG_FACE)
+    out_key = np.full((B, N), _BIG_OUT)
+    for a in (offsets, face_key, out_key):
+        a.setflags(write=False)
+    return offsets, face_key, out_key
 
 
 def _sorted_index(s: TunnelState) -> np.ndarray:
@@ -404,10 +413,12 @@ def _sorted_index(s: TunnelState) -> np.ndarray:
     The chain is the robots travelling in the tunnel (going in or out); ties keep robot order.
     """
     B, N = s.mode.shape
-    chain = (s.mode == _GOING_IN) | (s.mode == _GOING_OUT)
-    key = np.where(chain, s.x, np.where(_at_face(s.mode), _BIG_FACE, _BIG_OUT))
+    offsets, face_key, out_key = _rank_constants(B, N)
+    mode = s.mode
+    chain = (mode == _GOING_IN) | (mode == _GOING_OUT)
+    key = np.where(chain, s.x, np.where(_at_face(mode), face_key, out_key))
     order = np.argsort(key, axis=1, kind="stable")
-    order += (np.arange(B) * N)[:, None]
+    order += offsets
     return np.ascontiguousarray(order.T)
 
 
@@ -433,7 +444,7 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
     if not (inward.any() or outward.any()):
         return fo, ms, xs, free
     xf = s.length - 0.5
-    room = _row_sum(_at_face(s.mode)) < p.face_capacity
+    room = _at_face(ms).sum(axis=0) < p.face_capacity
     face_limit = np.where(room, xf, xf - 1.0)
     arrive_at = xf - TOUCH
     vin, vout = p.speed_in * p.dt, p.speed_out * p.dt
@@ -452,7 +463,7 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
             has = chain[r + 1]
             xa = xs[r + 1]
             # behind a robot moving the same way keep follow_gap; behind a stopped one, touch
-            lim = np.where(inward[r + 1], nx[r + 1] - 1.0 - np.where(nx[r + 1] > xa, fg, 0.0), xa - 1.0)
+            lim = np.where(inward[r + 1], nx[r + 1] - 1.0 - (nx[r + 1] > xa) * fg, xa - 1.0)
             if outward[r + 1].any():   # head-on: each may close half the gap
                 np.copyto(lim, xr + np.maximum(xa - xr - 1.0, 0.0) * 0.5, where=outward[r + 1])
             limit = np.where(has, lim, face_limit)
@@ -474,7 +485,7 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
         if r >= 1:
             has = chain[r - 1] & ~exited if r == 1 else chain[r - 1]   # only rank 0 can leave
             xa = xs[r - 1]
-            lim = np.where(outward[r - 1], nx[r - 1] + 1.0 + np.where(nx[r - 1] < xa, fg, 0.0), xa + 1.0)
+            lim = np.where(outward[r - 1], nx[r - 1] + 1.0 + (nx[r - 1] < xa) * fg, xa + 1.0)
             if inward[r - 1].any():
                 np.copyto(lim, xr - np.maximum(xr - xa - 1.0, 0.0) * 0.5, where=inward[r - 1])
             cand = np.minimum(xr, np.where(has, np.maximum(xr - vout, lim), xr - vout))
@@ -509,6 +520,34 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
     return fo, ms, nx, free
 
 
+def _cluster_sizes(touch: np.ndarray, in_s: np.ndarray, onset: np.ndarray):
+    """Clusters of touching robots in rank order.
+
+    ``touch`` (N-1, B): rank r touches rank r + 1; ``in_s``, ``onset`` (N, B). Returns the
+    (N, B) int64 size of each robot's cluster (0 outside the tunnel) and, at every rank,
+    whether some robot from that rank up to the top of its cluster has just come into
+    contact (read at the lowest rank of a cluster, it says whether the cluster formed or grew).
+    """
+    N, B = in_s.shape
+    if N <= 8:   # run lengths, one rank at a time
+        below = np.ones((N, B), np.int64)
+        above = np.ones((N, B), np.int64)
+        grew = onset.copy()
+        for r in range(1, N):
+            below[r] += touch[r - 1] * below[r - 1]
+        for r in range(N - 2, -1, -1):
+            above[r] += touch[r] * above[r + 1]
+            grew[r] |= touch[r] & grew[r + 1]
+        return (below + above - 1) * in_s, grew
+    start = np.ones((N, B), bool)
+    start[1:] = ~touch
+    cid = np.cumsum(start & in_s, axis=0)             # cluster number within the tunnel
+    cell = cid * B + np.arange(B)
+    size = np.bincount(cell[in_s], minlength=(N + 1) * B)[cell] * in_s
+    grew = np.bincount(cell[onset], minlength=(N + 1) * B)[cell] > 0
+    return size, grew
+
+
 def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, ms: np.ndarray,
               xs: np.ndarray, free: np.ndarray) -> None:
     """Phase 5: contact flags, clusters, jams, contact decisions, head-on maneuvers, wall contacts.
@@ -527,16 +566,14 @@ def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, m
         left = np.concatenate([false_row, touch])     # touching the robot one rank down
         contact_s = left | np.concatenate([touch, false_row])
         onset = contact_s & ~contact[fo]
-        start = in_s & ~left
-        cid = np.cumsum(start, axis=0)                # cluster number within the tunnel, 1..N
-        cell = cid * B + np.arange(B)
-        size_s = np.bincount(cell[in_s], minlength=(N + 1) * B)[cell] * in_s
+        start = in_s & ~left                          # lowest robot of each cluster
+        size_s, onset_in_cluster = _cluster_sizes(touch, in_s, onset)
         jam = start & (size_s >= 2)
         if jam.any():
             r, b = np.nonzero(jam)
             jam_cell = b * (N + 1) + size_s[r, b]
             np.add.at(s.jam_time.reshape(-1), jam_cell, dt)
-            grew = np.bincount(cell[onset], minlength=(N + 1) * B)[cell[r, b]] > 0
+            grew = onset_in_cluster[r, b]
             np.add.at(s.jam_count.reshape(-1), jam_cell[grew], 1)
         going_in = ms == _GOING_IN
         ask = onset & going_in & free

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,7 +95,7 @@ class TunnelParams:
         _check_real(self, "load_spread", positive=False, high=1.0)
         _check_real(self, "jam_exponent", positive=False)
         if self.initial_length < 1.0:
-            raise ValueError(f"initial_length must be >= 1 BL (a robot is 1 BL long), got {self.initial_length}")
+            raise ValueError(f"initial_length must be >= 1 BL (a robot is 1 BL), got {self.initial_length}")
         if self.fixed_length is not None:
             _check_real(self, "fixed_length", positive=True)
             if self.fixed_length < 1.0:
@@ -103,7 +104,8 @@ class TunnelParams:
             raise ValueError(f"dt ({self.dt} s) must not exceed trial_duration ({self.trial_duration} s)")
         if max(self.speed_in, self.speed_out) * self.dt > 0.5:
             raise ValueError(
-                f"speed x dt must be <= 0.5 BL per tick (got {max(self.speed_in, self.speed_out) * self.dt:g}); "
+                f"speed x dt must be <= 0.5 BL per tick "
+                f"(got {max(self.speed_in, self.speed_out) * self.dt:g}); "
                 "lower dt or the speeds")
 
     # ---- derived values -------------------------------------------------
@@ -123,7 +125,7 @@ class TunnelParams:
         return self.initial_length if self.fixed_length is None else float(self.fixed_length)
 
     # ---- construction helpers -------------------------------------------
-    def replace(self, **changes: Any) -> "TunnelParams":
+    def replace(self, **changes: Any) -> TunnelParams:
         """A copy with some fields changed (validated); unknown names raise ValueError."""
         return make_params(self, **changes)
 

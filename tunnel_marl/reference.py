@@ -146,7 +146,8 @@ class ReferenceTunnel:
             elif mode == Mode.DIGGING:
                 if u[i, R.GRAB] < p.grab_success:
                     r.carrying = True
-                    r.load = f64(p.load_mean) * (f64(1.0) + f64(p.load_spread) * (f64(2.0) * u[i, R.LOAD] - 1.0))
+                    spread = f64(p.load_spread) * (f64(2.0) * u[i, R.LOAD] - 1.0)
+                    r.load = f64(p.load_mean) * (f64(1.0) + spread)
                     r.length_meas = r.odo + f64(0.5)
                     r.measured_trip = True
                     r.mode = Mode.EXIT_FACE
