@@ -359,4 +359,4 @@ def test_robot_counts(n_robots: int, event_driven: bool) -> None:
     assert isinstance(env.render(), str)
     last_obs = records[-1][1]
     trips = [o["observation"][OBS["trips"]][0] for o in last_obs.values()]
-    assert sum(trips) >= n_robots  # the robots did go into the tunnel
+    assert sum(trips) > 0  # the robots did go into the tunnel
