@@ -1,0 +1,340 @@
+"""The ``tunnel-marl`` command line: simulate outputs, info, bench, errors, help, entry point."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tunnel_marl
+from tunnel_marl import cli
+from tunnel_marl.params import PARAM_NAMES, make_params
+from tunnel_marl.policies import POLICY_NAMES, make_policy
+from tunnel_marl.spaces import OBS, OBS_FIELDS, Action, Decision, Mode
+
+ROOT = Path(__file__).resolve().parents[1]
+HOURS = 0.25
+DURATION = HOURS * 3600.0
+RECORD_EVERY = 60.0
+TRIALS = 2
+SMALL = ["--trials", str(TRIALS), "--hours", str(HOURS), "--param", "dt=1",
+         "--record-every", str(RECORD_EVERY), "--no-progress"]
+TRACE_NAMES = ("length_estimate", "p_reverse", "p_enter")
+
+
+def simulate(out: Path, *extra: str) -> tuple[int, dict]:
+    argv = ["simulate", *SMALL, "--out", str(out), *extra]
+    code = cli.main(argv)
+    summary = json.loads((out / "summary.json").read_text()) if code == 0 else {}
+    return code, summary
+
+
+def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], np.array(rows[1:], dtype=np.float64)
+
+
+def expected_record_times(duration: float, every: float) -> np.ndarray:
+    times = list(np.arange(0.0, duration, every))
+    return np.array(times + [duration])
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, tuple[Path, dict, list[str]]]:
+    """One small simulate run per protocol: (out dir, summary, argv)."""
+    out = {}
+    for name in POLICY_NAMES:
+        d = tmp_path_factory.mktemp(name)
+        extra = ["--protocol", name, "--seed", "7"]
+        code, summary = simulate(d, *extra)
+        assert code == 0, name
+        out[name] = (d, summary, ["simulate", *SMALL, "--out", str(d), *extra])
+    return out
+
+
+# ---------------------------------------------------------------------------
+# simulate
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("name", POLICY_NAMES)
+def test_summary_schema(runs, name):
+    _, s, argv = runs[name]
+    N = 3
+    assert s["tunnel_marl_version"] == tunnel_marl.__version__
+    assert s["command"] == ["tunnel-marl", *argv]
+    assert s["protocol"] == name and s["seed"] == 7 and s["trials"] == TRIALS
+    assert math.isclose(s["hours"], HOURS)
+    assert s["params"] == make_params(n_robots=N, dt=1.0, trial_duration=DURATION).to_dict()
+    assert set(s["params"]) == set(PARAM_NAMES)
+    assert isinstance(s["policy"]["repr"], str) and s["policy"]["repr"] == repr(make_policy(name))
+    assert s["policy"]["kwargs"] == {}
+    agg = s["aggregate"]
+    assert agg["num_trials"] == TRIALS and agg["n_robots"] == N and agg["policy"] == name
+    assert isinstance(s["per_trial"], list) and len(s["per_trial"]) == TRIALS
+    for rec in s["per_trial"]:
+        assert isinstance(rec["mass_g"], float) and rec["mass_g"] >= 0
+        assert isinstance(rec["tunnel_length_bl"], float) and rec["tunnel_length_bl"] >= 1.0
+        assert len(rec["trips"]) == N and all(isinstance(v, int) for v in rec["trips"])
+        assert isinstance(rec["gini_trips"], float) and 0.0 <= rec["gini_trips"] <= 1.0
+        for key in ("fraction_outside", "fraction_contact"):
+            assert len(rec[key]) == N and all(isinstance(v, float) and 0 <= v <= 1 for v in rec[key])
+        assert isinstance(rec["give_ups"], int) and rec["give_ups"] >= 0
+    masses = [rec["mass_g"] for rec in s["per_trial"]]
+    assert math.isclose(agg["mass_g"]["mean"], float(np.mean(masses)), rel_tol=1e-12)
+    assert sum(sum(rec["trips"]) for rec in s["per_trial"]) > 0   # the robots did work
+
+
+@pytest.mark.parametrize("name", POLICY_NAMES)
+def test_trial_csvs_match_summary(runs, name):
+    d, s, _ = runs[name]
+    N = 3
+    has_traces = callable(getattr(make_policy(name), "traces", None))
+    expected_cols = ["time_s", "mass_g", "tunnel_length_bl"]
+    if has_traces:
+        expected_cols += [f"{t}_{i}" for t in TRACE_NAMES for i in range(N)]
+    times = expected_record_times(DURATION, RECORD_EVERY)
+    assert s["files"] == [f"trial_{k:03d}.csv" for k in range(TRIALS)]
+    assert sorted(p.name for p in d.glob("trial_*.csv")) == s["files"]
+    for k, rec in enumerate(s["per_trial"]):
+        cols, data = read_csv(d / f"trial_{k:03d}.csv")
+        assert cols == expected_cols
+        assert data.shape == (times.size, len(expected_cols))
+        np.testing.assert_allclose(data[:, 0], times)
+        assert data[-1, 1] == rec["mass_g"]
+        assert data[-1, 2] == rec["tunnel_length_bl"]
+        assert np.all(np.diff(data[:, 1]) >= 0)        # the scale only gains
+        np.testing.assert_allclose(data[:, 1], rec["mass_series_g"])
+        if has_traces:
+            probs = data[:, [cols.index(f"p_{w}_{i}") for w in ("reverse", "enter") for i in range(N)]]
+            assert np.all((probs >= 0) & (probs <= 1))
+
+
+def test_prints_aggregate_table(tmp_path, capsys):
+    assert cli.main(["simulate", *SMALL, "--protocol", "active", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert "mass excavated" in out and "Gini of trips" in out
+    assert f"{s['aggregate']['mass_g']['mean']:.1f}" in out
+
+
+def test_same_seed_same_results_other_seed_differs(tmp_path):
+    _, a = simulate(tmp_path / "a", "--seed", "3")
+    _, b = simulate(tmp_path / "b", "--seed", "3")
+    _, c = simulate(tmp_path / "c", "--seed", "4")
+    assert a["per_trial"] == b["per_trial"]
+    assert (tmp_path / "a" / "trial_001.csv").read_text() == (tmp_path / "b" / "trial_001.csv").read_text()
+    assert a["per_trial"] != c["per_trial"]
+
+
+def test_fixed_length(tmp_path):
+    code, s = simulate(tmp_path, "--fixed-length", "4", "--protocol", "reversal")
+    assert code == 0 and s["params"]["fixed_length"] == 4.0
+    assert [rec["tunnel_length_bl"] for rec in s["per_trial"]] == [4.0] * TRIALS
+    _, data = read_csv(tmp_path / "trial_000.csv")
+    assert np.all(data[:, 2] == 4.0)
+
+
+def test_robots_and_policy_args(tmp_path):
+    code, s = simulate(tmp_path / "a", "--robots", "5", "--policy-arg", "eta=0.3", "--policy-arg", "xi=0.1")
+    assert code == 0
+    assert s["params"]["n_robots"] == 5 and s["policy"]["kwargs"] == {"eta": 0.3, "xi": 0.1}
+    assert "eta=0.3" in s["policy"]["repr"] and "xi=0.1" in s["policy"]["repr"]
+    assert all(len(rec["trips"]) == 5 for rec in s["per_trial"])
+    cols, _ = read_csv(tmp_path / "a" / "trial_000.csv")
+    assert "p_enter_4" in cols and "p_enter_5" not in cols
+
+    code, s = simulate(tmp_path / "b", "--protocol", "reversal", "--policy-arg", "p_reverse=0.3")
+    assert code == 0 and s["policy"]["repr"] == "Reversal(p_reverse=0.3)"
+    code, s = simulate(tmp_path / "c", "--protocol", "lorenz", "--policy-arg", "probs=[1, 0.5, 0.25]")
+    assert code == 0 and s["policy"]["kwargs"] == {"probs": [1, 0.5, 0.25]}
+
+
+def test_param_flag_agreeing_with_dedicated_flag_is_accepted(tmp_path):
+    code, s = simulate(tmp_path, "--robots", "4", "--param", "n_robots=4")
+    assert code == 0 and s["params"]["n_robots"] == 4
+
+
+def test_rerun_with_fewer_trials_removes_stale_csvs(tmp_path):
+    assert cli.main(["simulate", *SMALL, "--trials", "3", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "trial_002.csv").exists()
+    code, s = simulate(tmp_path)
+    assert code == 0
+    assert sorted(p.name for p in tmp_path.glob("trial_*.csv")) == s["files"] == ["trial_000.csv",
+                                                                                  "trial_001.csv"]
+
+
+def test_interrupted_summary_write_leaves_no_summary(tmp_path, monkeypatch, capsys):
+    real_replace = os.replace
+
+    def replace(src, dst):
+        if Path(dst).name == "summary.json":
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    code, _ = simulate(tmp_path)   # a complete earlier run
+    assert code == 0 and (tmp_path / "summary.json").exists()
+    monkeypatch.setattr(cli.os, "replace", replace)
+    assert cli.main(["simulate", *SMALL, "--out", str(tmp_path)]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "Traceback" not in err
+    assert not (tmp_path / "summary.json").exists()    # the old one described the old CSVs
+    assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_interrupt_during_simulation_keeps_previous_outputs(tmp_path, monkeypatch, capsys):
+    code, _ = simulate(tmp_path)
+    before = (tmp_path / "summary.json").read_text()
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "evaluate", interrupted)
+    assert cli.main(["simulate", *SMALL, "--seed", "9", "--out", str(tmp_path)]) == 130
+    assert "Traceback" not in capsys.readouterr().err
+    assert (tmp_path / "summary.json").read_text() == before
+
+
+# ---------------------------------------------------------------------------
+# info and bench
+# ---------------------------------------------------------------------------
+def source_docstrings() -> dict[str, str]:
+    """Field docstrings of TunnelParams read line by line (independently of the CLI's ast parse)."""
+    lines = (ROOT / "tunnel_marl" / "params.py").read_text().splitlines()
+    docs = {}
+    for line, nxt in zip(lines, lines[1:], strict=False):
+        m = re.match(r"^    (\w+): [^=]+=", line)
+        if m and nxt.strip().startswith('"""') and nxt.strip().endswith('"""'):
+            docs[m.group(1)] = nxt.strip().strip('"')
+    return docs
+
+
+def test_info_lists_params_observation_actions_modes(capsys):
+    assert cli.main(["info", "--robots", "5", "--param", "dig_time=12.5"]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    docs = source_docstrings()
+    assert set(docs) == set(PARAM_NAMES)
+    for name in PARAM_NAMES:
+        line = next(x for x in lines if x.split()[:1] == [name])
+        assert docs[name] in line, name
+    assert next(x for x in lines if x.split()[:1] == ["n_robots"]).split()[1] == "5"
+    assert next(x for x in lines if x.split()[:1] == ["dig_time"]).split()[1] == "12.5"
+    for name, width, meaning in OBS_FIELDS:
+        s = OBS[name]
+        index = str(s.start) if width == 1 else f"{s.start}-{s.stop - 1}"
+        assert any(x.split()[:2] == [index, name] and meaning in x for x in lines), name
+    for member in (*Mode, *Action, *Decision):
+        assert member.name in out
+    assert "give up" in out and "rest" in out
+
+
+def test_info_bad_param(capsys):
+    assert cli.main(["info", "--param", "nosuch=1"]) == 2
+    assert "nosuch" in capsys.readouterr().err
+
+
+def test_bench_quick_json(capsys):
+    assert cli.main(["bench", "--quick", "--json"]) == 0
+    records = json.loads(capsys.readouterr().out)
+    assert {r["impl"] for r in records} == {"core", "reference", "pettingzoo"}
+    assert sorted(r["num_envs"] for r in records if r["impl"] == "core") == [1, 64, 1024, 8192]
+    assert sorted(r["mode"] for r in records if r["impl"] == "pettingzoo") == ["event_driven", "per_tick"]
+    for r in records:
+        assert r["n_robots"] == 3
+        assert isinstance(r["robot_ticks_per_s"], float) and r["robot_ticks_per_s"] > 0
+        assert r["ticks"] >= 1
+        if r["impl"] == "pettingzoo":
+            assert r["env_steps_per_s"] > 0
+            assert r["robot_ticks_per_s"] >= r["env_steps_per_s"] * r["n_robots"] * (1 - 1e-9)
+    per_tick = next(r for r in records if r.get("mode") == "per_tick")
+    assert per_tick["ticks"] == per_tick["env_steps"]   # one step is one tick
+
+
+def test_bench_table_has_ratio():
+    from tunnel_marl import bench
+
+    records = bench.run_bench(quick=True, sizes=(1, 1024))
+    text = bench.format_table(records)
+    assert "core (B=1024) / reference" in text
+    assert text.count("\n") >= len(records) + 1
+    ratio = bench.core_reference_ratio(records)
+    core_1024 = next(r for r in records if r["impl"] == "core" and r["num_envs"] == 1024)
+    ref = next(r for r in records if r["impl"] == "reference")
+    assert ratio == pytest.approx(core_1024["robot_ticks_per_s"] / ref["robot_ticks_per_s"])
+
+
+# ---------------------------------------------------------------------------
+# errors and help
+# ---------------------------------------------------------------------------
+BAD = [
+    (["simulate", "--robots", "0"], "n_robots"),
+    (["simulate", "--param", "grab_success=1.5"], "grab_success"),
+    (["simulate", "--param", "nosuch=1"], "nosuch"),
+    (["simulate", "--hours", "-1"], "--hours"),
+    (["simulate", "--hours", "nan"], "--hours"),
+    (["simulate", "--protocol", "nosuchprotocol"], "nosuchprotocol"),
+    (["simulate", "--param", "dt"], "name=value"),
+    (["simulate", "--param", "dt=fast"], "dt"),
+    (["simulate", "--policy-arg", "bogus=1"], "bogus"),
+    (["simulate", "--policy-arg", "eta"], "name=value"),
+    (["simulate", "--protocol", "reversal", "--policy-arg", "p_reverse=2"], "p_reverse"),
+    (["simulate", "--robots", "4", "--param", "n_robots=3"], "n_robots"),
+    (["simulate", "--trials", "0"], "--trials"),
+    (["simulate", "--robots", "x"], "--robots"),
+    (["simulate", "--fixed-length", "0.5"], "fixed_length"),
+    (["info", "--param", "speed_in=-1"], "speed_in"),
+    (["bench", "--seconds", "0"], "--seconds"),
+    (["nosuchcommand"], "nosuchcommand"),
+]
+
+
+@pytest.mark.parametrize("argv,needle", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_exits_2_with_message(tmp_path, capsys, argv, needle):
+    out = tmp_path / "out"
+    if argv[0] == "simulate":
+        argv = [*argv, "--out", str(out), "--no-progress"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err
+    assert "error" in err and "Traceback" not in err
+    assert not (out / "summary.json").exists()
+
+
+HELP = [["--help"], ["simulate", "--help"], ["info", "--help"], ["bench", "--help"]]
+
+
+@pytest.mark.parametrize("argv", HELP)
+def test_help_exits_0(capsys, argv):
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: tunnel-marl")
+    if argv[0] == "simulate":
+        for flag in ("--protocol", "--robots", "--hours", "--trials", "--seed", "--out", "--param",
+                     "--fixed-length", "--record-every", "--policy-arg", "--no-progress"):
+            assert flag in out
+
+
+# ---------------------------------------------------------------------------
+# the installed entry point
+# ---------------------------------------------------------------------------
+def test_installed_executable(tmp_path):
+    exe = Path(sys.executable).with_name("tunnel-marl")
+    assert exe.exists(), f"entry point not installed next to {sys.executable}"
+    ok = subprocess.run([str(exe), "simulate", "--protocol", "reversal", "--trials", "1", "--hours", "0.1",
+                         "--param", "dt=1", "--out", str(tmp_path), "--no-progress"],
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["protocol"] == "reversal"
+    bad = subprocess.run([str(exe), "simulate", "--param", "grab_success=1.5", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2
+    assert bad.stderr.startswith("tunnel-marl: error:") and "grab_success" in bad.stderr
+    assert "Traceback" not in bad.stderr

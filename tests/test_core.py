@@ -1,0 +1,748 @@
+"""The vectorized core on its own: invariants, batching, resets, determinism, stepping, observations.
+
+Every check is a property of the model stated in ``tunnel_marl.core``'s docstrings (or the
+brief in MODEL.md); parameters that a check relies on are set explicitly, so that the
+owner's tuning of the defaults cannot make a check vacuous or wrong. Odd sizes (B = 5,
+N in {1, 3, 7, 16}) make axis mix-ups fail.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from tunnel_marl import core
+from tunnel_marl.evaluate import evaluate
+from tunnel_marl.params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
+from tunnel_marl.policies import make_policy
+from tunnel_marl.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
+
+B = 5
+SIZES = [1, 3, 7, 16]
+FIELDS = [f.name for f in fields(core.TunnelState)]
+CHAIN_MODES = np.array([Mode.GOING_IN, Mode.GOING_OUT], np.int8)
+FACE_MODES = np.array([Mode.DIGGING, Mode.EXIT_FACE], np.int8)
+TUNNEL_MODES = np.array([Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, Mode.GOING_OUT], np.int8)
+CARRY_MODES = np.array([Mode.EXIT_FACE, Mode.GOING_OUT, Mode.DUMPING], np.int8)
+COUNTERS = ("trips", "successes", "rests", "give_ups", "contact_decisions", "deposited", "time_outside",
+            "time_in_tunnel", "time_contact", "jam_count", "jam_time", "mass", "length")
+
+
+def fast_params(n_robots: int, *, face_capacity: int = 1, growing: bool = True, duration: float = 1500.0,
+                **changes) -> TunnelParams:
+    """Short timed modes and a quickly growing (or a short fixed) tunnel, so every mechanism fires."""
+    kw = dict(n_robots=n_robots, face_capacity=face_capacity, dt=1.0, trial_duration=duration,
+              speed_in=0.2, speed_out=0.2, follow_gap=0.25, dig_time=10.0, grab_success=0.7, load_mean=15.0,
+              load_spread=0.5, exit_face_time=5.0, dump_time=5.0, exit_home_time=5.0, turn_time=4.0,
+              rest_time=20.0, contact_time=5.0, pass_success=0.5, jam_exponent=2.0)
+    if growing:
+        kw.update(grams_per_bl=40.0, fixed_length=None)
+    else:
+        kw.update(fixed_length=4.0)
+    kw.update(changes)
+    return make_params(**kw)
+
+
+def mixed_actions(rng: np.random.Generator, state: core.TunnelState, n_random: int) -> np.ndarray:
+    """Rows < n_random: uniform random 0/1 for every robot (also where nothing is pending, which the
+    core must ignore). Other rows Reversal-like: enter always, give up on contact with P = 0.8."""
+    Bn, N = state.mode.shape
+    a = rng.integers(0, 2, size=(Bn, N))
+    rev = np.where(state.decision == Decision.CONTACT, (rng.random((Bn, N)) < 0.8).astype(np.int64),
+                   int(Action.GO))
+    a[n_random:] = rev[n_random:]
+    return a
+
+
+def isin(mode: np.ndarray, modes: np.ndarray) -> np.ndarray:
+    return np.isin(mode, modes)
+
+
+def assert_states_equal(a: core.TunnelState, b: core.TunnelState, when: str = "") -> None:
+    for name in FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and np.array_equal(x, y), f"field {name} differs {when}"
+
+
+# ---------------------------------------------------------------------------
+# invariants, every tick
+# ---------------------------------------------------------------------------
+def check_tick(p: TunnelParams, prev: core.TunnelState, s: core.TunnelState, actions: np.ndarray,
+               k: int, single_file: bool = True) -> None:
+    """All invariants of one tick ``prev -> s`` under ``actions`` (k: ticks done before this one)."""
+    at = f"after tick {k + 1}"
+    N = s.n_robots
+    dt = p.dt
+    inside = isin(s.mode, TUNNEL_MODES)
+    chain = isin(s.mode, CHAIN_MODES)
+    face = isin(s.mode, FACE_MODES)
+    xf = (s.length - 0.5)[:, None]
+
+    # time
+    np.testing.assert_allclose(s.t, prev.t + dt, err_msg=at)
+    np.testing.assert_array_equal(core.truncated(p, s), np.full(s.num_envs, k + 1 >= p.max_ticks), err_msg=at)
+    np.testing.assert_allclose(s.time_outside + s.time_in_tunnel, np.broadcast_to(s.t[:, None], s.mode.shape),
+                               err_msg=at)
+    assert np.all(s.time_contact <= s.time_in_tunnel + 1e-9), at
+    np.testing.assert_allclose(s.time_in_tunnel - prev.time_in_tunnel, np.where(inside, dt, 0.0), err_msg=at)
+    np.testing.assert_allclose(s.time_contact - prev.time_contact, np.where(s.contact, dt, 0.0), err_msg=at)
+
+    # counters never decrease
+    for name in COUNTERS:
+        assert np.all(getattr(s, name) >= getattr(prev, name)), f"{name} decreased {at}"
+
+    # mass: grows only when a DUMPING ends, by the load of the robot that dumped
+    ended_dump = (prev.mode == Mode.DUMPING) & (s.mode == Mode.EXIT_HOME)
+    d_dep = s.deposited - prev.deposited
+    assert np.all(d_dep[~ended_dump] == 0.0), f"deposited changed without a dump {at}"
+    np.testing.assert_allclose(d_dep[ended_dump], prev.load[ended_dump], err_msg=at)
+    no_dump_rows = ~ended_dump.any(axis=1)
+    assert np.array_equal(s.mass[no_dump_rows], prev.mass[no_dump_rows]), f"mass changed without a dump {at}"
+    np.testing.assert_allclose(s.mass, s.deposited.sum(axis=1), err_msg=at)
+    np.testing.assert_array_equal(s.successes - prev.successes, ended_dump, err_msg=at)
+    assert np.all(s.last_outcome[ended_dump] == Outcome.SUCCESS), at
+
+    # length follows the mass exactly (growing) or stays put (fixed)
+    if p.growing:
+        ratio = s.mass / p.grams_per_bl
+        want = p.initial_length + np.floor(ratio)
+        near_integer = np.abs(ratio - np.rint(ratio)) < 1e-9
+        assert np.all((s.length == want) | near_integer), f"length {s.length} vs {want} {at}"
+    else:
+        assert np.all(s.length == p.fixed_length), at
+
+    # positions
+    assert np.all(s.x[~inside] == core.OUTSIDE), f"robot outside the tunnel not at OUTSIDE {at}"
+    assert np.all(s.x[inside] >= 0.0), at
+    assert np.all(s.x <= xf + 1e-9), f"robot beyond the face {at}"
+    np.testing.assert_allclose(s.x[face], np.broadcast_to(xf, s.x.shape)[face], atol=1e-9, err_msg=at)
+    assert np.all(face.sum(axis=1) <= p.face_capacity), f"face over capacity {at}"
+    assert np.all(s.odo[~inside] == 0.0), f"odometry not 0 outside {at}"
+    if single_file:
+        filler = 1e6 + 10.0 * np.arange(N)     # distinct, far beyond any tunnel
+        xs = np.sort(np.where(chain, s.x, filler), axis=1)
+        gaps = np.diff(xs, axis=1)
+        assert np.all(gaps >= 1.0 - 1e-9), f"chain robots closer than 1 BL ({gaps.min()}) {at}"
+        top = np.where(chain, s.x, -np.inf).max(axis=1)
+        rows = face.any(axis=1) & chain.any(axis=1)
+        assert np.all(xf[rows, 0] - top[rows] >= 1.0 - 1e-9), f"chain robot within 1 BL of the face robot {at}"
+
+    # carrying and loads
+    assert np.all(isin(s.mode[s.carrying], CARRY_MODES)), f"carrying outside EXIT_FACE/GOING_OUT/DUMPING {at}"
+    assert np.all(s.load[~s.carrying] == 0.0) and np.all(s.load[s.carrying] > 0.0), at
+    assert np.all(s.measured_trip[s.carrying]), at
+    left_empty = (prev.mode == Mode.GOING_OUT) & (s.mode == Mode.EXIT_HOME)
+    assert np.all(s.last_outcome[left_empty] == Outcome.UNSUCCESSFUL), at
+    assert np.all(prev.carrying[(prev.mode == Mode.GOING_OUT) & (s.mode == Mode.DUMPING)]), at
+
+    # decisions: ENTER exactly for robots at home, CONTACT only for free empty robots going in, in contact
+    assert np.array_equal(s.decision == Decision.ENTER, s.mode == Mode.HOME), f"ENTER decision mismatch {at}"
+    c = s.decision == Decision.CONTACT
+    assert np.all(s.mode[c] == Mode.GOING_IN), f"CONTACT decision for a robot not going in {at}"
+    assert np.all(s.contact[c] & ~s.carrying[c] & (s.partner[c] < 0) & (s.stall[c] == 0.0)), at
+    assert np.all(np.isin(s.decision, [int(d) for d in Decision])), at
+
+    # actions are read exactly where a decision was pending
+    was_contact = prev.decision == Decision.CONTACT
+    was_enter = prev.decision == Decision.ENTER
+    yield_ = actions == Action.YIELD
+    np.testing.assert_array_equal(s.contact_decisions - prev.contact_decisions, was_contact, err_msg=at)
+    np.testing.assert_array_equal(s.give_ups - prev.give_ups, was_contact & yield_, err_msg=at)
+    assert np.all(s.mode[was_contact & yield_] == Mode.GOING_OUT), at
+    assert np.all(isin(s.mode[was_contact & ~yield_], TUNNEL_MODES)), at
+    assert np.all(s.mode[was_enter & yield_] == Mode.RESTING), at      # rest_time > dt here
+    assert np.all(isin(s.mode[was_enter & ~yield_], np.array([Mode.ENTERING, *TUNNEL_MODES], np.int8))), at
+    entered = ((prev.mode == Mode.ENTERING) | (was_enter & ~yield_)) & inside   # decide, then enter
+    np.testing.assert_array_equal(s.trips - prev.trips, entered, err_msg=at)
+    assert np.all(entered.sum(axis=1) <= 1), f"two robots entered one tunnel in one tick {at}"
+    np.testing.assert_array_equal(s.rests - prev.rests, (prev.mode == Mode.RESTING) & (s.mode == Mode.HOME),
+                                  err_msg=at)
+
+    # partner links: symmetric, between a robot going in and one going out, same maneuver clock
+    has = s.partner >= 0
+    j = np.where(has, s.partner, 0)
+    back = np.take_along_axis(s.partner, j, axis=1)
+    assert np.all(back[has] == np.broadcast_to(np.arange(N), s.partner.shape)[has]), f"asymmetric partner {at}"
+    assert np.all(chain[has]), at
+    assert np.all(np.take_along_axis(s.mode, j, axis=1)[has] != s.mode[has]), at
+    assert np.all(np.take_along_axis(s.stall, j, axis=1)[has] == s.stall[has]), at
+    assert np.all(s.stall >= 0.0) and np.all(s.partner >= -1) and np.all(s.partner < N), at
+
+    # contact flags and clusters
+    assert not s.contact[~inside].any(), f"contact flag on a robot outside {at}"
+    assert np.all(s.cluster[~inside] == 0) and np.all(s.cluster[inside] >= 1), at
+    assert np.array_equal(s.contact[inside], s.cluster[inside] >= 2), at
+    assert np.all(s.cluster <= N), at
+    assert np.all(s.jam_count[:, :2] == 0) and np.all(s.jam_time[:, :2] == 0.0), at
+    sizes = np.arange(N + 1)
+    np.testing.assert_allclose(((s.jam_time - prev.jam_time) * sizes).sum(axis=1), dt * s.contact.sum(axis=1),
+                               err_msg=f"jam time vs robots in contact {at}")
+
+    # per-robot totals
+    assert np.all(s.give_ups <= s.contact_decisions) and np.all(s.successes <= s.trips), at
+
+
+def run_checked(p: TunnelParams, seed: int, ticks: int, n_random: int,
+                single_file: bool) -> core.TunnelState:
+    rng = np.random.default_rng(seed)
+    state = core.init_state(p, B)
+    for k in range(ticks):
+        prev = state.copy()
+        actions = mixed_actions(rng, state, n_random)
+        core.tick(p, state, actions, core.draw_random(rng, B, p.n_robots))
+        check_tick(p, prev, state, actions, k, single_file=single_file)
+    return state
+
+
+@pytest.mark.parametrize("n_robots", SIZES)
+@pytest.mark.parametrize("growing, face_capacity", [(True, 1), (False, 1), (True, 2), (False, 2)])
+def test_invariants_every_tick(n_robots: int, growing: bool, face_capacity: int) -> None:
+    p = fast_params(n_robots, face_capacity=face_capacity, growing=growing, duration=1200.0)
+    assert p.rest_time > p.dt
+    # single-file spacing fails with a shared face: see test_shared_face_keeps_single_file (xfail)
+    state = run_checked(p, seed=100 * n_robots + 10 * face_capacity + growing, ticks=p.max_ticks,
+                        n_random=2, single_file=face_capacity == 1)
+    # the run is meaningful only if the mechanisms fired
+    assert core.truncated(p, state).all()
+    assert np.all(state.successes.sum(axis=1) > 0) and state.rests[:2].sum() > 0
+    assert state.rests[2:].sum() == 0          # Reversal-like rows always enter
+    if growing:
+        assert np.all(state.length > p.initial_length)
+    if n_robots >= 3:
+        assert state.give_ups[2:].sum() > 0 and state.jam_count[:, 2].sum() > 0
+        assert (state.partner >= 0).any() or state.jam_time[:, 2:].sum() > 0
+    if n_robots == 1:
+        assert state.time_contact.sum() == 0 and state.contact_decisions.sum() == 0
+
+
+@pytest.mark.xfail(strict=True, reason="core bug: robots leaving a shared face (face_capacity >= 2) become "
+                   "chain robots less than 1 BL apart (down to 0 BL)")
+def test_shared_face_keeps_single_file() -> None:
+    p = fast_params(3, face_capacity=2, growing=False, duration=600.0)
+    run_checked(p, seed=0, ticks=p.max_ticks, n_random=2, single_file=True)
+
+
+def shared_face_meeting(n_robots: int = 2) -> tuple[TunnelParams, core.TunnelState]:
+    """A fixed 4 BL tunnel, face_capacity 2: robot 0 going in and robot 1 going out (loaded), both at
+    x_face and free. Reachable: a going-in robot that passes a face-leaver takes its x_face position and,
+    if the face is full, stays in the chain there; the next robot to leave the face is also at x_face."""
+    p = fast_params(n_robots, face_capacity=2, growing=False, duration=1200.0, pass_success=0.9)
+    s = core.init_state(p, 1)
+    xf = p.fixed_length - 0.5
+    s.mode[0, :2] = [Mode.GOING_IN, Mode.GOING_OUT]
+    s.decision[0, :2] = Decision.NONE
+    s.x[0, :2] = xf
+    s.odo[0, :2] = xf
+    s.carrying[0, 1] = True
+    s.load[0, 1] = 10.0
+    s.trips[0, :2] = 1
+    return p, s
+
+
+@pytest.mark.xfail(strict=True, reason="core bug: a going-in and a going-out robot at the same x (going-in "
+                   "robot has the lower index) repeat head-on maneuvers forever; a pass swaps equal positions")
+def test_shared_face_head_on_at_same_position_resolves() -> None:
+    p, s = shared_face_meeting()
+    rng = np.random.default_rng(0)
+    go = np.zeros((1, p.n_robots), np.int64)
+    for _ in range(p.max_ticks):
+        core.tick(p, s, go, core.draw_random(rng, 1, p.n_robots))
+    # with pass_success 0.9 and maneuvers of ~contact_time s, the loaded robot should have got home
+    assert s.successes[0, 1] >= 1, (s.mode[0], s.x[0], s.partner[0])
+
+
+@pytest.mark.xfail(strict=True, reason="core bug (same as above): with face_capacity 2 under Active, "
+                   "tunnels lock up for the rest of the trial and stop excavating")
+def test_shared_face_tunnels_keep_excavating() -> None:
+    p = fast_params(3, face_capacity=2, growing=False, duration=2400.0)
+    K = 8
+    rng = np.random.default_rng(3)
+    s = core.init_state(p, K)
+    go = np.zeros((K, 3), np.int64)
+    half = p.max_ticks // 2
+    for k in range(p.max_ticks):
+        core.tick(p, s, go, core.draw_random(rng, K, 3))
+        if k + 1 == half:
+            mass_half = s.mass.copy()
+    # every tunnel keeps digging in the second half (it does with face_capacity 1: see below)
+    assert np.all(s.mass > mass_half), (mass_half, s.mass)
+
+
+def test_face_capacity_one_tunnels_keep_excavating() -> None:
+    """Control for the xfail above: the same run with one place at the face."""
+    p = fast_params(3, face_capacity=1, growing=False, duration=2400.0)
+    K = 8
+    rng = np.random.default_rng(3)
+    s = core.init_state(p, K)
+    go = np.zeros((K, 3), np.int64)
+    half = p.max_ticks // 2
+    for k in range(p.max_ticks):
+        core.tick(p, s, go, core.draw_random(rng, K, 3))
+        if k + 1 == half:
+            mass_half = s.mass.copy()
+    assert np.all(s.mass > mass_half), (mass_half, s.mass)
+
+
+# ---------------------------------------------------------------------------
+# batching: a row is its tunnel alone; active masks
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("n_robots", SIZES)
+def test_batch_row_equals_tunnel_alone(n_robots: int) -> None:
+    p = fast_params(n_robots, face_capacity=1 + n_robots % 2, growing=n_robots != 7, dt=0.5, duration=600.0)
+    rng = np.random.default_rng(n_robots)
+    batch = core.init_state(p, B)
+    alone = [core.init_state(p, 1) for _ in range(B)]
+    p_yield = np.linspace(0.1, 0.9, B)[:, None]      # each tunnel its own policy
+    for k in range(p.max_ticks):
+        u = core.draw_random(rng, B, n_robots)
+        actions = (rng.random((B, n_robots)) < p_yield).astype(np.int64)
+        core.tick(p, batch, actions, u)
+        for b in range(B):
+            core.tick(p, alone[b], actions[b:b + 1], u[b:b + 1])
+        for name in FIELDS:
+            stacked = np.concatenate([getattr(a, name) for a in alone])
+            assert np.array_equal(getattr(batch, name), stacked), f"{name} differs at tick {k + 1}"
+    assert batch.successes.sum() > 0 and len({float(m) for m in batch.mass}) > 1   # rows did differ
+
+
+@pytest.mark.parametrize("n_robots", [3, 16])
+def test_tick_active_mask(n_robots: int) -> None:
+    p = fast_params(n_robots, growing=True, duration=1000.0)
+    rng = np.random.default_rng(7)
+    state = core.init_state(p, B)
+    masks = [np.ones(B, bool), np.zeros(B, bool)]
+    for k in range(600):
+        u = core.draw_random(rng, B, n_robots)
+        actions = rng.integers(0, 2, size=(B, n_robots))
+        mask = masks[k] if k < len(masks) else rng.random(B) < 0.6
+        before = state.copy()
+        full = state.copy()
+        core.tick(p, full, actions, u)
+        core.tick(p, state, actions, u, active=mask)
+        for name in FIELDS:
+            got = getattr(state, name)
+            assert np.array_equal(got[~mask], getattr(before, name)[~mask]), f"inactive {name} changed"
+            assert np.array_equal(got[mask], getattr(full, name)[mask]), f"active {name} differs from full tick"
+    assert not np.array_equal(state.t, np.full(B, state.t[0]))   # rows did advance unevenly
+    assert state.successes.sum() > 0
+
+
+# ---------------------------------------------------------------------------
+# masked reset
+# ---------------------------------------------------------------------------
+def test_reset_rows_touches_only_its_rows() -> None:
+    p = fast_params(7, growing=True, duration=1000.0)
+    rng = np.random.default_rng(1)
+    state = core.init_state(p, B)
+    for _ in range(400):
+        core.tick(p, state, rng.integers(0, 2, (B, 7)), core.draw_random(rng, B, 7))
+    fresh = core.init_state(p, B)
+    mask = np.array([True, False, True, False, False])
+    before = state.copy()
+    assert not any(np.array_equal(getattr(before, n)[mask], getattr(fresh, n)[mask]) for n in ("t", "mass"))
+    core.reset_rows(p, state, mask)
+    for name in FIELDS:
+        got = getattr(state, name)
+        assert np.array_equal(got[mask], getattr(fresh, name)[mask]), f"reset row {name} is not fresh"
+        assert np.array_equal(got[~mask], getattr(before, name)[~mask]), f"untouched row {name} changed"
+        assert got.dtype == getattr(before, name).dtype
+    # a reset row then evolves exactly like a fresh tunnel
+    u = core.draw_random(rng, B, 7)
+    actions = rng.integers(0, 2, (B, 7))
+    core.tick(p, state, actions, u)
+    lone = core.init_state(p, 1)
+    core.tick(p, lone, actions[2:3], u[2:3])
+    assert_states_equal(state.rows(2), lone, "after a tick from the reset row")
+    # all-False mask: nothing changes
+    snap = state.copy()
+    core.reset_rows(p, state, np.zeros(B, bool))
+    assert_states_equal(state, snap, "after an all-False reset")
+
+
+@pytest.mark.parametrize("mask", [np.ones(B - 1, bool), np.ones((B, 1), bool), np.ones(B + 2, bool), True])
+def test_reset_rows_rejects_bad_mask_shape(mask) -> None:
+    p = fast_params(3)
+    state = core.init_state(p, B)
+    snap = state.copy()
+    with pytest.raises(ValueError, match=r"mask must have shape \(5,\)"):
+        core.reset_rows(p, state, mask)
+    assert_states_equal(state, snap, "after a rejected reset")
+
+
+# ---------------------------------------------------------------------------
+# determinism
+# ---------------------------------------------------------------------------
+def test_same_seed_same_trajectory_other_seed_differs() -> None:
+    p = fast_params(3, growing=True, duration=2500.0)
+    runs = []
+    for seed in (42, 42, 43):
+        rng = np.random.default_rng(seed)
+        s = core.init_state(p, 3)
+        traj = []
+        for _ in range(p.max_ticks):
+            core.tick(p, s, rng.integers(0, 2, (3, 3)), core.draw_random(rng, 3, 3))
+            traj.append(s.copy())
+        runs.append(traj)
+    assert len(runs[0]) >= 2000
+    for k, (a, b) in enumerate(zip(runs[0], runs[1], strict=True)):
+        assert_states_equal(a, b, f"at tick {k + 1} for the same seed")
+    differs = [any(not np.array_equal(getattr(a, n), getattr(c, n)) for n in FIELDS)
+               for a, c in zip(runs[0], runs[2], strict=True)]
+    assert sum(differs) > len(differs) // 2
+    assert not np.array_equal(runs[0][-1].mass, runs[2][-1].mass)
+
+
+# ---------------------------------------------------------------------------
+# controllers through the core: Active never gives up, Reversal gives up with P_r
+# ---------------------------------------------------------------------------
+def run_policy(name: str, p: TunnelParams, num: int, seed: int, **kwargs) -> core.TunnelState:
+    policy = make_policy(name, **kwargs)
+    rng = np.random.default_rng(seed)
+    pstate = policy.initial_state(num, p.n_robots, seed=seed + 1)
+    s = core.init_state(p, num)
+    for _ in range(p.max_ticks):
+        obs, mask = core.observe(p, s)
+        actions, pstate = policy.act(obs, mask, pstate)
+        actions = core.check_actions(actions, (num, p.n_robots))
+        core.tick(p, s, actions, core.draw_random(rng, num, p.n_robots))
+    return s
+
+
+def test_active_never_gives_up_nor_rests() -> None:
+    p = fast_params(3, growing=False, duration=1200.0)
+    s = run_policy("active", p, 8, seed=0)
+    assert s.contact_decisions.sum() > 50        # it had many chances to give up
+    assert s.give_ups.sum() == 0 and s.rests.sum() == 0
+    assert np.all(s.successes == s.trips - np.isin(s.mode, TUNNEL_MODES.tolist() + [Mode.DUMPING]))
+
+
+@pytest.mark.parametrize("p_reverse", [0.2, 0.8])
+def test_reversal_gives_up_on_the_fraction_p_r(p_reverse: float) -> None:
+    p = fast_params(3, growing=False, duration=1500.0)
+    s = run_policy("reversal", p, 10, seed=int(10 * p_reverse), p_reverse=p_reverse)
+    n, g = int(s.contact_decisions.sum()), int(s.give_ups.sum())
+    assert n >= 300, n
+    assert abs(g - p_reverse * n) <= 4.0 * math.sqrt(n * p_reverse * (1 - p_reverse)), (g, n)
+    assert s.rests.sum() == 0
+
+
+def test_reversal_with_p_one_gives_up_on_every_contact_decision() -> None:
+    p = fast_params(3, growing=False, duration=1200.0)
+    s = run_policy("reversal", p, 6, seed=5, p_reverse=1.0)
+    assert s.contact_decisions.sum() > 20
+    np.testing.assert_array_equal(s.give_ups, s.contact_decisions)
+
+
+# ---------------------------------------------------------------------------
+# event-driven stepping
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("n_robots", [1, 3, 7])
+def test_step_until_decision(n_robots: int) -> None:
+    p = fast_params(n_robots, growing=True, duration=900.0)
+    policy = make_policy("random")
+    pstate = policy.initial_state(B, n_robots, seed=1)
+    rng = np.random.default_rng(2)
+    mask_rng = np.random.default_rng(3)
+    s = core.init_state(p, B)
+    calls, saw_multi_tick = 0, False
+    while not core.truncated(p, s).all():
+        obs, amask = core.observe(p, s)
+        actions, pstate = policy.act(obs, amask, pstate)
+        active = mask_rng.random(B) < 0.7 if calls % 3 else None
+        before = s.copy()
+        ticks = core.step_until_decision(p, s, actions, rng, active=active)
+        calls += 1
+        assert ticks.shape == (B,) and ticks.dtype == np.int64
+        moved = np.ones(B, bool) if active is None else active.copy()
+        moved &= ~core.truncated(p, before)
+        np.testing.assert_allclose(s.t - before.t, ticks * p.dt)
+        assert np.all(ticks[moved] >= 1) and np.all(ticks[~moved] == 0)
+        for name in FIELDS:
+            assert np.array_equal(getattr(s, name)[~moved], getattr(before, name)[~moved]), name
+        pending = (s.decision != Decision.NONE).any(axis=1)
+        assert np.all((pending | core.truncated(p, s))[moved]), "a tunnel stopped with no decision pending"
+        assert np.all(s.t <= p.trial_duration + 1e-9)
+        saw_multi_tick |= bool((ticks > 1).any())
+        assert calls < 10 * p.max_ticks
+    assert saw_multi_tick and s.successes.sum() > 0
+    assert core.step_until_decision(p, s, np.zeros((B, n_robots), np.int64), rng).sum() == 0
+
+
+def test_step_until_decision_matches_a_tick_loop() -> None:
+    """Same draws, same trajectory as ticking each tunnel until its first decision (actions on tick 1)."""
+    p = fast_params(3, growing=False, duration=600.0)
+    rng_a, rng_b, act_rng = (np.random.default_rng(s) for s in (9, 9, 10))
+    a, b = core.init_state(p, B), core.init_state(p, B)
+    while not core.truncated(p, a).all():
+        actions = act_rng.integers(0, 2, (B, 3))
+        ticks = core.step_until_decision(p, a, actions, rng_a)
+        go = ~core.truncated(p, b)
+        n = np.zeros(B, np.int64)
+        first = True
+        while go.any():
+            core.tick(p, b, actions if first else np.zeros_like(actions), core.draw_random(rng_b, B, 3), active=go)
+            n += go
+            first = False
+            go &= ~(b.decision != Decision.NONE).any(axis=1) & ~core.truncated(p, b)
+        np.testing.assert_array_equal(ticks, n)
+        assert_states_equal(a, b, "between event-driven and tick-by-tick stepping")
+
+
+# ---------------------------------------------------------------------------
+# observations
+# ---------------------------------------------------------------------------
+def busy_state(n_robots: int = 7, ticks: int = 300) -> tuple[TunnelParams, core.TunnelState]:
+    p = fast_params(n_robots, growing=True, duration=1200.0)
+    rng = np.random.default_rng(4)
+    s = core.init_state(p, B)
+    for _ in range(ticks):
+        core.tick(p, s, mixed_actions(rng, s, 2), core.draw_random(rng, B, n_robots))
+    return p, s
+
+
+def test_observe_shapes_and_fields() -> None:
+    assert OBS_DIM == sum(w for _, w, _ in OBS_FIELDS) and list(OBS) == [n for n, _, _ in OBS_FIELDS]
+    p, s = busy_state()
+    N = s.n_robots
+    rng = np.random.default_rng(5)
+    saw = set()
+    for _ in range(300):
+        obs, mask = core.observe(p, s)
+        assert obs.shape == (B, N, OBS_DIM) and obs.dtype == np.float32
+        assert mask.shape == (B, N, 2) and mask.dtype == np.int8
+        onehot = obs[..., OBS["mode"]]
+        assert np.all(onehot.sum(axis=-1) == 1.0) and np.array_equal(onehot.argmax(axis=-1), s.mode)
+        dec = obs[..., OBS["decision"]]
+        assert np.array_equal(dec[..., 0] == 1.0, s.decision == Decision.ENTER)
+        assert np.array_equal(dec[..., 1] == 1.0, s.decision == Decision.CONTACT)
+        assert np.all(mask[..., Action.GO] == 1)
+        assert np.array_equal(mask[..., Action.YIELD] == 1, dec.sum(axis=-1) == 1.0)
+        for name, value in (("robot_contact", s.contact), ("wall_contact", s.wall), ("carrying", s.carrying),
+                            ("measured_this_trip", s.measured_trip), ("odometry", s.odo),
+                            ("length_measurement", s.length_meas), ("trips", s.trips),
+                            ("successful_trips", s.successes), ("rests", s.rests)):
+            np.testing.assert_array_equal(obs[..., OBS[name]][..., 0], value.astype(np.float32), err_msg=name)
+        time = obs[..., OBS["time"]][..., 0]
+        assert np.all((time >= 0) & (time <= 1)) and np.allclose(time, (s.t / p.trial_duration)[:, None])
+        outcome = obs[..., OBS["last_outcome"]]
+        assert np.all(outcome.sum(axis=-1) == (s.last_outcome != Outcome.NONE))
+        saw |= {int(d) for d in np.unique(s.decision)}
+        core.tick(p, s, mixed_actions(rng, s, 2), core.draw_random(rng, B, N))
+    assert saw == {int(d) for d in Decision}     # both kinds of decision were observed
+
+
+def test_observation_layout_has_no_privileged_field() -> None:
+    names = [n for n, _, _ in OBS_FIELDS]
+    privileged = set(core.GLOBAL_PER_TUNNEL) | {"x", "position", "mass", "length", "tunnel_length", "partner",
+                                                "cluster", "load"}
+    assert not privileged & set(names)
+    assert not any("mass" in n or n.startswith("tunnel") for n in names)
+    assert [n for n in names if "length" in n] == ["length_measurement"]   # L' is measured, not told
+
+
+def test_no_observation_column_tracks_true_length_or_mass() -> None:
+    p = fast_params(3, growing=True, duration=1500.0, odometry_noise=0.05, slip_noise=0.15)
+    rng = np.random.default_rng(6)
+    s = core.init_state(p, B)
+    equal_length = np.ones(OBS_DIM, bool)
+    equal_mass = np.ones(OBS_DIM, bool)
+    for _ in range(p.max_ticks):
+        core.tick(p, s, mixed_actions(rng, s, 0), core.draw_random(rng, B, 3))
+        obs, _ = core.observe(p, s)
+        equal_length &= np.all(obs == s.length.astype(np.float32)[:, None, None], axis=(0, 1))
+        equal_mass &= np.all(obs == s.mass.astype(np.float32)[:, None, None], axis=(0, 1))
+    assert s.length.max() >= 3.0 and len(set(s.length.tolist())) > 1
+    assert not equal_length.any() and not equal_mass.any()
+
+
+def test_observe_ignores_privileged_state_and_is_local() -> None:
+    p, s = busy_state()
+    obs, mask = core.observe(p, s)
+    other = s.copy()
+    other.length += 3.0
+    other.mass += 1000.0
+    other.x = np.where(other.x >= 0, other.x + 0.37, other.x)   # everyone's true position
+    other.timer += 5.0
+    other.stall += 2.0
+    other.partner[:] = -1
+    other.load *= 1.5
+    other.cluster += 1
+    other.deposited += 1.0
+    other.time_outside += 3.0
+    other.time_in_tunnel += 3.0
+    other.time_contact += 1.0
+    other.give_ups += 2
+    other.contact_decisions += 2
+    other.jam_count += 1
+    other.jam_time += 1.0
+    obs2, mask2 = core.observe(p, other)
+    assert np.array_equal(obs, obs2) and np.array_equal(mask, mask2)
+    # a robot's observation depends on its own state only (no communication), and on it
+    poked = s.copy()
+    poked.odo[:, 2] += 0.5
+    poked.contact[:, 2] = ~poked.contact[:, 2]
+    poked.mode[:, 2] = np.where(poked.mode[:, 2] == Mode.HOME, Mode.RESTING, Mode.HOME)
+    poked.decision[:, 2] = np.where(poked.mode[:, 2] == Mode.HOME, Decision.ENTER, Decision.NONE)
+    obs3, mask3 = core.observe(p, poked)
+    keep = np.arange(s.n_robots) != 2
+    assert np.array_equal(obs3[:, keep], obs[:, keep]) and np.array_equal(mask3[:, keep], mask[:, keep])
+    assert np.all(np.any(obs3[:, 2] != obs[:, 2], axis=-1))
+
+
+def test_global_state_holds_the_privileged_values() -> None:
+    p, s = busy_state(3)
+    g = core.global_state(p, s)
+    assert g.shape == (B, core.global_state_dim(3)) and g.dtype == np.float32
+    head = len(core.GLOBAL_PER_TUNNEL)
+    np.testing.assert_allclose(g[:, core.GLOBAL_PER_TUNNEL.index("tunnel_length")], s.length)
+    np.testing.assert_allclose(g[:, core.GLOBAL_PER_TUNNEL.index("mass_kg")], s.mass / 1000.0, rtol=1e-6)
+    per = g[:, head:].reshape(B, 3, len(core.GLOBAL_PER_ROBOT))
+    np.testing.assert_allclose(per[..., core.GLOBAL_PER_ROBOT.index("x")], s.x, rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------
+# bad input
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("actions, pattern", [
+    (np.zeros((B, 2), np.int64), r"shape \(5, 3\)"),
+    (np.zeros((3, B), np.int64), r"shape \(5, 3\)"),
+    (np.zeros(B * 3, np.int64), r"shape \(5, 3\)"),
+    (np.full((B, 3), 2), r"0 \(GO\) or 1 \(YIELD\)"),
+    (np.full((B, 3), -1), r"0 \(GO\) or 1 \(YIELD\)"),
+    (np.full((B, 3), 0.5), r"integers"),
+])
+def test_check_actions_rejects(actions, pattern) -> None:
+    with pytest.raises(ValueError, match=pattern):
+        core.check_actions(actions, (B, 3))
+
+
+def test_check_actions_accepts_integral_values() -> None:
+    a = core.check_actions(np.array([[0.0, 1.0, 1.0]] * B), (B, 3))
+    assert np.issubdtype(a.dtype, np.integer) and a.tolist() == [[0, 1, 1]] * B
+    assert core.check_actions(np.ones((B, 3), np.int8), (B, 3)).shape == (B, 3)
+
+
+@pytest.mark.parametrize("num_envs", [0, -2])
+def test_init_state_rejects_no_tunnels(num_envs: int) -> None:
+    with pytest.raises(ValueError, match="num_envs"):
+        core.init_state(fast_params(3), num_envs)
+
+
+@pytest.mark.parametrize("changes, name", [
+    ({"n_robots": 0}, "n_robots"),
+    ({"n_robots": 2.5}, "n_robots"),
+    ({"n_robots": True}, "n_robots"),
+    ({"face_capacity": 0}, "face_capacity"),
+    ({"grab_success": 1.5}, "grab_success"),
+    ({"pass_success": -0.1}, "pass_success"),
+    ({"pass_success": 0.0}, "pass_success"),
+    ({"load_spread": 1.2}, "load_spread"),
+    ({"dt": -1.0}, "dt"),
+    ({"dt": 0.0}, "dt"),
+    ({"trial_duration": 0.0}, "trial_duration"),
+    ({"rest_time": -5.0}, "rest_time"),
+    ({"contact_time": math.nan}, "contact_time"),
+    ({"dig_time": math.inf}, "dig_time"),
+    ({"wall_rate_move": -0.1}, "wall_rate_move"),
+    ({"dt": 10.0, "trial_duration": 5.0, "speed_in": 0.01, "speed_out": 0.01}, r"dt .*trial_duration"),
+    ({"speed_in": 0.6, "dt": 1.0}, "speed"),
+    ({"speed_out": 0.3, "dt": 2.0}, "speed"),
+    ({"initial_length": 0.5}, "initial_length"),
+    ({"fixed_length": 0.5}, "fixed_length"),
+    ({"fixed_length": -3.0}, "fixed_length"),
+    ({"jam_exponent": -1.0}, "jam_exponent"),
+])
+def test_bad_parameter_names_itself(changes: dict, name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        make_params(**changes)
+    with pytest.raises(ValueError, match=name):
+        TunnelParams(**changes)
+
+
+def test_unknown_parameter_and_bad_overrides() -> None:
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) speed"):
+        make_params(speed=0.1)
+    with pytest.raises(ValueError, match="unknown parameter 'speed'"):
+        parse_overrides(["speed=0.1"])
+    with pytest.raises(ValueError, match=r"'dt' must look like name=value"):
+        parse_overrides(["dt"])
+    with pytest.raises(ValueError, match=r"dt needs a number, got 'abc'"):
+        parse_overrides(["dt=abc"])
+    with pytest.raises(ValueError, match=r"n_robots needs a number"):
+        parse_overrides(["n_robots=2.5"])
+    got = parse_overrides(["dt=0.5", " n_robots = 7", "fixed_length=none"])
+    assert got == {"dt": 0.5, "n_robots": 7, "fixed_length": None} and isinstance(got["n_robots"], int)
+    assert make_params(**got).n_robots == 7 and set(got) <= set(PARAM_NAMES)
+    with pytest.raises(ValueError, match="speed"):
+        fast_params(3).replace(speed=1.0)
+
+
+# ---------------------------------------------------------------------------
+# robot counts, jams
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("n_robots", SIZES)
+def test_robot_counts_run_an_hour_and_excavate(n_robots: int) -> None:
+    p = make_params(n_robots=n_robots, trial_duration=3600.0)
+    r = evaluate("active", p, num_trials=2, seed=n_robots)
+    assert r.trips.shape == (2, n_robots) and r.times[-1] == 3600.0
+    assert np.all(r.mass_g > 0)
+    np.testing.assert_allclose(r.time_outside + r.time_in_tunnel, 3600.0)
+    if n_robots == 1:
+        assert r.time_contact.sum() == 0 and r.contact_decisions.sum() == 0
+        assert r.jam_count.sum() == 0 and r.jam_time.sum() == 0
+    else:
+        assert r.time_contact.sum() > 0
+
+
+def test_jams_of_three_in_a_short_fixed_tunnel() -> None:
+    p = make_params(n_robots=3, fixed_length=6.0, trial_duration=3600.0)
+    r = evaluate("active", p, num_trials=12, seed=0)
+    assert r.time_contact.sum() > 0 and r.jam_time[:, 2:].sum() > 0
+    assert np.any(r.jam_count[:, 3] > 0), "no 3-robot jam in 12 hours of Active in a 6 BL tunnel"
+    # with 3 robots a 3-robot cluster can only form by a robot newly touching: every one is counted
+    np.testing.assert_array_equal(r.jam_count[:, 3] > 0, r.jam_time[:, 3] > 0)
+    np.testing.assert_array_equal(r.jam_count[:, 2] > 0, r.jam_time[:, 2] > 0)
+    # jam time is cluster presence: summed over cluster sizes, robot-seconds in contact
+    sizes = np.arange(4)
+    np.testing.assert_allclose((r.jam_time * sizes).sum(axis=1), r.time_contact.sum(axis=1))
+    assert np.all(r.jam_count[:, :2] == 0)
+
+
+def merging_clusters() -> tuple[TunnelParams, core.TunnelState]:
+    """Two touching pairs in a fixed 8 BL tunnel: {0, 1} going in, {2 waiting, 3 digging at the face}.
+    Robot 1 closes the 0.25 BL gap to robot 2 in one tick while robot 0 follows it (follow_gap 0)."""
+    p = make_params(n_robots=4, fixed_length=8.0, face_capacity=1, dt=1.0, trial_duration=100.0,
+                    speed_in=0.25, speed_out=0.25, follow_gap=0.0, dig_time=1000.0, wall_rate_move=0.0,
+                    wall_rate_maneuver=0.0)
+    s = core.init_state(p, 1)
+    xf = p.fixed_length - 0.5
+    s.mode[0] = [Mode.GOING_IN, Mode.GOING_IN, Mode.GOING_IN, Mode.DIGGING]
+    s.decision[0] = Decision.NONE
+    s.x[0] = [xf - 3.25, xf - 2.25, xf - 1.0, xf]
+    s.odo[0] = s.x[0]
+    s.timer[0, 3] = 500.0
+    s.contact[0] = True
+    s.cluster[0] = 2
+    s.trips[0] = 1
+    s.jam_count[0, 2] = 2
+    return p, s
+
+
+@pytest.mark.xfail(strict=True, reason="core bug: a jam formed by merging clusters whose robots were all "
+                   "already in contact is not counted in jam_count (counted only on a contact onset)")
+def test_jam_formed_by_merging_clusters_is_counted() -> None:
+    p, s = merging_clusters()
+    core.tick(p, s, np.zeros((1, 4), np.int64), np.full((1, 4, core.N_RANDOM), 0.5))
+    assert np.all(s.cluster[0] == 4) and s.jam_time[0, 4] == p.dt   # the 4-robot jam exists
+    assert s.jam_count[0, 4] == 1
+
+
+def test_merging_clusters_setup_forms_a_four_jam() -> None:
+    """The scenario of the xfail above does form a 4-robot cluster (so that xfail tests the counter only)."""
+    p, s = merging_clusters()
+    core.tick(p, s, np.zeros((1, 4), np.int64), np.full((1, 4, core.N_RANDOM), 0.5))
+    np.testing.assert_allclose(np.diff(s.x[0]), 1.0)
+    assert np.all(s.contact[0]) and np.all(s.cluster[0] == 4) and s.jam_time[0, 4] == p.dt

@@ -1,0 +1,458 @@
+"""The ``tunnel-marl`` command line: ``simulate``, ``info`` and ``bench``.
+
+Contract
+--------
+* :func:`main` takes the arguments (``sys.argv[1:]`` by default) and returns the exit
+  code; it never raises for a user error. A ``ValueError`` (a bad parameter value, an
+  unknown parameter, protocol or policy argument, a malformed ``name=value``) prints
+  ``tunnel-marl: error: <message>`` to stderr and returns 2, as argparse does for its
+  own errors; an ``OSError`` while writing the output returns 1; Ctrl-C returns 130.
+  None of these prints a traceback.
+* ``simulate`` runs :func:`tunnel_marl.evaluate.evaluate` and writes, in ``--out DIR``,
+  one CSV time series per trial (``trial_000.csv``, ...) and then ``summary.json``
+  (the config, the parameters actually used, the aggregate and the per-trial
+  records). Every file is written to a temporary file in DIR and moved into place
+  with ``os.replace``; an old ``summary.json`` is removed before the new CSVs are
+  written, so a ``summary.json`` present in DIR always describes the CSVs beside it.
+* ``info`` prints the parameters (value and field docstring, read from the source of
+  :mod:`tunnel_marl.params`), the observation layout, the actions at each decision
+  point and the robot modes.
+* ``bench`` prints the throughput measured by :func:`tunnel_marl.bench.run_bench`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import csv
+import inspect
+import io
+import json
+import math
+import os
+import re
+import secrets
+import sys
+import time
+import tokenize
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from . import params as params_module
+from . import spaces as spaces_module
+from .evaluate import EvalResult, evaluate
+from .params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
+from .policies import POLICY_NAMES, make_policy
+from .spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
+
+PROG = "tunnel-marl"
+SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours": 3.0, "trials": 10,
+                                     "seed": 0, "record_every": 60.0}
+"""Defaults of ``simulate`` (its own, independent of the model's parameter defaults)."""
+SUMMARY_NAME = "summary.json"
+TRIAL_CSV = "trial_{:03d}.csv"
+_TRIAL_CSV_RE = re.compile(r"^trial_(\d+)\.csv$")
+SECONDS_PER_HOUR = 3600.0
+
+ACTION_MEANINGS: dict[Decision, dict[Action, str]] = {
+    Decision.ENTER: {Action.GO: "enter the tunnel (wait at the entrance until there is room)",
+                     Action.YIELD: "rest in the resting bay for rest_time s, then decide again"},
+    Decision.CONTACT: {Action.GO: "continue towards the face",
+                       Action.YIELD: "give up: turn around (turn_time) and go home empty"},
+}
+"""What each action does at each decision point (see :class:`tunnel_marl.spaces.Action`)."""
+
+
+# ---------------------------------------------------------------------------
+# entry point
+# ---------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit code (0 ok, 1 I/O error, 2 usage error, 130 interrupted)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:   # --help (0) or an argparse error (2, message already printed)
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    try:
+        return int(args.func(args, argv) or 0)
+    except ValueError as exc:
+        _error(str(exc))
+        return 2
+    except OSError as exc:
+        _error(f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else ""))
+        return 1
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _error(message: str) -> None:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Robots excavating a narrow tunnel (Aina et al. 2022): "
+        "simulate the paper's controllers, inspect the model, measure throughput.")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    d = SIMULATE_DEFAULTS
+    sim = sub.add_parser(
+        "simulate", help="run K trials of a controller and write summary.json and per-trial CSVs",
+        description="Run K independent trials of one controller and write DIR/trial_000.csv ... "
+        "(time series) and DIR/summary.json (config, parameters, aggregate, per-trial records).")
+    sim.add_argument("--protocol", default=d["protocol"], metavar="NAME",
+                     help=f"controller: {', '.join(POLICY_NAMES)} (default {d['protocol']})")
+    sim.add_argument("--robots", type=int, default=None, metavar="N",
+                     help=f"number of robots, sets n_robots (default {d['robots']})")
+    sim.add_argument("--hours", type=float, default=None, metavar="H",
+                     help=f"trial length in hours, sets trial_duration = H x 3600 s (default {d['hours']:g})")
+    sim.add_argument("--trials", type=int, default=d["trials"], metavar="K",
+                     help=f"number of independent trials (default {d['trials']})")
+    sim.add_argument("--seed", type=int, default=d["seed"], metavar="S",
+                     help=f"seed of the run (default {d['seed']})")
+    sim.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
+    _add_param_arg(sim)
+    sim.add_argument("--fixed-length", type=float, default=None, metavar="L",
+                     help="keep the tunnel at L BL whatever is dug (sets fixed_length)")
+    sim.add_argument("--record-every", type=float, default=d["record_every"], metavar="SECONDS",
+                     help=f"interval of the CSV time series, s of robot time (default {d['record_every']:g})")
+    sim.add_argument("--policy-arg", action="append", default=[], metavar="NAME=VALUE",
+                     help="controller argument, e.g. p_reverse=0.3 or eta=0.3; VALUE is read as "
+                          "JSON (numbers, lists, true/false/null), else as a string (repeatable)")
+    sim.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    sim.set_defaults(func=cmd_simulate)
+
+    info = sub.add_parser(
+        "info", help="print the parameters, observation layout, actions and modes",
+        description="Print every model parameter (value and meaning), the observation layout, "
+        "the actions at each decision point and the robot modes.")
+    info.add_argument("--robots", type=int, default=None, metavar="N", help="number of robots (n_robots)")
+    _add_param_arg(info)
+    info.set_defaults(func=cmd_info)
+
+    bench = sub.add_parser(
+        "bench", help="measure the throughput of the core, the reference and the PettingZoo env",
+        description="Measure robot-ticks per second of the vectorized core (B = 1, 64, 1024, 8192 "
+        "tunnels), the plain-loop reference and the PettingZoo env (event-driven and per tick).")
+    bench.add_argument("--json", action="store_true", help="print the records as a JSON list")
+    bench.add_argument("--quick", action="store_true", help="very short measurements (smoke test)")
+    bench.add_argument("--seconds", type=float, default=None, metavar="S",
+                       help="wall seconds per measurement (default 1.5, or 0.05 with --quick)")
+    bench.set_defaults(func=cmd_bench)
+    return parser
+
+
+def _add_param_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="model parameter override, e.g. grab_success=0.5 (repeatable; "
+                        "see `tunnel-marl info`)")
+
+
+# ---------------------------------------------------------------------------
+# parameters and controllers from the command line
+# ---------------------------------------------------------------------------
+def build_params(param_items: list[str], robots: int | None = None, hours: float | None = None,
+                 fixed_length: float | None = None,
+                 defaults: dict[str, Any] | None = None) -> TunnelParams:
+    """TunnelParams from ``--param`` items and the dedicated flags (which must not contradict them).
+
+    ``defaults`` are applied to fields that neither a flag nor ``--param`` sets.
+    """
+    overrides = parse_overrides(param_items)
+    flags: dict[str, tuple[str, Any]] = {}
+    if robots is not None:
+        flags["n_robots"] = ("--robots", robots)
+    if hours is not None:
+        if not (math.isfinite(hours) and hours > 0):
+            raise ValueError(f"--hours must be a positive number of hours, got {hours:g}")
+        flags["trial_duration"] = ("--hours", hours * SECONDS_PER_HOUR)
+    if fixed_length is not None:
+        flags["fixed_length"] = ("--fixed-length", fixed_length)
+    for name, (flag, value) in flags.items():
+        if name in overrides and overrides[name] != value:
+            raise ValueError(f"{flag} and --param {name}={overrides[name]} disagree; give only one")
+        overrides[name] = value
+    for name, value in (defaults or {}).items():
+        overrides.setdefault(name, value)
+    return make_params(**overrides)
+
+
+def parse_policy_args(items: list[str]) -> dict[str, Any]:
+    """``name=value`` strings into keyword arguments; values are JSON if they parse, else strings."""
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name, raw = name.strip(), raw.strip()
+        if not sep or not name.isidentifier():
+            raise ValueError(f"policy argument {item!r} must look like name=value")
+        if name in out:
+            raise ValueError(f"policy argument {name!r} is given twice")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = {"none": None, "true": True, "false": False}.get(raw.lower(), raw)
+        out[name] = value
+    return out
+
+
+def build_policy(protocol: str, kwargs: dict[str, Any]):
+    """The controller ``protocol`` with ``kwargs``; ValueError naming the protocol or the argument."""
+    name = str(protocol).strip().lower()
+    if name not in POLICY_NAMES:
+        raise ValueError(f"unknown protocol {protocol!r}; allowed: {', '.join(POLICY_NAMES)}")
+    try:
+        return make_policy(name, **kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"bad --policy-arg for protocol {name!r}: {exc}") from None
+
+
+# ---------------------------------------------------------------------------
+# simulate
+# ---------------------------------------------------------------------------
+def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
+    d = SIMULATE_DEFAULTS
+    params = build_params(args.param, robots=args.robots, hours=args.hours, fixed_length=args.fixed_length,
+                          defaults={"n_robots": d["robots"],
+                                    "trial_duration": d["hours"] * SECONDS_PER_HOUR})
+    kwargs = parse_policy_args(args.policy_arg)
+    policy = build_policy(args.protocol, kwargs)
+    if args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+
+    start = time.perf_counter()
+    result = evaluate(policy, params, num_trials=args.trials, seed=args.seed,
+                      record_every=args.record_every, progress=not args.no_progress)
+    wall = time.perf_counter() - start
+
+    out.mkdir(parents=True, exist_ok=True)
+    summary = out / SUMMARY_NAME
+    if summary.exists():
+        summary.unlink()   # it would describe CSVs about to be replaced
+    csv_names = []
+    for k in range(result.num_trials):
+        name = TRIAL_CSV.format(k)
+        write_atomic(out / name, trial_csv(result, k))
+        csv_names.append(name)
+    _remove_stale_csvs(out, result.num_trials)
+    payload = {
+        "tunnel_marl_version": __version__,
+        "command": [PROG, *argv],
+        "protocol": policy.name,
+        "seed": int(args.seed),
+        "trials": result.num_trials,
+        "hours": params.trial_duration / SECONDS_PER_HOUR,
+        "record_every_s": float(args.record_every),
+        "params": params.to_dict(),
+        "policy": {"name": policy.name, "repr": repr(policy), "kwargs": kwargs},
+        "wall_time_s": wall,
+        "files": csv_names,
+        "aggregate": result.summary(),
+        "per_trial": result.trial_records(),
+    }
+    write_atomic(summary, json.dumps(_jsonable(payload), indent=1, allow_nan=False) + "\n")
+    print(format_aggregate(result))
+    print(f"wrote {summary} and {len(csv_names)} trial CSV file(s) in {wall:.1f} s")
+    return 0
+
+
+def trial_csv(result: EvalResult, k: int) -> str:
+    """CSV text of trial ``k``: time_s, mass_g, tunnel_length_bl and ``<trace>_<i>`` per robot."""
+    header = ["time_s", "mass_g", "tunnel_length_bl"]
+    traces = result.traces or {}
+    for name in traces:
+        header += [f"{name}_{i}" for i in range(result.n_robots)]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    for j, t in enumerate(result.times):
+        row: list[float] = [float(t), float(result.mass[k, j]), float(result.length[k, j])]
+        for values in traces.values():
+            row += [float(v) for v in values[k, j]]
+        writer.writerow(row)
+    return buf.getvalue()
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path`` and move it into place (never half-written)."""
+    path = Path(path)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    try:
+        with open(tmp, "x", encoding="utf-8", newline="") as fh:   # "x": new file, default permissions
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _remove_stale_csvs(out: Path, num_trials: int) -> None:
+    """Remove trial CSVs of an earlier, larger run in the same directory."""
+    for p in out.iterdir():
+        m = _TRIAL_CSV_RE.match(p.name)
+        if m and int(m.group(1)) >= num_trials and p.is_file():
+            p.unlink()
+
+
+def _jsonable(value: Any) -> Any:
+    """Recursively replace non-finite floats by None (strict JSON)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+AGGREGATE_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("mass_g", "mass excavated, g", "{:.1f}"),
+    ("tunnel_length_bl", "final tunnel length, BL", "{:.2f}"),
+    ("trips_per_robot", "trips per robot", "{:.1f}"),
+    ("gini_trips", "Gini of trips", "{:.3f}"),
+    ("fraction_outside", "fraction of time outside", "{:.3f}"),
+    ("fraction_contact", "fraction of in-tunnel time in contact", "{:.3f}"),
+    ("give_ups_per_trial", "give-ups per trial", "{:.1f}"),
+)
+"""(summary key, label, format) of the rows printed after a simulation."""
+
+
+def format_aggregate(result: EvalResult) -> str:
+    """A short table of the aggregate: mean ± 95% CI over trials."""
+    s = result.summary()
+    hours = result.duration / SECONDS_PER_HOUR
+    lines = [f"{result.policy_repr}: {result.num_trials} trial(s) x {hours:g} h, "
+             f"{result.n_robots} robots, seed {result.seed} (mean ± 95% CI over trials)"]
+    width = max(len(label) for _, label, _ in AGGREGATE_ROWS)
+    for key, label, fmt in AGGREGATE_ROWS:
+        mean, half = s[key]["mean"], s[key]["ci95"]
+        text = "-" if mean is None else fmt.format(mean)
+        if half is not None:
+            text += " ± " + fmt.format(half)
+        lines.append(f"  {label.ljust(width)}  {text}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+# info
+# ---------------------------------------------------------------------------
+def field_docstrings(cls_name: str = "TunnelParams") -> dict[str, str]:
+    """Field name -> docstring (the string literal after the field) of a dataclass in params.py."""
+    tree = ast.parse(inspect.getsource(params_module))
+    out: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef) and node.name == cls_name:
+            body = node.body
+            for stmt, nxt in zip(body, [*body[1:], None], strict=True):
+                if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
+                    doc = ""
+                    if (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                            and isinstance(nxt.value.value, str)):
+                        doc = inspect.cleandoc(nxt.value.value)
+                    out[stmt.target.id] = doc
+    return out
+
+
+def member_comments(module: Any, cls_name: str) -> dict[str, str]:
+    """Enum member -> trailing comment on its line in the module source (``HOME = 0  # at home``)."""
+    source = inspect.getsource(module)
+    comments = {tok.start[0]: tok.string.lstrip("#").strip()
+                for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+                if tok.type == tokenize.COMMENT}
+    out: dict[str, str] = {}
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ClassDef) and node.name == cls_name:
+            for stmt in node.body:
+                targets = stmt.targets if isinstance(stmt, ast.Assign) else []
+                if len(targets) == 1 and isinstance(targets[0], ast.Name):
+                    out[targets[0].id] = comments.get(stmt.lineno, "")
+    return out
+
+
+def format_info(params: TunnelParams) -> str:
+    docs = field_docstrings()
+    lines = [f"{PROG} {__version__}", "",
+             "Parameters (TunnelParams; change with --param NAME=VALUE)"]
+    values = params.to_dict()
+    width = max(len(n) for n in PARAM_NAMES)
+    vwidth = max(len(_fmt_value(v)) for v in values.values())
+    for name in PARAM_NAMES:
+        lines.append(f"  {name.ljust(width)}  {_fmt_value(values[name]).ljust(vwidth)}  {docs.get(name, '')}")
+    lines += ["", "Derived"]
+    for name in ("max_ticks", "growing", "start_length"):
+        doc = inspect.getdoc(getattr(TunnelParams, name)) or ""
+        lines.append(f"  {name.ljust(width)}  {_fmt_value(getattr(params, name)).ljust(vwidth)}  {doc}")
+
+    lines += ["", f"Observation per robot: {OBS_DIM} float32 values (spaces.OBS_FIELDS)"]
+    rows = [("index", "name", "meaning")]
+    for name, _, meaning in OBS_FIELDS:
+        s = OBS[name]
+        index = str(s.start) if s.stop - s.start == 1 else f"{s.start}-{s.stop - 1}"
+        rows.append((index, name, meaning))
+    w0, w1 = (max(len(r[i]) for r in rows) for i in (0, 1))
+    lines += [f"  {a.ljust(w0)}  {b.ljust(w1)}  {c}" for a, b, c in rows]
+    mode_names = ", ".join(m.name for m in Mode)
+    lines.append(f"  (mode one-hot order: {mode_names})")
+
+    decisions = member_comments(spaces_module, "Decision")
+    lines += ["", f"Actions: Discrete({N_ACTIONS}), read only where a decision is pending"]
+    lines += [f"  {int(a)} = {a.name}" for a in Action]
+    for dec in Decision:
+        if dec not in ACTION_MEANINGS:
+            lines.append(f"  decision {dec.name} ({int(dec)}): no decision pending; the action is "
+                         "ignored (action mask [1, 0]: send GO)")
+            continue
+        lines.append(f"  decision {dec.name} ({int(dec)}): {decisions.get(dec.name, '')}")
+        for a in Action:
+            lines.append(f"    {a.name} ({int(a)}): {ACTION_MEANINGS[dec][a]}")
+
+    modes = member_comments(spaces_module, "Mode")
+    mwidth = max(len(m.name) for m in Mode)
+    lines += ["", "Modes (spaces.Mode)"]
+    lines += [f"  {int(m)}  {m.name.ljust(mwidth)}  {modes.get(m.name, '')}" for m in Mode]
+    return "\n".join(lines)
+
+
+def _fmt_value(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def cmd_info(args: argparse.Namespace, argv: list[str]) -> int:
+    print(format_info(build_params(args.param, robots=args.robots)))
+    return 0
+
+
+# ---------------------------------------------------------------------------
+# bench
+# ---------------------------------------------------------------------------
+def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
+    from .bench import format_table, run_bench
+
+    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise ValueError(f"--seconds must be > 0, got {args.seconds:g}")
+    note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
+    records = run_bench(quick=args.quick, wall_s=args.seconds, progress=note)
+    if args.json:
+        print(json.dumps(records, indent=1))
+    else:
+        print(format_table(records))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
