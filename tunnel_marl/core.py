@@ -81,7 +81,7 @@ class TunnelState:
     time_outside: np.ndarray   # (B, N) float64, s outside the tunnel (home, resting, dumping, ...)
     time_in_tunnel: np.ndarray  # (B, N) float64, s in the tunnel
     time_contact: np.ndarray   # (B, N) float64, s in the tunnel touching another robot
-    jam_count: np.ndarray      # (B, N+1) int64, jams formed, by size (index = number of robots)
+    jam_count: np.ndarray      # (B, N+1) int64, jams formed or grown, by size (index = robots)
     jam_time: np.ndarray       # (B, N+1) float64, s of cluster presence, by cluster size
 
     @property
@@ -320,9 +320,18 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
             timer[kg] = _uniform_duration(p.exit_face_time, ud[grab])
             mode[kg] = _EXIT_FACE
 
-        left_face = k[m == _EXIT_FACE]
-        mode[left_face] = _GOING_OUT
-        timer[left_face] = 0.0
+        turned = k[m == _EXIT_FACE]
+        if turned.size:
+            # it leaves the face only into a clear lane: no robot travelling in the last BL
+            # (one at a time, lowest index first); otherwise it waits at the face
+            rows = turned // N
+            first = np.ones(turned.size, bool)
+            first[1:] = rows[1:] != rows[:-1]
+            lane = (s.length[rows] - 0.5)[:, None] - 1.0 + TOUCH
+            travelling = (s.mode[rows] == _GOING_IN) | (s.mode[rows] == _GOING_OUT)
+            busy = _row_any(travelling & (s.x[rows] > lane))
+            mode[turned[first & ~busy]] = _GOING_OUT
+            timer[turned] = 0.0
 
         dumped = m == _DUMPING
         if dumped.any():
@@ -520,31 +529,34 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
     return fo, ms, nx, free
 
 
-def _cluster_sizes(touch: np.ndarray, in_s: np.ndarray, onset: np.ndarray):
+def _cluster_sizes(touch: np.ndarray, in_s: np.ndarray, prev_size: np.ndarray):
     """Clusters of touching robots in rank order.
 
-    ``touch`` (N-1, B): rank r touches rank r + 1; ``in_s``, ``onset`` (N, B). Returns the
-    (N, B) int64 size of each robot's cluster (0 outside the tunnel) and, at every rank,
-    whether some robot from that rank up to the top of its cluster has just come into
-    contact (read at the lowest rank of a cluster, it says whether the cluster formed or grew).
+    ``touch`` (N-1, B): rank r touches rank r + 1; ``in_s``, ``prev_size`` (N, B): in the
+    tunnel, cluster size at the previous tick. Returns the (N, B) int64 size of each robot's
+    cluster (0 outside the tunnel) and, at every rank, whether some robot from that rank up
+    to the top of its cluster is in a larger cluster than before (read at the lowest rank
+    of a cluster, it says whether the cluster formed or grew this tick).
     """
     N, B = in_s.shape
     if N <= 8:   # run lengths, one rank at a time
         below = np.ones((N, B), np.int64)
         above = np.ones((N, B), np.int64)
-        grew = onset.copy()
         for r in range(1, N):
             below[r] += touch[r - 1] * below[r - 1]
         for r in range(N - 2, -1, -1):
             above[r] += touch[r] * above[r + 1]
+        size = (below + above - 1) * in_s
+        grew = size > prev_size
+        for r in range(N - 2, -1, -1):
             grew[r] |= touch[r] & grew[r + 1]
-        return (below + above - 1) * in_s, grew
+        return size, grew
     start = np.ones((N, B), bool)
     start[1:] = ~touch
     cid = np.cumsum(start & in_s, axis=0)             # cluster number within the tunnel
     cell = cid * B + np.arange(B)
     size = np.bincount(cell[in_s], minlength=(N + 1) * B)[cell] * in_s
-    grew = np.bincount(cell[onset], minlength=(N + 1) * B)[cell] > 0
+    grew = np.bincount(cell[size > prev_size], minlength=(N + 1) * B)[cell] > 0
     return size, grew
 
 
@@ -567,13 +579,13 @@ def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, m
         contact_s = left | np.concatenate([touch, false_row])
         onset = contact_s & ~contact[fo]
         start = in_s & ~left                          # lowest robot of each cluster
-        size_s, onset_in_cluster = _cluster_sizes(touch, in_s, onset)
+        size_s, grew_s = _cluster_sizes(touch, in_s, s.cluster.reshape(-1)[fo])
         jam = start & (size_s >= 2)
         if jam.any():
             r, b = np.nonzero(jam)
             jam_cell = b * (N + 1) + size_s[r, b]
             np.add.at(s.jam_time.reshape(-1), jam_cell, dt)
-            grew = onset_in_cluster[r, b]
+            grew = grew_s[r, b]
             np.add.at(s.jam_count.reshape(-1), jam_cell[grew], 1)
         going_in = ms == _GOING_IN
         ask = onset & going_in & free

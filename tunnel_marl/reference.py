@@ -155,7 +155,12 @@ class ReferenceTunnel:
                 else:
                     r.timer = f64(p.dig_time) * (f64(0.5) + ud)
             elif mode == Mode.EXIT_FACE:
-                r.mode, r.timer = Mode.GOING_OUT, 0.0
+                # leave the face only into a clear lane (no robot travelling in the last BL)
+                lane = self.length - f64(0.5) - 1.0 + TOUCH
+                busy = any(q.mode in (Mode.GOING_IN, Mode.GOING_OUT) and q.x > lane for q in self.robots)
+                r.timer = 0.0
+                if not busy:
+                    r.mode = Mode.GOING_OUT
             elif mode == Mode.DUMPING:
                 self.mass += r.load
                 r.deposited += r.load
@@ -318,7 +323,7 @@ class ReferenceTunnel:
                 size[i] = len(c)
             if len(c) >= 2:
                 self.jam_time[len(c)] += dt
-                if any(onset[i] for i in c):
+                if any(rs[i].cluster < len(c) for i in c):   # formed or grew this tick
                     self.jam_count[len(c)] += 1
         ask = {i: onset[i] and rs[i].mode == Mode.GOING_IN and rs[i].free for i in range(len(rs))}
         starts = []

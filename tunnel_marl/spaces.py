@@ -62,7 +62,8 @@ OBS_FIELDS: tuple[tuple[str, int, str], ...] = (
     ("robot_contact", 1, "1 if touching another robot (capacitive shell, copper-copper)"),
     ("wall_contact", 1, "1 if a robot-wall contact occurred this tick (copper-velostat)"),
     ("carrying", 1, "1 if the gripper holds pellets"),
-    ("odometry", 1, "BL, odometry estimate of the distance into the tunnel since entering (noisy); 0 outside"),
+    ("odometry", 1, "BL, odometry estimate of the distance into the tunnel since entering (noisy); "
+                 "0 outside"),
     ("length_measurement", 1, "BL, L': tunnel length measured by odometry at the last grab (L0 before any)"),
     ("measured_this_trip", 1, "1 if L' was measured on the current or most recent trip"),
     ("last_outcome", 3, "one-hot of the last completed cycle: [successful trip, unsuccessful trip, rest]"),
