@@ -93,15 +93,17 @@ def test_aec_api() -> None:
 # ---------------------------------------------------------------------------
 @pytest.mark.parametrize("event_driven, steps", [(False, 600), (True, 10_000)])
 def test_same_seed_same_trajectory(event_driven: bool, steps: int) -> None:
-    a = rollout(parallel_env(event_driven=event_driven, **SHORT), seed=11, action_seed=5, max_steps=steps)
-    b = rollout(parallel_env(event_driven=event_driven, **SHORT), seed=11, action_seed=5, max_steps=steps)
-    assert len(a) > 50
+    # event-driven: a 6 h trial gives several hundred decision steps
+    kw = {"trial_duration": 21600.0} if event_driven else SHORT
+    a = rollout(parallel_env(event_driven=event_driven, **kw), seed=11, action_seed=5, max_steps=steps)
+    b = rollout(parallel_env(event_driven=event_driven, **kw), seed=11, action_seed=5, max_steps=steps)
+    assert len(a) > 500
     if event_driven:
         assert all(a[-1][4].values()), "event-driven rollout should run to the end of the trial"
     else:
         assert len(a) == steps + 1
     assert_same(a, b)
-    c = rollout(parallel_env(event_driven=event_driven, **SHORT), seed=12, action_seed=5, max_steps=steps)
+    c = rollout(parallel_env(event_driven=event_driven, **kw), seed=12, action_seed=5, max_steps=steps)
     n = min(len(a), len(c))
     assert trajectories_differ(a[:n], c[:n])
 

@@ -77,3 +77,23 @@ def test_core_matches_reference(n_robots: int, case: int) -> None:
         assert state.jam_count[:, 2:].sum() > 0, "no jam happened"
     if n_robots >= 7 and state.length.min() >= 3.0:   # a shorter tunnel cannot hold three
         assert state.jam_count[:, 3:].sum() > 0, "no jam of 3+ robots happened"
+
+
+def test_reference_from_state_continues_the_core() -> None:
+    """A reference tunnel built from a mid-trial core row continues exactly as the core does."""
+    rng = np.random.default_rng(7)
+    params = random_params(rng, 3)
+    state = core.init_state(params, 3)
+    for _ in range(900):
+        core.tick(params, state, np.zeros((3, 3), np.int64), core.draw_random(rng, 3, 3))
+    refs = [ReferenceTunnel.from_state(params, state, b) for b in range(3)]
+    for b in range(3):
+        assert_same(state, b, refs[b], "right after from_state")
+    for _ in range(600):
+        u = core.draw_random(rng, 3, 3)
+        actions = (rng.random((3, 3)) < 0.5).astype(np.int64)
+        core.tick(params, state, actions, u)
+        for b in range(3):
+            refs[b].tick(actions[b], u[b])
+    for b in range(3):
+        assert_same(state, b, refs[b], "600 ticks after from_state")

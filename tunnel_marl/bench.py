@@ -7,9 +7,12 @@ Contract
 * ``impl="core"``: :func:`tunnel_marl.core.tick` on B tunnels at once (B in
   :data:`CORE_SIZES`), one :func:`core.draw_random` block per tick, driven by the
   Reversal rule computed inline from the state (YIELD with probability 0.8 where a
-  CONTACT decision is pending, GO everywhere else, so every robot enters).
+  CONTACT decision is pending, GO everywhere else, so every robot enters), for
+  :data:`WINDOW_TICKS` ticks from mid-trial states (t = :data:`START_S`).
 * ``impl="reference"``: :class:`tunnel_marl.reference.ReferenceTunnel` (one tunnel,
-  plain loops) on the same work, one ``(N, N_RANDOM)`` block per tick.
+  plain loops) on the same work: the same start states and window, one tunnel at a
+  time, one ``(N, N_RANDOM)`` block per tick. Core and reference are measured in
+  interleaved rounds and each keeps its best round.
 * ``impl="pettingzoo"``: :func:`tunnel_marl.parallel_env` with random legal actions
   drawn from the action masks, ``mode="event_driven"`` (the default: one step runs
   until a robot must decide; ticks counted from ``infos[agent]["ticks"]``) and
@@ -17,10 +20,8 @@ Contract
 
 Every record has ``impl``, ``num_envs``, ``n_robots``, ``robot_ticks_per_s`` (ticks x
 tunnels x robots per wall second), ``ticks`` and ``wall_s``; the pettingzoo records
-add ``mode`` and ``env_steps_per_s``. Each measurement runs for a fixed wall time
-after a short warm-up, so the whole bench takes a predictable time. A tunnel whose
-trial is over is reset (as an evaluation or training loop would), so the state stays
-representative of a trial however long the measurement runs.
+add ``mode`` and ``env_steps_per_s``. The PettingZoo measurements run for a fixed wall
+time after a short warm-up, resetting the env when its trial ends.
 """
 
 from __future__ import annotations
@@ -42,10 +43,21 @@ N_ROBOTS = 3
 P_REVERSE = 0.8
 """Give-up probability of the inline Reversal rule (the paper's value)."""
 WALL_S = 1.5
-"""Wall seconds per measurement (after the warm-up)."""
+"""Wall seconds per PettingZoo measurement (after the warm-up)."""
 WARMUP_S = 0.2
 QUICK_WALL_S = 0.05
 QUICK_WARMUP_S = 0.01
+START_S = 3600.0
+"""Core and reference are timed from mid-trial states, one hour into a trial."""
+START_TUNNELS = 64
+"""Distinct start states, repeated to fill a batch."""
+WINDOW_TICKS = 400
+"""Ticks timed per core or reference measurement."""
+ROUNDS = 3
+"""Interleaved rounds of the core and reference measurements; the best round counts."""
+REFERENCE_TUNNELS = 16
+"""Tunnels the reference runs (one after the other) per round."""
+QUICK_START_S, QUICK_WINDOW_TICKS = 300.0, 20
 
 _YIELD, _GO = int(Action.YIELD), int(Action.GO)
 _CONTACT = int(Decision.CONTACT)
@@ -76,44 +88,58 @@ def _reversal_actions(rng: np.random.Generator, decision: np.ndarray) -> np.ndar
     return np.where(give_up, _YIELD, _GO).astype(np.int64)
 
 
-def bench_core(params: TunnelParams, num_envs: int, wall_s: float, warmup_s: float,
-               seed: int = 0) -> dict[str, Any]:
-    """Robot-ticks per second of :func:`core.tick` on ``num_envs`` tunnels."""
-    rng = np.random.default_rng(seed)
-    state = core.init_state(params, num_envs)
-    B, N = num_envs, params.n_robots
+def start_state(params: TunnelParams, num_tunnels: int, start_s: float, seed: int = 0) -> core.TunnelState:
+    """``num_tunnels`` tunnels run under the Reversal rule from t = 0 to ``start_s`` seconds.
 
-    def step() -> int:
-        done = core.truncated(params, state)
-        if done.any():
-            core.reset_rows(params, state, done)
+    Core and reference are timed from these states, on the same window of a trial, so that
+    both do the same work (a fresh trial's first minutes, with a 1 BL tunnel that holds a
+    single robot, are not representative).
+    """
+    rng = np.random.default_rng(seed)
+    state = core.init_state(params, num_tunnels)
+    for _ in range(int(round(start_s / params.dt))):
+        core.tick(params, state, _reversal_actions(rng, state.decision),
+                  core.draw_random(rng, num_tunnels, params.n_robots))
+    return state
+
+
+def bench_core(params: TunnelParams, start: core.TunnelState, num_envs: int, window: int,
+               seed: int = 0) -> dict[str, Any]:
+    """Robot-ticks per second of :func:`core.tick` on ``num_envs`` tunnels for ``window`` ticks.
+
+    The tunnels start from the rows of ``start``, repeated to fill the batch.
+    """
+    rng = np.random.default_rng(seed)
+    state = start.rows(np.arange(num_envs) % start.num_envs)
+    B, N = num_envs, params.n_robots
+    t0 = time.perf_counter()
+    for _ in range(window):
         actions = _reversal_actions(rng, state.decision)
         core.tick(params, state, actions, core.draw_random(rng, B, N))
-        return 1
-
-    _, ticks, elapsed = _timed_loop(step, wall_s, warmup_s)
-    return {"impl": "core", "num_envs": B, "n_robots": N, "ticks": ticks, "wall_s": elapsed,
-            "ticks_per_s": ticks / elapsed, "robot_ticks_per_s": ticks * B * N / elapsed}
+    elapsed = time.perf_counter() - t0
+    return {"impl": "core", "num_envs": B, "n_robots": N, "ticks": window, "wall_s": elapsed,
+            "ticks_per_s": window / elapsed, "robot_ticks_per_s": window * B * N / elapsed}
 
 
-def bench_reference(params: TunnelParams, wall_s: float, warmup_s: float, seed: int = 0) -> dict[str, Any]:
-    """Robot-ticks per second of the plain-loop reference on one tunnel."""
+def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int, window: int,
+                    seed: int = 0) -> dict[str, Any]:
+    """Robot-ticks per second of the plain-loop reference: ``tunnels`` rows of ``start``, one
+    after the other, each for ``window`` ticks (the same work as the core, one tunnel at a time)."""
     from .reference import ReferenceTunnel
 
     rng = np.random.default_rng(seed)
     N = params.n_robots
-    box = [ReferenceTunnel(params)]
-
-    def step() -> int:
-        tunnel = box[0]
-        if tunnel.t >= params.trial_duration - 1e-9:
-            tunnel = box[0] = ReferenceTunnel(params)
-        decision = np.array([int(r.decision) for r in tunnel.robots])[None, :]
-        actions = _reversal_actions(rng, decision)[0].tolist()
-        tunnel.tick(actions, core.draw_random(rng, 1, N)[0])
-        return 1
-
-    _, ticks, elapsed = _timed_loop(step, wall_s, warmup_s)
+    ticks = 0
+    elapsed = 0.0
+    for b in range(tunnels):
+        tunnel = ReferenceTunnel.from_state(params, start, b % start.num_envs)
+        t0 = time.perf_counter()
+        for _ in range(window):
+            decision = np.array([int(r.decision) for r in tunnel.robots])[None, :]
+            actions = _reversal_actions(rng, decision)[0].tolist()
+            tunnel.tick(actions, core.draw_random(rng, 1, N)[0])
+        elapsed += time.perf_counter() - t0
+        ticks += window
     return {"impl": "reference", "num_envs": 1, "n_robots": N, "ticks": ticks, "wall_s": elapsed,
             "ticks_per_s": ticks / elapsed, "robot_ticks_per_s": ticks * N / elapsed}
 
@@ -149,9 +175,12 @@ def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int
               params: TunnelParams | None = None, progress: Any = None) -> list[dict[str, Any]]:
     """All measurements: the core at each size, the reference, the PettingZoo env (both modes).
 
-    ``wall_s`` (seconds per measurement) defaults to :data:`WALL_S`, or
-    :data:`QUICK_WALL_S` with ``quick``. ``params`` defaults to the model defaults with
-    3 robots. ``progress``, if given, is called with a short label before each measurement.
+    Core and reference: ``ROUNDS`` interleaved rounds of the same trial window
+    (:data:`WINDOW_TICKS` ticks from t = :data:`START_S`), keeping each one's best round, so
+    that a slow moment of the machine does not bias their ratio. PettingZoo: ``wall_s``
+    seconds per mode (default :data:`WALL_S`, or :data:`QUICK_WALL_S` with ``quick``).
+    ``params`` defaults to the model defaults with 3 robots. ``progress``, if given, is
+    called with a short label before each measurement.
     """
     wall = (QUICK_WALL_S if quick else WALL_S) if wall_s is None else float(wall_s)
     if not wall > 0:
@@ -159,12 +188,23 @@ def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int
     warmup = QUICK_WARMUP_S if quick else WARMUP_S
     params = params or make_params(n_robots=N_ROBOTS)
     note = progress or (lambda label: None)
-    records = []
-    for B in sizes:
-        note(f"core B={B}")
-        records.append(bench_core(params, int(B), wall, warmup))
-    note("reference")
-    records.append(bench_reference(params, wall, warmup))
+    start_s, window, rounds, ref_tunnels = ((QUICK_START_S, QUICK_WINDOW_TICKS, 1, 2) if quick else
+                                            (START_S, WINDOW_TICKS, ROUNDS, REFERENCE_TUNNELS))
+    note(f"mid-trial start states (t = {start_s:g} s)")
+    start = start_state(params, START_TUNNELS, start_s)
+    best: dict[Any, dict[str, Any]] = {}
+
+    def keep(key: Any, record: dict[str, Any]) -> None:
+        if key not in best or record["robot_ticks_per_s"] > best[key]["robot_ticks_per_s"]:
+            best[key] = record
+
+    for k in range(rounds):
+        for B in sizes:
+            note(f"core B={B} (round {k + 1}/{rounds})")
+            keep(("core", B), bench_core(params, start, int(B), window, seed=k))
+        note(f"reference (round {k + 1}/{rounds})")
+        keep("reference", bench_reference(params, start, ref_tunnels, window, seed=k))
+    records = [best[("core", int(B))] for B in sizes] + [best["reference"]]
     for event_driven in (True, False):
         note(f"pettingzoo {'event_driven' if event_driven else 'per_tick'}")
         records.append(bench_pettingzoo(params, event_driven, wall, warmup))

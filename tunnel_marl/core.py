@@ -37,13 +37,11 @@ class R(IntEnum):
     """Columns of the per-tick random block ``u[b, i, :]`` (uniform on [0, 1))."""
 
     DURATION = 0   # duration of the timed mode the robot enters this tick
-    GRAB = 1       # does a grab attempt succeed
-    LOAD = 2       # mass of a successful grab
-    MANEUVER = 3   # duration of a head-on maneuver attempt (lower robot of the pair) or a turn
-    PASS = 4       # does a head-on maneuver attempt succeed (lower robot of the pair)
-    WALL = 5       # robot-wall contact this tick
-    ODOMETRY = 6   # odometry error on this tick's travel
-    SLIP = 7       # odometry error of a wall contact
+    GRAB = 1       # does a grab attempt succeed; if it does, u / grab_success sets the load
+    MANEUVER = 2   # duration of a head-on maneuver attempt (lower robot of the pair) or a turn
+    PASS = 3       # does a head-on maneuver attempt succeed (lower robot of the pair)
+    WALL = 4       # robot-wall contact this tick; if one, u / p_wall sets the slip error
+    ODOMETRY = 5   # odometry error on this tick's travel
 
 
 N_RANDOM = len(R)
@@ -201,7 +199,7 @@ _YIELD = int(Action.YIELD)
 _O_SUCCESS, _O_UNSUCCESSFUL, _O_RESTED = int(Outcome.SUCCESS), int(Outcome.UNSUCCESSFUL), int(Outcome.RESTED)
 assert [_GOING_IN, _DIGGING, _EXIT_FACE, _GOING_OUT] == list(range(_GOING_IN, _GOING_OUT + 1))
 assert _DUMPING + 1 == _EXIT_HOME == N_MODES - 1
-_R_DUR, _R_GRAB, _R_LOAD, _R_MAN, _R_PASS, _R_WALL, _R_ODO, _R_SLIP = (int(c) for c in R)
+_R_DUR, _R_GRAB, _R_MAN, _R_PASS, _R_WALL, _R_ODO = (int(c) for c in R)
 _BIG_FACE = 1e12   # sort key of robots at the face: after the chain
 _BIG_OUT = 2e12    # sort key of robots outside: last
 
@@ -214,10 +212,9 @@ def _tick(params: TunnelParams, s: TunnelState, actions: np.ndarray, u: np.ndarr
     _decide(p, s, np.ascontiguousarray(actions).reshape(-1), uf)
     _timers(p, s, uf)
     _enter(p, s, uf)
-    _contacts(p, s, uf, *_move(p, s, uf))
+    inside = _contacts(p, s, uf, *_move(p, s, uf))
     # Phase 6: time accounting, by where the robot is at the end of the tick
     dt = p.dt
-    inside = _in_tunnel(s.mode)
     s.time_in_tunnel += inside * dt
     s.time_outside += ~inside * dt
     s.time_contact += s.contact * dt
@@ -314,7 +311,8 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
             timer[k[retry]] = _uniform_duration(p.dig_time, ud[retry])
             kg = k[grab]
             s.carrying.reshape(-1)[kg] = True
-            s.load.reshape(-1)[kg] = p.load_mean * (1.0 + p.load_spread * (2.0 * uf[kg, _R_LOAD] - 1.0))
+            u_load = uf[kg, _R_GRAB] / p.grab_success   # uniform on [0, 1) given the grab succeeded
+            s.load.reshape(-1)[kg] = p.load_mean * (1.0 + p.load_spread * (2.0 * u_load - 1.0))
             s.length_meas.reshape(-1)[kg] = s.odo.reshape(-1)[kg] + 0.5
             s.measured_trip.reshape(-1)[kg] = True
             timer[kg] = _uniform_duration(p.exit_face_time, ud[grab])
@@ -561,10 +559,11 @@ def _cluster_sizes(touch: np.ndarray, in_s: np.ndarray, prev_size: np.ndarray):
 
 
 def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, ms: np.ndarray,
-              xs: np.ndarray, free: np.ndarray) -> None:
+              xs: np.ndarray, free: np.ndarray) -> np.ndarray:
     """Phase 5: contact flags, clusters, jams, contact decisions, head-on maneuvers, wall contacts.
 
     ``fo``, ``ms``, ``xs``, ``free``: (N, B) rank order, modes, positions, free flags from the move.
+    Returns the (B, N) mask of robots in the tunnel at the end of the tick.
     """
     B, N = s.mode.shape
     dt = p.dt
@@ -610,10 +609,12 @@ def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, m
     p_man = -np.expm1(-np.float64(p.wall_rate_maneuver) * dt)
     p_move = -np.expm1(-np.float64(p.wall_rate_move) * dt)
     uw = uf[:, _R_WALL].reshape(B, N)
-    s.wall[...] = inside & (uw < np.where(maneuvering, p_man, p_move))
+    p_wall = np.where(maneuvering, p_man, p_move)
+    s.wall[...] = inside & (uw < p_wall)
     if s.wall.any():
-        slip = p.slip_noise * SQRT12 * (uf[:, _R_SLIP].reshape(B, N) - 0.5)
-        s.odo += np.where(s.wall, slip, 0.0)
+        w = np.flatnonzero(s.wall)   # u / p_wall is uniform on [0, 1) given a wall contact
+        s.odo.reshape(-1)[w] += p.slip_noise * SQRT12 * (uw.reshape(-1)[w] / p_wall.reshape(-1)[w] - 0.5)
+    return inside
 
 
 def _grow(p: TunnelParams, s: TunnelState) -> None:

@@ -146,7 +146,8 @@ class ReferenceTunnel:
             elif mode == Mode.DIGGING:
                 if u[i, R.GRAB] < p.grab_success:
                     r.carrying = True
-                    spread = f64(p.load_spread) * (f64(2.0) * u[i, R.LOAD] - 1.0)
+                    u_load = u[i, R.GRAB] / f64(p.grab_success)   # uniform given the grab succeeded
+                    spread = f64(p.load_spread) * (f64(2.0) * u_load - 1.0)
                     r.load = f64(p.load_mean) * (f64(1.0) + spread)
                     r.length_meas = r.odo + f64(0.5)
                     r.measured_trip = True
@@ -344,9 +345,10 @@ class ReferenceTunnel:
         for i, r in enumerate(rs):
             maneuvering = r.stall > 0.0 or r.partner >= 0 or r.mode == Mode.EXIT_FACE
             rate = p.wall_rate_maneuver if maneuvering else p.wall_rate_move
-            r.wall = bool(r.in_tunnel and u[i, R.WALL] < -np.expm1(-f64(rate) * dt))
-            if r.wall:
-                r.odo += f64(p.slip_noise) * SQRT12 * (u[i, R.SLIP] - 0.5)
+            p_wall = -np.expm1(-f64(rate) * dt)
+            r.wall = bool(r.in_tunnel and u[i, R.WALL] < p_wall)
+            if r.wall:   # the slip error reuses the wall draw: u / p_wall is uniform given a contact
+                r.odo += f64(p.slip_noise) * SQRT12 * (u[i, R.WALL] / p_wall - 0.5)
 
     # Phase 6 ----------------------------------------------------------
     def _grow(self) -> None:
@@ -363,17 +365,33 @@ class ReferenceTunnel:
             self.length = new
 
     # ------------------------------------------------------------------
+    _ROBOT_FIELDS = ("mode", "decision", "x", "timer", "stall", "partner", "carrying", "load", "odo",
+                     "length_meas", "measured_trip", "contact", "wall", "cluster", "last_outcome", "trips",
+                     "successes", "rests", "give_ups", "contact_decisions", "deposited", "time_outside",
+                     "time_in_tunnel", "time_contact")
+
+    @classmethod
+    def from_state(cls, params: TunnelParams, state: TunnelState, row: int) -> ReferenceTunnel:
+        """The tunnel in row ``row`` of a core state, as a reference tunnel."""
+        t = cls(params)
+        t.t, t.length, t.mass = f64(state.t[row]), f64(state.length[row]), f64(state.mass[row])
+        kinds = {"mode": Mode, "decision": Decision, "last_outcome": Outcome}
+        for i, robot in enumerate(t.robots):
+            for name in cls._ROBOT_FIELDS:
+                value = getattr(state, name)[row, i]
+                value = kinds[name](int(value)) if name in kinds else value.item()
+                setattr(robot, name, f64(value) if isinstance(value, float) else value)
+        t.jam_count = [int(v) for v in state.jam_count[row]]
+        t.jam_time = [f64(v) for v in state.jam_time[row]]
+        return t
+
     def to_state(self) -> TunnelState:
         """This tunnel as a one-row core state (for comparison with the vectorized core)."""
         from .core import init_state
 
         s = init_state(self.params, 1)
         s.t[0], s.length[0], s.mass[0] = self.t, self.length, self.mass
-        names = ["mode", "decision", "x", "timer", "stall", "partner", "carrying", "load", "odo",
-                 "length_meas", "measured_trip", "contact", "wall", "cluster", "last_outcome", "trips",
-                 "successes", "rests", "give_ups", "contact_decisions", "deposited", "time_outside",
-                 "time_in_tunnel", "time_contact"]
-        for name in names:
+        for name in self._ROBOT_FIELDS:
             getattr(s, name)[0] = [getattr(r, name) for r in self.robots]
         s.jam_count[0] = self.jam_count
         s.jam_time[0] = self.jam_time
