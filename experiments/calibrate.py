@@ -1,0 +1,229 @@
+"""Calibrate the model's free parameters against the paper's findings (MODEL.md table).
+
+Each candidate is a full parameter set (speeds, maneuver and jam times, dig time and grab
+failure, load per trip, home maneuvers, eta and xi of the Adaptive rule, ...), drawn by
+Optuna's TPE sampler inside ranges kept physically plausible for a small wheeled robot
+(below). It is scored on ``trials`` simulated 3 h trials of each of Active, Reversal and
+Adaptive on a growing tunnel (the batched core runs them at once), by how far findings
+1-6 of MODEL.md are from the paper: a loss per finding, 0 when it holds. The score of
+every finding is written for every candidate, so a miss is visible, not averaged away.
+
+Output: ``OUT/calibration.json`` (the config, the ranges, every candidate with its
+parameters and per-finding losses, the best candidate), rewritten atomically after each
+candidate so an interrupted run loses nothing.
+
+    python experiments/calibrate.py --candidates 80 --out runs/calibration
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tunnel_marl.evaluate import EvalResult, evaluate
+from tunnel_marl.params import TunnelParams, make_params
+from tunnel_marl.policies import make_policy
+
+# (low, high, log scale) of each searched model parameter; the paper's fixed values
+# (L0 = 1 BL, 300 g per BL, T_r = 60 s, 3 robots, 3 h, alpha = 0.6, gamma = 0.9) are not searched.
+MODEL_RANGES: dict[str, tuple[float, float, bool]] = {
+    "speed": (0.05, 0.3, False),          # BL/s, in and out: 1-6 cm/s for a 15-20 cm robot
+    "dig_time": (5.0, 60.0, True),        # s per grab attempt
+    "grab_success": (0.3, 1.0, False),
+    "load_mean": (5.0, 40.0, False),      # g per successful trip
+    "exit_face_time": (3.0, 30.0, True),  # s
+    "dump_time": (5.0, 60.0, True),       # s
+    "exit_home_time": (5.0, 90.0, True),  # s
+    "turn_time": (2.0, 15.0, True),       # s
+    "contact_time": (2.0, 30.0, True),    # s per head-on maneuver attempt
+    "pass_success": (0.1, 0.9, False),
+    "jam_exponent": (0.0, 4.0, False),
+    "follow_gap": (0.0, 0.5, False),      # BL
+}
+POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
+    "eta": (0.05, 0.6, False),
+    "xi": (0.01, 0.2, True),
+}
+PROTOCOLS = ("active", "reversal", "adaptive")
+
+
+@dataclass
+class Config:
+    """Calibration run settings."""
+
+    candidates: int = 80
+    """Number of parameter sets Optuna evaluates."""
+    trials: int = 48
+    """Simulated trials per protocol per candidate."""
+    hours: float = 3.0
+    """Trial length, hours (the paper's 3 h)."""
+    seed: int = 0
+    """Seed of the sampler and of the simulations (every candidate sees the same seeds)."""
+    timeout_s: float | None = None
+    """Stop after this many seconds even if not all candidates ran."""
+    out: str = "runs/calibration"
+    """Output directory."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    @classmethod
+    def quick(cls, out: str = "runs/calibration-quick") -> "Config":
+        """A smoke-test configuration (seconds)."""
+        return cls(candidates=2, trials=3, hours=0.5, out=out, progress=False)
+
+
+def split(values: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
+    """Candidate values -> (TunnelParams overrides, Adaptive kwargs)."""
+    model = {k: v for k, v in values.items() if k in MODEL_RANGES}
+    speed = model.pop("speed", None)
+    if speed is not None:
+        model["speed_in"] = model["speed_out"] = speed
+    policy = {k: v for k, v in values.items() if k in POLICY_RANGES}
+    return model, policy
+
+
+def run_protocols(params: TunnelParams, adaptive_kwargs: dict[str, float], trials: int,
+                  seed: int) -> dict[str, EvalResult]:
+    """Active, Reversal and Adaptive on the same seeds."""
+    out = {}
+    for name in PROTOCOLS:
+        policy = make_policy(name, **(adaptive_kwargs if name == "adaptive" else {}))
+        out[name] = evaluate(policy, params, num_trials=trials, seed=seed, record_every=300.0)
+    return out
+
+
+def finding_losses(results: dict[str, EvalResult]) -> tuple[dict[str, float], dict[str, float]]:
+    """Per-finding losses (0 when the finding holds at the stated tolerance) and the measured values."""
+    from tunnel_marl.experiments import findings as F
+
+    m = {p: float(results[p].mass_g.mean()) for p in PROTOCOLS}
+    early_hours = min(F.EARLY_HOURS, results["active"].times[-1] / 3600.0)
+    k = {p: int(np.argmin(np.abs(results[p].times - early_hours * 3600.0))) for p in PROTOCOLS}
+    early = np.array([results[p].mass[:, k[p]].mean() for p in PROTOCOLS])
+    out = {p: float(results[p].fraction_outside.mean()) for p in PROTOCOLS}
+    contact = {p: float(results[p].fraction_contact.mean()) for p in PROTOCOLS}
+    g_rev = float(results["reversal"].gini_trips.mean())
+    g_ada = float(results["adaptive"].gini_trips_per_hour[:, -1].mean())
+    length = float(results["adaptive"].tunnel_length_bl.mean())
+    relu = lambda x: max(float(x), 0.0)  # noqa: E731
+    d1 = m["reversal"] / max(m["active"], 1e-9) - 1.0
+    d2 = m["adaptive"] / max(m["reversal"], 1e-9) - 1.0
+    losses = {
+        "1_ordering": relu(0.05 - d1) / 0.05 + relu(0.05 - d2) / 0.05,
+        "2_early_alike": relu((early.max() - early.min()) / max(early.mean(), 1e-9) - F.EARLY_SPREAD) / 0.1,
+        "3_adaptive_length": relu(F.LENGTH_TARGET - length) / 2.0,
+        "4_outside": (relu(abs(out["active"] - F.OUTSIDE_TARGET) - F.OUTSIDE_TOL / 2) / F.OUTSIDE_TOL
+                      + relu(abs(out["reversal"] - F.OUTSIDE_TARGET) - F.OUTSIDE_TOL / 2) / F.OUTSIDE_TOL
+                      + relu(max(out["active"], out["reversal"]) + 0.02 - out["adaptive"]) / 0.05),
+        "5_contact": (relu(F.CONTACT_MIN - contact["active"]) / 0.05 + relu(F.CONTACT_MIN - contact["reversal"]) / 0.05
+                      + relu(abs(contact["adaptive"] - F.ADAPTIVE_CONTACT_TARGET) - F.ADAPTIVE_CONTACT_TOL / 2)
+                      / F.ADAPTIVE_CONTACT_TOL),
+        "6_gini": (relu(abs(g_rev - F.GINI_REVERSAL_TARGET) - F.GINI_REVERSAL_TOL / 2) / F.GINI_REVERSAL_TOL
+                   + relu(abs(g_ada - F.GINI_ADAPTIVE_TARGET) - F.GINI_ADAPTIVE_TOL / 2) / F.GINI_ADAPTIVE_TOL),
+    }
+    measured = {"mass_active_g": m["active"], "mass_reversal_g": m["reversal"], "mass_adaptive_g": m["adaptive"],
+                "adaptive_length_bl": length, "outside_active": out["active"], "outside_reversal": out["reversal"],
+                "outside_adaptive": out["adaptive"], "contact_active": contact["active"],
+                "contact_reversal": contact["reversal"], "contact_adaptive": contact["adaptive"],
+                "gini_reversal": g_rev, "gini_adaptive_last_hour": g_ada}
+    return losses, measured
+
+
+WEIGHTS = {"1_ordering": 2.0, "2_early_alike": 1.0, "3_adaptive_length": 1.0, "4_outside": 1.0,
+           "5_contact": 1.0, "6_gini": 1.0}
+"""Finding 1 (the ranking) is the paper's headline result and counts double."""
+
+
+def score(losses: dict[str, float]) -> float:
+    return float(sum(WEIGHTS[k] * v * v for k, v in losses.items()))
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+
+
+def main(cfg: Config) -> dict[str, Any]:
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    out = Path(cfg.out)
+    duration = cfg.hours * 3600.0
+    records: list[dict[str, Any]] = []
+    report: dict[str, Any] = {"config": asdict(cfg), "model_ranges": MODEL_RANGES, "policy_ranges": POLICY_RANGES,
+                              "weights": WEIGHTS, "candidates": records, "best": None}
+    started = time.time()
+
+    def objective(trial: "optuna.Trial") -> float:
+        values = {name: trial.suggest_float(name, lo, hi, log=log)
+                  for name, (lo, hi, log) in {**MODEL_RANGES, **POLICY_RANGES}.items()}
+        model, policy = split(values)
+        params = make_params(trial_duration=duration, **model)
+        results = run_protocols(params, policy, cfg.trials, cfg.seed)
+        losses, measured = finding_losses(results)
+        s = score(losses)
+        records.append({"number": trial.number, "score": s, "losses": losses, "measured": measured,
+                        "model": model, "adaptive": policy})
+        best = min(records, key=lambda r: r["score"])
+        report["best"] = best
+        report["elapsed_s"] = time.time() - started
+        write_json_atomic(out / "calibration.json", report)
+        return s
+
+    sampler = optuna.samplers.TPESampler(seed=cfg.seed, n_startup_trials=min(16, cfg.candidates))
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    if cfg.candidates > 2:
+        # start from the current defaults, so the search can only improve on them
+        defaults = TunnelParams()
+        start = {name: getattr(defaults, name) for name in MODEL_RANGES if name != "speed"}
+        start["speed"] = defaults.speed_in
+        start.update(eta=0.2, xi=0.05)
+        study.enqueue_trial({k: float(min(max(v, MODEL_RANGES.get(k, POLICY_RANGES.get(k))[0]),
+                                          MODEL_RANGES.get(k, POLICY_RANGES.get(k))[1]))
+                             for k, v in start.items()})
+    study.optimize(objective, n_trials=cfg.candidates, timeout=cfg.timeout_s,
+                   show_progress_bar=cfg.progress)
+    best = report["best"]
+    if cfg.progress and best is not None:
+        print(f"best score {best['score']:.3f}")
+        for k, v in best["losses"].items():
+            print(f"  finding {k:20s} loss {v:.3f}")
+        for k, v in {**best["model"], **best["adaptive"]}.items():
+            print(f"  {k:16s} {v:.4g}")
+    return report
+
+
+def parse_args(argv: list[str] | None = None) -> Config:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    d = Config()
+    ap.add_argument("--candidates", type=int, default=d.candidates, help="parameter sets to evaluate")
+    ap.add_argument("--trials", type=int, default=d.trials, help="trials per protocol per candidate")
+    ap.add_argument("--hours", type=float, default=d.hours, help="trial length, hours")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--out", default=d.out, help="output directory")
+    ap.add_argument("--quick", action="store_true", help="smoke run (seconds)")
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+    if a.quick:
+        return Config.quick(out=a.out if a.out != d.out else Config.quick().out)
+    if a.candidates < 1 or a.trials < 2 or not (a.hours > 0 and math.isfinite(a.hours)):
+        ap.error("--candidates must be >= 1, --trials >= 2 and --hours > 0")
+    return Config(candidates=a.candidates, trials=a.trials, hours=a.hours, seed=a.seed, timeout_s=a.timeout,
+                  out=a.out, progress=not a.no_progress)
+
+
+if __name__ == "__main__":
+    main(parse_args())
