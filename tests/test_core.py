@@ -165,11 +165,16 @@ def check_tick(p: TunnelParams, prev: core.TunnelState, s: core.TunnelState, act
     assert np.all(s.last_outcome[left_empty] == Outcome.UNSUCCESSFUL), at
     assert np.all(prev.carrying[(prev.mode == Mode.GOING_OUT) & (s.mode == Mode.DUMPING)]), at
 
-    # decisions: ENTER exactly for robots at home, CONTACT only for free empty robots going in, in contact
+    # decisions: ENTER exactly for robots at home; CONTACT only for empty robots going in, in contact,
+    # either free (a new contact) or paired with a stalled-out partner (a failed head-on attempt)
     assert np.array_equal(s.decision == Decision.ENTER, s.mode == Mode.HOME), f"ENTER decision mismatch {at}"
     c = s.decision == Decision.CONTACT
     assert np.all(s.mode[c] == Mode.GOING_IN), f"CONTACT decision for a robot not going in {at}"
-    assert np.all(s.contact[c] & ~s.carrying[c] & (s.partner[c] < 0) & (s.stall[c] == 0.0)), at
+    assert np.all(s.contact[c] & ~s.carrying[c] & (s.stall[c] == 0.0)), at
+    b_c, i_c = np.nonzero(c & (s.partner >= 0))
+    j_c = s.partner[b_c, i_c]
+    assert np.all(s.partner[b_c, j_c] == i_c) and np.all(s.stall[b_c, j_c] == 0.0), at
+    assert np.all(s.mode[b_c, j_c] == Mode.GOING_OUT), f"failed head-on partner not going out {at}"
     assert np.all((s.decision >= 0) & (s.decision < len(Decision))), at
 
     # actions are read exactly where a decision was pending

@@ -275,11 +275,25 @@ def _decide(p: TunnelParams, s: TunnelState, actions: np.ndarray, uf: np.ndarray
     s.timer.reshape(-1)[rest] = p.rest_time
     kc = k[~enter]
     s.contact_decisions.reshape(-1)[kc] += 1
+    stall = s.stall.reshape(-1)
+    partner = s.partner.reshape(-1)
     give_up = k[~enter & yield_]
     if give_up.size:
         s.give_ups.reshape(-1)[give_up] += 1
         mode[give_up] = _GOING_OUT
-        s.stall.reshape(-1)[give_up] = _uniform_duration(p.turn_time, uf[give_up, _R_MAN])
+        stall[give_up] = _uniform_duration(p.turn_time, uf[give_up, _R_MAN])
+        left = give_up[partner[give_up] >= 0]     # gave up after a failed head-on attempt
+        j = (left // s.mode.shape[1]) * s.mode.shape[1] + partner[left]
+        partner[j] = -1
+        stall[j] = 0.0
+        partner[left] = -1
+    retry = k[~enter & ~yield_]
+    retry = retry[partner[retry] >= 0]            # continue after a failed head-on attempt
+    if retry.size:
+        j = (retry // s.mode.shape[1]) * s.mode.shape[1] + partner[retry]
+        again = _maneuver_duration(p, s.cluster.reshape(-1)[retry], uf[retry, _R_MAN])
+        stall[retry] = again
+        stall[j] = again
     dec[k] = _D_NONE
 
 
@@ -365,10 +379,8 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
         odo[jp] += xi - xj
         partner[ip] = -1
         partner[jp] = -1
-        fi, fj = res[~passed], j[~passed]
-        again = _maneuver_duration(p, s.cluster.reshape(-1)[fi], uf[fi, _R_MAN])
-        stall[fi] = again
-        stall[fj] = again
+        # a failed attempt is a new collision: the robot going in decides again (phase 1)
+        s.decision.reshape(-1)[res[~passed]] = _D_CONTACT
 
 
 def _enter(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:

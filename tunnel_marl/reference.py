@@ -118,10 +118,15 @@ class ReferenceTunnel:
                     r.timer = f64(0.0)   # counts the wait at the entrance
             else:  # contact decision, going in without pellets
                 r.contact_decisions += 1
+                q = self.robots[r.partner] if r.partner >= 0 else None   # after a failed head-on attempt
                 if a == Action.YIELD:
                     r.give_ups += 1
                     r.mode = Mode.GOING_OUT
                     r.stall = f64(p.turn_time) * (f64(0.5) + u[i, R.MANEUVER])
+                    if q is not None:
+                        q.partner, q.stall, r.partner = -1, f64(0.0), -1
+                elif q is not None:   # try the maneuver again
+                    r.stall = q.stall = self._maneuver_duration(r.cluster, u[i, R.MANEUVER])
             r.decision = Decision.NONE
 
     # Phase 2 ----------------------------------------------------------
@@ -187,9 +192,8 @@ class ReferenceTunnel:
                 r.odo += xj - xi
                 q.odo += xi - xj
                 r.partner = q.partner = -1
-            else:                               # retry the maneuver
-                d = self._maneuver_duration(r.cluster, u[i, R.MANEUVER])
-                r.stall = q.stall = d
+            else:   # a failed attempt is a new collision: the robot going in decides again
+                r.decision = Decision.CONTACT
 
     def _maneuver_duration(self, size: int, ui: float) -> float:
         p = self.params
