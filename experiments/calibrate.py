@@ -23,7 +23,7 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +76,7 @@ class Config:
     """Show a progress bar."""
 
     @classmethod
-    def quick(cls, out: str = "runs/calibration-quick") -> "Config":
+    def quick(cls, out: str = "runs/calibration-quick") -> Config:
         """A smoke-test configuration (seconds)."""
         return cls(candidates=2, trials=3, hours=0.5, out=out, progress=False)
 
@@ -117,24 +117,28 @@ def finding_losses(results: dict[str, EvalResult]) -> tuple[dict[str, float], di
     relu = lambda x: max(float(x), 0.0)  # noqa: E731
     d1 = m["reversal"] / max(m["active"], 1e-9) - 1.0
     d2 = m["adaptive"] / max(m["reversal"], 1e-9) - 1.0
+    def off(value: float, target: float, tol: float) -> float:
+        """Distance outside target +/- tol/2, in units of tol."""
+        return relu(abs(value - target) - tol / 2) / tol
+
+    spread_early = (early.max() - early.min()) / max(early.mean(), 1e-9)
     losses = {
         "1_ordering": relu(0.05 - d1) / 0.05 + relu(0.05 - d2) / 0.05,
-        "2_early_alike": relu((early.max() - early.min()) / max(early.mean(), 1e-9) - F.EARLY_SPREAD) / 0.1,
+        "2_early_alike": relu(spread_early - F.EARLY_SPREAD) / 0.1,
         "3_adaptive_length": relu(F.LENGTH_TARGET - length) / 2.0,
-        "4_outside": (relu(abs(out["active"] - F.OUTSIDE_TARGET) - F.OUTSIDE_TOL / 2) / F.OUTSIDE_TOL
-                      + relu(abs(out["reversal"] - F.OUTSIDE_TARGET) - F.OUTSIDE_TOL / 2) / F.OUTSIDE_TOL
+        "4_outside": (off(out["active"], F.OUTSIDE_TARGET, F.OUTSIDE_TOL)
+                      + off(out["reversal"], F.OUTSIDE_TARGET, F.OUTSIDE_TOL)
                       + relu(max(out["active"], out["reversal"]) + 0.02 - out["adaptive"]) / 0.05),
-        "5_contact": (relu(F.CONTACT_MIN - contact["active"]) / 0.05 + relu(F.CONTACT_MIN - contact["reversal"]) / 0.05
-                      + relu(abs(contact["adaptive"] - F.ADAPTIVE_CONTACT_TARGET) - F.ADAPTIVE_CONTACT_TOL / 2)
-                      / F.ADAPTIVE_CONTACT_TOL),
-        "6_gini": (relu(abs(g_rev - F.GINI_REVERSAL_TARGET) - F.GINI_REVERSAL_TOL / 2) / F.GINI_REVERSAL_TOL
-                   + relu(abs(g_ada - F.GINI_ADAPTIVE_TARGET) - F.GINI_ADAPTIVE_TOL / 2) / F.GINI_ADAPTIVE_TOL),
+        "5_contact": (relu(F.CONTACT_MIN - contact["active"]) / 0.05
+                      + relu(F.CONTACT_MIN - contact["reversal"]) / 0.05
+                      + off(contact["adaptive"], F.ADAPTIVE_CONTACT_TARGET, F.ADAPTIVE_CONTACT_TOL)),
+        "6_gini": (off(g_rev, F.GINI_REVERSAL_TARGET, F.GINI_REVERSAL_TOL)
+                   + off(g_ada, F.GINI_ADAPTIVE_TARGET, F.GINI_ADAPTIVE_TOL)),
     }
-    measured = {"mass_active_g": m["active"], "mass_reversal_g": m["reversal"], "mass_adaptive_g": m["adaptive"],
-                "adaptive_length_bl": length, "outside_active": out["active"], "outside_reversal": out["reversal"],
-                "outside_adaptive": out["adaptive"], "contact_active": contact["active"],
-                "contact_reversal": contact["reversal"], "contact_adaptive": contact["adaptive"],
-                "gini_reversal": g_rev, "gini_adaptive_last_hour": g_ada}
+    measured = {f"mass_{p}_g": m[p] for p in PROTOCOLS}
+    measured.update({f"outside_{p}": out[p] for p in PROTOCOLS})
+    measured.update({f"contact_{p}": contact[p] for p in PROTOCOLS})
+    measured.update(adaptive_length_bl=length, gini_reversal=g_rev, gini_adaptive_last_hour=g_ada)
     return losses, measured
 
 
@@ -162,11 +166,12 @@ def main(cfg: Config) -> dict[str, Any]:
     out = Path(cfg.out)
     duration = cfg.hours * 3600.0
     records: list[dict[str, Any]] = []
-    report: dict[str, Any] = {"config": asdict(cfg), "model_ranges": MODEL_RANGES, "policy_ranges": POLICY_RANGES,
-                              "weights": WEIGHTS, "candidates": records, "best": None}
+    report: dict[str, Any] = {"config": asdict(cfg), "model_ranges": MODEL_RANGES,
+                              "policy_ranges": POLICY_RANGES, "weights": WEIGHTS, "candidates": records,
+                              "best": None}
     started = time.time()
 
-    def objective(trial: "optuna.Trial") -> float:
+    def objective(trial: optuna.Trial) -> float:
         values = {name: trial.suggest_float(name, lo, hi, log=log)
                   for name, (lo, hi, log) in {**MODEL_RANGES, **POLICY_RANGES}.items()}
         model, policy = split(values)

@@ -25,14 +25,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import secrets
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tunnel_marl.experiments.common import pyplot, save_figure_atomic, write_text_atomic
 
 from tunnel_marl import __version__
 from tunnel_marl.evaluate import EvalResult, evaluate
@@ -142,11 +141,7 @@ def markdown_table(results: dict[str, dict[str, Any]]) -> str:
 
 def plot(results: dict[str, dict[str, Any]], path: Path, title: str) -> None:
     """Mass (±1 sd band) and tunnel length against time, one line per protocol."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, (ax_m, ax_l) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True,
                                      gridspec_kw={"height_ratios": [2, 1]})
     for name, res in results.items():
@@ -163,23 +158,7 @@ def plot(results: dict[str, dict[str, Any]], path: Path, title: str) -> None:
     ax_l.set_xlabel("time (h)")
     ax_l.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp.png")
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
-
-
-def _write(path: Path, text: str) -> None:
-    """Write via a temporary file in the same directory (never a half-written file)."""
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    save_figure_atomic(fig, path)
 
 
 def main(cfg: Config) -> dict[str, Any]:
@@ -209,8 +188,8 @@ def main(cfg: Config) -> dict[str, Any]:
         "columns": [{"key": k, "title": t, "decimals": d} for k, t, d in COLUMNS],
         "protocols": results,
     }
-    _write(out / "comparison.json", json.dumps(payload, indent=1, allow_nan=False) + "\n")
-    _write(out / "comparison.md", f"# Protocol comparison\n\n{header}\n\n{table}\n\n"
+    write_text_atomic(out / "comparison.json", json.dumps(payload, indent=1, allow_nan=False) + "\n")
+    write_text_atomic(out / "comparison.md", f"# Protocol comparison\n\n{header}\n\n{table}\n\n"
                                   f"Figure: `mass_vs_time.png`. Numbers: `comparison.json`.\n")
     plot(results, out / "mass_vs_time.png",
          f"{trials} trials x {hours:g} h, {cfg.n_robots} robots (band: ±1 sd)")

@@ -141,8 +141,9 @@ def finding_2(results: dict[str, EvalResult]) -> Measured:
     f_spread = float((f_means.max() - f_means.min()) / max(f_means.mean(), 1e-9))
     holds = e_spread <= EARLY_SPREAD and f_spread > e_spread
     value = (f"spread of protocol means {e_spread:.1%} at {EARLY_HOURS:g} h, {f_spread:.1%} at the end")
+    early_means = dict(zip(early, e_means.tolist(), strict=True))
     return Measured(FINDINGS[2], value, holds, {"early_spread": e_spread, "final_spread": f_spread,
-                                                "early_means": dict(zip(early, e_means.tolist()))})
+                                                "early_means": early_means})
 
 
 def finding_3(results: dict[str, EvalResult]) -> Measured:
@@ -188,8 +189,7 @@ def finding_6(results: dict[str, EvalResult]) -> Measured:
     near_rev = abs(m_rev - GINI_REVERSAL_TARGET) <= GINI_REVERSAL_TOL
     near_ada = abs(m_ada - GINI_ADAPTIVE_TARGET) <= GINI_ADAPTIVE_TOL
     holds = near_rev and near_ada
-    per_hour = {p: [ci(results[p].gini_trips_per_hour[:, h]) for h in range(results[p].gini_trips_per_hour.shape[1])]
-                for p in ("reversal", "adaptive")}
+    per_hour = {p: [ci(g) for g in results[p].gini_trips_per_hour.T] for p in ("reversal", "adaptive")}
     value = f"Reversal {fmt(g_rev, 3)} (whole trial); Adaptive {fmt(g_ada_last, 3)} (last hour)"
     return Measured(FINDINGS[6], value, holds, {"reversal": ci(g_rev), "adaptive_last_hour": ci(g_ada_last),
                                                 "per_hour": per_hour})
@@ -213,7 +213,7 @@ def finding_8(result: EvalResult, alpha: float = 0.6, L0: float = 1.0) -> Measur
     tracks = ci(err)[0] <= 0.25
     holds = tracks and eq1_dev < 1e-9 and d - h > 0
     value = (f"mean relative error of L(k) after 1 h {fmt(err, 3)}; max |P_r - Eq. 1| {eq1_dev:.1e}; "
-             f"P_e sd across robots {spread_start.mean():.3f} at start, {fmt(spread_end, 3)} at 3 h")
+             f"P_e sd across robots {spread_start.mean():.3f} at start, {fmt(spread_end, 3)} at the end")
     return Measured(FINDINGS[8], value, holds, {"relative_error": ci(err), "eq1_max_dev": eq1_dev,
                                                 "pe_spread_start": ci(spread_start),
                                                 "pe_spread_end": ci(spread_end)},

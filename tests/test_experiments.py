@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOLS = ("active", "reversal", "adaptive")
@@ -61,3 +62,21 @@ def test_compare_protocols_quick(tmp_path):
         assert m["mass_g"]["mean"] > 0
     assert data["protocols"]["active"]["measures"]["give_ups"]["mean"] == 0.0   # Active never gives up
     assert data["protocols"]["reversal"]["measures"]["give_ups"]["mean"] > 0
+
+
+def test_calibrate_quick_scores_every_finding(tmp_path):
+    from tunnel_marl.experiments import calibrate
+
+    report = calibrate.main(calibrate.Config.quick(out=str(tmp_path / "cal")))
+    saved = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    assert len(saved["candidates"]) == calibrate.Config.quick().candidates
+    for cand in saved["candidates"]:
+        assert set(cand["losses"]) == set(calibrate.WEIGHTS)
+        assert all(v >= 0.0 for v in cand["losses"].values())
+        assert cand["score"] == pytest.approx(calibrate.score(cand["losses"]))
+        # every searched parameter stayed inside its plausible range
+        for name, (lo, hi, _) in calibrate.MODEL_RANGES.items():
+            value = cand["model"]["speed_in" if name == "speed" else name]
+            assert lo <= value <= hi
+    assert saved["best"]["score"] == min(c["score"] for c in saved["candidates"])
+    assert report["best"]["score"] == saved["best"]["score"]

@@ -1,0 +1,294 @@
+"""Code shared by the experiment scripts (``tunnel_marl.experiments.common``).
+
+Contract:
+
+* :func:`evaluate_protocols` evaluates named controllers with one seed (common random
+  numbers) and keeps every :class:`~tunnel_marl.evaluate.EvalResult` in an in-process
+  cache keyed on (protocol, params, trials, seed, record_every, and for ``adaptive``
+  its keyword arguments). Scripts run in one process with the same settings (the
+  ``reproduce`` command running fig6, fig8, fig9 and fig5) therefore evaluate each
+  protocol once. Cached results are shared objects: read them, never modify them.
+  :func:`clear_cache` empties the cache.
+* :func:`write_json_atomic`, :func:`write_text_atomic` and :func:`save_figure_atomic`
+  write to a temporary file in the target's directory and move it into place with
+  ``os.replace``, so a reader never sees a half-written file.
+* :func:`parse_config` builds the command line of a script from its ``Config``
+  dataclass: the common flags (``--out``, ``--seed``, ``--trials``, ``--hours``,
+  ``--robots``, ``--param NAME=VALUE``, ``--adaptive NAME=VALUE``, ``--quick``,
+  ``--no-progress``) and one flag per other scalar or tuple field, with the field's
+  docstring as help. ``--quick`` starts from ``Config.quick()``; flags given
+  explicitly override it.
+* :func:`model_params` turns a config's ``robots``, ``hours`` and ``params`` into
+  :class:`~tunnel_marl.params.TunnelParams` (defaults for everything else).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import os
+import secrets
+import textwrap
+import typing
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+from tunnel_marl.experiments.findings import _jsonable
+
+from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.params import TunnelParams, make_params, parse_overrides
+from tunnel_marl.policies import make_policy
+
+__all__ = [
+    "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "evaluate_protocols",
+    "clear_cache", "cache_info", "model_params", "adaptive_policy", "jsonable", "write_json_atomic",
+    "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config", "parse_float_overrides",
+    "field_docs", "time_hours", "payload",
+]
+
+PROTOCOLS: tuple[str, ...] = ("active", "reversal", "adaptive")
+"""The paper's three controllers, in the order of its figures."""
+PROTOCOL_LABELS: dict[str, str] = {"active": "Active", "reversal": "Reversal", "adaptive": "Adaptive",
+                                   "lorenz": "Lorenz", "random": "Random"}
+PROTOCOL_COLORS: dict[str, str] = {"active": "tab:gray", "reversal": "tab:blue", "adaptive": "tab:red",
+                                   "lorenz": "tab:purple", "random": "tab:brown"}
+"""One colour per controller, the same in every figure."""
+
+jsonable = _jsonable
+"""Convert numpy arrays/scalars, tuples and non-finite floats (-> None) to JSON-ready types."""
+
+
+# ---------------------------------------------------------------------------
+# evaluation with an in-process cache
+# ---------------------------------------------------------------------------
+_CacheKey = tuple[str, TunnelParams, int, int, float, tuple[tuple[str, float], ...]]
+_CACHE: dict[_CacheKey, EvalResult] = {}
+_STATS = {"hits": 0, "misses": 0}
+
+
+def _kwargs_key(kwargs: dict[str, Any] | None) -> tuple[tuple[str, float], ...]:
+    return tuple(sorted((str(k), float(v)) for k, v in (kwargs or {}).items()))
+
+
+def adaptive_policy(adaptive_kwargs: dict[str, Any] | None = None):
+    """The Adaptive controller with ``adaptive_kwargs`` (e.g. ``{"eta": 0.3}``) over its defaults."""
+    return make_policy("adaptive", **dict(adaptive_kwargs or {}))
+
+
+def evaluate_protocols(params: TunnelParams, trials: int, seed: int,
+                       protocols: Sequence[str] = PROTOCOLS,
+                       adaptive_kwargs: dict[str, Any] | None = None,
+                       record_every: float = 60.0, progress: bool = True) -> dict[str, EvalResult]:
+    """``{protocol: EvalResult}``: each protocol run on ``trials`` trials with the same ``seed``.
+
+    ``adaptive_kwargs`` go to the ``adaptive`` controller only. Results come from the
+    in-process cache when the same protocol was evaluated before with the same params,
+    trials, seed, record_every (and adaptive kwargs, for ``adaptive``).
+    """
+    out: dict[str, EvalResult] = {}
+    for name in protocols:
+        key_name = str(name).strip().lower()
+        kw = dict(adaptive_kwargs or {}) if key_name == "adaptive" else {}
+        key: _CacheKey = (key_name, params, int(trials), int(seed), float(record_every), _kwargs_key(kw))
+        if key in _CACHE:
+            _STATS["hits"] += 1
+        else:
+            _STATS["misses"] += 1
+            _CACHE[key] = evaluate(make_policy(key_name, **kw), params, num_trials=int(trials),
+                                   seed=int(seed), record_every=float(record_every), progress=progress)
+        out[key_name] = _CACHE[key]
+    return out
+
+
+def clear_cache() -> None:
+    """Forget every cached evaluation (and reset the hit/miss counters)."""
+    _CACHE.clear()
+    _STATS.update(hits=0, misses=0)
+
+
+def cache_info() -> dict[str, int]:
+    """``{"size", "hits", "misses"}`` of the evaluation cache."""
+    return {"size": len(_CACHE), **_STATS}
+
+
+def model_params(cfg: Any, **fixed: Any) -> TunnelParams:
+    """Parameters of a figure config: ``robots`` robots, trials of ``hours`` h, ``params`` overrides.
+
+    ``fixed`` are further fields set by the script. A field set both by the script (or
+    ``robots``/``hours``) and in ``cfg.params`` is an error rather than a silent choice.
+    """
+    fixed = {"n_robots": int(cfg.robots), "trial_duration": float(cfg.hours) * SECONDS_PER_HOUR, **fixed}
+    clash = sorted(set(cfg.params) & set(fixed))
+    if clash:
+        raise ValueError(f"params must not set {', '.join(clash)} (set by the script's own options)")
+    return make_params(**{**cfg.params, **fixed})
+
+
+# ---------------------------------------------------------------------------
+# atomic output
+# ---------------------------------------------------------------------------
+def _tmp_beside(path: Path, suffix: str = ".tmp") -> Path:
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}{suffix}")
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` (UTF-8) via a temporary file in the same directory, then ``os.replace``."""
+    path = Path(path)
+    tmp = _tmp_beside(path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
+    """Write ``data`` as indented JSON (numpy types converted, NaN -> null), atomically."""
+    write_text_atomic(path, json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure_atomic(fig: Any, path: str | os.PathLike[str], dpi: int = 120) -> None:
+    """Save a matplotlib figure atomically (format from the suffix of ``path``), then close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    tmp = _tmp_beside(path, f".tmp{path.suffix}")
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------
+# command line from a Config dataclass
+# ---------------------------------------------------------------------------
+C = TypeVar("C")
+
+_COMMON_HELP = {
+    "params": "model parameter override NAME=VALUE (repeatable)",
+    "adaptive": "Adaptive controller argument NAME=VALUE, e.g. eta=0.3 (repeatable)",
+}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of a dataclass (read from its source)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    docs: dict[str, str] = {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    for stmt, nxt in zip(body[:-1], body[1:], strict=True):
+        if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            docs[stmt.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def parse_float_overrides(items: Sequence[str]) -> dict[str, float]:
+    """``["eta=0.3", ...]`` -> ``{"eta": 0.3}`` (ValueError on a malformed item)."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"override {item!r} must look like name=value")
+        try:
+            out[name.strip()] = float(raw)
+        except ValueError:
+            raise ValueError(f"override {name.strip()} needs a number, got {raw.strip()!r}") from None
+    return out
+
+
+def parse_config(config_cls: type[C], doc: str | None = None, argv: Sequence[str] | None = None) -> C:
+    """Parse the command line into a ``config_cls`` instance (see the module docstring)."""
+    hints = typing.get_type_hints(config_cls)
+    docs = field_docs(config_cls)
+    p = argparse.ArgumentParser(description=(doc or config_cls.__doc__ or "").strip().splitlines()[0]
+                                if (doc or config_cls.__doc__) else None)
+    converters: dict[str, Any] = {}
+    for f in dataclasses.fields(config_cls):  # type: ignore[arg-type]
+        name, hint = f.name, hints[f.name]
+        help_ = _COMMON_HELP.get(name, docs.get(name, ""))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if name == "params":
+            p.add_argument("--param", dest="params", action="append", metavar="NAME=VALUE",
+                           default=argparse.SUPPRESS, help=help_)
+            converters[name] = parse_overrides
+        elif name == "adaptive":
+            p.add_argument("--adaptive", dest="adaptive", action="append", metavar="NAME=VALUE",
+                           default=argparse.SUPPRESS, help=help_)
+            converters[name] = parse_float_overrides
+        elif name == "progress":
+            p.add_argument("--no-progress", dest="progress", action="store_false", default=argparse.SUPPRESS,
+                           help="hide the progress bars")
+        elif hint is bool:
+            p.add_argument(f"--{name.replace('_', '-')}", dest=name, action=argparse.BooleanOptionalAction,
+                           default=argparse.SUPPRESS, help=help_)
+        elif origin is tuple and args:
+            p.add_argument(f"--{name.replace('_', '-')}", dest=name, nargs="+", type=args[0],
+                           default=argparse.SUPPRESS, help=help_)
+            converters[name] = tuple
+        elif hint in (int, float, str):
+            p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=hint, default=argparse.SUPPRESS,
+                           help=help_)
+    has_quick = callable(getattr(config_cls, "quick", None))
+    if has_quick:
+        p.add_argument("--quick", action="store_true", help="smoke run of a few seconds (Config.quick())")
+    ns = vars(p.parse_args(argv))
+    quick = ns.pop("quick", False)
+    try:
+        given = {k: converters.get(k, lambda v: v)(v) for k, v in ns.items()}
+    except ValueError as e:
+        p.error(str(e))
+    base = config_cls.quick() if quick else config_cls()  # type: ignore[attr-defined]
+    return dataclasses.replace(base, **given)  # type: ignore[type-var]
+
+
+def time_hours(result: EvalResult) -> np.ndarray:
+    """(T,) record times of an evaluation, hours."""
+    return result.times / SECONDS_PER_HOUR
+
+
+def payload(script: str, figure: str, cfg: Any, params: TunnelParams, results: dict[str, EvalResult],
+            data: dict[str, Any], measured: Sequence[Any], wall_time_s: float) -> dict[str, Any]:
+    """The JSON-ready content of a figure's JSON file (the same keys for every figure script).
+
+    ``figure`` is the PNG file name (beside the JSON), ``params`` the full model
+    parameters used, ``policies`` each controller's repr (with its arguments), ``data``
+    the plotted numbers and ``findings`` the :class:`~findings.Measured` dicts.
+    ``wall_time_s`` is the time of this ``main`` call (cached evaluations cost nothing).
+    """
+    from tunnel_marl import __version__
+
+    return jsonable({
+        "figure": figure,
+        "script": script,
+        "tunnel_marl_version": __version__,
+        "config": dataclasses.asdict(cfg),
+        "seed": int(cfg.seed),
+        "trials": int(cfg.trials),
+        "hours": float(cfg.hours),
+        "params": params.to_dict(),
+        "policies": {name: r.policy_repr for name, r in results.items()},
+        "data": data,
+        "findings": [m.to_dict() for m in measured],
+        "wall_time_s": float(wall_time_s),
+    })

@@ -1,0 +1,146 @@
+"""Fig. 8: each robot's time budget (outside the tunnel; in contact while in it) per protocol.
+
+CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags::
+
+    python experiments/fig8_time_budget.py --out runs/fig8
+    python experiments/fig8_time_budget.py --quick --out /tmp/fig8      # seconds
+
+The paper (Fig. 8, §4) box-plots, per protocol, each robot's (A) fraction of time spent
+outside the tunnel (resting and deposition areas) and (B) fraction of its in-tunnel
+time spent in contact with another robot: boxes from the 25th to the 75th percentile,
+whiskers from the minimum to the maximum, the median as a line, the mean as x, and the
+data points. Here one data point is one robot of one trial (``trials x robots`` points
+per box; the points are jittered horizontally, the jitter drawn from ``seed``):
+``EvalResult.fraction_outside`` and ``EvalResult.fraction_contact``. The evaluation
+settings default to those of fig6 so the in-process cache serves both.
+
+Writes into ``--out``: ``fig8.png`` and ``fig8.json`` (config, seed, model parameters,
+every robot's fractions, the box statistics, findings 4 and 5).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tunnel_marl.experiments import common, findings
+
+from tunnel_marl.evaluate import EvalResult
+
+FIGURE = "fig8.png"
+DATA = "fig8.json"
+PROTOCOLS = ("active", "reversal", "adaptive")
+MEASURES = (("fraction_outside", "A. time outside the tunnel (resting + deposit)",
+             "time outside the tunnel (% of trial time)"),
+            ("fraction_contact", "B. time in contact while in the tunnel",
+             "time in robot-robot contact (% of in-tunnel time)"))
+"""(EvalResult field, panel title, y label) of the two panels."""
+
+
+@dataclass
+class Config:
+    """Settings of the Fig. 8 run (evaluation defaults shared with fig6)."""
+
+    out: str = "runs/fig8"
+    """Output directory for fig8.png and fig8.json (created if needed)."""
+    seed: int = 0
+    """Seed of the run; every protocol is evaluated with this same seed (and it seeds the jitter)."""
+    trials: int = 200
+    """Independent trials per protocol; every robot of every trial is a box-plot point."""
+    hours: float = 3.0
+    """Length of each trial, hours of robot time (the paper's trials last 3 h)."""
+    robots: int = 3
+    """Number of robots sharing the tunnel."""
+    record_every: float = 60.0
+    """Interval of the recorded time series, s (no effect on the fractions; part of the cache key)."""
+    adaptive: dict[str, float] = field(default_factory=dict)
+    """Arguments of the Adaptive controller (``--adaptive eta=0.3``); its defaults otherwise."""
+    params: dict[str, float] = field(default_factory=dict)
+    """Model parameter overrides (``--param name=value``); n_robots and trial_duration come from
+    ``robots`` and ``hours``."""
+    progress: bool = True
+    """Show a tqdm progress bar per evaluated protocol."""
+
+    @classmethod
+    def quick(cls, out: str = "runs/fig8-quick") -> Config:
+        """A smoke run of a few seconds: 6 trials of 1 h per protocol (as fig6's quick run)."""
+        return cls(out=out, trials=6, hours=1.0)
+
+
+def box_stats(values: np.ndarray) -> dict[str, float]:
+    """What a box shows: min, 25th percentile, median, 75th percentile, max and mean of all values."""
+    v = np.asarray(values, np.float64).ravel()
+    q25, med, q75 = np.percentile(v, [25.0, 50.0, 75.0])
+    return {"n": int(v.size), "min": float(v.min()), "q25": float(q25), "median": float(med),
+            "q75": float(q75), "max": float(v.max()), "mean": float(v.mean())}
+
+
+def budget(results: dict[str, EvalResult]) -> dict[str, Any]:
+    """The plotted numbers: per measure and protocol, every robot's fraction (K, N) and the box statistics."""
+    out: dict[str, Any] = {"points": "one per robot per trial, (trials, robots) nested lists", "measures": {}}
+    for key, _, _ in MEASURES:
+        out["measures"][key] = {name: {"per_robot": getattr(r, key), "box": box_stats(getattr(r, key))}
+                                for name, r in results.items()}
+    return out
+
+
+def plot(data: dict[str, Any], path: Path, seed: int) -> None:
+    """Two panels of box plots (whiskers min-max, x for the mean) with every robot's point jittered."""
+    plt = common.pyplot()
+    rng = np.random.default_rng(seed)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
+    for ax, (key, title, ylabel) in zip(axes, MEASURES, strict=True):
+        per_protocol = data["data"]["measures"][key]
+        names = list(per_protocol)
+        values = [100.0 * np.asarray(per_protocol[n]["per_robot"], np.float64).ravel() for n in names]
+        box = ax.boxplot(values, whis=(0, 100), showmeans=True, widths=0.5, patch_artist=True,
+                         medianprops={"color": "black", "lw": 1.5},
+                         meanprops={"marker": "x", "markeredgecolor": "black", "markersize": 9, "mew": 2})
+        for patch, name in zip(box["boxes"], names, strict=True):
+            patch.set_facecolor(common.PROTOCOL_COLORS[name])
+            patch.set_alpha(0.35)
+        for i, (name, v) in enumerate(zip(names, values, strict=True), start=1):
+            x = i + rng.uniform(-0.18, 0.18, v.size)
+            ax.scatter(x, v, s=7, facecolors="none", edgecolors=common.PROTOCOL_COLORS[name], linewidths=0.5,
+                       alpha=0.5, zorder=3)
+        ax.set_xticks(range(1, len(names) + 1), [common.PROTOCOL_LABELS[n] for n in names])
+        ax.set_xlabel("protocol")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    handles = [plt.Line2D([], [], color="black", lw=1.5, label="median"),
+               plt.Line2D([], [], color="black", marker="x", ls="none", mew=2, label="mean"),
+               plt.Line2D([], [], color="gray", marker="o", mfc="none", ls="none",
+                          label="one robot of one trial")]
+    axes[1].legend(handles=handles, loc="upper right", fontsize=8)
+    fig.suptitle(f"Fig. 8: time budget per robot, {data['params']['n_robots']} robots x "
+                 f"{data['trials']} trials x {data['hours']:g} h (box 25-75%, whiskers min-max), "
+                 f"seed {data['seed']}", fontsize=10)
+    fig.tight_layout()
+    common.save_figure_atomic(fig, path)
+
+
+def main(cfg: Config) -> dict[str, Any]:
+    """Evaluate the three protocols (or reuse the cache), write fig8.png and fig8.json; returns the JSON."""
+    start = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    params = common.model_params(cfg)
+    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=cfg.adaptive,
+                                        record_every=cfg.record_every, progress=cfg.progress)
+    measured = [findings.finding_4(results), findings.finding_5(results)]
+    data = common.payload("fig8_time_budget", FIGURE, cfg, params, results, budget(results), measured, 0.0)
+    plot(data, out / FIGURE, cfg.seed)
+    data["wall_time_s"] = time.perf_counter() - start
+    common.write_json_atomic(out / DATA, data)
+    for m in measured:
+        print(f"finding {m.finding.id} ({'holds' if m.holds else 'does not hold'}): {m.value}")
+    print(f"wrote {out / FIGURE} and {out / DATA} in {time.perf_counter() - start:.1f} s")
+    return data
+
+
+if __name__ == "__main__":
+    main(common.parse_config(Config, __doc__))
