@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) experiments/compare_protocols.py --out runs/demo
+	$(VENV)/bin/tunnel-marl reproduce --quick --out runs/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2

@@ -1,4 +1,4 @@
-"""The ``tunnel-marl`` command line: ``simulate``, ``info`` and ``bench``.
+"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info`` and ``bench``.
 
 Contract
 --------
@@ -14,6 +14,9 @@ Contract
   records). Every file is written to a temporary file in DIR and moved into place
   with ``os.replace``; an old ``summary.json`` is removed before the new CSVs are
   written, so a ``summary.json`` present in DIR always describes the CSVs beside it.
+* ``reproduce`` runs every figure script (:func:`tunnel_marl.reproduce.run_reproduce`)
+  into ``--out DIR`` and writes ``report.md`` and ``report.json`` there; it returns 1
+  when a script failed (after writing everything it could).
 * ``info`` prints the parameters (value and field docstring, read from the source of
   :mod:`tunnel_marl.params`), the observation layout, the actions at each decision
   point and the robot modes.
@@ -95,7 +98,7 @@ def _error(message: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG, description="Robots excavating a narrow tunnel (Aina et al. 2022): "
-        "simulate the paper's controllers, inspect the model, measure throughput.")
+        "simulate the paper's controllers, reproduce its figures, inspect the model, measure throughput.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
@@ -125,6 +128,18 @@ def build_parser() -> argparse.ArgumentParser:
                           "JSON (numbers, lists, true/false/null), else as a string (repeatable)")
     sim.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     sim.set_defaults(func=cmd_simulate)
+
+    rep = sub.add_parser(
+        "reproduce", help="run every figure script and write report.md and report.json",
+        description="Run the figure scripts (Fig. 3A, 5, 6, 7, 8, 9) into DIR and write DIR/report.md "
+        "(the findings table built from the measured data, each figure with one sentence) and "
+        "DIR/report.json (the same content as data). Exits 1 if a script failed.")
+    rep.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
+    rep.add_argument("--quick", action="store_true",
+                     help="smoke run: each script's Config.quick() (seconds per script)")
+    rep.add_argument("--seed", type=int, default=0, metavar="S", help="seed of every script (default 0)")
+    rep.add_argument("--no-progress", action="store_true", help="do not show the progress bars")
+    rep.set_defaults(func=cmd_reproduce)
 
     info = sub.add_parser(
         "info", help="print the parameters, observation layout, actions and modes",
@@ -344,6 +359,24 @@ def format_aggregate(result: EvalResult) -> str:
             text += " ± " + fmt.format(half)
         lines.append(f"  {label.ljust(width)}  {text}")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+# reproduce
+# ---------------------------------------------------------------------------
+def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
+    from .reproduce import REPORT_JSON, REPORT_MD, findings_table, run_reproduce
+
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    out = Path(args.out)
+    report = run_reproduce(str(out), quick=args.quick, seed=args.seed, progress=not args.no_progress,
+                           command=[PROG, *argv])
+    print(findings_table(report["findings"]))
+    for e in report["errors"]:
+        _error(f"{e['script']} failed: {e['error']}")
+    print(f"wrote {out / REPORT_MD} and {out / REPORT_JSON} in {report['wall_time_s']:.1f} s")
+    return 0 if report["ok"] else 1
 
 
 # ---------------------------------------------------------------------------

@@ -1,0 +1,252 @@
+"""Fig. 3A: excavation rate against reversal probability P_r and (fixed) tunnel length.
+
+CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags::
+
+    python experiments/fig3a_reversal_sweep.py --out runs/fig3a
+    python experiments/fig3a_reversal_sweep.py --quick --out /tmp/fig3a   # seconds
+    python -m tunnel_marl.experiments.fig3a_reversal_sweep --trials 32 --param jam_exponent=2
+
+The paper swept P_r in its cellular-automaton model over tunnel lengths and found that
+the best P_r falls as the tunnel gets longer, steeply below 5 BL, gradually beyond
+(§2.3, Fig. 3A); Eq. 1, P_r = alpha sqrt(L0 / (L0 + dL)), is the curve it chose from
+that sweep (Fig. 3B). Here the tunnel keeps a fixed length L (``fixed_length``), every
+robot always enters (P_e = 1) and, on a contact decision, gives up with its tunnel's
+P_r. For each length, all P_r values x trials run as ONE batch of
+``len(p_grid) x trials`` tunnels through :func:`tunnel_marl.evaluate.evaluate` with
+:class:`PerTunnelReversal`, whose P_r is a per-tunnel array: tunnel
+``i_p * trials + j`` is trial j of ``p_grid[i_p]``.
+
+Writes into ``--out``: ``fig3a.png`` ((A) heatmap of the mean rate relative to the best
+P_r at each length, the best P_r per length with its 95% bootstrap band from finding 7,
+Eq. 1 with alpha = 0.6, L0 = 1 overlaid, dL = L - L0; (B) the mean rate against length
+for P_r = 0, 0.5, 1 and the best P_r) and ``fig3a.json`` (config, seed, parameters, the
+rate per cell and trial under ``data``, finding 7).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tunnel_marl.experiments import common, findings
+
+from tunnel_marl.evaluate import SECONDS_PER_HOUR, evaluate
+from tunnel_marl.params import TunnelParams
+from tunnel_marl.policies import ScriptedState
+from tunnel_marl.spaces import OBS, Action
+
+FIGURE = "fig3a.png"
+DATA = "fig3a.json"
+_DECISION = OBS["decision"]   # one-hot [entry pending, contact pending]
+
+
+@dataclass
+class Config:
+    """Settings of the fixed-length reversal-probability sweep."""
+
+    out: str = "runs/fig3a"
+    """Output directory for fig3a.png and fig3a.json (created if needed)."""
+    seed: int = 0
+    """Seed of the run; the batch of length ``lengths[i]`` is evaluated with seed ``seed + i``."""
+    trials: int = 32
+    """Independent trials per (length, P_r) cell. The default sweep (20 lengths x 11 P_r x 32
+    trials of 1 h) takes ~95 s of one core (16 trials: ~70 s; the batch is vectorized)."""
+    hours: float = 1.0
+    """Length of each trial, hours of robot time; the rate is mass / hours."""
+    robots: int = 3
+    """Number of robots sharing the tunnel."""
+    lengths: tuple[float, ...] = tuple(float(v) for v in range(1, 21))
+    """Fixed tunnel lengths, BL (``fixed_length``)."""
+    p_grid: tuple[float, ...] = tuple(round(0.1 * i, 10) for i in range(11))
+    """Reversal probabilities swept at every length."""
+    alpha: float = 0.6
+    """alpha of the Eq. 1 curve drawn over the heatmap (the paper's value)."""
+    L0: float = 1.0
+    """L0 of the Eq. 1 curve, BL (the paper's initial tunnel length)."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Model parameter overrides (``--param name=value``); n_robots, trial_duration and
+    fixed_length are set by the fields above."""
+    progress: bool = True
+    """Show a tqdm progress bar over the lengths."""
+
+    @classmethod
+    def quick(cls, out: str = "runs/fig3a-quick") -> Config:
+        """A smoke run of a few seconds: 4 lengths x 3 P_r x 4 trials of 0.1 h."""
+        return cls(out=out, trials=4, hours=0.1, lengths=(1.0, 2.0, 5.0, 8.0), p_grid=(0.0, 0.5, 1.0))
+
+
+# ---------------------------------------------------------------------------
+# the controller: always enter, give up with the P_r of the robot's tunnel
+# ---------------------------------------------------------------------------
+class PerTunnelReversal:
+    """Batched controller with one reversal probability per tunnel (``p_reverse`` shaped (B,)).
+
+    Entry decisions are always GO (P_e = 1); on a contact decision robot i of tunnel b
+    gives up iff ``u[b, i] < p_reverse[b]`` (Algorithm 1's convention), with one
+    ``(B, N)`` block of uniforms drawn per call. It reads the ``decision`` field only.
+    """
+
+    name = "per_tunnel_reversal"
+
+    def __init__(self, p_reverse: np.ndarray) -> None:
+        p = np.asarray(p_reverse, np.float64)
+        if p.ndim != 1 or p.size == 0:
+            raise ValueError(f"p_reverse must be a non-empty 1-D array (one P_r per tunnel), "
+                             f"got shape {p.shape}")
+        if not np.all(np.isfinite(p)) or p.min() < 0.0 or p.max() > 1.0:
+            raise ValueError("p_reverse must hold probabilities in [0, 1]")
+        self.p_reverse = p
+
+    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> ScriptedState:
+        B, N = int(num_envs), int(n_robots)
+        if B != self.p_reverse.size:
+            raise ValueError(f"the policy holds {self.p_reverse.size} P_r values but was asked for "
+                             f"{B} tunnels (evaluate with batch_size = num_trials)")
+        if N < 1:
+            raise ValueError(f"n_robots must be >= 1, got {n_robots}")
+        return ScriptedState(rng=np.random.default_rng(seed), shape=(B, N))
+
+    def act(self, obs: np.ndarray, action_mask: np.ndarray,
+            state: ScriptedState) -> tuple[np.ndarray, ScriptedState]:
+        obs = np.asarray(obs)
+        if obs.shape[:2] != state.shape:
+            raise ValueError(f"obs is for {obs.shape[:2]} but the policy state was made for {state.shape}")
+        u = state.rng.random(state.shape)                 # one block per call
+        contact = obs[..., _DECISION][..., 1] > 0.5
+        give_up = contact & (u < self.p_reverse[:, None])
+        return np.where(give_up, Action.YIELD, Action.GO).astype(np.int64), state
+
+    def __repr__(self) -> str:
+        return f"PerTunnelReversal({self.p_reverse.size} tunnels)"
+
+
+# ---------------------------------------------------------------------------
+# the sweep
+# ---------------------------------------------------------------------------
+def sweep_params(cfg: Config, length: float) -> TunnelParams:
+    """Model parameters of the tunnels of one length."""
+    return common.model_params(cfg, fixed_length=float(length))
+
+
+def tunnel_p_reverse(p_grid: np.ndarray, trials: int) -> np.ndarray:
+    """(n_P x trials,) P_r per tunnel in a batch; tunnel ``i_p * trials + j`` is trial j of p_grid[i_p]."""
+    return np.repeat(np.asarray(p_grid, np.float64), int(trials))
+
+
+def by_cell(per_tunnel: np.ndarray, n_p: int, trials: int) -> np.ndarray:
+    """(n_P, trials) view of a per-tunnel array laid out as :func:`tunnel_p_reverse`."""
+    return np.asarray(per_tunnel).reshape(int(n_p), int(trials))
+
+
+def run_sweep(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lengths (n_L,), p_grid (n_P,), rate (n_L, n_P, trials) g/h)."""
+    lengths = np.asarray(cfg.lengths, np.float64)
+    p_grid = np.asarray(cfg.p_grid, np.float64)
+    if lengths.size < 2 or p_grid.size < 2 or cfg.trials < 1:
+        raise ValueError("the sweep needs >= 2 lengths, >= 2 P_r values and >= 1 trial")
+    K = p_grid.size * cfg.trials
+    policy = PerTunnelReversal(tunnel_p_reverse(p_grid, cfg.trials))
+    rate = np.empty((lengths.size, p_grid.size, cfg.trials))
+    bar = None
+    if cfg.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=lengths.size, desc="fig3a lengths", unit="length")
+    try:
+        for i, length in enumerate(lengths):
+            r = evaluate(policy, sweep_params(cfg, float(length)), num_trials=K, seed=cfg.seed + i,
+                         batch_size=K, record_every=cfg.hours * SECONDS_PER_HOUR)
+            rate[i] = by_cell(r.mass_g / cfg.hours, p_grid.size, cfg.trials)
+            if bar is not None:
+                bar.set_postfix(L=f"{length:g}", refresh=False)
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return lengths, p_grid, rate
+
+
+def eq1(lengths: np.ndarray, alpha: float, L0: float) -> np.ndarray:
+    """Eq. 1 with dL = L - L0: P_r = alpha sqrt(L0 / (L0 + dL)) = alpha sqrt(L0 / L)."""
+    return alpha * np.sqrt(L0 / np.asarray(lengths, np.float64))   # Eq. 1
+
+
+def plot(data: dict[str, Any], path: Path) -> None:
+    """(A) heatmap of the mean rate relative to the best P_r at each length, with the best P_r,
+    its 95% bootstrap band and Eq. 1; (B) the mean rate against length for a few P_r."""
+    plt = common.pyplot()
+    d = data["data"]
+    lengths = np.asarray(d["lengths_bl"])
+    p_grid = np.asarray(d["p_grid"])
+    mean = np.asarray(d["rate_mean_g_per_h"])
+    best = np.asarray(d["best_p_reverse"])
+    band = np.asarray(d["best_ci95"])
+    fig, (ax, ax_b) = plt.subplots(1, 2, figsize=(13, 4.8), gridspec_kw={"width_ratios": [1.45, 1]})
+    relative = mean / np.maximum(mean.max(axis=1, keepdims=True), 1e-12)
+    mesh = ax.pcolormesh(lengths, p_grid, relative.T, shading="nearest", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label="mean rate / best mean rate at that length")
+    ax.fill_between(lengths, band[:, 0], band[:, 1], color="white", alpha=0.3, linewidth=0,
+                    label="best P_r, 95% bootstrap band")
+    ax.plot(lengths, best, "o", color="white", mec="black", ms=5, label="best P_r (highest mean rate)")
+    curve = np.linspace(lengths.min(), lengths.max(), 200)
+    alpha, L0 = d["eq1"]["alpha"], d["eq1"]["L0"]
+    ax.plot(curve, eq1(curve, alpha, L0), "--", color="red", lw=1.5,
+            label=f"Eq. 1: P_r = {alpha:g} sqrt({L0:g} / L)")
+    ax.set_xlabel("tunnel length L (BL, fixed)")
+    ax.set_ylabel("reversal probability P_r")
+    ax.set_ylim(p_grid.min() - 0.05, p_grid.max() + 0.05)
+    ax.set_title("A. excavation rate relative to the best P_r per length", fontsize=10)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.7)
+
+    shown = sorted({0, p_grid.size // 2, p_grid.size - 1})
+    colors = plt.get_cmap("coolwarm")(np.linspace(0.0, 1.0, len(shown)))
+    for k, color in zip(shown, colors, strict=True):
+        ax_b.plot(lengths, mean[:, k], "-o", ms=3, color=color, label=f"P_r = {p_grid[k]:g}")
+    ax_b.plot(lengths, mean.max(axis=1), "k--", lw=1, label="max over P_r")
+    ax_b.set_yscale("log")
+    ax_b.set_xlabel("tunnel length L (BL, fixed)")
+    ax_b.set_ylabel(f"excavation rate (g/h), mean of {data['trials']} trials")
+    ax_b.set_title("B. excavation rate", fontsize=10)
+    ax_b.grid(alpha=0.3, which="both")
+    ax_b.legend(fontsize=8)
+    fig.suptitle(f"Fig. 3A: fixed-length tunnels, {data['trials']} trials x {data['hours']:g} h per cell, "
+                 f"{data['params']['n_robots']} robots, seed {data['seed']}", fontsize=11)
+    fig.tight_layout()
+    common.save_figure_atomic(fig, path)
+
+
+def main(cfg: Config) -> dict[str, Any]:
+    """Run the sweep, write fig3a.png and fig3a.json; returns fig3a.json's content."""
+    start = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    lengths, p_grid, rate = run_sweep(cfg)
+    f7 = findings.finding_7(lengths, p_grid, rate)
+    ddof = 1 if cfg.trials > 1 else 0
+    plotted = {
+        "lengths_bl": lengths,
+        "p_grid": p_grid,
+        "rate_unit": "g/h (mass at the end of the trial / hours)",
+        "rate_g_per_h": rate,                               # (n_lengths, n_p, trials)
+        "rate_mean_g_per_h": rate.mean(axis=2),
+        "rate_sd_g_per_h": rate.std(axis=2, ddof=ddof),
+        "best_p_reverse": f7.numbers["best_p_reverse"],
+        "best_ci95": f7.numbers["best_ci95"],
+        "eq1": {"alpha": cfg.alpha, "L0": cfg.L0, "p_reverse": eq1(lengths, cfg.alpha, cfg.L0)},
+    }
+    params = sweep_params(cfg, float(lengths[0])).replace(fixed_length=None)   # fixed_length: swept
+    data = common.payload("fig3a_reversal_sweep", FIGURE, cfg, params, {}, plotted, [f7], 0.0)
+    data["policies"] = {PerTunnelReversal.name: "always enter; give up on contact with the tunnel's P_r"}
+    data["params_note"] = "fixed_length takes each value of data.lengths_bl"
+    plot(data, out / FIGURE)
+    data["wall_time_s"] = time.perf_counter() - start
+    common.write_json_atomic(out / DATA, data)
+    print(f"finding 7 ({'holds' if f7.holds else 'does not hold'}): {f7.value}")
+    print(f"wrote {out / FIGURE} and {out / DATA} in {data['wall_time_s']:.1f} s")
+    return data
+
+if __name__ == "__main__":
+    main(common.parse_config(Config, __doc__))

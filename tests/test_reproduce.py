@@ -1,0 +1,273 @@
+"""Fig. 3A and Fig. 7 scripts, the reproduce report and its command (fast: quick configs only)."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
+from tunnel_marl.experiments import fig6_excavation
+from tunnel_marl.experiments import fig7_space_time as fig7
+from tunnel_marl.experiments.findings import FINDINGS
+
+from tunnel_marl import cli, core, reproduce
+from tunnel_marl.evaluate import evaluate
+from tunnel_marl.params import make_params
+from tunnel_marl.spaces import OBS, OBS_DIM, Action
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+CONTRACT_KEYS = {"figure", "findings", "config", "seed", "trials", "hours", "params"}
+FINDING_KEYS = {"id", "statement", "source", "paper", "value", "holds", "numbers", "note"}
+
+
+def check_outputs(out: Path, data: dict, png: str, js: str) -> dict:
+    """PNG and JSON written, JSON equal to what main returned, contract keys present."""
+    assert data["figure"] == png
+    assert (out / png).read_bytes()[:8] == PNG_MAGIC and (out / png).stat().st_size > 5_000
+    stored = json.loads((out / js).read_text())
+    assert CONTRACT_KEYS <= set(stored)
+    assert stored["findings"] == data["findings"]
+    for f in stored["findings"]:
+        assert set(f) == FINDING_KEYS
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]   # no temporary files left
+    return stored
+
+
+# ---------------------------------------------------------------------------
+# Fig. 3A
+# ---------------------------------------------------------------------------
+def test_fig3a_quick_writes_finding_7_consistent_with_rate_grid(tmp_path):
+    cfg = fig3a.Config.quick(out=str(tmp_path))
+    cfg.progress = False
+    data = fig3a.main(cfg)
+    stored = check_outputs(tmp_path, data, "fig3a.png", "fig3a.json")
+    assert [f["id"] for f in stored["findings"]] == [7]
+    assert isinstance(stored["findings"][0]["holds"], bool)
+
+    d = stored["data"]
+    lengths, p_grid = np.asarray(d["lengths_bl"]), np.asarray(d["p_grid"])
+    rate = np.asarray(d["rate_g_per_h"])
+    assert lengths.tolist() == list(cfg.lengths) and p_grid.tolist() == list(cfg.p_grid)
+    assert rate.shape == (lengths.size, p_grid.size, cfg.trials)
+    assert np.all(rate >= 0) and rate.max() > 0
+    assert np.allclose(d["rate_mean_g_per_h"], rate.mean(axis=2))
+    best = p_grid[np.argmax(rate.mean(axis=2), axis=1)]
+    assert np.array_equal(d["best_p_reverse"], best)
+    assert np.array_equal(stored["findings"][0]["numbers"]["best_p_reverse"], best)
+    band = np.asarray(d["best_ci95"])
+    assert band.shape == (lengths.size, 2) and np.all(band[:, 0] <= band[:, 1])
+    assert np.allclose(d["eq1"]["p_reverse"], 0.6 * np.sqrt(1.0 / lengths))
+    assert stored["hours"] == cfg.hours and stored["config"]["trials"] == cfg.trials
+
+
+def test_fig3a_tunnel_layout_round_trips():
+    p_grid = np.array([0.0, 0.3, 0.7, 1.0])
+    tunnel_p = fig3a.tunnel_p_reverse(p_grid, 5)
+    assert tunnel_p.shape == (20,)
+    cells = fig3a.by_cell(tunnel_p, p_grid.size, 5)   # the rate array is laid out the same way
+    assert np.array_equal(cells, np.repeat(p_grid[:, None], 5, axis=1))
+
+
+def synthetic_obs(B: int, N: int, contact: np.ndarray, entry: np.ndarray) -> np.ndarray:
+    obs = np.zeros((B, N, OBS_DIM), np.float32)
+    d = OBS["decision"].start
+    obs[..., d] = entry
+    obs[..., d + 1] = contact
+    return obs
+
+
+def test_per_tunnel_policy_gives_up_at_its_tunnels_p_exactly():
+    p = np.array([0.0, 0.25, 0.5, 1.0])
+    B, N = p.size, 5
+    policy = fig3a.PerTunnelReversal(p)
+    state = policy.initial_state(B, N, seed=7)
+    rng = np.random.default_rng(7)
+    mask = np.ones((B, N, 2), np.int8)
+    contact = np.zeros((B, N), bool)
+    contact[:, :3] = True                       # robots 0-2 at a contact decision
+    entry = ~contact                            # robots 3-4 at an entry decision
+    for _ in range(20):
+        u = rng.random((B, N))                  # the policy draws one (B, N) block per call
+        actions, state = policy.act(synthetic_obs(B, N, contact, entry), mask, state)
+        expect = np.where(contact & (u < p[:, None]), Action.YIELD, Action.GO)
+        assert np.array_equal(actions, expect)
+        assert np.all(actions[entry] == Action.GO)        # always enter
+        assert np.all(actions[0] == Action.GO) and np.all(actions[3, :3] == Action.YIELD)
+
+
+def test_per_tunnel_policy_rates_and_trial_order_in_evaluate():
+    # statistically: over many calls, the give-up rate of each tunnel is its P_r
+    p = np.array([0.1, 0.6, 0.9])
+    policy = fig3a.PerTunnelReversal(p)
+    state = policy.initial_state(3, 4, seed=1)
+    obs = synthetic_obs(3, 4, np.ones((3, 4), bool), np.zeros((3, 4), bool))
+    mask = np.ones((3, 4, 2), np.int8)
+    yields = np.mean([policy.act(obs, mask, state)[0] for _ in range(2000)], axis=(0, 2))
+    assert np.allclose(yields, p, atol=0.03)
+    # in evaluate, trial k is tunnel k (one chunk): P_r = 0 never gives up, P_r = 1 always does
+    per_tunnel = np.array([0.0, 0.0, 1.0, 1.0])
+    params = make_params(fixed_length=6.0, trial_duration=1800.0)
+    r = evaluate(fig3a.PerTunnelReversal(per_tunnel), params, num_trials=4, seed=3, batch_size=4)
+    assert np.all(r.give_ups[:2] == 0) and r.contact_decisions[:2].sum() > 0
+    assert np.array_equal(r.give_ups[2:], r.contact_decisions[2:]) and r.give_ups[2:].sum() > 0
+    with pytest.raises(ValueError, match="batch_size"):
+        evaluate(fig3a.PerTunnelReversal(per_tunnel), params, num_trials=4, seed=3, batch_size=2)
+
+
+# ---------------------------------------------------------------------------
+# Fig. 7
+# ---------------------------------------------------------------------------
+def test_occupancy_bins_robot_centres_by_time_and_cell():
+    x = np.array([[[0.1, np.nan]], [[0.3, 1.9]], [[0.3, np.nan]]])   # (T=3, K=1, N=2)
+    t = np.array([0.0, 1.0, 2.0])
+    occ = fig7.occupancy(x, t, np.array([0.0, 2.0, 4.0]), np.arange(0.0, 2.25, 0.25))
+    assert occ.shape == (2, 8) and occ.sum() == 4
+    assert occ[0, 0] == 1 and occ[0, 1] == 1 and occ[0, 7] == 1 and occ[1, 1] == 1
+    with pytest.raises(ValueError, match="cover"):
+        fig7.occupancy(x, t, np.array([0.0, 4.0]), np.array([0.0, 1.0]))
+
+
+def test_fig7_quick_occupancy_sums_to_robot_ticks_in_tunnel(tmp_path):
+    cfg = fig7.Config.quick(out=str(tmp_path))
+    cfg.progress = False
+    data = fig7.main(cfg)
+    stored = check_outputs(tmp_path, data, "fig7.png", "fig7.json")
+    assert stored["findings"] == []
+    d = stored["data"]
+    assert list(d["protocols"]) == ["active", "reversal", "adaptive"]
+    n_bins = len(d["time_edges_min"]) - 1
+    assert d["time_edges_min"][-1] == pytest.approx(cfg.hours * 60)
+    for name, panel in d["protocols"].items():
+        occ = np.asarray(panel["occupancy"])
+        assert occ.shape == (n_bins, len(d["x_edges_bl"]) - 1)
+        s = panel["summary"]
+        # the core's own in-tunnel time accounting (time_in_tunnel / dt) equals the binned count
+        assert occ.sum() == s["robot_ticks_in_tunnel"] == s["core_robot_ticks_in_tunnel"] > 0, name
+        face = np.asarray(panel["face_bl"])
+        assert face.shape == (n_bins, cfg.trials) and np.all(np.diff(face[:, 0]) >= 0)
+        assert face[-1, 0] == s["final_length_bl"][0] <= d["x_edges_bl"][-1]
+        # robot centres are never beyond the face: the cell at or beyond the final face is empty
+        assert occ[:, np.asarray(d["x_edges_bl"][:-1]) >= face[-1, 0]].sum() == 0
+        assert 0 <= s["fraction_time_3plus_in_tunnel"] <= s["fraction_time_2plus_in_tunnel"] <= 1
+        n_ticks = cfg.hours * 3600 / stored["params"]["dt"]
+        assert s["mean_robots_in_tunnel"] == pytest.approx(occ.sum() / n_ticks)
+
+
+def test_fig7_simulate_matches_evaluate_trajectory():
+    """Driving the core by hand gives the same trial as evaluate (same seed scheme)."""
+    params = make_params(trial_duration=900.0)
+    sim = fig7.simulate(params, "reversal", 2, seed=4)
+    r = evaluate("reversal", params, num_trials=2, seed=4)
+    assert np.array_equal(sim["mass_g"], r.mass_g)
+    assert np.array_equal(sim["robot_ticks_in_tunnel"], np.rint(r.time_in_tunnel.sum(axis=1) / params.dt))
+    assert np.all(np.isnan(sim["x"]) | (sim["x"] >= 0)) and core.OUTSIDE < 0
+
+
+# ---------------------------------------------------------------------------
+# the report
+# ---------------------------------------------------------------------------
+def table_rows(md: str) -> list[list[str]]:
+    """Cells of the findings table (rows after the header whose first cell is a number)."""
+    rows = []
+    for line in md.splitlines():
+        if line.startswith("| ") and re.match(r"^\| \d+ \|", line):
+            cells = [c.strip() for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
+            if len(cells) == len(reproduce.FINDINGS_HEADER):
+                rows.append(cells)
+    return rows
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    report = reproduce.run_reproduce(str(out), quick=True, seed=0, progress=False)
+    return out, report
+
+
+def test_reproduce_quick_writes_report_built_from_the_data(quick_report):
+    out, report = quick_report
+    md = (out / "report.md").read_text()
+    stored = json.loads((out / "report.json").read_text())
+    assert stored == json.loads(json.dumps(report))
+    assert report["ok"] and report["errors"] == [] and report["quick"] and report["seed"] == 0
+    assert md.startswith("# ") and "tunnel-marl reproduce --out" in md and "quick run, seed 0" in md
+
+    rows = table_rows(md)
+    assert [int(r[0]) for r in rows] == list(range(1, 9)) == [f["id"] for f in stored["findings"]]
+    per_figure = {}
+    for s in stored["scripts"]:
+        assert s["ok"] and (out / s["figure"]).is_file()
+        assert f"![]({s['figure']})" in md
+        per_figure.update({f["id"]: f for f in json.loads((out / s["json"]).read_text())["findings"]})
+    assert sorted(per_figure) == list(range(1, 9))
+    for cells, f in zip(rows, stored["findings"], strict=True):
+        assert f["measured"] is True
+        assert cells[1] == reproduce.md_cell(f["statement"]) == reproduce.md_cell(FINDINGS[f["id"]].statement)
+        assert cells[4] == reproduce.md_cell(f["value"]) == reproduce.md_cell(per_figure[f["id"]]["value"])
+        assert cells[5] == ("✓" if f["holds"] else "✗")
+        assert f["holds"] == per_figure[f["id"]]["holds"]
+    # config summary: one line per script with its trials and hours
+    for s in stored["scripts"]:
+        assert f"| `{s['script']}` | {s['config']['trials']} | {s['config']['hours']} |" in md
+    assert "2026" not in md and "2025" not in md     # date-free
+
+
+def test_a_changed_finding_changes_the_report(tmp_path, monkeypatch, quick_report):
+    _, before = quick_report
+    original = fig3a.main
+
+    def patched(cfg):
+        data = original(cfg)
+        f = data["findings"][0]
+        f["value"] = "PATCHED best P_r 0.42 | 0.17"
+        f["holds"] = not f["holds"]
+        return data
+
+    monkeypatch.setattr(fig3a, "main", patched)
+    report = reproduce.run_reproduce(str(tmp_path), quick=True, seed=0, progress=False)
+    row = next(r for r in report["findings"] if r["id"] == 7)
+    old = next(r for r in before["findings"] if r["id"] == 7)
+    assert row["value"] == "PATCHED best P_r 0.42 | 0.17" and row["holds"] is (not old["holds"])
+    cells = next(c for c in table_rows((tmp_path / "report.md").read_text()) if c[0] == "7")
+    assert cells[4] == "PATCHED best P_r 0.42 \\| 0.17"
+    assert cells[5] == ("✓" if row["holds"] else "✗") != ("✓" if old["holds"] else "✗")
+
+
+def test_cli_reproduce_quick_and_help(tmp_path, capsys):
+    assert cli.main(["reproduce", "--help"]) == 0
+    assert "--quick" in capsys.readouterr().out
+    assert cli.main(["reproduce", "--out", str(tmp_path / "bad"), "--seed", "-1"]) == 2
+    assert "seed" in capsys.readouterr().err
+    assert cli.main(["reproduce"]) == 2                       # --out is required
+    out = tmp_path / "demo"
+    assert cli.main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    assert report["command"] == ["tunnel-marl", "reproduce", "--quick", "--out", str(out), "--no-progress"]
+    assert (out / "report.md").is_file() and report["ok"]
+    assert reproduce.findings_table(report["findings"]) in printed
+
+
+def test_failing_script_is_reported_and_exits_nonzero(tmp_path, monkeypatch, capsys):
+    def boom(cfg):
+        raise RuntimeError("boom in fig6")
+
+    monkeypatch.setattr(fig6_excavation, "main", boom)
+    out = tmp_path / "failed"
+    assert cli.main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 1
+    assert "fig6_excavation failed" in capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    md = (out / "report.md").read_text()
+    assert not report["ok"] and [e["script"] for e in report["errors"]] == ["fig6_excavation"]
+    missing = {r["id"] for r in report["findings"] if not r["measured"]}
+    assert missing == {1, 2, 3}
+    rows = {int(c[0]): c for c in table_rows(md)}
+    assert sorted(rows) == list(range(1, 9))
+    for fid in (1, 2, 3):
+        assert rows[fid][4] == "not measured" and rows[fid][5] == "–"
+    assert rows[7][4] != "not measured" and rows[7][5] in ("✓", "✗")
+    assert "## Errors" in md and "boom in fig6" in md
+    assert (out / "fig3a.png").is_file() and (out / "fig9.json").is_file()   # the others still ran

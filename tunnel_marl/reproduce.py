@@ -1,0 +1,299 @@
+"""Reproduce the paper: run every figure script and write one report of findings 1-8.
+
+Contract
+--------
+:func:`run_reproduce` imports the six figure scripts of ``tunnel_marl.experiments``
+(:data:`SCRIPTS`), runs each ``main(cfg)`` with ``cfg = Config.quick(out=out)`` (quick)
+or ``Config(out=out)`` (full), the seed and progress flag set on both, one after the
+other in one process (so fig5, fig6, fig8 and fig9 share the protocol evaluations
+through ``common.evaluate_protocols``' cache), and writes into ``out`` (flat):
+
+* each script's own ``figN.png`` and ``figN.json``;
+* ``report.json``: the command, the mode, the seed, each script's config, figure,
+  wall time and error (if any), and one row per finding of
+  :data:`tunnel_marl.experiments.findings.FINDINGS` in id order, copied from the
+  ``findings`` list the scripts returned (``measured`` False, ``value`` "not measured"
+  for a finding no script measured);
+* ``report.md``: a rendering of ``report.json`` only (:func:`render_markdown`): title,
+  command, config summary, the findings table, each figure with one sentence, the
+  errors. Nothing in it is typed by hand: change a script's finding and the table
+  changes.
+
+A script that raises does not stop the others: its error (with the end of the
+traceback) goes in both reports and ``report["ok"]`` is False, which the
+``tunnel-marl reproduce`` command turns into a non-zero exit code after writing
+everything it could. Both reports are written atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+
+__all__ = ["SCRIPTS", "Script", "run_reproduce", "render_markdown", "findings_table", "md_cell",
+           "REPORT_MD", "REPORT_JSON"]
+
+REPORT_MD = "report.md"
+REPORT_JSON = "report.json"
+TITLE = "Reproduction of Aina et al. 2022, \"Learning to Avoid Clogging\", in the tunnel-marl simulator"
+
+
+@dataclass(frozen=True)
+class Script:
+    """One figure script of ``tunnel_marl.experiments`` and the sentence shown under its figure."""
+
+    module: str
+    """Module name inside ``tunnel_marl.experiments``."""
+    label: str
+    """The paper's figure, e.g. ``Fig. 6``."""
+    caption: str
+    """One sentence saying what the figure shows (its numbers are in the table and the JSON)."""
+
+
+SCRIPTS: tuple[Script, ...] = (
+    Script("fig3a_reversal_sweep", "Fig. 3A",
+           "Excavation rate on fixed-length tunnels against the reversal probability P_r and the tunnel "
+           "length, with the best P_r per length (95% bootstrap band) and Eq. 1 (alpha = 0.6, L0 = 1) "
+           "overlaid."),
+    Script("fig5_adaptive_traces", "Fig. 5",
+           "The Adaptive rule's per-robot length estimate, reversal probability and entrance probability "
+           "against time in one trial, with the true tunnel length."),
+    Script("fig6_excavation", "Fig. 6",
+           "Excavated mass against time for Active, Reversal and Adaptive: single trials, the mean with a "
+           "±1 sd band, and the tunnel length."),
+    Script("fig7_space_time", "Fig. 7",
+           "Space-time occupancy of the tunnel by the robots in one trial per protocol (face side left, "
+           "home right), with the tunnel face as a white line."),
+    Script("fig8_time_budget", "Fig. 8",
+           "Fraction of time each robot spends outside the tunnel and, while in it, in contact with "
+           "another robot, per protocol."),
+    Script("fig9_workload", "Fig. 9",
+           "Lorenz curves and Gini coefficients of the trips per robot in each hour, Reversal and Adaptive."),
+)
+"""The scripts, in the order they run and appear in the report."""
+
+EXPECTED: dict[str, tuple[int, ...]] = {
+    "fig3a_reversal_sweep": (7,), "fig5_adaptive_traces": (8,), "fig6_excavation": (1, 2, 3),
+    "fig7_space_time": (), "fig8_time_budget": (4, 5), "fig9_workload": (6,),
+}
+"""Which findings each script measures (used only to explain a "not measured" row)."""
+
+FINDING_KEYS = ("id", "statement", "source", "paper", "value", "holds", "numbers", "note")
+TRACEBACK_LINES = 12
+
+
+# ---------------------------------------------------------------------------
+# running
+# ---------------------------------------------------------------------------
+def _config(module: Any, out: Path, quick: bool, seed: int, progress: bool) -> Any:
+    cfg = module.Config.quick(out=str(out)) if quick else module.Config(out=str(out), seed=seed)
+    return dataclasses.replace(cfg, seed=seed, progress=progress)
+
+
+def _check_findings(data: Any) -> list[dict[str, Any]]:
+    """The ``findings`` list of a script's returned dict, checked against the contract."""
+    if not isinstance(data, dict) or "findings" not in data or "figure" not in data:
+        raise ValueError("main(cfg) must return a dict with 'figure' and 'findings'")
+    rows = data["findings"]
+    if not isinstance(rows, list):
+        raise ValueError("'findings' must be a list of Measured.to_dict() dicts")
+    for row in rows:
+        missing = [k for k in FINDING_KEYS if k not in row]
+        if missing:
+            raise ValueError(f"a finding lacks the key(s) {', '.join(missing)}")
+    return rows
+
+
+def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: bool) -> dict[str, Any]:
+    """Run one script; a record of what it did (never raises for the script's own errors)."""
+    record: dict[str, Any] = {"script": script.module, "label": script.label, "caption": script.caption,
+                              "figure": None, "json": None, "config": None, "ok": False, "error": None,
+                              "finding_ids": [], "wall_time_s": None}
+    start = time.perf_counter()
+    try:
+        module = importlib.import_module(f"tunnel_marl.experiments.{script.module}")
+        cfg = _config(module, out, quick, seed, progress)
+        record["config"] = dataclasses.asdict(cfg)
+        data = module.main(cfg)
+        rows = _check_findings(data)
+        figure = str(data["figure"])
+        json_name = Path(figure).with_suffix(".json").name
+        for name in (figure, json_name):
+            if not (out / name).is_file():
+                raise FileNotFoundError(f"{script.module} did not write {name} in {out}")
+        record.update(figure=figure, json=json_name, ok=True, findings=rows,
+                      finding_ids=[int(r["id"]) for r in rows])
+    except Exception as exc:   # a failing script is reported, the others still run
+        tail = traceback.format_exc().strip().splitlines()[-TRACEBACK_LINES:]
+        record["error"] = f"{type(exc).__name__}: {exc}"
+        record["traceback"] = tail
+    record["wall_time_s"] = time.perf_counter() - start
+    return record
+
+
+def _finding_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per finding of FINDINGS, in id order, from the scripts' findings (first one wins)."""
+    from tunnel_marl.experiments.findings import FINDINGS
+
+    measured: dict[int, dict[str, Any]] = {}
+    for rec in records:
+        for row in rec.get("findings", []):
+            fid = int(row["id"])
+            if fid in measured:
+                measured[fid].setdefault("also_measured_by", []).append(rec["script"])
+                continue
+            measured[fid] = {**{k: row[k] for k in FINDING_KEYS}, "measured": True, "script": rec["script"]}
+    rows = []
+    for fid in sorted(FINDINGS):
+        if fid in measured:
+            rows.append(measured[fid])
+            continue
+        f = FINDINGS[fid]
+        failed = [r["script"] for r in records if fid in EXPECTED.get(r["script"], ()) and not r["ok"]]
+        rows.append({"id": fid, "statement": f.statement, "source": f.source, "paper": f.paper,
+                     "value": "not measured", "holds": None, "numbers": {}, "measured": False,
+                     "script": failed[0] if failed else None,
+                     "note": f"{failed[0]} failed" if failed else "no script measured it"})
+    unknown = sorted(set(measured) - set(FINDINGS))
+    for fid in unknown:
+        rows.append(measured[fid])
+    return rows
+
+
+def run_reproduce(out: str, quick: bool = False, seed: int = 0, progress: bool = True,
+                  command: list[str] | None = None) -> dict[str, Any]:
+    """Run every script of :data:`SCRIPTS` into ``out`` and write report.md and report.json.
+
+    Returns the content of report.json; ``report["ok"]`` is False when a script failed.
+    ``command`` is the command line recorded in the report (by default the equivalent
+    ``tunnel-marl reproduce`` call).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} exists and is not a directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if command is None:
+        command = ["tunnel-marl", "reproduce", "--out", str(out), *(["--quick"] if quick else []),
+                   "--seed", str(seed)]
+
+    from tqdm.auto import tqdm
+
+    start = time.perf_counter()
+    records = []
+    bar = tqdm(SCRIPTS, desc="reproduce", unit="script", disable=not progress)
+    try:
+        for script in bar:
+            bar.set_postfix_str(script.module)
+            records.append(_run_script(script, out_dir, quick, seed, progress))
+    finally:
+        bar.close()
+    rows = _finding_rows(records)
+    errors = [{"script": r["script"], "error": r["error"], "traceback": r.get("traceback", [])}
+              for r in records if not r["ok"]]
+    report = {
+        "title": TITLE,
+        "tunnel_marl_version": __version__,
+        "command": list(command),
+        "mode": "quick" if quick else "full",
+        "quick": bool(quick),
+        "seed": int(seed),
+        "scripts": [{k: v for k, v in r.items() if k != "findings"} for r in records],
+        "findings": rows,
+        "errors": errors,
+        "ok": not errors,
+        "wall_time_s": time.perf_counter() - start,
+    }
+    from tunnel_marl.experiments import common
+
+    common.write_json_atomic(out_dir / REPORT_JSON, report)
+    common.write_text_atomic(out_dir / REPORT_MD, render_markdown(report))
+    return report
+
+
+# ---------------------------------------------------------------------------
+# rendering (from the report's data only)
+# ---------------------------------------------------------------------------
+def md_cell(value: Any) -> str:
+    """Text of a markdown table cell: one line, pipes escaped."""
+    return " ".join(str(value).split()).replace("|", "\\|")
+
+
+def holds_mark(holds: bool | None) -> str:
+    """✓ when the finding holds, ✗ when it does not, – when it was not measured."""
+    return "–" if holds is None else ("✓" if holds else "✗")
+
+
+QUICK_NOTE = (" This is a quick run (smoke-test budgets, mostly short trials): its holds column says "
+              "little about the model; run without `--quick` for the measured findings.")
+FINDINGS_HEADER = ("#", "finding", "source", "paper", "simulator (95% CI)", "holds")
+
+
+def findings_table(rows: list[dict[str, Any]]) -> str:
+    """The markdown table of findings: one line per row of ``report["findings"]``."""
+    lines = ["| " + " | ".join(FINDINGS_HEADER) + " |", "|---:|---|---|---|---|:---:|"]
+    for r in rows:
+        cells = [str(r["id"]), r["statement"], r["source"], r["paper"], r["value"], holds_mark(r["holds"])]
+        lines.append("| " + " | ".join(md_cell(c) for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def _config_table(report: dict[str, Any]) -> str:
+    lines = ["| figure | script | trials | hours | robots | seed |", "|---|---|---:|---:|---:|---:|"]
+    for s in report["scripts"]:
+        cfg = s["config"] or {}
+        cells = [s["label"], f"`{s['script']}`", cfg.get("trials", "–"), cfg.get("hours", "–"),
+                 cfg.get("robots", "–"), cfg.get("seed", "–")]
+        lines.append("| " + " | ".join(md_cell(c) for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def render_markdown(report: dict[str, Any]) -> str:
+    """report.md from report.json's content (no other input)."""
+    n_hold = sum(1 for r in report["findings"] if r["holds"])
+    n_meas = sum(1 for r in report["findings"] if r["measured"])
+    parts = [
+        f"# {report['title']}",
+        "",
+        "Command:",
+        "",
+        "```",
+        " ".join(report["command"]),
+        "```",
+        "",
+        f"tunnel-marl {report['tunnel_marl_version']}, {report['mode']} run, seed {report['seed']}. "
+        "Each script's settings (trials per protocol or per cell, hours of robot time per trial):",
+        "",
+        _config_table(report),
+        "",
+        "## Findings",
+        "",
+        f"{n_hold} of {len(report['findings'])} findings hold ({n_meas} measured). The simulator's value is "
+        "mean ± 95% CI over trials unless the cell says otherwise; each finding's test is in "
+        "`experiments/findings.py` and its numbers in `report.json`."
+        + (QUICK_NOTE if report["quick"] else ""),
+        "",
+        findings_table(report["findings"]),
+        "",
+        "## Figures",
+    ]
+    for s in report["scripts"]:
+        data = f", data in `{s['json']}`" if s["ok"] else ""
+        parts += ["", f"### {s['label']} (`{s['script']}`{data})", ""]
+        if s["ok"]:
+            parts += [f"![]({s['figure']})", "", s["caption"]]
+        else:
+            parts += [f"Not produced: the script failed ({s['error']})."]
+    if report["errors"]:
+        parts += ["", "## Errors", ""]
+        for e in report["errors"]:
+            parts += [f"**{e['script']}**: {e['error']}", "", "```", *e["traceback"], "```", ""]
+    return "\n".join(parts).rstrip() + "\n"
