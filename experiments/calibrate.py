@@ -50,8 +50,8 @@ MODEL_RANGES: dict[str, tuple[float, float, bool]] = {
     "follow_gap": (0.0, 0.5, False),      # BL
 }
 POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
-    "eta": (0.05, 0.6, False),
-    "xi": (0.01, 0.2, True),
+    "eta": (0.05, 1.0, False),
+    "xi": (0.005, 0.2, True),
 }
 PROTOCOLS = ("active", "reversal", "adaptive")
 

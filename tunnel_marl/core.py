@@ -58,7 +58,7 @@ class TunnelState:
     mode: np.ndarray           # (B, N) int8, Mode
     decision: np.ndarray       # (B, N) int8, Decision pending for the next tick
     x: np.ndarray              # (B, N) float64, BL, centre position (OUTSIDE when not in the tunnel)
-    timer: np.ndarray          # (B, N) float64, s left in the current timed mode (s waited, if ENTERING)
+    timer: np.ndarray          # (B, N) float64, s left in the timed mode; s waited if ENTERING or blocked going in
     stall: np.ndarray          # (B, N) float64, s left of an in-tunnel maneuver (turn or head-on)
     partner: np.ndarray        # (B, N) int64, robot in a head-on maneuver with this one, -1 if none
     carrying: np.ndarray       # (B, N) bool, gripper holds pellets
@@ -599,7 +599,15 @@ def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, m
             grew = grew_s[r, b]
             np.add.at(s.jam_count.reshape(-1), jam_cell[grew], 1)
         going_in = ms == _GOING_IN
-        ask = onset & going_in & free
+        # a free robot going in is asked when a contact starts, and again every contact_time s
+        # that it stays blocked in contact (each bump is a new collision); its timer counts that
+        gi = going_in & free
+        waiting = gi & contact_s & ~onset
+        timer = s.timer.reshape(-1)
+        wait = np.where(waiting, timer[fo] + dt, 0.0)
+        again = waiting & (wait >= p.contact_time - 1e-9)
+        ask = (onset & gi) | again
+        timer[fo[gi]] = np.where(again, 0.0, wait)[gi]
         starts = touch & going_in[:-1] & free[:-1] & ~ask[:-1] & (ms[1:] == _GOING_OUT) & free[1:]
         contact[fo] = contact_s
         s.cluster.reshape(-1)[fo] = size_s
@@ -615,6 +623,8 @@ def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, m
     else:
         contact[:] = False
         s.cluster.reshape(-1)[fo] = in_s
+        gi = (ms == _GOING_IN) & free
+        s.timer.reshape(-1)[fo[gi]] = 0.0
     # robot-wall contacts and wheel slip
     inside = _in_tunnel(s.mode)
     maneuvering = (s.stall > 0.0) | (s.partner >= 0) | (s.mode == _EXIT_FACE)

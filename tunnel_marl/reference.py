@@ -330,7 +330,21 @@ class ReferenceTunnel:
                 self.jam_time[len(c)] += dt
                 if any(rs[i].cluster < len(c) for i in c):   # formed or grew this tick
                     self.jam_count[len(c)] += 1
-        ask = {i: onset[i] and rs[i].mode == Mode.GOING_IN and rs[i].free for i in range(len(rs))}
+        # a free robot going in is asked when a contact starts, and again every contact_time s
+        # that it stays blocked in contact (each bump is a new collision)
+        ask = {}
+        for i, r in enumerate(rs):
+            ask[i] = False
+            if r.mode != Mode.GOING_IN or not r.free:
+                continue
+            if onset[i]:
+                r.timer, ask[i] = f64(0.0), True
+            elif contact[i]:
+                r.timer += dt
+                if r.timer >= p.contact_time - 1e-9:
+                    r.timer, ask[i] = f64(0.0), True
+            else:
+                r.timer = f64(0.0)
         starts = []
         for k in range(n - 1):
             lo, hi = rs[inside[k]], rs[inside[k + 1]]
