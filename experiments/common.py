@@ -38,9 +38,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from tunnel_marl.experiments.findings import _jsonable
 
 from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.experiments.findings import _jsonable
 from tunnel_marl.params import TunnelParams, make_params, parse_overrides
 from tunnel_marl.policies import make_policy
 

@@ -31,10 +31,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tunnel_marl.experiments.common import pyplot, save_figure_atomic, write_text_atomic
 
 from tunnel_marl import __version__
 from tunnel_marl.evaluate import EvalResult, evaluate
+from tunnel_marl.experiments.common import pyplot, save_figure_atomic, write_text_atomic
 from tunnel_marl.metrics import mean_ci95
 from tunnel_marl.params import make_params, parse_overrides
 from tunnel_marl.policies import make_policy

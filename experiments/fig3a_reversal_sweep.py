@@ -31,9 +31,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tunnel_marl.experiments import common, findings
 
 from tunnel_marl.evaluate import SECONDS_PER_HOUR, evaluate
+from tunnel_marl.experiments import common, findings
 from tunnel_marl.params import TunnelParams
 from tunnel_marl.policies import ScriptedState
 from tunnel_marl.spaces import OBS, Action

@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tunnel_marl.experiments import common, findings
 
 from tunnel_marl.evaluate import EvalResult
+from tunnel_marl.experiments import common, findings
 
 FIGURE = "fig5.png"
 DATA = "fig5.json"

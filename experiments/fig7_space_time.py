@@ -34,9 +34,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tunnel_marl.experiments import common
 
 from tunnel_marl import core
+from tunnel_marl.experiments import common
 from tunnel_marl.params import TunnelParams
 from tunnel_marl.policies import make_policy
 from tunnel_marl.spaces import TUNNEL_MODES, Action, Decision

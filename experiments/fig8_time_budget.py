@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tunnel_marl.experiments import common, findings
 
 from tunnel_marl.evaluate import EvalResult
+from tunnel_marl.experiments import common, findings
 
 FIGURE = "fig8.png"
 DATA = "fig8.json"

@@ -29,9 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tunnel_marl.experiments import common, findings
 
 from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult
+from tunnel_marl.experiments import common, findings
 from tunnel_marl.metrics import lorenz_curve, mean_ci95
 
 FIGURE = "fig9.png"

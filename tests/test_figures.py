@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from tunnel_marl.evaluate import evaluate
 from tunnel_marl.experiments import common, findings
 from tunnel_marl.experiments import fig5_adaptive_traces as fig5
 from tunnel_marl.experiments import fig6_excavation as fig6
 from tunnel_marl.experiments import fig8_time_budget as fig8
 from tunnel_marl.experiments import fig9_workload as fig9
-
-from tunnel_marl.evaluate import evaluate
 from tunnel_marl.metrics import lorenz_curve
 from tunnel_marl.params import make_params
 

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from tunnel_marl import cli, core, reproduce
+from tunnel_marl.evaluate import evaluate
 from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
 from tunnel_marl.experiments import fig6_excavation
 from tunnel_marl.experiments import fig7_space_time as fig7
 from tunnel_marl.experiments.findings import FINDINGS
-
-from tunnel_marl import cli, core, reproduce
-from tunnel_marl.evaluate import evaluate
 from tunnel_marl.params import make_params
 from tunnel_marl.spaces import OBS, OBS_DIM, Action
 

@@ -58,7 +58,7 @@ class TunnelState:
     mode: np.ndarray           # (B, N) int8, Mode
     decision: np.ndarray       # (B, N) int8, Decision pending for the next tick
     x: np.ndarray              # (B, N) float64, BL, centre position (OUTSIDE when not in the tunnel)
-    timer: np.ndarray          # (B, N) float64, s left in the timed mode; s waited if ENTERING or blocked going in
+    timer: np.ndarray          # (B, N) float64, s left in a timed mode; s waited if ENTERING or blocked
     stall: np.ndarray          # (B, N) float64, s left of an in-tunnel maneuver (turn or head-on)
     partner: np.ndarray        # (B, N) int64, robot in a head-on maneuver with this one, -1 if none
     carrying: np.ndarray       # (B, N) bool, gripper holds pellets
