@@ -226,32 +226,40 @@ def finding_8(result: EvalResult, alpha: float = 0.6, L0: float = 1.0) -> Measur
 def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray) -> Measured:
     """``rate`` (n_lengths, n_p, K): excavation rate per trial. Best P_r per length and its trend.
 
-    Holds when the best P_r at the longest length is below that at the shortest beyond
-    noise (bootstrap over trials), and the fall is steeper per BL below 5 BL than above.
+    Lengths where P_r makes no difference beyond noise (the spread of the mean rates over
+    P_r is below two 95% half-widths, e.g. a 1 BL tunnel that holds one robot) have no
+    meaningful best P_r and are left out of the trend. Holds when the best P_r in the two
+    longest remaining lengths is below that in the two shortest beyond noise (bootstrap
+    over trials), and the fall is steeper per BL below 5 BL than above.
     """
     lengths = np.asarray(lengths, np.float64)
     p_reverse = np.asarray(p_reverse, np.float64)
     mean = rate.mean(axis=2)
+    K = rate.shape[2]
+    half = 1.96 * rate.std(axis=2, ddof=1) / math.sqrt(K) if K > 1 else np.full(mean.shape, np.inf)
+    matters = (mean.max(axis=1) - mean.min(axis=1)) > 2.0 * np.median(half, axis=1)
     best = p_reverse[np.argmax(mean, axis=1)]
     rng = np.random.default_rng(0)
-    K = rate.shape[2]
     boot = np.empty((200, lengths.size))
     for i in range(boot.shape[0]):
         idx = rng.integers(0, K, K)
         boot[i] = p_reverse[np.argmax(rate[:, :, idx].mean(axis=2), axis=1)]
     lo, hi = np.percentile(boot, [2.5, 97.5], axis=0)
-    short, long_ = lengths <= 2.0, lengths >= lengths.max() - 2.0
-    falls = hi[long_].max() < lo[short].min() if short.any() and long_.any() else False
-    below5, above5 = lengths <= 5.0, lengths >= 5.0
-    slope_short = _slope(lengths[below5], best[below5])
-    slope_long = _slope(lengths[above5], best[above5])
-    steep = slope_short < slope_long <= 0.0 or (slope_short < 0 and abs(slope_short) > abs(slope_long))
+    used = np.flatnonzero(matters)
+    falls = bool(used.size >= 4 and hi[used[-2:]].max() < lo[used[:2]].min())
+    L, b = lengths[used], best[used]
+    slope_short = _slope(L[L <= 5.0], b[L <= 5.0])
+    slope_long = _slope(L[L >= 5.0], b[L >= 5.0])
+    steep = slope_short < 0 and abs(slope_short) > abs(slope_long)
     holds = bool(falls and steep)
-    value = (f"best P_r {best[0]:.2f} at {lengths[0]:g} BL, {best[np.argmin(np.abs(lengths - 5))]:.2f} "
-             f"at 5 BL, {best[-1]:.2f} at {lengths[-1]:g} BL; slope {slope_short:+.3f}/BL below 5 BL, "
-             f"{slope_long:+.3f}/BL above")
+    at5 = int(np.argmin(np.abs(lengths - 5)))
+    skipped = ", ".join(f"{v:g}" for v in lengths[~matters]) or "none"
+    value = (f"best P_r {best[0]:.2f} at {lengths[0]:g} BL, {best[at5]:.2f} at 5 BL, {best[-1]:.2f} at "
+             f"{lengths[-1]:g} BL; slope {slope_short:+.3f}/BL up to 5 BL, {slope_long:+.3f}/BL beyond "
+             f"(lengths where P_r makes no difference: {skipped})")
     return Measured(FINDINGS[7], value, holds, {"lengths": lengths, "best_p_reverse": best,
                                                 "best_ci95": np.stack([lo, hi], axis=1),
+                                                "p_reverse_matters": matters,
                                                 "slope_below_5": slope_short, "slope_above_5": slope_long})
 
 

@@ -80,3 +80,25 @@ def test_calibrate_quick_scores_every_finding(tmp_path):
             assert lo <= value <= hi
     assert saved["best"]["score"] == min(c["score"] for c in saved["candidates"])
     assert report["best"]["score"] == saved["best"]["score"]
+
+
+def test_sensitivity_quick_table_from_data(tmp_path):
+    from tunnel_marl import make_params
+    from tunnel_marl.evaluate import evaluate
+    from tunnel_marl.experiments import sensitivity
+
+    cfg = sensitivity.Config.quick(out=str(tmp_path / "sens"))
+    data = sensitivity.main(cfg)
+    saved = json.loads((tmp_path / "sens" / "sensitivity.json").read_text())
+    assert saved["rows"] == data["rows"]
+    labels = [v[0] for v in sensitivity.variants(cfg)]
+    assert [r["variant"] for r in saved["rows"]] == labels
+    table = (tmp_path / "sens" / "sensitivity.md").read_text()
+    for row in saved["rows"]:
+        line = next(ln for ln in table.splitlines() if ln.startswith(f"| {row['variant']} |"))
+        assert f"{row['measured']['mass_adaptive_g']:.0f}" in line
+    # the baseline row is what an independent evaluation gives
+    params = make_params(n_robots=cfg.robots, trial_duration=cfg.hours * 3600.0)
+    active = evaluate("active", params, num_trials=cfg.trials, seed=cfg.seed, record_every=300.0)
+    assert saved["rows"][0]["measured"]["mass_active_g"] == pytest.approx(float(active.mass_g.mean()))
+    assert (tmp_path / "sens" / "sensitivity.png").stat().st_size > 0

@@ -2,7 +2,7 @@
 
 Contract
 --------
-:func:`run_reproduce` imports the six figure scripts of ``tunnel_marl.experiments``
+:func:`run_reproduce` imports the figure scripts and the sensitivity study of ``tunnel_marl.experiments``
 (:data:`SCRIPTS`), runs each ``main(cfg)`` with ``cfg = Config.quick(out=out)`` (quick)
 or ``Config(out=out)`` (full), the seed and progress flag set on both, one after the
 other in one process (so fig5, fig6, fig8 and fig9 share the protocol evaluations
@@ -76,12 +76,15 @@ SCRIPTS: tuple[Script, ...] = (
            "another robot, per protocol."),
     Script("fig9_workload", "Fig. 9",
            "Lorenz curves and Gini coefficients of the trips per robot in each hour, Reversal and Adaptive."),
+    Script("sensitivity", "Sensitivity",
+           "How the measures behind findings 1-6 move when eta, xi, alpha, the jam cost or the number of "
+           "robots changes, one at a time."),
 )
 """The scripts, in the order they run and appear in the report."""
 
 EXPECTED: dict[str, tuple[int, ...]] = {
     "fig3a_reversal_sweep": (7,), "fig5_adaptive_traces": (8,), "fig6_excavation": (1, 2, 3),
-    "fig7_space_time": (), "fig8_time_budget": (4, 5), "fig9_workload": (6,),
+    "fig7_space_time": (), "fig8_time_budget": (4, 5), "fig9_workload": (6,), "sensitivity": (),
 }
 """Which findings each script measures (used only to explain a "not measured" row)."""
 
@@ -129,7 +132,7 @@ def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: boo
             if not (out / name).is_file():
                 raise FileNotFoundError(f"{script.module} did not write {name} in {out}")
         record.update(figure=figure, json=json_name, ok=True, findings=rows,
-                      finding_ids=[int(r["id"]) for r in rows])
+                      finding_ids=[int(r["id"]) for r in rows], table=data.get("table"))
     except Exception as exc:   # a failing script is reported, the others still run
         tail = traceback.format_exc().strip().splitlines()[-TRACEBACK_LINES:]
         record["error"] = f"{type(exc).__name__}: {exc}"
@@ -290,6 +293,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         parts += ["", f"### {s['label']} (`{s['script']}`{data})", ""]
         if s["ok"]:
             parts += [f"![]({s['figure']})", "", s["caption"]]
+            if s.get("table"):
+                parts += ["", s["table"].rstrip()]
         else:
             parts += [f"Not produced: the script failed ({s['error']})."]
     if report["errors"]:

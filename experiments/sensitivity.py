@@ -1,0 +1,141 @@
+"""Sensitivity of the findings to eta, xi, alpha, the jam cost and the number of robots.
+
+One parameter at a time is moved away from the calibrated defaults (eta and xi halved
+and doubled, alpha 0.4 and 0.8, the jam exponent -1 and +1, 2 and 5 robots); for each
+variant Active, Reversal and Adaptive run on the same seeds and the measures behind
+findings 1-6 are recomputed with the calibration's scoring (a finding's loss is 0 when it
+holds at the stated tolerance). Writes ``sensitivity.md`` (the table), ``sensitivity.json``
+and ``sensitivity.png``.
+
+    python experiments/sensitivity.py --out runs/sensitivity
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tunnel_marl.experiments import common
+from tunnel_marl.experiments.calibrate import finding_losses
+from tunnel_marl.params import make_params
+from tunnel_marl.policies import Adaptive
+
+FIGURE = "sensitivity.png"
+
+
+@dataclass
+class Config:
+    """Settings of the sensitivity run."""
+
+    out: str = "runs/sensitivity"
+    """Output directory for sensitivity.md, sensitivity.json and sensitivity.png."""
+    seed: int = 0
+    """Seed of every evaluation (all variants see the same seeds)."""
+    trials: int = 20
+    """Trials per protocol per variant."""
+    hours: float = 3.0
+    """Trial length, hours."""
+    robots: int = 3
+    """Number of robots of the baseline (the robot-count variants replace it)."""
+    params: dict[str, float] = field(default_factory=dict)
+    """Model parameter overrides of the baseline."""
+    progress: bool = True
+    """Show progress bars."""
+
+    @classmethod
+    def quick(cls, out: str = "runs/sensitivity-quick") -> Config:
+        """A smoke run of a few seconds."""
+        return cls(out=out, trials=3, hours=0.5)
+
+
+def variants(cfg: Config) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
+    """(label, model overrides, Adaptive kwargs) of each variant, the baseline first."""
+    base = Adaptive()
+    jam = make_params(**cfg.params).jam_exponent
+    out: list[tuple[str, dict[str, Any], dict[str, float]]] = [("baseline", {}, {})]
+    for f in (0.5, 2.0):
+        out.append((f"eta x{f:g}", {}, {"eta": min(base.eta * f, 1.0)}))
+    for f in (0.5, 2.0):
+        out.append((f"xi x{f:g}", {}, {"xi": min(base.xi * f, 1.0)}))
+    for a in (0.4, 0.8):
+        out.append((f"alpha {a:g}", {}, {"alpha": a}))
+    for d in (-1.0, 1.0):
+        out.append((f"jam exponent {max(jam + d, 0.0):g}", {"jam_exponent": max(jam + d, 0.0)}, {}))
+    for n in (2, 5):
+        out.append((f"{n} robots", {"n_robots": n}, {}))
+    return out
+
+
+COLUMNS = (("mass_active_g", "Active (g)", 0), ("mass_reversal_g", "Reversal (g)", 0),
+           ("mass_adaptive_g", "Adaptive (g)", 0), ("contact_active", "contact Act", 2),
+           ("contact_reversal", "contact Rev", 2), ("contact_adaptive", "contact Ada", 2),
+           ("outside_adaptive", "outside Ada", 2), ("gini_reversal", "Gini Rev", 3),
+           ("gini_adaptive_last_hour", "Gini Ada (last h)", 3))
+
+
+def main(cfg: Config) -> dict[str, Any]:
+    started = time.time()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for label, model, adaptive in variants(cfg):
+        robots = int(model.pop("n_robots", cfg.robots))
+        params = make_params(**{**cfg.params, **model, "n_robots": robots,
+                                "trial_duration": cfg.hours * 3600.0})
+        results = common.evaluate_protocols(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
+                                            record_every=300.0, progress=cfg.progress)
+        losses, measured = finding_losses(results)
+        rows.append({"variant": label, "model": {"n_robots": robots, **model}, "adaptive": adaptive,
+                     "measured": measured, "losses": losses,
+                     "holds": [k.split("_")[0] for k, v in losses.items() if v == 0.0]})
+    text = render(cfg, rows)
+    common.write_text_atomic(out / "sensitivity.md", text)
+    plot(rows, out / FIGURE)
+    data = common.jsonable({"figure": FIGURE, "script": "sensitivity", "config": _asdict(cfg),
+                            "seed": cfg.seed, "rows": rows, "table": text, "findings": [],
+                            "wall_time_s": time.time() - started})
+    common.write_json_atomic(out / "sensitivity.json", data)
+    return data
+
+
+def _asdict(cfg: Config) -> dict[str, Any]:
+    return asdict(cfg)
+
+
+def render(cfg: Config, rows: list[dict[str, Any]]) -> str:
+    head = "| variant | " + " | ".join(t for _, t, _ in COLUMNS) + " | findings holding |"
+    sep = "|---|" + "---:|" * len(COLUMNS) + "---|"
+    lines = [f"Sensitivity: {cfg.trials} trials x {cfg.hours:g} h per protocol per variant, seed {cfg.seed}; "
+             "means over trials. The last column lists the findings (1-6) that hold at the calibration's "
+             "tolerances.", "", head, sep]
+    for r in rows:
+        cells = [f"{r['measured'][k]:.{d}f}" for k, _, d in COLUMNS]
+        lines.append(f"| {r['variant']} | " + " | ".join(cells) + f" | {', '.join(r['holds']) or 'none'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict[str, Any]], path: Path) -> None:
+    plt = common.pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    labels = [r["variant"] for r in rows]
+    x = np.arange(len(rows))
+    for p, color in (("active", "tab:blue"), ("reversal", "tab:orange"), ("adaptive", "tab:green")):
+        axes[0].plot(x, [r["measured"][f"mass_{p}_g"] for r in rows], "o-", color=color, label=p)
+        axes[1].plot(x, [r["measured"][f"contact_{p}"] for r in rows], "o-", color=color, label=p)
+    axes[0].set_ylabel("excavated mass at the end (g)")
+    axes[1].set_ylabel("fraction of in-tunnel time in contact")
+    for ax in axes:
+        ax.set_xticks(x, labels, rotation=45, ha="right")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle("One parameter at a time, away from the defaults")
+    fig.tight_layout()
+    common.save_figure_atomic(fig, path)
+
+
+if __name__ == "__main__":
+    main(common.parse_config(Config, __doc__))
