@@ -31,7 +31,7 @@ import numpy as np
 
 from tunnel_marl.evaluate import EvalResult, evaluate
 from tunnel_marl.params import TunnelParams, make_params
-from tunnel_marl.policies import make_policy
+from tunnel_marl.policies import Adaptive, make_policy
 
 # (low, high, log scale) of each searched model parameter; the paper's fixed values
 # (L0 = 1 BL, 300 g per BL, T_r = 60 s, 3 robots, 3 h, alpha = 0.6, gamma = 0.9) are not searched.
@@ -194,7 +194,8 @@ def main(cfg: Config) -> dict[str, Any]:
         defaults = TunnelParams()
         start = {name: getattr(defaults, name) for name in MODEL_RANGES if name != "speed"}
         start["speed"] = defaults.speed_in
-        start.update(eta=0.2, xi=0.05)
+        adaptive = Adaptive()
+        start.update(eta=adaptive.eta, xi=adaptive.xi)
         study.enqueue_trial({k: float(min(max(v, MODEL_RANGES.get(k, POLICY_RANGES.get(k))[0]),
                                           MODEL_RANGES.get(k, POLICY_RANGES.get(k))[1]))
                              for k, v in start.items()})

@@ -385,7 +385,7 @@ def test_make_policy_names_and_kwargs():
     ("adaptive", {"xi": 2.0}, "xi"),
     ("adaptive", {"L0": 0.0}, "L0"),
     ("adaptive", {"pe_init": 1.5}, "pe_init"),
-    ("adaptive", {"pe_init": 0.01}, "pe_init"),
+    ("adaptive", {"pe_init": 0.001}, "pe_init"),   # below the floor max(xi, 0.01)
     ("lorenz", {"p_reverse": 1.01}, "p_reverse"),
 ])
 def test_bad_arguments_raise_value_error_naming_the_problem(name, kwargs, word):

@@ -298,28 +298,30 @@ class Adaptive:
     an estimate below L0 would otherwise give P_r > alpha and a spurious large dPe).
     The raw estimate L is kept and reported by :meth:`traces`.
 
-    Defaults for eta and xi (the paper does not give them; calibration may tune them):
+    Defaults for eta and xi (the paper does not give them): ``eta = 0.8`` and ``xi = 0.01``,
+    chosen by the calibration (``experiments/calibrate.py``, which searched eta in
+    [0.05, 1] and xi in [0.005, 0.2] together with the model's free parameters; results
+    in ``docs/calibration/``). Their roles:
 
-    * ``eta = 0.2``. eta sets how fast an unsuccessful robot retreats to rest in a long
-      tunnel, where dPe -> 1 (dPe = 0.44 at 3 BL, 0.64 at 5 BL, 0.81 at 10 BL). With
-      0.2 a robot loses 0.13-0.16 of P_e per failed trip once the tunnel is 5-10 BL, so
-      a run of about five net failures takes it from 1 to ~0.3 (mostly resting), while
-      in a short tunnel (< 3 BL, dPe < 0.44) one failure costs < 0.09 and the workload
-      stays equal, as the paper wants (§2.3). Much larger (> 0.5) and a single unlucky
-      collision sends a robot to rest; much smaller (< 0.05) and nothing changes
-      within a 3 h trial of ~50-60 trips per robot.
-    * ``xi = 0.05``. xi is how fast a rester returns: each 60 s rest adds xi. From the
-      floor, P(still resting after k rests) = prod_j (1 - j xi) falls to ~1/2 after
-      5 rests, so a sidelined robot re-tries after ~5 min, i.e. after one or two
-      round trips of the others in a 10 BL tunnel (~3 min each). That keeps resters
-      exploring (the paper's purpose for xi) without undoing eta's retreat; a rest at
-      P_e = 0.3 is followed by ~2.3 rests per entry, regaining ~0.12, about one
-      failure's loss at 5-10 BL.
+    * eta sets how fast an unsuccessful robot retreats to rest in a long tunnel, where
+      dPe -> 1 (dPe = 0.44 at 3 BL, 0.64 at 5 BL, 0.81 at 10 BL). With 0.8 one failed trip
+      in a 5 BL tunnel costs 0.5 of P_e, so a robot that keeps meeting the others soon
+      rests most of the time, while in a 2 BL tunnel a failure costs 0.2 and the workload
+      stays nearly equal, as the paper wants (§2.3). The optimizer settled on large eta:
+      109 of its 128 candidates had eta >= 0.5 (last-hour Gini of the Adaptive workload
+      up to 0.34); the 19 below 0.5 reached at most 0.22.
+    * xi is how fast a rester returns: each 60 s rest adds xi. From the floor, P_e rises
+      by 0.01 per rest, so a sidelined robot tries again after about 10-15 min on
+      average: it keeps exploring (the paper's purpose for xi, and its estimate of the
+      length stays fresh) without undoing eta's retreat.
+
+    The sensitivity of the findings to eta, xi and alpha is measured by
+    ``experiments/sensitivity.py`` (in the ``tunnel-marl reproduce`` report).
     """
 
     name = "adaptive"
 
-    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 0.2, xi: float = 0.05,
+    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 0.8, xi: float = 0.01,
                  L0: float = 1.0, pe_init: float = 1.0, pe_floor: float | None = None) -> None:
         self.alpha = _check_real("alpha", alpha, 0.0, 1.0)
         self.gamma = _check_real("gamma", gamma, 0.0, 1.0, low_open=True)
