@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import csv
 import inspect
 import io
@@ -83,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         _error(str(exc))
         return 2
+    except BrokenPipeError:   # the reader went away (e.g. `tunnel-marl info | head`): not an error
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # so the interpreter does not fail again at exit
+        return 0
     except OSError as exc:
         _error(f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else ""))
         return 1
