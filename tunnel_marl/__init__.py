@@ -1,7 +1,8 @@
 """tunnel-marl: robots excavating a narrow tunnel, as a multi-agent RL environment.
 
 The dynamics live in :mod:`tunnel_marl.core` (numpy only); :func:`parallel_env` and
-:func:`env` are PettingZoo adapters over it; :mod:`tunnel_marl.policies` holds the
+:func:`env` are PettingZoo adapters over it, :func:`vec_env` a Stable-Baselines3 one
+(imported lazily: it needs the ``train`` extra); :mod:`tunnel_marl.policies` holds the
 paper's controllers as batched policies.
 """
 
@@ -16,7 +17,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "TunnelParams", "make_params", "Action", "Decision", "Mode", "Outcome",
-    "OBS", "OBS_DIM", "OBS_FIELDS", "parallel_env", "env", "__version__",
+    "OBS", "OBS_DIM", "OBS_FIELDS", "parallel_env", "env", "vec_env", "__version__",
 ]
 
 
@@ -32,3 +33,14 @@ def env(**kwargs: Any):
     from .env import env as _env
 
     return _env(**kwargs)
+
+
+def vec_env(num_envs: int = 1, **kwargs: Any):
+    """Stable-Baselines3 VecEnv of ``num_envs`` tunnels x N robots (needs the ``train`` extra).
+
+    Keyword arguments are model parameters or the options ``params``, ``reward`` and
+    ``render_mode``; see :mod:`tunnel_marl.sb3_vec_env`.
+    """
+    from .sb3_vec_env import make_vec_env
+
+    return make_vec_env(num_envs=num_envs, **kwargs)

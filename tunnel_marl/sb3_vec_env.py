@@ -1,0 +1,242 @@
+"""Stable-Baselines3 adapter: B tunnels x N robots of :mod:`tunnel_marl.core` as one ``VecEnv``.
+
+Contract
+--------
+* Thin adapter: every rule of the model lives in :mod:`tunnel_marl.core`. Imports SB3 at
+  module level; :func:`tunnel_marl.vec_env` imports this module lazily.
+* Slots: the B*N robots are flattened, slot ``b * N + i`` is robot ``i`` of tunnel ``b``.
+  One policy acts for every slot (parameter sharing).
+* Spaces: ``observation_space`` is ``Box(OBS_DIM,)`` float32 with the bounds of
+  :func:`tunnel_marl.env.observation_bounds` (the ``"observation"`` part of the
+  PettingZoo env); ``action_space`` is ``Discrete(2)`` (:class:`tunnel_marl.spaces.Action`).
+* Stepping is event-driven: ``step`` applies the (B*N,) actions and advances every tunnel
+  until one of its robots must decide or its trial ends (:func:`core.step_until_decision`).
+* Rewards (B*N,) float32, grams deposited on the scale during the step: ``reward="team"``
+  gives each robot its tunnel's grams, ``"individual"`` the grams that robot dumped.
+* Auto-reset: when a tunnel's trial ends (:func:`core.truncated`) its N slots get
+  ``dones = True``, ``infos[slot]["terminal_observation"]`` (the robot's last observation)
+  and ``infos[slot]["TimeLimit.truncated"] = True`` (trials end by time only, so the
+  value must be bootstrapped); the tunnel is reset (:func:`core.reset_rows`) and the
+  returned observation is the fresh one.
+* ``action_masks()`` gives (B*N, 2) bool masks (``[True, True]`` while a decision is
+  pending, ``[True, False]`` otherwise), for sb3-contrib's ``MaskablePPO``.
+* Randomness: all tunnels share one ``np.random.Generator``. ``seed(s)`` stores ``s``;
+  the next ``reset()`` starts ``np.random.default_rng(s)`` and resets every tunnel. A
+  ``reset()`` without a stored seed continues the current generator (an unseeded one on
+  the first reset). With ``num_envs=1`` the generator is consumed exactly as by
+  :func:`tunnel_marl.parallel_env` (event-driven) after ``reset(seed=s)``, so both give
+  the same trajectory for the same actions.
+* Attributes are shared by all slots: ``get_attr`` returns the same value for each
+  requested slot, ``set_attr`` sets it for all slots (a subset raises ``ValueError``),
+  ``env_method`` calls the method once (``"action_masks"`` is split per slot).
+* Bad input raises ``ValueError`` naming the problem: ``num_envs`` not an integer >= 1,
+  an unknown parameter or option, actions of the wrong shape, non-integer or out of range.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import gymnasium
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
+
+from . import core
+from .env import RENDER_MODES, REWARD_MODES, observation_bounds
+from .params import PARAM_NAMES, TunnelParams, make_params
+from .render import render_ansi, render_rgb
+from .spaces import N_ACTIONS, OBS_DIM
+
+VEC_ENV_OPTIONS: tuple[str, ...] = ("num_envs", "params", "reward", "render_mode")
+"""Keyword arguments of :func:`make_vec_env` that are options rather than model parameters."""
+
+
+class TunnelVecEnv(VecEnv):
+    """B tunnels x N robots as B*N SB3 slots (contract: module docstring)."""
+
+    _PER_SLOT_METHODS = ("action_masks",)
+
+    def __init__(self, params: TunnelParams, num_envs: int = 1, *, reward: str = "team",
+                 render_mode: str | None = None) -> None:
+        if isinstance(num_envs, (bool, np.bool_)) or not isinstance(num_envs, (int, np.integer)) \
+                or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if not isinstance(params, TunnelParams):
+            raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
+        if reward not in REWARD_MODES:
+            raise ValueError(f"reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(
+                f"render_mode must be None or one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
+        self.params = params
+        self.num_tunnels = int(num_envs)
+        self.n_robots = params.n_robots
+        self.reward_mode = reward
+        self.render_mode = render_mode
+        low, high = observation_bounds()
+        super().__init__(
+            num_envs=self.num_tunnels * self.n_robots,
+            observation_space=gymnasium.spaces.Box(low, high, (OBS_DIM,), np.float32),
+            action_space=gymnasium.spaces.Discrete(N_ACTIONS),
+        )
+        self._seed: int | None = None
+        self._seed_pending = False
+        self._rng: np.random.Generator | None = None
+        self._state: core.TunnelState | None = None
+        self._actions: np.ndarray | None = None
+        self._obs: np.ndarray | None = None    # (B*N, OBS_DIM) float32, current observations
+        self._mask: np.ndarray | None = None   # (B*N, 2) bool, current action masks
+        fresh_obs, fresh_mask = core.observe(params, core.init_state(params, 1))
+        self._fresh_obs = fresh_obs[0]                 # (N, OBS_DIM), a just-reset tunnel
+        self._fresh_mask = fresh_mask[0].astype(bool)  # (N, 2)
+
+    # ---- state ------------------------------------------------------------
+    @property
+    def core_state(self) -> core.TunnelState:
+        """The underlying core state (B tunnels); read it, do not change it."""
+        if self._state is None:
+            raise RuntimeError("call reset() first")
+        return self._state
+
+    def _refresh_views(self) -> None:
+        obs, mask = core.observe(self.params, self._state)
+        self._obs = obs.reshape(self.num_envs, OBS_DIM)
+        self._mask = mask.reshape(self.num_envs, N_ACTIONS).astype(bool)
+
+    # ---- VecEnv API -------------------------------------------------------
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Store ``seed`` for the next ``reset()`` (None: an unseeded generator then)."""
+        bad = isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
+        if seed is not None and bad:
+            raise ValueError(f"seed must be None or an integer, got {seed!r}")
+        self._seed = None if seed is None else int(seed)
+        self._seed_pending = True
+        self._seeds = [self._seed] * self.num_envs
+        return list(self._seeds)
+
+    def reset(self) -> np.ndarray:
+        if self._seed_pending:
+            self._rng = np.random.default_rng(self._seed)
+            self._seed_pending = False
+        elif self._rng is None:
+            self._rng = np.random.default_rng()
+        self._reset_seeds()
+        self._reset_options()
+        self._state = core.init_state(self.params, self.num_tunnels)
+        self._actions = None
+        self._refresh_views()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._obs.copy()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions)
+        if a.shape != (self.num_envs,):
+            raise ValueError(
+                f"actions must have shape ({self.num_envs},) (num_envs * n_robots = "
+                f"{self.num_tunnels} * {self.n_robots}), got {a.shape}")
+        self._actions = core.check_actions(a.reshape(self.num_tunnels, self.n_robots),
+                                           (self.num_tunnels, self.n_robots))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("call step_async(actions) before step_wait()")
+        s, B, N = self._state, self.num_tunnels, self.n_robots
+        actions, self._actions = self._actions, None
+        before = s.deposited.copy()
+        core.step_until_decision(self.params, s, actions, self._rng)
+        gained = s.deposited - before  # (B, N) float64, g dumped by each robot this step
+        if self.reward_mode == "team":
+            rewards = np.repeat(gained.sum(axis=1), N).astype(np.float32)
+        else:
+            rewards = gained.reshape(B * N).astype(np.float32)
+
+        self._refresh_views()
+        done_tunnels = core.truncated(self.params, s)
+        dones = np.repeat(done_tunnels, N)
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        if done_tunnels.any():
+            done_slots = np.flatnonzero(dones)
+            terminal = self._obs[done_slots].copy()
+            for k, slot in enumerate(done_slots):
+                infos[slot]["terminal_observation"] = terminal[k]
+                infos[slot]["TimeLimit.truncated"] = True
+            core.reset_rows(self.params, s, done_tunnels)
+            obs3 = self._obs.reshape(B, N, OBS_DIM)
+            obs3[done_tunnels] = self._fresh_obs
+            mask3 = self._mask.reshape(B, N, N_ACTIONS)
+            mask3[done_tunnels] = self._fresh_mask
+        return self._obs.copy(), rewards, dones, infos
+
+    def action_masks(self) -> np.ndarray:
+        """(B*N, 2) bool: which actions are valid in each slot."""
+        if self._mask is None:
+            raise RuntimeError("call reset() before action_masks()")
+        return self._mask.copy()
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def _slot_indices(self, indices: VecEnvIndices) -> list[int]:
+        idx = self._get_indices(indices)
+        out = [int(i) for i in (idx if isinstance(idx, Iterable) else [idx])]
+        bad = [i for i in out if not 0 <= i < self.num_envs]
+        if bad:
+            raise ValueError(f"slot indices must be in [0, {self.num_envs}), got {bad}")
+        return out
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        value = getattr(self, attr_name)
+        return [value] * len(self._slot_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        if sorted(set(self._slot_indices(indices))) != list(range(self.num_envs)):
+            raise ValueError(f"attributes are shared by all slots; cannot set {attr_name!r} on a subset")
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
+        slots = self._slot_indices(indices)
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        if method_name in self._PER_SLOT_METHODS:
+            return [result[i] for i in slots]
+        return [result] * len(slots)
+
+    def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper],
+                       indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * len(self._slot_indices(indices))
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """One image per tunnel (not per slot), drawn by :func:`tunnel_marl.render.render_rgb`."""
+        if self._state is None:
+            raise RuntimeError("call reset() before rendering")
+        if self.render_mode != "rgb_array":
+            return [None] * self.num_tunnels
+        return [render_rgb(self.params, self._state, b) for b in range(self.num_tunnels)]
+
+    def render(self, mode: str | None = None) -> np.ndarray | str | None:
+        if (mode or self.render_mode) == "ansi" and self.render_mode == "ansi":
+            if self._state is None:
+                raise RuntimeError("call reset() before rendering")
+            return "\n".join(render_ansi(self.params, self._state, b) for b in range(self.num_tunnels))
+        return super().render(mode)
+
+
+def make_vec_env(num_envs: int = 1, *, params: TunnelParams | None = None, reward: str = "team",
+                 render_mode: str | None = None, **overrides: Any) -> TunnelVecEnv:
+    """``num_envs`` tunnels as a :class:`TunnelVecEnv` of ``num_envs * n_robots`` slots.
+
+    Keyword arguments: any :class:`TunnelParams` field, ``params`` (a base the overrides
+    apply to), and the options ``reward`` and ``render_mode``.
+    """
+    unknown = sorted(set(overrides) - set(PARAM_NAMES))
+    if unknown:
+        raise ValueError(
+            f"unknown argument(s) {', '.join(unknown)}; allowed: options {', '.join(VEC_ENV_OPTIONS)} "
+            f"and model parameters {', '.join(PARAM_NAMES)}")
+    if params is not None and not isinstance(params, TunnelParams):
+        raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
+    return TunnelVecEnv(make_params(params, **overrides), num_envs, reward=reward, render_mode=render_mode)
