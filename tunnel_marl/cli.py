@@ -1,4 +1,4 @@
-"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info`` and ``bench``.
+"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench`` and ``train``.
 
 Contract
 --------
@@ -21,6 +21,9 @@ Contract
   :mod:`tunnel_marl.params`), the observation layout, the actions at each decision
   point and the robot modes.
 * ``bench`` prints the throughput measured by :func:`tunnel_marl.bench.run_bench`.
+* ``train`` loads a recipe file from the checkout's ``baselines/`` directory (not an
+  installed package) and runs its ``main(Config(...))``; an unknown recipe, a missing
+  ``baselines/`` or missing training dependencies (the ``train`` extra) return 2.
 """
 
 from __future__ import annotations
@@ -163,6 +166,22 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seconds", type=float, default=None, metavar="S",
                        help="wall seconds per measurement (default 1.5, or 0.05 with --quick)")
     bench.set_defaults(func=cmd_bench)
+
+    train = sub.add_parser(
+        "train", help="train a learned controller with a recipe from baselines/ (needs the train extra)",
+        description="Train a shared policy with a recipe from the checkout's baselines/ directory "
+        f"({', '.join(TRAIN_RECIPES)}); writes DIR/model.zip, DIR/config.json and DIR/checkpoints/, "
+        "and resumes from the latest checkpoint in DIR.")
+    train.add_argument("--recipe", required=True, metavar="NAME",
+                       help=f"training recipe: {', '.join(TRAIN_RECIPES)}")
+    train.add_argument("--timesteps", type=int, required=True, metavar="N",
+                       help="total timesteps (slot-steps over all tunnels x robots)")
+    train.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
+    train.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the run (default 0)")
+    train.add_argument("--robots", type=int, default=None, metavar="N", help="robots per tunnel (n_robots)")
+    train.add_argument("--quick", action="store_true", help="the recipe's tiny smoke configuration")
+    train.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    train.set_defaults(func=cmd_train)
     return parser
 
 
@@ -489,6 +508,68 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
         print(json.dumps(records, indent=1))
     else:
         print(format_table(records))
+    return 0
+
+
+# ---------------------------------------------------------------------------
+# train
+# ---------------------------------------------------------------------------
+TRAIN_RECIPES: tuple[str, ...] = ("maskable_ppo",)
+"""Recipes of ``train``: files ``baselines/<name>.py`` of the source checkout."""
+
+
+def baselines_dir() -> Path:
+    """The checkout's ``baselines/`` directory (next to the package; not installed)."""
+    import tunnel_marl
+
+    return Path(tunnel_marl.__file__).resolve().parent.parent / "baselines"
+
+
+def load_recipe(name: str) -> Any:
+    """Import ``baselines/<name>.py`` as a module (ValueError if unknown or absent)."""
+    import importlib.util
+
+    if name not in TRAIN_RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; recipes: {', '.join(TRAIN_RECIPES)}")
+    path = baselines_dir() / f"{name}.py"
+    if not path.is_file():
+        raise ValueError(f"recipe file {path} not found: training recipes live in the source "
+                         "checkout's baselines/ directory (install from a checkout with pip install -e .)")
+    spec = importlib.util.spec_from_file_location(f"tunnel_marl_recipe_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    sys.modules[spec.name] = module   # dataclasses look their module up while the file executes
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(spec.name, None)
+        raise
+    return module
+
+
+def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
+    if args.timesteps < 1:
+        raise ValueError(f"--timesteps must be >= 1, got {args.timesteps}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.robots is not None and args.robots < 1:
+        raise ValueError(f"--robots must be >= 1, got {args.robots}")
+    recipe = load_recipe(args.recipe)
+    try:
+        import sb3_contrib  # noqa: F401
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise ValueError(f"training needs torch, stable-baselines3 and sb3-contrib ({exc.name} is "
+                         "missing): pip install -e '.[train]'") from exc
+    kw: dict[str, Any] = {"timesteps": args.timesteps, "out": args.out, "seed": args.seed}
+    if args.robots is not None:
+        kw["n_robots"] = args.robots
+    if args.no_progress:
+        kw["progress"] = False
+    cfg = recipe.Config.quick(**kw) if args.quick else recipe.Config(**kw)
+    path = recipe.main(cfg)
+    print(f"wrote {path}")
     return 0
 
 
