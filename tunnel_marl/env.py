@@ -110,6 +110,38 @@ def state_bounds(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
+def build_params(params: TunnelParams | None, overrides: dict[str, Any], options: str) -> TunnelParams:
+    """Model parameters of an adapter: ``params`` (or the defaults) with ``overrides`` applied.
+
+    ``options`` names the adapter's own keyword options for the error on an unknown name.
+    """
+    unknown = sorted(set(overrides) - set(PARAM_NAMES))
+    if unknown:
+        raise ValueError(
+            f"unknown argument(s) {', '.join(unknown)}; allowed: {options} "
+            f"and model parameters {', '.join(PARAM_NAMES)}")
+    if params is not None and not isinstance(params, TunnelParams):
+        raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
+    return make_params(params, **overrides)
+
+
+def check_reward_and_render(reward: str, render_mode: str | None) -> None:
+    """ValueError unless ``reward`` is a reward mode and ``render_mode`` None or a render mode."""
+    if reward not in REWARD_MODES:
+        raise ValueError(f"reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(
+            f"render_mode must be None or one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
+
+
+def step_rewards(gained: np.ndarray, reward: str) -> np.ndarray:
+    """Rewards from ``gained`` (B, N) float64, grams each robot dumped this step: with
+    ``reward="team"`` every robot gets its tunnel's total, with ``"individual"`` its own."""
+    if reward == "team":
+        return np.repeat(gained.sum(axis=1, keepdims=True), gained.shape[1], axis=1)
+    return gained
+
+
 def _as_action(agent: str, value: Any) -> int:
     """One agent's action as an int in {0, 1}; ValueError naming the agent otherwise."""
     allowed = ", ".join(f"{int(a)} ({a.name})" for a in Action)
@@ -134,23 +166,12 @@ class TunnelParallelEnv(ParallelEnv):
     def __init__(self, *, params: TunnelParams | None = None, event_driven: bool = True,
                  reward: str = "team", render_mode: str | None = None,
                  max_cycles: int | None = None, **overrides: Any) -> None:
-        unknown = sorted(set(overrides) - set(PARAM_NAMES))
-        if unknown:
-            raise ValueError(
-                f"unknown argument(s) {', '.join(unknown)}; allowed: env options "
-                f"{', '.join(ENV_OPTIONS)} and model parameters {', '.join(PARAM_NAMES)}")
-        if params is not None and not isinstance(params, TunnelParams):
-            raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
+        self.params: TunnelParams = build_params(params, overrides, f"env options {', '.join(ENV_OPTIONS)}")
         if not isinstance(event_driven, (bool, np.bool_)):
             raise ValueError(f"event_driven must be True or False, got {event_driven!r}")
-        if reward not in REWARD_MODES:
-            raise ValueError(f"reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(
-                f"render_mode must be None or one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
+        check_reward_and_render(reward, render_mode)
         self._check_max_cycles(max_cycles)
 
-        self.params: TunnelParams = make_params(params, **overrides)
         self.event_driven = bool(event_driven)
         self.reward_mode = reward
         self.render_mode = render_mode
@@ -225,7 +246,7 @@ class TunnelParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over (all agents truncated); call reset() before step()")
         a = self._action_array(actions)
         s = self._state
-        before = s.deposited[0].copy()
+        before = s.deposited.copy()
         if self.event_driven:
             self._ticks = int(core.step_until_decision(self.params, s, a, self._rng)[0])
         else:
@@ -233,12 +254,8 @@ class TunnelParallelEnv(ParallelEnv):
             self._ticks = 1
         self._steps += 1
 
-        gained = s.deposited[0] - before  # (N,) float64, g dumped by each robot this step
-        team = float(gained.sum())
-        if self.reward_mode == "team":
-            rewards = {agent: team for agent in self.agents}
-        else:
-            rewards = {agent: float(gained[self._index[agent]]) for agent in self.agents}
+        gained = step_rewards(s.deposited - before, self.reward_mode)[0]  # (N,) g this step
+        rewards = {agent: float(gained[self._index[agent]]) for agent in self.agents}
         self._check_max_cycles(self.max_cycles)
         done = bool(core.truncated(self.params, s)[0])
         done |= self.max_cycles is not None and self._steps >= self.max_cycles

@@ -44,8 +44,8 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
 from . import core
-from .env import RENDER_MODES, REWARD_MODES, observation_bounds
-from .params import PARAM_NAMES, TunnelParams, make_params
+from .env import build_params, check_reward_and_render, observation_bounds, step_rewards
+from .params import TunnelParams
 from .render import render_ansi, render_rgb
 from .spaces import N_ACTIONS, OBS_DIM
 
@@ -65,11 +65,7 @@ class TunnelVecEnv(VecEnv):
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if not isinstance(params, TunnelParams):
             raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
-        if reward not in REWARD_MODES:
-            raise ValueError(f"reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(
-                f"render_mode must be None or one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
+        check_reward_and_render(reward, render_mode)
         self.params = params
         self.num_tunnels = int(num_envs)
         self.n_robots = params.n_robots
@@ -148,11 +144,7 @@ class TunnelVecEnv(VecEnv):
         actions, self._actions = self._actions, None
         before = s.deposited.copy()
         core.step_until_decision(self.params, s, actions, self._rng)
-        gained = s.deposited - before  # (B, N) float64, g dumped by each robot this step
-        if self.reward_mode == "team":
-            rewards = np.repeat(gained.sum(axis=1), N).astype(np.float32)
-        else:
-            rewards = gained.reshape(B * N).astype(np.float32)
+        rewards = step_rewards(s.deposited - before, self.reward_mode).reshape(B * N).astype(np.float32)
 
         self._refresh_views()
         done_tunnels = core.truncated(self.params, s)
@@ -232,11 +224,5 @@ def make_vec_env(num_envs: int = 1, *, params: TunnelParams | None = None, rewar
     Keyword arguments: any :class:`TunnelParams` field, ``params`` (a base the overrides
     apply to), and the options ``reward`` and ``render_mode``.
     """
-    unknown = sorted(set(overrides) - set(PARAM_NAMES))
-    if unknown:
-        raise ValueError(
-            f"unknown argument(s) {', '.join(unknown)}; allowed: options {', '.join(VEC_ENV_OPTIONS)} "
-            f"and model parameters {', '.join(PARAM_NAMES)}")
-    if params is not None and not isinstance(params, TunnelParams):
-        raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
-    return TunnelVecEnv(make_params(params, **overrides), num_envs, reward=reward, render_mode=render_mode)
+    model = build_params(params, overrides, f"options {', '.join(VEC_ENV_OPTIONS)}")
+    return TunnelVecEnv(model, num_envs, reward=reward, render_mode=render_mode)
