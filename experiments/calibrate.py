@@ -18,10 +18,7 @@ candidate so an interrupted run loses nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,9 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import EvalResult, evaluate
+from tunnel_marl.evaluate import EvalResult
+from tunnel_marl.experiments import common
 from tunnel_marl.params import TunnelParams, make_params
-from tunnel_marl.policies import Adaptive, make_policy
+from tunnel_marl.policies import Adaptive
 
 # (low, high, log scale) of each searched model parameter; the paper's fixed values
 # (L0 = 1 BL, 300 g per BL, T_r = 60 s, 3 robots, 3 h, alpha = 0.6, gamma = 0.9) are not searched.
@@ -91,16 +89,6 @@ def split(values: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]
     return model, policy
 
 
-def run_protocols(params: TunnelParams, adaptive_kwargs: dict[str, float], trials: int,
-                  seed: int) -> dict[str, EvalResult]:
-    """Active, Reversal and Adaptive on the same seeds."""
-    out = {}
-    for name in PROTOCOLS:
-        policy = make_policy(name, **(adaptive_kwargs if name == "adaptive" else {}))
-        out[name] = evaluate(policy, params, num_trials=trials, seed=seed, record_every=300.0)
-    return out
-
-
 def finding_losses(results: dict[str, EvalResult]) -> tuple[dict[str, float], dict[str, float]]:
     """Per-finding losses (0 when the finding holds at the stated tolerance) and the measured values."""
     from tunnel_marl.experiments import findings as F
@@ -151,19 +139,12 @@ def score(losses: dict[str, float]) -> float:
     return float(sum(WEIGHTS[k] * v * v for k, v in losses.items()))
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-    os.replace(tmp, path)
-
-
 def main(cfg: Config) -> dict[str, Any]:
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
     duration = cfg.hours * 3600.0
     records: list[dict[str, Any]] = []
     report: dict[str, Any] = {"config": asdict(cfg), "model_ranges": MODEL_RANGES,
@@ -176,7 +157,8 @@ def main(cfg: Config) -> dict[str, Any]:
                   for name, (lo, hi, log) in {**MODEL_RANGES, **POLICY_RANGES}.items()}
         model, policy = split(values)
         params = make_params(trial_duration=duration, **model)
-        results = run_protocols(params, policy, cfg.trials, cfg.seed)
+        results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=policy,
+                                            record_every=300.0, progress=False)
         losses, measured = finding_losses(results)
         s = score(losses)
         records.append({"number": trial.number, "score": s, "losses": losses, "measured": measured,
@@ -184,7 +166,7 @@ def main(cfg: Config) -> dict[str, Any]:
         best = min(records, key=lambda r: r["score"])
         report["best"] = best
         report["elapsed_s"] = time.time() - started
-        write_json_atomic(out / "calibration.json", report)
+        common.write_json_atomic(out / "calibration.json", report)
         return s
 
     sampler = optuna.samplers.TPESampler(seed=cfg.seed, n_startup_trials=min(16, cfg.candidates))
