@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow bench lint clean
+.PHONY: demo test test-slow bench bench-train lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,9 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/tunnel-marl bench
+
+bench-train: $(STAMP)
+	$(VENV)/bin/tunnel-marl bench --training
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check tunnel_marl tests baselines experiments

@@ -1,151 +1,536 @@
-"""Training recipe (baselines/maskable_ppo.py), resume, SB3Policy / load_policy and ``tunnel-marl train``."""
+"""Training recipes (baselines/{maskable_ppo,ppo,recurrent_ppo}.py) over tunnel_marl.training, resume,
+the training curve, SB3Policy / load_policy (deterministic, stochastic, recurrent), ``tunnel-marl train``."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
+import subprocess
+import sys
+import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 pytest.importorskip("sb3_contrib")
 
-from tunnel_marl import cli  # noqa: E402
+from tunnel_marl import cli, core, training  # noqa: E402
 from tunnel_marl.evaluate import evaluate  # noqa: E402
-from tunnel_marl.learned import SB3Policy, load_policy  # noqa: E402
+from tunnel_marl.learned import SB3Policy, SB3PolicyState, load_policy, saved_algorithm  # noqa: E402
 from tunnel_marl.params import TunnelParams  # noqa: E402
 from tunnel_marl.spaces import OBS, OBS_DIM, Action  # noqa: E402
 
-recipe = cli.load_recipe("maskable_ppo")
+RECIPES = ("maskable_ppo", "ppo", "recurrent_ppo")
+CLASSES = {"maskable_ppo": "MaskablePPO", "ppo": "PPO", "recurrent_ppo": "RecurrentPPO"}
 FIRST, SECOND = 200, 500
+EVAL_PARAMS = TunnelParams(trial_duration=600)
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    out = tmp_path_factory.mktemp("mppo")
+def _recorder() -> Any:
+    """An SB3 callback keeping, per rollout, the VecMonitor episode returns of the slots that finished."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Recorder(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.rollouts: list[dict[str, Any]] = []
+            self.pending: list[list[float]] = []   # per finished tunnel: its slots' returns
+
+        def _on_step(self) -> bool:
+            dones, infos = self.locals["dones"], self.locals["infos"]
+            n = self.training_env.unwrapped.n_robots
+            by_tunnel: dict[int, list[float]] = {}
+            for slot in np.flatnonzero(dones):
+                by_tunnel.setdefault(int(slot) // n, []).append(float(infos[slot]["episode"]["r"]))
+            self.pending.extend(by_tunnel.values())
+            return True
+
+        def _on_rollout_end(self) -> None:
+            self.rollouts.append({"timesteps": int(self.num_timesteps), "tunnels": self.pending})
+            self.pending = []
+
+    return Recorder()
+
+
+def _quick_run(name: str, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A quick run of one recipe through its ``main`` (FIRST timesteps), then resumed to SECOND."""
+    recipe = cli.load_recipe(name)
+    out = tmp_path_factory.mktemp(name)
     cfg = recipe.Config.quick(timesteps=FIRST, out=str(out), seed=3)
-    path = recipe.main(cfg)
+    rec = _recorder()
+    with pytest.MonkeyPatch.context() as mp:   # main() -> train(cfg, ALGO) with the recorder added
+        mp.setattr(recipe, "train", lambda c, algo: training.train(c, algo, callbacks=[rec]))
+        path = recipe.main(cfg)
     first = json.loads((out / "config.json").read_text())
+    first_curve = training.read_curve(out / "curve.csv")
     ckpt = recipe.latest_checkpoint(out / "checkpoints")
     resumed_path = recipe.main(recipe.Config.quick(timesteps=SECOND, out=str(out), seed=3))
     second = json.loads((out / "config.json").read_text())
-    return {"out": out, "cfg": cfg, "path": path, "first": first, "ckpt": ckpt,
-            "resumed_path": resumed_path, "second": second}
+    return {"name": name, "recipe": recipe, "out": out, "cfg": cfg, "path": path, "first": first,
+            "first_curve": first_curve, "ckpt": ckpt, "recorded": rec.rollouts, "resumed_path": resumed_path,
+            "second": second, "curve": training.read_curve(out / "curve.csv")}
 
 
-def test_recipe_writes_model_config_and_checkpoint(trained: dict) -> None:
-    out, first = trained["out"], trained["first"]
-    assert Path(trained["path"]) == out / "model.zip"
-    assert (out / "model.zip").stat().st_size > 0
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """``runs(name)``: the quick run of recipe ``name``, made once per module."""
+    cache: dict[str, dict] = {}
+
+    def get(name: str) -> dict:
+        if name not in cache:
+            cache[name] = _quick_run(name, tmp_path_factory)
+        return cache[name]
+
+    return get
+
+
+@pytest.fixture(params=RECIPES)
+def run(request: pytest.FixtureRequest, runs: Any) -> dict:
+    return runs(request.param)
+
+
+# ---------------------------------------------------------------------------
+# the recipes end to end
+# ---------------------------------------------------------------------------
+def test_recipe_writes_model_config_curve_and_checkpoint(run: dict) -> None:
+    out, first, cfg = run["out"], run["first"], run["cfg"]
+    assert Path(run["path"]) == out / "model.zip"
+    assert first["recipe"] == run["name"] and first["algorithm"] == CLASSES[run["name"]]
     assert first["config"]["timesteps"] == FIRST and first["seed"] == 3
     assert first["params"]["n_robots"] == 3 and first["params"]["trial_duration"] == 600.0
     assert first["resumed_from"] is None and first["start_timesteps"] == 0
-    assert FIRST <= first["num_timesteps"] < FIRST + trained["cfg"].n_steps * 2 * 3
-    assert trained["ckpt"] is not None and trained["ckpt"].name.endswith("_steps.zip")
-    assert not list(out.glob(".model.tmp-*")), "temporary model file left behind"
+    assert FIRST <= first["num_timesteps"] < FIRST + cfg.rollout_size
+    assert math.isfinite(first["wall_time_s"]) and first["wall_time_s"] > 0
+    assert run["ckpt"] is not None and run["ckpt"].name.endswith("_steps.zip")
+    assert not list(out.glob(".*tmp-*")), "temporary file left behind"
+    with (out / "curve.csv").open() as fh:
+        assert next(csv.reader(fh)) == list(training.CURVE_COLUMNS)
+    assert (out / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_resume_continues_timestep_count(trained: dict) -> None:
-    first, second, cfg = trained["first"], trained["second"], trained["cfg"]
-    rollout = cfg.n_steps * cfg.num_envs * cfg.n_robots
+def test_curve_rows_are_the_monitored_episode_returns(run: dict) -> None:
+    rows, recorded = run["first_curve"], run["recorded"]
+    expected = [r for r in recorded if r["tunnels"]]
+    assert rows and len(rows) == len(expected), "one row per rollout in which a trial finished"
+    for row, rec in zip(rows, expected, strict=True):
+        tunnels = rec["tunnels"]
+        # team reward: every slot of a finished tunnel has the same return, its excavated mass
+        assert all(len(t) == 3 and max(t) == min(t) for t in tunnels)
+        masses = np.array([t[0] for t in tunnels])
+        assert row["timesteps"] == rec["timesteps"] and row["episodes"] == len(tunnels)
+        assert row["mass_g_mean"] == pytest.approx(masses.mean(), rel=1e-9)
+        assert row["mass_g_std"] == pytest.approx(masses.std(), rel=1e-9, abs=1e-9)
+        assert math.isfinite(row["mass_g_mean"]) and row["mass_g_mean"] > 0
+    assert all(b["wall_s"] >= a["wall_s"] for a, b in zip(rows, rows[1:], strict=False))
+
+
+def test_resume_continues_timesteps_and_keeps_curve_rows(run: dict) -> None:
+    first, second, cfg = run["first"], run["second"], run["cfg"]
     before = second["start_timesteps"]
-    assert second["resumed_from"] == str(trained["ckpt"])
+    assert second["resumed_from"] == str(run["ckpt"])
     assert before == first["num_timesteps"]
     after = second["num_timesteps"]
-    assert after > before
-    new_steps = SECOND - before
-    assert before + new_steps <= after < before + new_steps + rollout
-    model = load_policy(trained["resumed_path"]).model
-    assert model.num_timesteps == after
+    assert SECOND <= after < SECOND + cfg.rollout_size
+    assert load_policy(run["resumed_path"]).model.num_timesteps == after
+    kept = [r for r in run["first_curve"] if r["timesteps"] <= before]
+    curve = run["curve"]
+    assert kept and curve[:len(kept)] == kept
+    new = curve[len(kept):]
+    assert new and all(r["timesteps"] > before for r in new)
+    assert [r["timesteps"] for r in curve] == sorted({r["timesteps"] for r in curve})
+    assert all(r["mass_g_mean"] > 0 and math.isfinite(r["mass_g_std"]) for r in curve)
+    assert second["curve_rows"] == len(curve)
 
 
-def test_load_policy_evaluates(trained: dict) -> None:
-    policy = load_policy(trained["path"])
-    assert isinstance(policy, SB3Policy) and policy.maskable
+def test_saved_model_loads_as_its_own_class_and_evaluates(run: dict) -> None:
+    assert saved_algorithm(run["path"]) == run["name"]
+    policy = load_policy(run["path"])
+    assert type(policy.model).__name__ == CLASSES[run["name"]] and policy.algo == run["name"]
+    assert policy.maskable == (run["name"] == "maskable_ppo")
+    assert policy.recurrent == (run["name"] == "recurrent_ppo")
     assert policy.name == "learned:model"
-    result = evaluate(policy, TunnelParams(trial_duration=1800), num_trials=2, seed=0)
+    result = evaluate(policy, EVAL_PARAMS, num_trials=2, seed=1)
     assert result.mass_g.shape == (2,)
     assert np.all(np.isfinite(result.mass_g)) and np.all(result.mass_g >= 0)
+    again = evaluate(load_policy(run["path"]), EVAL_PARAMS, num_trials=2, seed=1)
+    np.testing.assert_array_equal(result.mass_g, again.mass_g)
 
 
-class _AlwaysYield:
-    """Stands in for an SB3 model: predicts YIELD for every slot."""
+def test_deterministic_actions_match_sb3_predict(run: dict) -> None:
+    policy = load_policy(run["path"])
+    model = policy.model
+    venv = training.make_env(run["cfg"])
+    venv.seed(0)
+    obs = venv.reset()
+    mask = venv.env_method("action_masks")
+    mask = np.stack(mask)
+    B, N = run["cfg"].num_envs, run["cfg"].n_robots
+    ours, _ = policy.act(obs.reshape(B, N, OBS_DIM), mask.reshape(B, N, 2), policy.initial_state(B, N, 0))
+    if policy.maskable:
+        theirs, _ = model.predict(obs, deterministic=True, action_masks=mask)
+    elif policy.recurrent:
+        theirs, _ = model.predict(obs, state=None, episode_start=np.ones(B * N, bool), deterministic=True)
+    else:
+        theirs, _ = model.predict(obs, deterministic=True)
+    expected = np.where(mask[:, 1], theirs, int(Action.GO)).reshape(B, N)
+    np.testing.assert_array_equal(ours, expected)
 
-    def predict(self, obs: np.ndarray, deterministic: bool = True, action_masks=None):
+
+@pytest.mark.parametrize("name", RECIPES)
+def test_cli_train_quick(name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    code = cli.main(["train", "--recipe", name, "--timesteps", "100", "--out", str(out),
+                     "--seed", "1", "--robots", "2", "--quick", "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["recipe"] == name and cfg["params"]["n_robots"] == 2 and cfg["seed"] == 1
+    assert math.isfinite(cfg["wall_time_s"]) and (out / "model.zip").is_file()
+    assert str(out / "model.zip") in capsys.readouterr().out
+    policy = load_policy(out / "model.zip")
+    assert type(policy.model).__name__ == CLASSES[name]
+    result = evaluate(policy, TunnelParams(trial_duration=600, n_robots=2), num_trials=2, seed=1)
+    assert np.all(np.isfinite(result.mass_g))
+
+
+def test_resume_with_another_algorithm_raises(run: dict, tmp_path: Path) -> None:
+    other = "ppo" if run["name"] != "ppo" else "maskable_ppo"
+    recipe = cli.load_recipe(other)
+    with pytest.raises(ValueError, match=f"trained with {run['name']}"):
+        recipe.main(recipe.Config.quick(timesteps=SECOND + 500, out=str(run["out"])))
+
+
+# ---------------------------------------------------------------------------
+# the driver's pieces
+# ---------------------------------------------------------------------------
+def test_env_scales_rewards_and_passes_masks_to_maskable_ppo() -> None:
+    from sb3_contrib.common.maskable.utils import get_action_masks, is_masking_supported
+
+    import tunnel_marl
+
+    cfg = training.RecipeConfig.quick()
+    venv = training.make_env(cfg)
+    base = tunnel_marl.vec_env(num_envs=cfg.num_envs, trial_duration=600.0)
+    assert isinstance(venv, training.ScaleReward)
+    assert is_masking_supported(venv)
+    venv.seed(5)
+    base.seed(5)
+    np.testing.assert_array_equal(venv.reset(), base.reset())
+    rng = np.random.default_rng(0)
+    total = 0.0
+    for _ in range(40):
+        masks = get_action_masks(venv)
+        np.testing.assert_array_equal(masks, base.action_masks())
+        actions = (rng.random(venv.num_envs) < 0.3) & masks[:, 1]
+        _, r_scaled, _, _ = venv.step(actions.astype(int))
+        _, r_grams, _, _ = base.step(actions.astype(int))
+        np.testing.assert_allclose(r_scaled, r_grams * training.REWARD_SCALE, rtol=1e-6)
+        total += float(r_grams.sum())
+    assert total > 0
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"timesteps": 0}, "timesteps"),
+    ({"batch_size": 50}, "batch_size=50 must divide"),
+    ({"batch_size": 1}, "batch_size"),
+    ({"batch_size": 1000}, "must divide"),
+    ({"gamma": 1.5}, "gamma"),
+    ({"learning_rate": 0.0}, "learning_rate"),
+    ({"net_arch": (16, 0)}, "net_arch"),
+    ({"reward": "solo"}, "reward"),
+    ({"seed": -1}, "seed"),
+    ({"num_envs": 0}, "num_envs"),
+    ({"param_overrides": {"no_such_param": 1}}, "no_such_param"),
+])
+def test_bad_config_raises_before_writing(change: dict, match: str, tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    cfg = training.RecipeConfig.quick(out=str(out), **change)
+    with pytest.raises(ValueError, match=match):
+        training.train(cfg, "ppo")
+    assert not out.exists()
+
+
+def test_unknown_algorithm_and_recurrent_settings_raise(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown algorithm 'a2c'"):
+        training.train(training.RecipeConfig.quick(out=str(tmp_path / "a")), "a2c")
+    rppo = cli.load_recipe("recurrent_ppo")
+    for bad, match in (({"shared_lstm": True}, "exclude each other"),
+                       ({"lstm_hidden_size": 0}, "lstm_hidden")):
+        with pytest.raises(ValueError, match=match):
+            rppo.main(rppo.Config.quick(out=str(tmp_path / "r"), **bad))
+    assert not (tmp_path / "r").exists()
+
+
+def test_recipe_defaults_and_quick() -> None:
+    mppo, ppo, rppo = (cli.load_recipe(n) for n in RECIPES)
+    d = mppo.Config()
+    assert (d.num_envs, d.n_steps, d.batch_size, d.n_epochs, d.ent_coef) == (16, 64, 512, 10, 0.01)
+    assert ppo.Config().n_steps == d.n_steps and ppo.Config().out == "runs/ppo"
+    r = rppo.Config()
+    assert (r.n_steps, r.batch_size, r.lstm_hidden_size, r.net_arch) == (128, 1024, 64, (64,))
+    assert r.policy_kwargs()["lstm_hidden_size"] == 64
+    for n_robots in (1, 2, 3, 5, 7):   # the default batch sizes divide the rollout for any team size
+        for cls in (mppo.Config, ppo.Config, rppo.Config):
+            cls(n_robots=n_robots).validate()
+            cls.quick(n_robots=n_robots).validate()
+    q = rppo.Config.quick()
+    assert q.timesteps == 300 and q.lstm_hidden_size == 8 and q.param_overrides == {"trial_duration": 600.0}
+    assert rppo.Config.quick().param_overrides is not q.param_overrides
+
+
+def test_parse_args_builds_flags_from_the_config(capsys: pytest.CaptureFixture[str]) -> None:
+    rppo = cli.load_recipe("recurrent_ppo")
+    cfg = rppo.parse_args(["--timesteps", "5", "--net-arch", "8,8", "--no-tensorboard", "--robots", "2",
+                           "--param", "trial_duration=900", "--lstm-hidden-size", "4", "--learning-rate",
+                           "1e-3", "--out", "x"])
+    assert isinstance(cfg, rppo.Config)
+    assert (cfg.timesteps, cfg.net_arch, cfg.tensorboard, cfg.n_robots) == (5, (8, 8), False, 2)
+    assert cfg.param_overrides == {"trial_duration": 900.0} and cfg.lstm_hidden_size == 4
+    assert cfg.learning_rate == 1e-3 and cfg.out == "x" and cfg.n_steps == 128
+    quick = rppo.parse_args(["--quick", "--seed", "4"])
+    assert quick.timesteps == 300 and quick.seed == 4
+    with pytest.raises(SystemExit):
+        rppo.parse_args(["--help"])
+    helptext = capsys.readouterr().out
+    assert "BPTT window" in helptext and "--no-shared-lstm" in helptext and "--param NAME=VALUE" in helptext
+    with pytest.raises(SystemExit):
+        rppo.parse_args(["--net-arch", "a,b"])
+
+
+def test_plot_curve_without_rows_and_bad_curve(tmp_path: Path) -> None:
+    (tmp_path / "curve.csv").write_text(",".join(training.CURVE_COLUMNS) + "\n")
+    png = training.plot_curve(tmp_path)
+    assert png == tmp_path / "curve.png" and png.read_bytes()[:4] == b"\x89PNG"
+    (tmp_path / "curve.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="not a training curve"):
+        training.read_curve(tmp_path / "curve.csv")
+
+
+def test_training_module_imports_without_the_train_extra(tmp_path: Path) -> None:
+    code = (
+        "import sys\n"
+        "for m in ('torch', 'stable_baselines3', 'sb3_contrib'): sys.modules[m] = None\n"
+        "import tunnel_marl.training as t, tunnel_marl.learned as l\n"
+        "t.RecipeConfig.quick().validate()\n"
+        "try:\n"
+        f"    t.train(t.RecipeConfig.quick(out={str(tmp_path / 'o')!r}), 'ppo')\n"
+        "except ImportError as e:\n"
+        "    print('IMPORT-ERROR', e)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "IMPORT-ERROR" in res.stdout and "pip install" in res.stdout
+
+
+# ---------------------------------------------------------------------------
+# SB3Policy: masks, stochastic sampling, recurrent state
+# ---------------------------------------------------------------------------
+class _FixedProbs(SB3Policy):
+    """An SB3Policy whose model always gives the probabilities ``p`` (no SB3 model behind it)."""
+
+    def __init__(self, p: list[float], deterministic: bool = True) -> None:
+        super().__init__(None, name="fixed", deterministic=deterministic)
+        self.p = np.asarray(p, float)
+
+    def action_probs(self, obs, action_mask, lstm=None, episode_start=None):
         assert obs.ndim == 2 and obs.shape[1] == OBS_DIM
-        return np.full(obs.shape[0], int(Action.YIELD)), None
+        return np.tile(self.p, (obs.shape[0], 1)), None
 
 
-def test_sb3policy_go_where_no_decision_pending(trained: dict) -> None:
+def test_go_where_no_decision_pending() -> None:
     B, N = 2, 3
     obs = np.zeros((B, N, OBS_DIM), np.float32)
     mask = np.ones((B, N, 2), np.int8)
     mask[0, 1, 1] = 0
     mask[1, 0, 1] = 0
     mask[1, 2, 1] = 0
-    fake = SB3Policy(_AlwaysYield())
-    actions, state = fake.act(obs, mask, fake.initial_state(B, N, 0))
-    assert actions.dtype == np.int64 and actions.shape == (B, N)
-    expected = np.where(mask[..., 1] == 1, int(Action.YIELD), int(Action.GO))
-    np.testing.assert_array_equal(actions, expected)
+    for policy in (_FixedProbs([0.1, 0.9]), _FixedProbs([0.0, 1.0], deterministic=False)):
+        actions, state = policy.act(obs, mask, policy.initial_state(B, N, 0))
+        assert actions.dtype == np.int64 and actions.shape == (B, N)
+        expected = np.where(mask[..., 1] == 1, int(Action.YIELD), int(Action.GO))
+        np.testing.assert_array_equal(actions, expected)
+        assert isinstance(state, SB3PolicyState)
 
-    real = load_policy(trained["path"])
-    obs = np.random.default_rng(0).uniform(0, 1, (B, N, OBS_DIM)).astype(np.float32)
+
+def test_stochastic_sampling_respects_the_mask_and_the_probabilities() -> None:
+    B, N = 400, 3
+    obs = np.zeros((B, N, OBS_DIM), np.float32)
+    mask = np.ones((B, N, 2), np.int8)
+    mask[:, 0, 1] = 0          # robot 0: no decision -> GO
+    mask[:, 1, 0] = 0          # robot 1: only YIELD allowed -> YIELD
+    policy = _FixedProbs([0.7, 0.3], deterministic=False)
+    actions, _ = policy.act(obs, mask, policy.initial_state(B, N, seed=11))
+    assert np.all(actions[:, 0] == int(Action.GO)) and np.all(actions[:, 1] == int(Action.YIELD))
+    frac = (actions[:, 2] == int(Action.YIELD)).mean()
+    assert abs(frac - 0.3) < 4 * math.sqrt(0.3 * 0.7 / B)
+    det, _ = _FixedProbs([0.7, 0.3]).act(obs, mask, None)
+    assert np.all(det[:, 2] == int(Action.GO)) and np.all(det[:, 1] == int(Action.YIELD))
+
+
+def test_stochastic_policy_is_reproducible_and_differs_from_deterministic(runs: Any) -> None:
+    import torch
+
+    run = runs("maskable_ppo")
+    stoch = load_policy(run["path"], deterministic=False)
+    det = load_policy(run["path"])
+    assert not stoch.deterministic and det.deterministic
+    B, N = 64, 3
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(0, 1, (B, N, OBS_DIM)).astype(np.float32)
+    mask = np.ones((B, N, 2), np.int8)
+    torch.manual_seed(0)
+    a1, _ = stoch.act(obs, mask, stoch.initial_state(B, N, seed=7))
+    after = torch.rand(1)
+    torch.manual_seed(0)
+    assert torch.rand(1) == after, "sampling must not use torch's global RNG"
+    a2, _ = stoch.act(obs, mask, stoch.initial_state(B, N, seed=7))
+    a3, _ = stoch.act(obs, mask, stoch.initial_state(B, N, seed=8))
+    d, _ = det.act(obs, mask, det.initial_state(B, N, seed=7))
+    np.testing.assert_array_equal(a1, a2)
+    assert (a1 != a3).any() and (a1 != d).any()
+    probs, _ = det.action_probs(obs.reshape(B * N, OBS_DIM), mask.reshape(B * N, 2))
+    np.testing.assert_array_equal(d.ravel(), probs.argmax(axis=1))
+
+    r1 = evaluate(stoch, EVAL_PARAMS, num_trials=2, seed=1)
+    r2 = evaluate(load_policy(run["path"], deterministic=False), EVAL_PARAMS, num_trials=2, seed=1)
+    np.testing.assert_array_equal(r1.mass_g, r2.mass_g)
+    np.testing.assert_array_equal(r1.trips, r2.trips)
+    r3 = evaluate(stoch, EVAL_PARAMS, num_trials=2, seed=2)
+    rd = evaluate(det, EVAL_PARAMS, num_trials=2, seed=1)
+    assert not np.array_equal(r1.trips, r3.trips) or not np.array_equal(r1.mass_g, r3.mass_g)
+    assert not np.array_equal(r1.trips, rd.trips) or not np.array_equal(r1.mass_g, rd.mass_g)
+
+
+def test_recurrent_state_advances_only_for_tunnels_with_a_decision(runs: Any) -> None:
+    run = runs("recurrent_ppo")
+    policy = load_policy(run["path"])
+    B, N = 3, 3
+    rng = np.random.default_rng(1)
+    obs1 = rng.uniform(0, 1, (B, N, OBS_DIM)).astype(np.float32)
+    obs2 = rng.uniform(0, 1, (B, N, OBS_DIM)).astype(np.float32)
+    s0 = policy.initial_state(B, N, seed=0)
+    assert s0.episode_start.all() and not s0.lstm[0].any()
+
+    m1 = np.ones((B, N, 2), np.int8)
+    m1[2, :, 1] = 0                                # tunnel 2: nobody decides
+    _, s1 = policy.act(obs1, m1, s0)
+    h1 = s1.lstm[0].reshape(-1, B, N, s1.lstm[0].shape[-1])
+    assert np.abs(h1[:, :2]).min() > 0 and not h1[:, 2].any()
+    np.testing.assert_array_equal(s1.episode_start.reshape(B, N), [[False] * 3, [False] * 3, [True] * 3])
+    assert not s0.lstm[0].any(), "act must not change the state it was given"
+
+    m2 = np.zeros((B, N, 2), np.int8)
+    m2[..., 0] = 1
+    m2[0, 1, 1] = 1                                # tunnel 0: robot 1 decides
+    m2[2, 0, 1] = 1                                # tunnel 2: robot 0 decides
+    a2, s2 = policy.act(obs2, m2, s1)
+    for k in (0, 1):                               # hidden and cell state
+        before = s1.lstm[k].reshape(-1, B, N, s1.lstm[k].shape[-1])
+        now = s2.lstm[k].reshape(-1, B, N, s2.lstm[k].shape[-1])
+        np.testing.assert_array_equal(now[:, 1], before[:, 1])   # tunnel 1 kept exactly
+        assert (now[:, 0] != before[:, 0]).all(axis=-1).all()     # all slots of tunnel 0 advanced,
+        assert (now[:, 2] != before[:, 2]).all(axis=-1).all()     # including robots without a decision
+    assert not s2.episode_start.any()
+    assert a2[1].tolist() == [0, 0, 0] and a2[0, 0] == a2[0, 2] == int(Action.GO)
+
+    # each tunnel's LSTM saw exactly its own observation sequence: compare with one tunnel alone
+    for b, seq in ((0, [obs1[0], obs2[0]]), (1, [obs1[1]]), (2, [obs2[2]])):
+        alone = policy.initial_state(1, N, seed=0)
+        full = np.ones((1, N, 2), np.int8)
+        for o in seq:
+            _, alone = policy.act(o[None], full, alone)
+        np.testing.assert_allclose(s2.lstm[0][:, b * N:(b + 1) * N], alone.lstm[0], atol=1e-6)
+        np.testing.assert_allclose(s2.lstm[1][:, b * N:(b + 1) * N], alone.lstm[1], atol=1e-6)
+
+
+def test_recurrent_act_matches_sb3_predict_over_a_sequence(runs: Any) -> None:
+    run = runs("recurrent_ppo")
+    policy = load_policy(run["path"])
+    model = policy.model
+    B, N = 4, 3
+    rng = np.random.default_rng(2)
+    state, sb3_state = policy.initial_state(B, N), None
+    start = np.ones(B * N, bool)
+    for _ in range(5):
+        obs = rng.uniform(0, 1, (B, N, OBS_DIM)).astype(np.float32)
+        mask = np.ones((B, N, 2), np.int8)
+        actions, state = policy.act(obs, mask, state)
+        expected, sb3_state = model.predict(obs.reshape(B * N, OBS_DIM), state=sb3_state, episode_start=start,
+                                            deterministic=True)
+        start = np.zeros(B * N, bool)
+        np.testing.assert_array_equal(actions.ravel(), expected)
+        np.testing.assert_allclose(state.lstm[0], sb3_state[0], atol=1e-6)
+
+
+def test_act_checks_shapes_and_state(runs: Any) -> None:
+    run = runs("ppo")
+    policy = load_policy(run["path"])
+    obs = np.zeros((2, 3, OBS_DIM), np.float32)
+    with pytest.raises(ValueError, match="action_mask"):
+        policy.act(obs, np.ones((2, 3, 3)), None)
+    with pytest.raises(ValueError, match="obs must have shape"):
+        policy.act(obs[..., :5], np.ones((2, 3, 2)), None)
+    with pytest.raises(ValueError, match="initial_state"):
+        policy.act(obs, np.ones((2, 3, 2)), policy.initial_state(3, 3))
     obs[..., OBS["decision"]] = 0.0
-    mask = np.zeros((B, N, 2), np.int8)
+    mask = np.zeros((2, 3, 2), np.int8)
     mask[..., 0] = 1
-    actions, _ = real.act(obs, mask, None)
+    actions, _ = policy.act(obs, mask, None)
     assert np.all(actions == int(Action.GO))
 
 
-def test_corrupt_or_missing_model_raises(tmp_path: Path) -> None:
+# ---------------------------------------------------------------------------
+# load_policy errors
+# ---------------------------------------------------------------------------
+def _rewrite_zip(src: Path, dst: Path, replace: dict[str, bytes | None]) -> None:
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.namelist():
+            data = replace.get(item, zin.read(item))
+            if data is not None:
+                zout.writestr(item, data)
+
+
+def test_corrupt_or_missing_model_raises(runs: Any, tmp_path: Path) -> None:
+    run = runs("maskable_ppo")
     bad = tmp_path / "broken.zip"
     bad.write_bytes(b"this is not a zip file")
     with pytest.raises(ValueError, match="broken.zip"):
         load_policy(bad)
     with pytest.raises(ValueError, match="no model file"):
         load_policy(tmp_path / "absent.zip")
+    src = Path(run["path"])
+    _rewrite_zip(src, tmp_path / "nodata.zip", {"data": None})
+    with pytest.raises(ValueError, match="nodata.zip is not a Stable-Baselines3"):
+        load_policy(tmp_path / "nodata.zip")
+    _rewrite_zip(src, tmp_path / "badweights.zip", {"policy.pth": b"garbage"})
+    with pytest.raises(ValueError, match="cannot load a MaskablePPO model from .*badweights.zip"):
+        load_policy(tmp_path / "badweights.zip")
+    data = json.loads(zipfile.ZipFile(src).read("data"))
+    data["policy_class"]["__module__"] = "somewhere.else"
+    _rewrite_zip(src, tmp_path / "other.zip", {"data": json.dumps(data).encode()})
+    with pytest.raises(ValueError, match="somewhere.else"):
+        load_policy(tmp_path / "other.zip")
+    data = json.loads(zipfile.ZipFile(src).read("data"))
+    del data["clip_range"]                            # e.g. an A2C zip: same policy module, no clip_range
+    _rewrite_zip(src, tmp_path / "a2c.zip", {"data": json.dumps(data).encode()})
+    with pytest.raises(ValueError, match="holds no"):
+        load_policy(tmp_path / "a2c.zip")
 
 
+# ---------------------------------------------------------------------------
+# the command line
+# ---------------------------------------------------------------------------
 def test_cli_unknown_recipe_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code = cli.main(["train", "--recipe", "nosuch", "--timesteps", "10", "--out", str(tmp_path / "o")])
     assert code == 2
     err = capsys.readouterr().err
-    assert "nosuch" in err and "maskable_ppo" in err
+    assert "nosuch" in err and all(name in err for name in RECIPES)
     assert not (tmp_path / "o").exists()
 
 
-def test_cli_train_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    out = tmp_path / "cli"
-    code = cli.main(["train", "--recipe", "maskable_ppo", "--timesteps", "100", "--out", str(out),
-                     "--seed", "1", "--robots", "2", "--quick", "--no-progress"])
-    assert code == 0
-    cfg = json.loads((out / "config.json").read_text())
-    assert cfg["params"]["n_robots"] == 2 and cfg["seed"] == 1
-    assert math.isfinite(cfg["wall_time_s"]) and (out / "model.zip").is_file()
-    assert str(out / "model.zip") in capsys.readouterr().out
-
-
-def test_load_policy_falls_back_to_plain_ppo(tmp_path: Path) -> None:
-    from stable_baselines3 import PPO
-
-    import tunnel_marl
-
-    model = PPO("MlpPolicy", tunnel_marl.vec_env(num_envs=1), n_steps=8, batch_size=24,
-                policy_kwargs={"net_arch": [8]}, seed=0)
-    model.save(str(tmp_path / "plain.zip"))
-    policy = load_policy(tmp_path / "plain.zip")
-    assert type(policy.model).__name__ == "PPO" and not policy.maskable
-    assert policy.name == "learned:plain"
-    obs = np.zeros((1, 3, OBS_DIM), np.float32)
-    mask = np.array([[[1, 1], [1, 0], [1, 1]]], np.int8)
-    actions, _ = policy.act(obs, mask, None)
-    assert actions.shape == (1, 3) and actions[0, 1] == int(Action.GO)
-    assert set(actions.ravel().tolist()) <= {int(Action.GO), int(Action.YIELD)}
-
-
 def test_recipe_tensorboard_and_progress(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    recipe = cli.load_recipe("ppo")
     out = tmp_path / "tb_run"
     recipe.main(recipe.Config.quick(timesteps=50, out=str(out), tensorboard=True, progress=True))
     captured = capsys.readouterr()
@@ -156,14 +541,12 @@ def test_recipe_tensorboard_and_progress(tmp_path: Path, capsys: pytest.CaptureF
         assert not (out / "tb").exists()
     else:
         assert any((out / "tb").rglob("events.out.tfevents.*"))
-    assert "maskable_ppo" in captured.err   # the tqdm bar's description
+    assert "ppo" in captured.err   # the tqdm bar's description
     assert (out / "model.zip").is_file()
 
 
 def test_cli_train_missing_dependencies(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                         capsys: pytest.CaptureFixture[str]) -> None:
-    import sys
-
     monkeypatch.setitem(sys.modules, "sb3_contrib", None)   # makes `import sb3_contrib` fail
     code = cli.main(["train", "--recipe", "maskable_ppo", "--timesteps", "10", "--out", str(tmp_path)])
     assert code == 2
@@ -177,3 +560,14 @@ def test_cli_train_without_baselines_dir(monkeypatch: pytest.MonkeyPatch, tmp_pa
     code = cli.main(["train", "--recipe", "maskable_ppo", "--timesteps", "10", "--out", str(tmp_path / "o")])
     assert code == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_core_observe_feeds_act(runs: Any) -> None:
+    """The evaluation loop's own observations (core.observe of fresh tunnels) go through act."""
+    run = runs("recurrent_ppo")
+    policy = load_policy(run["path"], deterministic=False)
+    state = core.init_state(EVAL_PARAMS, 2)
+    obs, mask = core.observe(EVAL_PARAMS, state)
+    actions, pstate = policy.act(obs, mask, policy.initial_state(2, 3, seed=0))
+    assert actions.shape == (2, 3) and set(actions.ravel().tolist()) <= {0, 1}
+    assert not pstate.episode_start[np.repeat(mask[..., 1].any(axis=1), 3)].any()

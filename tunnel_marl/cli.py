@@ -1,4 +1,5 @@
-"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench`` and ``train``.
+"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench``, ``benchmark``
+and ``train``.
 
 Contract
 --------
@@ -20,7 +21,13 @@ Contract
 * ``info`` prints the parameters (value and field docstring, read from the source of
   :mod:`tunnel_marl.params`), the observation layout, the actions at each decision
   point and the robot modes.
-* ``bench`` prints the throughput measured by :func:`tunnel_marl.bench.run_bench`.
+* ``bench`` prints the throughput measured by :func:`tunnel_marl.bench.run_bench`;
+  ``bench --training`` the training throughput of :func:`tunnel_marl.train_bench.run_train_bench`.
+* ``benchmark`` evaluates the scripted controllers, the shipped learned policy and each
+  ``--model`` zip on held-out seeds (:func:`tunnel_marl.benchmark.benchmark`) and writes
+  ``benchmark.md``, ``mass_vs_time.png``, ``learned_behaviour.png`` and, last,
+  ``benchmark.json`` into ``--out DIR`` (each atomically); a missing or unloadable
+  ``--model`` returns 2 before any evaluation.
 * ``train`` loads a recipe file from the checkout's ``baselines/`` directory (not an
   installed package) and runs its ``main(Config(...))``; an unknown recipe, a missing
   ``baselines/`` or missing training dependencies (the ``train`` extra) return 2.
@@ -165,13 +172,42 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="very short measurements (smoke test)")
     bench.add_argument("--seconds", type=float, default=None, metavar="S",
                        help="wall seconds per measurement (default 1.5, or 0.05 with --quick)")
+    bench.add_argument("--training", action="store_true",
+                       help="instead: SB3 PPO training steps/s through the native VecEnv, through "
+                            "PettingZoo + SuperSuit, and MaskablePPO (needs the train extra)")
+    bench.add_argument("--timesteps", type=int, default=None, metavar="N",
+                       help="with --training: timesteps per timed learn() (default 12288, 768 with --quick)")
+    bench.add_argument("--num-envs", type=int, default=None, metavar="B",
+                       help="with --training: tunnels B (B x 3 robots slots; default 16, or 4 with --quick)")
     bench.set_defaults(func=cmd_bench)
+
+    bm = sub.add_parser(
+        "benchmark", help="compare the scripted controllers and learned policies on held-out seeds",
+        description="Evaluate Active, Reversal, Adaptive, Lorenz, random, the shipped learned policy and "
+        "each --model on the same held-out seed (growing tunnel; generalization to 2, 5, 8 robots and a "
+        "fixed 10 BL tunnel) and write DIR/benchmark.json, benchmark.md, mass_vs_time.png and "
+        "learned_behaviour.png.")
+    bm.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
+    bm.add_argument("--model", action="append", default=[], metavar="PATH",
+                    help="a trained model zip (MaskablePPO or PPO) to include (repeatable)")
+    bm.add_argument("--trials", type=int, default=None, metavar="K",
+                    help="trials per policy and setting (default 200; 8 with --quick)")
+    bm.add_argument("--seed", type=int, default=None, metavar="S",
+                    help="seed of every evaluation (default 1000: training runs use seeds 0-99, "
+                         "so benchmark seeds are held out)")
+    bm.add_argument("--robots", type=int, default=None, metavar="N",
+                    help="robots in the main setting and the fixed tunnel (default 3)")
+    bm.add_argument("--quick", action="store_true",
+                    help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting")
+    bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
+    bm.set_defaults(func=cmd_benchmark)
 
     train = sub.add_parser(
         "train", help="train a learned controller with a recipe from baselines/ (needs the train extra)",
         description="Train a shared policy with a recipe from the checkout's baselines/ directory "
-        f"({', '.join(TRAIN_RECIPES)}); writes DIR/model.zip, DIR/config.json and DIR/checkpoints/, "
-        "and resumes from the latest checkpoint in DIR.")
+        f"({', '.join(TRAIN_RECIPES)}); writes DIR/model.zip, DIR/config.json, DIR/curve.csv, "
+        "DIR/curve.png and DIR/checkpoints/, and resumes from the latest checkpoint in DIR.")
     train.add_argument("--recipe", required=True, metavar="NAME",
                        help=f"training recipe: {', '.join(TRAIN_RECIPES)}")
     train.add_argument("--timesteps", type=int, required=True, metavar="N",
@@ -500,6 +536,11 @@ def cmd_info(args: argparse.Namespace, argv: list[str]) -> int:
 def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     from .bench import format_table, run_bench
 
+    if args.training:
+        return cmd_bench_training(args)
+    for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs)):
+        if value is not None:
+            raise ValueError(f"{flag} applies only with --training")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise ValueError(f"--seconds must be > 0, got {args.seconds:g}")
     note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
@@ -511,10 +552,49 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
+def cmd_bench_training(args: argparse.Namespace) -> int:
+    """``bench --training``: :func:`tunnel_marl.train_bench.run_train_bench`."""
+    from .train_bench import check_dependencies, format_table, run_train_bench
+
+    if args.seconds is not None:
+        raise ValueError("--seconds does not apply with --training (use --timesteps)")
+    for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs)):
+        if value is not None and value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    check_dependencies()
+    note = None if args.json else (lambda label: print(f"training {label} ...", file=sys.stderr, flush=True))
+    records = run_train_bench(quick=args.quick, timesteps=args.timesteps, num_envs=args.num_envs,
+                              progress=note)
+    print(json.dumps(records, indent=1) if args.json else format_table(records))
+    return 0
+
+
+# ---------------------------------------------------------------------------
+# benchmark
+# ---------------------------------------------------------------------------
+def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
+    from .benchmark import JSON_NAME, MD_NAME, BenchmarkConfig, benchmark, main_table
+
+    given = {k: v for k, v in (("trials", args.trials), ("seed", args.seed), ("robots", args.robots))
+             if v is not None}
+    for name, value in given.items():
+        low = 0 if name == "seed" else 1
+        if value < low:
+            raise ValueError(f"--{name} must be >= {low}, got {value}")
+    cfg = BenchmarkConfig.quick_config(**given) if args.quick else BenchmarkConfig(**given)
+    out = Path(args.out)
+    payload = benchmark(out, cfg, models=args.model, shipped=not args.no_shipped,
+                        progress=not args.no_progress, note=lambda m: print(m, file=sys.stderr),
+                        command=[PROG, *argv])
+    print(main_table(payload["records"]))
+    print(f"wrote {out / MD_NAME}, {out / JSON_NAME} and the figures in {payload['wall_time_s']:.1f} s")
+    return 0
+
+
 # ---------------------------------------------------------------------------
 # train
 # ---------------------------------------------------------------------------
-TRAIN_RECIPES: tuple[str, ...] = ("maskable_ppo",)
+TRAIN_RECIPES: tuple[str, ...] = ("maskable_ppo", "ppo", "recurrent_ppo")
 """Recipes of ``train``: files ``baselines/<name>.py`` of the source checkout."""
 
 

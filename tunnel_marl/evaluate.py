@@ -24,6 +24,17 @@ N robots, T record times, H hours). Contract:
   GOING_IN, DIGGING, EXIT_FACE, GOING_OUT, and DUMPING (see :data:`ON_TRIP_MODES`).
   A robot in ENTERING is waiting at the entrance and has not started a trip (a trip
   is counted at entry into the tunnel).
+* Decision log (``log_decisions=True`` only; off by default, and the results are the
+  same either way): every decision taken, i.e. every robot with a decision pending on
+  a tick where the policy was called (the core applies it on that tick), becomes one
+  entry of :attr:`EvalResult.decisions`, flat arrays of equal length
+  (:data:`DECISION_LOG_FIELDS`): ``kind`` (:class:`~tunnel_marl.spaces.Decision`),
+  ``action`` (:class:`~tunnel_marl.spaces.Action`), ``length`` (true tunnel length of
+  that tunnel, BL), ``time`` (s, at the start of the tick), ``trial`` and ``robot``.
+  Entries are ordered by chunk, then tick, then trial and robot. Counts match the core's
+  counters: per trial and robot, contact entries = ``contact_decisions`` and contact
+  YIELDs = ``give_ups``; entry YIELDs = ``rests`` plus 1 for a robot still resting at the
+  end, entry GOs = ``trips`` plus 1 for a robot still waiting at the entrance.
 """
 
 from __future__ import annotations
@@ -40,13 +51,18 @@ from .params import TunnelParams
 from .policies import Policy, make_policy
 from .spaces import Action, Decision, Mode
 
-__all__ = ["evaluate", "EvalResult", "ON_TRIP_MODES", "unsuccessful_trips", "SECONDS_PER_HOUR"]
+__all__ = ["evaluate", "EvalResult", "ON_TRIP_MODES", "unsuccessful_trips", "SECONDS_PER_HOUR",
+           "DECISION_LOG_FIELDS"]
 
 SECONDS_PER_HOUR = 3600.0
 
 ON_TRIP_MODES: tuple[Mode, ...] = (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, Mode.GOING_OUT,
                                    Mode.DUMPING)
 """Modes of a robot whose current trip is counted in ``trips`` but has not ended."""
+
+DECISION_LOG_FIELDS: dict[str, type] = {"kind": np.int8, "action": np.int8, "length": np.float64,
+                                        "time": np.float64, "trial": np.int64, "robot": np.int64}
+"""Arrays of :attr:`EvalResult.decisions` (``evaluate(..., log_decisions=True)``) and their dtypes."""
 
 
 def unsuccessful_trips(state: core.TunnelState) -> np.ndarray:
@@ -93,6 +109,8 @@ class EvalResult:
     deposited: np.ndarray        # (K, N) float64, g dumped by each robot
     traces: dict[str, np.ndarray] | None = field(default=None)
     """Policy traces (e.g. ``length_estimate``, ``p_reverse``, ``p_enter``), each (K, T, N)."""
+    decisions: dict[str, np.ndarray] | None = field(default=None)
+    """Decision log (``log_decisions=True``): flat arrays named by :data:`DECISION_LOG_FIELDS`."""
 
     @property
     def num_trials(self) -> int:
@@ -191,12 +209,15 @@ def _num(v: float) -> float | None:
 # ---------------------------------------------------------------------------
 def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: int,
              duration: float | None = None, record_every: float = 60.0,
-             batch_size: int | None = None, progress: bool = False) -> EvalResult:
+             batch_size: int | None = None, progress: bool = False,
+             log_decisions: bool = False) -> EvalResult:
     """Run ``policy`` on ``num_trials`` independent tunnels for ``duration`` s each.
 
     ``policy`` is a :class:`Policy` or a name for :func:`make_policy`. ``duration``
     defaults to ``params.trial_duration`` and must lie in (0, trial_duration].
     ``batch_size`` caps how many tunnels are stepped at once (default: all).
+    ``log_decisions`` records every decision taken in :attr:`EvalResult.decisions`
+    (see the module docstring); it changes no other result.
     """
     if isinstance(policy, str):
         policy = make_policy(policy)
@@ -229,7 +250,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         bar = tqdm(total=n_ticks * len(sizes), desc=f"evaluate {getattr(policy, 'name', 'policy')}",
                    unit="tick")
     try:
-        chunks = [_run_chunk(policy, params, B, ss, n_ticks, record_ticks, hour_ticks, bar)
+        chunks = [_run_chunk(policy, params, B, ss, n_ticks, record_ticks, hour_ticks, bar,
+                             log_decisions=bool(log_decisions))
                   for B, ss in zip(sizes, children, strict=True)]
     finally:
         if bar is not None:
@@ -252,7 +274,7 @@ def _schedule(times: np.ndarray, duration: float, dt: float, n_ticks: int) -> np
 
 def _run_chunk(policy: Policy, params: TunnelParams, B: int, ss: np.random.SeedSequence,
                n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
-               bar: Any) -> dict[str, Any]:
+               bar: Any, log_decisions: bool = False) -> dict[str, Any]:
     """Simulate B tunnels; returns the recorded arrays and the final core state."""
     N = params.n_robots
     env_ss, policy_ss = ss.spawn(2)
@@ -270,6 +292,7 @@ def _run_chunk(policy: Policy, params: TunnelParams, B: int, ss: np.random.SeedS
     trips_at_edges = np.zeros((hour_ticks.size, B, N), np.int64)
     record_slot = {int(k): j for j, k in enumerate(record_ticks)}
     hour_slot = {int(k): j for j, k in enumerate(hour_ticks)}
+    log: list[tuple[np.ndarray, ...]] | None = [] if log_decisions else None
 
     for k in range(n_ticks + 1):
         if k in record_slot:
@@ -291,6 +314,9 @@ def _run_chunk(policy: Policy, params: TunnelParams, B: int, ss: np.random.SeedS
             obs, mask = core.observe(params, state)
             actions, pstate = policy.act(obs, mask, pstate)
             actions = core.check_actions(actions, (B, N))
+            if log is not None:
+                b, i = np.nonzero(state.decision != Decision.NONE)
+                log.append((state.decision[b, i], actions[b, i], state.length[b], state.t[b], b, i))
         else:
             actions = go
         core.tick(params, state, actions, core.draw_random(rng, B, N))
@@ -298,8 +324,13 @@ def _run_chunk(policy: Policy, params: TunnelParams, B: int, ss: np.random.SeedS
             bar.update(200)
     if bar is not None:
         bar.update(n_ticks % 200)
+    decisions = None
+    if log is not None:
+        decisions = {name: (np.concatenate([entry[j] for entry in log]) if log else np.zeros(0)).astype(dtype)
+                     for j, (name, dtype) in enumerate(DECISION_LOG_FIELDS.items())}
     return {"state": state, "times": times, "mass": mass, "length": length, "traces": traces,
-            "trips_at_edges": trips_at_edges, "unsuccessful": unsuccessful_trips(state)}
+            "trips_at_edges": trips_at_edges, "unsuccessful": unsuccessful_trips(state),
+            "decisions": decisions}
 
 
 def _assemble(policy: Policy, params: TunnelParams, seed: int, duration: float, batch: int,
@@ -328,6 +359,13 @@ def _assemble(policy: Policy, params: TunnelParams, seed: int, duration: float, 
         traces = {name: np.concatenate([c["traces"][name] for c in chunks], axis=0)
                   for name in chunks[0]["traces"]}
 
+    decisions = None
+    if chunks[0]["decisions"] is not None:
+        offsets = np.cumsum([0] + [c["state"].mass.shape[0] for c in chunks[:-1]])
+        decisions = {name: np.concatenate([c["decisions"][name] + (off if name == "trial" else 0)
+                                           for c, off in zip(chunks, offsets, strict=True)]).astype(dtype)
+                     for name, dtype in DECISION_LOG_FIELDS.items()}
+
     mass_end = cat("mass")
     length_end = cat("length")
     return EvalResult(
@@ -347,5 +385,5 @@ def _assemble(policy: Policy, params: TunnelParams, seed: int, duration: float, 
         hour_edges=hour_edges, trips_per_hour=trips_per_hour,
         gini_trips_per_hour=np.asarray(gini(trips_per_hour), np.float64).reshape(trips_per_hour.shape[:2]),
         jam_count=cat("jam_count"), jam_time=cat("jam_time"), deposited=cat("deposited"),
-        traces=traces,
+        traces=traces, decisions=decisions,
     )

@@ -4,93 +4,247 @@ Contract
 --------
 * SB3 (and torch) are imported lazily inside functions, so ``import tunnel_marl`` and
   ``import tunnel_marl.learned`` never need the ``train`` extra.
+* :func:`load_policy` reads which algorithm saved a zip from the zip itself
+  (:func:`saved_algorithm`: the module of the stored policy class, and the PPO-only
+  ``clip_range`` entry) and loads it with that class: ``MaskablePPO``, ``RecurrentPPO``
+  or ``PPO``. (Trying classes in turn is unsafe: ``PPO.load`` silently accepts a
+  RecurrentPPO zip and would then act without the LSTM state.) A missing file, a file
+  that is not an SB3 zip, a zip of another algorithm, or a failing load raise
+  ``ValueError`` naming the file.
 * :class:`SB3Policy` flattens ``(B, N, OBS_DIM)`` observations to ``(B*N, OBS_DIM)``
-  (slot ``b * N + i``, as in :mod:`tunnel_marl.sb3_vec_env`), calls
-  ``model.predict(obs, deterministic=True)`` (with ``action_masks`` for MaskablePPO
-  only) and reshapes back to ``(B, N)`` int64. Robots with no decision pending
-  (action mask ``[1, 0]``) get ``Action.GO``. The policy is deterministic and
-  stateless; its state is ``None``.
-* :func:`load_policy` tries ``MaskablePPO.load`` then ``PPO.load`` and raises
-  ``ValueError`` for a missing or unreadable file.
+  (slot ``b * N + i``, as in :mod:`tunnel_marl.sb3_vec_env`) and computes the policy's
+  action probabilities for the slots it must decide (MaskablePPO gets the action masks;
+  for every model the probabilities of masked actions are set to 0 and the rest
+  renormalised). ``deterministic=True`` takes the most probable action (ties: GO), as
+  SB3's ``predict(deterministic=True)``; ``deterministic=False`` samples from the
+  probabilities with the ``np.random.Generator`` that :meth:`SB3Policy.initial_state`
+  seeds from its ``seed`` (torch's global RNG is never used, so evaluation is
+  reproducible under a seed). Robots with no decision pending (action mask
+  ``[1, 0]``) always get ``Action.GO``. Actions are ``(B, N)`` int64.
+* State: :class:`SB3PolicyState`, the generator (stochastic mode), and for RecurrentPPO
+  the actor's LSTM hidden and cell states of the B*N slots, ``(n_layers, B*N, hidden)``
+  float32 each, plus per-slot episode-start flags (all True at first: SB3 resets a
+  slot's LSTM state on an episode start). ``act`` returns a new state object (the
+  generator is shared and advances). ``act(..., state=None)`` uses a fresh unseeded
+  state.
+* Recurrent timing: in training the event-driven VecEnv gives a tunnel's N slots an
+  observation only when some robot *of that tunnel* must decide, while
+  :func:`tunnel_marl.evaluate.evaluate` calls ``act`` on every tick where any robot of
+  the whole batch has a decision pending. So ``act`` advances the LSTM only for the
+  tunnels where at least one robot has a decision pending (``action_mask[b, :, 1]``
+  true for some robot), feeding all N slots of such a tunnel, and keeps the old state
+  (and episode-start flags) of every other tunnel: each tunnel's LSTM then sees exactly
+  the observation sequence it would see in training. Non-recurrent models are
+  evaluated only on the slots with a pending decision.
 """
 
 from __future__ import annotations
 
+import json
+import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .spaces import OBS_DIM, Action
+from .spaces import N_ACTIONS, OBS_DIM, Action
 
-__all__ = ["SB3Policy", "load_policy"]
+__all__ = ["ALGORITHM_CLASSES", "SB3Policy", "SB3PolicyState", "load_policy", "saved_algorithm"]
+
+ALGORITHM_CLASSES: dict[str, tuple[str, str]] = {
+    "maskable_ppo": ("sb3_contrib", "MaskablePPO"),
+    "ppo": ("stable_baselines3", "PPO"),
+    "recurrent_ppo": ("sb3_contrib", "RecurrentPPO"),
+}
+"""Algorithm name -> (package, class) of the models :func:`load_policy` loads."""
+_POLICY_MODULES = {
+    "sb3_contrib.common.maskable.policies": "maskable_ppo",
+    "sb3_contrib.common.recurrent.policies": "recurrent_ppo",
+    "stable_baselines3.common.policies": "ppo",
+}
 
 
-def _is_maskable(model: Any) -> bool:
+def saved_algorithm(path: str | Path) -> str:
+    """Which algorithm saved the SB3 zip at ``path`` (a key of :data:`ALGORITHM_CLASSES`).
+
+    Read from the zip's ``data`` entry without unpickling anything: the module of the
+    stored policy class (the policy classes of MaskablePPO, RecurrentPPO and PPO live in
+    different modules) and the PPO-family ``clip_range`` entry. ``ValueError`` otherwise.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"no model file at {p}")
     try:
-        from sb3_contrib import MaskablePPO
+        with zipfile.ZipFile(p) as zf:
+            data = json.loads(zf.read("data"))
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError) as exc:
+        raise ValueError(f"{p} is not a Stable-Baselines3 model zip ({type(exc).__name__}: {exc})") from None
+    policy_class = data.get("policy_class") if isinstance(data, dict) else None
+    module = policy_class.get("__module__") if isinstance(policy_class, dict) else None
+    if module not in _POLICY_MODULES or "clip_range" not in data:
+        raise ValueError(f"{p} holds no MaskablePPO, RecurrentPPO or PPO model with a standard policy "
+                         f"(policy class from module {module!r})")
+    return _POLICY_MODULES[module]
+
+
+def _algorithm_class(algo: str) -> type:
+    package, name = ALGORITHM_CLASSES[algo]
+    try:
+        module = __import__(package, fromlist=[name])
+    except ImportError as exc:
+        raise ValueError("loading a learned policy needs the train extra: pip install -e '.[train]' "
+                         f"({exc})") from exc
+    return getattr(module, name)
+
+
+def _algo_of(model: Any) -> str:
+    try:
+        from sb3_contrib import MaskablePPO, RecurrentPPO
     except ImportError:
-        return False
-    return isinstance(model, MaskablePPO)
+        return "ppo"
+    if isinstance(model, MaskablePPO):
+        return "maskable_ppo"
+    if isinstance(model, RecurrentPPO):
+        return "recurrent_ppo"
+    return "ppo"
+
+
+@dataclass
+class SB3PolicyState:
+    """Per-batch state of an :class:`SB3Policy` (see the module docstring)."""
+
+    num_envs: int
+    n_robots: int
+    rng: np.random.Generator | None = None
+    """Sampling generator (``deterministic=False``), seeded by ``initial_state``."""
+    lstm: tuple[np.ndarray, np.ndarray] | None = None
+    """RecurrentPPO: actor LSTM (hidden, cell) states, ``(n_layers, B*N, hidden)`` float32 each."""
+    episode_start: np.ndarray | None = None
+    """RecurrentPPO: ``(B*N,)`` bool, True until the slot's tunnel has been fed an observation."""
 
 
 class SB3Policy:
-    """A trained SB3 model (PPO or MaskablePPO) acting for every robot (parameter sharing)."""
+    """A trained SB3 model (MaskablePPO, RecurrentPPO or PPO) acting for every robot (parameter sharing)."""
 
-    def __init__(self, model: Any, name: str = "learned") -> None:
+    def __init__(self, model: Any, name: str = "learned", deterministic: bool = True) -> None:
         self.model = model
         self.name = name
-        self.maskable = _is_maskable(model)
+        self.deterministic = bool(deterministic)
+        self.algo = _algo_of(model)
+        self.maskable = self.algo == "maskable_ppo"
+        self.recurrent = self.algo == "recurrent_ppo"
 
     def __repr__(self) -> str:
-        return f"SB3Policy({type(self.model).__name__}, name={self.name!r})"
+        return (f"SB3Policy({type(self.model).__name__}, name={self.name!r}, "
+                f"deterministic={self.deterministic})")
 
-    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> None:
-        """No per-robot state: the policy is deterministic and memoryless."""
-        return None
+    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> SB3PolicyState:
+        """Fresh state for ``num_envs`` tunnels of ``n_robots`` robots; ``seed`` seeds the sampling."""
+        state = SB3PolicyState(int(num_envs), int(n_robots))
+        if not self.deterministic:
+            state.rng = np.random.default_rng(seed)
+        if self.recurrent:
+            n_layers, _, hidden = self.model.policy.lstm_hidden_state_shape
+            slots = state.num_envs * state.n_robots
+            state.lstm = (np.zeros((n_layers, slots, hidden), np.float32),
+                          np.zeros((n_layers, slots, hidden), np.float32))
+            state.episode_start = np.ones(slots, bool)
+        return state
 
-    def act(self, obs: np.ndarray, action_mask: np.ndarray, state: Any) -> tuple[np.ndarray, Any]:
-        """Actions ``(B, N)`` int64; GO wherever no decision is pending."""
+    def action_probs(self, obs: np.ndarray, action_mask: np.ndarray,
+                     lstm: tuple[np.ndarray, np.ndarray] | None = None,
+                     episode_start: np.ndarray | None = None,
+                     ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+        """The model's action probabilities ``(M, N_ACTIONS)`` float64 for ``(M, OBS_DIM)`` slots.
+
+        RecurrentPPO: ``lstm`` ``(n_layers, M, hidden)`` states and ``(M,)`` episode
+        starts go in, the advanced states come out; other models return ``None`` there.
+        """
+        import torch as th
+
+        policy = self.model.policy
+        policy.set_training_mode(False)
+        with th.no_grad():
+            obs_t, _ = policy.obs_to_tensor(obs)
+            new_lstm = None
+            if self.recurrent:
+                dev = policy.device
+                states = (th.as_tensor(lstm[0], device=dev), th.as_tensor(lstm[1], device=dev))
+                starts = th.as_tensor(np.asarray(episode_start, np.float32), device=policy.device)
+                dist, (h, c) = policy.get_distribution(obs_t, states, starts)
+                new_lstm = (h.cpu().numpy(), c.cpu().numpy())
+            elif self.maskable:
+                dist = policy.get_distribution(obs_t, action_masks=np.asarray(action_mask, bool))
+            else:
+                dist = policy.get_distribution(obs_t)
+            probs = dist.distribution.probs.cpu().numpy().astype(np.float64)
+        return probs, new_lstm
+
+    def act(self, obs: np.ndarray, action_mask: np.ndarray,
+            state: SB3PolicyState | None) -> tuple[np.ndarray, SB3PolicyState]:
+        """Actions ``(B, N)`` int64 and the new state; GO wherever no decision is pending."""
         obs = np.asarray(obs, dtype=np.float32)
         mask = np.asarray(action_mask)
         if obs.ndim != 3 or obs.shape[-1] != OBS_DIM:
             raise ValueError(f"obs must have shape (B, N, {OBS_DIM}), got {obs.shape}")
         B, N = obs.shape[:2]
-        if mask.shape != (B, N, 2):
-            raise ValueError(f"action_mask must have shape ({B}, {N}, 2), got {mask.shape}")
-        flat_mask = mask.reshape(B * N, 2).astype(bool)
-        kwargs: dict[str, Any] = {"deterministic": True}
-        if self.maskable:
-            kwargs["action_masks"] = flat_mask
-        raw, _ = self.model.predict(obs.reshape(B * N, OBS_DIM), **kwargs)
-        actions = np.asarray(raw, dtype=np.int64).reshape(B, N)
+        if mask.shape != (B, N, N_ACTIONS):
+            raise ValueError(f"action_mask must have shape ({B}, {N}, {N_ACTIONS}), got {mask.shape}")
+        if state is None:
+            state = self.initial_state(B, N)
+        elif not isinstance(state, SB3PolicyState) or (state.num_envs, state.n_robots) != (B, N):
+            raise ValueError(f"state must come from initial_state({B}, {N}), got {state!r:.200}")
+        flat_mask = mask.reshape(B * N, N_ACTIONS).astype(bool)
         pending = flat_mask[:, 1].reshape(B, N)
-        actions[~pending] = int(Action.GO)
-        return actions, state
+        actions = np.full(B * N, int(Action.GO), np.int64)
+        if self.recurrent:
+            slots = np.flatnonzero(np.repeat(pending.any(axis=1), N))   # every slot of a deciding tunnel
+        else:
+            slots = np.flatnonzero(pending)
+        if slots.size == 0:
+            return actions.reshape(B, N), state
+
+        lstm_in = None if state.lstm is None else (state.lstm[0][:, slots], state.lstm[1][:, slots])
+        starts = None if state.episode_start is None else state.episode_start[slots]
+        probs, lstm_out = self.action_probs(obs.reshape(B * N, OBS_DIM)[slots], flat_mask[slots],
+                                            lstm_in, starts)
+        probs = probs * flat_mask[slots]
+        total = probs.sum(axis=1, keepdims=True)
+        valid = total[:, 0] > 0
+        probs = np.where(valid[:, None], probs / np.where(total > 0, total, 1.0), 0.0)
+        if self.deterministic:
+            chosen = probs.argmax(axis=1)
+        else:
+            u = state.rng.random(slots.size)
+            chosen = (u[:, None] >= np.cumsum(probs, axis=1)[:, :-1]).sum(axis=1)
+        chosen = np.where(valid, chosen, int(Action.GO))
+        actions[slots] = chosen
+        actions[~pending.reshape(B * N)] = int(Action.GO)
+
+        new = SB3PolicyState(B, N, state.rng)
+        if self.recurrent:
+            h, c = state.lstm[0].copy(), state.lstm[1].copy()
+            h[:, slots], c[:, slots] = lstm_out
+            new.lstm = (h, c)
+            new.episode_start = state.episode_start.copy()
+            new.episode_start[slots] = False
+        return actions.reshape(B, N), new
 
 
-def load_policy(path: str | Path) -> SB3Policy:
-    """Load a saved SB3 model zip (MaskablePPO or PPO) as an :class:`SB3Policy` named ``learned:<stem>``."""
+def load_policy(path: str | Path, deterministic: bool = True) -> SB3Policy:
+    """Load a saved MaskablePPO, RecurrentPPO or PPO zip as an :class:`SB3Policy` named ``learned:<stem>``.
+
+    ``deterministic=False`` samples actions (reproducibly under ``initial_state``'s seed).
+    """
     p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"no model file at {p}")
+    algo = saved_algorithm(p)
+    cls = _algorithm_class(algo)
     try:
-        from stable_baselines3 import PPO
-    except ImportError as exc:
-        raise ValueError("loading a learned policy needs the train extra: pip install -e '.[train]'") from exc
-    loaders: list[Any] = []
-    try:
-        from sb3_contrib import MaskablePPO
-        loaders.append(MaskablePPO)
-    except ImportError:
-        pass
-    loaders.append(PPO)
-    errors = []
-    for cls in loaders:
-        try:
-            model = cls.load(str(p), device="cpu")
-        except Exception as exc:  # noqa: BLE001 - any failure means "not this algorithm / corrupt"
-            errors.append(f"{cls.__name__}: {type(exc).__name__}: {exc}")
-            continue
-        return SB3Policy(model, name=f"learned:{p.stem}")
-    raise ValueError(f"cannot load a MaskablePPO or PPO model from {p} ({'; '.join(errors)})")
+        model = cls.load(str(p), device="cpu")
+    except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt or incompatible file
+        raise ValueError(f"cannot load a {cls.__name__} model from {p} "
+                         f"({type(exc).__name__}: {exc})") from None
+    if _algo_of(model) != algo:
+        raise ValueError(f"{p} loaded as {type(model).__name__}, expected {cls.__name__}")
+    return SB3Policy(model, name=f"learned:{p.stem}", deterministic=deterministic)

@@ -1,0 +1,52 @@
+"""Train one shared plain-PPO policy for every robot (parameter sharing), without action masks.
+
+CleanRL-style single file: the config below, ``main(cfg)``, and flags::
+
+    python baselines/ppo.py --timesteps 2000000 --out runs/ppo
+    python baselines/ppo.py --quick --out runs/ppo_smoke                # a few hundred steps
+    tunnel-marl train --recipe ppo --timesteps 200000 --out runs/ppo
+
+Stable-Baselines3's PPO with ``"MlpPolicy"`` sees no masks. Every VecEnv step asks all
+B*N slots for an action, but only the robots with a decision pending act; on the other
+steps the environment ignores the action (with 3 robots that is about two thirds of the
+slot-steps: 34% had a decision pending in a 3-h trial of random legal actions). PPO
+still samples and trains on those ignored actions: their log-probabilities get gradient
+from advantages they did not cause, which only adds noise (and the entropy bonus keeps
+pushing them towards 50/50), so plain PPO learns slower than MaskablePPO from the same
+samples. It is the baseline that shows what the masks buy. The hyperparameters are
+MaskablePPO's, so the two recipes differ only by masking. Environment, reward scaling,
+outputs and resume: :func:`tunnel_marl.training.train`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tunnel_marl.training import CHECKPOINT_PREFIX, REWARD_SCALE, RecipeConfig, latest_checkpoint, train
+from tunnel_marl.training import parse_args as _parse_args
+
+__all__ = ["ALGO", "CHECKPOINT_PREFIX", "REWARD_SCALE", "Config", "latest_checkpoint", "main", "parse_args"]
+
+ALGO = "ppo"
+
+
+@dataclass
+class Config(RecipeConfig):
+    """Settings of one plain-PPO run: MaskablePPO's hyperparameters, for a like-for-like comparison."""
+
+    out: str = "runs/ppo"
+    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+
+
+def main(cfg: Config) -> str:
+    """Train (or resume) and return the path of the final ``out/model.zip``."""
+    return train(cfg, ALGO)
+
+
+def parse_args(argv: list[str] | None = None) -> Config:
+    """A :class:`Config` from command-line flags (one per field; ``--quick`` for a smoke run)."""
+    return _parse_args(Config, argv, __doc__)
+
+
+if __name__ == "__main__":
+    print(main(parse_args()))

@@ -1,0 +1,90 @@
+"""``tunnel-marl bench --training``: a smoke run of the training benchmark (no speed assertions)."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import subprocess
+import sys
+from contextlib import redirect_stderr, redirect_stdout
+
+import numpy as np
+import pytest
+
+from tunnel_marl import cli, parallel_env
+from tunnel_marl.train_bench import SETUPS, ObservationOnly, format_table
+
+
+@pytest.fixture(scope="module")
+def quick_records():
+    """The records printed by ``bench --training --quick --json`` (one run for the module)."""
+    for name in ("torch", "stable_baselines3", "sb3_contrib", "supersuit"):
+        pytest.importorskip(name)
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        code = cli.main(["bench", "--training", "--quick", "--json"])
+    assert code == 0, err.getvalue()
+    return json.loads(out.getvalue())
+
+
+def test_quick_run_has_every_setup(quick_records):
+    assert [r["setup"] for r in quick_records] == list(SETUPS)
+    for r in quick_records:
+        assert r["slots"] == r["num_envs"] * r["n_robots"]
+        assert r["timesteps"] >= r["requested_timesteps"]
+        assert r["timesteps"] % (r["hyperparameters"]["n_steps"] * r["slots"]) == 0   # whole rollouts
+        assert math.isfinite(r["steps_per_s"]) and r["steps_per_s"] > 0
+        assert 0 < r["env_share"] < 1
+        assert 0 < r["env_s"] < r["seconds"]
+        assert r["torch_threads"] >= 1
+        assert r["ratio"] > 0
+        assert len(r["rounds"]) >= 1
+    native = next(r for r in quick_records if r["setup"] == "native")
+    assert native["ratio"] == pytest.approx(1.0)
+    assert {r["algo"] for r in quick_records} == {"PPO", "MaskablePPO"}
+
+
+def test_table_lists_setups_and_ratio(quick_records):
+    text = format_table(quick_records)
+    for setup in SETUPS:
+        assert setup in text
+    assert "env share %" in text and "torch threads" in text
+    assert "native VecEnv / PettingZoo + SuperSuit" in text
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["bench", "--timesteps", "100"], "--timesteps"),
+    (["bench", "--num-envs", "2"], "--num-envs"),
+    (["bench", "--training", "--seconds", "1"], "--seconds"),
+    (["bench", "--training", "--timesteps", "0"], "--timesteps"),
+    (["bench", "--training", "--num-envs", "0"], "--num-envs"),
+])
+def test_bad_flags_are_usage_errors(argv, flag, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and flag in err
+
+
+def test_observation_only_wrapper_marks_truncation():
+    env = ObservationOnly(parallel_env(trial_duration=120.0))
+    agent = env.possible_agents[0]
+    assert env.observation_space(agent).shape == (24,)
+    obs, _ = env.reset(seed=0)
+    assert all(isinstance(o, np.ndarray) and o.shape == (24,) for o in obs.values())
+    infos, steps = {}, 0
+    while env.agents:
+        obs, _, _, truncs, infos = env.step({a: 0 for a in env.agents})
+        steps += 1
+        assert all(env.observation_space(a).contains(o) for a, o in obs.items())
+        assert all(info.get("TimeLimit.truncated", False) == truncs[a] for a, info in infos.items())
+    assert steps >= 1 and all(info["TimeLimit.truncated"] for info in infos.values())
+
+
+def test_import_needs_no_training_packages():
+    code = ("import sys, tunnel_marl, tunnel_marl.train_bench; "
+            "names = ('torch', 'stable_baselines3', 'sb3_contrib', 'supersuit'); "
+            "bad = [m for m in names if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr

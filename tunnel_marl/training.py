@@ -1,0 +1,562 @@
+"""The training driver shared by the recipes in ``baselines/`` (MaskablePPO, PPO, RecurrentPPO).
+
+Contract
+--------
+* Torch, Stable-Baselines3 and sb3-contrib are imported lazily inside functions, so
+  ``import tunnel_marl.training`` works without the ``train`` extra (:data:`ScaleReward`
+  is built on first access).
+* :class:`RecipeConfig` holds the settings every recipe shares, one docstring line per
+  field; a recipe subclasses it, overriding defaults (each with a docstring giving the
+  reason) and adding its own fields. :meth:`RecipeConfig.validate` raises ``ValueError``
+  for values SB3 would reject deep inside (or silently mishandle).
+* :func:`train` ``(cfg, algo)`` with ``algo`` in :data:`ALGOS` builds the environment
+  ``ScaleReward(VecMonitor(tunnel_marl.vec_env(...)))``: B tunnels x N robots = B*N slots,
+  episode returns monitored in grams (with the team reward a slot's return is its
+  tunnel's excavated mass at the end of the trial), learning rewards in kilograms
+  (x :data:`REWARD_SCALE`) so value targets stay O(1); ``action_masks()`` passes through
+  both wrappers, so MaskablePPO sees the masks. Models: MaskablePPO ``"MlpPolicy"``,
+  PPO ``"MlpPolicy"``, RecurrentPPO ``"MlpLstmPolicy"``, with the config's
+  hyperparameters and ``cfg.policy_kwargs()``.
+* Outputs in ``cfg.out``: ``model.zip`` (final model, saved to a temporary name then
+  moved with ``os.replace``), ``config.json`` (recipe, config, parameters, timesteps,
+  wall time; atomic), ``checkpoints/model_<T>_steps.zip`` every ``checkpoint_every``
+  timesteps and at the end, ``curve.csv`` and ``curve.png`` (below), ``tb/`` TensorBoard
+  logs when enabled and installed (otherwise a note is printed).
+* Resume: ``cfg.timesteps`` is the *total* budget. When ``out/checkpoints`` holds a
+  checkpoint, the latest is loaded (it must have been trained by the same algorithm,
+  else ``ValueError``; its stored hyperparameters are used) and training continues
+  with ``reset_num_timesteps=False`` until ``model.num_timesteps >= timesteps`` (SB3
+  overshoots by less than one rollout, ``n_steps * num_envs * n_robots`` timesteps).
+* Training curve ``out/curve.csv``, columns :data:`CURVE_COLUMNS`: one row per rollout
+  (written at the rollout's end) in which at least one trial finished since the
+  previous row; rollouts without a finished trial add no row, so every value is
+  finite. ``episodes`` counts the trials (tunnels) finished since the previous row,
+  ``mass_g_mean`` / ``mass_g_std`` (population std) are over those trials' excavated
+  mass in grams, read from the VecMonitor episode returns of their slots (team reward:
+  the slots' common return; individual reward: the sum over the tunnel's slots).
+  ``wall_s`` is the wall time of training up to the row; a resumed run continues from
+  the last kept row's ``wall_s``. The file is rewritten atomically for each row. On
+  resume the rows with ``timesteps`` <= the checkpoint's are kept and new rows
+  appended; a fresh run starts a new file. :func:`plot_curve` draws ``curve.png`` at the
+  end of training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import csv
+import inspect
+import json
+import math
+import os
+import re
+import textwrap
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+__all__ = ["ALGOS", "CHECKPOINT_PREFIX", "CURVE_COLUMNS", "REWARD_SCALE", "RecipeConfig",  # noqa: F822
+           "ScaleReward", "latest_checkpoint", "make_env", "parse_args", "plot_curve", "read_curve", "train"]
+
+ALGOS: tuple[str, ...] = ("maskable_ppo", "ppo", "recurrent_ppo")
+"""Algorithms :func:`train` builds (the recipe names of ``baselines/``)."""
+REWARD_SCALE = 1e-3
+"""Learning reward = grams x REWARD_SCALE (kg)."""
+CHECKPOINT_PREFIX = "model"
+"""Checkpoints are ``checkpoints/<prefix>_<timesteps>_steps.zip``."""
+CURVE_COLUMNS: tuple[str, ...] = ("timesteps", "wall_s", "episodes", "mass_g_mean", "mass_g_std")
+"""Columns of ``curve.csv``."""
+_CKPT_RE = re.compile(rf"^{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
+_POLICIES = {"maskable_ppo": "MlpPolicy", "ppo": "MlpPolicy", "recurrent_ppo": "MlpLstmPolicy"}
+
+
+# ---------------------------------------------------------------------------
+# config
+# ---------------------------------------------------------------------------
+@dataclass
+class RecipeConfig:
+    """Settings every training recipe shares (a recipe subclasses this and overrides defaults)."""
+
+    timesteps: int = 1_000_000
+    """Total timesteps (slot-steps, summed over all B*N slots); a resumed run stops at this total."""
+    num_envs: int = 16
+    """Tunnels stepped together; 16 x 3 robots = 48 slots gives diverse rollouts at numpy speed."""
+    n_robots: int = 3
+    """Robots per tunnel (the paper's 3); all share one policy."""
+    seed: int = 0
+    """Seed of the policy initialisation and of the tunnels' generator."""
+    n_steps: int = 64
+    """Steps per slot per rollout; small because a rollout is n_steps x B*N (64 x 48 = 3072) samples."""
+    batch_size: int = 512
+    """Minibatch size; must divide the rollout n_steps x num_envs x n_robots (~6 minibatches per epoch)."""
+    n_epochs: int = 10
+    """PPO epochs per rollout; SB3's default, fine for a 2-action policy."""
+    learning_rate: float = 3e-4
+    """Adam step; the standard PPO value, the task is low-dimensional."""
+    gamma: float = 0.999
+    """High discount: rewards are sparse (grams only at dumps, tens of decisions apart)."""
+    gae_lambda: float = 0.95
+    """GAE smoothing; standard bias/variance trade-off."""
+    clip_range: float = 0.2
+    """PPO clipping of the probability ratio; SB3's default."""
+    vf_coef: float = 0.5
+    """Weight of the value loss; SB3's default."""
+    ent_coef: float = 0.01
+    """Entropy bonus keeps YIELD explored: resting/giving up pays off only through fewer jams later."""
+    net_arch: tuple[int, ...] = (64, 64)
+    """Hidden layers of the policy and value MLPs; 24 inputs and 2 actions need little capacity."""
+    reward: str = "team"
+    """``team`` (each robot gets its tunnel's grams, cooperative) or ``individual``."""
+    param_overrides: dict[str, Any] = field(default_factory=dict)
+    """Model parameter overrides (TunnelParams fields), e.g. ``{"trial_duration": 1800}``."""
+    out: str = "runs/train"
+    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+    checkpoint_every: int = 100_000
+    """Timesteps between checkpoints (rounded to whole vec-env steps); also used to resume."""
+    tensorboard: bool = True
+    """Log to out/tb (skipped with a note when tensorboard is not installed)."""
+    progress: bool = True
+    """Show a tqdm progress bar of timesteps."""
+    device: str = "cpu"
+    """Torch device; networks this small are fastest on CPU."""
+    torch_threads: int = 1
+    """Torch intra-op threads; tiny nets gain nothing from more (2 ran an LSTM 30x slower on busy 2 cores)."""
+
+    QUICK: ClassVar[dict[str, Any]] = dict(
+        timesteps=300, num_envs=2, n_steps=16, n_epochs=2, net_arch=(16,), checkpoint_every=96,
+        tensorboard=False, progress=False, param_overrides={"trial_duration": 600.0})
+    """Settings of :meth:`quick` (a subclass may extend them with its own ``QUICK``)."""
+
+    @classmethod
+    def quick(cls, **kw: Any) -> RecipeConfig:
+        """A tiny run for smoke tests: a few hundred timesteps on 2 tunnels of 10-minute trials.
+
+        ``batch_size`` defaults to half the rollout (so it divides it for any ``n_robots``).
+        """
+        base: dict[str, Any] = {}
+        for klass in reversed(cls.__mro__):
+            base.update(getattr(klass, "QUICK", None) or {})
+        base["param_overrides"] = dict(base.get("param_overrides", {}))
+        base.update(kw)
+        if "batch_size" not in base:
+            d = cls()
+            rollout = (base.get("n_steps", d.n_steps) * base.get("num_envs", d.num_envs)
+                       * base.get("n_robots", d.n_robots))
+            base["batch_size"] = max(2, rollout // 2)
+        return cls(**base)
+
+    @property
+    def rollout_size(self) -> int:
+        """Samples per rollout: n_steps x num_envs x n_robots."""
+        return self.n_steps * self.num_envs * self.n_robots
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """``policy_kwargs`` of the SB3 model."""
+        return {"net_arch": list(self.net_arch)}
+
+    def validate(self) -> None:
+        """``ValueError`` naming the first bad setting."""
+        for name, low in (("timesteps", 1), ("num_envs", 1), ("n_robots", 1), ("seed", 0), ("n_steps", 1),
+                          ("batch_size", 2), ("n_epochs", 1), ("checkpoint_every", 1),
+                          ("torch_threads", 1)):
+            _check_int(name, getattr(self, name), low)
+        if self.rollout_size < 2:
+            raise ValueError("a rollout (n_steps x num_envs x n_robots) needs at least 2 samples, "
+                             f"got {self.rollout_size}")
+        if self.batch_size > self.rollout_size or self.rollout_size % self.batch_size:
+            raise ValueError(
+                f"batch_size={self.batch_size} must divide the rollout n_steps x num_envs x n_robots = "
+                f"{self.n_steps} x {self.num_envs} x {self.n_robots} = {self.rollout_size}")
+        _check_real("learning_rate", self.learning_rate, 0.0, None, low_open=True)
+        _check_real("gamma", self.gamma, 0.0, 1.0)
+        _check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        _check_real("clip_range", self.clip_range, 0.0, None, low_open=True)
+        _check_real("vf_coef", self.vf_coef, 0.0, None)
+        _check_real("ent_coef", self.ent_coef, 0.0, None)
+        arch = tuple(self.net_arch)
+        if not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1 for h in arch):
+            raise ValueError(f"net_arch must be positive integer layer sizes, got {self.net_arch!r}")
+        if self.reward not in ("team", "individual"):
+            raise ValueError(f"reward must be 'team' or 'individual', got {self.reward!r}")
+        if not isinstance(self.param_overrides, dict):
+            raise ValueError(f"param_overrides must be a dict, got {type(self.param_overrides).__name__}")
+        if not isinstance(self.out, (str, os.PathLike)) or not str(self.out):
+            raise ValueError(f"out must be a directory path, got {self.out!r}")
+
+
+def _check_int(name: str, value: Any, low: int) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _check_real(name: str, value: Any, low: float, high: float | None, low_open: bool = False) -> None:
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
+        and math.isfinite(value) and (value > low if low_open else value >= low) \
+        and (high is None or value <= high)
+    if not ok:
+        rng = f"{'(' if low_open else '['}{low:g}, {'inf)' if high is None else f'{high:g}]'}"
+        raise ValueError(f"{name} must be a number in {rng}, got {value!r}")
+
+
+def field_docs(config_cls: type) -> dict[str, str]:
+    """The docstring under each field of a config dataclass (and its bases), read from the source."""
+    docs: dict[str, str] = {}
+    for klass in reversed(config_cls.__mro__):
+        if klass is object:
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for node, nxt in zip(body, body[1:], strict=False):
+            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) \
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) \
+                    and isinstance(nxt.value.value, str):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def parse_args(config_cls: type[RecipeConfig], argv: Sequence[str] | None = None,
+               description: str | None = None) -> RecipeConfig:
+    """A config from command-line flags, one flag per field of ``config_cls``.
+
+    ``--field-name VALUE`` for numbers and strings, ``--field/--no-field`` for booleans,
+    ``--net-arch 64,64`` for layer sizes, ``--param NAME=VALUE`` (repeatable) for
+    ``param_overrides``, ``--robots`` as an alias of ``--n-robots``, and ``--quick`` for
+    ``config_cls.quick(...)``. Only the flags given override the defaults.
+    """
+    from .params import parse_overrides
+
+    d = config_cls()
+    docs = field_docs(config_cls)
+    first = (description or config_cls.__doc__ or "").strip().splitlines()
+    p = argparse.ArgumentParser(description=first[0] if first else None)
+    for f in fields(config_cls):
+        default = getattr(d, f.name)
+        helptext = docs.get(f.name, "").replace("%", "%%")
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(default, bool):
+            p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
+                           default=argparse.SUPPRESS, help=f"{helptext} (default {default})")
+        elif isinstance(default, dict):
+            p.add_argument("--param", dest=f.name, action="append", default=argparse.SUPPRESS,
+                           metavar="NAME=VALUE", help=f"{helptext} (repeatable)")
+        elif isinstance(default, tuple):
+            p.add_argument(flag, dest=f.name, type=_int_tuple, default=argparse.SUPPRESS, metavar="H1,H2,...",
+                           help=f"{helptext} (default {','.join(map(str, default))})")
+        else:
+            names = [flag, "--robots"] if f.name == "n_robots" else [flag]
+            kind = _SCALAR_TYPES.get(f.type if isinstance(f.type, str) else getattr(f.type, "__name__", ""),
+                                     type(default))
+            p.add_argument(*names, dest=f.name, type=kind, default=argparse.SUPPRESS,
+                           help=f"{helptext} (default {default})")
+    p.add_argument("--quick", action="store_true", help="tiny smoke run (Config.quick())")
+    ns = vars(p.parse_args(None if argv is None else list(argv)))
+    quick = ns.pop("quick")
+    for name, value in list(ns.items()):
+        if isinstance(getattr(d, name), dict):
+            ns[name] = parse_overrides(value)
+    return config_cls.quick(**ns) if quick else config_cls(**ns)
+
+
+_SCALAR_TYPES: dict[str, type] = {"int": int, "float": float, "str": str}
+
+
+def _int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+# ---------------------------------------------------------------------------
+# files
+# ---------------------------------------------------------------------------
+def latest_checkpoint(ckpt_dir: Path) -> Path | None:
+    """The checkpoint with the most timesteps in ``ckpt_dir`` (None if there is none)."""
+    ckpt_dir = Path(ckpt_dir)
+    if not ckpt_dir.is_dir():
+        return None
+    found = [(int(m.group(1)), p) for p in ckpt_dir.iterdir() if (m := _CKPT_RE.match(p.name))]
+    return max(found)[1] if found else None
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+
+
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = _tmp_name(path)
+    tmp.write_text(json.dumps(data, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
+    tmp = _tmp_name(path)
+    with tmp.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CURVE_COLUMNS)
+        for r in rows:
+            w.writerow([int(r["timesteps"]), f"{r['wall_s']:.3f}", int(r["episodes"]),
+                        repr(float(r["mass_g_mean"])), repr(float(r["mass_g_std"]))])
+    os.replace(tmp, path)
+
+
+def read_curve(path: str | Path) -> list[dict[str, float]]:
+    """Rows of a ``curve.csv`` (empty if absent); ``timesteps`` and ``episodes`` as int."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        if tuple(reader.fieldnames or ()) != CURVE_COLUMNS:
+            raise ValueError(f"{path} is not a training curve (columns {reader.fieldnames})")
+        return [{k: (int(v) if k in ("timesteps", "episodes") else float(v)) for k, v in row.items()}
+                for row in reader]
+
+
+def plot_curve(out_dir: str | Path, title: str | None = None) -> Path:
+    """Draw ``out_dir/curve.csv`` (mass vs timesteps, mean +- std band) into ``out_dir/curve.png``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out_dir = Path(out_dir)
+    rows = read_curve(out_dir / "curve.csv")
+    fig = Figure(figsize=(6.0, 3.6), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    if rows:
+        t = np.array([r["timesteps"] for r in rows], float)
+        m = np.array([r["mass_g_mean"] for r in rows])
+        s = np.array([r["mass_g_std"] for r in rows])
+        ax.fill_between(t, m - s, m + s, alpha=0.25, linewidth=0, label="± std over trials")
+        ax.plot(t, m, marker="o" if len(rows) < 30 else None, markersize=3, label="mean")
+        ax.legend(loc="lower right", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no trial finished yet", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("timesteps (slot-steps)")
+    ax.set_ylabel("excavated mass per trial (g)")
+    ax.set_title(title or f"training curve: {out_dir.name}", fontsize=10)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    png = out_dir / "curve.png"
+    tmp = _tmp_name(png)
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, png)
+    return png
+
+
+# ---------------------------------------------------------------------------
+# environment and callbacks (SB3 imported lazily)
+# ---------------------------------------------------------------------------
+_SCALE_REWARD: type | None = None
+
+
+def _scale_reward_cls() -> type:
+    global _SCALE_REWARD
+    if _SCALE_REWARD is None:
+        from stable_baselines3.common.vec_env import VecEnvWrapper
+
+        class ScaleReward(VecEnvWrapper):
+            """Rewards x ``scale`` (grams -> kg by default); ``action_masks`` pass through ``env_method``."""
+
+            def __init__(self, venv: Any, scale: float = REWARD_SCALE) -> None:
+                super().__init__(venv)
+                self.scale = np.float32(scale)
+
+            def reset(self) -> np.ndarray:
+                return self.venv.reset()
+
+            def step_wait(self) -> Any:
+                obs, rew, dones, infos = self.venv.step_wait()
+                return obs, rew * self.scale, dones, infos
+
+        ScaleReward.__module__ = __name__
+        _SCALE_REWARD = ScaleReward
+    return _SCALE_REWARD
+
+
+def __getattr__(name: str) -> Any:
+    if name == "ScaleReward":
+        return _scale_reward_cls()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def make_env(cfg: RecipeConfig) -> Any:
+    """``ScaleReward(VecMonitor(tunnel_marl.vec_env(...)))`` for ``cfg`` (needs the train extra)."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    import tunnel_marl
+    from tunnel_marl.params import make_params
+
+    params = make_params(None, n_robots=cfg.n_robots, **cfg.param_overrides)
+    return _scale_reward_cls()(VecMonitor(tunnel_marl.vec_env(num_envs=cfg.num_envs, params=params,
+                                                              reward=cfg.reward)))
+
+
+def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, start: int,
+                    curve_path: Path, curve_rows: list[dict[str, float]]) -> list[Any]:
+    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+
+    n_robots = cfg.n_robots
+    team = cfg.reward == "team"
+    wall0 = curve_rows[-1]["wall_s"] if curve_rows else 0.0
+
+    class CurveCallback(BaseCallback):
+        """One ``curve.csv`` row per rollout with finished trials (module docstring)."""
+
+        def _on_training_start(self) -> None:
+            self.t0 = time.perf_counter()
+            self.masses: list[float] = []
+
+        def _on_step(self) -> bool:
+            dones = np.asarray(self.locals["dones"])
+            if dones.any():
+                infos = self.locals["infos"]
+                per_tunnel: dict[int, list[float]] = {}
+                for slot in np.flatnonzero(dones):
+                    ep = infos[slot].get("episode")
+                    if ep is not None:
+                        per_tunnel.setdefault(int(slot) // n_robots, []).append(float(ep["r"]))
+                for returns in per_tunnel.values():
+                    self.masses.append(float(np.mean(returns)) if team else float(np.sum(returns)))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if not self.masses:
+                return
+            m = np.asarray(self.masses)
+            curve_rows.append({"timesteps": int(self.num_timesteps),
+                               "wall_s": wall0 + time.perf_counter() - self.t0,
+                               "episodes": int(m.size), "mass_g_mean": float(m.mean()),
+                               "mass_g_std": float(m.std())})
+            self.masses = []
+            _write_curve(curve_path, curve_rows)
+
+    callbacks: list[Any] = [CheckpointCallback(save_freq=max(cfg.checkpoint_every // n_slots, 1),
+                                               save_path=str(ckpt_dir), name_prefix=CHECKPOINT_PREFIX),
+                            CurveCallback()]
+    if cfg.progress:
+        from tqdm.auto import tqdm
+
+        class TqdmCallback(BaseCallback):
+            """Progress bar of total timesteps (SB3's own bar needs rich, which may be missing)."""
+
+            def _on_training_start(self) -> None:
+                self.bar = tqdm(total=cfg.timesteps, initial=start, unit="step", desc=algo)
+
+            def _on_step(self) -> bool:
+                self.bar.n = min(self.num_timesteps, cfg.timesteps)
+                self.bar.refresh()
+                return True
+
+            def _on_training_end(self) -> None:
+                self.bar.close()
+
+        callbacks.append(TqdmCallback())
+    return callbacks
+
+
+def _algorithm_class(algo: str) -> type:
+    try:
+        if algo == "ppo":
+            from stable_baselines3 import PPO as cls
+        elif algo == "maskable_ppo":
+            from sb3_contrib import MaskablePPO as cls
+        else:
+            from sb3_contrib import RecurrentPPO as cls
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(f"training needs the train extra (pip install -e '.[train]'): {exc}") from exc
+    return cls
+
+
+# ---------------------------------------------------------------------------
+# the driver
+# ---------------------------------------------------------------------------
+def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
+    """Train (or resume) ``algo`` with ``cfg``; returns the path of the final ``out/model.zip``.
+
+    ``callbacks`` are extra SB3 callbacks run after the driver's own (checkpoints, curve,
+    progress bar).
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; allowed: {', '.join(ALGOS)}")
+    if not isinstance(cfg, RecipeConfig):
+        raise ValueError(f"cfg must be a RecipeConfig, got {type(cfg).__name__}")
+    cfg.validate()
+    cls = _algorithm_class(algo)
+    import torch
+
+    from tunnel_marl.learned import saved_algorithm
+
+    out = Path(cfg.out)
+    ckpt_dir = out / "checkpoints"
+    resume = latest_checkpoint(ckpt_dir)
+    if resume is not None and (found := saved_algorithm(resume)) != algo:
+        raise ValueError(f"checkpoint {resume} was trained with {found}, not {algo}: "
+                         "use another --out directory or the matching recipe")
+    venv = make_env(cfg)   # validates the model parameters before anything is written
+    params = venv.unwrapped.params
+    out.mkdir(parents=True, exist_ok=True)
+    n_slots = venv.num_envs
+
+    tb_dir: str | None = None
+    if cfg.tensorboard:
+        try:
+            import tensorboard  # noqa: F401
+            tb_dir = str(out / "tb")
+        except ImportError:
+            print("note: tensorboard is not installed; TensorBoard logging skipped")
+
+    torch.set_num_threads(cfg.torch_threads)
+    if resume is not None:
+        model = cls.load(str(resume), env=venv, device=cfg.device, tensorboard_log=tb_dir)
+        # a fresh stream of tunnels, not a replay of the first run's
+        model.set_random_seed(cfg.seed + int(model.num_timesteps))
+        print(f"resuming from {resume} at {model.num_timesteps} timesteps")
+    else:
+        model = cls(_POLICIES[algo], venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+                    n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
+                    gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, vf_coef=cfg.vf_coef,
+                    ent_coef=cfg.ent_coef, policy_kwargs=cfg.policy_kwargs(), seed=cfg.seed,
+                    device=cfg.device, tensorboard_log=tb_dir, verbose=0)
+    start = int(model.num_timesteps)
+
+    curve_path = out / "curve.csv"
+    curve_rows = [r for r in read_curve(curve_path) if r["timesteps"] <= start] if resume is not None else []
+    _write_curve(curve_path, curve_rows)
+
+    remaining = cfg.timesteps - start
+    t0 = time.perf_counter()
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, reset_num_timesteps=resume is None,
+                    callback=[*_make_callbacks(cfg, algo, n_slots, ckpt_dir, start, curve_path, curve_rows),
+                              *callbacks], tb_log_name=algo)
+    wall = time.perf_counter() - t0
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    final_ckpt = ckpt_dir / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
+    if not final_ckpt.exists():
+        model.save(str(final_ckpt))
+
+    tmp = out / f".model.tmp-{os.getpid()}.zip"
+    model.save(str(tmp))
+    final = out / "model.zip"
+    os.replace(tmp, final)
+    plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
+    _write_json_atomic(out / "config.json", {
+        "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo], "config": asdict(cfg),
+        "seed": cfg.seed, "params": params.to_dict(), "reward_scale": REWARD_SCALE,
+        "resumed_from": None if resume is None else str(resume), "start_timesteps": start,
+        "timesteps": cfg.timesteps, "num_timesteps": int(model.num_timesteps), "wall_time_s": wall,
+        "curve_rows": len(curve_rows),
+        "files": ["model.zip", "config.json", "curve.csv", "curve.png", "checkpoints/"]
+        + (["tb/"] if tb_dir else [])})
+    venv.close()
+    return str(final)
