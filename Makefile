@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(VENV)/bin/tunnel-marl reproduce --quick --out runs/demo
+	$(VENV)/bin/tunnel-marl benchmark --quick --out runs/demo/benchmark
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2

@@ -36,3 +36,15 @@ def test_adaptive_cuts_contact_time_and_spreads_workload(protocols):
 
 def test_adaptive_traces_finding_holds(protocols):
     assert F.finding_8(protocols["adaptive"]).holds
+
+
+def test_shipped_policy_at_least_matches_the_adaptive_rule(protocols):
+    """The learned policy shipped in tunnel_marl/data digs at least as much as the Adaptive rule."""
+    pytest.importorskip("sb3_contrib")
+    from tunnel_marl.benchmark import SHIPPED_POLICY
+    from tunnel_marl.learned import load_policy
+
+    assert SHIPPED_POLICY.is_file(), f"no shipped policy at {SHIPPED_POLICY}"
+    learned = evaluate(load_policy(SHIPPED_POLICY), TunnelParams(), num_trials=64, seed=123)
+    d, h = F.diff_ci(learned.mass_g, protocols["adaptive"].mass_g)
+    assert d - h > 0, f"shipped - Adaptive = {d:.0f} ± {h:.0f} g"

@@ -571,3 +571,37 @@ def test_core_observe_feeds_act(runs: Any) -> None:
     actions, pstate = policy.act(obs, mask, policy.initial_state(2, 3, seed=0))
     assert actions.shape == (2, 3) and set(actions.ravel().tolist()) <= {0, 1}
     assert not pstate.episode_start[np.repeat(mask[..., 1].any(axis=1), 3)].any()
+
+
+def test_scaled_observation_brings_counters_and_lengths_to_order_one() -> None:
+    pytest.importorskip("stable_baselines3")
+    import gymnasium
+    import torch
+
+    from tunnel_marl.env import observation_bounds
+    from tunnel_marl.sb3_features import ScaledObservation, observation_scale
+    from tunnel_marl.spaces import OBS, OBS_DIM
+
+    low, high = observation_bounds()
+    extractor = ScaledObservation(gymnasium.spaces.Box(low, high, (OBS_DIM,), np.float32))
+    obs = np.zeros((2, OBS_DIM), np.float32)
+    obs[:, OBS["trips"]] = 120.0
+    obs[:, OBS["odometry"]] = 8.0
+    obs[:, OBS["robot_contact"]] = 1.0
+    out = extractor(torch.as_tensor(obs)).numpy()
+    assert out[0, OBS["trips"]] == pytest.approx([1.2])
+    assert out[0, OBS["odometry"]] == pytest.approx([0.8])
+    assert out[0, OBS["robot_contact"]] == pytest.approx([1.0])
+    np.testing.assert_allclose(out, obs * observation_scale())
+    with pytest.raises(ValueError, match="observation space"):
+        ScaledObservation(gymnasium.spaces.Box(0.0, 1.0, (3,), np.float32))
+
+
+def test_learning_rate_schedule_decays_linearly_over_the_budget() -> None:
+    from tunnel_marl.training import RecipeConfig, learning_rate_schedule
+
+    lin = learning_rate_schedule(RecipeConfig(learning_rate=1e-3))
+    assert lin(1.0) == pytest.approx(1e-3) and lin(0.25) == pytest.approx(2.5e-4) and lin(0.0) == 0.0
+    assert learning_rate_schedule(RecipeConfig(learning_rate=1e-3, lr_schedule="constant")) == 1e-3
+    with pytest.raises(ValueError, match="lr_schedule"):
+        RecipeConfig(lr_schedule="cosine").validate()

@@ -98,6 +98,11 @@ class RecipeConfig:
     """PPO epochs per rollout; SB3's default, fine for a 2-action policy."""
     learning_rate: float = 3e-4
     """Adam step; the standard PPO value, the task is low-dimensional."""
+    lr_schedule: str = "linear"
+    """``linear`` (from learning_rate down to 0 at the end of the timesteps budget) or ``constant``.
+    Measured: at a constant 3e-4 a 2M-step MaskablePPO run climbed to ~1850 g per trial by 0.3M
+    steps and then, after 1.4M, drifted down to ~1600 g as every robot began to rest; a decaying
+    step keeps the late updates small."""
     gamma: float = 0.999
     """High discount: rewards are sparse (grams only at dumps, tens of decisions apart)."""
     gae_lambda: float = 0.95
@@ -110,6 +115,9 @@ class RecipeConfig:
     """Entropy bonus keeps YIELD explored: resting/giving up pays off only through fewer jams later."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy and value MLPs; 24 inputs and 2 actions need little capacity."""
+    scale_obs: bool = True
+    """Scale the observation to O(1) inside the network (counters / 100, lengths / 10;
+    :class:`tunnel_marl.sb3_features.ScaledObservation`)."""
     reward: str = "team"
     """``team`` (each robot gets its tunnel's grams, cooperative) or ``individual``."""
     param_overrides: dict[str, Any] = field(default_factory=dict)
@@ -126,10 +134,16 @@ class RecipeConfig:
     """Torch device; networks this small are fastest on CPU."""
     torch_threads: int = 1
     """Torch intra-op threads; tiny nets gain nothing from more (2 ran an LSTM 30x slower on busy 2 cores)."""
+    select_trials: int = 48
+    """After training, evaluate every checkpoint on this many trials (seed ``select_seed``, deterministic
+    actions) and copy the best to ``best.zip``; 0 skips. Measured: a 1.5M- and a 2M-step MaskablePPO run
+    both peaked near 1M steps (~1845 g on 48 such trials) and ended lower (~1810-1820 g)."""
+    select_seed: int = 999
+    """Seed of the selection trials: not a training seed (0-99) and not the benchmark's (1000)."""
 
     QUICK: ClassVar[dict[str, Any]] = dict(
         timesteps=300, num_envs=2, n_steps=16, n_epochs=2, net_arch=(16,), checkpoint_every=96,
-        tensorboard=False, progress=False, param_overrides={"trial_duration": 600.0})
+        select_trials=2, tensorboard=False, progress=False, param_overrides={"trial_duration": 600.0})
     """Settings of :meth:`quick` (a subclass may extend them with its own ``QUICK``)."""
 
     @classmethod
@@ -157,13 +171,18 @@ class RecipeConfig:
 
     def policy_kwargs(self) -> dict[str, Any]:
         """``policy_kwargs`` of the SB3 model."""
-        return {"net_arch": list(self.net_arch)}
+        kwargs: dict[str, Any] = {"net_arch": list(self.net_arch)}
+        if self.scale_obs:
+            from tunnel_marl.sb3_features import ScaledObservation
+
+            kwargs["features_extractor_class"] = ScaledObservation
+        return kwargs
 
     def validate(self) -> None:
         """``ValueError`` naming the first bad setting."""
         for name, low in (("timesteps", 1), ("num_envs", 1), ("n_robots", 1), ("seed", 0), ("n_steps", 1),
                           ("batch_size", 2), ("n_epochs", 1), ("checkpoint_every", 1),
-                          ("torch_threads", 1)):
+                          ("torch_threads", 1), ("select_trials", 0), ("select_seed", 0)):
             _check_int(name, getattr(self, name), low)
         if self.rollout_size < 2:
             raise ValueError("a rollout (n_steps x num_envs x n_robots) needs at least 2 samples, "
@@ -173,6 +192,9 @@ class RecipeConfig:
                 f"batch_size={self.batch_size} must divide the rollout n_steps x num_envs x n_robots = "
                 f"{self.n_steps} x {self.num_envs} x {self.n_robots} = {self.rollout_size}")
         _check_real("learning_rate", self.learning_rate, 0.0, None, low_open=True)
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, "
+                             f"got {self.lr_schedule!r}")
         _check_real("gamma", self.gamma, 0.0, 1.0)
         _check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
         _check_real("clip_range", self.clip_range, 0.0, None, low_open=True)
@@ -187,6 +209,22 @@ class RecipeConfig:
             raise ValueError(f"param_overrides must be a dict, got {type(self.param_overrides).__name__}")
         if not isinstance(self.out, (str, os.PathLike)) or not str(self.out):
             raise ValueError(f"out must be a directory path, got {self.out!r}")
+
+
+LR_SCHEDULES: tuple[str, ...] = ("linear", "constant")
+"""Values of :attr:`RecipeConfig.lr_schedule`."""
+
+
+def learning_rate_schedule(cfg: RecipeConfig) -> float | Any:
+    """SB3 ``learning_rate``: a float, or a function of the remaining progress (1 -> 0).
+
+    SB3 computes the progress from the total budget also in a resumed run
+    (``reset_num_timesteps=False``), so the decay runs over ``cfg.timesteps`` as a whole.
+    """
+    if cfg.lr_schedule == "constant":
+        return cfg.learning_rate
+    lr = float(cfg.learning_rate)
+    return lambda progress_remaining: lr * progress_remaining
 
 
 def _check_int(name: str, value: Any, low: int) -> None:
@@ -523,7 +561,7 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
         print(f"resuming from {resume} at {model.num_timesteps} timesteps")
     else:
         model = cls(_POLICIES[algo], venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
-                    n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
+                    n_epochs=cfg.n_epochs, learning_rate=learning_rate_schedule(cfg), gamma=cfg.gamma,
                     gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, vf_coef=cfg.vf_coef,
                     ent_coef=cfg.ent_coef, policy_kwargs=cfg.policy_kwargs(), seed=cfg.seed,
                     device=cfg.device, tensorboard_log=tb_dir, verbose=0)
@@ -540,23 +578,81 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
                     callback=[*_make_callbacks(cfg, algo, n_slots, ckpt_dir, start, curve_path, curve_rows),
                               *callbacks], tb_log_name=algo)
     wall = time.perf_counter() - t0
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    final_ckpt = ckpt_dir / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
-    if not final_ckpt.exists():
-        model.save(str(final_ckpt))
-
-    tmp = out / f".model.tmp-{os.getpid()}.zip"
-    model.save(str(tmp))
     final = out / "model.zip"
-    os.replace(tmp, final)
-    plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
-    _write_json_atomic(out / "config.json", {
-        "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo], "config": asdict(cfg),
-        "seed": cfg.seed, "params": params.to_dict(), "reward_scale": REWARD_SCALE,
-        "resumed_from": None if resume is None else str(resume), "start_timesteps": start,
-        "timesteps": cfg.timesteps, "num_timesteps": int(model.num_timesteps), "wall_time_s": wall,
-        "curve_rows": len(curve_rows),
-        "files": ["model.zip", "config.json", "curve.csv", "curve.png", "checkpoints/"]
-        + (["tb/"] if tb_dir else [])})
+    if remaining <= 0 and final.is_file():
+        print(f"training already complete at {model.num_timesteps} timesteps (budget {cfg.timesteps})")
+    else:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        final_ckpt = ckpt_dir / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
+        if not final_ckpt.exists():
+            model.save(str(final_ckpt))
+
+        tmp = out / f".model.tmp-{os.getpid()}.zip"
+        model.save(str(tmp))
+        os.replace(tmp, final)
+        plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
+        _write_json_atomic(out / "config.json", {
+            "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo], "config": asdict(cfg),
+            "seed": cfg.seed, "params": params.to_dict(), "reward_scale": REWARD_SCALE,
+            "resumed_from": None if resume is None else str(resume), "start_timesteps": start,
+            "timesteps": cfg.timesteps, "num_timesteps": int(model.num_timesteps), "wall_time_s": wall,
+            "curve_rows": len(curve_rows),
+            "files": ["model.zip", "config.json", "curve.csv", "curve.png", "checkpoints/"]
+            + (["tb/"] if tb_dir else [])})
     venv.close()
+    if cfg.select_trials > 0:
+        select_checkpoint(out, params, cfg.select_trials, cfg.select_seed, progress=cfg.progress)
     return str(final)
+
+
+SELECTION_NAME = "selection.json"
+BEST_NAME = "best.zip"
+
+
+def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, progress: bool = False) -> Path:
+    """Evaluate every checkpoint of ``out/checkpoints`` and copy the best to ``out/best.zip``.
+
+    Each checkpoint plays ``trials`` trials of ``params`` with deterministic actions
+    (:func:`tunnel_marl.evaluate.evaluate`, seed ``seed``, the same tunnels for all); the
+    one with the highest mean excavated mass is copied (tmp file + ``os.replace``) to
+    ``best.zip``. ``selection.json`` (written atomically, last) lists every checkpoint's
+    mean and 95% CI and names the best.
+    """
+    import shutil
+
+    import torch
+
+    from tunnel_marl.evaluate import evaluate
+    from tunnel_marl.learned import load_policy
+    from tunnel_marl.metrics import mean_ci95
+
+    out = Path(out)
+    found = sorted((int(m.group(1)), p) for p in (out / "checkpoints").glob("*.zip")
+                   if (m := _CKPT_RE.match(p.name)))
+    if not found:
+        raise ValueError(f"no checkpoints to select from in {out / 'checkpoints'}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rows: list[dict[str, Any]] = []
+    try:
+        iterator: Any = found
+        if progress:
+            from tqdm.auto import tqdm
+
+            iterator = tqdm(found, desc="select checkpoint", unit="ckpt")
+        for steps, path in iterator:
+            result = evaluate(load_policy(path, deterministic=True), params, num_trials=trials, seed=seed)
+            mean, half = mean_ci95(result.mass_g)
+            rows.append({"checkpoint": f"checkpoints/{path.name}", "timesteps": steps,
+                         "mass_g_mean": float(mean), "mass_g_ci95": float(half)})
+    finally:
+        torch.set_num_threads(threads)
+    best = max(rows, key=lambda r: r["mass_g_mean"])
+    tmp = _tmp_name(out / BEST_NAME)
+    shutil.copyfile(out / best["checkpoint"], tmp)
+    os.replace(tmp, out / BEST_NAME)
+    _write_json_atomic(out / SELECTION_NAME, {"trials": trials, "seed": seed, "deterministic": True,
+                                              "best": best, "candidates": rows})
+    print(f"best checkpoint: {best['checkpoint']} ({best['mass_g_mean']:.0f} ± {best['mass_g_ci95']:.0f} g "
+          f"on {trials} trials, seed {seed}) -> {out / BEST_NAME}")
+    return out / BEST_NAME
