@@ -605,3 +605,25 @@ def test_learning_rate_schedule_decays_linearly_over_the_budget() -> None:
     assert learning_rate_schedule(RecipeConfig(learning_rate=1e-3, lr_schedule="constant")) == 1e-3
     with pytest.raises(ValueError, match="lr_schedule"):
         RecipeConfig(lr_schedule="cosine").validate()
+
+
+def test_checkpoint_selection_copies_the_best_evaluated_checkpoint(runs: Any) -> None:
+    run = runs("maskable_ppo")
+    out = run["out"]
+    sel = json.loads((out / training.SELECTION_NAME).read_text())
+    ckpts = sorted(p.name for p in (out / "checkpoints").glob("*.zip"))
+    assert sorted(Path(c["checkpoint"]).name for c in sel["candidates"]) == ckpts
+    assert sel["trials"] == run["cfg"].select_trials and sel["seed"] == run["cfg"].select_seed
+    best = max(sel["candidates"], key=lambda c: c["mass_g_mean"])
+    assert sel["best"] == best
+    assert (out / training.BEST_NAME).read_bytes() == (out / best["checkpoint"]).read_bytes()
+    # the recorded mean is the evaluation's
+    from tunnel_marl import TunnelParams
+    from tunnel_marl.evaluate import evaluate
+    from tunnel_marl.learned import load_policy
+
+    again = evaluate(load_policy(out / best["checkpoint"]), TunnelParams(trial_duration=600.0),
+                     num_trials=sel["trials"], seed=sel["seed"])
+    assert again.mass_g.mean() == pytest.approx(best["mass_g_mean"])
+    with pytest.raises(ValueError, match="no checkpoints"):
+        training.select_checkpoint(out / "nowhere", TunnelParams(), 1, 0)
