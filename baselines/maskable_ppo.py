@@ -4,7 +4,7 @@ CleanRL-style single file: the config below, ``main(cfg)``, and flags::
 
     python baselines/maskable_ppo.py --timesteps 2000000 --out runs/mppo
     python baselines/maskable_ppo.py --quick --out runs/mppo_smoke      # a few hundred steps
-    tunnel-marl train --recipe maskable_ppo --timesteps 200000 --out runs/mppo
+    tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out runs/mppo   # the shipped policy
 
 sb3-contrib's MaskablePPO with ``"MlpPolicy"``: the action masks of
 ``tunnel_marl.vec_env`` (``[1, 1]`` while a decision is pending, ``[1, 0]`` otherwise)
@@ -33,7 +33,18 @@ class Config(RecipeConfig):
     The shared defaults of :class:`~tunnel_marl.training.RecipeConfig` are this recipe's
     (each with its reason there): 16 tunnels x 3 robots, ``n_steps=64`` (a 3072-sample
     rollout), ``batch_size=512``, 10 epochs, ``learning_rate=3e-4``, ``gamma=0.999``,
-    ``gae_lambda=0.95``, ``clip_range=0.2``, ``ent_coef=0.01``, ``net_arch=(64, 64)``.
+    ``gae_lambda=0.95``, ``clip_range=0.2``, ``ent_coef=0.01``, ``net_arch=(64, 64)``,
+    the observation scaled to O(1) inside the network, a learning rate decaying linearly to
+    0, and the best of the checkpoints on 48 held-out trials copied to ``best.zip``.
+
+    What was measured before fixing them (48 trials of 3 h, seed 999, deterministic
+    actions): scaling the observation gave 1855 ± 9 g against 1846 ± 7 g without it at
+    0.75M steps; at a constant learning rate a 2M-step run peaked near 1M steps (1850 ± 9 g)
+    and ended at 1822 ± 9 g; with the linear decay a 1.5M-step run also peaked before 1M
+    steps (best checkpoint 0.7M, 1844 ± 10 g) and ended at 1807 ± 10 g, hence the selection.
+    ``tunnel_marl/data/shipped_policy.zip`` is the ``best.zip`` of
+    ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0``
+    (docs/training/maskable_ppo: its curve, config and selection).
     """
 
     out: str = "runs/maskable_ppo"

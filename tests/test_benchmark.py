@@ -343,3 +343,9 @@ def test_cli_help_lists_benchmark(capsys):
 
 def test_benchmark_module_paths():
     assert bm.SHIPPED_POLICY == Path(bm.tunnel_marl.__file__).parent / "data" / "shipped_policy.zip"
+
+
+def test_model_labels_name_generic_run_files_after_their_directory():
+    assert bm.model_label(Path("runs/mppo/model.zip")) == "mppo"
+    assert bm.model_label(Path("runs/rppo/best.zip")) == "rppo"
+    assert bm.model_label(Path("runs/x/policy_a.zip")) == "policy_a"

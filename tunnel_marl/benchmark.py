@@ -6,7 +6,8 @@ Contract
   :func:`tunnel_marl.policies.make_policy` with their defaults), the shipped learned
   policy :data:`SHIPPED_POLICY` as ``"shipped"`` (when the file exists and the ``train``
   extra is installed; otherwise a note is printed and the run goes on; ``shipped=False``
-  skips it) and each ``--model`` zip as ``"learned:<stem>"`` (made unique with ``-2``,
+  skips it) and each ``--model`` zip as ``"learned:<stem>"``, or ``"learned:<directory>"``
+  for the generic names ``model.zip`` / ``best.zip`` of a training run (made unique with ``-2``,
   ``-3`` ...). A ``--model`` that is missing or cannot be loaded, or a shipped file that
   exists but cannot be loaded, is a ``ValueError`` raised by :func:`resolve_policies`
   before any evaluation starts.
@@ -228,6 +229,18 @@ def _load(path: Path, what: str) -> Any:
         raise ValueError(f"{what} {path} cannot be loaded: {type(exc).__name__}: {exc}") from None
 
 
+GENERIC_MODEL_STEMS: tuple[str, ...] = ("model", "best")
+"""File names a training run gives its models; such a model is named after its directory."""
+
+
+def model_label(path: Path) -> str:
+    """``runs/mppo/model.zip`` -> ``mppo``; ``runs/x/policy_a.zip`` -> ``policy_a``."""
+    path = Path(path)
+    if path.stem in GENERIC_MODEL_STEMS and path.parent.name:
+        return path.parent.name
+    return path.stem
+
+
 def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
                      note: Callable[[str], None] = print) -> list[BenchPolicy]:
     """Every policy of the run, loaded (ValueError for a missing or unloadable model)."""
@@ -242,7 +255,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
     labels = {b.label for b in scripted} | {"shipped"}
     models_ = []
     for p in paths:   # the user's models first: their errors come before any note
-        base = label = f"learned:{p.stem}"
+        base = label = f"learned:{model_label(p)}"
         i = 2
         while label in labels:
             label, i = f"{base}-{i}", i + 1
