@@ -44,14 +44,11 @@ Contract
 from __future__ import annotations
 
 import argparse
-import ast
 import csv
-import inspect
-import json
+import io
 import math
 import os
 import re
-import textwrap
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -59,6 +56,13 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
+
+from tunnel_marl.experiments.common import (
+    field_docs,
+    save_figure_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 __all__ = ["ALGOS", "CHECKPOINT_PREFIX", "CURVE_COLUMNS", "REWARD_SCALE", "RecipeConfig",  # noqa: F822
            "ScaleReward", "latest_checkpoint", "make_env", "parse_args", "plot_curve", "read_curve", "train"]
@@ -241,25 +245,6 @@ def _check_real(name: str, value: Any, low: float, high: float | None, low_open:
         raise ValueError(f"{name} must be a number in {rng}, got {value!r}")
 
 
-def field_docs(config_cls: type) -> dict[str, str]:
-    """The docstring under each field of a config dataclass (and its bases), read from the source."""
-    docs: dict[str, str] = {}
-    for klass in reversed(config_cls.__mro__):
-        if klass is object:
-            continue
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError, SyntaxError):
-            continue
-        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for node, nxt in zip(body, body[1:], strict=False):
-            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) \
-                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) \
-                    and isinstance(nxt.value.value, str):
-                docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
-
-
 def parse_args(config_cls: type[RecipeConfig], argv: Sequence[str] | None = None,
                description: str | None = None) -> RecipeConfig:
     """A config from command-line flags, one flag per field of ``config_cls``.
@@ -329,21 +314,14 @@ def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
 
 
-def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = _tmp_name(path)
-    tmp.write_text(json.dumps(data, indent=1, default=str))
-    os.replace(tmp, path)
-
-
 def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
-    tmp = _tmp_name(path)
-    with tmp.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(CURVE_COLUMNS)
-        for r in rows:
-            w.writerow([int(r["timesteps"]), f"{r['wall_s']:.3f}", int(r["episodes"]),
-                        repr(float(r["mass_g_mean"])), repr(float(r["mass_g_std"]))])
-    os.replace(tmp, path)
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(CURVE_COLUMNS)
+    for r in rows:
+        w.writerow([int(r["timesteps"]), f"{r['wall_s']:.3f}", int(r["episodes"]),
+                    repr(float(r["mass_g_mean"])), repr(float(r["mass_g_std"]))])
+    write_text_atomic(path, buf.getvalue())
 
 
 def read_curve(path: str | Path) -> list[dict[str, float]]:
@@ -384,9 +362,7 @@ def plot_curve(out_dir: str | Path, title: str | None = None) -> Path:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     png = out_dir / "curve.png"
-    tmp = _tmp_name(png)
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, png)
+    save_figure_atomic(fig, png, dpi=110)
     return png
 
 
@@ -587,11 +563,11 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
         if not final_ckpt.exists():
             model.save(str(final_ckpt))
 
-        tmp = out / f".model.tmp-{os.getpid()}.zip"
+        tmp = _tmp_name(final)
         model.save(str(tmp))
         os.replace(tmp, final)
         plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
-        _write_json_atomic(out / "config.json", {
+        write_json_atomic(out / "config.json", {
             "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo], "config": asdict(cfg),
             "seed": cfg.seed, "params": params.to_dict(), "reward_scale": REWARD_SCALE,
             "resumed_from": None if resume is None else str(resume), "start_timesteps": start,
@@ -651,7 +627,7 @@ def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, prog
     tmp = _tmp_name(out / BEST_NAME)
     shutil.copyfile(out / best["checkpoint"], tmp)
     os.replace(tmp, out / BEST_NAME)
-    _write_json_atomic(out / SELECTION_NAME, {"trials": trials, "seed": seed, "deterministic": True,
+    write_json_atomic(out / SELECTION_NAME, {"trials": trials, "seed": seed, "deterministic": True,
                                               "best": best, "candidates": rows})
     print(f"best checkpoint: {best['checkpoint']} ({best['mass_g_mean']:.0f} ± {best['mass_g_ci95']:.0f} g "
           f"on {trials} trials, seed {seed}) -> {out / BEST_NAME}")
