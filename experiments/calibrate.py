@@ -5,7 +5,8 @@ failure, load per trip, home maneuvers, eta and xi of the Adaptive rule, ...), d
 Optuna's TPE sampler inside ranges kept physically plausible for a small wheeled robot
 (below). It is scored on ``trials`` simulated 3 h trials of each of Active, Reversal and
 Adaptive on a growing tunnel (the batched core runs them at once), by how far findings
-1-6 of MODEL.md are from the paper: a loss per finding, 0 when it holds. The score of
+1-6 of MODEL.md are from the paper, plus a short probe of finding 7 (does giving up pay on a
+fixed 2 BL tunnel and not on an 8 BL one): a loss per finding, 0 when it holds. The score of
 every finding is written for every candidate, so a miss is visible, not averaged away.
 
 Output: ``OUT/calibration.json`` (the config, the ranges, every candidate with its
@@ -46,12 +47,18 @@ MODEL_RANGES: dict[str, tuple[float, float, bool]] = {
     "pass_success": (0.1, 0.9, False),
     "jam_exponent": (0.0, 4.0, False),
     "follow_gap": (0.0, 0.5, False),      # BL
+    "drop_prob": (0.0, 0.5, False),       # pellets lost per head-on maneuver attempt of a loaded robot
+    "speed_spread": (0.0, 0.3, False),    # hardware spread of the robots' speeds
 }
 POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
     "eta": (0.05, 1.0, False),
     "xi": (0.005, 0.2, True),
 }
 PROTOCOLS = ("active", "reversal", "adaptive")
+SWEEP_LENGTHS = (2.0, 8.0)
+"""Fixed tunnel lengths (BL) of the short probe of finding 7: does giving up pay at 2 BL, not at 8?"""
+SWEEP_P_REVERSE = (0.0, 0.8)
+SWEEP_HOURS = 1.0
 
 
 @dataclass
@@ -131,8 +138,31 @@ def finding_losses(results: dict[str, EvalResult]) -> tuple[dict[str, float], di
 
 
 WEIGHTS = {"1_ordering": 2.0, "2_early_alike": 1.0, "3_adaptive_length": 1.0, "4_outside": 1.0,
-           "5_contact": 1.0, "6_gini": 1.0}
+           "5_contact": 1.0, "6_gini": 1.0, "7_sweep_probe": 1.0}
 """Finding 1 (the ranking) is the paper's headline result and counts double."""
+
+
+def sweep_probe(params: TunnelParams, trials: int, seed: int, hours: float = SWEEP_HOURS) -> dict[str, float]:
+    """Finding 7 in brief: excavation rate (g/h) of Reversal, P_r 0 and 0.8, on fixed 2 and 8 BL tunnels."""
+    from tunnel_marl.evaluate import evaluate
+    from tunnel_marl.policies import make_policy
+
+    rate = {}
+    for length in SWEEP_LENGTHS:
+        q = params.replace(fixed_length=length, trial_duration=hours * 3600.0)
+        for pr in SWEEP_P_REVERSE:
+            r = evaluate(make_policy("reversal", p_reverse=pr), q, num_trials=trials, seed=seed,
+                         record_every=hours * 3600.0)
+            rate[f"rate_{length:g}bl_pr{pr:g}"] = float(r.mass_g.mean()) / hours
+    return rate
+
+
+def sweep_loss(rate: dict[str, float]) -> float:
+    """0 when giving up (P_r 0.8 against 0) gains >= 3% on the short tunnel and loses >= 3% on the long."""
+    (short, long_), (lo, hi) = SWEEP_LENGTHS, SWEEP_P_REVERSE
+    gain_short = rate[f"rate_{short:g}bl_pr{hi:g}"] / max(rate[f"rate_{short:g}bl_pr{lo:g}"], 1e-9) - 1.0
+    gain_long = rate[f"rate_{long_:g}bl_pr{hi:g}"] / max(rate[f"rate_{long_:g}bl_pr{lo:g}"], 1e-9) - 1.0
+    return max(0.03 - gain_short, 0.0) / 0.05 + max(gain_long + 0.03, 0.0) / 0.05
 
 
 def score(losses: dict[str, float]) -> float:
@@ -160,6 +190,9 @@ def main(cfg: Config) -> dict[str, Any]:
         results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=policy,
                                             record_every=300.0, progress=False)
         losses, measured = finding_losses(results)
+        rate = sweep_probe(params, max(cfg.trials // 2, 2), cfg.seed, min(SWEEP_HOURS, cfg.hours))
+        losses["7_sweep_probe"] = sweep_loss(rate)
+        measured.update(rate)
         s = score(losses)
         records.append({"number": trial.number, "score": s, "losses": losses, "measured": measured,
                         "model": model, "adaptive": policy})

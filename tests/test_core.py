@@ -724,6 +724,10 @@ def test_init_state_rejects_no_tunnels(num_envs: int) -> None:
     ({"fixed_length": 0.5}, "fixed_length"),
     ({"fixed_length": -3.0}, "fixed_length"),
     ({"jam_exponent": -1.0}, "jam_exponent"),
+    ({"drop_prob": 1.5}, "drop_prob"),
+    ({"speed_spread": 1.0}, "speed_spread"),
+    ({"speed_spread": -0.1}, "speed_spread"),
+    ({"speed_in": 0.4, "speed_spread": 0.5}, "fastest robot"),
 ])
 def test_bad_parameter_names_itself(changes: dict, name: str) -> None:
     with pytest.raises(ValueError, match=name):
@@ -812,3 +816,69 @@ def test_merging_clusters_setup_forms_a_four_jam() -> None:
     core.tick(p, s, np.zeros((1, 4), np.int64), np.full((1, 4, core.N_RANDOM), 0.5))
     np.testing.assert_allclose(np.diff(s.x[0]), 1.0)
     assert np.all(s.contact[0]) and np.all(s.cluster[0] == 4) and s.jam_time[0, 4] == p.dt
+
+
+# ---------------------------------------------------------------------------
+# pellet loss in collisions, unequal robots
+# ---------------------------------------------------------------------------
+def head_on_pair(drop_prob: float) -> tuple[TunnelParams, core.TunnelState]:
+    """Robot 0 going in and robot 1 coming out loaded, in a head-on maneuver that ends this tick."""
+    p = make_params(n_robots=2, fixed_length=6.0, pass_success=0.5, drop_prob=drop_prob,
+                    wall_rate_move=0.0, wall_rate_maneuver=0.0)
+    s = core.init_state(p, 1)
+    s.mode[0] = [Mode.GOING_IN, Mode.GOING_OUT]
+    s.decision[0] = Decision.NONE
+    s.x[0] = [2.0, 3.0]
+    s.partner[0] = [1, 0]
+    s.stall[0] = [0.5, 0.5]
+    s.carrying[0, 1] = True
+    s.load[0, 1] = 17.0
+    s.contact[0] = True
+    s.cluster[0] = 2
+    return p, s
+
+
+@pytest.mark.parametrize("u_partner, lost", [(0.2, True), (0.4, False)])
+def test_loaded_robot_drops_its_pellets_in_a_head_on_maneuver(u_partner: float, lost: bool) -> None:
+    p, s = head_on_pair(drop_prob=0.3)
+    u = np.full((1, 2, core.N_RANDOM), 0.9)   # robot 0's PASS column: the attempt fails
+    u[0, 1, core.R.PASS] = u_partner           # the loaded partner's draw decides the drop
+    core.tick(p, s, np.zeros((1, 2), np.int64), u)
+    assert s.decision[0, 0] == Decision.CONTACT          # the failed attempt asks again
+    assert bool(s.carrying[0, 1]) is not lost
+    assert s.load[0, 1] == (0.0 if lost else 17.0)
+
+
+def test_dropped_load_makes_an_unsuccessful_trip() -> None:
+    p, s = head_on_pair(drop_prob=1.0)
+    u = np.full((1, 2, core.N_RANDOM), 0.1)   # the attempt passes, the load is lost
+    core.tick(p, s, np.zeros((1, 2), np.int64), u)
+    assert s.x[0, 1] < s.x[0, 0] and not s.carrying[0, 1]
+    for _ in range(60):   # it travels home empty: no dump
+        core.tick(p, s, np.zeros((1, 2), np.int64), u)
+        assert s.mode[0, 1] != Mode.DUMPING
+        if s.mode[0, 1] == Mode.EXIT_HOME:
+            break
+    assert s.mode[0, 1] == Mode.EXIT_HOME and s.mass[0] == 0.0 and s.successes[0, 1] == 0
+    assert s.last_outcome[0, 1] == Outcome.UNSUCCESSFUL
+
+
+def test_no_drops_without_drop_prob() -> None:
+    p, s = head_on_pair(drop_prob=0.0)
+    core.tick(p, s, np.zeros((1, 2), np.int64), np.zeros((1, 2, core.N_RANDOM)))
+    assert s.carrying[0, 1] and s.load[0, 1] == 17.0
+
+
+def test_speed_spread_orders_the_robots() -> None:
+    p = make_params(n_robots=3, speed_spread=0.2)
+    assert p.speed_factors == pytest.approx((0.8, 1.0, 1.2))
+    assert make_params(n_robots=1, speed_spread=0.2).speed_factors == (1.0,)
+    # alone in the tunnel (the others rest), the faster robot makes more trips
+    trips = []
+    for robot in (0, 2):
+        q = make_params(n_robots=3, speed_spread=0.2, fixed_length=5.0, trial_duration=3600.0)
+        probs = [0.0, 0.0, 0.0]
+        probs[robot] = 1.0
+        r = evaluate(make_policy("lorenz", probs=probs), q, num_trials=4, seed=0)
+        trips.append(r.trips[:, robot].mean())
+    assert trips[1] > trips[0] * 1.15

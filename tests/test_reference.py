@@ -15,15 +15,21 @@ from tunnel_marl.reference import ReferenceTunnel
 def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:
     """Parameters drawn over wide ranges, so that every mechanism fires in a short run."""
     fixed = None if rng.random() < 0.6 else float(rng.uniform(1.0, 8.0))
+    dt = float(rng.choice([0.5, 1.0, 2.0])) if rng.random() < 0.5 else 1.0
+    speed_in, speed_out = float(rng.uniform(0.05, 0.25)), float(rng.uniform(0.05, 0.25))
+    # robots of unequal speeds, the fastest still within 0.5 BL per tick
+    spread = min(float(rng.uniform(0.0, 0.4)), 0.5 / (dt * max(speed_in, speed_out)) - 1.0)
     return TunnelParams(
         n_robots=n_robots,
-        dt=float(rng.choice([0.5, 1.0, 2.0])) if rng.random() < 0.5 else 1.0,
+        dt=dt,
         trial_duration=3600.0,
         fixed_length=fixed,
         face_capacity=int(rng.integers(1, 3)),
-        grams_per_bl=float(rng.uniform(20.0, 300.0)),
-        speed_in=float(rng.uniform(0.05, 0.25)),
-        speed_out=float(rng.uniform(0.05, 0.25)),
+        grams_per_bl=float(rng.uniform(20.0, 150.0)),
+        speed_in=speed_in,
+        speed_out=speed_out,
+        speed_spread=spread,
+        drop_prob=float(rng.uniform(0.0, 0.5)),
         follow_gap=float(rng.uniform(0.0, 0.5)),
         dig_time=float(rng.uniform(2.0, 40.0)),
         grab_success=float(rng.uniform(0.3, 1.0)),

@@ -379,6 +379,11 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
         odo[jp] += xi - xj
         partner[ip] = -1
         partner[jp] = -1
+        if p.drop_prob > 0.0:   # the loaded partner may lose its pellets in the maneuver
+            carrying = s.carrying.reshape(-1)
+            lost = j[carrying[j] & (uf[j, _R_PASS] < p.drop_prob)]
+            carrying[lost] = False
+            s.load.reshape(-1)[lost] = 0.0
         # a failed attempt is a new collision: the robot going in decides again (phase 1)
         s.decision.reshape(-1)[res[~passed]] = _D_CONTACT
 
@@ -467,6 +472,11 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
     face_limit = np.where(room, xf, xf - 1.0)
     arrive_at = xf - TOUCH
     vin, vout = p.speed_in * p.dt, p.speed_out * p.dt
+    if p.speed_spread > 0.0:   # per-robot speeds, (N, B) in rank order
+        factor = np.asarray(p.speed_factors)[fo % N]
+        vin, vout = vin * factor, vout * factor
+    else:
+        vin, vout = np.full(N, vin), np.full(N, vout)
     fg = p.follow_gap
     nx = xs.copy()
     arrived = np.zeros(B, bool)
@@ -486,10 +496,10 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
             if outward[r + 1].any():   # head-on: each may close half the gap
                 np.copyto(lim, xr + np.maximum(xa - xr - 1.0, 0.0) * 0.5, where=outward[r + 1])
             limit = np.where(has, lim, face_limit)
-            cand = np.maximum(xr, np.minimum(xr + vin, limit))
+            cand = np.maximum(xr, np.minimum(xr + vin[r], limit))
             arrive = sel & ~has & room & (cand >= arrive_at)
         else:
-            cand = np.maximum(xr, np.minimum(xr + vin, face_limit))
+            cand = np.maximum(xr, np.minimum(xr + vin[r], face_limit))
             arrive = sel & room & (cand >= arrive_at)
         nx[r] = np.where(sel, np.where(arrive, xf, cand), nx[r])
         if arrive.any():
@@ -507,9 +517,9 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
             lim = np.where(outward[r - 1], nx[r - 1] + 1.0 + (nx[r - 1] < xa) * fg, xa + 1.0)
             if inward[r - 1].any():
                 np.copyto(lim, xr - np.maximum(xr - xa - 1.0, 0.0) * 0.5, where=inward[r - 1])
-            cand = np.minimum(xr, np.where(has, np.maximum(xr - vout, lim), xr - vout))
+            cand = np.minimum(xr, np.where(has, np.maximum(xr - vout[r], lim), xr - vout[r]))
         else:
-            cand = xr - vout
+            cand = xr - vout[r]
             exited = sel & (cand <= TOUCH)
         nx[r] = np.where(sel, cand, nx[r])
     # odometry registers each mover's displacement with a multiplicative error

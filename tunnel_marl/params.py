@@ -67,6 +67,10 @@ class TunnelParams:
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
     jam_exponent: float = 3.5
     """Jam cost: a maneuver in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
+    drop_prob: float = 0.0
+    """Probability that a loaded robot loses its pellets in one head-on maneuver attempt."""
+    speed_spread: float = 0.0
+    """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 
     wall_rate_move: float = 0.01
     """Rate of robot-wall contacts while travelling, 1/s."""
@@ -94,6 +98,11 @@ class TunnelParams:
                 raise ValueError(f"{name} must be in (0, 1] (0 would never end the task), got 0")
         _check_real(self, "load_spread", positive=False, high=1.0)
         _check_real(self, "jam_exponent", positive=False)
+        _check_real(self, "drop_prob", positive=False, high=1.0)
+        _check_real(self, "speed_spread", positive=False)
+        if self.speed_spread >= 1.0:
+            raise ValueError(f"speed_spread must be in [0, 1) (the slowest robot must move), "
+                             f"got {self.speed_spread}")
         if self.initial_length < 1.0:
             raise ValueError(f"initial_length must be >= 1 BL (a robot is 1 BL), got {self.initial_length}")
         if self.fixed_length is not None:
@@ -102,17 +111,25 @@ class TunnelParams:
                 raise ValueError(f"fixed_length must be >= 1 BL, got {self.fixed_length}")
         if self.dt > self.trial_duration:
             raise ValueError(f"dt ({self.dt} s) must not exceed trial_duration ({self.trial_duration} s)")
-        if max(self.speed_in, self.speed_out) * self.dt > 0.5:
+        fastest = max(self.speed_in, self.speed_out) * max(self.speed_factors)
+        if fastest * self.dt > 0.5:
             raise ValueError(
-                f"speed x dt must be <= 0.5 BL per tick "
-                f"(got {max(self.speed_in, self.speed_out) * self.dt:g}); "
-                "lower dt or the speeds")
+                f"speed x dt must be <= 0.5 BL per tick for the fastest robot "
+                f"(got {fastest * self.dt:g}); lower dt, the speeds or speed_spread")
 
     # ---- derived values -------------------------------------------------
     @property
     def max_ticks(self) -> int:
         """Number of ticks in a trial."""
         return int(math.ceil(self.trial_duration / self.dt - 1e-9))
+
+    @property
+    def speed_factors(self) -> tuple[float, ...]:
+        """Each robot's speed relative to speed_in / speed_out (1 for all when speed_spread = 0)."""
+        n = self.n_robots
+        if n == 1 or self.speed_spread == 0.0:
+            return (1.0,) * n
+        return tuple(1.0 + self.speed_spread * (2.0 * i / (n - 1) - 1.0) for i in range(n))
 
     @property
     def growing(self) -> bool:

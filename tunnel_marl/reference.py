@@ -194,6 +194,8 @@ class ReferenceTunnel:
                 r.partner = q.partner = -1
             else:   # a failed attempt is a new collision: the robot going in decides again
                 r.decision = Decision.CONTACT
+            if q.carrying and u[j, R.PASS] < p.drop_prob:   # the loaded robot drops its pellets
+                q.carrying, q.load = False, f64(0.0)
 
     def _maneuver_duration(self, size: int, ui: float) -> float:
         p = self.params
@@ -232,7 +234,7 @@ class ReferenceTunnel:
         chain = [i for i in order if rs[i].in_tunnel and not rs[i].at_face]
         xf = self.length - f64(0.5)
         room = sum(r.at_face for r in rs) < p.face_capacity
-        vin, vout = f64(p.speed_in) * f64(p.dt), f64(p.speed_out) * f64(p.dt)
+        factor = p.speed_factors
         fg = f64(p.follow_gap)
         x0 = {i: rs[i].x for i in chain}
         new = dict(x0)
@@ -257,7 +259,7 @@ class ReferenceTunnel:
             else:
                 limit = xf if room else xf - 1.0
                 has = False
-            cand = max(x, min(x + vin, limit))
+            cand = max(x, min(x + f64(p.speed_in) * f64(p.dt) * f64(factor[i]), limit))
             new[i] = cand
             if not has and room and cand >= xf - TOUCH:
                 new[i] = xf
@@ -278,7 +280,7 @@ class ReferenceTunnel:
                     limit = x0[a] + 1.0
             else:
                 limit = -np.inf
-            cand = min(x, max(x - vout, limit))
+            cand = min(x, max(x - f64(p.speed_out) * f64(p.dt) * f64(factor[i]), limit))
             new[i] = cand
             if cand <= TOUCH:
                 exited.add(i)
