@@ -137,11 +137,15 @@ def _tmp_beside(path: Path, suffix: str = ".tmp") -> Path:
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` (UTF-8) via a temporary file in the same directory, then ``os.replace``."""
+    """Write ``text`` (UTF-8) to a new temporary file in the same directory, flush it to disk,
+    then ``os.replace`` it into place: the file is never seen half-written."""
     path = Path(path)
     tmp = _tmp_beside(path)
     try:
-        tmp.write_text(text, encoding="utf-8")
+        with open(tmp, "x", encoding="utf-8", newline="") as fh:   # "x": a new file, default permissions
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

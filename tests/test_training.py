@@ -315,12 +315,29 @@ def test_training_module_imports_without_the_train_extra(tmp_path: Path) -> None
         "t.RecipeConfig.quick().validate()\n"
         "try:\n"
         f"    t.train(t.RecipeConfig.quick(out={str(tmp_path / 'o')!r}), 'ppo')\n"
-        "except ImportError as e:\n"
-        "    print('IMPORT-ERROR', e)\n"
+        "except ValueError as e:\n"
+        "    print('MISSING', e)\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    assert "IMPORT-ERROR" in res.stdout and "pip install" in res.stdout
+    assert "MISSING training with ppo needs torch" in res.stdout and "pip install" in res.stdout
+
+
+def test_plain_ppo_needs_no_sb3_contrib() -> None:
+    code = (
+        "import sys\n"
+        "sys.modules['sb3_contrib'] = None\n"
+        "from tunnel_marl.learned import algorithm_class\n"
+        "print(algorithm_class('ppo').__name__)\n"
+        "try:\n"
+        "    algorithm_class('maskable_ppo', purpose='training')\n"
+        "except ValueError as e:\n"
+        "    print('MISSING', e)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("PPO\n")
+    assert "MISSING training with maskable_ppo needs torch and sb3-contrib" in res.stdout
 
 
 # ---------------------------------------------------------------------------

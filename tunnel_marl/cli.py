@@ -45,7 +45,6 @@ import json
 import math
 import os
 import re
-import secrets
 import sys
 import time
 import tokenize
@@ -56,6 +55,7 @@ from . import __version__
 from . import params as params_module
 from . import spaces as spaces_module
 from .evaluate import EvalResult, evaluate
+from .experiments.common import write_text_atomic
 from .params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
 from .policies import POLICY_NAMES, make_policy
 from .spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
@@ -315,7 +315,7 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
     csv_names = []
     for k in range(result.num_trials):
         name = TRIAL_CSV.format(k)
-        write_atomic(out / name, trial_csv(result, k))
+        write_text_atomic(out / name, trial_csv(result, k))
         csv_names.append(name)
     _remove_stale_csvs(out, result.num_trials)
     payload = {
@@ -333,7 +333,7 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
         "aggregate": result.summary(),
         "per_trial": result.trial_records(),
     }
-    write_atomic(summary, json.dumps(_jsonable(payload), indent=1, allow_nan=False) + "\n")
+    write_text_atomic(summary, json.dumps(_jsonable(payload), indent=1, allow_nan=False) + "\n")
     print(format_aggregate(result))
     print(f"wrote {summary} and {len(csv_names)} trial CSV file(s) in {wall:.1f} s")
     return 0
@@ -355,23 +355,6 @@ def trial_csv(result: EvalResult, k: int) -> str:
         writer.writerow(row)
     return buf.getvalue()
 
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path`` and move it into place (never half-written)."""
-    path = Path(path)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
-        with open(tmp, "x", encoding="utf-8", newline="") as fh:   # "x": new file, default permissions
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _remove_stale_csvs(out: Path, num_trials: int) -> None:
@@ -635,13 +618,9 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     if args.robots is not None and args.robots < 1:
         raise ValueError(f"--robots must be >= 1, got {args.robots}")
     recipe = load_recipe(args.recipe)
-    try:
-        import sb3_contrib  # noqa: F401
-        import stable_baselines3  # noqa: F401
-        import torch  # noqa: F401
-    except ImportError as exc:
-        raise ValueError(f"training needs torch, stable-baselines3 and sb3-contrib ({exc.name} is "
-                         "missing): pip install -e '.[train]'") from exc
+    from .learned import algorithm_class
+
+    algorithm_class(recipe.ALGO, purpose="training")   # the packages this recipe needs are there
     kw: dict[str, Any] = {"timesteps": args.timesteps, "out": args.out, "seed": args.seed}
     if args.robots is not None:
         kw["n_robots"] = args.robots

@@ -50,7 +50,8 @@ import numpy as np
 
 from .spaces import N_ACTIONS, OBS_DIM, Action
 
-__all__ = ["ALGORITHM_CLASSES", "SB3Policy", "SB3PolicyState", "load_policy", "saved_algorithm"]
+__all__ = ["ALGORITHM_CLASSES", "SB3Policy", "SB3PolicyState", "algorithm_class", "load_policy",
+           "saved_algorithm"]
 
 ALGORITHM_CLASSES: dict[str, tuple[str, str]] = {
     "maskable_ppo": ("sb3_contrib", "MaskablePPO"),
@@ -88,13 +89,21 @@ def saved_algorithm(path: str | Path) -> str:
     return _POLICY_MODULES[module]
 
 
-def _algorithm_class(algo: str) -> type:
+def algorithm_class(algo: str, purpose: str = "loading a learned policy") -> type:
+    """The SB3 class of ``algo`` (a key of :data:`ALGORITHM_CLASSES`), with torch present.
+
+    ``ValueError`` naming the missing package and the extra to install otherwise.
+    """
+    if algo not in ALGORITHM_CLASSES:
+        raise ValueError(f"unknown algorithm {algo!r}; allowed: {', '.join(ALGORITHM_CLASSES)}")
     package, name = ALGORITHM_CLASSES[algo]
     try:
+        import torch  # noqa: F401
+
         module = __import__(package, fromlist=[name])
     except ImportError as exc:
-        raise ValueError("loading a learned policy needs the train extra: pip install -e '.[train]' "
-                         f"({exc})") from exc
+        raise ValueError(f"{purpose} with {algo} needs torch and {package.replace('_', '-')} "
+                         f"({exc.name} is missing): pip install -e '.[train]'") from exc
     return getattr(module, name)
 
 
@@ -239,7 +248,7 @@ def load_policy(path: str | Path, deterministic: bool = True) -> SB3Policy:
     """
     p = Path(path)
     algo = saved_algorithm(p)
-    cls = _algorithm_class(algo)
+    cls = algorithm_class(algo)
     try:
         model = cls.load(str(p), device="cpu")
     except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt or incompatible file

@@ -63,11 +63,12 @@ from tunnel_marl.experiments.common import (
     write_json_atomic,
     write_text_atomic,
 )
+from tunnel_marl.learned import ALGORITHM_CLASSES, algorithm_class, saved_algorithm
 
 __all__ = ["ALGOS", "CHECKPOINT_PREFIX", "CURVE_COLUMNS", "REWARD_SCALE", "RecipeConfig",  # noqa: F822
            "ScaleReward", "latest_checkpoint", "make_env", "parse_args", "plot_curve", "read_curve", "train"]
 
-ALGOS: tuple[str, ...] = ("maskable_ppo", "ppo", "recurrent_ppo")
+ALGOS: tuple[str, ...] = tuple(ALGORITHM_CLASSES)
 """Algorithms :func:`train` builds (the recipe names of ``baselines/``)."""
 REWARD_SCALE = 1e-3
 """Learning reward = grams x REWARD_SCALE (kg)."""
@@ -477,20 +478,6 @@ def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, 
     return callbacks
 
 
-def _algorithm_class(algo: str) -> type:
-    try:
-        if algo == "ppo":
-            from stable_baselines3 import PPO as cls
-        elif algo == "maskable_ppo":
-            from sb3_contrib import MaskablePPO as cls
-        else:
-            from sb3_contrib import RecurrentPPO as cls
-        import torch  # noqa: F401
-    except ImportError as exc:
-        raise ImportError(f"training needs the train extra (pip install -e '.[train]'): {exc}") from exc
-    return cls
-
-
 # ---------------------------------------------------------------------------
 # the driver
 # ---------------------------------------------------------------------------
@@ -505,10 +492,8 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
     if not isinstance(cfg, RecipeConfig):
         raise ValueError(f"cfg must be a RecipeConfig, got {type(cfg).__name__}")
     cfg.validate()
-    cls = _algorithm_class(algo)
+    cls = algorithm_class(algo, purpose="training")
     import torch
-
-    from tunnel_marl.learned import saved_algorithm
 
     out = Path(cfg.out)
     ckpt_dir = out / "checkpoints"
