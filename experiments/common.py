@@ -45,10 +45,10 @@ from tunnel_marl.params import TunnelParams, make_params, parse_overrides
 from tunnel_marl.policies import make_policy
 
 __all__ = [
-    "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "evaluate_protocols",
-    "clear_cache", "cache_info", "model_params", "adaptive_policy", "jsonable", "write_json_atomic",
-    "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config", "parse_float_overrides",
-    "field_docs", "time_hours", "payload",
+    "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
+    "evaluate_protocols", "clear_cache", "cache_info", "model_params", "adaptive_policy", "jsonable",
+    "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
+    "parse_float_overrides", "field_docs", "time_hours", "payload",
 ]
 
 PROTOCOLS: tuple[str, ...] = ("active", "reversal", "adaptive")
@@ -184,6 +184,39 @@ def save_figure_atomic(fig: Any, path: str | os.PathLike[str], dpi: int = 120) -
 # command line from a Config dataclass
 # ---------------------------------------------------------------------------
 C = TypeVar("C")
+
+
+@dataclasses.dataclass
+class ProtocolRunConfig:
+    """Settings shared by the figure scripts that evaluate the protocols on growing tunnels
+    (fig5, fig6, fig8, fig9): the same defaults, so that ``reproduce`` evaluates each protocol
+    once and every figure reads the same trials."""
+
+    out: str = "runs/protocols"
+    """Output directory (created if needed)."""
+    seed: int = 0
+    """Seed of the run; every protocol is evaluated with this same seed."""
+    trials: int = 200
+    """Independent trials per protocol (the paper ran 3)."""
+    hours: float = 3.0
+    """Length of each trial, hours of robot time (the paper's trials last 3 h)."""
+    robots: int = 3
+    """Number of robots sharing the tunnel."""
+    record_every: float = 60.0
+    """Interval of the recorded time series, s of robot time (part of the evaluation cache key)."""
+    adaptive: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Arguments of the Adaptive controller (``--adaptive eta=0.3``); its defaults otherwise."""
+    params: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Model parameter overrides (``--param name=value``); n_robots and trial_duration come from
+    ``robots`` and ``hours``."""
+    progress: bool = True
+    """Show a tqdm progress bar per evaluated protocol."""
+
+    @classmethod
+    def quick(cls: type[C], out: str | None = None) -> C:
+        """A smoke run of a few seconds: 6 trials of 1 h per protocol (into ``<out>-quick`` by default)."""
+        return cls(out=f"{cls.out}-quick" if out is None else out, trials=6, hours=1.0)  # type: ignore[call-arg]
+
 
 _COMMON_HELP = {
     "params": "model parameter override NAME=VALUE (repeatable)",

@@ -25,7 +25,7 @@ the traces of the trial shown, finding 8).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,33 +45,12 @@ TRACES = (("length_estimate", "A. estimated tunnel length L(k)", "tunnel length 
 
 
 @dataclass
-class Config:
-    """Settings of the Fig. 5 run (evaluation defaults shared with fig6)."""
+class Config(common.ProtocolRunConfig):
+    """Settings of the Fig. 5 run: Adaptive trials as in fig6; finding 8 is measured over all
+    of them and the median-mass trial is drawn."""
 
     out: str = "runs/fig5"
     """Output directory for fig5.png and fig5.json (created if needed)."""
-    seed: int = 0
-    """Seed of the run (the same seed as the other protocols' figures)."""
-    trials: int = 200
-    """Independent Adaptive trials: finding 8 is measured over all, the median-mass one is drawn."""
-    hours: float = 3.0
-    """Length of each trial, hours of robot time (the paper's trials last 3 h)."""
-    robots: int = 3
-    """Number of robots sharing the tunnel."""
-    record_every: float = 60.0
-    """Interval at which the traces are recorded, s of robot time."""
-    adaptive: dict[str, float] = field(default_factory=dict)
-    """Arguments of the Adaptive controller (``--adaptive eta=0.3``); its defaults otherwise."""
-    params: dict[str, float] = field(default_factory=dict)
-    """Model parameter overrides (``--param name=value``); n_robots and trial_duration come from
-    ``robots`` and ``hours``."""
-    progress: bool = True
-    """Show a tqdm progress bar while evaluating."""
-
-    @classmethod
-    def quick(cls, out: str = "runs/fig5-quick") -> Config:
-        """A smoke run of a few seconds: 6 trials of 1 h (as fig6's quick run)."""
-        return cls(out=out, trials=6, hours=1.0)
 
 
 def median_mass_trial(result: EvalResult) -> int:

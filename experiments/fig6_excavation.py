@@ -21,7 +21,7 @@ the plotted series and findings 1-3 of ``experiments/findings.py``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,35 +36,13 @@ PROTOCOLS = ("active", "reversal", "adaptive")
 
 
 @dataclass
-class Config:
+class Config(common.ProtocolRunConfig):
     """Settings of the Fig. 6 run."""
 
     out: str = "runs/fig6"
     """Output directory for fig6.png and fig6.json (created if needed)."""
-    seed: int = 0
-    """Seed of the run; every protocol is evaluated with this same seed."""
-    trials: int = 200
-    """Independent trials per protocol (the paper ran 3)."""
-    hours: float = 3.0
-    """Length of each trial, hours of robot time (the paper's trials last 3 h)."""
-    robots: int = 3
-    """Number of robots sharing the tunnel."""
-    record_every: float = 60.0
-    """Interval of the recorded time series, s of robot time."""
     single_trials: int = 3
     """Individual trials drawn per protocol in panel A (trials 0, 1, ...; at most ``trials``)."""
-    adaptive: dict[str, float] = field(default_factory=dict)
-    """Arguments of the Adaptive controller (``--adaptive eta=0.3``); its defaults otherwise."""
-    params: dict[str, float] = field(default_factory=dict)
-    """Model parameter overrides (``--param name=value``); n_robots and trial_duration come from
-    ``robots`` and ``hours``."""
-    progress: bool = True
-    """Show a tqdm progress bar per evaluated protocol."""
-
-    @classmethod
-    def quick(cls, out: str = "runs/fig6-quick") -> Config:
-        """A smoke run of a few seconds: 6 trials of 1 h per protocol."""
-        return cls(out=out, trials=6, hours=1.0)
 
 
 def series(results: dict[str, EvalResult], single_trials: int) -> dict[str, Any]:

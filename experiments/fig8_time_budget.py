@@ -21,7 +21,7 @@ every robot's fractions, the box statistics, findings 4 and 5).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,33 +41,12 @@ MEASURES = (("fraction_outside", "A. time outside the tunnel (resting + deposit)
 
 
 @dataclass
-class Config:
-    """Settings of the Fig. 8 run (evaluation defaults shared with fig6)."""
+class Config(common.ProtocolRunConfig):
+    """Settings of the Fig. 8 run (as fig6): every robot of every trial is a box-plot point, and
+    the seed also seeds the jitter of the points."""
 
     out: str = "runs/fig8"
     """Output directory for fig8.png and fig8.json (created if needed)."""
-    seed: int = 0
-    """Seed of the run; every protocol is evaluated with this same seed (and it seeds the jitter)."""
-    trials: int = 200
-    """Independent trials per protocol; every robot of every trial is a box-plot point."""
-    hours: float = 3.0
-    """Length of each trial, hours of robot time (the paper's trials last 3 h)."""
-    robots: int = 3
-    """Number of robots sharing the tunnel."""
-    record_every: float = 60.0
-    """Interval of the recorded time series, s (no effect on the fractions; part of the cache key)."""
-    adaptive: dict[str, float] = field(default_factory=dict)
-    """Arguments of the Adaptive controller (``--adaptive eta=0.3``); its defaults otherwise."""
-    params: dict[str, float] = field(default_factory=dict)
-    """Model parameter overrides (``--param name=value``); n_robots and trial_duration come from
-    ``robots`` and ``hours``."""
-    progress: bool = True
-    """Show a tqdm progress bar per evaluated protocol."""
-
-    @classmethod
-    def quick(cls, out: str = "runs/fig8-quick") -> Config:
-        """A smoke run of a few seconds: 6 trials of 1 h per protocol (as fig6's quick run)."""
-        return cls(out=out, trials=6, hours=1.0)
 
 
 def box_stats(values: np.ndarray) -> dict[str, float]:

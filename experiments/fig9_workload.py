@@ -24,7 +24,7 @@ the curves, the per-trial Gini of every hour and finding 6).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,33 +44,12 @@ CURVE = ("mean Lorenz curve over trials (each trial's robots sorted by that hour
 
 
 @dataclass
-class Config:
-    """Settings of the Fig. 9 run (evaluation defaults shared with fig6)."""
+class Config(common.ProtocolRunConfig):
+    """Settings of the Fig. 9 run (as fig6): one Lorenz curve per started hour, the curves and
+    Gini are means over the trials."""
 
     out: str = "runs/fig9"
     """Output directory for fig9.png and fig9.json (created if needed)."""
-    seed: int = 0
-    """Seed of the run; every protocol is evaluated with this same seed."""
-    trials: int = 200
-    """Independent trials per protocol (the curves and Gini are means over them)."""
-    hours: float = 3.0
-    """Length of each trial, hours of robot time: one Lorenz curve per (started) hour."""
-    robots: int = 3
-    """Number of robots sharing the tunnel."""
-    record_every: float = 60.0
-    """Interval of the recorded time series, s (no effect on the trips; part of the cache key)."""
-    adaptive: dict[str, float] = field(default_factory=dict)
-    """Arguments of the Adaptive controller (``--adaptive eta=0.3``); its defaults otherwise."""
-    params: dict[str, float] = field(default_factory=dict)
-    """Model parameter overrides (``--param name=value``); n_robots and trial_duration come from
-    ``robots`` and ``hours``."""
-    progress: bool = True
-    """Show a tqdm progress bar per evaluated protocol."""
-
-    @classmethod
-    def quick(cls, out: str = "runs/fig9-quick") -> Config:
-        """A smoke run of a few seconds: 6 trials of 1 h per protocol (as fig6's quick run)."""
-        return cls(out=out, trials=6, hours=1.0)
 
 
 def workload(results: dict[str, EvalResult]) -> dict[str, Any]:
