@@ -14,11 +14,16 @@ parameters and per-finding losses, the best candidate), rewritten atomically aft
 candidate so an interrupted run loses nothing.
 
     python experiments/calibrate.py --candidates 80 --out runs/calibration
+    python experiments/calibrate.py validate runs/calibration/calibration.json --top 5
+
+``validate`` re-scores the best candidates of finished searches on a seed no search used,
+with more trials and with every finding measured as the report measures it.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -226,6 +231,59 @@ def main(cfg: Config) -> dict[str, Any]:
     return report
 
 
+def finalists(paths: list[str], top: int) -> list[dict[str, Any]]:
+    """The ``top`` best-scored candidates over the calibration.json files at ``paths``."""
+    pool = []
+    for path in paths:
+        try:
+            saved = json.loads(Path(path).read_text(encoding="utf-8"))
+            pool += [dict(c, source=str(path)) for c in saved["candidates"]]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path} is not a readable calibration.json "
+                             f"({type(exc).__name__}: {exc})") from None
+    if not pool:
+        raise ValueError(f"no candidates in {', '.join(map(str, paths))}")
+    return sorted(pool, key=lambda c: c["score"])[:top]
+
+
+def validate(paths: list[str], top: int = 5, trials: int = 100, seed: int = 100,
+             out: str = "runs/calibration-validation", progress: bool = True, hours: float = 3.0,
+             sweep_trials: int = 16, sweep_hours: float = 1.0) -> dict[str, Any]:
+    """Re-score the best candidates of finished searches on fresh seeds, with every finding.
+
+    Each finalist is evaluated on ``trials`` trials of ``hours`` per protocol (seed ``seed``,
+    which no search used) and on the Fig. 3A sweep of 1-20 BL (``sweep_trials`` trials of
+    ``sweep_hours`` per cell), and findings 1-7 are measured as the report measures them
+    (``experiments/findings.py``). Writes ``OUT/validation.json`` atomically after each finalist.
+    """
+    from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
+    from tunnel_marl.experiments import findings as F
+
+    chosen = finalists(paths, top)
+    outdir = Path(out)
+    outdir.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"sources": [str(p) for p in paths], "trials": trials, "hours": hours,
+                              "seed": seed, "sweep_trials": sweep_trials, "sweep_hours": sweep_hours,
+                              "finalists": []}
+    for cand in chosen:
+        params = make_params(trial_duration=hours * 3600.0, **cand["model"])
+        results = common.evaluate_protocols(params, trials, seed, PROTOCOLS, adaptive_kwargs=cand["adaptive"],
+                                            record_every=300.0, progress=False)
+        measured = F.protocol_findings(results)
+        sweep = fig3a.Config(trials=sweep_trials, hours=sweep_hours, seed=seed, progress=False,
+                             params=dict(cand["model"]))
+        measured.append(F.finding_7(*fig3a.run_sweep(sweep)))
+        entry = {"number": cand["number"], "source": cand["source"], "search_score": cand["score"],
+                 "model": cand["model"], "adaptive": cand["adaptive"],
+                 "holds": sum(m.holds for m in measured), "findings": F.as_dicts(measured)}
+        report["finalists"].append(entry)
+        common.write_json_atomic(outdir / "validation.json", report)
+        if progress:
+            marks = " ".join(f"{m.finding.id}{'+' if m.holds else '-'}" for m in measured)
+            print(f"candidate {cand['number']} of {cand['source']}: {entry['holds']} hold ({marks})")
+    return report
+
+
 def parse_args(argv: list[str] | None = None) -> Config:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     d = Config()
@@ -247,4 +305,19 @@ def parse_args(argv: list[str] | None = None) -> Config:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    import sys
+
+    if sys.argv[1:2] == ["validate"]:
+        ap = argparse.ArgumentParser(prog="calibrate.py validate",
+                                     description=(validate.__doc__ or "").split("\n\n")[0])
+        ap.add_argument("paths", nargs="+", help="calibration.json files of finished searches")
+        ap.add_argument("--top", type=int, default=5, help="finalists to re-score")
+        ap.add_argument("--trials", type=int, default=100, help="trials per protocol per finalist")
+        ap.add_argument("--seed", type=int, default=100, help="seed no search used")
+        ap.add_argument("--out", default="runs/calibration-validation", help="output directory")
+        a = ap.parse_args(sys.argv[2:])
+        if a.top < 1 or a.trials < 2:
+            ap.error("--top must be >= 1 and --trials >= 2")
+        validate(a.paths, a.top, a.trials, a.seed, a.out)
+    else:
+        main(parse_args())

@@ -80,6 +80,32 @@ def test_calibrate_quick_scores_every_finding(tmp_path):
             assert lo <= value <= hi
     assert saved["best"]["score"] == min(c["score"] for c in saved["candidates"])
     assert report["best"]["score"] == saved["best"]["score"]
+    assert {"rate_2bl_pr0", "rate_8bl_pr0.8"} <= set(saved["best"]["measured"])
+
+    # validate re-scores the best candidate on another seed with all seven findings
+    val = calibrate.validate([str(tmp_path / "cal" / "calibration.json")], top=1, trials=3, seed=5,
+                             out=str(tmp_path / "val"), progress=False, hours=0.5, sweep_trials=2,
+                             sweep_hours=0.1)
+    (entry,) = json.loads((tmp_path / "val" / "validation.json").read_text())["finalists"]
+    assert entry["number"] == saved["best"]["number"] and entry == json.loads(json.dumps(val["finalists"][0]))
+    assert [f["id"] for f in entry["findings"]] == list(range(1, 8))
+    assert entry["holds"] == sum(f["holds"] for f in entry["findings"])
+
+
+def test_calibrate_sweep_loss_and_bad_inputs(tmp_path):
+    from tunnel_marl.experiments import calibrate
+
+    pays_short = {"rate_2bl_pr0": 100.0, "rate_2bl_pr0.8": 110.0,
+                  "rate_8bl_pr0": 100.0, "rate_8bl_pr0.8": 90.0}
+    assert calibrate.sweep_loss(pays_short) == 0.0
+    never_pays = dict(pays_short, **{"rate_2bl_pr0.8": 95.0})
+    assert calibrate.sweep_loss(never_pays) == pytest.approx((0.03 + 0.05) / 0.05)
+    bad = tmp_path / "calibration.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not a readable calibration.json"):
+        calibrate.finalists([str(bad)], 3)
+    with pytest.raises(ValueError, match="not a readable calibration.json"):
+        calibrate.finalists([str(tmp_path / "missing.json")], 3)
 
 
 def test_sensitivity_quick_table_from_data(tmp_path):
