@@ -1,7 +1,8 @@
-"""Sensitivity of the findings to eta, xi, alpha, the jam cost and the number of robots.
+"""Sensitivity of the findings to eta, xi, alpha, the collision costs and the number of robots.
 
 One parameter at a time is moved away from the calibrated defaults (eta and xi halved
-and doubled, alpha 0.4 and 0.8, the jam exponent -1 and +1, 2 and 5 robots); for each
+and doubled, alpha 0.4 and 0.8, the jam exponent -1 and +1, no and twice the pellet loss
+in collisions and identical robots when the defaults have them, 2 and 5 robots); for each
 variant Active, Reversal and Adaptive run on the same seeds and the measures behind
 findings 1-6 are recomputed with the calibration's scoring (a finding's loss is 0 when it
 holds at the stated tolerance). Writes ``sensitivity.md`` (the table), ``sensitivity.json``
@@ -55,7 +56,8 @@ class Config:
 def variants(cfg: Config) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
     """(label, model overrides, Adaptive kwargs) of each variant, the baseline first."""
     base = Adaptive()
-    jam = make_params(**cfg.params).jam_exponent
+    model = make_params(**cfg.params)
+    jam = model.jam_exponent
     out: list[tuple[str, dict[str, Any], dict[str, float]]] = [("baseline", {}, {})]
     for f in (0.5, 2.0):
         out.append((f"eta x{f:g}", {}, {"eta": min(base.eta * f, 1.0)}))
@@ -65,6 +67,11 @@ def variants(cfg: Config) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
         out.append((f"alpha {a:g}", {}, {"alpha": a}))
     for d in (-1.0, 1.0):
         out.append((f"jam exponent {max(jam + d, 0.0):g}", {"jam_exponent": max(jam + d, 0.0)}, {}))
+    if model.drop_prob > 0.0:   # what the pellet loss in collisions contributes
+        out.append(("no pellet loss", {"drop_prob": 0.0}, {}))
+        out.append(("pellet loss x2", {"drop_prob": min(2.0 * model.drop_prob, 1.0)}, {}))
+    if model.speed_spread > 0.0:
+        out.append(("identical robots", {"speed_spread": 0.0}, {}))
     for n in (2, 5):
         out.append((f"{n} robots", {"n_robots": n}, {}))
     return out

@@ -128,3 +128,16 @@ def test_sensitivity_quick_table_from_data(tmp_path):
     active = evaluate("active", params, num_trials=cfg.trials, seed=cfg.seed, record_every=300.0)
     assert saved["rows"][0]["measured"]["mass_active_g"] == pytest.approx(float(active.mass_g.mean()))
     assert (tmp_path / "sens" / "sensitivity.png").stat().st_size > 0
+
+
+def test_sensitivity_varies_the_collision_losses_when_the_model_has_them():
+    from tunnel_marl.experiments import sensitivity
+
+    plain = sensitivity.Config(params={"drop_prob": 0.0, "speed_spread": 0.0})
+    labels = [v[0] for v in sensitivity.variants(plain)]
+    assert "no pellet loss" not in labels and "identical robots" not in labels
+    lossy = sensitivity.Config(params={"drop_prob": 0.3, "speed_spread": 0.1})
+    by_label = {v[0]: v[1] for v in sensitivity.variants(lossy)}
+    assert by_label["no pellet loss"] == {"drop_prob": 0.0}
+    assert by_label["pellet loss x2"] == {"drop_prob": 0.6}
+    assert by_label["identical robots"] == {"speed_spread": 0.0}
