@@ -14,6 +14,7 @@ parameters and per-finding losses, the best candidate), rewritten atomically aft
 candidate so an interrupted run loses nothing.
 
     python experiments/calibrate.py --candidates 80 --out runs/calibration
+    python experiments/calibrate.py --start-from runs/calibration/calibration.json --out runs/refined
     python experiments/calibrate.py validate runs/calibration/calibration.json --top 5
 
 ``validate`` re-scores the best candidates of finished searches on a seed no search used,
@@ -84,6 +85,11 @@ class Config:
     """Output directory."""
     progress: bool = True
     """Show a progress bar."""
+    start_from: tuple[str, ...] = ()
+    """calibration.json files of earlier searches: their ``start_top`` best candidates are
+    evaluated first (instead of the current defaults), so the search refines them."""
+    start_top: int = 8
+    """How many of the earlier searches' best candidates to start from."""
 
     @classmethod
     def quick(cls, out: str = "runs/calibration-quick") -> Config:
@@ -209,16 +215,26 @@ def main(cfg: Config) -> dict[str, Any]:
 
     sampler = optuna.samplers.TPESampler(seed=cfg.seed, n_startup_trials=min(16, cfg.candidates))
     study = optuna.create_study(direction="minimize", sampler=sampler)
-    if cfg.candidates > 2:
+    ranges = {**MODEL_RANGES, **POLICY_RANGES}
+
+    def enqueue(values: dict[str, float]) -> None:
+        study.enqueue_trial({k: float(min(max(v, ranges[k][0]), ranges[k][1])) for k, v in values.items()})
+
+    if cfg.start_from:
+        # refine earlier searches: their best candidates first
+        for cand in finalists(list(cfg.start_from), cfg.start_top):
+            values = {k: v for k, v in cand["model"].items() if k in MODEL_RANGES}
+            values["speed"] = cand["model"]["speed_in"]
+            values.update({k: v for k, v in cand["adaptive"].items() if k in POLICY_RANGES})
+            enqueue(values)
+    elif cfg.candidates > 2:
         # start from the current defaults, so the search can only improve on them
         defaults = TunnelParams()
         start = {name: getattr(defaults, name) for name in MODEL_RANGES if name != "speed"}
         start["speed"] = defaults.speed_in
         adaptive = Adaptive()
         start.update(eta=adaptive.eta, xi=adaptive.xi)
-        study.enqueue_trial({k: float(min(max(v, MODEL_RANGES.get(k, POLICY_RANGES.get(k))[0]),
-                                          MODEL_RANGES.get(k, POLICY_RANGES.get(k))[1]))
-                             for k, v in start.items()})
+        enqueue(start)
     study.optimize(objective, n_trials=cfg.candidates, timeout=cfg.timeout_s,
                    show_progress_bar=cfg.progress)
     best = report["best"]
@@ -295,13 +311,19 @@ def parse_args(argv: list[str] | None = None) -> Config:
     ap.add_argument("--out", default=d.out, help="output directory")
     ap.add_argument("--quick", action="store_true", help="smoke run (seconds)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--start-from", nargs="+", default=(), metavar="CALIBRATION_JSON",
+                    help="refine earlier searches: evaluate their best candidates first")
+    ap.add_argument("--start-top", type=int, default=d.start_top, help="how many of them")
     a = ap.parse_args(argv)
     if a.quick:
         return Config.quick(out=a.out if a.out != d.out else Config.quick().out)
     if a.candidates < 1 or a.trials < 2 or not (a.hours > 0 and math.isfinite(a.hours)):
         ap.error("--candidates must be >= 1, --trials >= 2 and --hours > 0")
+    if a.start_top < 1:
+        ap.error("--start-top must be >= 1")
     return Config(candidates=a.candidates, trials=a.trials, hours=a.hours, seed=a.seed, timeout_s=a.timeout,
-                  out=a.out, progress=not a.no_progress)
+                  out=a.out, progress=not a.no_progress, start_from=tuple(a.start_from),
+                  start_top=a.start_top)
 
 
 if __name__ == "__main__":

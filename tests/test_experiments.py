@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -81,6 +82,13 @@ def test_calibrate_quick_scores_every_finding(tmp_path):
     assert saved["best"]["score"] == min(c["score"] for c in saved["candidates"])
     assert report["best"]["score"] == saved["best"]["score"]
     assert {"rate_2bl_pr0", "rate_8bl_pr0.8"} <= set(saved["best"]["measured"])
+
+    # a refining search starts from the best candidates of the first
+    refine = dataclasses.replace(calibrate.Config.quick(out=str(tmp_path / "refine")),
+                                 start_from=(str(tmp_path / "cal" / "calibration.json"),), start_top=1)
+    first = calibrate.main(refine)["candidates"][0]
+    assert first["model"] == pytest.approx(saved["best"]["model"])
+    assert first["adaptive"] == pytest.approx(saved["best"]["adaptive"])
 
     # validate re-scores the best candidate on another seed with all seven findings
     val = calibrate.validate([str(tmp_path / "cal" / "calibration.json")], top=1, trials=3, seed=5,
