@@ -51,7 +51,7 @@ MODEL_RANGES: dict[str, tuple[float, float, bool]] = {
     "turn_time": (2.0, 15.0, True),       # s
     "contact_time": (2.0, 30.0, True),    # s per head-on maneuver attempt
     "pass_success": (0.1, 0.9, False),
-    "jam_exponent": (0.0, 4.0, False),
+    "jam_exponent": (1.0, 4.0, False),    # MODEL.md: jam resolution grows steeply with size (3-robot >= 2x)
     "follow_gap": (0.0, 0.5, False),      # BL
     "drop_prob": (0.0, 0.5, False),       # pellets lost per head-on maneuver attempt of a loaded robot
     "speed_spread": (0.0, 0.3, False),    # hardware spread of the robots' speeds

@@ -48,7 +48,8 @@ def fast_params(n_robots: int, *, face_capacity: int = 1, growing: bool = True, 
     kw = dict(n_robots=n_robots, face_capacity=face_capacity, dt=1.0, trial_duration=duration,
               speed_in=0.2, speed_out=0.2, follow_gap=0.25, dig_time=10.0, grab_success=0.7, load_mean=15.0,
               load_spread=0.5, exit_face_time=5.0, dump_time=5.0, exit_home_time=5.0, turn_time=4.0,
-              rest_time=20.0, contact_time=5.0, pass_success=0.5, jam_exponent=2.0)
+              rest_time=20.0, contact_time=5.0, pass_success=0.5, jam_exponent=2.0, drop_prob=0.1,
+              speed_spread=0.2)
     if growing:
         kw.update(grams_per_bl=40.0, fixed_length=None)
     else:
@@ -481,11 +482,16 @@ def run_policy(name: str, p: TunnelParams, num: int, seed: int, **kwargs) -> cor
 
 
 def test_active_never_gives_up_nor_rests() -> None:
-    p = fast_params(3, growing=False, duration=1200.0)
+    p = fast_params(3, growing=False, duration=1200.0, drop_prob=0.0)
     s = run_policy("active", p, 8, seed=0)
     assert s.contact_decisions.sum() > 50        # it had many chances to give up
     assert s.give_ups.sum() == 0 and s.rests.sum() == 0
-    assert np.all(s.successes == s.trips - ON_TRIP[s.mode])   # every ended trip was successful
+    # without pellet loss every ended trip was successful
+    assert np.all(s.successes == s.trips - ON_TRIP[s.mode])
+    # with it, some loaded robots came home empty (and an Active robot never gives up)
+    lossy = run_policy("active", p.replace(drop_prob=0.5), 8, seed=0)
+    assert lossy.give_ups.sum() == 0
+    assert np.any(lossy.successes < lossy.trips - ON_TRIP[lossy.mode])
 
 
 @pytest.mark.parametrize("p_reverse", [0.2, 0.8])
@@ -787,8 +793,8 @@ def merging_clusters() -> tuple[TunnelParams, core.TunnelState]:
     """Two touching pairs in a fixed 8 BL tunnel: {0, 1} going in, {2 waiting, 3 digging at the face}.
     Robot 1 closes the 0.25 BL gap to robot 2 in one tick while robot 0 follows it (follow_gap 0)."""
     p = make_params(n_robots=4, fixed_length=8.0, face_capacity=1, dt=1.0, trial_duration=100.0,
-                    speed_in=0.25, speed_out=0.25, follow_gap=0.0, dig_time=1000.0, wall_rate_move=0.0,
-                    wall_rate_maneuver=0.0)
+                    speed_in=0.25, speed_out=0.25, speed_spread=0.0, follow_gap=0.0, dig_time=1000.0,
+                    wall_rate_move=0.0, wall_rate_maneuver=0.0)
     s = core.init_state(p, 1)
     xf = p.fixed_length - 0.5
     s.mode[0] = [Mode.GOING_IN, Mode.GOING_IN, Mode.GOING_IN, Mode.DIGGING]

@@ -68,7 +68,9 @@ def test_records_are_consistent(results, name):
     assert np.all(r.successful_trips + r.unsuccessful_trips <= r.trips)
     assert np.all(r.trips - r.successful_trips - r.unsuccessful_trips <= 1)  # at most the current trip
     assert np.all(r.give_ups <= r.contact_decisions)
-    assert np.all(r.unsuccessful_trips <= r.give_ups)  # only give-ups end a trip empty here
+    # a trip ends empty after a give-up or a load lost in a collision (one may still be under way)
+    assert np.all(r.unsuccessful_trips <= r.give_ups + r.drops)
+    assert np.all(r.give_ups + r.drops <= r.unsuccessful_trips + 1)
     np.testing.assert_array_equal(r.trips_per_hour.sum(axis=1), r.trips)
     np.testing.assert_allclose(r.gini_trips, gini(r.trips))
     assert np.all(r.successful_trips.sum(axis=1) > 0)  # the controllers do the task

@@ -74,6 +74,7 @@ class TunnelState:
     successes: np.ndarray      # (B, N) int64, trips that dumped pellets
     rests: np.ndarray          # (B, N) int64, rests taken
     give_ups: np.ndarray       # (B, N) int64, give-ups (reversals)
+    drops: np.ndarray          # (B, N) int64, loads lost in head-on maneuvers
     contact_decisions: np.ndarray  # (B, N) int64, contact decisions taken (continue or give up)
     deposited: np.ndarray      # (B, N) float64, g this robot dumped on the scale
     time_outside: np.ndarray   # (B, N) float64, s outside the tunnel (home, resting, dumping, ...)
@@ -127,7 +128,7 @@ def init_state(params: TunnelParams, num_envs: int) -> TunnelState:
         length_meas=np.full((B, N), params.initial_length), measured_trip=b1(),
         contact=b1(), wall=b1(), cluster=i8(),
         last_outcome=np.zeros((B, N), np.int8), trips=i8(), successes=i8(), rests=i8(),
-        give_ups=i8(), contact_decisions=i8(), deposited=f8(), time_outside=f8(),
+        give_ups=i8(), drops=i8(), contact_decisions=i8(), deposited=f8(), time_outside=f8(),
         time_in_tunnel=f8(), time_contact=f8(),
         jam_count=np.zeros((B, N + 1), np.int64), jam_time=np.zeros((B, N + 1)),
     )
@@ -384,6 +385,7 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
             lost = j[carrying[j] & (uf[j, _R_PASS] < p.drop_prob)]
             carrying[lost] = False
             s.load.reshape(-1)[lost] = 0.0
+            s.drops.reshape(-1)[lost] += 1
         # a failed attempt is a new collision: the robot going in decides again (phase 1)
         s.decision.reshape(-1)[res[~passed]] = _D_CONTACT
 

@@ -93,6 +93,7 @@ class EvalResult:
     unsuccessful_trips: np.ndarray  # (K, N) int64, ended trips without pellets
     rests: np.ndarray            # (K, N) int64, rests taken
     give_ups: np.ndarray         # (K, N) int64, reversals
+    drops: np.ndarray            # (K, N) int64, loads lost in head-on maneuvers
     contact_decisions: np.ndarray  # (K, N) int64, contact decisions taken
     time_outside: np.ndarray     # (K, N) float64, s outside the tunnel
     time_in_tunnel: np.ndarray   # (K, N) float64, s in the tunnel
@@ -149,6 +150,7 @@ class EvalResult:
             "unsuccessful_trips_per_robot": stat(self.unsuccessful_trips.mean(axis=1)),
             "rests_per_robot": stat(self.rests.mean(axis=1)),
             "give_ups_per_trial": stat(self.give_ups.sum(axis=1)),
+            "drops_per_trial": stat(self.drops.sum(axis=1)),
             "contact_decisions_per_trial": stat(self.contact_decisions.sum(axis=1)),
             "fraction_outside": stat(self.fraction_outside.mean(axis=1)),
             "fraction_outside_robot_sd": stat(self.fraction_outside.std(axis=1)),
@@ -178,6 +180,7 @@ class EvalResult:
                 "rests": self.rests[k].tolist(),
                 "give_ups": int(self.give_ups[k].sum()),
                 "give_ups_per_robot": self.give_ups[k].tolist(),
+                "drops_per_robot": self.drops[k].tolist(),
                 "contact_decisions": self.contact_decisions[k].tolist(),
                 "gini_trips": float(self.gini_trips[k]),
                 "fraction_outside": self.fraction_outside[k].tolist(),
@@ -377,7 +380,8 @@ def _assemble(policy: Policy, params: TunnelParams, seed: int, duration: float, 
         mass_g=mass_end, tunnel_length_bl=length_end,
         trips=trips, successful_trips=cat("successes"),
         unsuccessful_trips=np.concatenate([c["unsuccessful"] for c in chunks], axis=0),
-        rests=cat("rests"), give_ups=cat("give_ups"), contact_decisions=cat("contact_decisions"),
+        rests=cat("rests"), give_ups=cat("give_ups"), drops=cat("drops"),
+        contact_decisions=cat("contact_decisions"),
         time_outside=time_outside, time_in_tunnel=time_in, time_contact=time_contact,
         fraction_outside=fraction_outside, fraction_in_tunnel=fraction_in,
         fraction_contact=fraction_contact,

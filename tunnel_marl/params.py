@@ -34,42 +34,42 @@ class TunnelParams:
     face_capacity: int = 1
     """How many robots can dig at the face at once."""
 
-    speed_in: float = 0.08
+    speed_in: float = 0.1
     """Travel speed into the tunnel, BL/s."""
-    speed_out: float = 0.08
+    speed_out: float = 0.1
     """Travel speed out of the tunnel, BL/s."""
     follow_gap: float = 0.2
     """Distance a robot keeps behind a robot moving the same way, BL (it touches only a stopped one)."""
 
-    dig_time: float = 10.0
+    dig_time: float = 21.0
     """Mean duration of one grab attempt at the face, s (uniform on [0.5, 1.5] x mean)."""
-    grab_success: float = 0.8
+    grab_success: float = 0.52
     """Probability that a grab attempt gets pellets; a failed grab is retried."""
-    load_mean: float = 17.0
+    load_mean: float = 16.0
     """Mean mass of pellets carried out per successful trip, g."""
     load_spread: float = 0.5
     """Relative half-width of the uniform load distribution (load in mean x [1 -/+ spread])."""
 
-    exit_face_time: float = 4.5
+    exit_face_time: float = 3.7
     """Mean duration of the turning maneuver that leaves the face, s."""
-    dump_time: float = 7.0
+    dump_time: float = 22.0
     """Mean duration of dumping the pellets in the bin at home, s."""
-    exit_home_time: float = 16.0
+    exit_home_time: float = 6.4
     """Mean duration of the maneuver that leaves the deposit area, s."""
-    turn_time: float = 2.5
+    turn_time: float = 5.0
     """Mean duration of the turn-around when a robot gives up in the tunnel, s."""
     rest_time: float = 60.0
     """T_r: time spent in the resting bay after deciding to rest, s (paper Alg. 1)."""
 
-    contact_time: float = 3.5
+    contact_time: float = 2.9
     """Mean duration of one head-on maneuver attempt between two robots, s (exponential)."""
-    pass_success: float = 0.2
+    pass_success: float = 0.73
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
-    jam_exponent: float = 3.5
+    jam_exponent: float = 2.0
     """Jam cost: a maneuver in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
-    drop_prob: float = 0.0
+    drop_prob: float = 0.46
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt."""
-    speed_spread: float = 0.0
+    speed_spread: float = 0.3
     """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 
     wall_rate_move: float = 0.01

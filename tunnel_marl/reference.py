@@ -41,6 +41,7 @@ class Robot:
     successes: int = 0
     rests: int = 0
     give_ups: int = 0
+    drops: int = 0
     contact_decisions: int = 0
     deposited: float = 0.0
     time_outside: float = 0.0
@@ -196,6 +197,7 @@ class ReferenceTunnel:
                 r.decision = Decision.CONTACT
             if q.carrying and u[j, R.PASS] < p.drop_prob:   # the loaded robot drops its pellets
                 q.carrying, q.load = False, f64(0.0)
+                q.drops += 1
 
     def _maneuver_duration(self, size: int, ui: float) -> float:
         p = self.params
@@ -387,8 +389,8 @@ class ReferenceTunnel:
     # ------------------------------------------------------------------
     _ROBOT_FIELDS = ("mode", "decision", "x", "timer", "stall", "partner", "carrying", "load", "odo",
                      "length_meas", "measured_trip", "contact", "wall", "cluster", "last_outcome", "trips",
-                     "successes", "rests", "give_ups", "contact_decisions", "deposited", "time_outside",
-                     "time_in_tunnel", "time_contact")
+                     "successes", "rests", "give_ups", "drops", "contact_decisions", "deposited",
+                     "time_outside", "time_in_tunnel", "time_contact")
 
     @classmethod
     def from_state(cls, params: TunnelParams, state: TunnelState, row: int) -> ReferenceTunnel:
