@@ -77,8 +77,8 @@ SCRIPTS: tuple[Script, ...] = (
     Script("fig9_workload", "Fig. 9",
            "Lorenz curves and Gini coefficients of the trips per robot in each hour, Reversal and Adaptive."),
     Script("sensitivity", "Sensitivity",
-           "How the measures behind findings 1-6 move when eta, xi, alpha, the jam cost or the number of "
-           "robots changes, one at a time."),
+           "How the measures behind findings 1-6 move when eta, xi, alpha, the jam cost, the pellet loss, "
+           "the robots' speed spread or the number of robots changes, one at a time."),
 )
 """The scripts, in the order they run and appear in the report."""
 
