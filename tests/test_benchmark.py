@@ -16,7 +16,7 @@ from tunnel_marl.metrics import mean_ci95
 from tunnel_marl.params import make_params
 from tunnel_marl.spaces import Action, Decision
 
-TINY = bm.BenchmarkConfig(trials=3, duration_s=300.0, generalization_trials=2, min_bin_decisions=5)
+TINY = bm.BenchmarkConfig(trials=3, duration_s=900.0, generalization_trials=2, min_bin_decisions=5)
 SETTINGS = {("growing", 3), ("growing", 2), ("growing", 5), ("growing", 8), ("fixed_10BL", 3)}
 
 
@@ -33,7 +33,7 @@ def run(tmp_path_factory):
 def test_json_records_match_a_direct_evaluate(run):
     _, _, data = run
     assert data["config"]["trials"] == 3 and data["config"]["seed"] == 1000
-    assert data["config"]["params"]["n_robots"] == 3 and data["config"]["duration_s"] == 300.0
+    assert data["config"]["params"]["n_robots"] == 3 and data["config"]["duration_s"] == 900.0
     records = data["records"]
     assert {r["policy"] for r in records} == set(bm.SCRIPTED)
     for r in records:
@@ -43,7 +43,7 @@ def test_json_records_match_a_direct_evaluate(run):
         if r["policy"] not in ("reversal", "lorenz") or r["robots"] not in (3, 8):
             continue
         direct = evaluate(r["policy"], make_params(n_robots=r["robots"], fixed_length=r["fixed_length_bl"]),
-                          num_trials=r["trials"], seed=1000, duration=300.0)
+                          num_trials=r["trials"], seed=1000, duration=900.0)
         expect = {
             "mass_g": direct.mass_g, "fraction_contact": direct.fraction_contact.mean(axis=1),
             "gini_trips": direct.gini_trips, "trips_per_robot": direct.trips.mean(axis=1),
@@ -138,7 +138,7 @@ def test_markdown_tables_are_the_records(run):
     out, _, data = run
     md = (out / bm.MD_NAME).read_text()
     main = {r["policy"]: r for r in data["records"] if r["main"]}
-    rows = _table(md, "| policy | mass at 0.0833333 h")
+    rows = _table(md, "| policy | mass at 0.25 h")
     assert [row[0] for row in rows] == list(bm.SCRIPTED)
     keys = [("mass_g_mean", "mass_g_ci95"), ("ratio_to_adaptive",),
             ("fraction_contact_mean", "fraction_contact_ci95"), ("gini_trips_mean", "gini_trips_ci95"),
