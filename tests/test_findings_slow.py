@@ -15,7 +15,13 @@ pytestmark = pytest.mark.slow
 def protocols():
     params = TunnelParams()
     names = ("active", "reversal", "adaptive")
-    return {name: evaluate(name, params, num_trials=64, seed=123) for name in names}
+    return {name: evaluate(name, params, num_trials=200, seed=123) for name in names}
+
+
+def test_the_papers_ordering_adaptive_reversal_active(protocols):
+    """Finding 1 on trials the calibration and the report never ran (seed 123)."""
+    m = F.finding_1(protocols)
+    assert m.holds, m.value
 
 
 def test_reversal_beats_active_on_a_growing_tunnel(protocols):
@@ -45,6 +51,6 @@ def test_shipped_policy_at_least_matches_the_adaptive_rule(protocols):
     from tunnel_marl.learned import load_policy
 
     assert SHIPPED_POLICY.is_file(), f"no shipped policy at {SHIPPED_POLICY}"
-    learned = evaluate(load_policy(SHIPPED_POLICY), TunnelParams(), num_trials=64, seed=123)
+    learned = evaluate(load_policy(SHIPPED_POLICY), TunnelParams(), num_trials=200, seed=123)
     d, h = F.diff_ci(learned.mass_g, protocols["adaptive"].mass_g)
     assert d - h > 0, f"shipped - Adaptive = {d:.0f} ± {h:.0f} g"
