@@ -37,14 +37,15 @@ class Config(RecipeConfig):
     the observation scaled to O(1) inside the network, a learning rate decaying linearly to
     0, and the best of the checkpoints on 48 held-out trials copied to ``best.zip``.
 
-    What was measured before fixing them (48 trials of 3 h, seed 999, deterministic
-    actions): scaling the observation gave 1855 ± 9 g against 1846 ± 7 g without it at
-    0.75M steps; at a constant learning rate a 2M-step run peaked near 1M steps (1850 ± 9 g)
-    and ended at 1822 ± 9 g; with the linear decay a 1.5M-step run also peaked before 1M
-    steps (best checkpoint 0.7M, 1844 ± 10 g) and ended at 1807 ± 10 g, hence the selection.
+    What was measured before fixing them, on the model's earlier calibration (48 trials of
+    3 h, seed 999, deterministic actions): scaling the observation gave 1855 ± 9 g against
+    1846 ± 7 g without it at 0.75M steps; at a constant learning rate a 2M-step run peaked
+    near 1M steps (1850 ± 9 g) and ended at 1822 ± 9 g; with the linear decay a 1.5M-step
+    run also peaked before 1M steps and ended lower, hence the selection.
     ``tunnel_marl/data/shipped_policy.zip`` is the ``best.zip`` of
-    ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0``
-    (docs/training/maskable_ppo: its curve, config and selection).
+    ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0`` on the
+    current defaults (docs/training/maskable_ppo: its curve, config and selection; best
+    checkpoint at 1.2M steps, 1519 ± 13 g on the selection trials).
     """
 
     out: str = "runs/maskable_ppo"
