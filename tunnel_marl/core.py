@@ -422,6 +422,15 @@ def _enter(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
 
 
 @functools.lru_cache(maxsize=16)
+def _robot_steps(p: TunnelParams) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's travel per tick going in and going out, BL, (N,) by robot index (read-only)."""
+    factor = np.asarray(p.speed_factors)
+    vin, vout = p.speed_in * p.dt * factor, p.speed_out * p.dt * factor
+    vin.flags.writeable = vout.flags.writeable = False
+    return vin, vout
+
+
+@functools.lru_cache(maxsize=16)
 def _rank_constants(B: int, N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-shape constants of the rank sort: row offsets of flat indices and the sort keys
     of robots at the face and outside (read-only)."""
@@ -473,12 +482,11 @@ def _move(p: TunnelParams, s: TunnelState, uf: np.ndarray):
     room = _at_face(ms).sum(axis=0) < p.face_capacity
     face_limit = np.where(room, xf, xf - 1.0)
     arrive_at = xf - TOUCH
-    vin, vout = p.speed_in * p.dt, p.speed_out * p.dt
+    vin, vout = _robot_steps(p)
     if p.speed_spread > 0.0:   # per-robot speeds, (N, B) in rank order
-        factor = np.asarray(p.speed_factors)[fo % N]
-        vin, vout = vin * factor, vout * factor
-    else:
-        vin, vout = np.full(N, vin), np.full(N, vout)
+        robot = fo % N
+        vin, vout = vin[robot], vout[robot]
+    # else every robot moves alike: rank r reads robot r's (equal) step
     fg = p.follow_gap
     nx = xs.copy()
     arrived = np.zeros(B, bool)
