@@ -16,9 +16,11 @@ candidate so an interrupted run loses nothing.
     python experiments/calibrate.py --candidates 80 --out runs/calibration
     python experiments/calibrate.py --start-from runs/calibration/calibration.json --out runs/refined
     python experiments/calibrate.py validate runs/calibration/calibration.json --top 5
+    python experiments/calibrate.py rescale base.json --scale 1 1.5 2 --load 16 24 32
 
 ``validate`` re-scores the best candidates of finished searches on a seed no search used,
-with more trials and with every finding measured as the report measures it.
+with more trials and with every finding measured as the report measures it. ``rescale`` measures a chosen
+candidate run faster and with larger loads (how far the tunnel grows in 3 h).
 """
 
 from __future__ import annotations
@@ -300,6 +302,86 @@ def validate(paths: list[str], top: int = 5, trials: int = 100, seed: int = 100,
     return report
 
 
+TIME_FIELDS = ("dig_time", "exit_face_time", "dump_time", "exit_home_time", "turn_time", "contact_time")
+"""The durations a time scale divides (the rest time T_r = 60 s and the 3 h trial are the paper's)."""
+
+
+def rescaled(model: dict[str, float], scale: float, load: float) -> dict[str, float]:
+    """``model`` run ``scale`` times faster, ``load`` grams per trip.
+
+    Speeds are multiplied and the durations of ``TIME_FIELDS`` divided by ``scale``, each
+    kept inside its searched range (``MODEL_RANGES``): no maneuver becomes shorter, and no
+    robot faster, than the range a small wheeled robot allows.
+    """
+    out = dict(model)
+    for name in TIME_FIELDS:
+        lo, hi, _ = MODEL_RANGES[name]
+        out[name] = float(min(max(float(model[name]) / scale, lo), hi))
+    lo, hi, _ = MODEL_RANGES["speed"]
+    for name in ("speed_in", "speed_out"):
+        out[name] = float(min(max(float(model[name]) * scale, lo), hi))
+    lo, hi, _ = MODEL_RANGES["load_mean"]
+    if not lo <= load <= hi:
+        raise ValueError(f"load {load:g} g is outside the searched range {lo:g}-{hi:g} g")
+    out["load_mean"] = float(load)
+    return out
+
+
+def _rescale_cell(args: tuple[dict[str, float], dict[str, float], float, float, int, int, float]
+                  ) -> dict[str, Any]:
+    from tunnel_marl.experiments import findings as F
+    model, adaptive, scale, load, trials, seed, hours = args
+    values = rescaled(model, scale, load)
+    params = make_params(trial_duration=hours * 3600.0, **values)
+    results = common.evaluate_protocols(params, trials, seed, PROTOCOLS,
+                                        adaptive_kwargs=adaptive, record_every=300.0, progress=False)
+    measured = F.protocol_findings(results)
+    return {"scale": scale, "load_mean": load, "model": values,
+            "holds": [m.finding.id for m in measured if m.holds], "findings": F.as_dicts(measured)}
+
+
+def rescale(base: str, scales: list[float], loads: list[float], trials: int = 100, seed: int = 300,
+            out: str = "runs/calibration-rescale", workers: int = 2, progress: bool = True,
+            hours: float = 3.0) -> dict[str, Any]:
+    """Findings 1-6 of a base parameter set run faster (time scale) and with larger loads.
+
+    The searches fix the ratios of the model's times; how fast the robots do everything
+    (their speed against every duration) and how many grams a trip brings set how far the
+    tunnel grows in 3 h (finding 3). ``base`` is a JSON file with ``model`` (TunnelParams
+    overrides) and ``adaptive`` (Adaptive kwargs), e.g. a ``rescale.json`` written by this
+    command (its ``base``). Every (scale, load) cell is measured on ``trials`` trials per
+    protocol (seed ``seed``); ``OUT/rescale.json`` is rewritten atomically after each cell.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    try:
+        saved = json.loads(Path(base).read_text(encoding="utf-8"))
+        saved = saved.get("base", saved)
+        model, adaptive = dict(saved["model"]), dict(saved.get("adaptive", {}))
+        make_params(**model)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{base} is not a readable base parameter file with a 'model' "
+                         f"({type(exc).__name__}: {exc})") from None
+    for s in scales:
+        if not (s > 0 and math.isfinite(s)):
+            raise ValueError(f"time scale {s!r} must be a positive number")
+    jobs = [(model, adaptive, float(s), float(ld), trials, seed, hours) for s in scales for ld in loads]
+    for job in jobs:
+        rescaled(model, job[2], job[3])      # bad loads fail before any run
+    outdir = Path(out)
+    outdir.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"base": {"model": model, "adaptive": adaptive, "source": str(base)},
+                              "trials": trials, "hours": hours, "seed": seed, "cells": []}
+    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+        for cell in pool.map(_rescale_cell, jobs):
+            report["cells"].append(cell)
+            common.write_json_atomic(outdir / "rescale.json", report)
+            if progress:
+                print(f"scale {cell['scale']:g} load {cell['load_mean']:g} g: holds "
+                      f"{','.join(map(str, cell['holds'])) or 'none'}", flush=True)
+    return report
+
+
 def parse_args(argv: list[str] | None = None) -> Config:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     d = Config()
@@ -341,5 +423,22 @@ if __name__ == "__main__":
         if a.top < 1 or a.trials < 2:
             ap.error("--top must be >= 1 and --trials >= 2")
         validate(a.paths, a.top, a.trials, a.seed, a.out)
+    elif sys.argv[1:2] == ["rescale"]:
+        ap = argparse.ArgumentParser(prog="calibrate.py rescale",
+                                     description=(rescale.__doc__ or "").split("\n\n")[0])
+        ap.add_argument("base", help="JSON with 'model' and 'adaptive' (or a rescale.json: its base)")
+        ap.add_argument("--scale", type=float, nargs="+", default=[1.0, 1.5, 2.0], help="time scales")
+        ap.add_argument("--load", type=float, nargs="+", default=[16.0, 24.0, 32.0], help="grams per trip")
+        ap.add_argument("--trials", type=int, default=100, help="trials per protocol per cell")
+        ap.add_argument("--seed", type=int, default=300, help="seed no search used")
+        ap.add_argument("--workers", type=int, default=2, help="cells measured at once")
+        ap.add_argument("--out", default="runs/calibration-rescale", help="output directory")
+        a = ap.parse_args(sys.argv[2:])
+        if a.trials < 2 or a.workers < 1:
+            ap.error("--trials must be >= 2 and --workers >= 1")
+        try:
+            rescale(a.base, a.scale, a.load, a.trials, a.seed, a.out, a.workers)
+        except ValueError as exc:
+            ap.error(str(exc))
     else:
         main(parse_args())

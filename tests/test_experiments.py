@@ -149,3 +149,45 @@ def test_sensitivity_varies_the_collision_losses_when_the_model_has_them():
     assert by_label["no pellet loss"] == {"drop_prob": 0.0}
     assert by_label["pellet loss x2"] == {"drop_prob": 0.6}
     assert by_label["identical robots"] == {"speed_spread": 0.0}
+
+
+def test_calibrate_rescale_runs_the_model_faster_within_its_ranges(tmp_path):
+    from tunnel_marl.experiments import calibrate
+
+    base = {"model": {"dig_time": 21.0, "exit_face_time": 3.7, "dump_time": 22.0, "exit_home_time": 6.4,
+                      "turn_time": 5.0, "contact_time": 2.9, "speed_in": 0.1, "speed_out": 0.1,
+                      "load_mean": 16.0},
+            "adaptive": {"eta": 0.88, "xi": 0.007}}
+    fast = calibrate.rescaled(base["model"], 2.0, 30.0)
+    assert fast["dig_time"] == pytest.approx(10.5) and fast["dump_time"] == pytest.approx(11.0)
+    assert fast["turn_time"] == pytest.approx(2.5) and fast["speed_in"] == pytest.approx(0.2)
+    # no maneuver shorter than its plausible range
+    assert fast["exit_face_time"] == calibrate.MODEL_RANGES["exit_face_time"][0] == 3.0
+    assert fast["contact_time"] == 2.0 and fast["exit_home_time"] == 5.0
+    assert fast["load_mean"] == 30.0
+    assert calibrate.rescaled(base["model"], 1.0, 16.0) == pytest.approx(base["model"])
+
+    path = tmp_path / "base.json"
+    path.write_text(json.dumps(base))
+    report = calibrate.rescale(str(path), [1.0, 2.0], [16.0], trials=2, seed=3, out=str(tmp_path / "r"),
+                               workers=1, progress=False, hours=0.2)
+    saved = json.loads((tmp_path / "r" / "rescale.json").read_text())
+    assert saved == json.loads(json.dumps(report))
+    assert [(c["scale"], c["load_mean"]) for c in saved["cells"]] == [(1.0, 16.0), (2.0, 16.0)]
+    slow, quick = (c["findings"][0]["numbers"] for c in saved["cells"])
+    assert quick["adaptive"][0] > 1.3 * slow["adaptive"][0]     # twice as fast digs more in the same time
+    assert [f["id"] for f in saved["cells"][0]["findings"]] == list(range(1, 7))
+    assert saved["cells"][1]["model"]["dig_time"] == pytest.approx(10.5)
+    # the rescale file names its base, so it can be the base of the next run
+    again = calibrate.rescale(str(tmp_path / "r" / "rescale.json"), [1.0], [16.0], trials=2, seed=3,
+                              out=str(tmp_path / "r2"), workers=1, progress=False, hours=0.2)
+    assert again["cells"][0]["findings"] == saved["cells"][0]["findings"]
+
+    with pytest.raises(ValueError, match="outside the searched range"):
+        calibrate.rescale(str(path), [1.0], [80.0], trials=2, out=str(tmp_path / "bad"), progress=False)
+    with pytest.raises(ValueError, match="positive number"):
+        calibrate.rescale(str(path), [0.0], [16.0], trials=2, out=str(tmp_path / "bad"), progress=False)
+    (tmp_path / "broken.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a readable base parameter file"):
+        calibrate.rescale(str(tmp_path / "broken.json"), [1.0], [16.0], trials=2, progress=False)
+    assert not (tmp_path / "bad").exists()

@@ -34,34 +34,34 @@ class TunnelParams:
     face_capacity: int = 1
     """How many robots can dig at the face at once."""
 
-    speed_in: float = 0.1
+    speed_in: float = 0.175
     """Travel speed into the tunnel, BL/s."""
-    speed_out: float = 0.1
+    speed_out: float = 0.175
     """Travel speed out of the tunnel, BL/s."""
     follow_gap: float = 0.2
     """Distance a robot keeps behind a robot moving the same way, BL (it touches only a stopped one)."""
 
-    dig_time: float = 21.0
+    dig_time: float = 12.0
     """Mean duration of one grab attempt at the face, s (uniform on [0.5, 1.5] x mean)."""
     grab_success: float = 0.52
     """Probability that a grab attempt gets pellets; a failed grab is retried."""
-    load_mean: float = 16.0
+    load_mean: float = 28.0
     """Mean mass of pellets carried out per successful trip, g."""
     load_spread: float = 0.5
     """Relative half-width of the uniform load distribution (load in mean x [1 -/+ spread])."""
 
-    exit_face_time: float = 3.7
+    exit_face_time: float = 3.0
     """Mean duration of the turning maneuver that leaves the face, s."""
-    dump_time: float = 22.0
+    dump_time: float = 12.6
     """Mean duration of dumping the pellets in the bin at home, s."""
-    exit_home_time: float = 6.4
+    exit_home_time: float = 5.0
     """Mean duration of the maneuver that leaves the deposit area, s."""
-    turn_time: float = 5.0
+    turn_time: float = 2.9
     """Mean duration of the turn-around when a robot gives up in the tunnel, s."""
     rest_time: float = 60.0
     """T_r: time spent in the resting bay after deciding to rest, s (paper Alg. 1)."""
 
-    contact_time: float = 2.9
+    contact_time: float = 2.0
     """Mean duration of one head-on maneuver attempt between two robots, s (exponential)."""
     pass_success: float = 0.73
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
