@@ -24,6 +24,18 @@ def test_the_papers_ordering_adaptive_reversal_active(protocols):
     assert m.holds, m.value
 
 
+def test_the_adaptive_tunnel_reaches_the_papers_length(protocols):
+    """Finding 3: about 10 BL in 3 h (2700 g)."""
+    m = F.finding_3(protocols)
+    assert m.holds, m.value
+
+
+def test_contact_time_above_15_percent_and_about_5_for_adaptive(protocols):
+    """Finding 5, on unseen trials."""
+    m = F.finding_5(protocols)
+    assert m.holds, m.value
+
+
 def test_reversal_beats_active_on_a_growing_tunnel(protocols):
     d, h = F.diff_ci(protocols["reversal"].mass_g, protocols["active"].mass_g)
     assert d - h > 0, f"Reversal - Active = {d:.0f} ± {h:.0f} g"
