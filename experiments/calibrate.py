@@ -348,9 +348,10 @@ def rescale(base: str, scales: list[float], loads: list[float], trials: int = 10
     The searches fix the ratios of the model's times; how fast the robots do everything
     (their speed against every duration) and how many grams a trip brings set how far the
     tunnel grows in 3 h (finding 3). ``base`` is a JSON file with ``model`` (TunnelParams
-    overrides) and ``adaptive`` (Adaptive kwargs), e.g. a ``rescale.json`` written by this
-    command (its ``base``). Every (scale, load) cell is measured on ``trials`` trials per
-    protocol (seed ``seed``); ``OUT/rescale.json`` is rewritten atomically after each cell.
+    overrides; fields it leaves out are the current defaults) and ``adaptive`` (Adaptive
+    kwargs), e.g. a ``rescale.json`` written by this command (its ``base``). Every
+    (scale, load) cell is measured on ``trials`` trials per protocol (seed ``seed``);
+    ``OUT/rescale.json`` is rewritten atomically after each cell.
     """
     from concurrent.futures import ProcessPoolExecutor
 
@@ -358,7 +359,10 @@ def rescale(base: str, scales: list[float], loads: list[float], trials: int = 10
         saved = json.loads(Path(base).read_text(encoding="utf-8"))
         saved = saved.get("base", saved)
         model, adaptive = dict(saved["model"]), dict(saved.get("adaptive", {}))
-        make_params(**model)
+        resolved = make_params(**model)
+        # fields the base leaves out are the current defaults; the report records them all
+        for name in (*TIME_FIELDS, "speed_in", "speed_out", "load_mean"):
+            model.setdefault(name, getattr(resolved, name))
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"{base} is not a readable base parameter file with a 'model' "
                          f"({type(exc).__name__}: {exc})") from None
@@ -408,37 +412,51 @@ def parse_args(argv: list[str] | None = None) -> Config:
                   start_top=a.start_top)
 
 
+def _or_usage_error(ap: argparse.ArgumentParser, fn: Any, *args: Any) -> Any:
+    """``fn(*args)``, with a bad input (ValueError) reported as a usage error of ``ap``."""
+    try:
+        return fn(*args)
+    except ValueError as exc:
+        ap.error(str(exc))
+
+
+def run_validate(argv: list[str]) -> dict[str, Any]:
+    """``calibrate.py validate ...``: parse ``argv`` and run :func:`validate`."""
+    ap = argparse.ArgumentParser(prog="calibrate.py validate",
+                                 description=(validate.__doc__ or "").split("\n\n")[0])
+    ap.add_argument("paths", nargs="+", help="calibration.json files of finished searches")
+    ap.add_argument("--top", type=int, default=5, help="finalists to re-score")
+    ap.add_argument("--trials", type=int, default=100, help="trials per protocol per finalist")
+    ap.add_argument("--seed", type=int, default=100, help="seed no search used")
+    ap.add_argument("--out", default="runs/calibration-validation", help="output directory")
+    a = ap.parse_args(argv)
+    if a.top < 1 or a.trials < 2:
+        ap.error("--top must be >= 1 and --trials >= 2")
+    return _or_usage_error(ap, validate, a.paths, a.top, a.trials, a.seed, a.out)
+
+
+def run_rescale(argv: list[str]) -> dict[str, Any]:
+    """``calibrate.py rescale ...``: parse ``argv`` and run :func:`rescale`."""
+    ap = argparse.ArgumentParser(prog="calibrate.py rescale",
+                                 description=(rescale.__doc__ or "").split("\n\n")[0])
+    ap.add_argument("base", help="JSON with 'model' and 'adaptive' (or a rescale.json: its base)")
+    ap.add_argument("--scale", type=float, nargs="+", default=[1.0, 1.5, 2.0], help="time scales")
+    ap.add_argument("--load", type=float, nargs="+", default=[16.0, 24.0, 32.0], help="grams per trip")
+    ap.add_argument("--trials", type=int, default=100, help="trials per protocol per cell")
+    ap.add_argument("--seed", type=int, default=300, help="seed no search used")
+    ap.add_argument("--workers", type=int, default=2, help="cells measured at once")
+    ap.add_argument("--out", default="runs/calibration-rescale", help="output directory")
+    a = ap.parse_args(argv)
+    if a.trials < 2 or a.workers < 1:
+        ap.error("--trials must be >= 2 and --workers >= 1")
+    return _or_usage_error(ap, rescale, a.base, a.scale, a.load, a.trials, a.seed, a.out, a.workers)
+
+
 if __name__ == "__main__":
     import sys
 
-    if sys.argv[1:2] == ["validate"]:
-        ap = argparse.ArgumentParser(prog="calibrate.py validate",
-                                     description=(validate.__doc__ or "").split("\n\n")[0])
-        ap.add_argument("paths", nargs="+", help="calibration.json files of finished searches")
-        ap.add_argument("--top", type=int, default=5, help="finalists to re-score")
-        ap.add_argument("--trials", type=int, default=100, help="trials per protocol per finalist")
-        ap.add_argument("--seed", type=int, default=100, help="seed no search used")
-        ap.add_argument("--out", default="runs/calibration-validation", help="output directory")
-        a = ap.parse_args(sys.argv[2:])
-        if a.top < 1 or a.trials < 2:
-            ap.error("--top must be >= 1 and --trials >= 2")
-        validate(a.paths, a.top, a.trials, a.seed, a.out)
-    elif sys.argv[1:2] == ["rescale"]:
-        ap = argparse.ArgumentParser(prog="calibrate.py rescale",
-                                     description=(rescale.__doc__ or "").split("\n\n")[0])
-        ap.add_argument("base", help="JSON with 'model' and 'adaptive' (or a rescale.json: its base)")
-        ap.add_argument("--scale", type=float, nargs="+", default=[1.0, 1.5, 2.0], help="time scales")
-        ap.add_argument("--load", type=float, nargs="+", default=[16.0, 24.0, 32.0], help="grams per trip")
-        ap.add_argument("--trials", type=int, default=100, help="trials per protocol per cell")
-        ap.add_argument("--seed", type=int, default=300, help="seed no search used")
-        ap.add_argument("--workers", type=int, default=2, help="cells measured at once")
-        ap.add_argument("--out", default="runs/calibration-rescale", help="output directory")
-        a = ap.parse_args(sys.argv[2:])
-        if a.trials < 2 or a.workers < 1:
-            ap.error("--trials must be >= 2 and --workers >= 1")
-        try:
-            rescale(a.base, a.scale, a.load, a.trials, a.seed, a.out, a.workers)
-        except ValueError as exc:
-            ap.error(str(exc))
+    commands = {"validate": run_validate, "rescale": run_rescale}
+    if sys.argv[1:2] and sys.argv[1] in commands:
+        commands[sys.argv[1]](sys.argv[2:])
     else:
         main(parse_args())

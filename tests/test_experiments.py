@@ -191,3 +191,19 @@ def test_calibrate_rescale_runs_the_model_faster_within_its_ranges(tmp_path):
     with pytest.raises(ValueError, match="not a readable base parameter file"):
         calibrate.rescale(str(tmp_path / "broken.json"), [1.0], [16.0], trials=2, progress=False)
     assert not (tmp_path / "bad").exists()
+
+
+def test_calibrate_subcommands_reject_bad_arguments_with_a_message(tmp_path, capsys):
+    from tunnel_marl.experiments import calibrate
+
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({"model": {"load_mean": 16.0}}))
+    for argv, message in [([str(base), "--load", "80"], "outside the searched range"),
+                          ([str(base), "--trials", "1"], "--trials must be >= 2"),
+                          ([str(tmp_path / "missing.json")], "not a readable base parameter file")]:
+        with pytest.raises(SystemExit) as exc:
+            calibrate.run_rescale(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        calibrate.run_validate([str(tmp_path / "missing.json")])
+    assert "not a readable calibration.json" in capsys.readouterr().err
