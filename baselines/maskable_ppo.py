@@ -45,7 +45,8 @@ class Config(RecipeConfig):
     ``tunnel_marl/data/shipped_policy.zip`` is the ``best.zip`` of
     ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0`` on the
     current defaults (docs/training/maskable_ppo: its curve, config and selection; best
-    checkpoint at 1.2M steps, 1519 ± 13 g on the selection trials).
+    checkpoint at 0.7M steps, 2974 ± 18 g on the selection trials; later checkpoints fall
+    to 2702 ± 44 g at 1.5M).
     """
 
     out: str = "runs/maskable_ppo"
