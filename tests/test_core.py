@@ -551,10 +551,14 @@ def test_step_until_decision_matches_a_tick_loop() -> None:
     p = fast_params(3, growing=False, duration=600.0)
     rng_a, rng_b, act_rng = (np.random.default_rng(s) for s in (9, 9, 10))
     a, b = core.init_state(p, B), core.init_state(p, B)
+    calls = 0
     while not core.truncated(p, a).all():
         actions = act_rng.integers(0, 2, (B, 3))
-        ticks = core.step_until_decision(p, a, actions, rng_a)
-        go = ~core.truncated(p, b)
+        # every other call steps only some tunnels (the rest must stay untouched)
+        active = act_rng.random(B) < 0.6 if calls % 2 else None
+        calls += 1
+        ticks = core.step_until_decision(p, a, actions, rng_a, active=active)
+        go = ~core.truncated(p, b) if active is None else active & ~core.truncated(p, b)
         n = np.zeros(B, np.int64)
         first = True
         while go.any():

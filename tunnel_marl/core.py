@@ -688,14 +688,31 @@ def step_until_decision(params: TunnelParams, state: TunnelState, actions: np.nd
     go = np.full((B,), True) if active is None else np.asarray(active, bool).copy()
     go &= ~truncated(params, state)
     ticks = np.zeros(B, np.int64)
+    idx = np.flatnonzero(go)
+    if not idx.size:
+        return ticks
+    # The running tunnels are ticked as one compact sub-state, copied out of ``state`` once
+    # and written back when they stop; every tick still draws the full (B, N) random block,
+    # so a tunnel sees the same numbers as with tick(..., active=...) on the whole batch.
+    whole = idx.size == B
+    sub = state if whole else state.rows(idx)
+    act = np.asarray(actions)[idx]
+    noop = np.zeros((idx.size, N), np.int64)
     first = True
-    noop = np.zeros((B, N), np.int64)
-    while go.any():
+    while idx.size:
         u = draw_random(rng, B, N)
-        tick(params, state, actions if first else noop, u, active=go)
-        ticks += go
+        _tick(params, sub, act if first else noop[:idx.size], u if whole else u[idx])
+        ticks[idx] += 1
         first = False
-        go &= ~(state.decision != Decision.NONE).any(axis=1) & ~truncated(params, state)
+        stop = (sub.decision != Decision.NONE).any(axis=1) | truncated(params, sub)
+        if stop.any():
+            if not whole:
+                state.set_rows(idx[stop], sub.rows(np.flatnonzero(stop)))
+            keep = np.flatnonzero(~stop)
+            idx = idx[keep]
+            if idx.size:
+                sub = sub.rows(keep)
+                whole = False
     return ticks
 
 
