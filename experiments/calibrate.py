@@ -69,6 +69,19 @@ SWEEP_P_REVERSE = (0.0, 0.8)
 SWEEP_HOURS = 1.0
 
 
+def in_range(name: str, value: float) -> float:
+    """``value`` clipped to the searched range of parameter ``name``."""
+    lo, hi, _ = {**MODEL_RANGES, **POLICY_RANGES}[name]
+    return float(min(max(float(value), lo), hi))
+
+
+def run_protocols(params: TunnelParams, trials: int, seed: int,
+                  adaptive: dict[str, float] | None) -> dict[str, EvalResult]:
+    """Active, Reversal and Adaptive (``adaptive``: its kwargs), scored as every step scores them."""
+    return common.evaluate_protocols(params, trials, seed, PROTOCOLS, adaptive_kwargs=adaptive,
+                                     record_every=300.0, progress=False)
+
+
 @dataclass
 class Config:
     """Calibration run settings."""
@@ -200,8 +213,7 @@ def main(cfg: Config) -> dict[str, Any]:
                   for name, (lo, hi, log) in {**MODEL_RANGES, **POLICY_RANGES}.items()}
         model, policy = split(values)
         params = make_params(trial_duration=duration, **model)
-        results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=policy,
-                                            record_every=300.0, progress=False)
+        results = run_protocols(params, cfg.trials, cfg.seed, policy)
         losses, measured = finding_losses(results)
         rate = sweep_probe(params, max(cfg.trials // 2, 2), cfg.seed, min(SWEEP_HOURS, cfg.hours))
         losses["7_sweep_probe"] = sweep_loss(rate)
@@ -217,10 +229,9 @@ def main(cfg: Config) -> dict[str, Any]:
 
     sampler = optuna.samplers.TPESampler(seed=cfg.seed, n_startup_trials=min(16, cfg.candidates))
     study = optuna.create_study(direction="minimize", sampler=sampler)
-    ranges = {**MODEL_RANGES, **POLICY_RANGES}
 
     def enqueue(values: dict[str, float]) -> None:
-        study.enqueue_trial({k: float(min(max(v, ranges[k][0]), ranges[k][1])) for k, v in values.items()})
+        study.enqueue_trial({k: in_range(k, v) for k, v in values.items()})
 
     if cfg.start_from:
         # refine earlier searches: their best candidates first
@@ -285,8 +296,7 @@ def validate(paths: list[str], top: int = 5, trials: int = 100, seed: int = 100,
                               "finalists": []}
     for cand in chosen:
         params = make_params(trial_duration=hours * 3600.0, **cand["model"])
-        results = common.evaluate_protocols(params, trials, seed, PROTOCOLS, adaptive_kwargs=cand["adaptive"],
-                                            record_every=300.0, progress=False)
+        results = run_protocols(params, trials, seed, cand["adaptive"])
         measured = F.protocol_findings(results)
         sweep = fig3a.Config(trials=sweep_trials, hours=sweep_hours, seed=seed, progress=False,
                              params=dict(cand["model"]))
@@ -315,11 +325,9 @@ def rescaled(model: dict[str, float], scale: float, load: float) -> dict[str, fl
     """
     out = dict(model)
     for name in TIME_FIELDS:
-        lo, hi, _ = MODEL_RANGES[name]
-        out[name] = float(min(max(float(model[name]) / scale, lo), hi))
-    lo, hi, _ = MODEL_RANGES["speed"]
+        out[name] = in_range(name, float(model[name]) / scale)
     for name in ("speed_in", "speed_out"):
-        out[name] = float(min(max(float(model[name]) * scale, lo), hi))
+        out[name] = in_range("speed", float(model[name]) * scale)
     lo, hi, _ = MODEL_RANGES["load_mean"]
     if not lo <= load <= hi:
         raise ValueError(f"load {load:g} g is outside the searched range {lo:g}-{hi:g} g")
@@ -333,9 +341,7 @@ def _rescale_cell(args: tuple[dict[str, float], dict[str, float], float, float, 
     model, adaptive, scale, load, trials, seed, hours = args
     values = rescaled(model, scale, load)
     params = make_params(trial_duration=hours * 3600.0, **values)
-    results = common.evaluate_protocols(params, trials, seed, PROTOCOLS,
-                                        adaptive_kwargs=adaptive, record_every=300.0, progress=False)
-    measured = F.protocol_findings(results)
+    measured = F.protocol_findings(run_protocols(params, trials, seed, adaptive))
     return {"scale": scale, "load_mean": load, "model": values,
             "holds": [m.finding.id for m in measured if m.holds], "findings": F.as_dicts(measured)}
 
@@ -370,8 +376,8 @@ def rescale(base: str, scales: list[float], loads: list[float], trials: int = 10
         if not (s > 0 and math.isfinite(s)):
             raise ValueError(f"time scale {s!r} must be a positive number")
     jobs = [(model, adaptive, float(s), float(ld), trials, seed, hours) for s in scales for ld in loads]
-    for job in jobs:
-        rescaled(model, job[2], job[3])      # bad loads fail before any run
+    for load in loads:
+        rescaled(model, 1.0, float(load))    # a bad load fails before any run
     outdir = Path(out)
     outdir.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"base": {"model": model, "adaptive": adaptive, "source": str(base)},
