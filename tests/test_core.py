@@ -892,3 +892,32 @@ def test_speed_spread_orders_the_robots() -> None:
         r = evaluate(make_policy("lorenz", probs=probs), q, num_trials=4, seed=0)
         trips.append(r.trips[:, robot].mean())
     assert trips[1] > trips[0] * 1.15
+
+
+@pytest.mark.parametrize("once", [False, True])
+def test_one_decision_per_contact_asks_only_when_a_contact_starts(once):
+    params = TunnelParams(fixed_length=6.0, trial_duration=3600.0, one_decision_per_contact=once)
+    B, N = 8, params.n_robots
+    rng = np.random.default_rng(5)
+    state = core.init_state(params, B)
+    go = np.zeros((B, N), np.int64)          # always continue: the contacts last
+    at_onset = elsewhere = 0
+    for _ in range(3000):
+        before = state.contact.copy()
+        core.tick(params, state, go, core.draw_random(rng, B, N))
+        asked = state.decision == core.Decision.CONTACT
+        at_onset += int((asked & ~before).sum())
+        elsewhere += int((asked & before).sum())
+    assert at_onset > 50
+    if once:
+        assert elsewhere == 0
+    else:                                    # failed attempts and blocked robots are asked again
+        assert elsewhere > 50
+
+
+def test_one_decision_per_contact_must_be_a_bool():
+    with pytest.raises(ValueError, match="one_decision_per_contact must be True or False"):
+        TunnelParams(one_decision_per_contact=1)
+    assert parse_overrides(["one_decision_per_contact=true"]) == {"one_decision_per_contact": True}
+    with pytest.raises(ValueError, match="needs true or false"):
+        parse_overrides(["one_decision_per_contact=maybe"])

@@ -61,7 +61,19 @@ def assert_same(state: core.TunnelState, row: int, ref: ReferenceTunnel, when: s
 @pytest.mark.parametrize("case", range(3))
 def test_core_matches_reference(n_robots: int, case: int) -> None:
     rng = np.random.default_rng(1000 * n_robots + case)
-    params = random_params(rng, n_robots)
+    run_against_reference(random_params(rng, n_robots), rng)
+
+
+@pytest.mark.parametrize("n_robots", [3, 7])
+def test_core_matches_reference_deciding_once_per_contact(n_robots: int) -> None:
+    rng = np.random.default_rng(1000 * n_robots)    # the parameters of case 0 above
+    params = random_params(rng, n_robots).replace(one_decision_per_contact=True)
+    run_against_reference(params, rng)
+
+
+def run_against_reference(params: TunnelParams, rng: np.random.Generator) -> core.TunnelState:
+    """Tick B tunnels of the core and B reference tunnels on the same draws; compare them."""
+    n_robots = params.n_robots
     B = 4
     state = core.init_state(params, B)
     refs = [ReferenceTunnel(params) for _ in range(B)]
@@ -83,6 +95,7 @@ def test_core_matches_reference(n_robots: int, case: int) -> None:
         assert state.jam_count[:, 2:].sum() > 0, "no jam happened"
     if n_robots >= 7 and state.length.min() >= 3.0:   # a shorter tunnel cannot hold three
         assert state.jam_count[:, 3:].sum() > 0, "no jam of 3+ robots happened"
+    return state
 
 
 def test_reference_from_state_continues_the_core() -> None:

@@ -386,8 +386,14 @@ def _timers(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
             carrying[lost] = False
             s.load.reshape(-1)[lost] = 0.0
             s.drops.reshape(-1)[lost] += 1
-        # a failed attempt is a new collision: the robot going in decides again (phase 1)
-        s.decision.reshape(-1)[res[~passed]] = _D_CONTACT
+        failed = res[~passed]
+        if p.one_decision_per_contact:   # the pair tries again at once
+            jf = (failed // N) * N + partner[failed]
+            again = _maneuver_duration(p, s.cluster.reshape(-1)[failed], uf[failed, _R_MAN])
+            stall[failed] = again
+            stall[jf] = again
+        else:   # a failed attempt is a new collision: the robot going in decides again (phase 1)
+            s.decision.reshape(-1)[failed] = _D_CONTACT
 
 
 def _enter(p: TunnelParams, s: TunnelState, uf: np.ndarray) -> None:
@@ -619,13 +625,14 @@ def _contacts(p: TunnelParams, s: TunnelState, uf: np.ndarray, fo: np.ndarray, m
             grew = grew_s[r, b]
             np.add.at(s.jam_count.reshape(-1), jam_cell[grew], 1)
         going_in = ms == _GOING_IN
-        # a free robot going in is asked when a contact starts, and again every contact_time s
-        # that it stays blocked in contact (each bump is a new collision); its timer counts that
+        # a free robot going in is asked when a contact starts, and (unless it decides once per
+        # contact) again every contact_time s that it stays blocked in contact (each bump is a new
+        # collision); its timer counts that
         gi = going_in & free
         waiting = gi & contact_s & ~onset
         timer = s.timer.reshape(-1)
         wait = np.where(waiting, timer[fo] + dt, 0.0)
-        again = waiting & (wait >= p.contact_time - 1e-9)
+        again = waiting & (wait >= p.contact_time - 1e-9) & (not p.one_decision_per_contact)
         ask = (onset & gi) | again
         timer[fo[gi]] = np.where(again, 0.0, wait)[gi]
         starts = touch & going_in[:-1] & free[:-1] & ~ask[:-1] & (ms[1:] == _GOING_OUT) & free[1:]

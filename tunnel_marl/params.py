@@ -69,6 +69,10 @@ class TunnelParams:
     """Jam cost: a maneuver in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
     drop_prob: float = 0.46
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt."""
+    one_decision_per_contact: bool = False
+    """False: every failed head-on attempt, and every contact_time s a robot going in stays
+    blocked, is a new collision and a new continue/give-up decision. True: the robot going in
+    decides once per contact; after a failed attempt the pair tries again at once."""
     speed_spread: float = 0.3
     """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 
@@ -100,6 +104,9 @@ class TunnelParams:
         _check_real(self, "jam_exponent", positive=False)
         _check_real(self, "drop_prob", positive=False, high=1.0)
         _check_real(self, "speed_spread", positive=False)
+        if not isinstance(self.one_decision_per_contact, bool):
+            raise ValueError(f"one_decision_per_contact must be True or False, "
+                             f"got {self.one_decision_per_contact!r}")
         if self.speed_spread >= 1.0:
             raise ValueError(f"speed_spread must be in [0, 1) (the slowest robot must move), "
                              f"got {self.speed_spread}")
@@ -175,6 +182,9 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         if name not in types:
             raise ValueError(f"unknown parameter {name!r}; allowed: {', '.join(PARAM_NAMES)}")
         kind = str(types[name])
+        if kind.startswith("bool"):
+            out[name] = _parse_bool(name, raw)
+            continue
         try:
             if raw.lower() in ("none", "null") and "None" in kind:
                 out[name] = None
@@ -185,6 +195,13 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         except ValueError:
             raise ValueError(f"parameter {name} needs a number, got {raw!r}") from None
     return out
+
+
+def _parse_bool(name: str, raw: str) -> bool:
+    words = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+    if raw.lower() not in words:
+        raise ValueError(f"parameter {name} needs true or false, got {raw!r}")
+    return words[raw.lower()]
 
 
 def params_from_mapping(data: Mapping[str, Any]) -> TunnelParams:

@@ -193,6 +193,8 @@ class ReferenceTunnel:
                 r.odo += xj - xi
                 q.odo += xi - xj
                 r.partner = q.partner = -1
+            elif p.one_decision_per_contact:   # the pair tries again at once
+                r.stall = q.stall = self._maneuver_duration(r.cluster, u[i, R.MANEUVER])
             else:   # a failed attempt is a new collision: the robot going in decides again
                 r.decision = Decision.CONTACT
             if q.carrying and u[j, R.PASS] < p.drop_prob:   # the loaded robot drops its pellets
@@ -334,8 +336,8 @@ class ReferenceTunnel:
                 self.jam_time[len(c)] += dt
                 if any(rs[i].cluster < len(c) for i in c):   # formed or grew this tick
                     self.jam_count[len(c)] += 1
-        # a free robot going in is asked when a contact starts, and again every contact_time s
-        # that it stays blocked in contact (each bump is a new collision)
+        # a free robot going in is asked when a contact starts, and (unless it decides once per
+        # contact) again every contact_time s that it stays blocked in contact (a new collision)
         ask = {}
         for i, r in enumerate(rs):
             ask[i] = False
@@ -345,7 +347,7 @@ class ReferenceTunnel:
                 r.timer, ask[i] = f64(0.0), True
             elif contact[i]:
                 r.timer += dt
-                if r.timer >= p.contact_time - 1e-9:
+                if r.timer >= p.contact_time - 1e-9 and not p.one_decision_per_contact:
                     r.timer, ask[i] = f64(0.0), True
             else:
                 r.timer = f64(0.0)
