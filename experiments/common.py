@@ -116,6 +116,29 @@ def cache_info() -> dict[str, int]:
     return {"size": len(_CACHE), **_STATS}
 
 
+def map_in_processes(fn: Any, items: Sequence[Any], workers: int, desc: str, progress: bool) -> list[Any]:
+    """``[fn(item) for item in items]``, ``workers`` at a time in child processes (1: in this
+    process), in the order of ``items``, with one progress bar over the items. ``fn`` must be a
+    module-level function; the results do not depend on ``workers``."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm.auto import tqdm
+
+    out: list[Any] = [None] * len(items)
+    with tqdm(total=len(items), desc=desc, unit="run", disable=not progress) as bar:
+        if int(workers) <= 1 or len(items) <= 1:
+            for i, item in enumerate(items):
+                out[i] = fn(item)
+                bar.update(1)
+            return out
+        with ProcessPoolExecutor(max_workers=int(workers)) as pool:
+            futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+            for done in as_completed(futures):
+                out[futures[done]] = done.result()
+                bar.update(1)
+    return out
+
+
 def model_params(cfg: Any, **fixed: Any) -> TunnelParams:
     """Parameters of a figure config: ``robots`` robots, trials of ``hours`` h, ``params`` overrides.
 

@@ -44,13 +44,15 @@ class Config:
     """Number of robots of the baseline (the robot-count variants replace it)."""
     params: dict[str, float] = field(default_factory=dict)
     """Model parameter overrides of the baseline."""
+    workers: int = 2
+    """Variants measured at once, one process each (1: all in this process)."""
     progress: bool = True
     """Show progress bars."""
 
     @classmethod
     def quick(cls, out: str = "runs/sensitivity-quick") -> Config:
         """A smoke run of a few seconds."""
-        return cls(out=out, trials=3, hours=0.5)
+        return cls(out=out, trials=3, hours=0.5, workers=1)
 
 
 def variants(cfg: Config) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
@@ -88,17 +90,10 @@ def main(cfg: Config) -> dict[str, Any]:
     started = time.time()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for label, model, adaptive in variants(cfg):
-        robots = int(model.pop("n_robots", cfg.robots))
-        params = make_params(**{**cfg.params, **model, "n_robots": robots,
-                                "trial_duration": cfg.hours * 3600.0})
-        results = common.evaluate_protocols(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
-                                            record_every=300.0, progress=cfg.progress)
-        losses, measured = finding_losses(results)
-        rows.append({"variant": label, "model": {"n_robots": robots, **model}, "adaptive": adaptive,
-                     "measured": measured, "losses": losses,
-                     "holds": [k.split("_")[0] for k, v in losses.items() if v == 0.0]})
+    if isinstance(cfg.workers, bool) or not isinstance(cfg.workers, int) or cfg.workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {cfg.workers!r}")
+    rows = common.map_in_processes(measure, [(cfg, v) for v in variants(cfg)], cfg.workers,
+                                   "sensitivity variants", cfg.progress)
     text = render(cfg, rows)
     common.write_text_atomic(out / "sensitivity.md", text)
     plot(rows, out / FIGURE)
@@ -107,6 +102,20 @@ def main(cfg: Config) -> dict[str, Any]:
                             "wall_time_s": time.time() - started})
     common.write_json_atomic(out / "sensitivity.json", data)
     return data
+
+
+def measure(job: tuple[Config, tuple[str, dict[str, Any], dict[str, float]]]) -> dict[str, Any]:
+    """One variant's row: Active, Reversal and Adaptive on its parameters, scored for findings 1-6."""
+    cfg, (label, model, adaptive) = job
+    model = dict(model)
+    robots = int(model.pop("n_robots", cfg.robots))
+    params = make_params(**{**cfg.params, **model, "n_robots": robots, "trial_duration": cfg.hours * 3600.0})
+    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
+                                        record_every=300.0, progress=False)
+    losses, measured = finding_losses(results)
+    return {"variant": label, "model": {"n_robots": robots, **model}, "adaptive": adaptive,
+            "measured": measured, "losses": losses,
+            "holds": [k.split("_")[0] for k, v in losses.items() if v == 0.0]}
 
 
 def _asdict(cfg: Config) -> dict[str, Any]:

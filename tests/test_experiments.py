@@ -207,3 +207,17 @@ def test_calibrate_subcommands_reject_bad_arguments_with_a_message(tmp_path, cap
     with pytest.raises(SystemExit):
         calibrate.run_validate([str(tmp_path / "missing.json")])
     assert "not a readable calibration.json" in capsys.readouterr().err
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def test_map_in_processes_keeps_the_order_of_the_items():
+    from tunnel_marl.experiments import common
+
+    items = list(range(7))
+    serial = common.map_in_processes(_square, items, 1, "squares", progress=False)
+    pooled = common.map_in_processes(_square, items, 2, "squares", progress=False)
+    assert serial == pooled == [x * x for x in items]
+    assert common.map_in_processes(_square, [], 2, "squares", progress=False) == []

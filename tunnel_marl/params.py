@@ -70,9 +70,7 @@ class TunnelParams:
     drop_prob: float = 0.46
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt."""
     one_decision_per_contact: bool = False
-    """False: every failed head-on attempt, and every contact_time s a robot going in stays
-    blocked, is a new collision and a new continue/give-up decision. True: the robot going in
-    decides once per contact; after a failed attempt the pair tries again at once."""
+    """Ask the robot going in once per contact, not again after failed attempts or while blocked."""
     speed_spread: float = 0.3
     """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 

@@ -2,11 +2,12 @@
 
 Contract
 --------
-:func:`run_reproduce` imports the figure scripts and the sensitivity study of ``tunnel_marl.experiments``
-(:data:`SCRIPTS`), runs each ``main(cfg)`` with ``cfg = Config.quick(out=out)`` (quick)
-or ``Config(out=out)`` (full), the seed and progress flag set on both, one after the
-other in one process (so fig5, fig6, fig8 and fig9 share the protocol evaluations
-through ``common.evaluate_protocols``' cache), and writes into ``out`` (flat):
+:func:`run_reproduce` imports the figure scripts, the sensitivity study and the trade-off
+runs (``misses``) of ``tunnel_marl.experiments`` (:data:`SCRIPTS`), runs each ``main(cfg)``
+with ``cfg = Config.quick(out=out)`` (quick) or ``Config(out=out)`` (full), the seed and
+progress flag set on both, one after the other in one process (so fig5, fig6, fig8, fig9,
+the sensitivity study and ``misses`` share the protocol evaluations through
+``common.evaluate_protocols``' cache), and writes into ``out`` (flat):
 
 * each script's own ``figN.png`` and ``figN.json``;
 * ``report.json``: the command, the mode, the seed, each script's config, figure,
@@ -15,7 +16,8 @@ through ``common.evaluate_protocols``' cache), and writes into ``out`` (flat):
   ``findings`` list the scripts returned (``measured`` False, ``value`` "not measured"
   for a finding no script measured);
 * ``report.md``: a rendering of ``report.json`` only (:func:`render_markdown`): title,
-  command, config summary, the findings table, each figure with one sentence, the
+  command, config summary, the findings table, for each missed finding the explanation
+  ``misses`` measured, each figure with one sentence (and its script's table), the
   errors. Nothing in it is typed by hand: change a script's finding and the table
   changes.
 
@@ -79,12 +81,17 @@ SCRIPTS: tuple[Script, ...] = (
     Script("sensitivity", "Sensitivity",
            "How the measures behind findings 1-6 move when eta, xi, alpha, the jam cost, the pellet loss, "
            "the robots' speed spread or the number of robots changes, one at a time."),
+    Script("misses", "Why the misses",
+           "Which findings hold when the defaults move towards one they miss: cheaper pellet handling and "
+           "dearer head-on maneuvers (finding 7), longer home maneuvers (finding 4), slower robots "
+           "(finding 2)."),
 )
 """The scripts, in the order they run and appear in the report."""
 
 EXPECTED: dict[str, tuple[int, ...]] = {
     "fig3a_reversal_sweep": (7,), "fig5_adaptive_traces": (8,), "fig6_excavation": (1, 2, 3),
     "fig7_space_time": (), "fig8_time_budget": (4, 5), "fig9_workload": (6,), "sensitivity": (),
+    "misses": (),
 }
 """Which findings each script measures (used only to explain a "not measured" row)."""
 
@@ -132,7 +139,8 @@ def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: boo
             if not (out / name).is_file():
                 raise FileNotFoundError(f"{script.module} did not write {name} in {out}")
         record.update(figure=figure, json=json_name, ok=True, findings=rows,
-                      finding_ids=[int(r["id"]) for r in rows], table=data.get("table"))
+                      finding_ids=[int(r["id"]) for r in rows], table=data.get("table"),
+                      explanations=data.get("explanations"))
     except Exception as exc:   # a failing script is reported, the others still run
         tail = traceback.format_exc().strip().splitlines()[-TRACEBACK_LINES:]
         record["error"] = f"{type(exc).__name__}: {exc}"
@@ -259,6 +267,19 @@ def _config_table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _why_the_misses(report: dict[str, Any]) -> list[str]:
+    """Lines explaining each missed finding, from the explanations a script returned (none: no lines)."""
+    missed = {int(r["id"]) for r in report["findings"] if r["holds"] is False}
+    lines: list[str] = []
+    for s in report["scripts"]:
+        why = {int(k): v for k, v in (s.get("explanations") or {}).items() if int(k) in missed}
+        if why:
+            lines += ["", f"Why the misses (measured by `{s['script']}`, its table is under "
+                          f"\"{s['label']}\" below):", ""]
+            lines += [f"- **Finding {fid}.** {md_cell(text)}" for fid, text in sorted(why.items())]
+    return lines
+
+
 def render_markdown(report: dict[str, Any]) -> str:
     """report.md from report.json's content (no other input)."""
     n_hold = sum(1 for r in report["findings"] if r["holds"])
@@ -285,6 +306,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         + (QUICK_NOTE if report["quick"] else ""),
         "",
         findings_table(report["findings"]),
+        *_why_the_misses(report),
         "",
         "## Figures",
     ]
