@@ -249,10 +249,11 @@ def plot(cfg: Config, rows: list[dict[str, Any]], path: Path) -> None:
     plt = common.pyplot()
     grid = np.full((len(rows), len(FINDING_IDS)), np.nan)
     for i, r in enumerate(rows):
+        held = {int(f): h for f, h in r["holds"].items()}   # JSON keys are strings
         for j, fid in enumerate(FINDING_IDS):
-            if fid in r["holds"]:
-                grid[i, j] = float(r["holds"][fid])
-    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(rows) + 1.6))
+            if fid in held:
+                grid[i, j] = float(held[fid])
+    fig, ax = plt.subplots(figsize=(10.5, 0.5 * len(rows) + 1.8))
     cmap = plt.get_cmap("RdYlGn").with_extremes(bad="lightgrey")
     ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=-0.3, vmax=1.3, aspect="auto")
     for i in range(len(rows)):
@@ -261,9 +262,9 @@ def plot(cfg: Config, rows: list[dict[str, Any]], path: Path) -> None:
             ax.text(j, i, mark, ha="center", va="center", fontsize=11)
     ax.set_xticks(range(len(FINDING_IDS)), [f"finding {f}" for f in FINDING_IDS], rotation=30, ha="right")
     ax.set_yticks(range(len(rows)), [r["variant"] + (f"  (→ {r['aims_at']})" if r["aims_at"] else "")
-                                     for r in rows])
-    ax.set_title(f"Which findings hold when the defaults move towards a missed one\n"
-                 f"({cfg.trials} trials x {cfg.hours:g} h per protocol, seed {cfg.seed})", fontsize=10)
+                                     for r in rows], fontsize=9)
+    ax.set_title(f"Findings that hold as the defaults move towards a missed one (→ N)\n"
+                 f"{cfg.trials} trials x {cfg.hours:g} h per protocol, seed {cfg.seed}", fontsize=10)
     fig.tight_layout()
     common.save_figure_atomic(fig, path)
 
