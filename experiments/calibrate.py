@@ -105,6 +105,11 @@ class Config:
     evaluated first (instead of the current defaults), so the search refines them."""
     start_top: int = 8
     """How many of the earlier searches' best candidates to start from."""
+    focus: tuple[int, ...] = ()
+    """Findings (1-7) whose losses make the score; empty: all of them. Every loss is still
+    written, so a focused search shows what the others pay."""
+    one_decision_per_contact: bool = False
+    """The model option of that name, fixed for every candidate (it is not searched)."""
 
     @classmethod
     def quick(cls, out: str = "runs/calibration-quick") -> Config:
@@ -191,8 +196,10 @@ def sweep_loss(rate: dict[str, float]) -> float:
     return max(0.03 - gain_short, 0.0) / 0.05 + max(gain_long + 0.03, 0.0) / 0.05
 
 
-def score(losses: dict[str, float]) -> float:
-    return float(sum(WEIGHTS[k] * v * v for k, v in losses.items()))
+def score(losses: dict[str, float], focus: tuple[int, ...] = ()) -> float:
+    """Weighted sum of squared losses, over the findings in ``focus`` (all when empty)."""
+    return float(sum(WEIGHTS[k] * v * v for k, v in losses.items()
+                     if not focus or int(k.split("_")[0]) in focus))
 
 
 def main(cfg: Config) -> dict[str, Any]:
@@ -212,13 +219,16 @@ def main(cfg: Config) -> dict[str, Any]:
         values = {name: trial.suggest_float(name, lo, hi, log=log)
                   for name, (lo, hi, log) in {**MODEL_RANGES, **POLICY_RANGES}.items()}
         model, policy = split(values)
-        params = make_params(trial_duration=duration, **model)
+        params = make_params(trial_duration=duration, one_decision_per_contact=cfg.one_decision_per_contact,
+                             **model)
         results = run_protocols(params, cfg.trials, cfg.seed, policy)
         losses, measured = finding_losses(results)
         rate = sweep_probe(params, max(cfg.trials // 2, 2), cfg.seed, min(SWEEP_HOURS, cfg.hours))
         losses["7_sweep_probe"] = sweep_loss(rate)
         measured.update(rate)
-        s = score(losses)
+        s = score(losses, cfg.focus)
+        if cfg.one_decision_per_contact:
+            model = {**model, "one_decision_per_contact": True}
         records.append({"number": trial.number, "score": s, "losses": losses, "measured": measured,
                         "model": model, "adaptive": policy})
         best = min(records, key=lambda r: r["score"])
@@ -406,6 +416,10 @@ def parse_args(argv: list[str] | None = None) -> Config:
     ap.add_argument("--start-from", nargs="+", default=(), metavar="CALIBRATION_JSON",
                     help="refine earlier searches: evaluate their best candidates first")
     ap.add_argument("--start-top", type=int, default=d.start_top, help="how many of them")
+    ap.add_argument("--focus", type=int, nargs="+", default=(), metavar="FINDING",
+                    help="score only these findings (1-7); all losses are still written")
+    ap.add_argument("--one-decision-per-contact", action="store_true",
+                    help="run every candidate with the model option one_decision_per_contact")
     a = ap.parse_args(argv)
     if a.quick:
         return Config.quick(out=a.out if a.out != d.out else Config.quick().out)
@@ -413,9 +427,13 @@ def parse_args(argv: list[str] | None = None) -> Config:
         ap.error("--candidates must be >= 1, --trials >= 2 and --hours > 0")
     if a.start_top < 1:
         ap.error("--start-top must be >= 1")
+    bad = [f for f in a.focus if not 1 <= f <= 7]
+    if bad:
+        ap.error(f"--focus takes findings 1-7 (8 is not scored), got {', '.join(map(str, bad))}")
     return Config(candidates=a.candidates, trials=a.trials, hours=a.hours, seed=a.seed, timeout_s=a.timeout,
                   out=a.out, progress=not a.no_progress, start_from=tuple(a.start_from),
-                  start_top=a.start_top)
+                  start_top=a.start_top, focus=tuple(sorted(set(a.focus))),
+                  one_decision_per_contact=a.one_decision_per_contact)
 
 
 def _or_usage_error(ap: argparse.ArgumentParser, fn: Any, *args: Any) -> Any:

@@ -221,3 +221,32 @@ def test_map_in_processes_keeps_the_order_of_the_items():
     pooled = common.map_in_processes(_square, items, 2, "squares", progress=False)
     assert serial == pooled == [x * x for x in items]
     assert common.map_in_processes(_square, [], 2, "squares", progress=False) == []
+
+
+def test_calibrate_focus_scores_only_the_chosen_findings():
+    from tunnel_marl.experiments import calibrate
+
+    losses = {"1_ordering": 1.0, "2_early_alike": 2.0, "3_adaptive_length": 0.0, "4_outside": 3.0,
+              "5_contact": 0.0, "6_gini": 0.0, "7_sweep_probe": 0.5}
+    assert calibrate.score(losses) == pytest.approx(2 * 1 + 4 + 9 + 0.25)
+    assert calibrate.score(losses, (1, 7)) == pytest.approx(2 * 1 + 0.25)
+    cfg = calibrate.parse_args(["--focus", "7", "1", "7", "--one-decision-per-contact"])
+    assert cfg.focus == (1, 7) and cfg.one_decision_per_contact
+    with pytest.raises(SystemExit):
+        calibrate.parse_args(["--focus", "8"])
+
+
+def test_calibrate_quick_search_with_one_decision_per_contact(tmp_path):
+    import dataclasses
+
+    from tunnel_marl.experiments import calibrate
+
+    cfg = dataclasses.replace(calibrate.Config.quick(out=str(tmp_path)), focus=(1, 7),
+                              one_decision_per_contact=True)
+    report = calibrate.main(cfg)
+    saved = json.loads((tmp_path / "calibration.json").read_text())
+    assert saved["config"]["focus"] == [1, 7]
+    for cand in saved["candidates"]:
+        assert cand["model"]["one_decision_per_contact"] is True
+        assert cand["score"] == pytest.approx(calibrate.score(cand["losses"], (1, 7)))
+    assert report["best"]["score"] == min(c["score"] for c in saved["candidates"])
