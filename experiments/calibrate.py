@@ -15,6 +15,7 @@ candidate so an interrupted run loses nothing.
 
     python experiments/calibrate.py --candidates 80 --out runs/calibration
     python experiments/calibrate.py --start-from runs/calibration/calibration.json --out runs/refined
+    python experiments/calibrate.py --focus 1 7 --one-decision-per-contact --out runs/focus
     python experiments/calibrate.py validate runs/calibration/calibration.json --top 5
     python experiments/calibrate.py rescale base.json --scale 1 1.5 2 --load 16 24 32
 
