@@ -122,16 +122,19 @@ def map_in_processes(fn: Any, items: Sequence[Any], workers: int, desc: str, pro
     module-level function; the results do not depend on ``workers``."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+
     from tqdm.auto import tqdm
 
     out: list[Any] = [None] * len(items)
     with tqdm(total=len(items), desc=desc, unit="run", disable=not progress) as bar:
-        if int(workers) <= 1 or len(items) <= 1:
+        if workers == 1 or len(items) <= 1:
             for i, item in enumerate(items):
                 out[i] = fn(item)
                 bar.update(1)
             return out
-        with ProcessPoolExecutor(max_workers=int(workers)) as pool:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
             for done in as_completed(futures):
                 out[futures[done]] = done.result()

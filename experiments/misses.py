@@ -95,7 +95,7 @@ class Variant:
 
 def check(cfg: Config) -> None:
     """Raise ValueError naming the first setting of ``cfg`` the runs cannot use."""
-    for name in ("trials", "sweep_trials", "robots", "workers"):
+    for name in ("trials", "sweep_trials", "robots"):   # workers: checked by map_in_processes
         value = getattr(cfg, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -160,8 +160,8 @@ def measure(cfg: Config, variant: Variant) -> dict[str, Any]:
     results = common.evaluate_protocols(variant_params(cfg, variant), cfg.trials, cfg.seed,
                                         record_every=300.0, progress=False)
     _, measured = calibrate.finding_losses(results)
-    measured["early_spread"] = findings.finding_2(results).numbers["early_spread"]
     rows = findings.protocol_findings(results)
+    measured["early_spread"] = next(m for m in rows if m.finding.id == 2).numbers["early_spread"]
     if variant.sweep:
         f7 = sweep(cfg, variant)
         rows.append(f7)

@@ -90,8 +90,6 @@ def main(cfg: Config) -> dict[str, Any]:
     started = time.time()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    if isinstance(cfg.workers, bool) or not isinstance(cfg.workers, int) or cfg.workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {cfg.workers!r}")
     rows = common.map_in_processes(measure, [(cfg, v) for v in variants(cfg)], cfg.workers,
                                    "sensitivity variants", cfg.progress)
     text = render(cfg, rows)

@@ -250,3 +250,11 @@ def test_calibrate_quick_search_with_one_decision_per_contact(tmp_path):
         assert cand["model"]["one_decision_per_contact"] is True
         assert cand["score"] == pytest.approx(calibrate.score(cand["losses"], (1, 7)))
     assert report["best"]["score"] == min(c["score"] for c in saved["candidates"])
+
+
+def test_map_in_processes_rejects_a_bad_worker_count():
+    from tunnel_marl.experiments import common
+
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be a positive integer"):
+            common.map_in_processes(_square, [1, 2], bad, "squares", progress=False)

@@ -5,9 +5,10 @@ Contract
 :func:`run_reproduce` imports the figure scripts, the sensitivity study and the trade-off
 runs (``misses``) of ``tunnel_marl.experiments`` (:data:`SCRIPTS`), runs each ``main(cfg)``
 with ``cfg = Config.quick(out=out)`` (quick) or ``Config(out=out)`` (full), the seed and
-progress flag set on both, one after the other in one process (so fig5, fig6, fig8, fig9,
-the sensitivity study and ``misses`` share the protocol evaluations through
-``common.evaluate_protocols``' cache), and writes into ``out`` (flat):
+progress flag set on both, one after the other in one process (so fig5, fig6, fig8 and fig9
+share the protocol evaluations through ``common.evaluate_protocols``' cache; the
+sensitivity study and ``misses`` measure their variants in child processes), and writes
+into ``out`` (flat):
 
 * each script's own ``figN.png`` and ``figN.json``;
 * ``report.json``: the command, the mode, the seed, each script's config, figure,
