@@ -1,4 +1,4 @@
-"""The vectorized core equals the slow reference implementation, tick for tick."""
+"""The compiled core equals the slow reference implementation, tick for tick, bit for bit."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import pytest
 from tunnel_marl import core
 from tunnel_marl.params import TunnelParams
 from tunnel_marl.reference import ReferenceTunnel
+from tunnel_marl.stream import stream_key_py
 
 
 def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:
@@ -72,22 +73,22 @@ def test_core_matches_reference_deciding_once_per_contact(n_robots: int) -> None
 
 
 def run_against_reference(params: TunnelParams, rng: np.random.Generator) -> core.TunnelState:
-    """Tick B tunnels of the core and B reference tunnels on the same draws; compare them."""
+    """Tick B tunnels of the core and B reference tunnels of the same streams; compare every tick."""
     n_robots = params.n_robots
     B = 4
-    state = core.init_state(params, B)
-    refs = [ReferenceTunnel(params) for _ in range(B)]
+    seed = int(rng.integers(0, 2**63))
+    state = core.init_state(params, B, seed=seed)
+    refs = [ReferenceTunnel(params, key=stream_key_py(seed, b)) for b in range(B)]
+    for b in range(B):   # the plain-Python stream keys equal the compiled ones
+        assert_same(state, b, refs[b], "at t = 0")
     p_yield = rng.uniform(0.0, 0.9, size=B)   # each tunnel its own policy
     ticks = 1500 if n_robots < 16 else 600
     for k in range(ticks):
-        u = core.draw_random(rng, B, n_robots)
         actions = (rng.random((B, n_robots)) < p_yield[:, None]).astype(np.int64)
-        core.tick(params, state, actions, u)
+        core.tick(params, state, actions)
         for b in range(B):
-            refs[b].tick(actions[b], u[b])
-        if k % 50 == 0 or k == ticks - 1:
-            for b in range(B):
-                assert_same(state, b, refs[b], f"at tick {k + 1}, tunnel {b}")
+            refs[b].tick(actions[b])
+            assert_same(state, b, refs[b], f"at tick {k + 1}, tunnel {b}")
     # the comparison is meaningful only if the mechanisms fired
     assert state.successes.sum() > 0 and state.rests.sum() > 0
     if n_robots >= 2:
@@ -102,17 +103,16 @@ def test_reference_from_state_continues_the_core() -> None:
     """A reference tunnel built from a mid-trial core row continues exactly as the core does."""
     rng = np.random.default_rng(7)
     params = random_params(rng, 3)
-    state = core.init_state(params, 3)
+    state = core.init_state(params, 3, seed=11)
     for _ in range(900):
-        core.tick(params, state, np.zeros((3, 3), np.int64), core.draw_random(rng, 3, 3))
+        core.tick(params, state, np.zeros((3, 3), np.int64))
     refs = [ReferenceTunnel.from_state(params, state, b) for b in range(3)]
     for b in range(3):
         assert_same(state, b, refs[b], "right after from_state")
     for _ in range(600):
-        u = core.draw_random(rng, 3, 3)
         actions = (rng.random((3, 3)) < 0.5).astype(np.int64)
-        core.tick(params, state, actions, u)
+        core.tick(params, state, actions)
         for b in range(3):
-            refs[b].tick(actions[b], u[b])
+            refs[b].tick(actions[b])
     for b in range(3):
         assert_same(state, b, refs[b], "600 ticks after from_state")

@@ -1,10 +1,12 @@
 """Slow reference implementation: one tunnel, plain Python loops, written to be read.
 
-It is the executable statement of the model in ``docs/model.md`` ("One tick"). Given
-the same random block ``u`` (shape ``(N, N_RANDOM)``, columns named by
-:class:`tunnel_marl.core.R`) it produces exactly the trajectory of the vectorized
-core (:func:`tunnel_marl.core.tick`) for one row. The tests check that tick for tick.
-Arithmetic goes through numpy float64 scalars so the two agree to the last bit.
+It is the executable statement of the model in ``docs/model.md`` ("One tick"). Each tick
+it draws its random block ``u`` (shape ``(N, N_RANDOM)``, columns named by
+:class:`tunnel_marl.core.R`) from the tunnel's stream with the plain-Python generator of
+:mod:`tunnel_marl.stream` (key, tick count, robot, use), and it produces exactly the
+trajectory of the compiled core (:func:`tunnel_marl.core.tick`) for one row. The tests
+check that tick for tick. Arithmetic goes through numpy float64 scalars so the two agree
+to the last bit.
 """
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core import OUTSIDE, SQRT12, TOUCH, R, TunnelState
+from .core import N_RANDOM, OUTSIDE, SQRT12, TOUCH, R, TunnelState
 from .params import TunnelParams
 from .spaces import Action, Decision, Mode, Outcome
+from .stream import uniform_py
 
 f64 = np.float64
 
@@ -67,6 +70,10 @@ class ReferenceTunnel:
     """One tunnel with N robots."""
 
     params: TunnelParams
+    key: int = 0
+    """The tunnel's random stream (:func:`tunnel_marl.stream.stream_key_py` of seed and trial)."""
+    ticks: int = 0
+    """Ticks completed (the counter of the stream)."""
     t: float = 0.0
     length: float = 0.0
     mass: float = 0.0
@@ -84,10 +91,17 @@ class ReferenceTunnel:
         self.jam_time = [f64(0.0)] * (n + 1)
 
     # ------------------------------------------------------------------
-    def tick(self, actions, u) -> None:
-        """Advance one tick. ``actions``: N ints; ``u``: (N, N_RANDOM) uniforms."""
+    def random_block(self) -> np.ndarray:
+        """This tick's numbers, (N, N_RANDOM) float64: u[i, use] of the stream at the tick count."""
+        n = len(self.robots)
+        return np.array([[uniform_py(self.key, self.ticks, i, use) for use in range(N_RANDOM)]
+                         for i in range(n)])
+
+    def tick(self, actions) -> None:
+        """Advance one tick. ``actions``: N ints."""
         p = self.params
         dt = f64(p.dt)
+        u = self.random_block()
         self._decide(actions, u)
         self._timers(u)
         self._enter(u)
@@ -102,6 +116,7 @@ class ReferenceTunnel:
                 r.time_contact += dt
         self._grow()
         self.t += dt
+        self.ticks += 1
 
     # Phase 1 ----------------------------------------------------------
     def _decide(self, actions, u) -> None:
@@ -397,7 +412,7 @@ class ReferenceTunnel:
     @classmethod
     def from_state(cls, params: TunnelParams, state: TunnelState, row: int) -> ReferenceTunnel:
         """The tunnel in row ``row`` of a core state, as a reference tunnel."""
-        t = cls(params)
+        t = cls(params, key=int(state.key[row]), ticks=int(state.tick[row]))
         t.t, t.length, t.mass = f64(state.t[row]), f64(state.length[row]), f64(state.mass[row])
         kinds = {"mode": Mode, "decision": Decision, "last_outcome": Outcome}
         for i, robot in enumerate(t.robots):
@@ -410,10 +425,11 @@ class ReferenceTunnel:
         return t
 
     def to_state(self) -> TunnelState:
-        """This tunnel as a one-row core state (for comparison with the vectorized core)."""
+        """This tunnel as a one-row core state (for comparison with the compiled core)."""
         from .core import init_state
 
         s = init_state(self.params, 1)
+        s.key[0], s.tick[0] = self.key, self.ticks
         s.t[0], s.length[0], s.mass[0] = self.t, self.length, self.mass
         for name in self._ROBOT_FIELDS:
             getattr(s, name)[0] = [getattr(r, name) for r in self.robots]

@@ -1,0 +1,729 @@
+"""Compiled per-tunnel loops of the model (numba, nopython, ``cache=True``); wrapped by :mod:`.core`.
+
+Contract
+--------
+* Each function works on one tunnel ``b`` of the state tuple ``S`` (the arrays of
+  :class:`tunnel_marl.core.TunnelState` in field order, indexed by the ``F_*``
+  constants) and writes it in place; the batched entry points spread the tunnels over
+  threads with ``prange``. Tunnels never read each other, so a tunnel's result does not
+  depend on the batch, the thread count or the order the threads take the tunnels in.
+* ``M = (P, vin, vout, man_mean, p_wall)`` holds the model parameters, built once per
+  :class:`~tunnel_marl.params.TunnelParams` by :func:`tunnel_marl.core.model_arrays`:
+  ``P`` float64 scalars indexed by the ``P_*`` constants, ``vin``/``vout`` (N,) BL per
+  tick by robot, ``man_mean`` (N+1,) s, mean head-on maneuver attempt by cluster size,
+  ``p_wall`` (2,) the per-tick wall-contact probability travelling / maneuvering.
+* Random numbers are drawn on demand from the tunnel's stream
+  (:func:`tunnel_marl.stream.uniform` of the row's key, its tick count, the robot and a
+  column of :class:`tunnel_marl.core.R`).
+* The phases are those of ``docs/model.md`` ("One tick") in the order and with the
+  arithmetic of :mod:`tunnel_marl.reference`, which is the spec: the two agree bit for
+  bit (no ``fastmath``; IEEE float64 throughout).
+* No allocation inside the tick: the per-tunnel scratch ``W`` (:func:`scratch`) is
+  allocated once per tunnel per call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .spaces import Action, Decision, Mode, Outcome
+from .stream import POLICY_USE, uniform
+
+# --- state fields (order of TunnelState) -------------------------------------------------
+STATE_FIELDS: tuple[str, ...] = (
+    "t", "length", "mass", "key", "tick", "mode", "decision", "x", "timer", "stall", "partner",
+    "carrying", "load", "odo", "length_meas", "measured_trip", "contact", "wall", "cluster",
+    "last_outcome", "trips", "successes", "rests", "give_ups", "drops", "contact_decisions",
+    "deposited", "time_outside", "time_in_tunnel", "time_contact", "jam_count", "jam_time")
+(F_T, F_LENGTH, F_MASS, F_KEY, F_TICK, F_MODE, F_DECISION, F_X, F_TIMER, F_STALL, F_PARTNER,
+ F_CARRYING, F_LOAD, F_ODO, F_LENGTH_MEAS, F_MEASURED, F_CONTACT, F_WALL, F_CLUSTER,
+ F_OUTCOME, F_TRIPS, F_SUCCESSES, F_RESTS, F_GIVE_UPS, F_DROPS, F_CONTACT_DECISIONS,
+ F_DEPOSITED, F_TIME_OUTSIDE, F_TIME_IN, F_TIME_CONTACT, F_JAM_COUNT, F_JAM_TIME) = range(len(STATE_FIELDS))
+
+# --- scalar parameters in P ---------------------------------------------------------------
+PARAM_SLOTS: tuple[str, ...] = (
+    "dt", "trial_duration", "initial_length", "grams_per_bl", "growing", "face_capacity",
+    "follow_gap", "dig_time", "grab_success", "load_mean", "load_spread", "exit_face_time",
+    "dump_time", "exit_home_time", "turn_time", "rest_time", "contact_time", "pass_success",
+    "drop_prob", "one_decision_per_contact", "odometry_noise", "slip_noise")
+(P_DT, P_DURATION, P_L0, P_GRAMS_PER_BL, P_GROWING, P_FACE_CAPACITY, P_FOLLOW_GAP, P_DIG, P_GRAB,
+ P_LOAD_MEAN, P_LOAD_SPREAD, P_EXIT_FACE, P_DUMP, P_EXIT_HOME, P_TURN, P_REST, P_CONTACT_TIME,
+ P_PASS, P_DROP, P_ONCE, P_ODO_NOISE, P_SLIP_NOISE) = range(len(PARAM_SLOTS))
+
+# --- named codes as plain ints (compile-time constants) ----------------------------------
+HOME, RESTING, ENTERING, GOING_IN, DIGGING, EXIT_FACE, GOING_OUT, DUMPING, EXIT_HOME = (int(m) for m in Mode)
+D_NONE, D_ENTER, D_CONTACT = (int(d) for d in Decision)
+GO, YIELD = int(Action.GO), int(Action.YIELD)
+O_SUCCESS, O_UNSUCCESSFUL, O_RESTED = int(Outcome.SUCCESS), int(Outcome.UNSUCCESSFUL), int(Outcome.RESTED)
+# columns of tunnel_marl.core.R (asserted there)
+U_DURATION, U_GRAB, U_MANEUVER, U_PASS, U_WALL, U_ODOMETRY = range(6)
+TOUCH = 1e-6
+OUTSIDE = -1.0
+SQRT12 = float(np.sqrt(12.0))
+NEVER = np.iinfo(np.int64).max
+"""A tick limit that is never reached."""
+
+# --- scripted controllers --------------------------------------------------------------------
+FIXED, ADAPTIVE = 0, 1
+"""Kinds of compiled controller (tunnel_marl.policies.PolicyKind)."""
+POLICY_SLOTS: tuple[str, ...] = ("alpha", "gamma", "eta", "xi", "L0", "pe_floor")
+A_ALPHA, A_GAMMA, A_ETA, A_XI, A_L0, A_FLOOR = range(len(POLICY_SLOTS))
+(Q_KEY, Q_DRAWS, Q_LENGTH, Q_P_ENTER, Q_P_REVERSE, Q_TRIPS_SEEN, Q_RESTS_SEEN, Q_UPDATES) = range(8)
+"""Fields of a controller's state tuple (tunnel_marl.policies.ControllerState)."""
+
+
+# ---------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------
+@njit(cache=True)
+def _u(S, b, i, use):
+    """This tick's number of robot i of tunnel b for one use."""
+    return uniform(S[F_KEY][b], S[F_TICK][b], i, use)
+
+
+@njit(cache=True)
+def _in_tunnel(m):
+    return m == GOING_IN or m == DIGGING or m == EXIT_FACE or m == GOING_OUT
+
+
+@njit(cache=True)
+def _at_face(m):
+    return m == DIGGING or m == EXIT_FACE
+
+
+@njit(cache=True)
+def _free(S, b, i):
+    """Not in a turn or a head-on maneuver."""
+    return S[F_STALL][b, i] <= 0.0 and S[F_PARTNER][b, i] < 0
+
+
+@njit(cache=True)
+def _maneuver_duration(M, size, u):
+    """Head-on maneuver attempt, s: exponential with the mean of a cluster of ``size``."""
+    return -M[3][size] * np.log1p(-u)
+
+
+def scratch(n_robots: int):
+    """Per-tunnel work arrays (see :func:`_scratch`)."""
+    return _scratch(n_robots)
+
+
+@njit(cache=True)
+def _scratch(n):
+    """(order, inside, size) int64, (x0, new) float64, (inward, outward, arrived, exited, contact, ask)
+    bool, each (N,)."""
+    return (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
+            np.empty(n), np.empty(n),
+            np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_),
+            np.empty(n, np.bool_), np.empty(n, np.bool_))
+
+
+# ---------------------------------------------------------------------------
+# one tick of one tunnel
+# ---------------------------------------------------------------------------
+@njit(cache=True)
+def tick_row(b, M, S, actions, ar, W):
+    """Advance tunnel ``b`` by one tick; ``actions[ar]`` (N,) int64 are read where a decision is pending."""
+    P = M[0]
+    dt = P[P_DT]
+    _decide(b, M, S, actions, ar)
+    _timers(b, M, S)
+    _enter(b, M, S)
+    _move(b, M, S, W)
+    _contacts(b, M, S, W)
+    # Phase 6: time accounting, by where the robot is at the end of the tick
+    mode = S[F_MODE]
+    for i in range(mode.shape[1]):
+        if _in_tunnel(mode[b, i]):
+            S[F_TIME_IN][b, i] += dt
+        else:
+            S[F_TIME_OUTSIDE][b, i] += dt
+        if S[F_CONTACT][b, i]:
+            S[F_TIME_CONTACT][b, i] += dt
+    _grow(b, M, S)
+    S[F_T][b] += dt
+    S[F_TICK][b] += 1
+
+
+@njit(cache=True)
+def _decide(b, M, S, actions, ar):
+    """Phase 1: pending decisions take the robots' actions."""
+    P = M[0]
+    mode, decision, timer, stall, partner = S[F_MODE], S[F_DECISION], S[F_TIMER], S[F_STALL], S[F_PARTNER]
+    for i in range(mode.shape[1]):
+        d = decision[b, i]
+        if d == D_NONE:
+            continue
+        a = actions[ar, i]
+        if d == D_ENTER:
+            if a == YIELD:
+                mode[b, i] = RESTING
+                timer[b, i] = P[P_REST]
+            else:
+                mode[b, i] = ENTERING
+                timer[b, i] = 0.0   # counts the wait at the entrance
+        else:   # contact decision, going in without pellets
+            S[F_CONTACT_DECISIONS][b, i] += 1
+            j = partner[b, i]       # >= 0 after a failed head-on attempt
+            if a == YIELD:
+                S[F_GIVE_UPS][b, i] += 1
+                mode[b, i] = GOING_OUT
+                stall[b, i] = P[P_TURN] * (0.5 + _u(S, b, i, U_MANEUVER))
+                if j >= 0:
+                    partner[b, j] = -1
+                    stall[b, j] = 0.0
+                    partner[b, i] = -1
+            elif j >= 0:            # try the maneuver again
+                d2 = _maneuver_duration(M, S[F_CLUSTER][b, i], _u(S, b, i, U_MANEUVER))
+                stall[b, i] = d2
+                stall[b, j] = d2
+        decision[b, i] = D_NONE
+
+
+@njit(cache=True)
+def _timers(b, M, S):
+    """Phase 2: timed modes count down and end; in-tunnel maneuvers count down and resolve."""
+    P = M[0]
+    dt = P[P_DT]
+    mode, decision, timer, x = S[F_MODE], S[F_DECISION], S[F_TIMER], S[F_X]
+    carrying, load = S[F_CARRYING], S[F_LOAD]
+    N = mode.shape[1]
+    for i in range(N):
+        m = mode[b, i]
+        if not (m == RESTING or m == DIGGING or m == EXIT_FACE or m == DUMPING or m == EXIT_HOME):
+            continue
+        timer[b, i] -= dt
+        if timer[b, i] > 1e-9:
+            continue
+        if m == RESTING:
+            S[F_RESTS][b, i] += 1
+            S[F_OUTCOME][b, i] = O_RESTED
+            mode[b, i] = HOME
+            decision[b, i] = D_ENTER
+            timer[b, i] = 0.0
+        elif m == EXIT_HOME:
+            mode[b, i] = HOME
+            decision[b, i] = D_ENTER
+            timer[b, i] = 0.0
+        elif m == DIGGING:
+            ug = _u(S, b, i, U_GRAB)
+            if ug < P[P_GRAB]:
+                carrying[b, i] = True
+                u_load = ug / P[P_GRAB]   # uniform given the grab succeeded
+                spread = P[P_LOAD_SPREAD] * (2.0 * u_load - 1.0)
+                load[b, i] = P[P_LOAD_MEAN] * (1.0 + spread)
+                S[F_LENGTH_MEAS][b, i] = S[F_ODO][b, i] + 0.5
+                S[F_MEASURED][b, i] = True
+                mode[b, i] = EXIT_FACE
+                timer[b, i] = P[P_EXIT_FACE] * (0.5 + _u(S, b, i, U_DURATION))
+            else:
+                timer[b, i] = P[P_DIG] * (0.5 + _u(S, b, i, U_DURATION))
+        elif m == EXIT_FACE:
+            # leave the face only into a clear lane (no robot travelling in the last BL)
+            lane = S[F_LENGTH][b] - 0.5 - 1.0 + TOUCH
+            busy = False
+            for q in range(N):
+                mq = mode[b, q]
+                if (mq == GOING_IN or mq == GOING_OUT) and x[b, q] > lane:
+                    busy = True
+            timer[b, i] = 0.0
+            if not busy:
+                mode[b, i] = GOING_OUT
+        else:   # DUMPING
+            S[F_MASS][b] += load[b, i]
+            S[F_DEPOSITED][b, i] += load[b, i]
+            S[F_SUCCESSES][b, i] += 1
+            S[F_OUTCOME][b, i] = O_SUCCESS
+            carrying[b, i] = False
+            load[b, i] = 0.0
+            mode[b, i] = EXIT_HOME
+            timer[b, i] = P[P_EXIT_HOME] * (0.5 + _u(S, b, i, U_DURATION))
+    # in-tunnel maneuvers
+    stall, partner, odo = S[F_STALL], S[F_PARTNER], S[F_ODO]
+    for i in range(N):
+        if stall[b, i] > 0.0 or partner[b, i] >= 0:
+            stall[b, i] -= dt
+            if stall[b, i] <= 1e-9:
+                stall[b, i] = 0.0
+    for i in range(N):
+        if partner[b, i] < 0 or mode[b, i] != GOING_IN or stall[b, i] > 0.0:
+            continue
+        j = partner[b, i]
+        if _u(S, b, i, U_PASS) < P[P_PASS]:   # they squeeze past each other
+            xi, xj = x[b, i], x[b, j]
+            x[b, i] = xj
+            x[b, j] = xi
+            odo[b, i] += xj - xi
+            odo[b, j] += xi - xj
+            partner[b, i] = -1
+            partner[b, j] = -1
+        elif P[P_ONCE] != 0.0:                 # the pair tries again at once
+            d2 = _maneuver_duration(M, S[F_CLUSTER][b, i], _u(S, b, i, U_MANEUVER))
+            stall[b, i] = d2
+            stall[b, j] = d2
+        else:   # a failed attempt is a new collision: the robot going in decides again
+            decision[b, i] = D_CONTACT
+        if carrying[b, j] and _u(S, b, j, U_PASS) < P[P_DROP]:   # the loaded robot drops its pellets
+            carrying[b, j] = False
+            load[b, j] = 0.0
+            S[F_DROPS][b, j] += 1
+
+
+@njit(cache=True)
+def _enter(b, M, S):
+    """Phase 3: if the first BL is free, the robot that has waited longest enters (ties: jitter, index)."""
+    P = M[0]
+    dt = P[P_DT]
+    mode, x, timer = S[F_MODE], S[F_X], S[F_TIMER]
+    N = mode.shape[1]
+    best = -1
+    occupied = False
+    for i in range(N):
+        if _in_tunnel(mode[b, i]) and x[b, i] < 1.0 - TOUCH:
+            occupied = True
+    if not occupied:
+        best_score = -np.inf
+        for i in range(N):
+            if mode[b, i] == ENTERING:
+                score = timer[b, i] + 0.5 * dt * _u(S, b, i, U_DURATION)
+                if best < 0 or score > best_score:
+                    best, best_score = i, score
+    if best >= 0:
+        mode[b, best] = GOING_IN
+        x[b, best] = 0.0
+        S[F_ODO][b, best] = 0.0
+        timer[b, best] = 0.0
+        S[F_TRIPS][b, best] += 1
+        S[F_MEASURED][b, best] = False
+    for i in range(N):
+        if mode[b, i] == ENTERING:
+            timer[b, i] += dt
+
+
+@njit(cache=True)
+def _order(b, S, order):
+    """Fill ``order`` with the robots in the chain by position (ties: index), then at the face, then
+    outside (insertion sort on N elements). Returns the length of the chain."""
+    mode, x = S[F_MODE], S[F_X]
+    N = mode.shape[1]
+    n_chain = 0
+    for i in range(N):
+        m = mode[b, i]
+        g = 0 if (m == GOING_IN or m == GOING_OUT) else (1 if _at_face(m) else 2)
+        if g == 0:
+            n_chain += 1
+        xi = x[b, i] if g == 0 else 0.0
+        k = i
+        while k > 0:
+            j = order[k - 1]
+            mj = mode[b, j]
+            gj = 0 if (mj == GOING_IN or mj == GOING_OUT) else (1 if _at_face(mj) else 2)
+            xj = x[b, j] if gj == 0 else 0.0
+            if gj > g or (gj == g and xj > xi):
+                order[k] = j
+                k -= 1
+            else:
+                break
+        order[k] = i
+    return n_chain
+
+
+@njit(cache=True)
+def _move(b, M, S, W):
+    """Phase 4: travel along the tunnel with single-file blocking."""
+    P, vin, vout = M[0], M[1], M[2]
+    order, x0, new = W[0], W[3], W[4]
+    inward, outward, arrived, exited = W[5], W[6], W[7], W[8]
+    mode, x, odo, timer = S[F_MODE], S[F_X], S[F_ODO], S[F_TIMER]
+    N = mode.shape[1]
+    n = _order(b, S, order)   # the chain is order[:n]
+    xf = S[F_LENGTH][b] - 0.5
+    at_face = 0
+    for i in range(N):
+        if _at_face(mode[b, i]):
+            at_face += 1
+    room = at_face < P[P_FACE_CAPACITY]
+    fg = P[P_FOLLOW_GAP]
+    for i in range(N):
+        free = _free(S, b, i)
+        inward[i] = mode[b, i] == GOING_IN and free
+        outward[i] = mode[b, i] == GOING_OUT and free
+        arrived[i] = False
+        exited[i] = False
+        x0[i] = x[b, i]
+        new[i] = x[b, i]
+    # pass A: inward movers, the one nearest the face first
+    for k in range(n - 1, -1, -1):
+        i = order[k]
+        if not inward[i]:
+            continue
+        xi = x0[i]
+        has = k + 1 < n
+        if has:
+            a = order[k + 1]
+            if inward[a]:     # keep follow_gap behind a robot moving the same way
+                limit = new[a] - 1.0 - (fg if new[a] > x0[a] else 0.0)
+            elif outward[a]:  # head-on: each may close half the gap
+                limit = xi + max(x0[a] - xi - 1.0, 0.0) * 0.5
+            else:
+                limit = x0[a] - 1.0
+        else:
+            limit = xf if room else xf - 1.0
+        cand = max(xi, min(xi + vin[i], limit))
+        new[i] = cand
+        if not has and room and cand >= xf - TOUCH:
+            new[i] = xf
+            arrived[i] = True
+    # pass B: outward movers, the one nearest the entrance first
+    for k in range(n):
+        i = order[k]
+        if not outward[i]:
+            continue
+        xi = x0[i]
+        if k >= 1 and not exited[order[k - 1]]:
+            a = order[k - 1]
+            if outward[a]:
+                limit = new[a] + 1.0 + (fg if new[a] < x0[a] else 0.0)
+            elif inward[a]:
+                limit = xi - max(xi - x0[a] - 1.0, 0.0) * 0.5
+            else:
+                limit = x0[a] + 1.0
+        else:
+            limit = -np.inf
+        cand = min(xi, max(xi - vout[i], limit))
+        new[i] = cand
+        if cand <= TOUCH:
+            exited[i] = True
+    for k in range(n):
+        i = order[k]
+        if inward[i] or outward[i]:
+            dx = new[i] - x0[i]
+            odo[b, i] = odo[b, i] + dx * (1.0 + P[P_ODO_NOISE] * SQRT12 * (_u(S, b, i, U_ODOMETRY) - 0.5))
+            x[b, i] = new[i]
+        if arrived[i]:
+            mode[b, i] = DIGGING
+            timer[b, i] = P[P_DIG] * (0.5 + _u(S, b, i, U_DURATION))
+        if exited[i]:
+            if S[F_CARRYING][b, i]:
+                mode[b, i] = DUMPING
+                timer[b, i] = P[P_DUMP] * (0.5 + _u(S, b, i, U_DURATION))
+            else:
+                mode[b, i] = EXIT_HOME
+                timer[b, i] = P[P_EXIT_HOME] * (0.5 + _u(S, b, i, U_DURATION))
+                S[F_OUTCOME][b, i] = O_UNSUCCESSFUL
+            x[b, i] = OUTSIDE
+            odo[b, i] = 0.0
+
+
+@njit(cache=True)
+def _contacts(b, M, S, W):
+    """Phase 5: contact flags, clusters, jams, contact decisions, head-on maneuvers, wall contacts."""
+    P = M[0]
+    dt = P[P_DT]
+    order, inside, size = W[0], W[1], W[2]
+    contact_new, ask = W[9], W[10]
+    mode, x, timer, stall, partner = S[F_MODE], S[F_X], S[F_TIMER], S[F_STALL], S[F_PARTNER]
+    contact, cluster, odo = S[F_CONTACT], S[F_CLUSTER], S[F_ODO]
+    N = mode.shape[1]
+    n = 0
+    for k in range(N):   # same order as the move phase
+        if _in_tunnel(mode[b, order[k]]):
+            inside[n] = order[k]
+            n += 1
+    for i in range(N):
+        contact_new[i] = False
+        size[i] = 0
+    # clusters: runs of touching robots (touch: the next one is within 1 BL + TOUCH)
+    start = 0
+    while start < n:
+        end = start
+        while end + 1 < n and x[b, inside[end + 1]] - x[b, inside[end]] <= 1.0 + TOUCH:
+            end += 1
+        c = end - start + 1
+        grew = False
+        for k in range(start, end + 1):
+            i = inside[k]
+            size[i] = c
+            contact_new[i] = c >= 2
+            if cluster[b, i] < c:
+                grew = True
+        if c >= 2:
+            S[F_JAM_TIME][b, c] += dt
+            if grew:   # formed or grew this tick
+                S[F_JAM_COUNT][b, c] += 1
+        start = end + 1
+    # a free robot going in is asked when a contact starts, and (unless it decides once per
+    # contact) again every contact_time s that it stays blocked in contact (a new collision)
+    once = P[P_ONCE] != 0.0
+    for i in range(N):
+        ask[i] = False
+        if mode[b, i] != GOING_IN or not _free(S, b, i):
+            continue
+        if contact_new[i] and not contact[b, i]:
+            timer[b, i] = 0.0
+            ask[i] = True
+        elif contact_new[i]:
+            timer[b, i] += dt
+            if timer[b, i] >= P[P_CONTACT_TIME] - 1e-9 and not once:
+                timer[b, i] = 0.0
+                ask[i] = True
+        else:
+            timer[b, i] = 0.0
+    for i in range(N):
+        contact[b, i] = contact_new[i]
+        cluster[b, i] = size[i]
+        if ask[i]:
+            S[F_DECISION][b, i] = D_CONTACT
+    # head-on maneuvers start between a free robot going in (not asked) and a free one coming out
+    for k in range(n - 1):
+        i, j = inside[k], inside[k + 1]
+        if (x[b, j] - x[b, i] <= 1.0 + TOUCH and mode[b, i] == GOING_IN and _free(S, b, i)
+                and not ask[i] and mode[b, j] == GOING_OUT and _free(S, b, j)):
+            d = _maneuver_duration(M, size[i], _u(S, b, i, U_MANEUVER))
+            partner[b, i] = j
+            partner[b, j] = i
+            stall[b, i] = d
+            stall[b, j] = d
+    # robot-wall contacts and wheel slip
+    p_move, p_man = M[4][0], M[4][1]
+    for i in range(N):
+        m = mode[b, i]
+        if not _in_tunnel(m):
+            S[F_WALL][b, i] = False
+            continue
+        maneuvering = stall[b, i] > 0.0 or partner[b, i] >= 0 or m == EXIT_FACE
+        p_wall = p_man if maneuvering else p_move
+        uw = _u(S, b, i, U_WALL)
+        hit = uw < p_wall
+        S[F_WALL][b, i] = hit
+        if hit:   # the slip error reuses the wall draw: u / p_wall is uniform given a contact
+            odo[b, i] += P[P_SLIP_NOISE] * SQRT12 * (uw / p_wall - 0.5)
+
+
+@njit(cache=True)
+def _grow(b, M, S):
+    """Phase 7: the face moves back 1 BL per grams_per_bl deposited; diggers follow it."""
+    P = M[0]
+    if P[P_GROWING] == 0.0:
+        return
+    new = P[P_L0] + np.floor(S[F_MASS][b] / P[P_GRAMS_PER_BL] + 1e-9)
+    grown = new - S[F_LENGTH][b]
+    if grown > 0:
+        mode = S[F_MODE]
+        for i in range(mode.shape[1]):
+            if _at_face(mode[b, i]):
+                S[F_X][b, i] += grown
+                S[F_ODO][b, i] += grown
+        S[F_LENGTH][b] = new
+
+
+@njit(cache=True)
+def _pending(b, S):
+    """Some robot of tunnel b has a decision pending."""
+    decision = S[F_DECISION]
+    for i in range(decision.shape[1]):
+        if decision[b, i] != D_NONE:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _over(b, M, S):
+    """Tunnel b's trial time is up."""
+    return S[F_T][b] >= M[0][P_DURATION] - 1e-9
+
+
+# ---------------------------------------------------------------------------
+# batched entry points
+# ---------------------------------------------------------------------------
+@njit(cache=True, parallel=True)
+def tick_rows(M, S, actions, active):
+    """One tick of every tunnel with ``active`` (B,) bool True."""
+    B, N = S[F_MODE].shape
+    for b in prange(B):
+        if active[b]:
+            W = _scratch(N)
+            tick_row(b, M, S, actions, b, W)
+
+
+@njit(cache=True)
+def step_row(b, M, S, actions, active, limit, ticks):
+    """Event-driven stepping of tunnel b: if it is active, its trial is not over and its tick count
+    is below ``limit[b]``, it ticks (the first tick applies ``actions[b]``) until one of its robots
+    must decide, its trial ends or its tick count reaches ``limit[b]``; ``ticks[b]`` receives the
+    ticks advanced."""
+    ticks[b] = 0
+    if not active[b] or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
+        return
+    W = _scratch(S[F_MODE].shape[1])
+    while True:
+        tick_row(b, M, S, actions, b, W)
+        ticks[b] += 1
+        if _pending(b, S) or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
+            break
+
+
+@njit(cache=True, parallel=True)
+def step_rows(M, S, actions, active, limit, ticks):
+    """:func:`step_row` of every tunnel, ``limit`` (B,) int64, ``ticks`` (B,) int64 out; threads."""
+    for b in prange(S[F_MODE].shape[0]):
+        step_row(b, M, S, actions, active, limit, ticks)
+
+
+@njit(cache=True)
+def step_rows_serial(M, S, actions, active, limit, ticks):
+    """:func:`step_rows` on the calling thread (no thread start-up: for one or a few tunnels)."""
+    for b in range(S[F_MODE].shape[0]):
+        step_row(b, M, S, actions, active, limit, ticks)
+
+
+@njit(cache=True)
+def observe_rows(S, duration, obs, mask, o_mode, o_decision, o_contact, o_wall, o_carrying, o_odo,
+                 o_meas, o_measured, o_outcome, o_trips, o_successes, o_rests, o_time):
+    """Fill ``obs`` (B, N, OBS_DIM) float32 (zeroed by the caller) and ``mask`` (B, N, 2) int8;
+    ``o_*`` are the start columns of the observation fields."""
+    B, N = S[F_MODE].shape
+    for b in range(B):
+        frac = min(S[F_T][b] / duration, 1.0)
+        for i in range(N):
+            o = obs[b, i]
+            o[o_mode + S[F_MODE][b, i]] = 1.0
+            d = S[F_DECISION][b, i]
+            o[o_decision] = 1.0 if d == D_ENTER else 0.0
+            o[o_decision + 1] = 1.0 if d == D_CONTACT else 0.0
+            o[o_contact] = 1.0 if S[F_CONTACT][b, i] else 0.0
+            o[o_wall] = 1.0 if S[F_WALL][b, i] else 0.0
+            o[o_carrying] = 1.0 if S[F_CARRYING][b, i] else 0.0
+            o[o_odo] = S[F_ODO][b, i]
+            o[o_meas] = S[F_LENGTH_MEAS][b, i]
+            o[o_measured] = 1.0 if S[F_MEASURED][b, i] else 0.0
+            lo = S[F_OUTCOME][b, i]
+            if lo == O_SUCCESS or lo == O_UNSUCCESSFUL or lo == O_RESTED:
+                o[o_outcome + lo - O_SUCCESS] = 1.0
+            o[o_trips] = S[F_TRIPS][b, i]
+            o[o_successes] = S[F_SUCCESSES][b, i]
+            o[o_rests] = S[F_RESTS][b, i]
+            o[o_time] = frac
+            mask[b, i, GO] = 1
+            mask[b, i, YIELD] = 1 if d != D_NONE else 0
+
+
+# ---------------------------------------------------------------------------
+# scripted controllers (tunnel_marl.policies), on the observation fields of the state
+# ---------------------------------------------------------------------------
+@njit(cache=True)
+def _learn(b, i, A, Q, S):
+    """The adaptive rule's update at robot i's entry decision (Eqs. 3, 4, 2, 1; Algorithm 1).
+
+    Reads only what the robot observes (trips, rests, measured_this_trip, length_measurement as
+    float32, last_outcome), like ``Adaptive._learn``, with the same arithmetic."""
+    trips, rests = S[F_TRIPS][b, i], S[F_RESTS][b, i]
+    trips_seen, rests_seen = Q[Q_TRIPS_SEEN], Q[Q_RESTS_SEEN]
+    new_trip = trips > trips_seen[b, i]
+    new_rest = rests > rests_seen[b, i]
+    pe = Q[Q_P_ENTER][b, i]
+    if new_trip:
+        L = Q[Q_LENGTH][b, i]
+        if S[F_MEASURED][b, i]:
+            l_meas = np.float64(np.float32(S[F_LENGTH_MEAS][b, i]))
+            L = L + A[A_GAMMA] * (l_meas - L)                          # Eq. 3
+            Q[Q_LENGTH][b, i] = L
+        dl = max(L - A[A_L0], 0.0)                                      # Eq. 4
+        sign = 1.0 if S[F_OUTCOME][b, i] == O_SUCCESS else -1.0
+        r = dl / (A[A_L0] + dl)
+        pe = pe + sign * A[A_ETA] * (r * r)                             # Eq. 2
+        Q[Q_P_REVERSE][b, i] = A[A_ALPHA] * np.sqrt(A[A_L0] / (A[A_L0] + dl))   # Eq. 1
+    if new_rest:
+        pe = pe + A[A_XI] * (rests - rests_seen[b, i])                  # Eq. 2, third case
+    if new_trip or new_rest:
+        Q[Q_P_ENTER][b, i] = min(max(pe, A[A_FLOOR]), 1.0)
+    Q[Q_UPDATES][b, i] += np.int64(new_trip) + np.int64(new_rest)
+    trips_seen[b, i] = max(trips, trips_seen[b, i])
+    rests_seen[b, i] = max(rests, rests_seen[b, i])
+
+
+@njit(cache=True)
+def decide_row(b, kind, A, Q, S, actions, ar):
+    """The controller's actions ``actions[ar]`` for tunnel b's pending decisions (GO elsewhere):
+    enter iff u < P_e, give up iff u < P_r, u from the controller's stream (one number per
+    decision of a robot)."""
+    decision = S[F_DECISION]
+    keys, draws = Q[Q_KEY], Q[Q_DRAWS]
+    for i in range(decision.shape[1]):
+        d = decision[b, i]
+        if d == D_NONE:
+            actions[ar, i] = GO
+            continue
+        if kind == ADAPTIVE and d == D_ENTER:
+            _learn(b, i, A, Q, S)
+        u = uniform(keys[b], draws[b, i], i, POLICY_USE)
+        draws[b, i] += 1
+        if d == D_ENTER:
+            actions[ar, i] = GO if u < Q[Q_P_ENTER][b, i] else YIELD
+        else:
+            actions[ar, i] = YIELD if u < Q[Q_P_REVERSE][b, i] else GO
+
+
+@njit(cache=True, parallel=True)
+def decide_rows(kind, A, Q, S, actions):
+    """:func:`decide_row` for every tunnel."""
+    for b in prange(actions.shape[0]):
+        if _pending(b, S):
+            decide_row(b, kind, A, Q, S, actions, b)
+        else:
+            for i in range(actions.shape[1]):
+                actions[b, i] = GO
+
+
+@njit(cache=True, parallel=True)
+def run_trials(M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
+               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
+               counts):
+    """Whole trials of a compiled controller, every tunnel for ``n_ticks`` ticks.
+
+    Records at the ticks ``record_ticks`` (T,) (before that tick's decisions): ``mass``,
+    ``length`` (B, T) and, for the adaptive rule, ``traces`` (3, B, T, N) (length estimate,
+    P_r, P_e); ``trips_at_edges`` (H+1, B, N) at ``hour_ticks``. Decisions: ``counts`` (B,)
+    receives each tunnel's number of decisions; with ``log_offsets`` (B,) of size > 0 the
+    decisions of tunnel b are written from ``log_offsets[b]`` into the ``log_*`` arrays.
+    """
+    B, N = S[F_MODE].shape
+    log = log_offsets.size > 0
+    for b in prange(B):
+        W = _scratch(N)
+        actions = np.zeros((1, N), np.int64)
+        rec = 0
+        hour = 0
+        n_log = 0
+        for k in range(n_ticks + 1):
+            if rec < record_ticks.size and k == record_ticks[rec]:
+                mass[b, rec] = S[F_MASS][b]
+                length[b, rec] = S[F_LENGTH][b]
+                if kind == ADAPTIVE:
+                    for i in range(N):
+                        traces[0, b, rec, i] = Q[Q_LENGTH][b, i]
+                        traces[1, b, rec, i] = Q[Q_P_REVERSE][b, i]
+                        traces[2, b, rec, i] = Q[Q_P_ENTER][b, i]
+                rec += 1
+            if hour < hour_ticks.size and k == hour_ticks[hour]:
+                for i in range(N):
+                    trips_at_edges[hour, b, i] = S[F_TRIPS][b, i]
+                hour += 1
+            if k == n_ticks:
+                break
+            if _pending(b, S):
+                decide_row(b, kind, A, Q, S, actions, 0)
+                for i in range(N):
+                    d = S[F_DECISION][b, i]
+                    if d != D_NONE:
+                        if log:
+                            at = log_offsets[b] + n_log
+                            log_kind[at] = d
+                            log_action[at] = actions[0, i]
+                            log_length[at] = S[F_LENGTH][b]
+                            log_time[at] = S[F_T][b]
+                            log_robot[at] = i
+                        n_log += 1
+            tick_row(b, M, S, actions, 0, W)
+        counts[b] = n_log
