@@ -35,12 +35,10 @@ import numpy as np
 from tunnel_marl.evaluate import SECONDS_PER_HOUR, evaluate
 from tunnel_marl.experiments import common, findings
 from tunnel_marl.params import TunnelParams
-from tunnel_marl.policies import ScriptedState
-from tunnel_marl.spaces import OBS, Action
+from tunnel_marl.policies import Reversal, ScriptedState, scripted_state
 
 FIGURE = "fig3a.png"
 DATA = "fig3a.json"
-_DECISION = OBS["decision"]   # one-hot [entry pending, contact pending]
 
 
 @dataclass
@@ -81,17 +79,19 @@ class Config:
 # ---------------------------------------------------------------------------
 # the controller: always enter, give up with the P_r of the robot's tunnel
 # ---------------------------------------------------------------------------
-class PerTunnelReversal:
+class PerTunnelReversal(Reversal):
     """Batched controller with one reversal probability per tunnel (``p_reverse`` shaped (B,)).
 
     Entry decisions are always GO (P_e = 1); on a contact decision robot i of tunnel b
-    gives up iff ``u[b, i] < p_reverse[b]`` (Algorithm 1's convention), with one
-    ``(B, N)`` block of uniforms drawn per call. It reads the ``decision`` field only.
+    gives up iff ``u < p_reverse[b]`` (Algorithm 1's convention), u from the controller's
+    per-trial stream (:class:`~tunnel_marl.policies.Reversal`'s rule, with P_r per tunnel
+    in the state, so it also runs compiled). It reads the ``decision`` field only.
     """
 
     name = "per_tunnel_reversal"
 
     def __init__(self, p_reverse: np.ndarray) -> None:
+        super().__init__()
         p = np.asarray(p_reverse, np.float64)
         if p.ndim != 1 or p.size == 0:
             raise ValueError(f"p_reverse must be a non-empty 1-D array (one P_r per tunnel), "
@@ -100,24 +100,13 @@ class PerTunnelReversal:
             raise ValueError("p_reverse must hold probabilities in [0, 1]")
         self.p_reverse = p
 
-    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> ScriptedState:
+    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None,
+                      trials: np.ndarray | None = None) -> ScriptedState:
         B, N = int(num_envs), int(n_robots)
         if B != self.p_reverse.size:
             raise ValueError(f"the policy holds {self.p_reverse.size} P_r values but was asked for "
                              f"{B} tunnels (evaluate with batch_size = num_trials)")
-        if N < 1:
-            raise ValueError(f"n_robots must be >= 1, got {n_robots}")
-        return ScriptedState(rng=np.random.default_rng(seed), shape=(B, N))
-
-    def act(self, obs: np.ndarray, action_mask: np.ndarray,
-            state: ScriptedState) -> tuple[np.ndarray, ScriptedState]:
-        obs = np.asarray(obs)
-        if obs.shape[:2] != state.shape:
-            raise ValueError(f"obs is for {obs.shape[:2]} but the policy state was made for {state.shape}")
-        u = state.rng.random(state.shape)                 # one block per call
-        contact = obs[..., _DECISION][..., 1] > 0.5
-        give_up = contact & (u < self.p_reverse[:, None])
-        return np.where(give_up, Action.YIELD, Action.GO).astype(np.int64), state
+        return scripted_state(B, N, seed, trials, 0.0, 1.0, self.p_reverse[:, None])
 
     def __repr__(self) -> str:
         return f"PerTunnelReversal({self.p_reverse.size} tunnels)"

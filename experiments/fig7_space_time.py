@@ -88,12 +88,10 @@ def simulate(params: TunnelParams, protocol: str, trials: int, seed: int) -> dic
     core's own in-tunnel time accounting over dt (robot-ticks); ``mass_g`` (K,).
     """
     policy = make_policy(protocol)
-    (chunk,) = np.random.SeedSequence(int(seed)).spawn(1)   # evaluate's scheme for one chunk
-    env_ss, policy_ss = chunk.spawn(2)
-    rng = np.random.default_rng(env_ss)
     K, N = int(trials), params.n_robots
-    pstate = policy.initial_state(K, N, seed=int(policy_ss.generate_state(1)[0]))
-    state = core.init_state(params, K)
+    index = np.arange(K)   # evaluate's scheme: trial k runs the streams of (seed, k)
+    pstate = policy.initial_state(K, N, seed=int(seed), trials=index)
+    state = core.init_state(params, K, int(seed), index)
     go = np.full((K, N), Action.GO, np.int64)
     T = params.max_ticks
     x = np.empty((T, K, N))
@@ -103,7 +101,7 @@ def simulate(params: TunnelParams, protocol: str, trials: int, seed: int) -> dic
         if (state.decision != Decision.NONE).any():
             obs, mask = core.observe(params, state)
             actions, pstate = policy.act(obs, mask, pstate)
-        core.tick(params, state, actions, core.draw_random(rng, K, N))
+        core.tick(params, state, actions)
         inside = np.isin(state.mode, _TUNNEL_MODES)
         x[k] = np.where(inside, state.x, np.nan)
         length[k] = state.length

@@ -129,8 +129,24 @@ class TunnelState:
 assert tuple(f.name for f in fields(TunnelState)) == kernel.STATE_FIELDS
 
 
-@functools.lru_cache(maxsize=64)
+_MODEL_CACHE: dict[int, tuple[TunnelParams, tuple[np.ndarray, ...]]] = {}
+
+
 def model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
+    """:func:`build_model_arrays` of ``p``, cached by identity (hashing the params costs more than
+    a tick); the cache holds a reference to ``p``, so an id is never reused while cached."""
+    hit = _MODEL_CACHE.get(id(p))
+    if hit is not None and hit[0] is p:
+        return hit[1]
+    if len(_MODEL_CACHE) >= 256:
+        _MODEL_CACHE.clear()
+    arrays = _build_model_arrays(p)
+    _MODEL_CACHE[id(p)] = (p, arrays)
+    return arrays
+
+
+@functools.lru_cache(maxsize=64)
+def _build_model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     """The kernel's view of the parameters, built once per TunnelParams (read-only arrays).
 
     ``(P, vin, vout, man_mean, p_wall)``: ``P`` float64 by :data:`kernel.PARAM_SLOTS`;
@@ -269,6 +285,10 @@ def threads(n: int | None) -> Iterator[None]:
 # ---------------------------------------------------------------------------
 # stepping
 # ---------------------------------------------------------------------------
+PARALLEL_MIN = 2 * kernel.CHUNK
+"""Batches of fewer tunnels run on the calling thread (starting threads would cost more)."""
+
+
 def _active_mask(state: TunnelState, active: np.ndarray | None) -> np.ndarray:
     if active is None:
         return np.ones(state.num_envs, bool)
@@ -286,7 +306,8 @@ def tick(params: TunnelParams, state: TunnelState, actions: np.ndarray,
     Inactive rows are left exactly as they were.
     """
     a = check_actions(actions, state.mode.shape)
-    kernel.tick_rows(model_arrays(params), state.arrays(), a, _active_mask(state, active))
+    run = kernel.tick_rows if state.num_envs >= PARALLEL_MIN else kernel.tick_rows_serial
+    run(model_arrays(params), state.arrays(), a, _active_mask(state, active))
 
 
 def step_until_decision(params: TunnelParams, state: TunnelState, actions: np.ndarray,
@@ -305,7 +326,7 @@ def step_until_decision(params: TunnelParams, state: TunnelState, actions: np.nd
     limit = np.full(B, kernel.NEVER, np.int64) if until is None else \
         np.ascontiguousarray(np.broadcast_to(np.asarray(until, np.int64), (B,)))
     ticks = np.zeros(B, np.int64)
-    step = kernel.step_rows_serial if B == 1 else kernel.step_rows
+    step = kernel.step_rows if B >= PARALLEL_MIN else kernel.step_rows_serial
     step(model_arrays(params), state.arrays(), a, _active_mask(state, active), limit, ticks)
     return ticks
 

@@ -31,8 +31,9 @@ Contract
 * Infos per agent: ``{"decision": Decision pending (int), "ticks": ticks advanced by
   this step, "time_s": elapsed robot time, s}``.
 * ``state()`` is :func:`core.global_state` of the tunnel, within ``state_space``.
-* Randomness: ``reset(seed=s)`` starts ``np.random.default_rng(s)``; a reset without a
-  seed continues the current generator (an unseeded one on the first reset).
+* Randomness: one stream per trial (:mod:`tunnel_marl.stream`). ``reset(seed=s)``
+  starts trial 0 of seed s; each later reset without a seed starts the next trial (1,
+  2, ...) of the same seed. A first reset without a seed picks a random 64-bit seed.
   ``options`` of ``reset`` are accepted and ignored.
 * Rendering (``render_mode``): ``"ansi"`` returns a text view, ``"rgb_array"`` an
   ``(H, W, 3)`` uint8 image; both drawn by :mod:`tunnel_marl.render`.
@@ -45,6 +46,7 @@ any :class:`tunnel_marl.params.TunnelParams` field, ``params`` (a base
 
 from __future__ import annotations
 
+import secrets
 from typing import Any
 
 import gymnasium
@@ -57,6 +59,7 @@ from . import core
 from .params import PARAM_NAMES, TunnelParams, make_params
 from .render import render_ansi, render_rgb
 from .spaces import N_ACTIONS, OBS_DIM, OBS_FIELDS, Action
+from .stream import check_seed
 
 ENV_OPTIONS: tuple[str, ...] = ("params", "event_driven", "reward", "render_mode", "max_cycles")
 """Keyword arguments that are options of the adapter rather than model parameters."""
@@ -191,7 +194,8 @@ class TunnelParallelEnv(ParallelEnv):
         s_low, s_high = state_bounds(n)
         self.state_space = gymnasium.spaces.Box(s_low, s_high, s_low.shape, np.float32)
 
-        self._rng: np.random.Generator | None = None
+        self._seed: int | None = None   # the stream's seed
+        self._trial = 0                 # trial index of the current episode
         self._state: core.TunnelState | None = None
         self._steps = 0
         self._ticks = 0
@@ -228,10 +232,13 @@ class TunnelParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None,
               ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        elif self._rng is None:
-            self._rng = np.random.default_rng()
-        self._state = core.init_state(self.params, num_envs=1)
+            self._seed, self._trial = check_seed(seed), 0
+        elif self._seed is None:
+            self._seed, self._trial = secrets.randbits(64), 0
+        else:
+            self._trial += 1
+        self._state = core.init_state(self.params, 1, self._seed, np.array([self._trial]))
+        self._go = np.zeros((1, self.params.n_robots), np.int64)
         self._steps = 0
         self._ticks = 0
         self.agents = list(self.possible_agents)
@@ -248,9 +255,9 @@ class TunnelParallelEnv(ParallelEnv):
         s = self._state
         before = s.deposited.copy()
         if self.event_driven:
-            self._ticks = int(core.step_until_decision(self.params, s, a, self._rng)[0])
+            self._ticks = int(core.step_until_decision(self.params, s, a)[0])
         else:
-            core.tick(self.params, s, a, core.draw_random(self._rng, 1, s.n_robots))
+            core.tick(self.params, s, a)
             self._ticks = 1
         self._steps += 1
 

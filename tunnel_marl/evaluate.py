@@ -1,17 +1,21 @@
 """One evaluation loop for every controller: K trials of any :class:`~tunnel_marl.policies.Policy`.
 
-:func:`evaluate` drives :mod:`tunnel_marl.core` directly, tick by tick, on batches of
-independent tunnels and returns an :class:`EvalResult` of per-trial arrays (K trials,
-N robots, T record times, H hours). Contract:
+:func:`evaluate` drives :mod:`tunnel_marl.core` on batches of independent tunnels and
+returns an :class:`EvalResult` of per-trial arrays (K trials, N robots, T record times,
+H hours). Contract:
 
-* Randomness: ``np.random.SeedSequence(seed)`` spawns one child per chunk of at most
-  ``batch_size`` trials; each child spawns the core's generator (one
-  :func:`core.draw_random` block per tick) and the policy's seed. Same ``seed`` and
-  ``batch_size`` give identical results; changing ``batch_size`` regroups the trials
-  and so changes the draws.
-* The policy is called on every tick where at least one robot of the chunk has a
-  decision pending; on other ticks every action is ``Action.GO`` (ignored by the
-  core) and the call is skipped, which the policy contract allows.
+* Randomness: trial k runs the model's stream of (``seed``, k) and the controller's
+  stream of (``seed``, k) (:mod:`tunnel_marl.stream`; the two use different counters).
+  So trial k's result is the same whatever ``batch_size``, ``threads`` and the other
+  trials of the call.
+* Scripted controllers (those with ``compiled_controller()``, see
+  :mod:`tunnel_marl.policies`) run whole trials in compiled code
+  (:func:`tunnel_marl.kernel.run_trials`); ``compiled=False`` forces the Python loop
+  below, which gives the same numbers. Any other policy (learned ones) runs in the
+  Python loop: the policy is called whenever some robot of the chunk has a decision
+  pending (it sees the whole batch; robots without a decision get ``Action.GO``, which
+  the core ignores), and between decisions the core steps event-driven
+  (:func:`core.step_until_decision`, stopping at the record times too).
 * Recording: every ``record_every`` seconds from t = 0, plus the end of the trial:
   time, mass, true tunnel length and, when the policy has ``traces(state)``, its
   per-robot traces. The ``trips`` counter is snapshotted at every full hour and at the
@@ -31,7 +35,7 @@ N robots, T record times, H hours). Contract:
   (:data:`DECISION_LOG_FIELDS`): ``kind`` (:class:`~tunnel_marl.spaces.Decision`),
   ``action`` (:class:`~tunnel_marl.spaces.Action`), ``length`` (true tunnel length of
   that tunnel, BL), ``time`` (s, at the start of the tick), ``trial`` and ``robot``.
-  Entries are ordered by chunk, then tick, then trial and robot. Counts match the core's
+  Entries are ordered by time, then trial, then robot. Counts match the core's
   counters: per trial and robot, contact entries = ``contact_decisions`` and contact
   YIELDs = ``give_ups``; entry YIELDs = ``rests`` plus 1 for a robot still resting at the
   end, entry GOs = ``trips`` plus 1 for a robot still waiting at the entrance.
@@ -45,11 +49,15 @@ from typing import Any
 
 import numpy as np
 
-from . import core
+from . import core, kernel
 from .metrics import gini, mean_ci95
 from .params import TunnelParams
-from .policies import Policy, make_policy
+from .policies import ControllerKind, Policy, ScriptedState, make_policy
 from .spaces import Action, Decision, Mode
+
+assert (int(ControllerKind.FIXED), int(ControllerKind.ADAPTIVE)) == (kernel.FIXED, kernel.ADAPTIVE)
+TRACE_NAMES: tuple[str, ...] = ("length_estimate", "p_reverse", "p_enter")
+"""Traces of the compiled adaptive rule, in the order of :func:`tunnel_marl.kernel.run_trials`."""
 
 __all__ = ["evaluate", "EvalResult", "ON_TRIP_MODES", "unsuccessful_trips", "SECONDS_PER_HOUR",
            "DECISION_LOG_FIELDS"]
@@ -213,14 +221,18 @@ def _num(v: float) -> float | None:
 def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: int,
              duration: float | None = None, record_every: float = 60.0,
              batch_size: int | None = None, progress: bool = False,
-             log_decisions: bool = False) -> EvalResult:
+             log_decisions: bool = False, threads: int | None = None,
+             compiled: bool = True) -> EvalResult:
     """Run ``policy`` on ``num_trials`` independent tunnels for ``duration`` s each.
 
     ``policy`` is a :class:`Policy` or a name for :func:`make_policy`. ``duration``
     defaults to ``params.trial_duration`` and must lie in (0, trial_duration].
-    ``batch_size`` caps how many tunnels are stepped at once (default: all).
-    ``log_decisions`` records every decision taken in :attr:`EvalResult.decisions`
-    (see the module docstring); it changes no other result.
+    ``batch_size`` caps how many tunnels are stepped at once (default: all); it changes
+    no result. ``log_decisions`` records every decision taken in
+    :attr:`EvalResult.decisions` (see the module docstring); it changes no other result.
+    ``threads`` (1 .. ``numba.config.NUMBA_NUM_THREADS``; default: numba's setting) is how
+    many threads step the tunnels; it changes no result. ``compiled=False`` runs a scripted
+    controller through its Python ``act`` (same numbers, slower).
     """
     if isinstance(policy, str):
         policy = make_policy(policy)
@@ -229,6 +241,7 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     K = _check_count("num_trials", num_trials)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    threads = core.check_threads(threads)
     duration = float(params.trial_duration if duration is None else duration)
     if not (0.0 < duration <= params.trial_duration + 1e-9) or not math.isfinite(duration):
         raise ValueError(f"duration must be in (0, trial_duration={params.trial_duration:g}] s, "
@@ -244,18 +257,22 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     n_hours = int(math.ceil(duration / SECONDS_PER_HOUR - 1e-9))
     hour_ticks = _schedule(SECONDS_PER_HOUR * np.arange(n_hours), duration, params.dt, n_ticks)
 
-    sizes = [min(batch, K - start) for start in range(0, K, batch)]
-    children = np.random.SeedSequence(int(seed)).spawn(len(sizes))
+    starts = list(range(0, K, batch))
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n_ticks * len(sizes), desc=f"evaluate {getattr(policy, 'name', 'policy')}",
-                   unit="tick")
+        bar = tqdm(total=K, desc=f"evaluate {getattr(policy, 'name', 'policy')}", unit="trial")
     try:
-        chunks = [_run_chunk(policy, params, B, ss, n_ticks, record_ticks, hour_ticks, bar,
-                             log_decisions=bool(log_decisions))
-                  for B, ss in zip(sizes, children, strict=True)]
+        with core.threads(threads):
+            chunks = []
+            for start in starts:
+                trials = np.arange(start, min(start + batch, K))
+                chunks.append(_run_chunk(policy, params, int(seed), trials, n_ticks, record_ticks,
+                                         hour_ticks, log_decisions=bool(log_decisions),
+                                         compiled=bool(compiled)))
+                if bar is not None:
+                    bar.update(trials.size)
     finally:
         if bar is not None:
             bar.close()
@@ -275,64 +292,134 @@ def _schedule(times: np.ndarray, duration: float, dt: float, n_ticks: int) -> np
     return np.unique(np.append(ticks, n_ticks))
 
 
-def _run_chunk(policy: Policy, params: TunnelParams, B: int, ss: np.random.SeedSequence,
-               n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
-               bar: Any, log_decisions: bool = False) -> dict[str, Any]:
-    """Simulate B tunnels; returns the recorded arrays and the final core state."""
-    N = params.n_robots
-    env_ss, policy_ss = ss.spawn(2)
-    rng = np.random.default_rng(env_ss)
-    pstate = policy.initial_state(B, N, seed=int(policy_ss.generate_state(1)[0]))
-    state = core.init_state(params, B)
-    go = np.full((B, N), Action.GO, np.int64)
+def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarray, n_ticks: int,
+               record_ticks: np.ndarray, hour_ticks: np.ndarray, log_decisions: bool = False,
+               compiled: bool = True) -> dict[str, Any]:
+    """Simulate the trials ``trials`` (B,) of ``seed``; returns the recorded arrays and the final state."""
+    B, N = trials.size, params.n_robots
+    state = core.init_state(params, B, seed, trials)
+    pstate = policy.initial_state(B, N, seed=seed, trials=trials)
+    scripted = callable(getattr(policy, "compiled_controller", None)) and isinstance(pstate, ScriptedState)
+    if compiled and scripted:
+        out = _run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
+    else:
+        out = _run_python(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
+    if out["decisions"] is not None:
+        out["decisions"]["trial"] = trials[out["decisions"]["trial"]]
+    out.update(state=state, times=_record_times(params, record_ticks), unsuccessful=unsuccessful_trips(state))
+    return out
+
+
+def _record_times(params: TunnelParams, record_ticks: np.ndarray) -> np.ndarray:
+    """(T,) s, the clock at each record tick (the core's t: dt added once per tick)."""
+    t = np.zeros(int(record_ticks[-1]) + 1)
+    t[1:] = params.dt
+    return np.cumsum(t)[record_ticks]
+
+
+def _sorted_log(kind, action, length, time, trial, robot) -> dict[str, np.ndarray]:
+    """The decision log as arrays of :data:`DECISION_LOG_FIELDS`, ordered by time, trial, robot."""
+    cols = (kind, action, length, time, trial, robot)
+    order = np.lexsort((robot, trial, time))
+    return {name: np.asarray(col)[order].astype(dtype)
+            for (name, dtype), col in zip(DECISION_LOG_FIELDS.items(), cols, strict=True)}
+
+
+def _run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: ScriptedState,
+                  n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
+                  log_decisions: bool) -> dict[str, Any]:
+    """Whole trials of a scripted controller in compiled code (two passes with the decision log:
+    one counts each trial's decisions, the second, from the same start, writes them)."""
+    B, N = state.num_envs, state.n_robots
+    kind, A = policy.compiled_controller()  # type: ignore[attr-defined]
+    T, H = record_ticks.size, hour_ticks.size
+    start, pstart = (state.copy(), _copy_scripted(pstate)) if log_decisions else (None, None)
+
+    def run(s: core.TunnelState, q: ScriptedState, offsets: np.ndarray, logs: tuple) -> tuple:
+        mass, length = np.zeros((B, T)), np.zeros((B, T))
+        traces = np.zeros((3, B, T, N) if kind == kernel.ADAPTIVE else (3, 1, 1, 1))
+        edges = np.zeros((H, B, N), np.int64)
+        counts = np.zeros(B, np.int64)
+        kernel.run_trials(core.model_arrays(params), s.arrays(), int(kind), np.asarray(A, np.float64),
+                          q.arrays(), int(n_ticks), np.asarray(record_ticks, np.int64),
+                          np.asarray(hour_ticks, np.int64), mass, length, traces, edges, offsets, *logs,
+                          counts)
+        return mass, length, traces, edges, counts
+
+    empty = (np.zeros(0, np.int8), np.zeros(0, np.int8), np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
+    mass, length, traces, edges, counts = run(state, pstate, np.zeros(0, np.int64), empty)
+    decisions = None
+    if log_decisions:
+        offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        total = int(counts.sum())
+        logs = (np.zeros(total, np.int8), np.zeros(total, np.int8), np.zeros(total), np.zeros(total),
+                np.zeros(total, np.int64))
+        run(start, pstart, offsets, logs)
+        trial = np.repeat(np.arange(B), counts)
+        decisions = _sorted_log(logs[0], logs[1], logs[2], logs[3], trial, logs[4])
+    trace_dict = None
+    if kind == kernel.ADAPTIVE:
+        trace_dict = {name: traces[j] for j, name in enumerate(TRACE_NAMES)}
+    return {"mass": mass, "length": length, "traces": trace_dict, "trips_at_edges": edges,
+            "decisions": decisions}
+
+
+def _copy_scripted(q: ScriptedState) -> ScriptedState:
+    return ScriptedState(*(a.copy() for a in q.arrays()))
+
+
+def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: Any,
+                n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
+                log_decisions: bool) -> dict[str, Any]:
+    """The Python loop: the policy acts at decisions, the core steps event-driven in between
+    (each tunnel stops at its decisions and at the record and hour ticks)."""
+    B, N = state.num_envs, state.n_robots
+    T, H = record_ticks.size, hour_ticks.size
     has_traces = callable(getattr(policy, "traces", None))
-
-    T = record_ticks.size
-    times = np.zeros(T)
-    mass = np.zeros((B, T))
-    length = np.zeros((B, T))
+    mass, length = np.zeros((B, T)), np.zeros((B, T))
     traces: dict[str, np.ndarray] | None = None
-    trips_at_edges = np.zeros((hour_ticks.size, B, N), np.int64)
-    record_slot = {int(k): j for j, k in enumerate(record_ticks)}
-    hour_slot = {int(k): j for j, k in enumerate(hour_ticks)}
+    edges = np.zeros((H, B, N), np.int64)
+    rec = np.zeros(B, np.int64)    # next record slot of each tunnel
+    hour = np.zeros(B, np.int64)   # next hour slot
+    go = np.full((B, N), Action.GO, np.int64)
     log: list[tuple[np.ndarray, ...]] | None = [] if log_decisions else None
-
-    for k in range(n_ticks + 1):
-        if k in record_slot:
-            j = record_slot[k]
-            times[j] = float(state.t[0])
-            mass[:, j] = state.mass
-            length[:, j] = state.length
+    while True:
+        due = (rec < T) & (state.tick == record_ticks[np.minimum(rec, T - 1)])
+        if due.any():
+            b = np.flatnonzero(due)
+            mass[b, rec[b]] = state.mass[b]
+            length[b, rec[b]] = state.length[b]
             if has_traces:
                 now = policy.traces(pstate)  # type: ignore[attr-defined]
                 if traces is None:
                     traces = {name: np.zeros((B, T, N)) for name in now}
                 for name, value in now.items():
-                    traces[name][:, j] = value
-        if k in hour_slot:
-            trips_at_edges[hour_slot[k]] = state.trips
-        if k == n_ticks:
+                    traces[name][b, rec[b]] = value[b]
+            rec[b] += 1
+        due = (hour < H) & (state.tick == hour_ticks[np.minimum(hour, H - 1)])
+        if due.any():
+            b = np.flatnonzero(due)
+            edges[hour[b], b] = state.trips[b]
+            hour[b] += 1
+        live = state.tick < n_ticks
+        if not live.any():
             break
-        if (state.decision != Decision.NONE).any():
+        pending = (state.decision != Decision.NONE) & live[:, None]
+        actions = go
+        if pending.any():
             obs, mask = core.observe(params, state)
             actions, pstate = policy.act(obs, mask, pstate)
             actions = core.check_actions(actions, (B, N))
             if log is not None:
-                b, i = np.nonzero(state.decision != Decision.NONE)
+                b, i = np.nonzero(pending)
                 log.append((state.decision[b, i], actions[b, i], state.length[b], state.t[b], b, i))
-        else:
-            actions = go
-        core.tick(params, state, actions, core.draw_random(rng, B, N))
-        if bar is not None and (k + 1) % 200 == 0:
-            bar.update(200)
-    if bar is not None:
-        bar.update(n_ticks % 200)
+        until = np.minimum(record_ticks[np.minimum(rec, T - 1)], hour_ticks[np.minimum(hour, H - 1)])
+        core.step_until_decision(params, state, actions, active=live, until=np.maximum(until, state.tick + 1))
     decisions = None
     if log is not None:
-        decisions = {name: (np.concatenate([entry[j] for entry in log]) if log else np.zeros(0)).astype(dtype)
-                     for j, (name, dtype) in enumerate(DECISION_LOG_FIELDS.items())}
-    return {"state": state, "times": times, "mass": mass, "length": length, "traces": traces,
-            "trips_at_edges": trips_at_edges, "unsuccessful": unsuccessful_trips(state),
+        cols = [np.concatenate([entry[j] for entry in log]) if log else np.zeros(0) for j in range(6)]
+        decisions = _sorted_log(*cols)
+    return {"mass": mass, "length": length, "traces": traces, "trips_at_edges": edges,
             "decisions": decisions}
 
 
@@ -364,10 +451,8 @@ def _assemble(policy: Policy, params: TunnelParams, seed: int, duration: float, 
 
     decisions = None
     if chunks[0]["decisions"] is not None:
-        offsets = np.cumsum([0] + [c["state"].mass.shape[0] for c in chunks[:-1]])
-        decisions = {name: np.concatenate([c["decisions"][name] + (off if name == "trial" else 0)
-                                           for c, off in zip(chunks, offsets, strict=True)]).astype(dtype)
-                     for name, dtype in DECISION_LOG_FIELDS.items()}
+        decisions = _sorted_log(*(np.concatenate([c["decisions"][name] for c in chunks])
+                                  for name in DECISION_LOG_FIELDS))
 
     mass_end = cat("mass")
     length_end = cat("length")

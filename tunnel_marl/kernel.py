@@ -30,6 +30,17 @@ from numba import njit, prange
 from .spaces import Action, Decision, Mode, Outcome
 from .stream import POLICY_USE, uniform
 
+kjit = njit(cache=True, _nrt=False)
+"""The decorator of the kernel's non-allocating functions: compiled without numba's reference
+counting (``_nrt=False``). Passing the state tuple of 32 arrays to a function with reference
+counting costs an atomic increment and decrement per array per call, about 0.7 us, which is
+more than a whole tick of one tunnel; these functions never allocate, so they need none."""
+
+kjit_inline = njit(cache=True, _nrt=False, inline="always")
+""":data:`kjit` for the phases of a tick and their helpers, inlined (in numba's IR) into
+:func:`tick_row`: a call that passes the state tuple passes its arrays' ~250 fields one by one,
+so the tick makes one such call, not one per phase and per random number."""
+
 # --- state fields (order of TunnelState) -------------------------------------------------
 STATE_FIELDS: tuple[str, ...] = (
     "t", "length", "mass", "key", "tick", "mode", "decision", "x", "timer", "stall", "partner",
@@ -76,29 +87,29 @@ A_ALPHA, A_GAMMA, A_ETA, A_XI, A_L0, A_FLOOR = range(len(POLICY_SLOTS))
 # ---------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------
-@njit(cache=True)
+@kjit_inline
 def _u(S, b, i, use):
     """This tick's number of robot i of tunnel b for one use."""
     return uniform(S[F_KEY][b], S[F_TICK][b], i, use)
 
 
-@njit(cache=True)
+@kjit_inline
 def _in_tunnel(m):
     return m == GOING_IN or m == DIGGING or m == EXIT_FACE or m == GOING_OUT
 
 
-@njit(cache=True)
+@kjit_inline
 def _at_face(m):
     return m == DIGGING or m == EXIT_FACE
 
 
-@njit(cache=True)
+@kjit_inline
 def _free(S, b, i):
     """Not in a turn or a head-on maneuver."""
     return S[F_STALL][b, i] <= 0.0 and S[F_PARTNER][b, i] < 0
 
 
-@njit(cache=True)
+@kjit_inline
 def _maneuver_duration(M, size, u):
     """Head-on maneuver attempt, s: exponential with the mean of a cluster of ``size``."""
     return -M[3][size] * np.log1p(-u)
@@ -122,7 +133,7 @@ def _scratch(n):
 # ---------------------------------------------------------------------------
 # one tick of one tunnel
 # ---------------------------------------------------------------------------
-@njit(cache=True)
+@kjit
 def tick_row(b, M, S, actions, ar, W):
     """Advance tunnel ``b`` by one tick; ``actions[ar]`` (N,) int64 are read where a decision is pending."""
     P = M[0]
@@ -146,7 +157,7 @@ def tick_row(b, M, S, actions, ar, W):
     S[F_TICK][b] += 1
 
 
-@njit(cache=True)
+@kjit_inline
 def _decide(b, M, S, actions, ar):
     """Phase 1: pending decisions take the robots' actions."""
     P = M[0]
@@ -181,7 +192,7 @@ def _decide(b, M, S, actions, ar):
         decision[b, i] = D_NONE
 
 
-@njit(cache=True)
+@kjit_inline
 def _timers(b, M, S):
     """Phase 2: timed modes count down and end; in-tunnel maneuvers count down and resolve."""
     P = M[0]
@@ -270,7 +281,7 @@ def _timers(b, M, S):
             S[F_DROPS][b, j] += 1
 
 
-@njit(cache=True)
+@kjit_inline
 def _enter(b, M, S):
     """Phase 3: if the first BL is free, the robot that has waited longest enters (ties: jitter, index)."""
     P = M[0]
@@ -301,7 +312,7 @@ def _enter(b, M, S):
             timer[b, i] += dt
 
 
-@njit(cache=True)
+@kjit_inline
 def _order(b, S, order):
     """Fill ``order`` with the robots in the chain by position (ties: index), then at the face, then
     outside (insertion sort on N elements). Returns the length of the chain."""
@@ -329,7 +340,7 @@ def _order(b, S, order):
     return n_chain
 
 
-@njit(cache=True)
+@kjit_inline
 def _move(b, M, S, W):
     """Phase 4: travel along the tunnel with single-file blocking."""
     P, vin, vout = M[0], M[1], M[2]
@@ -416,7 +427,7 @@ def _move(b, M, S, W):
             odo[b, i] = 0.0
 
 
-@njit(cache=True)
+@kjit_inline
 def _contacts(b, M, S, W):
     """Phase 5: contact flags, clusters, jams, contact decisions, head-on maneuvers, wall contacts."""
     P = M[0]
@@ -501,7 +512,7 @@ def _contacts(b, M, S, W):
             odo[b, i] += P[P_SLIP_NOISE] * SQRT12 * (uw / p_wall - 0.5)
 
 
-@njit(cache=True)
+@kjit_inline
 def _grow(b, M, S):
     """Phase 7: the face moves back 1 BL per grams_per_bl deposited; diggers follow it."""
     P = M[0]
@@ -518,7 +529,7 @@ def _grow(b, M, S):
         S[F_LENGTH][b] = new
 
 
-@njit(cache=True)
+@kjit_inline
 def _pending(b, S):
     """Some robot of tunnel b has a decision pending."""
     decision = S[F_DECISION]
@@ -528,7 +539,7 @@ def _pending(b, S):
     return False
 
 
-@njit(cache=True)
+@kjit_inline
 def _over(b, M, S):
     """Tunnel b's trial time is up."""
     return S[F_T][b] >= M[0][P_DURATION] - 1e-9
@@ -537,48 +548,69 @@ def _over(b, M, S):
 # ---------------------------------------------------------------------------
 # batched entry points
 # ---------------------------------------------------------------------------
-@njit(cache=True, parallel=True)
-def tick_rows(M, S, actions, active):
-    """One tick of every tunnel with ``active`` (B,) bool True."""
-    B, N = S[F_MODE].shape
-    for b in prange(B):
+CHUNK = 16
+"""Tunnels per unit of work given to a thread (they share one scratch allocation)."""
+
+
+@kjit
+def _tick_chunk(c, M, S, actions, active, W):
+    """One tick of the active tunnels of chunk c (W: scratch)."""
+    B = S[F_MODE].shape[0]
+    for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         if active[b]:
-            W = _scratch(N)
             tick_row(b, M, S, actions, b, W)
 
 
+@njit(cache=True, parallel=True)
+def tick_rows(M, S, actions, active):
+    """One tick of every tunnel with ``active`` (B,) bool True; chunks of tunnels on threads."""
+    for c in prange((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
+        _tick_chunk(c, M, S, actions, active, _scratch(S[F_MODE].shape[1]))
+
+
 @njit(cache=True)
-def step_row(b, M, S, actions, active, limit, ticks):
-    """Event-driven stepping of tunnel b: if it is active, its trial is not over and its tick count
-    is below ``limit[b]``, it ticks (the first tick applies ``actions[b]``) until one of its robots
-    must decide, its trial ends or its tick count reaches ``limit[b]``; ``ticks[b]`` receives the
-    ticks advanced."""
-    ticks[b] = 0
-    if not active[b] or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
-        return
+def tick_rows_serial(M, S, actions, active):
+    """:func:`tick_rows` on the calling thread (no thread start-up: for a few tunnels)."""
     W = _scratch(S[F_MODE].shape[1])
-    while True:
-        tick_row(b, M, S, actions, b, W)
-        ticks[b] += 1
-        if _pending(b, S) or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
-            break
+    for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
+        _tick_chunk(c, M, S, actions, active, W)
+
+
+@kjit
+def _step_chunk(c, M, S, actions, active, limit, ticks, W):
+    """Event-driven stepping of the tunnels of chunk c: each one that is active, whose trial is not
+    over and whose tick count is below ``limit[b]`` ticks (the first tick applies ``actions[b]``)
+    until one of its robots must decide, its trial ends or its tick count reaches ``limit[b]``;
+    ``ticks[b]`` receives the ticks advanced; W: scratch."""
+    B = S[F_MODE].shape[0]
+    for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
+        ticks[b] = 0
+        if not active[b] or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
+            continue
+        while True:
+            tick_row(b, M, S, actions, b, W)
+            ticks[b] += 1
+            if _pending(b, S) or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
+                break
 
 
 @njit(cache=True, parallel=True)
 def step_rows(M, S, actions, active, limit, ticks):
-    """:func:`step_row` of every tunnel, ``limit`` (B,) int64, ``ticks`` (B,) int64 out; threads."""
-    for b in prange(S[F_MODE].shape[0]):
-        step_row(b, M, S, actions, active, limit, ticks)
+    """Event-driven stepping of every tunnel (:func:`_step_chunk`), ``limit`` (B,) int64, ``ticks``
+    (B,) int64 out; chunks of tunnels on threads."""
+    for c in prange((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
+        _step_chunk(c, M, S, actions, active, limit, ticks, _scratch(S[F_MODE].shape[1]))
 
 
 @njit(cache=True)
 def step_rows_serial(M, S, actions, active, limit, ticks):
-    """:func:`step_rows` on the calling thread (no thread start-up: for one or a few tunnels)."""
-    for b in range(S[F_MODE].shape[0]):
-        step_row(b, M, S, actions, active, limit, ticks)
+    """:func:`step_rows` on the calling thread (no thread start-up: for a few tunnels)."""
+    W = _scratch(S[F_MODE].shape[1])
+    for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
+        _step_chunk(c, M, S, actions, active, limit, ticks, W)
 
 
-@njit(cache=True)
+@kjit
 def observe_rows(S, duration, obs, mask, o_mode, o_decision, o_contact, o_wall, o_carrying, o_odo,
                  o_meas, o_measured, o_outcome, o_trips, o_successes, o_rests, o_time):
     """Fill ``obs`` (B, N, OBS_DIM) float32 (zeroed by the caller) and ``mask`` (B, N, 2) int8;
@@ -612,7 +644,7 @@ def observe_rows(S, duration, obs, mask, o_mode, o_decision, o_contact, o_wall, 
 # ---------------------------------------------------------------------------
 # scripted controllers (tunnel_marl.policies), on the observation fields of the state
 # ---------------------------------------------------------------------------
-@njit(cache=True)
+@kjit_inline
 def _learn(b, i, A, Q, S):
     """The adaptive rule's update at robot i's entry decision (Eqs. 3, 4, 2, 1; Algorithm 1).
 
@@ -643,7 +675,7 @@ def _learn(b, i, A, Q, S):
     rests_seen[b, i] = max(rests, rests_seen[b, i])
 
 
-@njit(cache=True)
+@kjit
 def decide_row(b, kind, A, Q, S, actions, ar):
     """The controller's actions ``actions[ar]`` for tunnel b's pending decisions (GO elsewhere):
     enter iff u < P_e, give up iff u < P_r, u from the controller's stream (one number per
@@ -689,41 +721,50 @@ def run_trials(M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length
     decisions of tunnel b are written from ``log_offsets[b]`` into the ``log_*`` arrays.
     """
     B, N = S[F_MODE].shape
-    log = log_offsets.size > 0
     for b in prange(B):
-        W = _scratch(N)
-        actions = np.zeros((1, N), np.int64)
-        rec = 0
-        hour = 0
-        n_log = 0
-        for k in range(n_ticks + 1):
-            if rec < record_ticks.size and k == record_ticks[rec]:
-                mass[b, rec] = S[F_MASS][b]
-                length[b, rec] = S[F_LENGTH][b]
-                if kind == ADAPTIVE:
-                    for i in range(N):
-                        traces[0, b, rec, i] = Q[Q_LENGTH][b, i]
-                        traces[1, b, rec, i] = Q[Q_P_REVERSE][b, i]
-                        traces[2, b, rec, i] = Q[Q_P_ENTER][b, i]
-                rec += 1
-            if hour < hour_ticks.size and k == hour_ticks[hour]:
+        _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
+                   trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
+                   counts, _scratch(N), np.zeros((1, N), np.int64))
+
+
+@kjit
+def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
+               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
+               counts, W, actions):
+    """Trial b of :func:`run_trials` (W: scratch, actions: (1, N) int64 work array)."""
+    N = S[F_MODE].shape[1]
+    log = log_offsets.size > 0
+    rec = 0
+    hour = 0
+    n_log = 0
+    for k in range(n_ticks + 1):
+        if rec < record_ticks.size and k == record_ticks[rec]:
+            mass[b, rec] = S[F_MASS][b]
+            length[b, rec] = S[F_LENGTH][b]
+            if kind == ADAPTIVE:
                 for i in range(N):
-                    trips_at_edges[hour, b, i] = S[F_TRIPS][b, i]
-                hour += 1
-            if k == n_ticks:
-                break
-            if _pending(b, S):
-                decide_row(b, kind, A, Q, S, actions, 0)
-                for i in range(N):
-                    d = S[F_DECISION][b, i]
-                    if d != D_NONE:
-                        if log:
-                            at = log_offsets[b] + n_log
-                            log_kind[at] = d
-                            log_action[at] = actions[0, i]
-                            log_length[at] = S[F_LENGTH][b]
-                            log_time[at] = S[F_T][b]
-                            log_robot[at] = i
-                        n_log += 1
-            tick_row(b, M, S, actions, 0, W)
-        counts[b] = n_log
+                    traces[0, b, rec, i] = Q[Q_LENGTH][b, i]
+                    traces[1, b, rec, i] = Q[Q_P_REVERSE][b, i]
+                    traces[2, b, rec, i] = Q[Q_P_ENTER][b, i]
+            rec += 1
+        if hour < hour_ticks.size and k == hour_ticks[hour]:
+            for i in range(N):
+                trips_at_edges[hour, b, i] = S[F_TRIPS][b, i]
+            hour += 1
+        if k == n_ticks:
+            break
+        if _pending(b, S):
+            decide_row(b, kind, A, Q, S, actions, 0)
+            for i in range(N):
+                d = S[F_DECISION][b, i]
+                if d != D_NONE:
+                    if log:
+                        at = log_offsets[b] + n_log
+                        log_kind[at] = d
+                        log_action[at] = actions[0, i]
+                        log_length[at] = S[F_LENGTH][b]
+                        log_time[at] = S[F_T][b]
+                        log_robot[at] = i
+                    n_log += 1
+        tick_row(b, M, S, actions, 0, W)
+    counts[b] = n_log

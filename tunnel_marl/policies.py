@@ -4,7 +4,7 @@ Contract
 --------
 Every controller, scripted or learned, implements :class:`Policy`::
 
-    state = policy.initial_state(num_envs, n_robots, seed)
+    state = policy.initial_state(num_envs, n_robots, seed, trials=None)
     actions, state = policy.act(obs, action_mask, state)
 
 * ``obs`` is ``(B, N, OBS_DIM)`` float32 laid out by :data:`tunnel_marl.spaces.OBS`
@@ -14,10 +14,19 @@ Every controller, scripted or learned, implements :class:`Policy`::
 * ``actions`` is ``(B, N)`` int64 of :class:`~tunnel_marl.spaces.Action` values. Only
   robots with a decision pending (obs field ``decision``) are acted for; every other
   robot gets ``Action.GO`` (the core ignores it).
-* Randomness comes from a ``np.random.Generator`` kept in the policy state and seeded
-  from ``seed``. Each ``act`` call draws exactly one ``(B, N)`` block of uniforms, so
-  a robot's action does not depend on which other robots happen to be deciding.
+* Randomness (scripted controllers): a counter-based stream per trial. Row b of the
+  batch plays trial ``trials[b]`` (default ``b``) of ``seed``; its key is
+  :func:`tunnel_marl.stream.stream_key` ``(seed, trial)``, and robot i's n-th decision
+  uses the number ``uniform(key, n, i, POLICY_USE)`` (:mod:`tunnel_marl.stream`). Only
+  robots with a decision pending draw, one number per decision, so a robot's action
+  depends neither on which other robots are deciding nor on the batch it runs in.
   Convention (Algorithm 1): enter iff ``u < P_e``; give up iff ``u < P_r``.
+  ``initial_state`` takes ``trials=`` ((B,) int, the trial index of each row); a learned
+  policy may ignore it.
+* Compiled path: the scripted controllers also offer ``compiled_controller()``, the
+  kind and parameters of the same rule compiled in :func:`tunnel_marl.kernel.decide_row`,
+  which :func:`tunnel_marl.evaluate.evaluate` uses to run whole trials in compiled code.
+  Both work on the same state (:class:`ScriptedState`) and give the same actions.
 * ``act`` may update the state arrays in place; always use the returned state.
 * A caller may skip ``act`` on ticks where no robot of the batch has a decision
   pending. The adaptive rule is written to stay exact under such skipping (its
@@ -32,16 +41,19 @@ from __future__ import annotations
 
 import inspect
 import math
+import secrets
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from .spaces import OBS, OBS_DIM, Action
+from .stream import POLICY_USE, keys_for, uniforms
 
 __all__ = [
     "Policy", "Active", "Reversal", "Adaptive", "Lorenz", "RandomPolicy",
-    "ScriptedState", "AdaptiveState", "make_policy", "POLICY_NAMES",
+    "ScriptedState", "AdaptiveState", "ControllerKind", "make_policy", "POLICY_NAMES",
     "entry_pending", "contact_pending",
 ]
 
@@ -52,8 +64,10 @@ class Policy(Protocol):
 
     name: str
 
-    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> Any:
-        """Fresh per-robot state for ``num_envs`` tunnels of ``n_robots`` robots."""
+    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None,
+                      trials: np.ndarray | None = None) -> Any:
+        """Fresh per-robot state for ``num_envs`` tunnels of ``n_robots`` robots; row b plays
+        trial ``trials[b]`` (default b) of ``seed``."""
         ...
 
     def act(self, obs: np.ndarray, action_mask: np.ndarray, state: Any) -> tuple[np.ndarray, Any]:
@@ -137,14 +151,70 @@ def _choose(entry_u: np.ndarray, p_enter: np.ndarray | float, contact_u: np.ndar
 # ---------------------------------------------------------------------------
 # fixed-probability controllers
 # ---------------------------------------------------------------------------
+class ControllerKind(IntEnum):
+    """Which compiled decision function runs a scripted controller (tunnel_marl.kernel)."""
+
+    FIXED = 0      # constant P_e per robot and P_r
+    ADAPTIVE = 1   # Eqs. 1-4, Algorithm 1
+
+
 @dataclass
 class ScriptedState:
-    """State of a fixed-probability controller: its generator and the batch shape."""
+    """State of a scripted controller, ``(B, N)`` arrays unless noted (also the compiled rule's)."""
 
-    rng: np.random.Generator
-    shape: tuple[int, int]   # (B, N)
+    key: np.ndarray          # (B,) uint64, the controller's stream of each row (seed, trial)
+    draws: np.ndarray        # int64, numbers drawn (decisions taken) per robot
+    length: np.ndarray       # float64, BL, L(k): filtered estimate of the tunnel length (Eq. 3; adaptive)
+    p_enter: np.ndarray      # float64, P_e(k) (Eq. 2; constant for the fixed controllers)
+    p_reverse: np.ndarray    # float64, P_r(k) (Eq. 1; constant for the fixed controllers)
+    trips_seen: np.ndarray   # int64, the ``trips`` counter at the last update (adaptive)
+    rests_seen: np.ndarray   # int64, the ``rests`` counter at the last update (adaptive)
+    updates: np.ndarray      # int64, number of completed cycles learned from (k - 1; adaptive)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.length.shape  # type: ignore[return-value]
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The fields in order, for the compiled rule (tunnel_marl.kernel ``Q_*``)."""
+        return (self.key, self.draws, self.length, self.p_enter, self.p_reverse, self.trips_seen,
+                self.rests_seen, self.updates)
 
 
+AdaptiveState = ScriptedState
+"""The adaptive rule's state is a :class:`ScriptedState`."""
+
+
+def scripted_state(num_envs: int, n_robots: int, seed: int | None, trials: np.ndarray | None,
+                   length: float, p_enter: np.ndarray | float, p_reverse: np.ndarray | float,
+                   ) -> ScriptedState:
+    """A fresh :class:`ScriptedState`; ``seed`` None draws a random 64-bit seed."""
+    B, N = _check_shape(num_envs, n_robots)
+    index = np.arange(B) if trials is None else np.asarray(trials, np.int64).reshape(-1)
+    if index.shape != (B,):
+        raise ValueError(f"trials must have one entry per tunnel ({B}), got shape {index.shape}")
+    seed = secrets.randbits(64) if seed is None else seed
+    full = lambda v: np.ascontiguousarray(np.broadcast_to(np.asarray(v, np.float64), (B, N)))  # noqa: E731
+    zeros = lambda: np.zeros((B, N), np.int64)  # noqa: E731
+    return ScriptedState(key=keys_for(seed, index), draws=zeros(), length=full(length),
+                         p_enter=full(p_enter), p_reverse=full(p_reverse), trips_seen=zeros(),
+                         rests_seen=zeros(), updates=zeros())
+
+
+def _draw(state: ScriptedState, pending: np.ndarray) -> np.ndarray:
+    """(B, N) uniforms: robot i of row b with a decision pending gets its next number
+    (uniform(key[b], draws[b, i], i, POLICY_USE)) and counts it; 1.0 elsewhere (unused)."""
+    u = np.ones(state.shape)
+    b, i = np.nonzero(pending)
+    if b.size:
+        u[b, i] = uniforms(state.key[b], state.draws[b, i], i.astype(np.int64), POLICY_USE)
+        state.draws[b, i] += 1
+    return u
+
+
+# ---------------------------------------------------------------------------
+# fixed-probability controllers
+# ---------------------------------------------------------------------------
 class _FixedProbabilities:
     """Base of the controllers with constant P_e (per robot) and P_r."""
 
@@ -157,16 +227,21 @@ class _FixedProbabilities:
     def _entry_probs(self, n_robots: int) -> np.ndarray | float:
         return self.p_enter
 
-    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> ScriptedState:
+    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None,
+                      trials: np.ndarray | None = None) -> ScriptedState:
         shape = _check_shape(num_envs, n_robots)
-        self._entry_probs(shape[1])  # validates per-robot settings against N
-        return ScriptedState(rng=np.random.default_rng(seed), shape=shape)
+        probs = self._entry_probs(shape[1])  # validates per-robot settings against N
+        return scripted_state(num_envs, n_robots, seed, trials, 0.0, probs, self.p_reverse)
 
     def act(self, obs: np.ndarray, action_mask: np.ndarray,
             state: ScriptedState) -> tuple[np.ndarray, ScriptedState]:
         obs = _check_obs(obs, action_mask, state.shape)
-        u = state.rng.random(state.shape)  # one block per call
-        return _choose(u, self._entry_probs(state.shape[1]), u, self.p_reverse, obs), state
+        u = _draw(state, entry_pending(obs) | contact_pending(obs))
+        return _choose(u, state.p_enter, u, state.p_reverse, obs), state
+
+    def compiled_controller(self) -> tuple[int, np.ndarray]:
+        """(kind, parameters) of the compiled rule: P_e and P_r live in the state."""
+        return int(ControllerKind.FIXED), np.zeros(0)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(p_enter={self.p_enter}, p_reverse={self.p_reverse})"
@@ -254,23 +329,6 @@ class Lorenz(_FixedProbabilities):
 # ---------------------------------------------------------------------------
 # the adaptive rule
 # ---------------------------------------------------------------------------
-@dataclass
-class AdaptiveState:
-    """Per-robot state of :class:`Adaptive`; arrays are ``(B, N)``."""
-
-    rng: np.random.Generator
-    length: np.ndarray       # float64, BL, L(k): filtered estimate of the tunnel length (Eq. 3)
-    p_enter: np.ndarray      # float64, P_e(k) (Eq. 2)
-    p_reverse: np.ndarray    # float64, P_r(k) (Eq. 1)
-    trips_seen: np.ndarray   # int64, the ``trips`` counter at the last update
-    rests_seen: np.ndarray   # int64, the ``rests`` counter at the last update
-    updates: np.ndarray      # int64, number of completed cycles learned from (k - 1)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.length.shape  # type: ignore[return-value]
-
-
 class Adaptive:
     """The Adaptive protocol: paper Eqs. 1-4 and Algorithm 1, one copy per robot.
 
@@ -345,29 +403,31 @@ class Adaptive:
         return self.alpha * np.sqrt(self.L0 / (self.L0 + delta_l))
 
     def entrance_update(self, delta_l: np.ndarray) -> np.ndarray:
-        """dPe(dL) = (dL / (L0 + dL))^2, the update value of Eq. 2."""
-        return (delta_l / (self.L0 + delta_l)) ** 2
+        """dPe(dL) = (dL / (L0 + dL))^2, the update value of Eq. 2 (squared as r * r)."""
+        r = delta_l / (self.L0 + delta_l)
+        return r * r
 
     # -- policy API ------------------------------------------------------
-    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> AdaptiveState:
-        shape = _check_shape(num_envs, n_robots)
-        length = np.full(shape, self.L0)
-        return AdaptiveState(
-            rng=np.random.default_rng(seed), length=length,
-            p_enter=np.full(shape, self.pe_init),                             # Alg. 1: P_e(1)
-            p_reverse=self.reversal_probability(self.delta_length(length)),   # Alg. 1: P_r(1) = alpha
-            trips_seen=np.zeros(shape, np.int64), rests_seen=np.zeros(shape, np.int64),
-            updates=np.zeros(shape, np.int64),
-        )
+    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None,
+                      trials: np.ndarray | None = None) -> ScriptedState:
+        # Alg. 1: P_r(1) = alpha
+        p_reverse = self.reversal_probability(self.delta_length(np.float64(self.L0)))
+        return scripted_state(num_envs, n_robots, seed, trials, self.L0,
+                              self.pe_init, p_reverse)                         # Alg. 1: P_e(1)
 
     def act(self, obs: np.ndarray, action_mask: np.ndarray,
-            state: AdaptiveState) -> tuple[np.ndarray, AdaptiveState]:
+            state: ScriptedState) -> tuple[np.ndarray, ScriptedState]:
         obs = _check_obs(obs, action_mask, state.shape)
-        u = state.rng.random(state.shape)  # one block per call
         self._learn(obs, state)
+        u = _draw(state, entry_pending(obs) | contact_pending(obs))
         return _choose(u, state.p_enter, u, state.p_reverse, obs), state
 
-    def _learn(self, obs: np.ndarray, s: AdaptiveState) -> None:
+    def compiled_controller(self) -> tuple[int, np.ndarray]:
+        """(kind, parameters) of the compiled rule (tunnel_marl.kernel ``A_*`` order)."""
+        return int(ControllerKind.ADAPTIVE), np.array(
+            [self.alpha, self.gamma, self.eta, self.xi, self.L0, self.pe_floor], np.float64)
+
+    def _learn(self, obs: np.ndarray, s: ScriptedState) -> None:
         """Apply the updates of the cycle that ended, where an entry decision is pending."""
         at_home = entry_pending(obs)
         if not at_home.any():
@@ -393,7 +453,7 @@ class Adaptive:
         s.trips_seen = np.where(at_home, np.maximum(trips, s.trips_seen), s.trips_seen)
         s.rests_seen = np.where(at_home, np.maximum(rests, s.rests_seen), s.rests_seen)
 
-    def traces(self, state: AdaptiveState) -> dict[str, np.ndarray]:
+    def traces(self, state: ScriptedState) -> dict[str, np.ndarray]:
         """Current per-robot values for Fig. 5, each ``(B, N)`` float64 (copies).
 
         ``length_estimate`` is L (BL), ``p_reverse`` is P_r, ``p_enter`` is P_e. They

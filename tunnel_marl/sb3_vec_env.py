@@ -20,12 +20,14 @@ Contract
   returned observation is the fresh one.
 * ``action_masks()`` gives (B*N, 2) bool masks (``[True, True]`` while a decision is
   pending, ``[True, False]`` otherwise), for sb3-contrib's ``MaskablePPO``.
-* Randomness: all tunnels share one ``np.random.Generator``. ``seed(s)`` stores ``s``;
-  the next ``reset()`` starts ``np.random.default_rng(s)`` and resets every tunnel. A
-  ``reset()`` without a stored seed continues the current generator (an unseeded one on
-  the first reset). With ``num_envs=1`` the generator is consumed exactly as by
-  :func:`tunnel_marl.parallel_env` (event-driven) after ``reset(seed=s)``, so both give
-  the same trajectory for the same actions.
+* Randomness: one stream per trial (:mod:`tunnel_marl.stream`). Episode e of tunnel b
+  (e = 0, 1, ... counted from the last seeded reset) plays trial ``e * B + b`` of the
+  seed, so every episode of every tunnel has its own trial. ``seed(s)`` stores ``s``;
+  the next ``reset()`` starts episode 0 of every tunnel with seed s. A ``reset()``
+  without a stored seed starts the next episode of every tunnel (a random 64-bit seed on
+  the first reset). With ``num_envs=1`` episode e is trial e, as in
+  :func:`tunnel_marl.parallel_env` (event-driven) after ``reset(seed=s)`` and e unseeded
+  resets, so both give the same trajectory for the same actions.
 * Attributes are shared by all slots: ``get_attr`` returns the same value for each
   requested slot, ``set_attr`` sets it for all slots (a subset raises ``ValueError``),
   ``env_method`` calls the method once (``"action_masks"`` is split per slot).
@@ -35,6 +37,7 @@ Contract
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -48,6 +51,7 @@ from .env import build_params, check_reward_and_render, observation_bounds, step
 from .params import TunnelParams
 from .render import render_ansi, render_rgb
 from .spaces import N_ACTIONS, OBS_DIM
+from .stream import check_seed
 
 VEC_ENV_OPTIONS: tuple[str, ...] = ("num_envs", "params", "reward", "render_mode")
 """Keyword arguments of :func:`make_vec_env` that are options rather than model parameters."""
@@ -77,9 +81,10 @@ class TunnelVecEnv(VecEnv):
             observation_space=gymnasium.spaces.Box(low, high, (OBS_DIM,), np.float32),
             action_space=gymnasium.spaces.Discrete(N_ACTIONS),
         )
-        self._seed: int | None = None
+        self._seed: int | None = None   # seed stored by seed() for the next reset()
         self._seed_pending = False
-        self._rng: np.random.Generator | None = None
+        self._stream_seed: int | None = None   # seed of the running episodes' streams
+        self._episodes = np.zeros(self.num_tunnels, np.int64)   # episode index of each tunnel
         self._state: core.TunnelState | None = None
         self._actions: np.ndarray | None = None
         self._obs: np.ndarray | None = None    # (B*N, OBS_DIM) float32, current observations
@@ -104,27 +109,31 @@ class TunnelVecEnv(VecEnv):
     # ---- VecEnv API -------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Store ``seed`` for the next ``reset()`` (None: an unseeded generator then)."""
-        bad = isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
-        if seed is not None and bad:
-            raise ValueError(f"seed must be None or an integer, got {seed!r}")
-        self._seed = None if seed is None else int(seed)
+        self._seed = None if seed is None else check_seed(seed)
         self._seed_pending = True
         self._seeds = [self._seed] * self.num_envs
         return list(self._seeds)
 
     def reset(self) -> np.ndarray:
-        if self._seed_pending:
-            self._rng = np.random.default_rng(self._seed)
+        if self._seed_pending or self._stream_seed is None:
+            seed = self._seed if self._seed_pending else None
+            self._stream_seed = secrets.randbits(64) if seed is None else seed
             self._seed_pending = False
-        elif self._rng is None:
-            self._rng = np.random.default_rng()
+            self._episodes[:] = 0
+        else:
+            self._episodes += 1
         self._reset_seeds()
         self._reset_options()
-        self._state = core.init_state(self.params, self.num_tunnels)
+        self._state = core.init_state(self.params, self.num_tunnels, self._stream_seed, self._trials())
         self._actions = None
         self._refresh_views()
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return self._obs.copy()
+
+    def _trials(self, tunnels: np.ndarray | None = None) -> np.ndarray:
+        """Trial index of the current episode of each tunnel (all, or ``tunnels``): e * B + b."""
+        b = np.arange(self.num_tunnels) if tunnels is None else tunnels
+        return self._episodes[b] * self.num_tunnels + b
 
     def step_async(self, actions: np.ndarray) -> None:
         if self._state is None:
@@ -143,7 +152,7 @@ class TunnelVecEnv(VecEnv):
         s, B, N = self._state, self.num_tunnels, self.n_robots
         actions, self._actions = self._actions, None
         before = s.deposited.copy()
-        core.step_until_decision(self.params, s, actions, self._rng)
+        core.step_until_decision(self.params, s, actions)
         rewards = step_rewards(s.deposited - before, self.reward_mode).reshape(B * N).astype(np.float32)
 
         self._refresh_views()
@@ -156,7 +165,9 @@ class TunnelVecEnv(VecEnv):
             for k, slot in enumerate(done_slots):
                 infos[slot]["terminal_observation"] = terminal[k]
                 infos[slot]["TimeLimit.truncated"] = True
-            core.reset_rows(self.params, s, done_tunnels)
+            ended = np.flatnonzero(done_tunnels)
+            self._episodes[ended] += 1
+            core.reset_rows(self.params, s, done_tunnels, self._stream_seed, self._trials(ended))
             obs3 = self._obs.reshape(B, N, OBS_DIM)
             obs3[done_tunnels] = self._fresh_obs
             mask3 = self._mask.reshape(B, N, N_ACTIONS)
