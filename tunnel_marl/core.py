@@ -306,8 +306,7 @@ def tick(params: TunnelParams, state: TunnelState, actions: np.ndarray,
     Inactive rows are left exactly as they were.
     """
     a = check_actions(actions, state.mode.shape)
-    run = kernel.tick_rows if state.num_envs >= PARALLEL_MIN else kernel.tick_rows_serial
-    run(model_arrays(params), state.arrays(), a, _active_mask(state, active))
+    kernel.tick_rows(model_arrays(params), state.arrays(), a, _active_mask(state, active))
 
 
 def step_until_decision(params: TunnelParams, state: TunnelState, actions: np.ndarray,

@@ -134,11 +134,11 @@ def _scratch(n):
 # one tick of one tunnel
 # ---------------------------------------------------------------------------
 @kjit
-def tick_row(b, M, S, actions, ar, W):
-    """Advance tunnel ``b`` by one tick; ``actions[ar]`` (N,) int64 are read where a decision is pending."""
+def tick_row(b, M, S, act, W):
+    """Advance tunnel ``b`` by one tick; ``act`` (N,) int64 actions are read where a decision is pending."""
     P = M[0]
     dt = P[P_DT]
-    _decide(b, M, S, actions, ar)
+    _decide(b, M, S, act)
     _timers(b, M, S)
     _enter(b, M, S)
     _move(b, M, S, W)
@@ -158,7 +158,7 @@ def tick_row(b, M, S, actions, ar, W):
 
 
 @kjit_inline
-def _decide(b, M, S, actions, ar):
+def _decide(b, M, S, act):
     """Phase 1: pending decisions take the robots' actions."""
     P = M[0]
     mode, decision, timer, stall, partner = S[F_MODE], S[F_DECISION], S[F_TIMER], S[F_STALL], S[F_PARTNER]
@@ -166,7 +166,7 @@ def _decide(b, M, S, actions, ar):
         d = decision[b, i]
         if d == D_NONE:
             continue
-        a = actions[ar, i]
+        a = act[i]
         if d == D_ENTER:
             if a == YIELD:
                 mode[b, i] = RESTING
@@ -558,19 +558,13 @@ def _tick_chunk(c, M, S, actions, active, W):
     B = S[F_MODE].shape[0]
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         if active[b]:
-            tick_row(b, M, S, actions, b, W)
-
-
-@njit(cache=True, parallel=True)
-def tick_rows(M, S, actions, active):
-    """One tick of every tunnel with ``active`` (B,) bool True; chunks of tunnels on threads."""
-    for c in prange((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
-        _tick_chunk(c, M, S, actions, active, _scratch(S[F_MODE].shape[1]))
+            tick_row(b, M, S, actions[b], W)
 
 
 @njit(cache=True)
-def tick_rows_serial(M, S, actions, active):
-    """:func:`tick_rows` on the calling thread (no thread start-up: for a few tunnels)."""
+def tick_rows(M, S, actions, active):
+    """One tick of every tunnel with ``active`` (B,) bool True, on the calling thread (the
+    event-driven :func:`step_rows` and :func:`run_trials` are the threaded loops)."""
     W = _scratch(S[F_MODE].shape[1])
     for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
         _tick_chunk(c, M, S, actions, active, W)
@@ -588,7 +582,7 @@ def _step_chunk(c, M, S, actions, active, limit, ticks, W):
         if not active[b] or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
             continue
         while True:
-            tick_row(b, M, S, actions, b, W)
+            tick_row(b, M, S, actions[b], W)
             ticks[b] += 1
             if _pending(b, S) or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
                 break
@@ -676,8 +670,8 @@ def _learn(b, i, A, Q, S):
 
 
 @kjit
-def decide_row(b, kind, A, Q, S, actions, ar):
-    """The controller's actions ``actions[ar]`` for tunnel b's pending decisions (GO elsewhere):
+def decide_row(b, kind, A, Q, S, act):
+    """The controller's actions ``act`` (N,) int64 for tunnel b's pending decisions (GO elsewhere):
     enter iff u < P_e, give up iff u < P_r, u from the controller's stream (one number per
     decision of a robot)."""
     decision = S[F_DECISION]
@@ -685,16 +679,16 @@ def decide_row(b, kind, A, Q, S, actions, ar):
     for i in range(decision.shape[1]):
         d = decision[b, i]
         if d == D_NONE:
-            actions[ar, i] = GO
+            act[i] = GO
             continue
         if kind == ADAPTIVE and d == D_ENTER:
             _learn(b, i, A, Q, S)
         u = uniform(keys[b], draws[b, i], i, POLICY_USE)
         draws[b, i] += 1
         if d == D_ENTER:
-            actions[ar, i] = GO if u < Q[Q_P_ENTER][b, i] else YIELD
+            act[i] = GO if u < Q[Q_P_ENTER][b, i] else YIELD
         else:
-            actions[ar, i] = YIELD if u < Q[Q_P_REVERSE][b, i] else GO
+            act[i] = YIELD if u < Q[Q_P_REVERSE][b, i] else GO
 
 
 @njit(cache=True, parallel=True)
@@ -702,7 +696,7 @@ def decide_rows(kind, A, Q, S, actions):
     """:func:`decide_row` for every tunnel."""
     for b in prange(actions.shape[0]):
         if _pending(b, S):
-            decide_row(b, kind, A, Q, S, actions, b)
+            decide_row(b, kind, A, Q, S, actions[b])
         else:
             for i in range(actions.shape[1]):
                 actions[b, i] = GO
@@ -724,14 +718,14 @@ def run_trials(M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length
     for b in prange(B):
         _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
                    trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
-                   counts, _scratch(N), np.zeros((1, N), np.int64))
+                   counts, _scratch(N), np.zeros(N, np.int64))
 
 
 @kjit
 def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
                trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
                counts, W, actions):
-    """Trial b of :func:`run_trials` (W: scratch, actions: (1, N) int64 work array)."""
+    """Trial b of :func:`run_trials` (W: scratch, actions: (N,) int64 work array)."""
     N = S[F_MODE].shape[1]
     log = log_offsets.size > 0
     rec = 0
@@ -754,17 +748,18 @@ def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, len
         if k == n_ticks:
             break
         if _pending(b, S):
-            decide_row(b, kind, A, Q, S, actions, 0)
+            decide_row(b, kind, A, Q, S, actions)
             for i in range(N):
                 d = S[F_DECISION][b, i]
                 if d != D_NONE:
                     if log:
                         at = log_offsets[b] + n_log
                         log_kind[at] = d
-                        log_action[at] = actions[0, i]
+                        log_action[at] = actions[i]
                         log_length[at] = S[F_LENGTH][b]
                         log_time[at] = S[F_T][b]
                         log_robot[at] = i
                     n_log += 1
-        tick_row(b, M, S, actions, 0, W)
+        tick_row(b, M, S, actions, W)
     counts[b] = n_log
+
