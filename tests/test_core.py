@@ -1,4 +1,4 @@
-"""The vectorized core on its own: invariants, batching, resets, determinism, stepping, observations.
+"""The compiled core on its own: invariants, batching, resets, determinism, stepping, observations.
 
 Every check is a property of the model stated in ``tunnel_marl.core``'s docstrings (or the
 brief in MODEL.md); parameters that a check relies on are set explicitly, so that the
@@ -19,6 +19,7 @@ from tunnel_marl.evaluate import evaluate
 from tunnel_marl.params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
 from tunnel_marl.policies import make_policy
 from tunnel_marl.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
+from tunnel_marl.stream import stream_key_py, uniform_py
 
 B = 5
 SIZES = [1, 3, 7, 16]
@@ -227,7 +228,7 @@ def run_checked(p: TunnelParams, seed: int, ticks: int, n_random: int,
     for k in range(ticks):
         prev = state.copy()
         actions = mixed_actions(rng, state, n_random)
-        core.tick(p, state, actions, core.draw_random(rng, B, p.n_robots))
+        core.tick(p, state, actions)
         check_tick(p, prev, state, actions, k, single_file=single_file)
         seen["maneuver_ticks"] += int((state.partner >= 0).any())
         seen["full_face_ticks"] += int((AT_FACE[state.mode].sum(axis=1) == p.face_capacity).any())
@@ -268,7 +269,7 @@ def corruptible_tick() -> tuple[TunnelParams, core.TunnelState, core.TunnelState
     for k in range(p.max_ticks):
         prev = s.copy()
         actions = mixed_actions(rng, s, 2)
-        core.tick(p, s, actions, core.draw_random(rng, B, 7))
+        core.tick(p, s, actions)
         ok = ((CHAIN[s.mode] & (s.partner < 0)).sum(axis=1) >= 2) & AT_FACE[s.mode].any(axis=1) \
             & (s.mode == Mode.HOME).any(axis=1)
         if k > 100 and ok.any():
@@ -327,7 +328,7 @@ def test_shared_face_keeps_single_file() -> None:
     s = core.init_state(p, B)
     smallest = np.inf
     for _ in range(p.max_ticks):
-        core.tick(p, s, mixed_actions(rng, s, 2), core.draw_random(rng, B, 3))
+        core.tick(p, s, mixed_actions(rng, s, 2))
         smallest = min(smallest, float(min_chain_gap(s).min()))
     # robots leave a shared face one at a time, into a clear lane: they never overlap
     assert smallest >= 1.0 - 1e-9, f"two robots travelling in the tunnel {smallest:g} BL apart"
@@ -337,15 +338,14 @@ def mass_at_half_and_end(face_capacity: int) -> tuple[np.ndarray, np.ndarray]:
     """Active (everyone always GO) in 8 fixed 4 BL tunnels with 3 robots: mass at half time and at the end."""
     p = fast_params(3, face_capacity=face_capacity, growing=False, duration=2400.0)
     K = 8
-    rng = np.random.default_rng(3)
-    s = core.init_state(p, K)
+    s = core.init_state(p, K, seed=3)
     go = np.zeros((K, 3), np.int64)
     half = p.max_ticks // 2
     for _ in range(half):
-        core.tick(p, s, go, core.draw_random(rng, K, 3))
+        core.tick(p, s, go)
     mass_half = s.mass.copy()
     for _ in range(half, p.max_ticks):
-        core.tick(p, s, go, core.draw_random(rng, K, 3))
+        core.tick(p, s, go)
     return mass_half, s.mass
 
 
@@ -367,15 +367,14 @@ def test_shared_face_tunnels_keep_excavating() -> None:
 def test_batch_row_equals_tunnel_alone(n_robots: int) -> None:
     p = fast_params(n_robots, face_capacity=1 + n_robots % 2, growing=n_robots != 7, dt=0.5, duration=400.0)
     rng = np.random.default_rng(n_robots)
-    batch = core.init_state(p, B)
-    alone = [core.init_state(p, 1) for _ in range(B)]
+    batch = core.init_state(p, B, seed=n_robots)
+    alone = [core.init_state(p, 1, seed=n_robots, trials=np.array([b])) for b in range(B)]
     p_yield = np.linspace(0.1, 0.9, B)[:, None]      # each tunnel its own policy
     for k in range(p.max_ticks):
-        u = core.draw_random(rng, B, n_robots)
         actions = (rng.random((B, n_robots)) < p_yield).astype(np.int64)
-        core.tick(p, batch, actions, u)
+        core.tick(p, batch, actions)
         for b in range(B):
-            core.tick(p, alone[b], actions[b:b + 1], u[b:b + 1])
+            core.tick(p, alone[b], actions[b:b + 1])
         for name in FIELDS:
             stacked = np.concatenate([getattr(a, name) for a in alone])
             assert np.array_equal(getattr(batch, name), stacked), f"{name} differs at tick {k + 1}"
@@ -389,13 +388,12 @@ def test_tick_active_mask(n_robots: int) -> None:
     state = core.init_state(p, B)
     masks = [np.ones(B, bool), np.zeros(B, bool)]
     for k in range(600):
-        u = core.draw_random(rng, B, n_robots)
         actions = rng.integers(0, 2, size=(B, n_robots))
         mask = masks[k] if k < len(masks) else rng.random(B) < 0.6
         before = state.copy()
         full = state.copy()
-        core.tick(p, full, actions, u)
-        core.tick(p, state, actions, u, active=mask)
+        core.tick(p, full, actions)
+        core.tick(p, state, actions, active=mask)
         for name in FIELDS:
             got = getattr(state, name)
             assert np.array_equal(got[~mask], getattr(before, name)[~mask]), f"inactive {name} changed"
@@ -412,27 +410,26 @@ def test_reset_rows_touches_only_its_rows() -> None:
     rng = np.random.default_rng(1)
     state = core.init_state(p, B)
     for _ in range(400):
-        core.tick(p, state, rng.integers(0, 2, (B, 7)), core.draw_random(rng, B, 7))
-    fresh = core.init_state(p, B)
+        core.tick(p, state, rng.integers(0, 2, (B, 7)))
+    fresh = core.init_state(p, B, seed=5, trials=np.arange(10, 10 + B))
     mask = np.array([True, False, True, False, False])
     before = state.copy()
     assert not any(np.array_equal(getattr(before, n)[mask], getattr(fresh, n)[mask]) for n in ("t", "mass"))
-    core.reset_rows(p, state, mask)
+    core.reset_rows(p, state, mask, seed=5, trials=np.array([10, 12]))
     for name in FIELDS:
         got = getattr(state, name)
         assert np.array_equal(got[mask], getattr(fresh, name)[mask]), f"reset row {name} is not fresh"
         assert np.array_equal(got[~mask], getattr(before, name)[~mask]), f"untouched row {name} changed"
         assert got.dtype == getattr(before, name).dtype
     # a reset row then evolves exactly like a fresh tunnel
-    u = core.draw_random(rng, B, 7)
     actions = rng.integers(0, 2, (B, 7))
-    core.tick(p, state, actions, u)
-    lone = core.init_state(p, 1)
-    core.tick(p, lone, actions[2:3], u[2:3])
+    core.tick(p, state, actions)
+    lone = core.init_state(p, 1, seed=5, trials=np.array([12]))
+    core.tick(p, lone, actions[2:3])
     assert_states_equal(state.rows(2), lone, "after a tick from the reset row")
     # all-False mask: nothing changes
     snap = state.copy()
-    core.reset_rows(p, state, np.zeros(B, bool))
+    core.reset_rows(p, state, np.zeros(B, bool), seed=5, trials=np.zeros(0, np.int64))
     assert_states_equal(state, snap, "after an all-False reset")
 
 
@@ -442,7 +439,7 @@ def test_reset_rows_rejects_bad_mask_shape(mask) -> None:
     state = core.init_state(p, B)
     snap = state.copy()
     with pytest.raises(ValueError, match=r"mask must have shape \(5,\)"):
-        core.reset_rows(p, state, mask)
+        core.reset_rows(p, state, mask, seed=0, trials=np.arange(B))
     assert_states_equal(state, snap, "after a rejected reset")
 
 
@@ -451,12 +448,13 @@ def test_reset_rows_rejects_bad_mask_shape(mask) -> None:
 # ---------------------------------------------------------------------------
 def test_same_seed_same_trajectory_other_seed_differs() -> None:
     p = fast_params(3, growing=True, duration=2500.0)
-    rngs = [np.random.default_rng(seed) for seed in (42, 42, 43)]
-    states = [core.init_state(p, 3) for _ in rngs]
+    seeds = (42, 42, 43)
+    rngs = [np.random.default_rng(seed) for seed in seeds]   # the actions
+    states = [core.init_state(p, 3, seed=seed) for seed in seeds]
     ticks_differing = 0
     for k in range(p.max_ticks):
         for rng, s in zip(rngs, states, strict=True):
-            core.tick(p, s, rng.integers(0, 2, (3, 3)), core.draw_random(rng, 3, 3))
+            core.tick(p, s, rng.integers(0, 2, (3, 3)))
         assert_states_equal(states[0], states[1], f"at tick {k + 1} for the same seed")
         ticks_differing += any(not np.array_equal(getattr(states[0], n), getattr(states[2], n))
                                for n in FIELDS)
@@ -470,14 +468,13 @@ def test_same_seed_same_trajectory_other_seed_differs() -> None:
 # ---------------------------------------------------------------------------
 def run_policy(name: str, p: TunnelParams, num: int, seed: int, **kwargs) -> core.TunnelState:
     policy = make_policy(name, **kwargs)
-    rng = np.random.default_rng(seed)
     pstate = policy.initial_state(num, p.n_robots, seed=seed + 1)
-    s = core.init_state(p, num)
+    s = core.init_state(p, num, seed=seed)
     for _ in range(p.max_ticks):
         obs, mask = core.observe(p, s)
         actions, pstate = policy.act(obs, mask, pstate)
         actions = core.check_actions(actions, (num, p.n_robots))
-        core.tick(p, s, actions, core.draw_random(rng, num, p.n_robots))
+        core.tick(p, s, actions)
     return s
 
 
@@ -519,16 +516,15 @@ def test_step_until_decision(n_robots: int) -> None:
     p = fast_params(n_robots, growing=True, duration=900.0)
     policy = make_policy("random")
     pstate = policy.initial_state(B, n_robots, seed=1)
-    rng = np.random.default_rng(2)
     mask_rng = np.random.default_rng(3)
-    s = core.init_state(p, B)
+    s = core.init_state(p, B, seed=2)
     calls, saw_multi_tick = 0, False
     while not core.truncated(p, s).all():
         obs, amask = core.observe(p, s)
         actions, pstate = policy.act(obs, amask, pstate)
         active = mask_rng.random(B) < 0.7 if calls % 3 else None
         before = s.copy()
-        ticks = core.step_until_decision(p, s, actions, rng, active=active)
+        ticks = core.step_until_decision(p, s, actions, active=active)
         calls += 1
         assert ticks.shape == (B,) and ticks.dtype == np.int64
         moved = np.ones(B, bool) if active is None else active.copy()
@@ -543,27 +539,27 @@ def test_step_until_decision(n_robots: int) -> None:
         saw_multi_tick |= bool((ticks > 1).any())
         assert calls < 10 * p.max_ticks
     assert saw_multi_tick and s.successes.sum() > 0
-    assert core.step_until_decision(p, s, np.zeros((B, n_robots), np.int64), rng).sum() == 0
+    assert core.step_until_decision(p, s, np.zeros((B, n_robots), np.int64)).sum() == 0
 
 
 def test_step_until_decision_matches_a_tick_loop() -> None:
-    """Same draws, same trajectory as ticking each tunnel until its first decision (actions on tick 1)."""
+    """Same streams, same trajectory as ticking each tunnel until its first decision (actions on tick 1)."""
     p = fast_params(3, growing=False, duration=600.0)
-    rng_a, rng_b, act_rng = (np.random.default_rng(s) for s in (9, 9, 10))
-    a, b = core.init_state(p, B), core.init_state(p, B)
+    act_rng = np.random.default_rng(10)
+    a, b = core.init_state(p, B, seed=9), core.init_state(p, B, seed=9)
     calls = 0
     while not core.truncated(p, a).all():
         actions = act_rng.integers(0, 2, (B, 3))
         # every other call steps only some tunnels (the rest must stay untouched)
         active = act_rng.random(B) < 0.6 if calls % 2 else None
         calls += 1
-        ticks = core.step_until_decision(p, a, actions, rng_a, active=active)
+        ticks = core.step_until_decision(p, a, actions, active=active)
         go = ~core.truncated(p, b) if active is None else active & ~core.truncated(p, b)
         n = np.zeros(B, np.int64)
         first = True
         while go.any():
             now = actions if first else np.zeros_like(actions)
-            core.tick(p, b, now, core.draw_random(rng_b, B, 3), active=go)
+            core.tick(p, b, now, active=go)
             n += go
             first = False
             go &= ~(b.decision != Decision.NONE).any(axis=1) & ~core.truncated(p, b)
@@ -579,7 +575,7 @@ def busy_state(n_robots: int = 7, ticks: int = 300) -> tuple[TunnelParams, core.
     rng = np.random.default_rng(4)
     s = core.init_state(p, B)
     for _ in range(ticks):
-        core.tick(p, s, mixed_actions(rng, s, 2), core.draw_random(rng, B, n_robots))
+        core.tick(p, s, mixed_actions(rng, s, 2))
     return p, s
 
 
@@ -610,7 +606,7 @@ def test_observe_shapes_and_fields() -> None:
         outcome = obs[..., OBS["last_outcome"]]
         assert np.all(outcome.sum(axis=-1) == (s.last_outcome != Outcome.NONE))
         saw |= {int(d) for d in np.unique(s.decision)}
-        core.tick(p, s, mixed_actions(rng, s, 2), core.draw_random(rng, B, N))
+        core.tick(p, s, mixed_actions(rng, s, 2))
     assert saw == {int(d) for d in Decision}     # both kinds of decision were observed
 
 
@@ -626,11 +622,11 @@ def test_observation_layout_has_no_privileged_field() -> None:
 def test_no_observation_column_tracks_true_length_or_mass() -> None:
     p = fast_params(3, growing=True, duration=1500.0, odometry_noise=0.05, slip_noise=0.15)
     rng = np.random.default_rng(6)
-    s = core.init_state(p, B)
+    s = core.init_state(p, B, seed=6)
     equal_length = np.ones(OBS_DIM, bool)
     equal_mass = np.ones(OBS_DIM, bool)
     for _ in range(p.max_ticks):
-        core.tick(p, s, mixed_actions(rng, s, 0), core.draw_random(rng, B, 3))
+        core.tick(p, s, mixed_actions(rng, s, 0))
         obs, _ = core.observe(p, s)
         equal_length &= np.all(obs == s.length.astype(np.float32)[:, None, None], axis=(0, 1))
         equal_mass &= np.all(obs == s.mass.astype(np.float32)[:, None, None], axis=(0, 1))
@@ -815,7 +811,7 @@ def merging_clusters() -> tuple[TunnelParams, core.TunnelState]:
 
 def test_jam_formed_by_merging_clusters_is_counted() -> None:
     p, s = merging_clusters()
-    core.tick(p, s, np.zeros((1, 4), np.int64), np.full((1, 4, core.N_RANDOM), 0.5))
+    core.tick(p, s, np.zeros((1, 4), np.int64))
     assert np.all(s.cluster[0] == 4) and s.jam_time[0, 4] == p.dt   # the 4-robot jam exists
     assert s.jam_count[0, 4] == 1
 
@@ -823,7 +819,7 @@ def test_jam_formed_by_merging_clusters_is_counted() -> None:
 def test_merging_clusters_setup_forms_a_four_jam() -> None:
     """The scenario of the test above does form a 4-robot cluster (so that it tests the counter only)."""
     p, s = merging_clusters()
-    core.tick(p, s, np.zeros((1, 4), np.int64), np.full((1, 4, core.N_RANDOM), 0.5))
+    core.tick(p, s, np.zeros((1, 4), np.int64))
     np.testing.assert_allclose(np.diff(s.x[0]), 1.0)
     assert np.all(s.contact[0]) and np.all(s.cluster[0] == 4) and s.jam_time[0, 4] == p.dt
 
@@ -831,11 +827,23 @@ def test_merging_clusters_setup_forms_a_four_jam() -> None:
 # ---------------------------------------------------------------------------
 # pellet loss in collisions, unequal robots
 # ---------------------------------------------------------------------------
-def head_on_pair(drop_prob: float) -> tuple[TunnelParams, core.TunnelState]:
-    """Robot 0 going in and robot 1 coming out loaded, in a head-on maneuver that ends this tick."""
+def trial_where(want, n_robots: int, seed: int = 0) -> int:
+    """The first trial of ``seed`` whose first-tick numbers ``u`` (N, N_RANDOM) satisfy ``want(u)``
+    (computed with the reference generator), so that a test can pick the draws it needs."""
+    for trial in range(10_000):
+        key = stream_key_py(seed, trial)
+        u = np.array([[uniform_py(key, 0, i, use) for use in range(core.N_RANDOM)] for i in range(n_robots)])
+        if want(u):
+            return trial
+    raise AssertionError("no trial with the wanted draws")
+
+
+def head_on_pair(drop_prob: float, want=lambda u: True) -> tuple[TunnelParams, core.TunnelState]:
+    """Robot 0 going in and robot 1 coming out loaded, in a head-on maneuver that ends this tick;
+    the tunnel runs the first trial whose first-tick draws satisfy ``want``."""
     p = make_params(n_robots=2, fixed_length=6.0, pass_success=0.5, drop_prob=drop_prob,
                     wall_rate_move=0.0, wall_rate_maneuver=0.0)
-    s = core.init_state(p, 1)
+    s = core.init_state(p, 1, seed=0, trials=np.array([trial_where(want, 2)]))
     s.mode[0] = [Mode.GOING_IN, Mode.GOING_OUT]
     s.decision[0] = Decision.NONE
     s.x[0] = [2.0, 3.0]
@@ -848,24 +856,23 @@ def head_on_pair(drop_prob: float) -> tuple[TunnelParams, core.TunnelState]:
     return p, s
 
 
-@pytest.mark.parametrize("u_partner, lost", [(0.2, True), (0.4, False)])
-def test_loaded_robot_drops_its_pellets_in_a_head_on_maneuver(u_partner: float, lost: bool) -> None:
-    p, s = head_on_pair(drop_prob=0.3)
-    u = np.full((1, 2, core.N_RANDOM), 0.9)   # robot 0's PASS column: the attempt fails
-    u[0, 1, core.R.PASS] = u_partner           # the loaded partner's draw decides the drop
-    core.tick(p, s, np.zeros((1, 2), np.int64), u)
+@pytest.mark.parametrize("lost", [True, False])
+def test_loaded_robot_drops_its_pellets_in_a_head_on_maneuver(lost: bool) -> None:
+    # robot 0's PASS draw: the attempt fails; the loaded partner's PASS draw decides the drop
+    p, s = head_on_pair(drop_prob=0.3, want=lambda u: u[0, core.R.PASS] >= 0.5
+                        and bool(u[1, core.R.PASS] < 0.3) == lost)
+    core.tick(p, s, np.zeros((1, 2), np.int64))
     assert s.decision[0, 0] == Decision.CONTACT          # the failed attempt asks again
     assert bool(s.carrying[0, 1]) is not lost
     assert s.load[0, 1] == (0.0 if lost else 17.0)
 
 
 def test_dropped_load_makes_an_unsuccessful_trip() -> None:
-    p, s = head_on_pair(drop_prob=1.0)
-    u = np.full((1, 2, core.N_RANDOM), 0.1)   # the attempt passes, the load is lost
-    core.tick(p, s, np.zeros((1, 2), np.int64), u)
-    assert s.x[0, 1] < s.x[0, 0] and not s.carrying[0, 1]
+    p, s = head_on_pair(drop_prob=1.0, want=lambda u: u[0, core.R.PASS] < 0.5)   # the attempt passes
+    core.tick(p, s, np.zeros((1, 2), np.int64))
+    assert s.x[0, 1] < s.x[0, 0] and not s.carrying[0, 1]   # and the load is lost
     for _ in range(60):   # it travels home empty: no dump
-        core.tick(p, s, np.zeros((1, 2), np.int64), u)
+        core.tick(p, s, np.zeros((1, 2), np.int64))
         assert s.mode[0, 1] != Mode.DUMPING
         if s.mode[0, 1] == Mode.EXIT_HOME:
             break
@@ -874,8 +881,8 @@ def test_dropped_load_makes_an_unsuccessful_trip() -> None:
 
 
 def test_no_drops_without_drop_prob() -> None:
-    p, s = head_on_pair(drop_prob=0.0)
-    core.tick(p, s, np.zeros((1, 2), np.int64), np.zeros((1, 2, core.N_RANDOM)))
+    p, s = head_on_pair(drop_prob=0.0, want=lambda u: u[1, core.R.PASS] < 0.05)   # a draw that would drop
+    core.tick(p, s, np.zeros((1, 2), np.int64))
     assert s.carrying[0, 1] and s.load[0, 1] == 17.0
 
 
@@ -898,13 +905,12 @@ def test_speed_spread_orders_the_robots() -> None:
 def test_one_decision_per_contact_asks_only_when_a_contact_starts(once):
     params = TunnelParams(fixed_length=6.0, trial_duration=3600.0, one_decision_per_contact=once)
     B, N = 8, params.n_robots
-    rng = np.random.default_rng(5)
-    state = core.init_state(params, B)
+    state = core.init_state(params, B, seed=5)
     go = np.zeros((B, N), np.int64)          # always continue: the contacts last
     at_onset = elsewhere = 0
     for _ in range(3000):
         before = state.contact.copy()
-        core.tick(params, state, go, core.draw_random(rng, B, N))
+        core.tick(params, state, go)
         asked = state.decision == core.Decision.CONTACT
         at_onset += int((asked & ~before).sum())
         elsewhere += int((asked & before).sum())

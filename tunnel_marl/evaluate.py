@@ -43,6 +43,7 @@ H hours). Contract:
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -298,7 +299,7 @@ def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarr
     """Simulate the trials ``trials`` (B,) of ``seed``; returns the recorded arrays and the final state."""
     B, N = trials.size, params.n_robots
     state = core.init_state(params, B, seed, trials)
-    pstate = policy.initial_state(B, N, seed=seed, trials=trials)
+    pstate = _initial_state(policy, B, N, seed, trials)
     scripted = callable(getattr(policy, "compiled_controller", None)) and isinstance(pstate, ScriptedState)
     if compiled and scripted:
         out = _run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
@@ -308,6 +309,18 @@ def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarr
         out["decisions"]["trial"] = trials[out["decisions"]["trial"]]
     out.update(state=state, times=_record_times(params, record_ticks), unsuccessful=unsuccessful_trips(state))
     return out
+
+
+def _initial_state(policy: Policy, B: int, N: int, seed: int, trials: np.ndarray) -> Any:
+    """``policy.initial_state`` with the trial indices, or without them for a policy whose
+    ``initial_state`` does not take ``trials`` (written before the per-trial streams)."""
+    try:
+        takes_trials = "trials" in inspect.signature(policy.initial_state).parameters
+    except (TypeError, ValueError):
+        takes_trials = False
+    if takes_trials:
+        return policy.initial_state(B, N, seed=seed, trials=trials)
+    return policy.initial_state(B, N, seed=seed)
 
 
 def _record_times(params: TunnelParams, record_ticks: np.ndarray) -> np.ndarray:

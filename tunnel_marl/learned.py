@@ -148,8 +148,10 @@ class SB3Policy:
         return (f"SB3Policy({type(self.model).__name__}, name={self.name!r}, "
                 f"deterministic={self.deterministic})")
 
-    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None) -> SB3PolicyState:
-        """Fresh state for ``num_envs`` tunnels of ``n_robots`` robots; ``seed`` seeds the sampling."""
+    def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None,
+                      trials: np.ndarray | None = None) -> SB3PolicyState:
+        """Fresh state for ``num_envs`` tunnels of ``n_robots`` robots; ``seed`` seeds the sampling
+        (one generator for the batch: ``trials`` is accepted for the Policy protocol and unused)."""
         state = SB3PolicyState(int(num_envs), int(n_robots))
         if not self.deterministic:
             state.rng = np.random.default_rng(seed)
