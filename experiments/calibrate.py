@@ -370,8 +370,6 @@ def rescale(base: str, scales: list[float], loads: list[float], trials: int = 10
     (scale, load) cell is measured on ``trials`` trials per protocol (seed ``seed``);
     ``OUT/rescale.json`` is rewritten atomically after each cell.
     """
-    from concurrent.futures import ProcessPoolExecutor
-
     try:
         saved = json.loads(Path(base).read_text(encoding="utf-8"))
         saved = saved.get("base", saved)
@@ -393,7 +391,7 @@ def rescale(base: str, scales: list[float], loads: list[float], trials: int = 10
     outdir.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"base": {"model": model, "adaptive": adaptive, "source": str(base)},
                               "trials": trials, "hours": hours, "seed": seed, "cells": []}
-    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+    with common.process_pool(max(1, workers)) as pool:
         for cell in pool.map(_rescale_cell, jobs):
             report["cells"].append(cell)
             common.write_json_atomic(outdir / "rescale.json", report)

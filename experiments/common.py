@@ -116,11 +116,21 @@ def cache_info() -> dict[str, int]:
     return {"size": len(_CACHE), **_STATS}
 
 
+def process_pool(workers: int) -> Any:
+    """A ``ProcessPoolExecutor`` of ``workers`` processes started by a fork server: a child
+    forked from this process would inherit numba's thread pool half-alive (its OpenMP threads
+    do not survive a fork) and crash at its first threaded kernel."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"))
+
+
 def map_in_processes(fn: Any, items: Sequence[Any], workers: int, desc: str, progress: bool) -> list[Any]:
     """``[fn(item) for item in items]``, ``workers`` at a time in child processes (1: in this
     process), in the order of ``items``, with one progress bar over the items. ``fn`` must be a
     module-level function; the results do not depend on ``workers``."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
@@ -134,7 +144,7 @@ def map_in_processes(fn: Any, items: Sequence[Any], workers: int, desc: str, pro
                 out[i] = fn(item)
                 bar.update(1)
             return out
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with process_pool(workers) as pool:
             futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
             for done in as_completed(futures):
                 out[futures[done]] = done.result()

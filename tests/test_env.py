@@ -323,9 +323,8 @@ def test_render_rgb_array_changes_when_robots_move() -> None:
 def test_render_functions_draw_one_row_of_a_batch() -> None:
     params = make_params(n_robots=3, trial_duration=1800.0)
     batch = core.init_state(params, num_envs=3)
-    rng = np.random.default_rng(0)
     for _ in range(300):
-        core.tick(params, batch, np.zeros((3, 3), np.int64), core.draw_random(rng, 3, 3))
+        core.tick(params, batch, np.zeros((3, 3), np.int64))
     images = [render_rgb(params, batch, r) for r in range(3)]
     for r in range(3):
         alone = batch.rows(r)

@@ -17,6 +17,7 @@ from tunnel_marl.experiments import fig7_space_time as fig7
 from tunnel_marl.experiments.findings import FINDINGS
 from tunnel_marl.params import make_params
 from tunnel_marl.spaces import OBS, OBS_DIM, Action
+from tunnel_marl.stream import POLICY_USE, stream_key_py, uniform_py
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CONTRACT_KEYS = {"figure", "findings", "config", "seed", "trials", "hours", "params"}
@@ -84,13 +85,14 @@ def test_per_tunnel_policy_gives_up_at_its_tunnels_p_exactly():
     B, N = p.size, 5
     policy = fig3a.PerTunnelReversal(p)
     state = policy.initial_state(B, N, seed=7)
-    rng = np.random.default_rng(7)
     mask = np.ones((B, N, 2), np.int8)
     contact = np.zeros((B, N), bool)
     contact[:, :3] = True                       # robots 0-2 at a contact decision
     entry = ~contact                            # robots 3-4 at an entry decision
-    for _ in range(20):
-        u = rng.random((B, N))                  # the policy draws one (B, N) block per call
+    keys = [stream_key_py(7, b) for b in range(B)]   # row b plays trial b of seed 7
+    for call in range(20):
+        # every robot decides at every call: its n-th decision draws number n of its stream
+        u = np.array([[uniform_py(keys[b], call, i, POLICY_USE) for i in range(N)] for b in range(B)])
         actions, state = policy.act(synthetic_obs(B, N, contact, entry), mask, state)
         expect = np.where(contact & (u < p[:, None]), Action.YIELD, Action.GO)
         assert np.array_equal(actions, expect)

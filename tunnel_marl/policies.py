@@ -194,7 +194,7 @@ def scripted_state(num_envs: int, n_robots: int, seed: int | None, trials: np.nd
     if index.shape != (B,):
         raise ValueError(f"trials must have one entry per tunnel ({B}), got shape {index.shape}")
     seed = secrets.randbits(64) if seed is None else seed
-    full = lambda v: np.ascontiguousarray(np.broadcast_to(np.asarray(v, np.float64), (B, N)))  # noqa: E731
+    full = lambda v: np.broadcast_to(np.asarray(v, np.float64), (B, N)).copy()  # noqa: E731
     zeros = lambda: np.zeros((B, N), np.int64)  # noqa: E731
     return ScriptedState(key=keys_for(seed, index), draws=zeros(), length=full(length),
                          p_enter=full(p_enter), p_reverse=full(p_reverse), trips_seen=zeros(),
