@@ -119,6 +119,9 @@ def test_batch_size_chunks_are_deterministic_and_complete():
     np.testing.assert_array_equal(full.mass, same.mass)
     np.testing.assert_array_equal(chunked.trips, again.trips)
     assert chunked.mass.shape == (5, full.times.size) and chunked.batch_size == 2
+    # trial k is keyed by (seed, k): regrouping the trials changes no number
+    for f in ("mass", "trips", "give_ups", "time_contact", "jam_time", "trips_per_hour"):
+        np.testing.assert_array_equal(getattr(chunked, f), getattr(full, f))
     # trials within a chunk and across chunks are different tunnels
     assert len({tuple(row) for row in chunked.trips.tolist()}) > 1
 
@@ -196,3 +199,29 @@ def test_baseline_script_quick_end_to_end(tmp_path):
     assert [s["policy"] for s in payload["summaries"]] == list(POLICY_NAMES)
     assert all(s["num_trials"] == 3 and s["duration_s"] == 1800.0 for s in payload["summaries"])
     assert set(payload["trials"]) == set(POLICY_NAMES)
+
+
+EVAL_FIELDS = ("times", "mass", "length", "mass_g", "tunnel_length_bl", "trips", "successful_trips",
+               "unsuccessful_trips", "rests", "give_ups", "drops", "contact_decisions", "time_outside",
+               "time_in_tunnel", "time_contact", "gini_trips", "trips_per_hour", "jam_count", "jam_time",
+               "deposited")
+
+
+@pytest.mark.parametrize("name", POLICY_NAMES)
+def test_compiled_controllers_equal_their_python_act(name):
+    """Whole trials in compiled code give the numbers of the Python act() loop, with any batching."""
+    kwargs = {"lorenz": {"p_reverse": 0.3}}.get(name, {})
+    policy = make_policy(name, **kwargs)
+    fast = evaluate(policy, PARAMS, num_trials=5, seed=21, record_every=120.0, log_decisions=True)
+    slow = evaluate(policy, PARAMS, num_trials=5, seed=21, record_every=120.0, log_decisions=True,
+                    compiled=False, batch_size=2)
+    for f in EVAL_FIELDS:
+        np.testing.assert_array_equal(getattr(fast, f), getattr(slow, f), err_msg=f)
+    assert (fast.traces is None) == (slow.traces is None) == (name != "adaptive")
+    for k in fast.traces or {}:
+        np.testing.assert_array_equal(fast.traces[k], slow.traces[k], err_msg=k)
+    assert fast.decisions.keys() == slow.decisions.keys()
+    for k in fast.decisions:
+        np.testing.assert_array_equal(fast.decisions[k], slow.decisions[k], err_msg=k)
+        assert fast.decisions[k].dtype == slow.decisions[k].dtype
+    assert fast.decisions["kind"].size > 50 and fast.trips.sum() > 0
