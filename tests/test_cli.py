@@ -242,12 +242,15 @@ def test_info_bad_param(capsys):
 
 
 def test_bench_quick_json(capsys):
-    assert cli.main(["bench", "--quick", "--json"]) == 0
+    assert cli.main(["bench", "--quick", "--json", "--threads", "1"]) == 0
     records = json.loads(capsys.readouterr().out)
-    assert {r["impl"] for r in records} == {"core", "reference", "pettingzoo"}
-    assert sorted(r["num_envs"] for r in records if r["impl"] == "core") == [1, 64, 1024, 8192]
+    assert {r["impl"] for r in records} == {"core", "reference", "evaluate", "pettingzoo", "mpe2"}
+    assert sorted(r["num_envs"] for r in records if r["impl"] == "core") == [1, 64, 1024]
     assert sorted(r["mode"] for r in records if r["impl"] == "pettingzoo") == ["event_driven", "per_tick"]
     for r in records:
+        if r["impl"] == "mpe2":
+            assert r.get("missing") or r["env_steps_per_s"] > 0
+            continue
         assert r["n_robots"] == 3
         assert isinstance(r["robot_ticks_per_s"], float) and r["robot_ticks_per_s"] > 0
         assert r["ticks"] >= 1
@@ -258,7 +261,7 @@ def test_bench_quick_json(capsys):
     assert per_tick["ticks"] == per_tick["env_steps"]   # one step is one tick
 
 
-def test_bench_table_has_ratio():
+def test_bench_table_has_ratio_and_targets():
     from tunnel_marl import bench
 
     records = bench.run_bench(quick=True, sizes=(1, 1024))
@@ -269,6 +272,37 @@ def test_bench_table_has_ratio():
     core_1024 = next(r for r in records if r["impl"] == "core" and r["num_envs"] == 1024)
     ref = next(r for r in records if r["impl"] == "reference")
     assert ratio == pytest.approx(core_1024["robot_ticks_per_s"] / ref["robot_ticks_per_s"])
+    targets = {t["name"]: t for t in bench.check_targets(records)}
+    assert set(targets) == set(bench.TARGETS)
+    assert targets["core_over_reference"]["value"] == pytest.approx(ratio)
+    assert targets["evaluate_s"]["value"] is None   # the quick run is not the 200 x 3 h figure
+    assert all(t["what"] in text for t in targets.values())
+    assert ("met" in text) or ("MISSED" in text)
+
+
+def test_bench_reports_a_missing_mpe2(monkeypatch):
+    from tunnel_marl import bench
+
+    monkeypatch.setattr(bench, "_mpe_module", lambda: None)
+    record = bench.bench_mpe(0.01, 0.0)
+    assert record["missing"] and "mpe2" in record["note"]
+    text = bench.format_table([record])
+    assert "not measured" in text and "mpe2" in text
+
+
+@pytest.mark.slow   # compiles every kernel in a fresh process (about a minute)
+def test_bench_startup_times_fresh_processes():
+    from tunnel_marl import bench
+
+    record = bench.bench_startup()
+    assert record["cold_s"] > record["warm_s"] > 0 and record["import_s"] > 0
+
+
+def test_import_compiles_nothing():
+    code = ("import sys, tunnel_marl; import tunnel_marl.params; "
+            "print(any(m.startswith('numba') for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 # ---------------------------------------------------------------------------

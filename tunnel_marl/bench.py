@@ -1,31 +1,39 @@
-"""Throughput of the three ways to step the model, measured in one run.
+"""Throughput of the model and its adapters, measured side by side in one run, with targets.
 
 Contract
 --------
 :func:`run_bench` returns a list of records (JSON-ready dicts), one per measurement:
 
-* ``impl="core"``: :func:`tunnel_marl.core.tick` on B tunnels at once (B in
-  :data:`CORE_SIZES`), one :func:`core.draw_random` block per tick, driven by the
-  Reversal rule computed inline from the state (YIELD with probability 0.8 where a
-  CONTACT decision is pending, GO everywhere else, so every robot enters), for
-  :data:`WINDOW_TICKS` ticks from mid-trial states (t = :data:`START_S`).
-* ``impl="reference"``: :class:`tunnel_marl.reference.ReferenceTunnel` (one tunnel,
-  plain loops) on the same work: the same start states and window, one tunnel at a
-  time, one ``(N, N_RANDOM)`` block per tick. Core and reference are measured in
-  interleaved rounds and each keeps its best round.
-* ``impl="pettingzoo"``: :func:`tunnel_marl.parallel_env` with random legal actions
-  drawn from the action masks, ``mode="event_driven"`` (the default: one step runs
-  until a robot must decide; ticks counted from ``infos[agent]["ticks"]``) and
-  ``mode="per_tick"`` (one step is one tick).
+* ``impl="core"``: the compiled core on B tunnels at once (B in :data:`CORE_SIZES`): every
+  tunnel runs :data:`WINDOW_TICKS` ticks from a mid-trial state (t = :data:`START_S`)
+  under the Reversal rule (P_r = :data:`P_REVERSE`), in one call of the compiled
+  whole-trial loop (:func:`tunnel_marl.kernel.run_trials`), on ``threads`` threads.
+* ``impl="reference"``: :class:`tunnel_marl.reference.ReferenceTunnel` (plain loops) on the
+  same work, one tunnel at a time, the same rule in Python. Core and reference are
+  measured in interleaved rounds and each keeps its best round.
+* ``impl="evaluate"``: :func:`tunnel_marl.evaluate.evaluate` of the Adaptive rule,
+  :data:`EVAL_TRIALS` trials x :data:`EVAL_HOURS` h of the default model (``wall_s``).
+* ``impl="pettingzoo"``: :func:`tunnel_marl.parallel_env` with random legal actions,
+  ``mode="event_driven"`` (one step per decision) and ``mode="per_tick"``.
+* ``impl="mpe2"``: the Farama MPE ``simple_spread`` ParallelEnv (package ``mpe2``, the
+  highest version of it that the package has) with random actions, for comparison; a
+  record with ``missing`` set when the package is not installed.
+* ``impl="startup"``: the first use of the library in a fresh process (import, one small
+  evaluation of each kind, one env step; see :func:`first_use`): ``cold_s`` with an empty
+  ``NUMBA_CACHE_DIR`` (everything compiles), ``warm_s`` with the cache it left;
+  ``import_s`` for ``import tunnel_marl`` alone (compiles nothing). Skipped with ``quick``.
 
-Every record has ``impl``, ``num_envs``, ``n_robots``, ``robot_ticks_per_s`` (ticks x
-tunnels x robots per wall second), ``ticks`` and ``wall_s``; the pettingzoo records
-add ``mode`` and ``env_steps_per_s``. The PettingZoo measurements run for a fixed wall
-time after a short warm-up, resetting the env when its trial ends.
+Throughput records have ``robot_ticks_per_s`` (ticks x tunnels x robots per wall second),
+``ticks`` and ``wall_s``; env records add ``env_steps_per_s``. :func:`check_targets`
+compares the figures with :data:`TARGETS`; :func:`format_table` prints both.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from typing import Any
 
@@ -34,30 +42,44 @@ import numpy as np
 from . import core
 from .params import TunnelParams, make_params
 from .spaces import Action, Decision
+from .stream import keys_for
 
-__all__ = ["CORE_SIZES", "WALL_S", "QUICK_WALL_S", "run_bench", "format_table", "core_reference_ratio"]
+__all__ = ["CORE_SIZES", "WALL_S", "QUICK_WALL_S", "TARGETS", "run_bench", "format_table",
+           "core_reference_ratio", "check_targets", "first_use"]
 
-CORE_SIZES: tuple[int, ...] = (1, 64, 1024, 8192)
+CORE_SIZES: tuple[int, ...] = (1, 64, 1024)
 """Batch sizes (tunnels stepped at once) of the core measurements."""
 N_ROBOTS = 3
 P_REVERSE = 0.8
-"""Give-up probability of the inline Reversal rule (the paper's value)."""
+"""Give-up probability of the Reversal rule (the paper's value)."""
 WALL_S = 1.5
-"""Wall seconds per PettingZoo measurement (after the warm-up)."""
+"""Wall seconds per env measurement (after the warm-up)."""
 WARMUP_S = 0.2
 QUICK_WALL_S = 0.05
 QUICK_WARMUP_S = 0.01
 START_S = 3600.0
 """Core and reference are timed from mid-trial states, one hour into a trial."""
 START_TUNNELS = 64
-"""Distinct start states, repeated to fill a batch."""
-WINDOW_TICKS = 400
-"""Ticks timed per core or reference measurement."""
+"""Distinct start states, repeated to fill a batch (each copy with its own stream)."""
+WINDOW_TICKS = 2000
+"""Ticks timed per core measurement."""
+REFERENCE_TICKS = 300
+"""Ticks timed per reference tunnel."""
 ROUNDS = 3
 """Interleaved rounds of the core and reference measurements; the best round counts."""
-REFERENCE_TUNNELS = 16
+REFERENCE_TUNNELS = 8
 """Tunnels the reference runs (one after the other) per round."""
-QUICK_START_S, QUICK_WINDOW_TICKS = 300.0, 20
+QUICK_START_S, QUICK_WINDOW_TICKS, QUICK_REFERENCE_TICKS = 300.0, 20, 20
+EVAL_TRIALS, EVAL_HOURS = 200, 3.0
+QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS = 4, 0.1
+
+TARGETS: dict[str, tuple[str, float, str]] = {
+    "core_robot_ticks_per_s": (">=", 50e6, "core robot-ticks/s at B = 1024 x 3 robots"),
+    "core_over_reference": (">=", 1000.0, "core (B = 1024) / reference, robot-ticks/s"),
+    "evaluate_s": ("<=", 3.0, f"{EVAL_TRIALS} trials x {EVAL_HOURS:g} h of Adaptive through evaluate, s"),
+    "pettingzoo_over_mpe2": (">=", 2.0, "PettingZoo env event-driven steps/s / MPE simple_spread steps/s"),
+}
+"""name -> (comparison, target, what is measured), the figures of issue 12."""
 
 _YIELD, _GO = int(Action.YIELD), int(Action.GO)
 _CONTACT = int(Decision.CONTACT)
@@ -82,40 +104,37 @@ def _timed_loop(step, wall_s: float, warmup_s: float) -> tuple[int, int, float]:
     return calls, ticks, now - start
 
 
-def _reversal_actions(rng: np.random.Generator, decision: np.ndarray) -> np.ndarray:
-    """(B, N) int64: YIELD with probability P_REVERSE where a contact decision is pending, else GO."""
-    give_up = (decision == _CONTACT) & (rng.random(decision.shape) < P_REVERSE)
-    return np.where(give_up, _YIELD, _GO).astype(np.int64)
+def _run(params: TunnelParams, state: core.TunnelState, ticks: int, seed: int) -> None:
+    """``ticks`` ticks of every tunnel of ``state`` under the Reversal rule (its stream: ``seed``),
+    in one call of the compiled whole-trial loop (evaluate's)."""
+    from .evaluate import _run_compiled
+    from .policies import Reversal
+
+    policy = Reversal(P_REVERSE)
+    q = policy.initial_state(state.num_envs, state.n_robots, seed=seed)
+    sched = np.array([0, ticks], np.int64)
+    _run_compiled(policy, params, state, q, ticks, sched, sched, log_decisions=False)
 
 
 def start_state(params: TunnelParams, num_tunnels: int, start_s: float, seed: int = 0) -> core.TunnelState:
-    """``num_tunnels`` tunnels run under the Reversal rule from t = 0 to ``start_s`` seconds.
-
-    Core and reference are timed from these states, on the same window of a trial, so that
-    both do the same work (a fresh trial's first minutes, with a 1 BL tunnel that holds a
-    single robot, are not representative).
-    """
-    rng = np.random.default_rng(seed)
-    state = core.init_state(params, num_tunnels)
-    for _ in range(int(round(start_s / params.dt))):
-        core.tick(params, state, _reversal_actions(rng, state.decision),
-                  core.draw_random(rng, num_tunnels, params.n_robots))
+    """``num_tunnels`` tunnels run for ``start_s`` s under the Reversal rule (mid-trial states)."""
+    state = core.init_state(params, num_tunnels, seed)
+    _run(params, state, int(round(start_s / params.dt)), seed)
     return state
 
 
 def bench_core(params: TunnelParams, start: core.TunnelState, num_envs: int, window: int,
                seed: int = 0) -> dict[str, Any]:
-    """Robot-ticks per second of :func:`core.tick` on ``num_envs`` tunnels for ``window`` ticks.
+    """Robot-ticks per second of the compiled core on ``num_envs`` tunnels for ``window`` ticks.
 
-    The tunnels start from the rows of ``start``, repeated to fill the batch.
+    The tunnels start from the rows of ``start``, repeated to fill the batch; each row gets
+    its own stream (trial b of ``seed`` + 1).
     """
-    rng = np.random.default_rng(seed)
     state = start.rows(np.arange(num_envs) % start.num_envs)
+    state.key[:] = keys_for(seed + 1, np.arange(num_envs))
     B, N = num_envs, params.n_robots
     t0 = time.perf_counter()
-    for _ in range(window):
-        actions = _reversal_actions(rng, state.decision)
-        core.tick(params, state, actions, core.draw_random(rng, B, N))
+    _run(params, state, window, seed)
     elapsed = time.perf_counter() - t0
     return {"impl": "core", "num_envs": B, "n_robots": N, "ticks": window, "wall_s": elapsed,
             "ticks_per_s": window / elapsed, "robot_ticks_per_s": window * B * N / elapsed}
@@ -124,24 +143,43 @@ def bench_core(params: TunnelParams, start: core.TunnelState, num_envs: int, win
 def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int, window: int,
                     seed: int = 0) -> dict[str, Any]:
     """Robot-ticks per second of the plain-loop reference: ``tunnels`` rows of ``start``, one
-    after the other, each for ``window`` ticks (the same work as the core, one tunnel at a time)."""
+    after the other, each for ``window`` ticks, under the same Reversal rule in Python."""
     from .reference import ReferenceTunnel
+    from .stream import POLICY_USE, stream_key_py, uniform_py
 
-    rng = np.random.default_rng(seed)
     N = params.n_robots
     ticks = 0
     elapsed = 0.0
     for b in range(tunnels):
         tunnel = ReferenceTunnel.from_state(params, start, b % start.num_envs)
+        key, draws = stream_key_py(seed, b), [0] * N
         t0 = time.perf_counter()
         for _ in range(window):
-            decision = np.array([int(r.decision) for r in tunnel.robots])[None, :]
-            actions = _reversal_actions(rng, decision)[0].tolist()
-            tunnel.tick(actions, core.draw_random(rng, 1, N)[0])
+            actions = [_GO] * N
+            for i, robot in enumerate(tunnel.robots):
+                if robot.decision == _CONTACT:
+                    actions[i] = _YIELD if uniform_py(key, draws[i], i, POLICY_USE) < P_REVERSE else _GO
+                    draws[i] += 1
+            tunnel.tick(actions)
         elapsed += time.perf_counter() - t0
         ticks += window
     return {"impl": "reference", "num_envs": 1, "n_robots": N, "ticks": ticks, "wall_s": elapsed,
             "ticks_per_s": ticks / elapsed, "robot_ticks_per_s": ticks * N / elapsed}
+
+
+def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int | None) -> dict[str, Any]:
+    """Wall seconds of :func:`evaluate` of the Adaptive rule on ``trials`` trials of ``hours`` h."""
+    from .evaluate import evaluate
+
+    duration = min(hours * 3600.0, params.trial_duration)
+    t0 = time.perf_counter()
+    r = evaluate("adaptive", params, trials, seed=0, duration=duration, threads=threads)
+    elapsed = time.perf_counter() - t0
+    ticks = int(np.ceil(duration / params.dt - 1e-9))
+    return {"impl": "evaluate", "policy": "adaptive", "num_envs": trials, "n_robots": params.n_robots,
+            "hours": duration / 3600.0, "ticks": ticks, "wall_s": elapsed,
+            "robot_ticks_per_s": ticks * trials * params.n_robots / elapsed,
+            "mass_g_mean": float(r.mass_g.mean())}
 
 
 def bench_pettingzoo(params: TunnelParams, event_driven: bool, wall_s: float, warmup_s: float,
@@ -150,19 +188,19 @@ def bench_pettingzoo(params: TunnelParams, event_driven: bool, wall_s: float, wa
     from .env import parallel_env
 
     env = parallel_env(params=params, event_driven=event_driven)
-    rng = np.random.default_rng(seed)
+    coin = np.random.default_rng(seed).integers(0, 2, 1 << 16).tolist()
     N = params.n_robots
-    box = [env.reset(seed=seed)[0]]
+    box = [env.reset(seed=seed)[0], 0]
 
     def step() -> int:
         if not env.agents:
             box[0] = env.reset()[0]
-        obs = box[0]
-        actions = {agent: int(rng.choice(np.flatnonzero(obs[agent]["action_mask"])))
-                   for agent in env.agents}
+        obs, k = box[0], box[1]
+        actions = {agent: coin[(k + i) & 0xFFFF] if o["action_mask"][_YIELD] else _GO
+                   for i, (agent, o) in enumerate(obs.items())}
         obs, _, _, _, infos = env.step(actions)
-        box[0] = obs
-        return int(next(iter(infos.values()))["ticks"])
+        box[0], box[1] = obs, k + N
+        return int(infos["robot_0"]["ticks"])
 
     steps, ticks, elapsed = _timed_loop(step, wall_s, warmup_s)
     return {"impl": "pettingzoo", "mode": "event_driven" if event_driven else "per_tick",
@@ -171,70 +209,194 @@ def bench_pettingzoo(params: TunnelParams, event_driven: bool, wall_s: float, wa
             "robot_ticks_per_s": ticks * N / elapsed}
 
 
-def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int, ...] = CORE_SIZES,
-              params: TunnelParams | None = None, progress: Any = None) -> list[dict[str, Any]]:
-    """All measurements: the core at each size, the reference, the PettingZoo env (both modes).
+def _mpe_module() -> tuple[Any, str] | None:
+    """The newest ``simple_spread`` module of package ``mpe2`` and its name, or None."""
+    import importlib
 
-    Core and reference: ``ROUNDS`` interleaved rounds of the same trial window
-    (:data:`WINDOW_TICKS` ticks from t = :data:`START_S`), keeping each one's best round, so
-    that a slow moment of the machine does not bias their ratio. PettingZoo: ``wall_s``
-    seconds per mode (default :data:`WALL_S`, or :data:`QUICK_WALL_S` with ``quick``).
+    for version in (3, 4, 5, 6):
+        name = f"simple_spread_v{version}"
+        try:
+            return importlib.import_module(f"mpe2.{name}"), name
+        except ImportError:
+            continue
+    return None
+
+
+def bench_mpe(wall_s: float, warmup_s: float, seed: int = 0) -> dict[str, Any]:
+    """Steps per second of MPE's ``simple_spread`` ParallelEnv with random actions (package mpe2)."""
+    found = _mpe_module()
+    if found is None:
+        return {"impl": "mpe2", "missing": True,
+                "note": "package mpe2 (with simple_spread) is not installed: pip install mpe2"}
+    module, name = found
+    env = module.parallel_env()
+    env.reset(seed=seed)
+    n_actions = int(env.action_space(env.agents[0]).n)
+    moves = np.random.default_rng(seed).integers(0, n_actions, 1 << 16).tolist()
+    box = [0]
+
+    def step() -> int:
+        if not env.agents:
+            env.reset()
+        k = box[0]
+        env.step({agent: moves[(k + i) & 0xFFFF] for i, agent in enumerate(env.agents)})
+        box[0] = k + 3
+        return 1
+
+    steps, _, elapsed = _timed_loop(step, wall_s, warmup_s)
+    return {"impl": "mpe2", "env": name, "env_steps": steps, "wall_s": elapsed,
+            "env_steps_per_s": steps / elapsed}
+
+
+def first_use() -> None:
+    """What a first session does: one small evaluation of a scripted controller (compiled whole
+    trials) and of the Python loop, event-driven stepping of a batch, and a PettingZoo step."""
+    from .env import parallel_env
+    from .evaluate import evaluate
+
+    params = make_params(trial_duration=120.0)
+    evaluate("adaptive", params, 2, seed=0)
+    evaluate("reversal", params, 2, seed=0, compiled=False)
+    state = core.init_state(params, 2 * core.PARALLEL_MIN)
+    core.step_until_decision(params, state, np.zeros(state.mode.shape, np.int64))
+    env = parallel_env(params=params)
+    env.reset(seed=0)
+    env.step({})
+
+
+def _fresh_process_s(code: str, env: dict[str, str]) -> float:
+    """Seconds printed by ``code`` run in a fresh interpreter with ``env``."""
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def bench_startup() -> dict[str, Any]:
+    """Cold (empty NUMBA_CACHE_DIR) and warm first-use times and the import time, fresh processes."""
+    timed = ("import time; t = time.perf_counter(); {body}; print(time.perf_counter() - t)")
+    use = timed.format(body="from tunnel_marl.bench import first_use; first_use()")
+    with tempfile.TemporaryDirectory(prefix="tunnel-marl-numba-") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        cold = _fresh_process_s(use, env)
+        warm = _fresh_process_s(use, env)
+    imp = _fresh_process_s(timed.format(body="import tunnel_marl"), dict(os.environ))
+    return {"impl": "startup", "cold_s": cold, "warm_s": warm, "import_s": imp}
+
+
+def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int, ...] = CORE_SIZES,
+              params: TunnelParams | None = None, progress: Any = None, threads: int | None = None,
+              startup: bool | None = None) -> list[dict[str, Any]]:
+    """All measurements (module docstring), on ``threads`` threads (default: numba's setting).
+
+    ``quick``: tiny sizes (a smoke test) and no start-up measurement unless ``startup``.
     ``params`` defaults to the model defaults with 3 robots. ``progress``, if given, is
     called with a short label before each measurement.
     """
     wall = (QUICK_WALL_S if quick else WALL_S) if wall_s is None else float(wall_s)
     if not wall > 0:
         raise ValueError(f"wall time per measurement must be > 0 s, got {wall_s!r}")
+    threads = core.check_threads(threads)
     warmup = QUICK_WARMUP_S if quick else WARMUP_S
     params = params or make_params(n_robots=N_ROBOTS)
+    if params.n_robots != N_ROBOTS:
+        raise ValueError(f"the bench runs {N_ROBOTS} robots, got params with {params.n_robots}")
     note = progress or (lambda label: None)
-    start_s, window, rounds, ref_tunnels = ((QUICK_START_S, QUICK_WINDOW_TICKS, 1, 2) if quick else
-                                            (START_S, WINDOW_TICKS, ROUNDS, REFERENCE_TUNNELS))
-    note(f"mid-trial start states (t = {start_s:g} s)")
-    start = start_state(params, START_TUNNELS, start_s)
-    best: dict[Any, dict[str, Any]] = {}
+    start_s, window, ref_window, rounds, ref_tunnels = (
+        (QUICK_START_S, QUICK_WINDOW_TICKS, QUICK_REFERENCE_TICKS, 1, 2) if quick else
+        (START_S, WINDOW_TICKS, REFERENCE_TICKS, ROUNDS, REFERENCE_TUNNELS))
+    records: list[dict[str, Any]] = []
+    with core.threads(threads):
+        note(f"mid-trial start states (t = {start_s:g} s)")
+        start = start_state(params, START_TUNNELS, start_s)
+        best: dict[Any, dict[str, Any]] = {}
 
-    def keep(key: Any, record: dict[str, Any]) -> None:
-        if key not in best or record["robot_ticks_per_s"] > best[key]["robot_ticks_per_s"]:
-            best[key] = record
+        def keep(key: Any, record: dict[str, Any]) -> None:
+            if key not in best or record["robot_ticks_per_s"] > best[key]["robot_ticks_per_s"]:
+                best[key] = record
 
-    for k in range(rounds):
-        for B in sizes:
-            note(f"core B={B} (round {k + 1}/{rounds})")
-            keep(("core", B), bench_core(params, start, int(B), window, seed=k))
-        note(f"reference (round {k + 1}/{rounds})")
-        keep("reference", bench_reference(params, start, ref_tunnels, window, seed=k))
-    records = [best[("core", int(B))] for B in sizes] + [best["reference"]]
-    for event_driven in (True, False):
-        note(f"pettingzoo {'event_driven' if event_driven else 'per_tick'}")
-        records.append(bench_pettingzoo(params, event_driven, wall, warmup))
+        for k in range(rounds):
+            for B in sizes:
+                note(f"core B={B} (round {k + 1}/{rounds})")
+                keep(("core", B), bench_core(params, start, int(B), window, seed=k))
+            note(f"reference (round {k + 1}/{rounds})")
+            keep("reference", bench_reference(params, start, ref_tunnels, ref_window, seed=k))
+        records += [best[("core", int(B))] for B in sizes] + [best["reference"]]
+        trials, hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (EVAL_TRIALS, EVAL_HOURS)
+        note(f"evaluate adaptive, {trials} trials x {hours:g} h")
+        records.append(bench_evaluate(params, trials, hours, threads))
+        for event_driven in (True, False):
+            note(f"pettingzoo {'event_driven' if event_driven else 'per_tick'}")
+            records.append(bench_pettingzoo(params, event_driven, wall, warmup))
+        note("mpe2 simple_spread")
+        records.append(bench_mpe(wall, warmup))
+    if startup if startup is not None else not quick:
+        note("start-up in fresh processes (cold: empty numba cache, compiles everything)")
+        records.append(bench_startup())
     return records
+
+
+def _find(records: list[dict[str, Any]], impl: str, **match: Any) -> dict[str, Any] | None:
+    return next((r for r in records if r["impl"] == impl and all(r.get(k) == v for k, v in match.items())),
+                None)
 
 
 def core_reference_ratio(records: list[dict[str, Any]], num_envs: int = 1024) -> float | None:
     """robot-ticks/s of the core at ``num_envs`` over that of the reference (None if either is missing)."""
-    core_rate = [r["robot_ticks_per_s"] for r in records if r["impl"] == "core" and r["num_envs"] == num_envs]
-    ref_rate = [r["robot_ticks_per_s"] for r in records if r["impl"] == "reference"]
-    if not core_rate or not ref_rate:
-        return None
-    return core_rate[0] / ref_rate[0]
+    c, r = _find(records, "core", num_envs=num_envs), _find(records, "reference")
+    return None if c is None or r is None else c["robot_ticks_per_s"] / r["robot_ticks_per_s"]
+
+
+def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per :data:`TARGETS` entry: ``name``, ``what``, ``value`` (None if not measured),
+    ``op``, ``target``, ``met`` (None if not measured)."""
+    c = _find(records, "core", num_envs=1024)
+    ev = _find(records, "evaluate")
+    pz, mpe = _find(records, "pettingzoo", mode="event_driven"), _find(records, "mpe2")
+    full_eval = ev is not None and ev["num_envs"] == EVAL_TRIALS and abs(ev["hours"] - EVAL_HOURS) < 1e-9
+    values = {
+        "core_robot_ticks_per_s": None if c is None else c["robot_ticks_per_s"],
+        "core_over_reference": core_reference_ratio(records),
+        "evaluate_s": ev["wall_s"] if full_eval else None,
+        "pettingzoo_over_mpe2": (pz["env_steps_per_s"] / mpe["env_steps_per_s"]
+                                 if pz is not None and mpe is not None and not mpe.get("missing") else None),
+    }
+    rows = []
+    for name, (op, target, what) in TARGETS.items():
+        v = values[name]
+        met = None if v is None else (v >= target if op == ">=" else v <= target)
+        rows.append({"name": name, "what": what, "value": v, "op": op, "target": target, "met": met})
+    return rows
 
 
 def format_table(records: list[dict[str, Any]]) -> str:
-    """A plain-text table of the records plus the core/reference ratio line."""
-    head = ("impl", "mode", "envs", "robots", "robot-ticks/s", "env steps/s", "ticks")
+    """A plain-text table of the throughput records, the start-up times and the targets."""
+    head = ("impl", "mode", "envs", "robots", "robot-ticks/s", "env steps/s", "ticks", "wall s")
     rows = [head]
     for r in records:
-        steps = r.get("env_steps_per_s")
-        rows.append((r["impl"], r.get("mode", "-"), str(r["num_envs"]), str(r["n_robots"]),
-                     f"{r['robot_ticks_per_s']:,.0f}", "-" if steps is None else f"{steps:,.0f}",
-                     str(r["ticks"])))
+        if r["impl"] in ("startup",) or r.get("missing"):
+            continue
+        steps, rate = r.get("env_steps_per_s"), r.get("robot_ticks_per_s")
+        rows.append((r["impl"], r.get("mode", r.get("env", r.get("policy", "-"))), str(r.get("num_envs", 1)),
+                     str(r.get("n_robots", "-")), "-" if rate is None else f"{rate:,.0f}",
+                     "-" if steps is None else f"{steps:,.0f}", str(r.get("ticks", "-")),
+                     f"{r['wall_s']:.3f}"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
-    right = {2, 3, 4, 5, 6}
-    lines = ["  ".join(c.rjust(w) if i in right else c.ljust(w)
+    lines = ["  ".join(c.rjust(w) if i >= 2 else c.ljust(w)
                        for i, (c, w) in enumerate(zip(row, widths, strict=True))) for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     ratio = core_reference_ratio(records)
     if ratio is not None:
         lines.append(f"core (B=1024) / reference: {ratio:,.0f}x robot-ticks/s")
+    for r in records:
+        if r.get("missing"):
+            lines.append(f"{r['impl']}: not measured, {r['note']}")
+    up = _find(records, "startup")
+    if up is not None:
+        lines.append(f"first use in a fresh process: cold {up['cold_s']:.1f} s (empty numba cache: "
+                     f"compiles the kernels), warm {up['warm_s']:.2f} s (cached); "
+                     f"import tunnel_marl {up['import_s']:.2f} s")
+    lines.append("targets (issue 12):")
+    for t in check_targets(records):
+        value = "not measured" if t["value"] is None else f"{t['value']:,.3g}"
+        verdict = "-" if t["met"] is None else ("met" if t["met"] else "MISSED")
+        lines.append(f"  {t['what']}: {value} (target {t['op']} {t['target']:,.3g}): {verdict}")
     return "\n".join(lines)

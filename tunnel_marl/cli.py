@@ -172,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="very short measurements (smoke test)")
     bench.add_argument("--seconds", type=float, default=None, metavar="S",
                        help="wall seconds per measurement (default 1.5, or 0.05 with --quick)")
+    bench.add_argument("--threads", type=int, default=None, metavar="T",
+                       help="threads for the core (1 .. NUMBA_NUM_THREADS; default: numba's setting)")
     bench.add_argument("--training", action="store_true",
                        help="instead: SB3 PPO training steps/s through the native VecEnv, through "
                             "PettingZoo + SuperSuit, and MaskablePPO (needs the train extra)")
@@ -527,7 +529,7 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise ValueError(f"--seconds must be > 0, got {args.seconds:g}")
     note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
-    records = run_bench(quick=args.quick, wall_s=args.seconds, progress=note)
+    records = run_bench(quick=args.quick, wall_s=args.seconds, progress=note, threads=args.threads)
     if args.json:
         print(json.dumps(records, indent=1))
     else:
