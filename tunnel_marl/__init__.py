@@ -1,6 +1,7 @@
 """tunnel-marl: robots excavating a narrow tunnel, as a multi-agent RL environment.
 
-The dynamics live in :mod:`tunnel_marl.core` (numpy only); :func:`parallel_env` and
+The dynamics live in :mod:`tunnel_marl.core` (a numba kernel, compiled on first use and
+cached on disk; importing this package compiles nothing); :func:`parallel_env` and
 :func:`env` are PettingZoo adapters over it, :func:`vec_env` a Stable-Baselines3 one
 (imported lazily: it needs the ``train`` extra); :mod:`tunnel_marl.policies` holds the
 paper's controllers as batched policies.

@@ -166,8 +166,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         "bench", help="measure the throughput of the core, the reference and the PettingZoo env",
-        description="Measure robot-ticks per second of the vectorized core (B = 1, 64, 1024, 8192 "
-        "tunnels), the plain-loop reference and the PettingZoo env (event-driven and per tick).")
+        description="Measure, side by side, robot-ticks per second of the compiled core (B = 1, 64, "
+        "1024 tunnels) and the plain-loop reference, 200 x 3 h of the Adaptive rule through evaluate, "
+        "the PettingZoo env (event-driven and per tick) against MPE's simple_spread (package mpe2), "
+        "and the cold and warm first-use times; each figure of issue 12 with its target.")
     bench.add_argument("--json", action="store_true", help="print the records as a JSON list")
     bench.add_argument("--quick", action="store_true", help="very short measurements (smoke test)")
     bench.add_argument("--seconds", type=float, default=None, metavar="S",
