@@ -32,6 +32,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from enum import IntEnum
 
+import numba
 import numpy as np
 
 from . import kernel
@@ -330,6 +331,62 @@ def step_until_decision(params: TunnelParams, state: TunnelState, actions: np.nd
     return ticks
 
 
+class Stepper:
+    """The stepping functions bound to one state object, for adapters that step a few tunnels
+    very often (the PettingZoo env): the kernel's views of the parameters and of the state,
+    and the work arrays, are made once, so a step costs one compiled call.
+
+    The state's arrays must not be replaced while the stepper is used (they may change in
+    place); ``actions`` must already be valid (B, N) C-contiguous int64 (:func:`check_actions`).
+    """
+
+    def __init__(self, params: TunnelParams, state: TunnelState) -> None:
+        B = state.num_envs
+        self.params, self.state = params, state
+        self._M, self._S = model_arrays(params), state.arrays()
+        self._all = np.ones(B, bool)
+        self._never = np.full(B, kernel.NEVER, np.int64)
+        self._ticks = np.zeros(B, np.int64)
+        self._obs_shape = (B, state.n_robots, OBS_DIM)
+        self._duration = float(params.trial_duration)
+        self._call = self._first_call
+
+    def _first_call(self, *args: object) -> None:
+        """The first step goes through numba's dispatcher (compiling or loading the kernel); later
+        steps call the compiled function's entry point directly, which skips the dispatcher's
+        typing of ~20 arguments (about half the cost of a one-tunnel step)."""
+        kernel.step_observe_rows(*args)
+        call = kernel.step_observe_rows
+        try:
+            types = tuple(numba.typeof(a) for a in args)
+            self._call = call.overloads[types].entry_point
+        except (KeyError, AttributeError):   # another numba: keep the dispatcher
+            self._call = call
+
+    def step(self, actions: np.ndarray, event_driven: bool = True,
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`step_until_decision` (or, with ``event_driven=False``, :func:`tick`) of every
+        tunnel, then :func:`observe`: (B,) int64 ticks advanced (a work array), and the
+        observations and masks in new arrays. One compiled call."""
+        obs, mask = self._new_views()
+        if event_driven:
+            self._ticks[:] = 0
+        else:
+            self._ticks[:] = 1
+        self._call(self._M, self._S, actions, self._all, self._never, self._ticks, not event_driven,
+                   self._duration, obs, mask, _OBS_COLUMNS)
+        return self._ticks, obs, mask
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`observe`, in new arrays."""
+        obs, mask = self._new_views()
+        kernel.observe_rows(self._S, self._duration, obs, mask, _OBS_COLUMNS)
+        return obs, mask
+
+    def _new_views(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(self._obs_shape, np.float32), np.empty(self._obs_shape[:2] + (2,), np.int8)
+
+
 # ---------------------------------------------------------------------------
 # observation, action mask, global state
 # ---------------------------------------------------------------------------
@@ -342,13 +399,14 @@ def observe(params: TunnelParams, state: TunnelState) -> tuple[np.ndarray, np.nd
     B, N = state.num_envs, state.n_robots
     obs = np.zeros((B, N, OBS_DIM), np.float32)
     mask = np.empty((B, N, 2), np.int8)
-    kernel.observe_rows(state.arrays(), float(params.trial_duration), obs, mask, *_OBS_COLUMNS)
+    kernel.observe_rows(state.arrays(), float(params.trial_duration), obs, mask, _OBS_COLUMNS)
     return obs, mask
 
 
-_OBS_COLUMNS = tuple(OBS[name].start for name in (
+_OBS_COLUMNS = np.array([OBS[name].start for name in (
     "mode", "decision", "robot_contact", "wall_contact", "carrying", "odometry", "length_measurement",
-    "measured_this_trip", "last_outcome", "trips", "successful_trips", "rests", "time"))
+    "measured_this_trip", "last_outcome", "trips", "successful_trips", "rests", "time")], np.int64)
+"""Start columns of the observation fields, in the order :func:`kernel.observe_rows` reads them."""
 assert [int(o) for o in (Outcome.SUCCESS, Outcome.UNSUCCESSFUL, Outcome.RESTED)] == [1, 2, 3]
 
 

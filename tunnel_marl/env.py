@@ -145,14 +145,18 @@ def step_rewards(gained: np.ndarray, reward: str) -> np.ndarray:
     return gained
 
 
+_ALLOWED_ACTIONS = ", ".join(f"{int(a)} ({a.name})" for a in Action)
+
+
 def _as_action(agent: str, value: Any) -> int:
     """One agent's action as an int in {0, 1}; ValueError naming the agent otherwise."""
-    allowed = ", ".join(f"{int(a)} ({a.name})" for a in Action)
+    if type(value) is int and 0 <= value < N_ACTIONS:   # the common case, checked first
+        return value
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
     if not ok and isinstance(value, np.ndarray) and value.shape == ():
         ok = bool(np.issubdtype(value.dtype, np.integer))
     if not ok or not 0 <= int(value) < N_ACTIONS:
-        raise ValueError(f"invalid action {value!r} for agent {agent}; allowed: {allowed}")
+        raise ValueError(f"invalid action {value!r} for agent {agent}; allowed: {_ALLOWED_ACTIONS}")
     return int(value)
 
 
@@ -238,7 +242,7 @@ class TunnelParallelEnv(ParallelEnv):
         else:
             self._trial += 1
         self._state = core.init_state(self.params, 1, self._seed, np.array([self._trial]))
-        self._go = np.zeros((1, self.params.n_robots), np.int64)
+        self._stepper = core.Stepper(self.params, self._state)
         self._steps = 0
         self._ticks = 0
         self.agents = list(self.possible_agents)
@@ -253,22 +257,21 @@ class TunnelParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over (all agents truncated); call reset() before step()")
         a = self._action_array(actions)
         s = self._state
-        before = s.deposited.copy()
-        if self.event_driven:
-            self._ticks = int(core.step_until_decision(self.params, s, a)[0])
-        else:
-            core.tick(self.params, s, a)
-            self._ticks = 1
+        before = s.deposited[0].tolist()
+        ticks, obs, mask = self._stepper.step(a, self.event_driven)
+        self._ticks = int(ticks[0])
         self._steps += 1
 
-        gained = step_rewards(s.deposited - before, self.reward_mode)[0]  # (N,) g this step
-        rewards = {agent: float(gained[self._index[agent]]) for agent in self.agents}
+        gained = [after - was for after, was in zip(s.deposited[0].tolist(), before, strict=True)]  # g
+        if self.reward_mode == "team":
+            gained = [sum(gained)] * len(gained)
+        rewards = {agent: gained[self._index[agent]] for agent in self.agents}
         self._check_max_cycles(self.max_cycles)
-        done = bool(core.truncated(self.params, s)[0])
+        done = float(s.t[0]) >= self.params.trial_duration - 1e-9   # core.truncated, one tunnel
         done |= self.max_cycles is not None and self._steps >= self.max_cycles
         terminations = dict.fromkeys(self.agents, False)
         truncations = dict.fromkeys(self.agents, done)
-        observations, infos = self._observations(), self._infos()
+        observations, infos = self._observations(obs, mask), self._infos()
         if done:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
@@ -277,20 +280,22 @@ class TunnelParallelEnv(ParallelEnv):
         """(1, N) int64 actions; missing agents play GO."""
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict keyed by agent, got {type(actions).__name__}")
-        a = np.full((1, len(self.possible_agents)), int(Action.GO), np.int64)
+        a = np.zeros((1, len(self.possible_agents)), np.int64)   # Action.GO
         for agent, value in actions.items():
             a[0, self._check_agent(agent)] = _as_action(agent, value)
-        return core.check_actions(a, a.shape)
+        return a
 
     # ---- views ----------------------------------------------------------
-    def _observations(self) -> dict[str, dict[str, np.ndarray]]:
-        obs, mask = core.observe(self.params, self._state)
-        return {agent: {"observation": obs[0, i].copy(), "action_mask": mask[0, i].copy()}
+    def _observations(self, obs: np.ndarray | None = None, mask: np.ndarray | None = None,
+                      ) -> dict[str, dict[str, np.ndarray]]:
+        if obs is None:
+            obs, mask = self._stepper.observe()   # new arrays each call: the rows can be handed out
+        return {agent: {"observation": obs[0, i], "action_mask": mask[0, i]}
                 for i, agent in enumerate(self.possible_agents)}
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        s = self._state
-        return {agent: {"decision": int(s.decision[0, i]), "ticks": self._ticks, "time_s": float(s.t[0])}
+        decision, t, ticks = self._state.decision[0].tolist(), float(self._state.t[0]), self._ticks
+        return {agent: {"decision": decision[i], "ticks": ticks, "time_s": t}
                 for i, agent in enumerate(self.possible_agents)}
 
     def state(self) -> np.ndarray:

@@ -604,11 +604,26 @@ def step_rows_serial(M, S, actions, active, limit, ticks):
         _step_chunk(c, M, S, actions, active, limit, ticks, W)
 
 
+@njit(cache=True)
+def step_observe_rows(M, S, actions, active, limit, ticks, tick_only, duration, obs, mask, cols):
+    """:func:`step_rows_serial` (or, with ``tick_only``, one tick of the active tunnels), then
+    :func:`observe_rows`: one call (one conversion of the state's arrays) per env step."""
+    W = _scratch(S[F_MODE].shape[1])
+    for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
+        if tick_only:
+            _tick_chunk(c, M, S, actions, active, W)
+        else:
+            _step_chunk(c, M, S, actions, active, limit, ticks, W)
+    observe_rows(S, duration, obs, mask, cols)
+
+
 @kjit
-def observe_rows(S, duration, obs, mask, o_mode, o_decision, o_contact, o_wall, o_carrying, o_odo,
-                 o_meas, o_measured, o_outcome, o_trips, o_successes, o_rests, o_time):
+def observe_rows(S, duration, obs, mask, cols):
     """Fill ``obs`` (B, N, OBS_DIM) float32 (zeroed by the caller) and ``mask`` (B, N, 2) int8;
-    ``o_*`` are the start columns of the observation fields."""
+    ``cols`` (13,) int64 are the start columns of the observation fields (OBS_COLUMN_FIELDS)."""
+    (o_mode, o_decision, o_contact, o_wall, o_carrying, o_odo, o_meas, o_measured, o_outcome, o_trips,
+     o_successes, o_rests, o_time) = (cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6],
+                                       cols[7], cols[8], cols[9], cols[10], cols[11], cols[12])
     B, N = S[F_MODE].shape
     for b in range(B):
         frac = min(S[F_T][b] / duration, 1.0)

@@ -125,6 +125,7 @@ class TunnelVecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self._state = core.init_state(self.params, self.num_tunnels, self._stream_seed, self._trials())
+        self._stepper = core.Stepper(self.params, self._state)
         self._actions = None
         self._refresh_views()
         self.reset_infos = [{} for _ in range(self.num_envs)]
@@ -152,10 +153,11 @@ class TunnelVecEnv(VecEnv):
         s, B, N = self._state, self.num_tunnels, self.n_robots
         actions, self._actions = self._actions, None
         before = s.deposited.copy()
-        core.step_until_decision(self.params, s, actions)
+        _, obs, mask = self._stepper.step(actions)   # core.step_until_decision, then core.observe
         rewards = step_rewards(s.deposited - before, self.reward_mode).reshape(B * N).astype(np.float32)
 
-        self._refresh_views()
+        self._obs = obs.reshape(self.num_envs, OBS_DIM)
+        self._mask = mask.reshape(self.num_envs, N_ACTIONS).astype(bool)
         done_tunnels = core.truncated(self.params, s)
         dones = np.repeat(done_tunnels, N)
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
