@@ -133,7 +133,7 @@ def _scratch(n):
 # ---------------------------------------------------------------------------
 # one tick of one tunnel
 # ---------------------------------------------------------------------------
-@kjit
+@kjit_inline
 def tick_row(b, M, S, act, W):
     """Advance tunnel ``b`` by one tick; ``act`` (N,) int64 actions are read where a decision is pending."""
     P = M[0]
@@ -571,6 +571,21 @@ def tick_rows(M, S, actions, active):
 
 
 @kjit
+def _advance(b, M, S, act, limit, W, stop_at_end):
+    """Tick tunnel b (the first tick applies ``act`` (N,)) until one of its robots must decide, its
+    tick count reaches ``limit`` or, with ``stop_at_end``, its trial ends; returns the ticks done.
+
+    The one place where the tick is inlined into a loop: the event-driven stepping and the
+    whole-trial loop both call it (once per decision, not once per tick)."""
+    n = 0
+    while True:
+        tick_row(b, M, S, act, W)
+        n += 1
+        if _pending(b, S) or S[F_TICK][b] >= limit or (stop_at_end and _over(b, M, S)):
+            return n
+
+
+@kjit
 def _step_chunk(c, M, S, actions, active, limit, ticks, W):
     """Event-driven stepping of the tunnels of chunk c: each one that is active, whose trial is not
     over and whose tick count is below ``limit[b]`` ticks (the first tick applies ``actions[b]``)
@@ -579,13 +594,8 @@ def _step_chunk(c, M, S, actions, active, limit, ticks, W):
     B = S[F_MODE].shape[0]
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         ticks[b] = 0
-        if not active[b] or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
-            continue
-        while True:
-            tick_row(b, M, S, actions[b], W)
-            ticks[b] += 1
-            if _pending(b, S) or _over(b, M, S) or S[F_TICK][b] >= limit[b]:
-                break
+        if active[b] and not _over(b, M, S) and S[F_TICK][b] < limit[b]:
+            ticks[b] = _advance(b, M, S, actions[b], limit[b], W, True)
 
 
 @njit(cache=True, parallel=True)
@@ -746,7 +756,9 @@ def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, len
     rec = 0
     hour = 0
     n_log = 0
-    for k in range(n_ticks + 1):
+    t0 = S[F_TICK][b]
+    while True:
+        k = S[F_TICK][b] - t0   # ticks done in this call
         if rec < record_ticks.size and k == record_ticks[rec]:
             mass[b, rec] = S[F_MASS][b]
             length[b, rec] = S[F_LENGTH][b]
@@ -760,7 +772,7 @@ def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, len
             for i in range(N):
                 trips_at_edges[hour, b, i] = S[F_TRIPS][b, i]
             hour += 1
-        if k == n_ticks:
+        if k >= n_ticks:
             break
         if _pending(b, S):
             decide_row(b, kind, A, Q, S, actions)
@@ -775,6 +787,11 @@ def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, len
                         log_time[at] = S[F_T][b]
                         log_robot[at] = i
                     n_log += 1
-        tick_row(b, M, S, actions, W)
+        stop = n_ticks   # the next record or hour tick, or the end
+        if rec < record_ticks.size:
+            stop = min(stop, record_ticks[rec])
+        if hour < hour_ticks.size:
+            stop = min(stop, hour_ticks[hour])
+        _advance(b, M, S, actions, t0 + stop, W, False)
     counts[b] = n_log
 
