@@ -5,7 +5,11 @@ Contract
 * This module imports neither gymnasium, pettingzoo nor torch; the rules run in
   :mod:`tunnel_marl.kernel` (numba, compiled on first use and cached on disk), one
   tunnel per loop iteration, tunnels spread over threads (``NUMBA_NUM_THREADS``, or
-  :func:`threads` around a call).
+  :func:`threads` around a call). The cache goes to ``tunnel_marl/__pycache__`` (an
+  editable install), or, where the package directory is not writable, to numba's
+  user-wide cache directory; ``NUMBA_CACHE_DIR`` overrides both. The first use with an
+  empty cache compiles for one to two minutes (``tunnel-marl bench`` reports it); later
+  processes load the cache in about a second.
 * State is a struct of arrays shaped ``(B,)`` or ``(B, N)`` (:class:`TunnelState`); it is
   updated in place.
 * Randomness: every tunnel (row) has its own stream, named by ``state.key`` (B,) uint64,

@@ -558,7 +558,7 @@ def _tick_chunk(c, M, S, actions, active, W):
     B = S[F_MODE].shape[0]
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         if active[b]:
-            tick_row(b, M, S, actions[b], W)
+            _advance(b, M, S, actions[b], S[F_TICK][b] + 1, W, False)   # stops after one tick
 
 
 @njit(cache=True)
