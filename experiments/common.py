@@ -9,9 +9,10 @@ Contract:
   ``reproduce`` command running fig6, fig8, fig9 and fig5) therefore evaluate each
   protocol once. Cached results are shared objects: read them, never modify them.
   :func:`clear_cache` empties the cache.
-* :func:`write_json_atomic`, :func:`write_text_atomic` and :func:`save_figure_atomic`
-  write to a temporary file in the target's directory and move it into place with
-  ``os.replace``, so a reader never sees a half-written file.
+* :func:`write_json_atomic`, :func:`write_text_atomic`, :func:`save_figure_atomic` and
+  :func:`jsonable` are :mod:`tunnel_marl.outputs`' (the project's one writer), re-exported.
+  :func:`run_main` runs a script's ``main`` from its command line into a staging
+  directory that replaces ``--out`` as one step (:class:`tunnel_marl.outputs.replace_dir`).
 * :func:`parse_config` builds the command line of a script from its ``Config``
   dataclass: the common flags (``--out``, ``--seed``, ``--trials``, ``--hours``,
   ``--robots``, ``--param NAME=VALUE``, ``--adaptive NAME=VALUE``, ``--quick``,
@@ -28,9 +29,6 @@ import argparse
 import ast
 import dataclasses
 import inspect
-import json
-import os
-import secrets
 import textwrap
 import typing
 from collections.abc import Sequence
@@ -40,7 +38,14 @@ from typing import Any, TypeVar
 import numpy as np
 
 from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
-from tunnel_marl.experiments.findings import _jsonable
+from tunnel_marl.outputs import (
+    check_out_dir,
+    jsonable,
+    replace_dir,
+    save_figure_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 from tunnel_marl.params import TunnelParams, make_params, parse_overrides
 from tunnel_marl.policies import make_policy
 
@@ -48,7 +53,7 @@ __all__ = [
     "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
     "evaluate_protocols", "clear_cache", "cache_info", "model_params", "adaptive_policy", "jsonable",
     "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
-    "parse_float_overrides", "field_docs", "time_hours", "payload",
+    "parse_float_overrides", "field_docs", "time_hours", "payload", "run_main",
 ]
 
 PROTOCOLS: tuple[str, ...] = ("active", "reversal", "adaptive")
@@ -58,9 +63,6 @@ PROTOCOL_LABELS: dict[str, str] = {"active": "Active", "reversal": "Reversal", "
 PROTOCOL_COLORS: dict[str, str] = {"active": "tab:gray", "reversal": "tab:blue", "adaptive": "tab:red",
                                    "lorenz": "tab:purple", "random": "tab:brown"}
 """One colour per controller, the same in every figure."""
-
-jsonable = _jsonable
-"""Convert numpy arrays/scalars, tuples and non-finite floats (-> None) to JSON-ready types."""
 
 
 # ---------------------------------------------------------------------------
@@ -156,30 +158,18 @@ def model_params(cfg: Any, **fixed: Any) -> TunnelParams:
 
 
 # ---------------------------------------------------------------------------
-# atomic output
+# output (the project's one writer, re-exported for the scripts)
 # ---------------------------------------------------------------------------
-def _tmp_beside(path: Path, suffix: str = ".tmp") -> Path:
-    return path.with_name(f".{path.name}.{secrets.token_hex(4)}{suffix}")
-
-
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` (UTF-8) to a new temporary file in the same directory, flush it to disk,
-    then ``os.replace`` it into place: the file is never seen half-written."""
-    path = Path(path)
-    tmp = _tmp_beside(path)
-    try:
-        with open(tmp, "x", encoding="utf-8", newline="") as fh:   # "x": a new file, default permissions
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
-    """Write ``data`` as indented JSON (numpy types converted, NaN -> null), atomically."""
-    write_text_atomic(path, json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
+def run_main(main: Any, cfg: Any) -> Any:
+    """``main(cfg)`` of a script run from its command line: ``cfg.out`` is checked before any work,
+    ``main`` writes into a staging directory, and that replaces ``cfg.out`` as one step
+    (:class:`tunnel_marl.outputs.replace_dir`; the kind is the script's module name)."""
+    kind = Path(inspect.getfile(main)).stem
+    target = check_out_dir(cfg.out, kind=kind)
+    with replace_dir(target, kind) as tx:
+        result = main(dataclasses.replace(cfg, out=str(tx.path)))
+    print(f"results in {target}")
+    return result
 
 
 def pyplot():
@@ -190,20 +180,6 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def save_figure_atomic(fig: Any, path: str | os.PathLike[str], dpi: int = 120) -> None:
-    """Save a matplotlib figure atomically (format from the suffix of ``path``), then close it."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    tmp = _tmp_beside(path, f".tmp{path.suffix}")
-    try:
-        fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------------------

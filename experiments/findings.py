@@ -19,6 +19,7 @@ import numpy as np
 
 from tunnel_marl.evaluate import EvalResult
 from tunnel_marl.metrics import mean_ci95
+from tunnel_marl.outputs import jsonable
 
 
 @dataclass(frozen=True)
@@ -74,23 +75,7 @@ class Measured:
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.finding.id, "statement": self.finding.statement, "source": self.finding.source,
                 "paper": self.finding.paper, "value": self.value, "holds": bool(self.holds),
-                "numbers": _jsonable(self.numbers), "note": self.note}
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    return x
+                "numbers": jsonable(self.numbers), "note": self.note}
 
 
 def ci(values: np.ndarray) -> tuple[float, float]:

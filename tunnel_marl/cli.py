@@ -9,12 +9,15 @@ Contract
   ``tunnel-marl: error: <message>`` to stderr and returns 2, as argparse does for its
   own errors; an ``OSError`` while writing the output returns 1; Ctrl-C returns 130.
   None of these prints a traceback.
+* ``--out DIR`` of ``simulate``, ``reproduce``, ``benchmark`` and ``train`` is checked
+  by :func:`tunnel_marl.outputs.check_out_dir` before any work starts (a usage error,
+  status 2, when it cannot be written).
 * ``simulate`` runs :func:`tunnel_marl.evaluate.evaluate` and writes, in ``--out DIR``,
-  one CSV time series per trial (``trial_000.csv``, ...) and then ``summary.json``
-  (the config, the parameters actually used, the aggregate and the per-trial
-  records). Every file is written to a temporary file in DIR and moved into place
-  with ``os.replace``; an old ``summary.json`` is removed before the new CSVs are
-  written, so a ``summary.json`` present in DIR always describes the CSVs beside it.
+  one CSV time series per trial (``trial_000.csv``, ...) and ``summary.json`` (the
+  config, the parameters actually used, the aggregate and the per-trial records). They
+  are written into a staging directory that replaces DIR as one step
+  (:class:`tunnel_marl.outputs.replace_dir`): DIR always holds one complete run, and
+  of the previous run's files only those its manifest listed are dropped.
 * ``reproduce`` runs every figure script (:func:`tunnel_marl.reproduce.run_reproduce`)
   into ``--out DIR`` and writes ``report.md`` and ``report.json`` there; it returns 1
   when a script failed (after writing everything it could).
@@ -44,7 +47,6 @@ import io
 import json
 import math
 import os
-import re
 import sys
 import time
 import tokenize
@@ -55,7 +57,7 @@ from . import __version__
 from . import params as params_module
 from . import spaces as spaces_module
 from .evaluate import EvalResult, evaluate
-from .experiments.common import write_text_atomic
+from .outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
 from .params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
 from .policies import POLICY_NAMES, make_policy
 from .spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
@@ -66,7 +68,6 @@ SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours
 """Defaults of ``simulate`` (its own, independent of the model's parameter defaults)."""
 SUMMARY_NAME = "summary.json"
 TRIAL_CSV = "trial_{:03d}.csv"
-_TRIAL_CSV_RE = re.compile(r"^trial_(\d+)\.csv$")
 SECONDS_PER_HOUR = 3600.0
 
 ACTION_MEANINGS: dict[Decision, dict[Action, str]] = {
@@ -299,25 +300,14 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a directory")
+    out = check_out_dir(args.out, kind="simulate")
 
     start = time.perf_counter()
     result = evaluate(policy, params, num_trials=args.trials, seed=args.seed,
                       record_every=args.record_every, progress=not args.no_progress)
     wall = time.perf_counter() - start
 
-    out.mkdir(parents=True, exist_ok=True)
-    summary = out / SUMMARY_NAME
-    if summary.exists():
-        summary.unlink()   # it would describe CSVs about to be replaced
-    csv_names = []
-    for k in range(result.num_trials):
-        name = TRIAL_CSV.format(k)
-        write_text_atomic(out / name, trial_csv(result, k))
-        csv_names.append(name)
-    _remove_stale_csvs(out, result.num_trials)
+    csv_names = [TRIAL_CSV.format(k) for k in range(result.num_trials)]
     payload = {
         "tunnel_marl_version": __version__,
         "command": [PROG, *argv],
@@ -333,9 +323,12 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
         "aggregate": result.summary(),
         "per_trial": result.trial_records(),
     }
-    write_text_atomic(summary, json.dumps(_jsonable(payload), indent=1, allow_nan=False) + "\n")
+    with replace_dir(out, "simulate") as tx:   # the new run replaces the old one as one step
+        for k, name in enumerate(csv_names):
+            write_text_atomic(tx.path / name, trial_csv(result, k))
+        write_json_atomic(tx.path / SUMMARY_NAME, payload)
     print(format_aggregate(result))
-    print(f"wrote {summary} and {len(csv_names)} trial CSV file(s) in {wall:.1f} s")
+    print(f"wrote {Path(args.out) / SUMMARY_NAME} and {len(csv_names)} trial CSV file(s) in {wall:.1f} s")
     return 0
 
 
@@ -355,25 +348,6 @@ def trial_csv(result: EvalResult, k: int) -> str:
         writer.writerow(row)
     return buf.getvalue()
 
-
-
-def _remove_stale_csvs(out: Path, num_trials: int) -> None:
-    """Remove trial CSVs of an earlier, larger run in the same directory."""
-    for p in out.iterdir():
-        m = _TRIAL_CSV_RE.match(p.name)
-        if m and int(m.group(1)) >= num_trials and p.is_file():
-            p.unlink()
-
-
-def _jsonable(value: Any) -> Any:
-    """Recursively replace non-finite floats by None (strict JSON)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
 
 
 AGGREGATE_ROWS: tuple[tuple[str, str, str], ...] = (

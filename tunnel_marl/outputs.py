@@ -1,0 +1,376 @@
+"""How every command writes its results: one atomic file writer and one directory swap.
+
+Contract
+--------
+* Files. :func:`write_text_atomic`, :func:`write_json_atomic`, :func:`save_figure_atomic`
+  and, for any other writer (``model.save``, ``shutil.copyfile``), the context manager
+  :func:`atomic_path` write to a new temporary file ``.<name>.tmp-<pid>-<8 hex><suffix>``
+  in the target's directory, flush it to disk and ``os.replace`` it into place: a reader
+  never sees a half-written file. On an error the temporary file is removed; one a killed
+  process left behind is recognised by that name (:func:`remove_stale_temp_files`).
+* The output directory rule. :func:`check_out_dir` is called before any work starts and
+  raises ``ValueError`` (one line naming the flag) when ``--out`` is empty, is or lies
+  under an existing file, cannot be written, is a mount point, the current directory
+  or one of its parents, or holds the results of another command.
+* One run replaces the previous one as one step. :class:`replace_dir` is a context
+  manager over the directory ``DIR`` that yields a transaction whose ``path`` is a fresh
+  staging directory ``.<DIR name>.tmp-<pid>-<8 hex>`` beside ``DIR``; the run writes
+  all its outputs there. On a normal exit the staging directory receives the manifest
+  :data:`MANIFEST_NAME` (``files``: the entries the run wrote) and a hard link (a copy
+  where links fail) of every entry of the old ``DIR`` that the old manifest did not list
+  and the run did not write (files the user put there); then the two directories are
+  exchanged in one ``renameat2(RENAME_EXCHANGE)`` (two renames where the system lacks
+  it) and the old one is deleted. Only the project's own files, as listed by its
+  previous manifest, are ever dropped. On an exception the staging directory is
+  deleted (or, with ``keep_on_error``, kept for a resuming rerun) and ``DIR`` is not
+  touched. A killed run therefore leaves ``DIR`` complete, old or new.
+* Staging directories are recognised by their name and the manifest inside (``state``
+  ``"staging"`` with the writer's pid and host, ``"interrupted"``, or ``"trash"``);
+  the next :class:`replace_dir` on the same ``DIR`` deletes those whose process is gone,
+  or adopts one with the same ``resume_key`` (its ``resumed`` is then True). Other
+  hidden directories are never touched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import errno
+import json
+import math
+import os
+import re
+import secrets
+import shutil
+import socket
+import stat
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
+           "jsonable", "check_out_dir", "read_manifest",
+            "replace_dir", "final_path", "remove_stale_temp_files"]
+
+MANIFEST_NAME = ".tunnel-marl-manifest.json"
+"""The manifest of a result (or staging) directory: who wrote it and which entries it owns."""
+WRITTEN_BY = "tunnel-marl"
+_TMP_INFIX = ".tmp-"
+_STAGING_RE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)-[0-9a-f]{8}$")
+_TMP_FILE_RE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)-[0-9a-f]{8}(\.[^.]*)?$")
+
+
+# ---------------------------------------------------------------------------
+# single files
+# ---------------------------------------------------------------------------
+def _tmp_name(path: Path) -> Path:
+    """``.<name>.tmp-<pid>-<hex><suffix>`` beside ``path`` (the suffix kept: writers infer the format)."""
+    return path.with_name(f".{path.name}{_TMP_INFIX}{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on a normal exit fsync it and ``os.replace`` it onto
+    ``path``, on an exception remove it. The caller writes the file by any means."""
+    path = Path(path)
+    tmp = _tmp_name(path)
+    try:
+        yield tmp
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically: the file is never seen half-written."""
+    with atomic_path(path) as tmp, open(tmp, "x", encoding="utf-8", newline="") as fh:
+        fh.write(text)
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` with numpy arrays and scalars, tuples and non-finite floats (-> None) made JSON-ready."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
+    """Write ``data`` as indented JSON (numpy types converted, NaN -> null), atomically."""
+    write_text_atomic(path, json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
+
+
+def save_figure_atomic(fig: Any, path: str | os.PathLike[str], dpi: int = 120) -> None:
+    """Save a matplotlib figure atomically (format from the suffix of ``path``), then close it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        plt.close(fig)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
+def remove_stale_temp_files(directory: str | os.PathLike[str]) -> list[str]:
+    """Delete the temporary files of :func:`atomic_path` in ``directory`` whose process is gone;
+    returns their names. Nothing else is touched."""
+    removed = []
+    directory = Path(directory)
+    if not directory.is_dir():
+        return removed
+    for p in directory.iterdir():
+        m = _TMP_FILE_RE.match(p.name)
+        if m and p.is_file() and not p.is_symlink() and not _pid_alive(int(m.group("pid"))):
+            p.unlink(missing_ok=True)
+            removed.append(p.name)
+    return removed
+
+
+# ---------------------------------------------------------------------------
+# manifests and the --out check
+# ---------------------------------------------------------------------------
+def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The manifest of ``directory`` if it has one written by tunnel-marl, else None."""
+    try:
+        data = json.loads((Path(directory) / MANIFEST_NAME).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and data.get("written_by") == WRITTEN_BY else None
+
+
+def _nearest_existing(path: Path) -> Path:
+    while not (path.exists() or path.is_symlink()) and path != path.parent:
+        path = path.parent
+    return path
+
+
+def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out") -> Path:
+    """The absolute, symlink-resolved output directory ``out`` of a ``kind`` run, checked up front.
+
+    ``ValueError`` (``"<flag> <out>: <reason>"``) when ``out`` is empty, an existing file,
+    under a file, not writable (its nearest existing ancestor must accept a new entry),
+    a mount point, the current directory or one of its parents (the run replaces the
+    directory as a whole), or a directory whose manifest says another kind of run wrote it.
+    Nothing is created.
+    """
+    text = os.fspath(out)
+    if not text.strip():
+        raise ValueError(f"{flag} must name a directory, got an empty string")
+    path = Path(os.path.realpath(text))
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {text}: exists and is not a directory")
+    base = _nearest_existing(path.parent)
+    if not base.is_dir():
+        raise ValueError(f"{flag} {text}: {base} is a file, not a directory")
+    if path.is_dir() and os.path.ismount(path):
+        raise ValueError(f"{flag} {text}: is a mount point; give a directory inside it")
+    cwd = Path.cwd().resolve()
+    if path == cwd or path in cwd.parents:
+        raise ValueError(f"{flag} {text}: is the current directory or one of its parents; give a "
+                         "subdirectory (a run replaces its output directory as a whole)")
+    try:
+        Path(tempfile.mkdtemp(prefix=".tunnel-marl-probe-", dir=base)).rmdir()
+    except OSError as exc:
+        raise ValueError(f"{flag} {text}: cannot write in {base} ({exc.strerror or exc})") from None
+    manifest = read_manifest(path)
+    if manifest is not None and manifest.get("kind") != kind:
+        raise ValueError(f"{flag} {text}: holds the results of `tunnel-marl {manifest.get('kind')}`; "
+                         f"give another directory for {kind}")
+    return path
+
+
+def final_path(path: str | os.PathLike[str]) -> Path:
+    """``path`` with every staging directory component replaced by the directory it will become
+    (for messages and recorded configs written while a run is staged)."""
+    parts = [m.group("name") if (m := _STAGING_RE.match(part)) else part for part in Path(path).parts]
+    return Path(*parts) if parts else Path(path)
+
+
+# ---------------------------------------------------------------------------
+# directory swap
+# ---------------------------------------------------------------------------
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the directories ``a`` and ``b`` in one step; False when the system cannot."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _link_tree(src: Path, dst: Path) -> None:
+    """``dst`` = ``src`` by hard links (symlinks recreated, directories recursed; a copy where a
+    link fails): the user's entry survives the swap without being moved."""
+    st = src.lstat()
+    if stat.S_ISDIR(st.st_mode):
+        dst.mkdir()
+        for child in src.iterdir():
+            _link_tree(child, dst / child.name)
+        shutil.copystat(src, dst)
+    elif stat.S_ISLNK(st.st_mode):
+        os.symlink(os.readlink(src), dst)
+    else:
+        try:
+            os.link(src, dst, follow_symlinks=False)
+        except OSError:
+            shutil.copy2(src, dst, follow_symlinks=False)
+
+
+def _remove_marked(directory: Path) -> None:
+    """Delete a staging (or swapped-out) directory, its manifest last, so that the remains of an
+    interrupted deletion are still recognised."""
+    if read_manifest(directory) is None:
+        _write_manifest(directory, {"state": "trash"})
+    for child in directory.iterdir():
+        if child.name == MANIFEST_NAME:
+            continue
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+    (directory / MANIFEST_NAME).unlink(missing_ok=True)
+    directory.rmdir()
+
+
+def _write_manifest(directory: Path, fields: dict[str, Any]) -> None:
+    from tunnel_marl import __version__
+
+    write_text_atomic(directory / MANIFEST_NAME, json.dumps(
+        {"written_by": WRITTEN_BY, "tunnel_marl_version": __version__, **fields}, indent=1) + "\n")
+
+
+class replace_dir(contextlib.AbstractContextManager):  # noqa: N801 (used like a function)
+    """A run's outputs written beside ``target`` and swapped into place as one step (module docstring).
+
+    ``with replace_dir(out, "simulate") as tx:`` write into ``tx.path``. ``resume_key``
+    lets a rerun adopt the staging directory an interrupted run with the same key left
+    (``keep_on_error`` keeps it on an exception for that purpose).
+    """
+
+    def __init__(self, target: str | os.PathLike[str], kind: str, resume_key: str | None = None,
+                 keep_on_error: bool = False) -> None:
+        self.target = Path(os.path.realpath(os.fspath(target)))
+        self.kind = kind
+        self.resume_key = resume_key
+        self.keep_on_error = keep_on_error
+        self.resumed = False
+        self.path = self.target.with_name(
+            f".{self.target.name}{_TMP_INFIX}{os.getpid()}-{secrets.token_hex(4)}")
+
+    def _marker(self, state: str) -> dict[str, Any]:
+        return {"state": state, "kind": self.kind, "target": str(self.target), "pid": os.getpid(),
+                "host": socket.gethostname(), "resume_key": self.resume_key}
+
+    def __enter__(self) -> replace_dir:
+        parent = self.target.parent
+        parent.mkdir(parents=True, exist_ok=True)
+        self._recover_fallback_swap()
+        for sibling in sorted(parent.glob(f".{glob_escape(self.target.name)}{_TMP_INFIX}*")):
+            self._clean_or_adopt(sibling)
+        if not self.resumed:
+            self.path.mkdir()
+        _write_manifest(self.path, self._marker("staging"))
+        return self
+
+    def _clean_or_adopt(self, sibling: Path) -> None:
+        m = _STAGING_RE.match(sibling.name)
+        if m is None or m.group("name") != self.target.name or not sibling.is_dir() or sibling.is_symlink():
+            return
+        manifest = read_manifest(sibling)
+        if manifest is None:   # not ours, or an interrupted deletion's empty remains
+            with contextlib.suppress(OSError):
+                sibling.rmdir()
+            return
+        state = manifest.get("state")
+        live = (state == "staging" and manifest.get("host") == socket.gethostname()
+                and _pid_alive(int(manifest.get("pid", 0))))
+        if live or (state == "staging" and manifest.get("host") != socket.gethostname()):
+            return   # another run is writing there
+        if (not self.resumed and self.resume_key is not None and state in ("staging", "interrupted")
+                and manifest.get("resume_key") == self.resume_key):
+            os.rename(sibling, self.path)
+            self.resumed = True
+            return
+        _remove_marked(sibling)
+
+    def _recover_fallback_swap(self) -> None:
+        """After a two-rename swap killed between its renames, put the old directory back."""
+        if self.target.exists():
+            return
+        for old in self.target.parent.glob(f".{glob_escape(self.target.name)}.old-*"):
+            manifest = read_manifest(old)
+            if manifest is not None and manifest.get("state") == "complete":
+                os.rename(old, self.target)
+                return
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        elif self.keep_on_error and self.path.is_dir():
+            _write_manifest(self.path, self._marker("interrupted"))
+        elif self.path.is_dir():
+            _remove_marked(self.path)
+        return None
+
+    def commit(self) -> None:
+        """Write the manifest, carry the user's entries over and swap the staging directory into place."""
+        owned = sorted(p.name for p in self.path.iterdir() if p.name != MANIFEST_NAME)
+        old = read_manifest(self.target) if self.target.is_dir() else None
+        listed = set(old.get("files", [])) if old else set()
+        carried = []
+        if self.target.is_dir():
+            for entry in sorted(self.target.iterdir()):
+                if entry.name == MANIFEST_NAME or entry.name in listed or entry.name in owned:
+                    continue
+                _link_tree(entry, self.path / entry.name)
+                carried.append(entry.name)
+        _write_manifest(self.path, {"state": "complete", "kind": self.kind, "files": owned,
+                                    "kept_from_before": carried})
+        if not self.target.exists():
+            os.rename(self.path, self.target)
+            return
+        if not _exchange(self.path, self.target):
+            old_dir = self.target.with_name(f".{self.target.name}.old-{os.getpid()}-{secrets.token_hex(4)}")
+            os.rename(self.target, old_dir)
+            os.rename(self.path, self.target)
+            os.rename(old_dir, self.path)
+        _remove_marked(self.path)   # now the previous directory
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob metacharacters escaped."""
+    return re.sub(r"([*?\[])", r"[\1]", name)
