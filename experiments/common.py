@@ -40,6 +40,8 @@ import numpy as np
 from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
 from tunnel_marl.outputs import (
     check_out_dir,
+    config_dict,
+    final_path,
     jsonable,
     replace_dir,
     save_figure_atomic,
@@ -53,7 +55,7 @@ __all__ = [
     "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
     "evaluate_protocols", "clear_cache", "cache_info", "model_params", "adaptive_policy", "jsonable",
     "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
-    "parse_float_overrides", "field_docs", "time_hours", "payload", "run_main",
+    "parse_float_overrides", "field_docs", "time_hours", "payload", "run_main", "config_dict", "final_path",
 ]
 
 PROTOCOLS: tuple[str, ...] = ("active", "reversal", "adaptive")
@@ -327,7 +329,7 @@ def payload(script: str, figure: str, cfg: Any, params: TunnelParams, results: d
         "figure": figure,
         "script": script,
         "tunnel_marl_version": __version__,
-        "config": dataclasses.asdict(cfg),
+        "config": config_dict(cfg),
         "seed": int(cfg.seed),
         "trials": int(cfg.trials),
         "hours": float(cfg.hours),

@@ -245,8 +245,9 @@ def main(cfg: Config) -> dict[str, Any]:
     data["wall_time_s"] = time.perf_counter() - start
     common.write_json_atomic(out / DATA, data)
     print(f"finding 7 ({'holds' if f7.holds else 'does not hold'}): {f7.value}")
-    print(f"wrote {out / FIGURE} and {out / DATA} in {data['wall_time_s']:.1f} s")
+    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
+          f"in {data['wall_time_s']:.1f} s")
     return data
 
 if __name__ == "__main__":
-    main(common.parse_config(Config, __doc__))
+    common.run_main(main, common.parse_config(Config, __doc__))

@@ -225,8 +225,9 @@ def main(cfg: Config) -> dict[str, Any]:
         sm = panel["summary"]
         print(f"{name}: mean robots in tunnel {sm['mean_robots_in_tunnel']:.2f}, "
               f"2+ in tunnel {sm['fraction_time_2plus_in_tunnel']:.1%} of the time")
-    print(f"wrote {out / FIGURE} and {out / DATA} in {data['wall_time_s']:.1f} s")
+    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
+          f"in {data['wall_time_s']:.1f} s")
     return data
 
 if __name__ == "__main__":
-    main(common.parse_config(Config, __doc__))
+    common.run_main(main, common.parse_config(Config, __doc__))

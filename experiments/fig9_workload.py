@@ -120,9 +120,10 @@ def main(cfg: Config) -> dict[str, Any]:
     common.write_json_atomic(out / DATA, data)
     for m in measured:
         print(f"finding {m.finding.id} ({'holds' if m.holds else 'does not hold'}): {m.value}")
-    print(f"wrote {out / FIGURE} and {out / DATA} in {time.perf_counter() - start:.1f} s")
+    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
+          f"in {time.perf_counter() - start:.1f} s")
     return data
 
 
 if __name__ == "__main__":
-    main(common.parse_config(Config, __doc__))
+    common.run_main(main, common.parse_config(Config, __doc__))

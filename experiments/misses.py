@@ -24,7 +24,7 @@ explanations) and ``misses.md`` (the table and the explanations).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -281,7 +281,8 @@ def main(cfg: Config) -> dict[str, Any]:
     text = render(cfg, rows, why)
     common.write_text_atomic(out / TABLE, text)
     plot(cfg, rows, out / FIGURE)
-    data = common.jsonable({"figure": FIGURE, "script": "misses", "config": asdict(cfg), "seed": cfg.seed,
+    data = common.jsonable({"figure": FIGURE, "script": "misses", "config": common.config_dict(cfg),
+                            "seed": cfg.seed,
                             "rows": rows, "explanations": why, "table": text, "findings": [],
                             "wall_time_s": time.perf_counter() - started})
     common.write_json_atomic(out / DATA, data)
@@ -290,4 +291,4 @@ def main(cfg: Config) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(common.parse_config(Config, __doc__))
+    common.run_main(main, common.parse_config(Config, __doc__))

@@ -14,7 +14,7 @@ and ``sensitivity.png``.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -117,7 +117,7 @@ def measure(job: tuple[Config, tuple[str, dict[str, Any], dict[str, float]]]) ->
 
 
 def _asdict(cfg: Config) -> dict[str, Any]:
-    return asdict(cfg)
+    return common.config_dict(cfg)
 
 
 def render(cfg: Config, rows: list[dict[str, Any]]) -> str:
@@ -152,4 +152,4 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(common.parse_config(Config, __doc__))
+    common.run_main(main, common.parse_config(Config, __doc__))

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import errno
 import json
 import math
@@ -53,7 +54,7 @@ import numpy as np
 
 __all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
            "jsonable", "check_out_dir", "read_manifest",
-            "replace_dir", "final_path", "remove_stale_temp_files"]
+            "replace_dir", "final_path", "config_dict", "remove_stale_temp_files"]
 
 MANIFEST_NAME = ".tunnel-marl-manifest.json"
 """The manifest of a result (or staging) directory: who wrote it and which entries it owns."""
@@ -201,6 +202,15 @@ def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out") -
         raise ValueError(f"{flag} {text}: holds the results of `tunnel-marl {manifest.get('kind')}`; "
                          f"give another directory for {kind}")
     return path
+
+
+def config_dict(cfg: Any) -> dict[str, Any]:
+    """``dataclasses.asdict(cfg)`` with ``out`` naming the final directory, not a staging one
+    (:func:`final_path`): the config a run records beside its outputs."""
+    d = dataclasses.asdict(cfg)
+    if "out" in d:
+        d["out"] = str(final_path(d["out"]))
+    return d
 
 
 def final_path(path: str | os.PathLike[str]) -> Path:

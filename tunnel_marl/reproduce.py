@@ -10,7 +10,7 @@ share the protocol evaluations through ``common.evaluate_protocols``' cache; the
 sensitivity study and ``misses`` measure their variants in child processes), and writes
 into ``out`` (flat):
 
-* each script's own ``figN.png`` and ``figN.json``;
+* each script's own ``figN.png`` and ``figN.json`` (and any other file it writes);
 * ``report.json``: the command, the mode, the seed, each script's config, figure,
   wall time and error (if any), and one row per finding of
   :data:`tunnel_marl.experiments.findings.FINDINGS` in id order, copied from the
@@ -22,29 +22,59 @@ into ``out`` (flat):
   errors. Nothing in it is typed by hand: change a script's finding and the table
   changes.
 
+* ``completed.json`` (:data:`COMPLETED_JSON`): one record per script that completed,
+  with its settings' :func:`fingerprint` (module, version, config without ``out``) and
+  the ``files`` it wrote.
+
 A script that raises does not stop the others: its error (with the end of the
 traceback) goes in both reports and ``report["ok"]`` is False, which the
 ``tunnel-marl reproduce`` command turns into a non-zero exit code after writing
-everything it could. Both reports are written atomically.
+everything it could.
+
+Every file goes into a staging directory beside ``out`` that replaces ``out`` as one
+step at the end (:class:`tunnel_marl.outputs.replace_dir`), so ``out`` always holds one
+complete run: the report never describes figures of other settings. An interrupted run
+(Ctrl-C, a kill) leaves ``out`` as it was and its staging directory, which a rerun with
+the same quick/seed settings adopts. A script whose record, in that staging directory or
+in ``out``'s ``completed.json``, has the fingerprint of the current settings is not run
+again (its files are reused and one line says so).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib
+import json
+import os
+import shutil
+import sys
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from . import __version__
+from .outputs import (
+    check_out_dir,
+    config_dict,
+    final_path,
+    jsonable,
+    replace_dir,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 __all__ = ["SCRIPTS", "Script", "run_reproduce", "render_markdown", "findings_table", "md_cell",
            "REPORT_MD", "REPORT_JSON"]
 
 REPORT_MD = "report.md"
 REPORT_JSON = "report.json"
+COMPLETED_JSON = "completed.json"
+"""Completion records: ``{"scripts": {module: record}}``, each record with its settings'
+``fingerprint`` and the ``files`` the script wrote."""
 TITLE = "Reproduction of Aina et al. 2022, \"Learning to Avoid Clogging\", in the tunnel-marl simulator"
 
 
@@ -122,24 +152,50 @@ def _check_findings(data: Any) -> list[dict[str, Any]]:
     return rows
 
 
-def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: bool) -> dict[str, Any]:
-    """Run one script; a record of what it did (never raises for the script's own errors)."""
+def fingerprint(script: str, cfg: Any) -> str:
+    """16 hex digits identifying what a script computes: its module, the package version and its
+    config without ``out`` and ``progress`` (seed, trials, hours, params, quick budgets ...)."""
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "progress")}
+    blob = json.dumps({"script": script, "version": __version__, "config": jsonable(settings)},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _entries(directory: Path) -> dict[str, tuple[int, int]]:
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in directory.iterdir() if p.is_file()}
+
+
+def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: bool,
+                done: dict[str, dict[str, Any]], previous: Path,
+                note: Callable[[str], None]) -> dict[str, Any]:
+    """Run one script into the staging directory ``out`` unless its record in ``done`` (this
+    staging directory) or in ``previous``'s completion records has the same fingerprint; a record
+    of what it did (never raises for the script's own errors)."""
     record: dict[str, Any] = {"script": script.module, "label": script.label, "caption": script.caption,
                               "figure": None, "json": None, "config": None, "ok": False, "error": None,
-                              "finding_ids": [], "wall_time_s": None}
+                              "finding_ids": [], "wall_time_s": None, "fingerprint": None, "files": []}
     start = time.perf_counter()
     try:
         module = importlib.import_module(f"tunnel_marl.experiments.{script.module}")
         cfg = _config(module, out, quick, seed, progress)
-        record["config"] = dataclasses.asdict(cfg)
+        record.update(config=config_dict(cfg), fingerprint=fingerprint(script.module, cfg))
+        if _reuse(record["fingerprint"], done.get(script.module), out, out):
+            note(f"{script.module}: already complete for these settings (resumed), skipped")
+            return done[script.module]
+        old = read_completed(previous).get(script.module)
+        if _reuse(record["fingerprint"], old, previous, out):
+            note(f"{script.module}: already complete for these settings in {final_path(out)}, skipped")
+            return old
+        before = _entries(out)
         data = module.main(cfg)
         rows = _check_findings(data)
         figure = str(data["figure"])
         json_name = Path(figure).with_suffix(".json").name
         for name in (figure, json_name):
             if not (out / name).is_file():
-                raise FileNotFoundError(f"{script.module} did not write {name} in {out}")
-        record.update(figure=figure, json=json_name, ok=True, findings=rows,
+                raise FileNotFoundError(f"{script.module} did not write {name} in {final_path(out)}")
+        files = sorted(n for n, key in _entries(out).items() if before.get(n) != key)
+        record.update(figure=figure, json=json_name, ok=True, findings=rows, files=files,
                       finding_ids=[int(r["id"]) for r in rows], table=data.get("table"),
                       explanations=data.get("explanations"))
     except Exception as exc:   # a failing script is reported, the others still run
@@ -148,6 +204,32 @@ def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: boo
         record["traceback"] = tail
     record["wall_time_s"] = time.perf_counter() - start
     return record
+
+
+def _reuse(fp: str, record: dict[str, Any] | None, source: Path, out: Path) -> bool:
+    """Whether ``record`` is a complete run with fingerprint ``fp`` whose files are all in ``source``;
+    when ``source`` is not ``out``, its files are hard-linked (or copied) into ``out``."""
+    if not record or not record.get("ok") or record.get("fingerprint") != fp or not record.get("files"):
+        return False
+    if not all((source / name).is_file() for name in record["files"]):
+        return False
+    if source != out:
+        for name in record["files"]:
+            (out / name).unlink(missing_ok=True)
+            try:
+                os.link(source / name, out / name)
+            except OSError:
+                shutil.copy2(source / name, out / name)
+    return True
+
+
+def read_completed(directory: Path) -> dict[str, dict[str, Any]]:
+    """``{script: record}`` of the scripts complete in ``directory`` (its :data:`COMPLETED_JSON`)."""
+    try:
+        data = json.loads((Path(directory) / COMPLETED_JSON).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data.get("scripts", {}) if isinstance(data, dict) else {}
 
 
 def _finding_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -180,38 +262,71 @@ def _finding_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def run_reproduce(out: str, quick: bool = False, seed: int = 0, progress: bool = True,
-                  command: list[str] | None = None) -> dict[str, Any]:
+                  command: list[str] | None = None,
+                  note: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run every script of :data:`SCRIPTS` into ``out`` and write report.md and report.json.
 
     Returns the content of report.json; ``report["ok"]`` is False when a script failed.
     ``command`` is the command line recorded in the report (by default the equivalent
-    ``tunnel-marl reproduce`` call).
+    ``tunnel-marl reproduce`` call). Scripts already complete for the same settings, in
+    ``out`` or in the staging directory an interrupted run left, are skipped, each with one
+    line to ``note`` (default: stderr).
     """
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out {out_dir} exists and is not a directory")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    target = check_out_dir(out, kind="reproduce")
     if command is None:
         command = ["tunnel-marl", "reproduce", "--out", str(out), *(["--quick"] if quick else []),
                    "--seed", str(seed)]
 
     from tqdm.auto import tqdm
 
+    if note is None:
+        def note(message: str) -> None:
+            tqdm.write(message, file=sys.stderr)
+
     start = time.perf_counter()
-    records = []
-    bar = tqdm(SCRIPTS, desc="reproduce", unit="script", disable=not progress)
-    try:
-        for script in bar:
-            bar.set_postfix_str(script.module)
-            records.append(_run_script(script, out_dir, quick, seed, progress))
-    finally:
-        bar.close()
+    records: list[dict[str, Any]] = []
+    run_key = fingerprint("reproduce", _RunSettings(quick=bool(quick), seed=int(seed)))
+    with replace_dir(target, "reproduce", resume_key=run_key, keep_on_error=True) as tx:
+        stage = tx.path
+        done = read_completed(stage)
+        bar = tqdm(SCRIPTS, desc="reproduce", unit="script", disable=not progress)
+        try:
+            for script in bar:
+                bar.set_postfix_str(script.module)
+                record = _run_script(script, stage, quick, seed, progress, done, target, note)
+                records.append(record)
+                if record["ok"]:
+                    done[script.module] = record
+                    write_json_atomic(stage / COMPLETED_JSON, {"scripts": done})
+        finally:
+            bar.close()
+        stale = set(done) - {r["script"] for r in records if r["ok"]}
+        if stale:   # records of other settings (or scripts no longer run) must not survive
+            write_json_atomic(stage / COMPLETED_JSON, {"scripts": {k: v for k, v in done.items()
+                                                                  if k not in stale}})
+        report = _report(records, command, quick, seed, time.perf_counter() - start)
+        write_json_atomic(stage / REPORT_JSON, report)
+        write_text_atomic(stage / REPORT_MD, render_markdown(report))
+    return report
+
+
+@dataclass(frozen=True)
+class _RunSettings:
+    """What a whole reproduce run depends on (its resume key)."""
+
+    quick: bool
+    seed: int
+
+
+def _report(records: list[dict[str, Any]], command: list[str], quick: bool, seed: int,
+            wall: float) -> dict[str, Any]:
+    """The content of report.json from the scripts' records (all of this run's settings)."""
     rows = _finding_rows(records)
     errors = [{"script": r["script"], "error": r["error"], "traceback": r.get("traceback", [])}
               for r in records if not r["ok"]]
-    report = {
+    return {
         "title": TITLE,
         "tunnel_marl_version": __version__,
         "command": list(command),
@@ -222,13 +337,8 @@ def run_reproduce(out: str, quick: bool = False, seed: int = 0, progress: bool =
         "findings": rows,
         "errors": errors,
         "ok": not errors,
-        "wall_time_s": time.perf_counter() - start,
+        "wall_time_s": wall,
     }
-    from tunnel_marl.experiments import common
-
-    common.write_json_atomic(out_dir / REPORT_JSON, report)
-    common.write_text_atomic(out_dir / REPORT_MD, render_markdown(report))
-    return report
 
 
 # ---------------------------------------------------------------------------
