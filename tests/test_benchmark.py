@@ -13,6 +13,7 @@ from tunnel_marl import benchmark as bm
 from tunnel_marl import cli
 from tunnel_marl.evaluate import DECISION_LOG_FIELDS, evaluate
 from tunnel_marl.metrics import mean_ci95
+from tunnel_marl.outputs import MANIFEST_NAME
 from tunnel_marl.params import make_params
 from tunnel_marl.spaces import Action, Decision
 
@@ -188,17 +189,23 @@ def test_files_written_atomically(run, tmp_path, monkeypatch):
     for name in (bm.MASS_PNG, bm.BEHAVIOUR_PNG):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (out / name).stat().st_size > 5000
     assert sorted(p.name for p in out.iterdir()) == sorted([bm.JSON_NAME, bm.MD_NAME, bm.MASS_PNG,
-                                                            bm.BEHAVIOUR_PNG])
-    # interrupted while writing: no benchmark.json (the old one is gone), no temporary files
-    (tmp_path / bm.JSON_NAME).write_text("{}")
+                                                            bm.BEHAVIOUR_PNG, MANIFEST_NAME])
+    # interrupted while writing: the previous outputs stay whole, no temporary files
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / bm.JSON_NAME).write_text("{}")
+    (old / "notes.txt").write_text("mine")
 
     def boom(*args, **kwargs):
         raise KeyboardInterrupt
 
+    monkeypatch.setattr(bm, "run_benchmark", lambda *a, **k: dict(payload))
     monkeypatch.setattr(bm, "plot_behaviour", boom)
     with pytest.raises(KeyboardInterrupt):
-        bm.write_outputs(tmp_path, payload)
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([bm.MD_NAME, bm.MASS_PNG])
+        bm.benchmark(old, TINY, shipped=False, progress=False, note=lambda m: None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old"]
+    assert sorted(p.name for p in old.iterdir()) == [bm.JSON_NAME, "notes.txt"]
+    assert (old / bm.JSON_NAME).read_text() == "{}"
 
 
 # ---------------------------------------------------------------------------

@@ -171,7 +171,7 @@ def test_rerun_with_fewer_trials_removes_stale_csvs(tmp_path):
                                                                                   "trial_001.csv"]
 
 
-def test_interrupted_summary_write_leaves_no_summary(tmp_path, monkeypatch, capsys):
+def test_interrupted_summary_write_keeps_the_previous_run(tmp_path, monkeypatch, capsys):
     real_replace = os.replace
 
     def replace(src, dst):
@@ -179,14 +179,16 @@ def test_interrupted_summary_write_leaves_no_summary(tmp_path, monkeypatch, caps
             raise KeyboardInterrupt
         return real_replace(src, dst)
 
-    code, _ = simulate(tmp_path)   # a complete earlier run
-    assert code == 0 and (tmp_path / "summary.json").exists()
-    monkeypatch.setattr(cli.os, "replace", replace)
-    assert cli.main(["simulate", *SMALL, "--out", str(tmp_path)]) == 130
+    out = tmp_path / "run"
+    code, _ = simulate(out)   # a complete earlier run
+    assert code == 0 and (out / "summary.json").exists()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    monkeypatch.setattr(os, "replace", replace)
+    assert cli.main(["simulate", *SMALL, "--seed", "4", "--out", str(out)]) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "Traceback" not in err
-    assert not (tmp_path / "summary.json").exists()    # the old one described the old CSVs
-    assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before   # the old run, whole
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]             # no staging directory left
 
 
 def test_interrupt_during_simulation_keeps_previous_outputs(tmp_path, monkeypatch, capsys):

@@ -271,3 +271,91 @@ def test_failing_script_is_reported_and_exits_nonzero(tmp_path, monkeypatch, cap
     assert rows[7][4] != "not measured" and rows[7][5] in ("✓", "✗")
     assert "## Errors" in md and "boom in fig6" in md
     assert (out / "fig3a.png").is_file() and (out / "fig9.json").is_file()   # the others still ran
+
+
+# ---------------------------------------------------------------------------
+# resuming, and never mixing runs
+# ---------------------------------------------------------------------------
+class FakeFigure:
+    """A figure script's ``main`` that writes a tiny figure and JSON naming its seed, and counts calls."""
+
+    def __init__(self, name: str, fail: type[BaseException] | None = None) -> None:
+        self.name, self.fail, self.calls = name, fail, 0
+
+    def __call__(self, cfg):
+        self.calls += 1
+        if self.fail is not None:
+            raise self.fail(f"{self.name} stopped")
+        out = Path(cfg.out)
+        (out / f"{self.name}.png").write_bytes(PNG_MAGIC + f"seed {cfg.seed}".encode())
+        (out / f"{self.name}.json").write_text(json.dumps({"seed": cfg.seed, "findings": []}))
+        return {"figure": f"{self.name}.png", "findings": []}
+
+
+@pytest.fixture()
+def two_figures(monkeypatch):
+    """reproduce limited to fig3a and fig7, each replaced by a FakeFigure; returns a setter."""
+    scripts = tuple(s for s in reproduce.SCRIPTS if s.module in ("fig3a_reversal_sweep", "fig7_space_time"))
+    monkeypatch.setattr(reproduce, "SCRIPTS", scripts)
+
+    def use(fig3a_fail=None, fig7_fail=None) -> tuple[FakeFigure, FakeFigure]:
+        a, b = FakeFigure("fig3a", fig3a_fail), FakeFigure("fig7", fig7_fail)
+        monkeypatch.setattr(fig3a, "main", a)
+        monkeypatch.setattr(fig7, "main", b)
+        return a, b
+
+    return use
+
+
+def files(out: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+
+def test_rerun_after_an_interrupt_skips_the_figures_already_complete(tmp_path, two_figures, capsys):
+    out = tmp_path / "report"
+    first, second = two_figures(fig7_fail=KeyboardInterrupt)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.run_reproduce(str(out), quick=True, seed=0, progress=False)
+    assert first.calls == 1 and second.calls == 1
+    capsys.readouterr()
+    first, second = two_figures()
+    report = reproduce.run_reproduce(str(out), quick=True, seed=0, progress=False)
+    err = capsys.readouterr().err
+    assert first.calls == 0 and second.calls == 1       # fig3a was complete for these settings
+    assert "fig3a_reversal_sweep: already complete for these settings" in err
+    assert err.count("already complete") == 1
+    assert report["ok"] and [s["script"] for s in report["scripts"]] == ["fig3a_reversal_sweep",
+                                                                          "fig7_space_time"]
+    assert (out / "fig3a.png").is_file() and (out / "fig7.png").is_file()
+    # a third run with the same settings runs nothing, and says so once per figure
+    first, second = two_figures()
+    reproduce.run_reproduce(str(out), quick=True, seed=0, progress=False)
+    assert first.calls == second.calls == 0 and capsys.readouterr().err.count("already complete") == 2
+    assert [p.name for p in tmp_path.iterdir()] == ["report"]   # no staging directory left
+
+
+def test_a_run_with_other_settings_never_mixes_the_report(tmp_path, two_figures):
+    out = tmp_path / "report"
+    two_figures()
+    reproduce.run_reproduce(str(out), quick=True, seed=1, progress=False)
+    (out / "my_notes.md").write_text("mine")
+    finished = files(out)
+    assert json.loads((out / "report.json").read_text())["seed"] == 1
+    # seed 2, interrupted after its first figure: the seed-1 run stays, whole
+    first, _ = two_figures(fig7_fail=KeyboardInterrupt)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.run_reproduce(str(out), quick=True, seed=2, progress=False)
+    assert first.calls == 1 and files(out) == finished
+    # seed 2 again, fig7 failing: a seed-2 report, and no seed-1 figure beside it
+    first, second = two_figures(fig7_fail=RuntimeError)
+    report = reproduce.run_reproduce(str(out), quick=True, seed=2, progress=False)
+    assert first.calls == 0 and second.calls == 1 and not report["ok"]
+    assert report["seed"] == 2 and "seed 2" in (out / "report.md").read_text()
+    assert json.loads((out / "fig3a.json").read_text())["seed"] == 2
+    assert not (out / "fig7.png").exists() and not (out / "fig7.json").exists()
+    assert (out / "my_notes.md").read_text() == "mine"
+    # seed 1 again: everything rerun for seed 1 (fig3a's seed-2 record does not match)
+    first, second = two_figures()
+    report = reproduce.run_reproduce(str(out), quick=True, seed=1, progress=False)
+    assert first.calls == second.calls == 1 and report["ok"] and report["seed"] == 1
+    assert {json.loads((out / n).read_text())["seed"] for n in ("fig3a.json", "fig7.json")} == {1}

@@ -30,12 +30,13 @@ Contract
   log (``evaluate(..., log_decisions=True)``): the fraction of entry decisions that
   rested and of contact decisions that gave up, per bin of 1 BL of the true tunnel
   length ``[L, L + 1)``, only bins with at least ``min_bin_decisions`` decisions.
-* Output (:func:`write_outputs`), after every evaluation has finished: an old
-  ``benchmark.json`` is removed first, then ``benchmark.md`` (:func:`markdown_report`,
-  built from the JSON payload only), ``mass_vs_time.png``, ``learned_behaviour.png`` and
-  last ``benchmark.json``, each written to a temporary file and moved into place with
-  ``os.replace``. An interrupted run therefore never leaves a half-written file, and a
-  ``benchmark.json`` present describes the files beside it.
+* Output, after every evaluation has finished (``out`` is checked by
+  :func:`tunnel_marl.outputs.check_out_dir` before any): :func:`write_outputs` writes
+  ``benchmark.md`` (:func:`markdown_report`, built from the JSON payload only),
+  ``mass_vs_time.png``, ``learned_behaviour.png`` and ``benchmark.json`` into a staging
+  directory that replaces ``out`` as one step (:class:`tunnel_marl.outputs.replace_dir`).
+  An interrupted run therefore leaves the previous outputs whole, and files the user put
+  in ``out`` stay.
 * Speed: while evaluating, torch (when a learned policy loaded it) runs on one thread
   (restored afterwards): the batches are small, and on a shared 2-core machine torch's
   intra-op threads made each ``predict`` call about 20 times slower.
@@ -411,16 +412,16 @@ def benchmark(out: str | Path, cfg: BenchmarkConfig, models: Sequence[str | Path
               progress: bool = True, note: Callable[[str], None] = print,
               command: list[str] | None = None) -> dict[str, Any]:
     """Resolve the policies (errors first), evaluate everything, write the outputs; returns the payload."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a directory")
+    from .outputs import check_out_dir, replace_dir
+
+    out = check_out_dir(out, kind="benchmark")
     policies = resolve_policies(models, shipped=shipped, note=note)
-    out.mkdir(parents=True, exist_ok=True)
     payload = run_benchmark(cfg, policies, progress=progress)
     payload["command"] = command
     if not any(b.learned for b in policies):
         payload["notes"] = ["no learned policy was evaluated (no shipped policy, no --model)"]
-    write_outputs(out, payload)
+    with replace_dir(out, "benchmark") as tx:   # the new outputs replace the old ones as one step
+        write_outputs(tx.path, payload)
     return payload
 
 
@@ -598,12 +599,11 @@ def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
 
 
 def write_outputs(out: str | Path, payload: dict[str, Any]) -> None:
-    """Write benchmark.md, the two PNGs and, last, benchmark.json (each atomically) into ``out``."""
-    from .experiments.common import write_json_atomic, write_text_atomic
+    """Write benchmark.md, the two PNGs and benchmark.json (each atomically) into the directory ``out``."""
+    from .outputs import write_json_atomic, write_text_atomic
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / JSON_NAME).unlink(missing_ok=True)   # it would describe files about to be replaced
     write_text_atomic(out / MD_NAME, markdown_report(payload))
     plot_mass_vs_time(payload, out / MASS_PNG)
     plot_behaviour(payload, out / BEHAVIOUR_PNG)

@@ -591,6 +591,7 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     if args.robots is not None and args.robots < 1:
         raise ValueError(f"--robots must be >= 1, got {args.robots}")
+    check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
     recipe = load_recipe(args.recipe)
     from .learned import algorithm_class
 

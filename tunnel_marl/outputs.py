@@ -54,7 +54,7 @@ import numpy as np
 
 __all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
            "jsonable", "check_out_dir", "read_manifest",
-            "replace_dir", "final_path", "config_dict", "remove_stale_temp_files"]
+            "replace_dir", "final_path", "config_dict", "write_manifest", "remove_stale_temp_files"]
 
 MANIFEST_NAME = ".tunnel-marl-manifest.json"
 """The manifest of a result (or staging) directory: who wrote it and which entries it owns."""
@@ -169,13 +169,14 @@ def _nearest_existing(path: Path) -> Path:
     return path
 
 
-def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out") -> Path:
+def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out", replaced: bool = True) -> Path:
     """The absolute, symlink-resolved output directory ``out`` of a ``kind`` run, checked up front.
 
     ``ValueError`` (``"<flag> <out>: <reason>"``) when ``out`` is empty, an existing file,
     under a file, not writable (its nearest existing ancestor must accept a new entry),
     a mount point, the current directory or one of its parents (the run replaces the
-    directory as a whole), or a directory whose manifest says another kind of run wrote it.
+    directory as a whole; these two only when ``replaced``, i.e. the run goes through
+    :class:`replace_dir`), or a directory whose manifest says another kind of run wrote it.
     Nothing is created.
     """
     text = os.fspath(out)
@@ -187,10 +188,10 @@ def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out") -
     base = _nearest_existing(path.parent)
     if not base.is_dir():
         raise ValueError(f"{flag} {text}: {base} is a file, not a directory")
-    if path.is_dir() and os.path.ismount(path):
+    if replaced and path.is_dir() and os.path.ismount(path):
         raise ValueError(f"{flag} {text}: is a mount point; give a directory inside it")
     cwd = Path.cwd().resolve()
-    if path == cwd or path in cwd.parents:
+    if replaced and (path == cwd or path in cwd.parents):
         raise ValueError(f"{flag} {text}: is the current directory or one of its parents; give a "
                          "subdirectory (a run replaces its output directory as a whole)")
     try:
@@ -281,6 +282,12 @@ def _write_manifest(directory: Path, fields: dict[str, Any]) -> None:
 
     write_text_atomic(directory / MANIFEST_NAME, json.dumps(
         {"written_by": WRITTEN_BY, "tunnel_marl_version": __version__, **fields}, indent=1) + "\n")
+
+
+def write_manifest(directory: str | os.PathLike[str], kind: str, files: list[str]) -> None:
+    """Mark ``directory`` as a complete ``kind`` result owning ``files`` (for runs that write in place,
+    like ``train``, whose directory a later run resumes rather than replaces)."""
+    _write_manifest(Path(directory), {"state": "complete", "kind": kind, "files": sorted(files)})
 
 
 class replace_dir(contextlib.AbstractContextManager):  # noqa: N801 (used like a function)

@@ -21,7 +21,12 @@ Contract
   moved with ``os.replace``), ``config.json`` (recipe, config, parameters, timesteps,
   wall time; atomic), ``checkpoints/model_<T>_steps.zip`` every ``checkpoint_every``
   timesteps and at the end, ``curve.csv`` and ``curve.png`` (below), ``tb/`` TensorBoard
-  logs when enabled and installed (otherwise a note is printed).
+  logs when enabled and installed (otherwise a note is printed), and last the manifest of
+  :mod:`tunnel_marl.outputs` (so that no other command mistakes the directory for its own).
+  ``cfg.out`` is checked first (:func:`tunnel_marl.outputs.check_out_dir`); every file,
+  checkpoints included, is written atomically, and the temporary files a killed run left
+  are removed. Unlike the other commands' outputs the directory is written in place: a
+  rerun resumes it.
 * Resume: ``cfg.timesteps`` is the *total* budget. When ``out/checkpoints`` holds a
   checkpoint, the latest is loaded (it must have been trained by the same algorithm,
   else ``ValueError``; its stored hyperparameters are used) and training continues
@@ -57,13 +62,17 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tunnel_marl.experiments.common import (
-    field_docs,
+from tunnel_marl.experiments.common import field_docs
+from tunnel_marl.learned import ALGORITHM_CLASSES, algorithm_class, saved_algorithm
+from tunnel_marl.outputs import (
+    atomic_path,
+    check_out_dir,
+    remove_stale_temp_files,
     save_figure_atomic,
     write_json_atomic,
+    write_manifest,
     write_text_atomic,
 )
-from tunnel_marl.learned import ALGORITHM_CLASSES, algorithm_class, saved_algorithm
 
 __all__ = ["ALGOS", "CHECKPOINT_PREFIX", "CURVE_COLUMNS", "REWARD_SCALE", "RecipeConfig",  # noqa: F822
            "ScaleReward", "latest_checkpoint", "make_env", "parse_args", "plot_curve", "read_curve", "train"]
@@ -76,6 +85,8 @@ CHECKPOINT_PREFIX = "model"
 """Checkpoints are ``checkpoints/<prefix>_<timesteps>_steps.zip``."""
 CURVE_COLUMNS: tuple[str, ...] = ("timesteps", "wall_s", "episodes", "mass_g_mean", "mass_g_std")
 """Columns of ``curve.csv``."""
+TRAIN_FILES: list[str] = ["model.zip", "config.json", "curve.csv", "curve.png", "checkpoints/"]
+"""What a finished training run writes in its output directory (``tb/`` too when logging)."""
 _CKPT_RE = re.compile(rf"^{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
 _POLICIES = {"maskable_ppo": "MlpPolicy", "ppo": "MlpPolicy", "recurrent_ppo": "MlpLstmPolicy"}
 
@@ -313,8 +324,14 @@ def latest_checkpoint(ckpt_dir: Path) -> Path | None:
     return max(found)[1] if found else None
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+def save_checkpoint(model: Any, ckpt_dir: Path) -> Path:
+    """Save ``model`` to ``ckpt_dir/<prefix>_<num_timesteps>_steps.zip`` atomically (kept if it exists)."""
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    path = ckpt_dir / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
+    if not path.exists():
+        with atomic_path(path) as tmp:
+            model.save(str(tmp))
+    return path
 
 
 def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
@@ -419,7 +436,7 @@ def make_env(cfg: RecipeConfig) -> Any:
 
 def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, start: int,
                     curve_path: Path, curve_rows: list[dict[str, float]]) -> list[Any]:
-    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+    from stable_baselines3.common.callbacks import BaseCallback
 
     n_robots = cfg.n_robots
     team = cfg.reward == "team"
@@ -456,9 +473,20 @@ def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, 
             self.masses = []
             _write_curve(curve_path, curve_rows)
 
-    callbacks: list[Any] = [CheckpointCallback(save_freq=max(cfg.checkpoint_every // n_slots, 1),
-                                               save_path=str(ckpt_dir), name_prefix=CHECKPOINT_PREFIX),
-                            CurveCallback()]
+    class AtomicCheckpoint(BaseCallback):
+        """``checkpoints/<prefix>_<timesteps>_steps.zip`` every ``save_freq`` calls, written atomically
+        (a killed run never leaves a truncated checkpoint for the resume to load)."""
+
+        def __init__(self, save_freq: int) -> None:
+            super().__init__()
+            self.save_freq = save_freq
+
+        def _on_step(self) -> bool:
+            if self.n_calls % self.save_freq == 0:
+                save_checkpoint(self.model, ckpt_dir)
+            return True
+
+    callbacks: list[Any] = [AtomicCheckpoint(max(cfg.checkpoint_every // n_slots, 1)), CurveCallback()]
     if cfg.progress:
         from tqdm.auto import tqdm
 
@@ -497,8 +525,10 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
     cls = algorithm_class(algo, purpose="training")
     import torch
 
-    out = Path(cfg.out)
+    out = check_out_dir(cfg.out, kind="train", replaced=False)
     ckpt_dir = out / "checkpoints"
+    for d in (out, ckpt_dir):   # temporary files of a killed run
+        remove_stale_temp_files(d)
     resume = latest_checkpoint(ckpt_dir)
     if resume is not None and (found := saved_algorithm(resume)) != algo:
         raise ValueError(f"checkpoint {resume} was trained with {found}, not {algo}: "
@@ -545,14 +575,9 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
     if remaining <= 0 and final.is_file():
         print(f"training already complete at {model.num_timesteps} timesteps (budget {cfg.timesteps})")
     else:
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-        final_ckpt = ckpt_dir / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
-        if not final_ckpt.exists():
-            model.save(str(final_ckpt))
-
-        tmp = _tmp_name(final)
-        model.save(str(tmp))
-        os.replace(tmp, final)
+        save_checkpoint(model, ckpt_dir)
+        with atomic_path(final) as tmp:
+            model.save(str(tmp))
         plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
         write_json_atomic(out / "config.json", {
             "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo], "config": asdict(cfg),
@@ -560,11 +585,12 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
             "resumed_from": None if resume is None else str(resume), "start_timesteps": start,
             "timesteps": cfg.timesteps, "num_timesteps": int(model.num_timesteps), "wall_time_s": wall,
             "curve_rows": len(curve_rows),
-            "files": ["model.zip", "config.json", "curve.csv", "curve.png", "checkpoints/"]
-            + (["tb/"] if tb_dir else [])})
+            "files": TRAIN_FILES + (["tb/"] if tb_dir else [])})
     venv.close()
     if cfg.select_trials > 0:
         select_checkpoint(out, params, cfg.select_trials, cfg.select_seed, progress=cfg.progress)
+    owned = [name.rstrip("/") for name in (*TRAIN_FILES, "tb/", BEST_NAME, SELECTION_NAME)]
+    write_manifest(out, "train", [name for name in owned if (out / name).exists()])
     return str(final)
 
 
@@ -611,9 +637,8 @@ def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, prog
     finally:
         torch.set_num_threads(threads)
     best = max(rows, key=lambda r: r["mass_g_mean"])
-    tmp = _tmp_name(out / BEST_NAME)
-    shutil.copyfile(out / best["checkpoint"], tmp)
-    os.replace(tmp, out / BEST_NAME)
+    with atomic_path(out / BEST_NAME) as tmp:
+        shutil.copyfile(out / best["checkpoint"], tmp)
     write_json_atomic(out / SELECTION_NAME, {"trials": trials, "seed": seed, "deterministic": True,
                                               "best": best, "candidates": rows})
     print(f"best checkpoint: {best['checkpoint']} ({best['mass_g_mean']:.0f} ± {best['mass_g_ci95']:.0f} g "

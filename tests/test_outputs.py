@@ -1,0 +1,199 @@
+"""Where results go: --out checked before any work, user files kept, a run replaced as one step."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from tunnel_marl import cli
+
+SMALL = ["--trials", "2", "--hours", "0.05", "--param", "dt=1", "--record-every", "60", "--no-progress"]
+
+
+def snapshot(directory: Path) -> dict[str, bytes]:
+    """Every file under ``directory`` (relative name -> content)."""
+    return {str(p.relative_to(directory)): p.read_bytes()
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def leftovers(directory: Path) -> list[str]:
+    """Temporary files or directories (``.tmp`` in the name) in ``directory`` and beside it."""
+    return sorted(p.name for d in (directory, directory.parent) if d.is_dir()
+                  for p in d.iterdir() if ".tmp" in p.name)
+
+
+def results(directory: Path) -> dict[str, bytes]:
+    """The run's own files: the trial CSVs and summary.json."""
+    return {k: v for k, v in snapshot(directory).items() if k == "summary.json" or k.startswith("trial_")}
+
+
+# ---------------------------------------------------------------------------
+# item 4: --out is checked before any work starts
+# ---------------------------------------------------------------------------
+def no_work(*args, **kwargs):
+    raise AssertionError("work started before --out was checked")
+
+
+def bad_outs(tmp_path: Path) -> dict[str, str]:
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a directory\n")
+    return {"empty": "", "under a file": str(a_file / "B"), "a file": str(a_file),
+            "deeper under a file": str(a_file / "B" / "C")}
+
+
+@pytest.mark.parametrize("case", ["empty", "under a file", "a file", "deeper under a file"])
+@pytest.mark.parametrize("command", [["simulate", *SMALL], ["reproduce", "--quick", "--no-progress"],
+                                     ["benchmark", "--quick", "--no-progress", "--no-shipped"],
+                                     ["train", "--recipe", "ppo", "--timesteps", "64", "--quick",
+                                      "--no-progress"]], ids=lambda c: c[0])
+def test_unwritable_out_is_a_usage_error_before_any_work(tmp_path, monkeypatch, capsys, command, case):
+    from tunnel_marl import benchmark, reproduce
+
+    monkeypatch.setattr(cli, "evaluate", no_work)
+    monkeypatch.setattr(reproduce, "_run_script", no_work)
+    monkeypatch.setattr(benchmark, "run_benchmark", no_work)
+    monkeypatch.setattr(cli, "load_recipe", no_work)
+    monkeypatch.chdir(tmp_path)
+    out = bad_outs(tmp_path)[case]
+    before = snapshot(tmp_path)
+    assert cli.main([*command, "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tunnel-marl: error: --out") and err.count("\n") == 1 and "Traceback" not in err
+    assert snapshot(tmp_path) == before and sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes through directory permissions")
+def test_read_only_parent_is_a_usage_error_before_any_work(tmp_path, monkeypatch, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    monkeypatch.setattr(cli, "evaluate", no_work)
+    try:
+        assert cli.main(["simulate", *SMALL, "--out", str(locked / "out")]) == 2
+    finally:
+        locked.chmod(0o700)
+    assert "--out" in capsys.readouterr().err
+
+
+def test_out_of_another_command_is_refused(tmp_path, monkeypatch, capsys):
+    assert cli.main(["simulate", *SMALL, "--out", str(tmp_path / "sim")]) == 0
+    from tunnel_marl import reproduce
+
+    monkeypatch.setattr(reproduce, "_run_script", no_work)
+    assert cli.main(["reproduce", "--quick", "--no-progress", "--out", str(tmp_path / "sim")]) == 2
+    assert "holds the results of `tunnel-marl simulate`" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# item 5: only files the project's previous run listed are ever removed
+# ---------------------------------------------------------------------------
+def test_rerun_with_fewer_trials_keeps_files_the_user_put_there(tmp_path):
+    out = tmp_path / "run"
+    assert cli.main(["simulate", *SMALL, "--trials", "3", "--out", str(out)]) == 0
+    assert (out / "trial_002.csv").is_file()
+    mine = {"trial_0007.csv": b"my own numbers\n", "trial_005.csv": b"kept by hand\n", "notes.txt": b"n\n",
+            "plots/trial_009.csv": b"nested\n"}
+    for name, content in mine.items():
+        (out / name).parent.mkdir(exist_ok=True)
+        (out / name).write_bytes(content)
+    assert cli.main(["simulate", *SMALL, "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["files"] == ["trial_000.csv", "trial_001.csv"]
+    assert not (out / "trial_002.csv").exists()      # the project's own file of the earlier run
+    for name, content in mine.items():
+        assert (out / name).read_bytes() == content, name
+    # and again: files the user added stay through any number of runs
+    assert cli.main(["simulate", *SMALL, "--trials", "1", "--out", str(out)]) == 0
+    assert all((out / name).read_bytes() == content for name, content in mine.items())
+    assert not (out / "trial_001.csv").exists() and leftovers(out) == []
+
+
+# ---------------------------------------------------------------------------
+# item 6: an interrupted run leaves the old complete run or the new complete one
+# ---------------------------------------------------------------------------
+DRIVER = textwrap.dedent("""
+    import os, signal, sys
+    from pathlib import Path
+
+    sig, when = int(sys.argv[1]), sys.argv[2]
+    real_replace = os.replace
+
+    def replace(src, dst, *args, **kwargs):   # every result file goes through os.replace
+        real_replace(src, dst, *args, **kwargs)
+        if Path(dst).name.startswith(when):
+            os.kill(os.getpid(), sig)
+
+    os.replace = replace
+    from tunnel_marl import cli
+    sys.exit(cli.main(sys.argv[3:]))
+""")
+
+
+@pytest.mark.parametrize("when", ["trial_000", "trial_001", "summary"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+def test_interrupted_rerun_leaves_the_previous_run_whole(tmp_path, sig, when):
+    out = tmp_path / "run"
+    assert cli.main(["simulate", *SMALL, "--seed", "1", "--out", str(out)]) == 0
+    (out / "mine.txt").write_text("the user's\n")
+    before = snapshot(out)
+    argv = ["simulate", *SMALL, "--trials", "3", "--seed", "2", "--out", str(out)]
+    proc = subprocess.run([sys.executable, "-c", DRIVER, str(int(sig)), when, *argv],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == (130 if sig == signal.SIGINT else -signal.SIGKILL), proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert snapshot(out) == before                    # the old run, complete, and the user's file
+    assert [p.name for p in out.iterdir() if ".tmp" in p.name] == []
+    # the next run finds the killed run's staging directory, recognises it and removes it
+    assert cli.main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["seed"] == 2 and summary["files"] == sorted(k for k in results(out) if k != "summary.json")
+    assert (out / "mine.txt").read_text() == "the user's\n" and leftovers(out) == []
+
+
+def test_failure_after_the_first_file_keeps_the_previous_run(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    assert cli.main(["simulate", *SMALL, "--out", str(out)]) == 0
+    before = snapshot(out)
+    real = cli.write_text_atomic
+    written = []
+
+    def fail_after_first(path, text):
+        if written:
+            raise OSError(28, "No space left on device", str(path))
+        real(path, text)
+        written.append(path)
+
+    monkeypatch.setattr(cli, "write_text_atomic", fail_after_first)
+    assert cli.main(["simulate", *SMALL, "--seed", "5", "--out", str(out)]) == 1
+    assert "No space left" in capsys.readouterr().err
+    assert written and snapshot(out) == before and leftovers(out) == []
+
+
+# ---------------------------------------------------------------------------
+# the writer itself
+# ---------------------------------------------------------------------------
+def test_stale_staging_directories_are_recognised_by_name_and_manifest(tmp_path):
+    from tunnel_marl import outputs
+
+    target = tmp_path / "res"
+    dead = 2**22 + 12345   # above the default pid_max: no such process
+    stale = tmp_path / f".res.tmp-{dead}-0123abcd"
+    stale.mkdir()
+    (stale / outputs.MANIFEST_NAME).write_text(json.dumps(
+        {"written_by": "tunnel-marl", "state": "staging", "pid": dead, "host": os.uname().nodename}))
+    (stale / "trial_000.csv").write_text("half a run\n")
+    foreign = tmp_path / ".res.tmp-1-0123abcd"     # right name, no manifest: not ours, left alone
+    foreign.mkdir()
+    (foreign / "x").write_text("x")
+    with outputs.replace_dir(target, "simulate") as tx:
+        outputs.write_text_atomic(tx.path / "a.txt", "new\n")
+    assert not stale.exists() and (foreign / "x").read_text() == "x"
+    assert (target / "a.txt").read_text() == "new\n"
+    assert outputs.read_manifest(target)["files"] == ["a.txt"]
