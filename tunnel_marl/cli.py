@@ -20,7 +20,8 @@ Contract
   of the previous run's files only those its manifest listed are dropped.
 * ``reproduce`` runs every figure script (:func:`tunnel_marl.reproduce.run_reproduce`)
   into ``--out DIR`` and writes ``report.md`` and ``report.json`` there; it returns 1
-  when a script failed (after writing everything it could).
+  when a script failed (after writing everything it could). A rerun skips the scripts
+  already complete for the same settings.
 * ``info`` prints the parameters (value and field docstring, read from the source of
   :mod:`tunnel_marl.params`), the observation layout, the actions at each decision
   point and the robot modes.
@@ -28,8 +29,9 @@ Contract
   ``bench --training`` the training throughput of :func:`tunnel_marl.train_bench.run_train_bench`.
 * ``benchmark`` evaluates the scripted controllers, the shipped learned policy and each
   ``--model`` zip on held-out seeds (:func:`tunnel_marl.benchmark.benchmark`) and writes
-  ``benchmark.md``, ``mass_vs_time.png``, ``learned_behaviour.png`` and, last,
-  ``benchmark.json`` into ``--out DIR`` (each atomically); a missing or unloadable
+  ``benchmark.md``, ``mass_vs_time.png``, ``learned_behaviour.png`` and
+  ``benchmark.json`` into ``--out DIR`` (swapped in as one step, like ``simulate``'s
+  and ``reproduce``'s outputs); a missing or unloadable
   ``--model`` returns 2 before any evaluation.
 * ``train`` loads a recipe file from the checkout's ``baselines/`` directory (not an
   installed package) and runs its ``main(Config(...))``; an unknown recipe, a missing
