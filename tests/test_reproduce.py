@@ -15,6 +15,7 @@ from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
 from tunnel_marl.experiments import fig6_excavation
 from tunnel_marl.experiments import fig7_space_time as fig7
 from tunnel_marl.experiments.findings import FINDINGS
+from tunnel_marl.outputs import MANIFEST_NAME
 from tunnel_marl.params import make_params
 from tunnel_marl.spaces import OBS, OBS_DIM, Action
 
@@ -284,10 +285,10 @@ class FakeFigure:
 
     def __call__(self, cfg):
         self.calls += 1
-        if self.fail is not None:
-            raise self.fail(f"{self.name} stopped")
         out = Path(cfg.out)
         (out / f"{self.name}.png").write_bytes(PNG_MAGIC + f"seed {cfg.seed}".encode())
+        if self.fail is not None:   # stopped after writing the figure, before its JSON
+            raise self.fail(f"{self.name} stopped")
         (out / f"{self.name}.json").write_text(json.dumps({"seed": cfg.seed, "findings": []}))
         return {"figure": f"{self.name}.png", "findings": []}
 
@@ -359,3 +360,16 @@ def test_a_run_with_other_settings_never_mixes_the_report(tmp_path, two_figures)
     report = reproduce.run_reproduce(str(out), quick=True, seed=1, progress=False)
     assert first.calls == second.calls == 1 and report["ok"] and report["seed"] == 1
     assert {json.loads((out / n).read_text())["seed"] for n in ("fig3a.json", "fig7.json")} == {1}
+
+
+def test_what_an_interrupted_or_failed_figure_wrote_never_reaches_the_report(tmp_path, two_figures):
+    out = tmp_path / "report"
+    two_figures(fig7_fail=KeyboardInterrupt)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.run_reproduce(str(out), quick=True, seed=0, progress=False)
+    assert not out.exists()
+    _, second = two_figures(fig7_fail=RuntimeError)     # resumed: fig3a reused, fig7 fails again
+    report = reproduce.run_reproduce(str(out), quick=True, seed=0, progress=False)
+    assert second.calls == 1 and [e["script"] for e in report["errors"]] == ["fig7_space_time"]
+    assert sorted(files(out)) == sorted(["fig3a.png", "fig3a.json", "report.json", "report.md",
+                                         reproduce.COMPLETED_JSON, MANIFEST_NAME])

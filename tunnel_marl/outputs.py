@@ -190,7 +190,7 @@ def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out", r
         raise ValueError(f"{flag} {text}: {base} is a file, not a directory")
     if replaced and path.is_dir() and os.path.ismount(path):
         raise ValueError(f"{flag} {text}: is a mount point; give a directory inside it")
-    cwd = Path.cwd().resolve()
+    cwd = Path(os.path.realpath(os.curdir))
     if replaced and (path == cwd or path in cwd.parents):
         raise ValueError(f"{flag} {text}: is the current directory or one of its parents; give a "
                          "subdirectory (a run replaces its output directory as a whole)")
@@ -356,7 +356,12 @@ class replace_dir(contextlib.AbstractContextManager):  # noqa: N801 (used like a
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            self.commit()
+            try:
+                self.commit()
+            except BaseException:
+                if self.path.is_dir():   # staging (or, after the swap, the previous run): not results
+                    _remove_marked(self.path)
+                raise
         elif self.keep_on_error and self.path.is_dir():
             _write_manifest(self.path, self._marker("interrupted"))
         elif self.path.is_dir():

@@ -58,6 +58,7 @@ from typing import Any
 
 from . import __version__
 from .outputs import (
+    MANIFEST_NAME,
     check_out_dir,
     config_dict,
     final_path,
@@ -302,14 +303,22 @@ def run_reproduce(out: str, quick: bool = False, seed: int = 0, progress: bool =
                     write_json_atomic(stage / COMPLETED_JSON, {"scripts": done})
         finally:
             bar.close()
-        stale = set(done) - {r["script"] for r in records if r["ok"]}
-        if stale:   # records of other settings (or scripts no longer run) must not survive
-            write_json_atomic(stage / COMPLETED_JSON, {"scripts": {k: v for k, v in done.items()
-                                                                  if k not in stale}})
+        _keep_only(stage, [r for r in records if r["ok"]])
         report = _report(records, command, quick, seed, time.perf_counter() - start)
         write_json_atomic(stage / REPORT_JSON, report)
         write_text_atomic(stage / REPORT_MD, render_markdown(report))
     return report
+
+
+def _keep_only(stage: Path, complete: list[dict[str, Any]]) -> None:
+    """Leave in ``stage`` only the files of the ``complete`` records and their completion records:
+    what failed or interrupted attempts (or other settings) left there must not reach the report's
+    directory."""
+    write_json_atomic(stage / COMPLETED_JSON, {"scripts": {r["script"]: r for r in complete}})
+    keep = {COMPLETED_JSON, MANIFEST_NAME, *(name for r in complete for name in r["files"])}
+    for p in stage.iterdir():
+        if p.name not in keep and p.is_file():
+            p.unlink()
 
 
 @dataclass(frozen=True)
