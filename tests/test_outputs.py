@@ -197,3 +197,34 @@ def test_stale_staging_directories_are_recognised_by_name_and_manifest(tmp_path)
     assert not stale.exists() and (foreign / "x").read_text() == "x"
     assert (target / "a.txt").read_text() == "new\n"
     assert outputs.read_manifest(target)["files"] == ["a.txt"]
+
+
+def test_swap_without_renameat2_and_its_recovery(tmp_path, monkeypatch):
+    from tunnel_marl import outputs
+
+    target = tmp_path / "res"
+    for text in ("old\n", "new\n"):
+        with outputs.replace_dir(target, "simulate") as tx:
+            outputs.write_text_atomic(tx.path / "a.txt", text)
+        (target / "mine.txt").write_text("mine\n")
+        monkeypatch.setattr(outputs, "_exchange", lambda a, b: False)   # two renames from now on
+    assert (target / "a.txt").read_text() == "new\n" and (target / "mine.txt").read_text() == "mine\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
+    # killed between the two renames: the next run puts the previous directory back first
+    os.rename(target, tmp_path / ".res.old-99-0123abcd")
+    with outputs.replace_dir(target, "simulate") as tx:
+        assert (target / "a.txt").read_text() == "new\n"
+        outputs.write_text_atomic(tx.path / "a.txt", "newer\n")
+    assert (target / "a.txt").read_text() == "newer\n" and (target / "mine.txt").read_text() == "mine\n"
+
+
+def test_stale_temporary_files_of_a_killed_writer_are_removed(tmp_path):
+    from tunnel_marl import outputs
+
+    dead = 2**22 + 12345
+    (tmp_path / f".curve.csv.tmp-{dead}-0123abcd.csv").write_text("half")
+    (tmp_path / f".model.zip.tmp-{os.getpid()}-0123abcd.zip").write_text("being written")
+    (tmp_path / "curve.csv.tmp").write_text("the user's")
+    assert outputs.remove_stale_temp_files(tmp_path) == [f".curve.csv.tmp-{dead}-0123abcd.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [f".model.zip.tmp-{os.getpid()}-0123abcd.zip", "curve.csv.tmp"])
