@@ -53,8 +53,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
-           "jsonable", "check_out_dir", "read_manifest",
-            "replace_dir", "final_path", "config_dict", "write_manifest", "remove_stale_temp_files"]
+           "jsonable", "check_out_dir", "read_manifest", "write_manifest", "replace_dir", "final_path",
+           "config_dict", "remove_stale_temp_files"]
 
 MANIFEST_NAME = ".tunnel-marl-manifest.json"
 """The manifest of a result (or staging) directory: who wrote it and which entries it owns."""
