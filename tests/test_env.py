@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -202,6 +204,22 @@ def test_max_cycles_truncates_and_is_read_at_step_time() -> None:
     env.step({})
     _, _, _, trunc, _ = env.step({})
     assert all(trunc.values()) and env.agents == []
+
+
+# ---------------------------------------------------------------------------
+# the package-level entry points
+# ---------------------------------------------------------------------------
+def test_package_env_stays_callable_in_a_fresh_interpreter() -> None:
+    """``tunnel_marl.env`` keeps working after ``parallel_env()`` and after a first call."""
+    code = ("import tunnel_marl\n"
+            "tunnel_marl.parallel_env()\n"
+            "for _ in range(2):\n"
+            "    e = tunnel_marl.env(trial_duration=60.0)\n"
+            "    e.reset(seed=0)\n"
+            "print(type(e).__name__, len(e.possible_agents))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["OrderEnforcingWrapper", "3"]
 
 
 # ---------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize  # noqa: E
 
 import tunnel_marl  # noqa: E402
 from tunnel_marl import parallel_env  # noqa: E402
-from tunnel_marl.env import observation_bounds  # noqa: E402
+from tunnel_marl.pettingzoo_env import observation_bounds  # noqa: E402
 from tunnel_marl.sb3_vec_env import TunnelVecEnv  # noqa: E402
 from tunnel_marl.spaces import OBS, OBS_DIM, Action, Mode  # noqa: E402
 

@@ -595,7 +595,7 @@ def test_scaled_observation_brings_counters_and_lengths_to_order_one() -> None:
     import gymnasium
     import torch
 
-    from tunnel_marl.env import observation_bounds
+    from tunnel_marl.pettingzoo_env import observation_bounds
     from tunnel_marl.sb3_features import ScaledObservation, observation_scale
     from tunnel_marl.spaces import OBS, OBS_DIM
 

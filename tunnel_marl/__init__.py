@@ -1,9 +1,10 @@
 """tunnel-marl: robots excavating a narrow tunnel, as a multi-agent RL environment.
 
 The dynamics live in :mod:`tunnel_marl.core` (numpy only); :func:`parallel_env` and
-:func:`env` are PettingZoo adapters over it, :func:`vec_env` a Stable-Baselines3 one
-(imported lazily: it needs the ``train`` extra); :mod:`tunnel_marl.policies` holds the
-paper's controllers as batched policies.
+:func:`env` are PettingZoo adapters over it (module :mod:`tunnel_marl.pettingzoo_env`, named
+apart from the function ``env`` so that importing the module never rebinds it),
+:func:`vec_env` a Stable-Baselines3 one (imported lazily: it needs the ``train`` extra);
+:mod:`tunnel_marl.policies` holds the paper's controllers as batched policies.
 """
 
 from __future__ import annotations
@@ -23,14 +24,14 @@ __all__ = [
 
 def parallel_env(**kwargs: Any):
     """PettingZoo ParallelEnv; keyword arguments are model parameters or env options."""
-    from .env import parallel_env as _parallel_env
+    from .pettingzoo_env import parallel_env as _parallel_env
 
     return _parallel_env(**kwargs)
 
 
 def env(**kwargs: Any):
     """PettingZoo AEC env (PettingZoo's conversion of :func:`parallel_env`)."""
-    from .env import env as _env
+    from .pettingzoo_env import env as _env
 
     return _env(**kwargs)
 

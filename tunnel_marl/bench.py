@@ -147,7 +147,7 @@ def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int,
 def bench_pettingzoo(params: TunnelParams, event_driven: bool, wall_s: float, warmup_s: float,
                      seed: int = 0) -> dict[str, Any]:
     """Env steps and robot-ticks per second of the PettingZoo ParallelEnv, random legal actions."""
-    from .env import parallel_env
+    from .pettingzoo_env import parallel_env
 
     env = parallel_env(params=params, event_driven=event_driven)
     rng = np.random.default_rng(seed)

@@ -7,7 +7,7 @@ Contract
 * Slots: the B*N robots are flattened, slot ``b * N + i`` is robot ``i`` of tunnel ``b``.
   One policy acts for every slot (parameter sharing).
 * Spaces: ``observation_space`` is ``Box(OBS_DIM,)`` float32 with the bounds of
-  :func:`tunnel_marl.env.observation_bounds` (the ``"observation"`` part of the
+  :func:`tunnel_marl.pettingzoo_env.observation_bounds` (the ``"observation"`` part of the
   PettingZoo env); ``action_space`` is ``Discrete(2)`` (:class:`tunnel_marl.spaces.Action`).
 * Stepping is event-driven: ``step`` applies the (B*N,) actions and advances every tunnel
   until one of its robots must decide or its trial ends (:func:`core.step_until_decision`).
@@ -44,7 +44,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
 from . import core
-from .env import build_params, check_reward_and_render, observation_bounds, step_rewards
+from .pettingzoo_env import build_params, check_reward_and_render, observation_bounds, step_rewards
 from .params import TunnelParams
 from .render import render_ansi, render_rgb
 from .spaces import N_ACTIONS, OBS_DIM

@@ -189,7 +189,7 @@ def make_setup_env(setup: str, num_envs: int, params: TunnelParams, seed: int = 
     if setup == "supersuit":
         import supersuit as ss
 
-        from .env import parallel_env
+        from .pettingzoo_env import parallel_env
 
         par = ObservationOnly(parallel_env(params=params, event_driven=True, reward="team"))
         markov = ss.pettingzoo_env_to_vec_env_v1(par)
