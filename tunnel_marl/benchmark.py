@@ -8,7 +8,9 @@ Contract
   extra is installed; otherwise a note is printed and the run goes on; ``shipped=False``
   skips it) and each ``--model`` zip as ``"learned:<stem>"``, or ``"learned:<directory>"``
   for the generic names ``model.zip`` / ``best.zip`` of a training run (made unique with ``-2``,
-  ``-3`` ...). A ``--model`` that is missing or cannot be loaded, or a shipped file that
+  ``-3`` ...). Model files load without unpickling anything unless ``trust_models``
+  (``--trust-model``; see :func:`tunnel_marl.learned.load_policy`). A ``--model`` that is
+  missing or cannot be loaded, or a shipped file that
   exists but cannot be loaded, is a ``ValueError`` raised by :func:`resolve_policies`
   before any evaluation starts.
 * Evaluation: :func:`tunnel_marl.evaluate.evaluate` with the same ``seed`` for every
@@ -218,11 +220,11 @@ def _train_extra_installed() -> bool:
     return all(importlib.util.find_spec(m) is not None for m in ("torch", "stable_baselines3"))
 
 
-def _load(path: Path, what: str) -> Any:
+def _load(path: Path, what: str, trust: bool = False) -> Any:
     from .learned import load_policy
 
     try:
-        return load_policy(path)
+        return load_policy(path, trust=trust)
     except ValueError as exc:
         raise ValueError(f"{what} {path}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - a corrupt zip may raise anything inside SB3
@@ -242,8 +244,13 @@ def model_label(path: Path) -> str:
 
 
 def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
-                     note: Callable[[str], None] = print) -> list[BenchPolicy]:
-    """Every policy of the run, loaded (ValueError for a missing or unloadable model)."""
+                     note: Callable[[str], None] = print, trust_models: bool = False) -> list[BenchPolicy]:
+    """Every policy of the run, loaded (ValueError for a missing or unloadable model).
+
+    The ``models`` are loaded without unpickling anything unless ``trust_models``
+    (:func:`tunnel_marl.learned.load_policy`, which then runs their code); the shipped
+    policy always loads the safe way.
+    """
     paths = [Path(m) for m in models]
     for p in paths:   # check them all before loading anything slow
         if not p.is_file():
@@ -260,7 +267,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
         while label in labels:
             label, i = f"{base}-{i}", i + 1
         labels.add(label)
-        models_.append(BenchPolicy(label, _load(p, "--model"), "learned", str(p)))
+        models_.append(BenchPolicy(label, _load(p, "--model", trust=trust_models), "learned", str(p)))
     ship: list[BenchPolicy] = []
     if shipped:
         if not SHIPPED_POLICY.is_file():
@@ -409,12 +416,12 @@ def run_benchmark(cfg: BenchmarkConfig, policies: list[BenchPolicy], progress: b
 
 def benchmark(out: str | Path, cfg: BenchmarkConfig, models: Sequence[str | Path] = (), shipped: bool = True,
               progress: bool = True, note: Callable[[str], None] = print,
-              command: list[str] | None = None) -> dict[str, Any]:
+              command: list[str] | None = None, trust_models: bool = False) -> dict[str, Any]:
     """Resolve the policies (errors first), evaluate everything, write the outputs; returns the payload."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
-    policies = resolve_policies(models, shipped=shipped, note=note)
+    policies = resolve_policies(models, shipped=shipped, note=note, trust_models=trust_models)
     out.mkdir(parents=True, exist_ok=True)
     payload = run_benchmark(cfg, policies, progress=progress)
     payload["command"] = command

@@ -27,7 +27,8 @@ Contract
   ``--model`` zip on held-out seeds (:func:`tunnel_marl.benchmark.benchmark`) and writes
   ``benchmark.md``, ``mass_vs_time.png``, ``learned_behaviour.png`` and, last,
   ``benchmark.json`` into ``--out DIR`` (each atomically); a missing or unloadable
-  ``--model`` returns 2 before any evaluation.
+  ``--model`` returns 2 before any evaluation. ``--model`` files are read without unpickling
+  anything unless ``--trust-model`` (which runs code stored in them).
 * ``train`` loads a recipe file from the checkout's ``baselines/`` directory (not an
   installed package) and runs its ``main(Config(...))``; an unknown recipe, a missing
   ``baselines/`` or missing training dependencies (the ``train`` extra) return 2.
@@ -189,7 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
         "learned_behaviour.png.")
     bm.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
     bm.add_argument("--model", action="append", default=[], metavar="PATH",
-                    help="a trained model zip (MaskablePPO or PPO) to include (repeatable)")
+                    help="a trained model zip (MaskablePPO, RecurrentPPO or PPO) to include (repeatable); "
+                         "read without unpickling anything unless --trust-model")
+    bm.add_argument("--trust-model", action="store_true",
+                    help="load the --model files with SB3's unpickling, which RUNS CODE stored in them: "
+                         "only for files you trust (needed for models with custom classes)")
     bm.add_argument("--trials", type=int, default=None, metavar="K",
                     help="trials per policy and setting (default 200; 8 with --quick)")
     bm.add_argument("--seed", type=int, default=None, metavar="S",
@@ -568,7 +573,7 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
     out = Path(args.out)
     payload = benchmark(out, cfg, models=args.model, shipped=not args.no_shipped,
                         progress=not args.no_progress, note=lambda m: print(m, file=sys.stderr),
-                        command=[PROG, *argv])
+                        command=[PROG, *argv], trust_models=args.trust_model)
     print(main_table(payload["records"]))
     print(f"wrote {out / MD_NAME}, {out / JSON_NAME} and the figures in {payload['wall_time_s']:.1f} s")
     return 0

@@ -9,8 +9,22 @@ Contract
   ``clip_range`` entry) and loads it with that class: ``MaskablePPO``, ``RecurrentPPO``
   or ``PPO``. (Trying classes in turn is unsafe: ``PPO.load`` silently accepts a
   RecurrentPPO zip and would then act without the LSTM state.) A missing file, a file
-  that is not an SB3 zip, a zip of another algorithm, or a failing load raise
-  ``ValueError`` naming the file.
+  that is not an SB3 zip, a zip of another algorithm, or a failing load raise a
+  one-line ``ValueError`` naming the file.
+* Model files are data: an SB3 zip stores most attributes as cloudpickle entries
+  (``:serialized:`` in its ``data`` JSON), and unpickling one runs whatever code it
+  holds. By default :func:`load_policy` unpickles nothing: it reads the ``data`` JSON
+  and the tensors (SB3 reads the ``.pth`` files with ``torch.load(weights_only=True)``,
+  also torch's own default since 2.6)
+  and passes SB3 ``custom_objects`` for every pickled entry (:func:`safe_custom_objects`):
+  the policy class of the algorithm (checked against the class the pickle names, read
+  with :mod:`pickletools` without running it), the spaces of
+  :mod:`tunnel_marl.sb3_vec_env`, ``policy_kwargs`` rebuilt from their readable JSON
+  copies (classes only from :data:`POLICY_KWARG_CLASSES`), constant schedules and empty
+  training buffers. A zip with any other pickled entry is refused. Such a model acts
+  exactly like the trusted load; its schedules are constants (learning rate 0), so it
+  is not meant for further training. ``trust=True`` loads with SB3's own unpickling
+  instead, which runs the file's code: only for files you trust.
 * :class:`SB3Policy` flattens ``(B, N, OBS_DIM)`` observations to ``(B*N, OBS_DIM)``
   (slot ``b * N + i``, as in :mod:`tunnel_marl.sb3_vec_env`) and computes the policy's
   action probabilities for the slots it must decide (MaskablePPO gets the action masks;
@@ -40,7 +54,10 @@ Contract
 
 from __future__ import annotations
 
+import base64
 import json
+import pickletools
+import re
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,8 +67,8 @@ import numpy as np
 
 from .spaces import N_ACTIONS, OBS_DIM, Action
 
-__all__ = ["ALGORITHM_CLASSES", "SB3Policy", "SB3PolicyState", "algorithm_class", "load_policy",
-           "saved_algorithm"]
+__all__ = ["ALGORITHM_CLASSES", "POLICY_KWARG_CLASSES", "SB3Policy", "SB3PolicyState", "algorithm_class",
+           "load_policy", "safe_custom_objects", "saved_algorithm"]
 
 ALGORITHM_CLASSES: dict[str, tuple[str, str]] = {
     "maskable_ppo": ("sb3_contrib", "MaskablePPO"),
@@ -64,6 +81,33 @@ _POLICY_MODULES = {
     "sb3_contrib.common.recurrent.policies": "recurrent_ppo",
     "stable_baselines3.common.policies": "ppo",
 }
+_POLICY_CLASSES: dict[str, tuple[str, str]] = {
+    "maskable_ppo": ("sb3_contrib.common.maskable.policies", "MaskableActorCriticPolicy"),
+    "ppo": ("stable_baselines3.common.policies", "ActorCriticPolicy"),
+    "recurrent_ppo": ("sb3_contrib.common.recurrent.policies", "RecurrentActorCriticPolicy"),
+}
+"""Algorithm -> (module, class) of the MLP policy a safe load rebuilds (``MlpPolicy`` / ``MlpLstmPolicy``)."""
+
+POLICY_KWARG_CLASSES: dict[str, tuple[str, str]] = {
+    **{f"torch.nn.modules.activation.{n}": ("torch.nn", n)
+       for n in ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid", "Softplus")},
+    **{f"torch.optim.{m}.{n}": ("torch.optim", n)
+       for m, n in (("adam", "Adam"), ("adamw", "AdamW"), ("rmsprop", "RMSprop"), ("sgd", "SGD"))},
+    "tunnel_marl.sb3_features.ScaledObservation": ("tunnel_marl.sb3_features", "ScaledObservation"),
+    "stable_baselines3.common.torch_layers.FlattenExtractor":
+        ("stable_baselines3.common.torch_layers", "FlattenExtractor"),
+}
+"""Classes a safe load accepts in ``policy_kwargs`` (JSON ``<class 'NAME'>``) -> (module, name)."""
+
+_ACTING_ONLY: dict[str, Any] = {
+    "learning_rate": 0.0, "clip_range": 0.0, "clip_range_vf": None, "_last_obs": None,
+    "_last_episode_starts": None, "_last_original_obs": None, "_last_lstm_states": None,
+    "ep_info_buffer": None, "ep_success_buffer": None, "rollout_buffer_class": None,
+    "action_noise": None, "env": None,
+}
+"""Pickled entries a safe load replaces by constants or empties (``lr_schedule`` is rebuilt too)."""
+_TRUST_HINT = "load it with trust=True (benchmark --trust-model), which runs its code, only if you trust it"
+_CLASS_REPR = re.compile(r"^<class '([\w.]+)'>$")
 
 
 def saved_algorithm(path: str | Path) -> str:
@@ -241,19 +285,115 @@ class SB3Policy:
         return actions.reshape(B, N), new
 
 
-def load_policy(path: str | Path, deterministic: bool = True) -> SB3Policy:
+def load_policy(path: str | Path, deterministic: bool = True, trust: bool = False) -> SB3Policy:
     """Load a saved MaskablePPO, RecurrentPPO or PPO zip as an :class:`SB3Policy` named ``learned:<stem>``.
 
     ``deterministic=False`` samples actions (reproducibly under ``initial_state``'s seed).
+    By default nothing in the file is unpickled (module docstring); ``trust=True`` lets
+    SB3 unpickle the file's entries, which runs any code they hold.
     """
     p = Path(path)
     algo = saved_algorithm(p)
     cls = algorithm_class(algo)
+    custom = None
+    if not trust:
+        with zipfile.ZipFile(p) as zf:
+            custom = safe_custom_objects(p, json.loads(zf.read("data")), algo)
     try:
-        model = cls.load(str(p), device="cpu")
+        model = cls.load(str(p), device="cpu", custom_objects=custom)
     except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt or incompatible file
-        raise ValueError(f"cannot load a {cls.__name__} model from {p} "
-                         f"({type(exc).__name__}: {exc})") from None
+        raise ValueError(_one_line(f"cannot load a {cls.__name__} model from {p} "
+                                   f"({type(exc).__name__}: {exc})")) from None
     if _algo_of(model) != algo:
         raise ValueError(f"{p} loaded as {type(model).__name__}, expected {cls.__name__}")
     return SB3Policy(model, name=f"learned:{p.stem}", deterministic=deterministic)
+
+
+def safe_custom_objects(path: Path, data: dict[str, Any], algo: str) -> dict[str, Any]:
+    """SB3 ``custom_objects`` replacing every pickled entry of ``data`` (a zip's ``data`` JSON).
+
+    Built from this project's code only (module docstring); ``ValueError`` naming the
+    entry for one this function cannot rebuild, so that nothing is ever unpickled.
+    """
+    import gymnasium
+
+    from .pettingzoo_env import observation_bounds
+
+    module, name = _POLICY_CLASSES[algo]
+    named = _pickled_global(data.get("policy_class"))
+    if named != (module, name):
+        raise ValueError(f"{path}: policy class {named or 'unreadable'} is not the {module}.{name} "
+                         f"of a standard MLP policy; {_TRUST_HINT}")
+    _check_space(path, data, "observation_space", {"_shape": [OBS_DIM], "dtype": "float32"})
+    _check_space(path, data, "action_space", {"n": str(N_ACTIONS)})
+    low, high = observation_bounds()
+    custom: dict[str, Any] = {
+        "policy_class": getattr(__import__(module, fromlist=[name]), name),
+        "observation_space": gymnasium.spaces.Box(low, high, (OBS_DIM,), np.float32),
+        "action_space": gymnasium.spaces.Discrete(N_ACTIONS),
+        "policy_kwargs": _policy_kwargs(path, data.get("policy_kwargs", {})),
+        "lr_schedule": _zero_schedule,
+        **_ACTING_ONLY,
+    }
+    pickled = sorted(k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v)
+    unknown = [k for k in pickled if k not in custom]
+    if unknown:
+        raise ValueError(f"{path} holds pickled entries {', '.join(unknown)} that a safe load cannot "
+                         f"rebuild; {_TRUST_HINT}")
+    return custom
+
+
+def _zero_schedule(progress_remaining: float) -> float:
+    """The learning-rate schedule of a safely loaded model: 0 throughout (it acts, it does not train)."""
+    return 0.0
+
+
+def _pickled_global(entry: Any) -> tuple[str, str] | None:
+    """(module, name) when ``entry`` is a pickled reference to one global, read without unpickling."""
+    if not isinstance(entry, dict) or not isinstance(entry.get(":serialized:"), str):
+        return None
+    try:
+        ops = list(pickletools.genops(base64.b64decode(entry[":serialized:"], validate=True)))
+    except Exception:  # noqa: BLE001 - any malformed payload is simply not a class reference
+        return None
+    codes = [op.name for op, _, _ in ops if op.name not in ("PROTO", "FRAME", "MEMOIZE")]
+    strings = [arg for op, arg, _ in ops if op.name in ("SHORT_BINUNICODE", "BINUNICODE")]
+    if codes != ["SHORT_BINUNICODE", "SHORT_BINUNICODE", "STACK_GLOBAL", "STOP"] or len(strings) != 2:
+        return None
+    return strings[0], strings[1]
+
+
+def _check_space(path: Path, data: dict[str, Any], key: str, expected: dict[str, Any]) -> None:
+    """ValueError unless the readable copy of ``data[key]`` shows the ``expected`` attributes."""
+    entry = data.get(key)
+    got = {k: entry.get(k) for k in expected} if isinstance(entry, dict) else None
+    if got != expected:
+        raise ValueError(f"{path}: {key} {got} does not match this environment's {expected}")
+
+
+def _policy_kwargs(path: Path, entry: Any) -> dict[str, Any]:
+    """``policy_kwargs`` from their readable JSON copy; classes only from :data:`POLICY_KWARG_CLASSES`."""
+    if not isinstance(entry, dict):
+        raise ValueError(f"{path}: policy_kwargs is {type(entry).__name__}, not a dict")
+    out: dict[str, Any] = {}
+    for key, value in entry.items():
+        if key.startswith(":") or key == "device":
+            continue
+        m = _CLASS_REPR.match(value) if isinstance(value, str) else None
+        if m:
+            if m.group(1) not in POLICY_KWARG_CLASSES:
+                raise ValueError(f"{path}: policy_kwargs {key} is the class {m.group(1)}, which a safe load "
+                                 f"does not rebuild; {_TRUST_HINT}")
+            module, name = POLICY_KWARG_CLASSES[m.group(1)]
+            value = getattr(__import__(module, fromlist=[name]), name)
+        elif isinstance(value, str) and value.startswith("<"):
+            raise ValueError(f"{path}: policy_kwargs {key} holds code ({value[:60]}); "
+                             f"{_TRUST_HINT}")
+        out[key] = value
+    return out
+
+
+def _one_line(message: str, limit: int = 400) -> str:
+    """``message`` on one line (whitespace runs collapsed), cut to ``limit`` characters."""
+    text = " ".join(message.split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."

@@ -44,8 +44,8 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
 from . import core
-from .pettingzoo_env import build_params, check_reward_and_render, observation_bounds, step_rewards
 from .params import TunnelParams
+from .pettingzoo_env import build_params, check_reward_and_render, observation_bounds, step_rewards
 from .render import render_ansi, render_rgb
 from .spaces import N_ACTIONS, OBS_DIM
 
