@@ -275,7 +275,7 @@ def test_bench_table_has_ratio():
 # errors and help
 # ---------------------------------------------------------------------------
 BAD = [
-    (["simulate", "--robots", "0"], "n_robots"),
+    (["simulate", "--robots", "0"], "--robots must be in [1, 1000], got 0"),
     (["simulate", "--param", "grab_success=1.5"], "grab_success"),
     (["simulate", "--param", "nosuch=1"], "nosuch"),
     (["simulate", "--hours", "-1"], "--hours"),
@@ -289,9 +289,17 @@ BAD = [
     (["simulate", "--robots", "4", "--param", "n_robots=3"], "n_robots"),
     (["simulate", "--trials", "0"], "--trials"),
     (["simulate", "--robots", "x"], "--robots"),
-    (["simulate", "--fixed-length", "0.5"], "fixed_length"),
+    (["simulate", "--fixed-length", "0.5"], "--fixed-length must be in [1, 10000] BL"),
     (["info", "--param", "speed_in=-1"], "speed_in"),
     (["bench", "--seconds", "0"], "--seconds"),
+    (["simulate", "--param", "n_robots=1e9"], "parameter n_robots needs an integer, got '1e9'"),
+    (["simulate", "--param", "n_robots=2.0"], "parameter n_robots needs an integer, got '2.0'"),
+    (["simulate", "--protocol", "lorenz", "--policy-arg", "L0=Infinity"],
+     "policy argument L0 must be a finite number, got Infinity"),
+    (["simulate", "--policy-arg", "eta=NaN"], "policy argument eta must be a finite number, got NaN"),
+    (["simulate", "--param", "dt=1", "--param", "dt=0.5"], "parameter dt is given twice"),
+    (["simulate", "--seed", "-1"], "--seed must be a non-negative integer"),
+    (["train", "--recipe", "ppo", "--timesteps", "10", "--out", __file__], "exists and is not a directory"),
     (["nosuchcommand"], "nosuchcommand"),
 ]
 

@@ -755,7 +755,7 @@ def test_unknown_parameter_and_bad_overrides() -> None:
         parse_overrides(["dt"])
     with pytest.raises(ValueError, match=r"dt needs a number, got 'abc'"):
         parse_overrides(["dt=abc"])
-    with pytest.raises(ValueError, match=r"n_robots needs a number"):
+    with pytest.raises(ValueError, match=r"n_robots needs an integer"):
         parse_overrides(["n_robots=2.5"])
     got = parse_overrides(["dt=0.5", " n_robots = 7", "fixed_length=none"])
     assert got == {"dt": 0.5, "n_robots": 7, "fixed_length": None} and isinstance(got["n_robots"], int)

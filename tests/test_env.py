@@ -242,8 +242,8 @@ def test_unknown_agent_in_step() -> None:
 
 @pytest.mark.parametrize("kwargs, pattern", [
     ({"speed": 0.1}, r"unknown argument\(s\) speed; allowed: env options .*event_driven.* n_robots"),
-    ({"n_robots": 0}, r"n_robots must be >= 1, got 0"),
-    ({"grab_success": 1.5}, r"grab_success must be in \[0, 1\], got 1.5"),
+    ({"n_robots": 0}, r"n_robots must be in \[1, 1000\], got 0"),
+    ({"grab_success": 1.5}, r"grab_success must be in \(0, 1\], got 1.5"),
     ({"render_mode": "human"}, r"render_mode must be None or one of ansi, rgb_array, got 'human'"),
     ({"reward": "selfish"}, r"reward must be one of team, individual, got 'selfish'"),
     ({"max_cycles": 0}, r"max_cycles must be None or an integer >= 1, got 0"),
@@ -272,11 +272,32 @@ def test_step_before_reset_and_after_end() -> None:
         env.step({})
 
 
-def test_aec_rejects_out_of_range_action() -> None:
+@pytest.mark.parametrize("value", [2, -1, 0.5, "1", True])
+def test_aec_rejects_a_bad_action_at_once_with_a_value_error(value) -> None:
     env = aec_env(**SHORT)
     env.reset(seed=0)
-    with pytest.raises((AssertionError, ValueError)):
-        env.step(2)
+    with pytest.raises(ValueError, match=rf"invalid action {re.escape(repr(value))} for agent robot_0; "
+                                         r"allowed: 0 \(GO\), 1 \(YIELD\)"):
+        env.step(value)
+    env.step(0)   # still usable: the bad action changed nothing
+    assert env.agent_selection == "robot_1"
+
+
+def test_aec_observe_unknown_agent_is_a_value_error() -> None:
+    env = aec_env(**SHORT)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"unknown agent 'robot_7'; allowed: robot_0, robot_1, robot_2"):
+        env.observe("robot_7")
+    assert env.observe("robot_2")["observation"].shape == (24,)
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "abc", True, 2**64])
+def test_reset_refuses_a_bad_seed(seed) -> None:
+    for make in (parallel_env, aec_env):
+        env = make(**SHORT)
+        with pytest.raises(ValueError, match="seed must be"):
+            env.reset(seed=seed)
+    assert parallel_env(**SHORT).reset(seed=np.int64(3))[0]["robot_0"]["observation"].shape == (24,)
 
 
 # ---------------------------------------------------------------------------

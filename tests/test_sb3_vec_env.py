@@ -250,6 +250,33 @@ def test_bad_input_raises_value_error():
         env.set_attr("reward_mode", "individual", indices=[0])
 
 
+def test_float_and_string_actions_are_refused_as_by_the_parallel_env():
+    env = tunnel_marl.vec_env(num_envs=2, **SHORT)
+    env.reset()
+    for bad in (np.zeros(6), np.ones(6, np.float32), np.array(["0"] * 6), np.zeros(6, bool),
+                np.array([0] * 6, object)):
+        with pytest.raises(ValueError, match=rf"actions must be integers 0 \(GO\) or 1 \(YIELD\), "
+                                             rf"got an array of dtype {bad.dtype}"):
+            env.step(bad)
+    env.step(np.zeros(6, np.int32))   # any integer dtype is fine
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "abc", True])
+def test_seed_refuses_a_bad_seed_at_once(seed):
+    env = tunnel_marl.vec_env(num_envs=2, **SHORT)
+    with pytest.raises(ValueError, match="seed must be (None or )?a non-negative integer"):
+        env.seed(seed)
+
+
+def test_set_attr_reward_mode_is_checked():
+    env = tunnel_marl.vec_env(num_envs=2, **SHORT)
+    with pytest.raises(ValueError, match=r"reward must be one of team, individual, got 'bogus'"):
+        env.set_attr("reward_mode", "bogus")
+    assert env.get_attr("reward_mode") == ["team"] * 6
+    env.set_attr("reward_mode", "individual")
+    assert env.get_attr("reward_mode") == ["individual"] * 6
+
+
 def test_import_tunnel_marl_does_not_import_sb3_or_torch():
     code = ("import sys, tunnel_marl; tunnel_marl.parallel_env(); "
             "print(any(m in sys.modules for m in ('torch', 'stable_baselines3', 'tunnel_marl.sb3_vec_env')))")

@@ -62,6 +62,7 @@ import tunnel_marl
 
 from . import __version__
 from .evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from .limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, check_count, check_seed
 from .metrics import mean_ci95
 from .params import TunnelParams, make_params
 from .policies import make_policy
@@ -135,13 +136,14 @@ class BenchmarkConfig:
                       **overrides})
 
     def __post_init__(self) -> None:
-        for name in ("trials", "robots", "min_bin_decisions"):
-            _check_int(name, getattr(self, name), 1)
-        _check_int("seed", self.seed, 0)
+        check_count("trials", self.trials, MAX_TRIALS)
+        check_count("robots", self.robots, MAX_ROBOTS)
+        check_count("min_bin_decisions", self.min_bin_decisions, MAX_TRIALS * MAX_TICKS)
+        check_seed(self.seed)
         if self.generalization_trials is not None:
-            _check_int("generalization_trials", self.generalization_trials, 1)
+            check_count("generalization_trials", self.generalization_trials, MAX_TRIALS)
         for n in self.generalization_robots:
-            _check_int("generalization_robots", n, 1)
+            check_count("generalization_robots", n, MAX_ROBOTS)
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0 s, got {self.duration_s!r}")
         make_params(n_robots=self.robots, fixed_length=self.fixed_length)  # validates fixed_length
@@ -162,11 +164,6 @@ class BenchmarkConfig:
         return {**dataclasses.asdict(self), "duration_s": self.duration,
                 "hours": self.duration / SECONDS_PER_HOUR, "generalization_trials": self.gen_trials,
                 "generalization_robots": list(self.generalization_robots), "params": self.params().to_dict()}
-
-
-def _check_int(name: str, value: Any, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
 
 
 @dataclass(frozen=True)

@@ -57,7 +57,18 @@ from . import params as params_module
 from . import spaces as spaces_module
 from .evaluate import EvalResult, evaluate
 from .experiments.common import write_text_atomic
-from .params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
+from .limits import (
+    MAX_ROBOTS,
+    MAX_TIMESTEPS,
+    MAX_TUNNELS,
+    MEMORY_FRACTION,
+    PARAM_BOUNDS,
+    SIZE_LIMITS,
+    check_count,
+    check_evaluation,
+    check_seed,
+)
+from .params import PARAM_NAMES, ParamError, TunnelParams, make_params, parse_overrides
 from .policies import POLICY_NAMES, make_policy
 from .spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
 
@@ -235,30 +246,45 @@ def _add_param_arg(p: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------------------
 # parameters and controllers from the command line
 # ---------------------------------------------------------------------------
+MAX_HOURS = PARAM_BOUNDS["trial_duration"].high / SECONDS_PER_HOUR
+"""Largest ``--hours`` (the bound of trial_duration, :data:`tunnel_marl.limits.PARAM_BOUNDS`)."""
+
+
 def build_params(param_items: list[str], robots: int | None = None, hours: float | None = None,
                  fixed_length: float | None = None,
                  defaults: dict[str, Any] | None = None) -> TunnelParams:
     """TunnelParams from ``--param`` items and the dedicated flags (which must not contradict them).
 
-    ``defaults`` are applied to fields that neither a flag nor ``--param`` sets.
+    ``defaults`` are applied to fields that neither a flag nor ``--param`` sets. An error
+    about a field set by a dedicated flag names the flag (``--robots``, not ``n_robots``).
     """
     overrides = parse_overrides(param_items)
-    flags: dict[str, tuple[str, Any]] = {}
+    flags: dict[str, tuple[str, Any, str]] = {}   # field -> (flag, field value, the value as typed)
     if robots is not None:
-        flags["n_robots"] = ("--robots", robots)
+        flags["n_robots"] = ("--robots", robots, str(robots))
     if hours is not None:
-        if not (math.isfinite(hours) and hours > 0):
-            raise ValueError(f"--hours must be a positive number of hours, got {hours:g}")
-        flags["trial_duration"] = ("--hours", hours * SECONDS_PER_HOUR)
+        if not (math.isfinite(hours) and 0 < hours <= MAX_HOURS):
+            raise ValueError(f"--hours must be in (0, {MAX_HOURS:g}] h, got {hours:g}")
+        flags["trial_duration"] = ("--hours", hours * SECONDS_PER_HOUR, f"{hours:g}")
     if fixed_length is not None:
-        flags["fixed_length"] = ("--fixed-length", fixed_length)
-    for name, (flag, value) in flags.items():
+        flags["fixed_length"] = ("--fixed-length", fixed_length, f"{fixed_length:g}")
+    for name, (flag, value, _) in flags.items():
         if name in overrides and overrides[name] != value:
             raise ValueError(f"{flag} and --param {name}={overrides[name]} disagree; give only one")
         overrides[name] = value
     for name, value in (defaults or {}).items():
         overrides.setdefault(name, value)
-    return make_params(**overrides)
+    try:
+        return make_params(**overrides)
+    except ParamError as exc:
+        named = [n for n in exc.names if n in flags]
+        if not named:
+            raise
+        flag, _, typed = flags[named[0]]
+        text = str(exc)
+        if exc.names == (named[0],):   # "n_robots must be ..." -> "--robots must be ..."
+            raise ValueError(flag + text[len(named[0]):]) from None
+        raise ValueError(f"{flag} {typed}: {text}") from None
 
 
 def parse_policy_args(items: list[str]) -> dict[str, Any]:
@@ -272,11 +298,16 @@ def parse_policy_args(items: list[str]) -> dict[str, Any]:
         if name in out:
             raise ValueError(f"policy argument {name!r} is given twice")
         try:
-            value = json.loads(raw)
+            value = json.loads(raw, parse_constant=lambda c, n=name: _not_finite(n, c))
         except json.JSONDecodeError:
             value = {"none": None, "true": True, "false": False}.get(raw.lower(), raw)
         out[name] = value
     return out
+
+
+def _not_finite(name: str, constant: str) -> None:
+    """``json.loads`` hook for Infinity / NaN: a policy argument must be a finite number."""
+    raise ValueError(f"policy argument {name} must be a finite number, got {constant}")
 
 
 def build_policy(protocol: str, kwargs: dict[str, Any]):
@@ -300,10 +331,11 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
                                     "trial_duration": d["hours"] * SECONDS_PER_HOUR})
     kwargs = parse_policy_args(args.policy_arg)
     policy = build_policy(args.protocol, kwargs)
-    if args.trials < 1:
-        raise ValueError(f"--trials must be >= 1, got {args.trials}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    check_seed(args.seed, "--seed")
+    if not (math.isfinite(args.record_every) and args.record_every > 0):
+        raise ValueError(f"--record-every must be > 0 s, got {args.record_every:g}")
+    check_evaluation(params.n_robots, args.trials, params.trial_duration, args.record_every,
+                     traces=callable(getattr(policy, "traces", None)), labels=SIMULATE_LABELS)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
@@ -342,6 +374,10 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
     print(format_aggregate(result))
     print(f"wrote {summary} and {len(csv_names)} trial CSV file(s) in {wall:.1f} s")
     return 0
+
+
+SIMULATE_LABELS = {"num_trials": "--trials", "record_every": "--record-every"}
+"""Flags of ``simulate`` and ``benchmark`` for the sizes of :func:`tunnel_marl.limits.check_evaluation`."""
 
 
 def trial_csv(result: EvalResult, k: int) -> str:
@@ -466,12 +502,19 @@ def member_comments(module: Any, cls_name: str) -> dict[str, str]:
 def format_info(params: TunnelParams) -> str:
     docs = field_docstrings()
     lines = [f"{PROG} {__version__}", "",
-             "Parameters (TunnelParams; change with --param NAME=VALUE)"]
+             "Parameters (TunnelParams; change with --param NAME=VALUE): value, allowed range, meaning"]
     values = params.to_dict()
     width = max(len(n) for n in PARAM_NAMES)
     vwidth = max(len(_fmt_value(v)) for v in values.values())
+    allowed = {name: str(PARAM_BOUNDS.get(name, "True/False")) for name in PARAM_NAMES}
+    awidth = max(len(a) for a in allowed.values())
     for name in PARAM_NAMES:
-        lines.append(f"  {name.ljust(width)}  {_fmt_value(values[name]).ljust(vwidth)}  {docs.get(name, '')}")
+        lines.append(f"  {name.ljust(width)}  {_fmt_value(values[name]).ljust(vwidth)}  "
+                     f"{allowed[name].ljust(awidth)}  {docs.get(name, '')}")
+    lines += ["", "Sizes (tunnel_marl.limits; a run may also use at most "
+              f"{MEMORY_FRACTION:g} of the available memory)"]
+    lines += [f"  {name.ljust(width)}  <= {limit:<{vwidth + awidth - 1}}  {meaning}"
+              for name, (limit, meaning) in SIZE_LIMITS.items()]
     lines += ["", "Derived"]
     for name in ("max_ticks", "growing", "start_length"):
         doc = inspect.getdoc(getattr(TunnelParams, name)) or ""
@@ -546,9 +589,10 @@ def cmd_bench_training(args: argparse.Namespace) -> int:
 
     if args.seconds is not None:
         raise ValueError("--seconds does not apply with --training (use --timesteps)")
-    for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs)):
-        if value is not None and value < 1:
-            raise ValueError(f"{flag} must be >= 1, got {value}")
+    for flag, value, limit in (("--timesteps", args.timesteps, MAX_TIMESTEPS),
+                               ("--num-envs", args.num_envs, MAX_TUNNELS)):
+        if value is not None:
+            check_count(flag, value, limit)
     check_dependencies()
     note = None if args.json else (lambda label: print(f"training {label} ...", file=sys.stderr, flush=True))
     records = run_train_bench(quick=args.quick, timesteps=args.timesteps, num_envs=args.num_envs,
@@ -565,11 +609,13 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
 
     given = {k: v for k, v in (("trials", args.trials), ("seed", args.seed), ("robots", args.robots))
              if v is not None}
-    for name, value in given.items():
-        low = 0 if name == "seed" else 1
-        if value < low:
-            raise ValueError(f"--{name} must be >= {low}, got {value}")
+    if args.seed is not None:
+        check_seed(args.seed, "--seed")
+    if args.robots is not None:
+        check_count("--robots", args.robots, MAX_ROBOTS)
     cfg = BenchmarkConfig.quick_config(**given) if args.quick else BenchmarkConfig(**given)
+    check_evaluation(max(cfg.robots, *cfg.generalization_robots), cfg.trials, cfg.duration, cfg.record_every,
+                     traces=True, labels=SIMULATE_LABELS)
     out = Path(args.out)
     payload = benchmark(out, cfg, models=args.model, shipped=not args.no_shipped,
                         progress=not args.no_progress, note=lambda m: print(m, file=sys.stderr),
@@ -616,12 +662,12 @@ def load_recipe(name: str) -> Any:
 
 
 def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
-    if args.timesteps < 1:
-        raise ValueError(f"--timesteps must be >= 1, got {args.timesteps}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    if args.robots is not None and args.robots < 1:
-        raise ValueError(f"--robots must be >= 1, got {args.robots}")
+    check_count("--timesteps", args.timesteps, MAX_TIMESTEPS)
+    check_seed(args.seed, "--seed")
+    if args.robots is not None:
+        check_count("--robots", args.robots, MAX_ROBOTS)
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ValueError(f"--out {args.out} exists and is not a directory")
     recipe = load_recipe(args.recipe)
     from .learned import algorithm_class
 

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from . import core
+from .limits import MAX_TUNNELS, check_count, check_evaluation, check_seed
 from .metrics import gini, mean_ci95
 from .params import TunnelParams
 from .policies import Policy, make_policy
@@ -220,15 +221,14 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     defaults to ``params.trial_duration`` and must lie in (0, trial_duration].
     ``batch_size`` caps how many tunnels are stepped at once (default: all).
     ``log_decisions`` records every decision taken in :attr:`EvalResult.decisions`
-    (see the module docstring); it changes no other result.
+    (see the module docstring); it changes no other result. Sizes and the memory the
+    run needs are checked first (:func:`tunnel_marl.limits.check_evaluation`).
     """
     if isinstance(policy, str):
         policy = make_policy(policy)
     if not (hasattr(policy, "act") and hasattr(policy, "initial_state")):
         raise ValueError(f"policy must implement initial_state() and act(), got {policy!r}")
-    K = _check_count("num_trials", num_trials)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = check_seed(seed)
     duration = float(params.trial_duration if duration is None else duration)
     if not (0.0 < duration <= params.trial_duration + 1e-9) or not math.isfinite(duration):
         raise ValueError(f"duration must be in (0, trial_duration={params.trial_duration:g}] s, "
@@ -236,7 +236,9 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     record_every = float(record_every)
     if not (record_every > 0.0 and math.isfinite(record_every)):
         raise ValueError(f"record_every must be > 0 s, got {record_every:g}")
-    batch = K if batch_size is None else _check_count("batch_size", batch_size)
+    K = check_evaluation(params.n_robots, num_trials, duration, record_every,
+                         traces=callable(getattr(policy, "traces", None)))
+    batch = K if batch_size is None else check_count("batch_size", batch_size, MAX_TUNNELS)
     batch = min(batch, K)
 
     n_ticks = int(math.ceil(duration / params.dt - 1e-9))
@@ -260,12 +262,6 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         if bar is not None:
             bar.close()
     return _assemble(policy, params, int(seed), duration, batch, chunks, record_ticks, hour_ticks)
-
-
-def _check_count(name: str, value: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
 
 
 def _schedule(times: np.ndarray, duration: float, dt: float, n_ticks: int) -> np.ndarray:

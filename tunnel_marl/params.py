@@ -13,6 +13,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+import numpy as np
+
+from .limits import MAX_TICKS, PARAM_BOUNDS, count_of
+
 
 @dataclass(frozen=True, kw_only=True)
 class TunnelParams:
@@ -84,49 +88,48 @@ class TunnelParams:
     """Standard deviation of the odometry error added by one wall contact (wheel slip), BL."""
 
     def __post_init__(self) -> None:
-        _check_int(self, "n_robots", low=1)
-        _check_int(self, "face_capacity", low=1)
-        for name in ("dt", "trial_duration", "initial_length", "grams_per_bl",
-                     "speed_in", "speed_out", "dig_time", "load_mean",
-                     "exit_face_time", "dump_time", "exit_home_time", "turn_time",
-                     "rest_time", "contact_time"):
-            _check_real(self, name, positive=True)
-        _check_real(self, "follow_gap", positive=False, high=1.0)
-        for name in ("wall_rate_move", "wall_rate_maneuver", "odometry_noise", "slip_noise"):
-            _check_real(self, name, positive=False)
-        for name in ("grab_success", "pass_success"):
-            _check_real(self, name, positive=False, high=1.0)
-            if getattr(self, name) == 0.0:
-                raise ValueError(f"{name} must be in (0, 1] (0 would never end the task), got 0")
-        _check_real(self, "load_spread", positive=False, high=1.0)
-        _check_real(self, "jam_exponent", positive=False)
-        _check_real(self, "drop_prob", positive=False, high=1.0)
-        _check_real(self, "speed_spread", positive=False)
-        if not isinstance(self.one_decision_per_contact, bool):
-            raise ValueError(f"one_decision_per_contact must be True or False, "
-                             f"got {self.one_decision_per_contact!r}")
-        if self.speed_spread >= 1.0:
-            raise ValueError(f"speed_spread must be in [0, 1) (the slowest robot must move), "
-                             f"got {self.speed_spread}")
-        if self.initial_length < 1.0:
-            raise ValueError(f"initial_length must be >= 1 BL (a robot is 1 BL), got {self.initial_length}")
-        if self.fixed_length is not None:
-            _check_real(self, "fixed_length", positive=True)
-            if self.fixed_length < 1.0:
-                raise ValueError(f"fixed_length must be >= 1 BL, got {self.fixed_length}")
+        for f in fields(self):
+            if f.name == "one_decision_per_contact":
+                continue
+            if f.name == "fixed_length" and self.fixed_length is None:
+                continue
+            value = _as_int(f.name, getattr(self, f.name)) if f.name in INT_FIELDS \
+                else _as_real(f.name, getattr(self, f.name))
+            bound = PARAM_BOUNDS[f.name]
+            if not bound.contains(value):
+                shown = value if f.name in INT_FIELDS else f"{value:g}"
+                raise ParamError(f"{f.name} must be in {bound}, got {shown}", f.name)
+            object.__setattr__(self, f.name, value)   # numpy scalars and 0-d arrays become Python numbers
+        if not isinstance(self.one_decision_per_contact, (bool, np.bool_)):
+            raise ParamError(f"one_decision_per_contact must be True or False, "
+                             f"got {self.one_decision_per_contact!r}", "one_decision_per_contact")
+        object.__setattr__(self, "one_decision_per_contact", bool(self.one_decision_per_contact))
         if self.dt > self.trial_duration:
-            raise ValueError(f"dt ({self.dt} s) must not exceed trial_duration ({self.trial_duration} s)")
-        fastest = max(self.speed_in, self.speed_out) * max(self.speed_factors)
+            raise ParamError(f"dt ({self.dt:g} s) must not exceed trial_duration ({self.trial_duration:g} s)",
+                             "dt", "trial_duration")
+        ticks = count_of(self.trial_duration, self.dt)
+        if ticks > MAX_TICKS:
+            raise ParamError(f"trial_duration {self.trial_duration:g} s at dt {self.dt:g} s is "
+                             f"{ticks:.3g} ticks per trial, more than the limit of {MAX_TICKS}; "
+                             "raise dt or shorten the trial",
+                             "trial_duration", "dt")
+        fastest = max(self.speed_in, self.speed_out) * self.max_speed_factor
         if fastest * self.dt > 0.5:
-            raise ValueError(
+            raise ParamError(
                 f"speed x dt must be <= 0.5 BL per tick for the fastest robot "
-                f"(got {fastest * self.dt:g}); lower dt, the speeds or speed_spread")
+                f"(got {fastest * self.dt:g}); lower dt, the speeds or speed_spread",
+                "speed_in", "speed_out", "dt", "speed_spread")
 
     # ---- derived values -------------------------------------------------
     @property
     def max_ticks(self) -> int:
         """Number of ticks in a trial."""
-        return int(math.ceil(self.trial_duration / self.dt - 1e-9))
+        return count_of(self.trial_duration, self.dt)
+
+    @property
+    def max_speed_factor(self) -> float:
+        """The largest of :attr:`speed_factors` (1 + speed_spread with two robots or more)."""
+        return 1.0 if self.n_robots == 1 else 1.0 + self.speed_spread
 
     @property
     def speed_factors(self) -> tuple[float, ...]:
@@ -169,8 +172,12 @@ def make_params(base: TunnelParams | None = None, **changes: Any) -> TunnelParam
 
 
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
-    """Parse ``name=value`` strings (from the command line) into typed overrides."""
-    types = {f.name: f.type for f in fields(TunnelParams)}
+    """Parse ``name=value`` strings (from the command line) into typed overrides.
+
+    Integer fields need an integer literal, the others a number (or ``none`` for an
+    optional one); a name given twice is an error, as for ``--policy-arg``.
+    """
+    types = {f.name: str(f.type) for f in fields(TunnelParams)}
     out: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
@@ -179,19 +186,23 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         name, raw = name.strip(), raw.strip()
         if name not in types:
             raise ValueError(f"unknown parameter {name!r}; allowed: {', '.join(PARAM_NAMES)}")
-        kind = str(types[name])
+        if name in out:
+            raise ValueError(f"parameter {name} is given twice")
+        kind = types[name]
         if kind.startswith("bool"):
             out[name] = _parse_bool(name, raw)
-            continue
-        try:
-            if raw.lower() in ("none", "null") and "None" in kind:
-                out[name] = None
-            elif kind.startswith("int"):
+        elif raw.lower() in ("none", "null") and "None" in kind:
+            out[name] = None
+        elif name in INT_FIELDS:
+            try:
                 out[name] = int(raw)
-            else:
+            except ValueError:
+                raise ValueError(f"parameter {name} needs an integer, got {raw!r}") from None
+        else:
+            try:
                 out[name] = float(raw)
-        except ValueError:
-            raise ValueError(f"parameter {name} needs a number, got {raw!r}") from None
+            except ValueError:
+                raise ValueError(f"parameter {name} needs a number, got {raw!r}") from None
     return out
 
 
@@ -207,24 +218,35 @@ def params_from_mapping(data: Mapping[str, Any]) -> TunnelParams:
     return make_params(None, **dict(data))
 
 
-def _check_int(p: TunnelParams, name: str, low: int) -> None:
-    v = getattr(p, name)
-    if isinstance(v, bool) or not isinstance(v, (int,)) and not (hasattr(v, "__index__")):
-        raise ValueError(f"{name} must be an integer, got {v!r}")
-    if int(v) < low:
-        raise ValueError(f"{name} must be >= {low}, got {v}")
+class ParamError(ValueError):
+    """A bad parameter value; ``names`` are the fields the message (which starts with the first) is about."""
+
+    def __init__(self, message: str, *names: str) -> None:
+        super().__init__(message)
+        self.names = names
 
 
-def _check_real(p: TunnelParams, name: str, positive: bool, high: float | None = None) -> None:
-    v = getattr(p, name)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) and not hasattr(v, "__float__"):
-        raise ValueError(f"{name} must be a number, got {v!r}")
+INT_FIELDS: tuple[str, ...] = ("n_robots", "face_capacity")
+"""Fields that take integers; the other numeric fields take real numbers."""
+
+
+def _as_int(name: str, v: Any) -> int:
+    """``v`` as a Python int (ints, numpy integers, 0-d integer arrays); ParamError otherwise."""
+    if isinstance(v, np.ndarray) and v.shape == () and np.issubdtype(v.dtype, np.integer):
+        v = v[()]
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise ParamError(f"{name} must be an integer, got {v!r}", name)
+    return int(v)
+
+
+def _as_real(name: str, v: Any) -> float:
+    """``v`` as a finite Python float (ints, floats, numpy numbers, 0-d arrays); ParamError otherwise."""
+    if isinstance(v, np.ndarray) and v.shape == () and (np.issubdtype(v.dtype, np.integer)
+                                                        or np.issubdtype(v.dtype, np.floating)):
+        v = v[()]
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ParamError(f"{name} must be a number, got {v!r}", name)
     v = float(v)
     if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {v}")
-    if positive and v <= 0:
-        raise ValueError(f"{name} must be > 0, got {v}")
-    if not positive and v < 0:
-        raise ValueError(f"{name} must be >= 0, got {v}")
-    if high is not None and v > high:
-        raise ValueError(f"{name} must be in [0, {high:g}], got {v}")
+        raise ParamError(f"{name} must be finite, got {v}", name)
+    return v

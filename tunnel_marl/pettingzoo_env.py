@@ -32,7 +32,9 @@ Contract
   this step, "time_s": elapsed robot time, s}``.
 * ``state()`` is :func:`core.global_state` of the tunnel, within ``state_space``.
 * Randomness: ``reset(seed=s)`` starts ``np.random.default_rng(s)``; a reset without a
-  seed continues the current generator (an unseeded one on the first reset).
+  seed continues the current generator (an unseeded one on the first reset). A seed
+  must be None or an integer in [0, 2**63 - 1] (:func:`tunnel_marl.limits.check_seed`;
+  bool, float and str raise ``ValueError``).
   ``options`` of ``reset`` are accepted and ignored.
 * Rendering (``render_mode``): ``"ansi"`` returns a text view, ``"rgb_array"`` an
   ``(H, W, 3)`` uint8 image; both drawn by :mod:`tunnel_marl.render`.
@@ -54,6 +56,7 @@ from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from . import core
+from .limits import check_seed
 from .params import PARAM_NAMES, TunnelParams, make_params
 from .render import render_ansi, render_rgb
 from .spaces import N_ACTIONS, OBS_DIM, OBS_FIELDS, Action
@@ -227,6 +230,7 @@ class TunnelParallelEnv(ParallelEnv):
     # ---- episode --------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None,
               ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
+        seed = check_seed(seed, allow_none=True)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         elif self._rng is None:
@@ -312,12 +316,31 @@ def parallel_env(**kwargs: Any) -> TunnelParallelEnv:
     return TunnelParallelEnv(**kwargs)
 
 
+class _CheckedAEC(wrappers.BaseWrapper):
+    """AEC wrapper: ``ValueError`` for a bad action (at once) and for an unknown agent in ``observe``."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        done = self.terminations[agent] or self.truncations[agent]
+        if not (action is None and done):
+            _as_action(agent, action)
+        super().step(action)
+
+    def observe(self, agent: str) -> Any:
+        if agent not in self.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; allowed: {', '.join(self.possible_agents)}")
+        return super().observe(agent)
+
+    def __str__(self) -> str:
+        return str(self.env)
+
+
 def env(**kwargs: Any) -> AECEnv:
-    """The AEC env: PettingZoo's conversion of :func:`parallel_env`, with its usual wrappers.
+    """The AEC env: PettingZoo's conversion of :func:`parallel_env`, with its order wrapper.
 
     Agents act in turn; the parallel step runs when the last live agent has acted. An
-    action outside ``Discrete(2)`` fails at once (``AssertOutOfBoundsWrapper``).
+    action that the ParallelEnv would refuse fails at once with the same ``ValueError``
+    (``None`` only for an agent that is done), and so does ``observe`` of an unknown agent.
     """
-    aec = parallel_to_aec(parallel_env(**kwargs))
-    aec = wrappers.AssertOutOfBoundsWrapper(aec)
+    aec = _CheckedAEC(parallel_to_aec(parallel_env(**kwargs)))
     return wrappers.OrderEnforcingWrapper(aec)

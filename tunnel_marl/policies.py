@@ -119,8 +119,9 @@ def _check_real(name: str, value: float, low: float, high: float, low_open: bool
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise ValueError(f"{name} must be a number, got {value!r}")
     v = float(value)
-    bad = not math.isfinite(v) or v > high or (v <= low if low_open else v < low)
-    if bad:
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if v > high or (v <= low if low_open else v < low):
         left = "(" if low_open else "["
         raise ValueError(f"{name} must be in {left}{low:g}, {high:g}], got {value!r}")
     return v

@@ -29,8 +29,12 @@ Contract
 * Attributes are shared by all slots: ``get_attr`` returns the same value for each
   requested slot, ``set_attr`` sets it for all slots (a subset raises ``ValueError``),
   ``env_method`` calls the method once (``"action_masks"`` is split per slot).
-* Bad input raises ``ValueError`` naming the problem: ``num_envs`` not an integer >= 1,
-  an unknown parameter or option, actions of the wrong shape, non-integer or out of range.
+* Bad input raises ``ValueError`` naming the problem: ``num_envs`` not an integer in
+  [1, :data:`tunnel_marl.limits.MAX_TUNNELS`] or needing more memory than the machine
+  has (:func:`tunnel_marl.limits.check_memory`), an unknown parameter or option, a seed
+  that is not None or a non-negative integer (at ``seed()``), actions of the wrong shape,
+  not of an integer dtype (floats and strings are refused, as by the ParallelEnv) or out
+  of range, and ``set_attr("reward_mode", ...)`` with an unknown mode.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
 from . import core
+from .limits import MAX_TUNNELS, SLOT_BYTES, check_count, check_memory, check_seed, tunnels_bytes
 from .params import TunnelParams
 from .pettingzoo_env import build_params, check_reward_and_render, observation_bounds, step_rewards
 from .render import render_ansi, render_rgb
@@ -60,14 +65,14 @@ class TunnelVecEnv(VecEnv):
 
     def __init__(self, params: TunnelParams, num_envs: int = 1, *, reward: str = "team",
                  render_mode: str | None = None) -> None:
-        if isinstance(num_envs, (bool, np.bool_)) or not isinstance(num_envs, (int, np.integer)) \
-                or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        num_envs = check_count("num_envs", num_envs, MAX_TUNNELS)
         if not isinstance(params, TunnelParams):
             raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
         check_reward_and_render(reward, render_mode)
+        check_memory(tunnels_bytes(num_envs, params.n_robots, SLOT_BYTES),
+                     f"vec_env(num_envs={num_envs}) with {params.n_robots} robots")
         self.params = params
-        self.num_tunnels = int(num_envs)
+        self.num_tunnels = num_envs
         self.n_robots = params.n_robots
         self.reward_mode = reward
         self.render_mode = render_mode
@@ -88,6 +93,16 @@ class TunnelVecEnv(VecEnv):
         self._fresh_obs = fresh_obs[0]                 # (N, OBS_DIM), a just-reset tunnel
         self._fresh_mask = fresh_mask[0].astype(bool)  # (N, 2)
 
+    @property
+    def reward_mode(self) -> str:
+        """``"team"`` or ``"individual"`` (see the module docstring); setting it checks the value."""
+        return self._reward_mode
+
+    @reward_mode.setter
+    def reward_mode(self, value: str) -> None:
+        check_reward_and_render(value, None)
+        self._reward_mode = value
+
     # ---- state ------------------------------------------------------------
     @property
     def core_state(self) -> core.TunnelState:
@@ -104,10 +119,7 @@ class TunnelVecEnv(VecEnv):
     # ---- VecEnv API -------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Store ``seed`` for the next ``reset()`` (None: an unseeded generator then)."""
-        bad = isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
-        if seed is not None and bad:
-            raise ValueError(f"seed must be None or an integer, got {seed!r}")
-        self._seed = None if seed is None else int(seed)
+        self._seed = check_seed(seed, allow_none=True)
         self._seed_pending = True
         self._seeds = [self._seed] * self.num_envs
         return list(self._seeds)
@@ -130,6 +142,8 @@ class TunnelVecEnv(VecEnv):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(actions)
+        if a.dtype.kind not in "iu":
+            raise ValueError(f"actions must be integers 0 (GO) or 1 (YIELD), got an array of dtype {a.dtype}")
         if a.shape != (self.num_envs,):
             raise ValueError(
                 f"actions must have shape ({self.num_envs},) (num_envs * n_robots = "
