@@ -112,7 +112,7 @@ CLI_BAD = [
     (["benchmark", "--robots", "1000000000"], "--robots must be in [1, 1000], got 1000000000"),
     (["train", "--recipe", "ppo", "--timesteps", "10", "--robots", "5000"], "--robots must be in [1, 1000]"),
     (["simulate", "--trials", "1000000000"], "--trials must be in [1, 1000000], got 1000000000"),
-    (["benchmark", "--trials", "1000000000"], "trials must be in [1, 1000000]"),
+    (["benchmark", "--trials", "1000000000"], "--trials must be in [1, 1000000], got 1000000000"),
     (["simulate", "--hours", "1e9"], "--hours must be in (0, 2777.78] h, got 1e+09"),
     (["simulate", "--record-every", "1e-6"], "--record-every 1e-06 s gives 1.08e+10 record times"),
     (["simulate", "--param", "dt=1e-9"], "ticks per trial, more than the limit of 10000000"),

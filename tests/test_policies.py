@@ -313,6 +313,12 @@ def test_adaptive_p_enter_stays_within_floor_and_one():
         Adaptive(pe_floor=0.0)
 
 
+@pytest.mark.parametrize("value", [math.inf, math.nan])
+def test_a_non_finite_argument_is_called_non_finite(value):
+    with pytest.raises(ValueError, match=r"^L0 must be a finite number, got (inf|nan)$"):
+        Adaptive(L0=value)
+
+
 def test_adaptive_noisy_short_measurement_keeps_p_r_at_most_alpha():
     policy = Adaptive(eta=ETA, xi=XI)
     s = policy.initial_state(1, 1, seed=0)

@@ -60,6 +60,7 @@ from .experiments.common import write_text_atomic
 from .limits import (
     MAX_ROBOTS,
     MAX_TIMESTEPS,
+    MAX_TRIALS,
     MAX_TUNNELS,
     MEMORY_FRACTION,
     PARAM_BOUNDS,
@@ -613,6 +614,8 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
         check_seed(args.seed, "--seed")
     if args.robots is not None:
         check_count("--robots", args.robots, MAX_ROBOTS)
+    if args.trials is not None:
+        check_count("--trials", args.trials, MAX_TRIALS)
     cfg = BenchmarkConfig.quick_config(**given) if args.quick else BenchmarkConfig(**given)
     check_evaluation(max(cfg.robots, *cfg.generalization_robots), cfg.trials, cfg.duration, cfg.record_every,
                      traces=True, labels=SIMULATE_LABELS)

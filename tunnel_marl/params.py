@@ -3,6 +3,14 @@
 Units: space in body lengths (BL), time in seconds of robot time, mass in grams.
 Derived quantities are properties, never stored fields. Every field is
 documented in ``docs/model.md`` with the paper passage it rests on.
+
+Validation (``__post_init__``): each numeric field must lie in its range of
+:data:`tunnel_marl.limits.PARAM_BOUNDS` (so every number of a run stays finite) and is
+stored as a Python ``int`` or ``float`` (numpy scalars and 0-d arrays are converted;
+bools, strings and floats for integer fields are refused); a trial has at most
+:data:`tunnel_marl.limits.MAX_TICKS` ticks. A bad value raises :class:`ParamError`, a
+``ValueError`` whose ``names`` are the fields it concerns. Nothing of size
+``n_robots`` is built before ``n_robots`` has passed its bound.
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ class TunnelParams:
     """Parameters of the tunnel excavation model (units in each field's comment)."""
 
     n_robots: int = 3
-    """Number of robots sharing the tunnel (>= 1)."""
+    """Number of robots sharing the tunnel (1 to 1000)."""
     dt: float = 1.0
     """Length of one simulation tick, s."""
     trial_duration: float = 10800.0
