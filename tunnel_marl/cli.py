@@ -8,7 +8,9 @@ Contract
   unknown parameter, protocol or policy argument, a malformed ``name=value``) prints
   ``tunnel-marl: error: <message>`` to stderr and returns 2, as argparse does for its
   own errors; an ``OSError`` while writing the output returns 1; Ctrl-C returns 130.
-  None of these prints a traceback.
+  None of these prints a traceback. Sizes, parameter ranges and the memory a run needs
+  (:mod:`tunnel_marl.limits`) are checked before any work starts, and an error about a
+  value set by a dedicated flag names that flag (``--robots``, not ``n_robots``).
 * ``simulate`` runs :func:`tunnel_marl.evaluate.evaluate` and writes, in ``--out DIR``,
   one CSV time series per trial (``trial_000.csv``, ...) and then ``summary.json``
   (the config, the parameters actually used, the aggregate and the per-trial
@@ -452,8 +454,7 @@ def format_aggregate(result: EvalResult) -> str:
 def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
     from .reproduce import REPORT_JSON, REPORT_MD, findings_table, run_reproduce
 
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    check_seed(args.seed, "--seed")
     out = Path(args.out)
     report = run_reproduce(str(out), quick=args.quick, seed=args.seed, progress=not args.no_progress,
                            command=[PROG, *argv])
