@@ -8,7 +8,9 @@ Contract
   extra is installed; otherwise a note is printed and the run goes on; ``shipped=False``
   skips it) and each ``--model`` zip as ``"learned:<stem>"``, or ``"learned:<directory>"``
   for the generic names ``model.zip`` / ``best.zip`` of a training run (made unique with ``-2``,
-  ``-3`` ...). A ``--model`` that is missing or cannot be loaded, or a shipped file that
+  ``-3`` ...). Model files load without unpickling anything unless ``trust_models``
+  (``--trust-model``; see :func:`tunnel_marl.learned.load_policy`). A ``--model`` that is
+  missing or cannot be loaded, or a shipped file that
   exists but cannot be loaded, is a ``ValueError`` raised by :func:`resolve_policies`
   before any evaluation starts.
 * Evaluation: :func:`tunnel_marl.evaluate.evaluate` with the same ``seed`` for every
@@ -61,6 +63,7 @@ import tunnel_marl
 
 from . import __version__
 from .evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from .limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, check_count, check_seed
 from .metrics import mean_ci95
 from .params import TunnelParams, make_params
 from .policies import make_policy
@@ -134,13 +137,14 @@ class BenchmarkConfig:
                       **overrides})
 
     def __post_init__(self) -> None:
-        for name in ("trials", "robots", "min_bin_decisions"):
-            _check_int(name, getattr(self, name), 1)
-        _check_int("seed", self.seed, 0)
+        check_count("trials", self.trials, MAX_TRIALS)
+        check_count("robots", self.robots, MAX_ROBOTS)
+        check_count("min_bin_decisions", self.min_bin_decisions, MAX_TRIALS * MAX_TICKS)
+        check_seed(self.seed)
         if self.generalization_trials is not None:
-            _check_int("generalization_trials", self.generalization_trials, 1)
+            check_count("generalization_trials", self.generalization_trials, MAX_TRIALS)
         for n in self.generalization_robots:
-            _check_int("generalization_robots", n, 1)
+            check_count("generalization_robots", n, MAX_ROBOTS)
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0 s, got {self.duration_s!r}")
         make_params(n_robots=self.robots, fixed_length=self.fixed_length)  # validates fixed_length
@@ -161,11 +165,6 @@ class BenchmarkConfig:
         return {**dataclasses.asdict(self), "duration_s": self.duration,
                 "hours": self.duration / SECONDS_PER_HOUR, "generalization_trials": self.gen_trials,
                 "generalization_robots": list(self.generalization_robots), "params": self.params().to_dict()}
-
-
-def _check_int(name: str, value: Any, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -219,11 +218,11 @@ def _train_extra_installed() -> bool:
     return all(importlib.util.find_spec(m) is not None for m in ("torch", "stable_baselines3"))
 
 
-def _load(path: Path, what: str) -> Any:
+def _load(path: Path, what: str, trust: bool = False) -> Any:
     from .learned import load_policy
 
     try:
-        return load_policy(path)
+        return load_policy(path, trust=trust)
     except ValueError as exc:
         raise ValueError(f"{what} {path}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - a corrupt zip may raise anything inside SB3
@@ -243,8 +242,13 @@ def model_label(path: Path) -> str:
 
 
 def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
-                     note: Callable[[str], None] = print) -> list[BenchPolicy]:
-    """Every policy of the run, loaded (ValueError for a missing or unloadable model)."""
+                     note: Callable[[str], None] = print, trust_models: bool = False) -> list[BenchPolicy]:
+    """Every policy of the run, loaded (ValueError for a missing or unloadable model).
+
+    The ``models`` are loaded without unpickling anything unless ``trust_models``
+    (:func:`tunnel_marl.learned.load_policy`, which then runs their code); the shipped
+    policy always loads the safe way.
+    """
     paths = [Path(m) for m in models]
     for p in paths:   # check them all before loading anything slow
         if not p.is_file():
@@ -261,7 +265,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
         while label in labels:
             label, i = f"{base}-{i}", i + 1
         labels.add(label)
-        models_.append(BenchPolicy(label, _load(p, "--model"), "learned", str(p)))
+        models_.append(BenchPolicy(label, _load(p, "--model", trust=trust_models), "learned", str(p)))
     ship: list[BenchPolicy] = []
     if shipped:
         if not SHIPPED_POLICY.is_file():
@@ -410,12 +414,12 @@ def run_benchmark(cfg: BenchmarkConfig, policies: list[BenchPolicy], progress: b
 
 def benchmark(out: str | Path, cfg: BenchmarkConfig, models: Sequence[str | Path] = (), shipped: bool = True,
               progress: bool = True, note: Callable[[str], None] = print,
-              command: list[str] | None = None) -> dict[str, Any]:
+              command: list[str] | None = None, trust_models: bool = False) -> dict[str, Any]:
     """Resolve the policies (errors first), evaluate everything, write the outputs; returns the payload."""
     from .outputs import check_out_dir, replace_dir
 
     out = check_out_dir(out, kind="benchmark")
-    policies = resolve_policies(models, shipped=shipped, note=note)
+    policies = resolve_policies(models, shipped=shipped, note=note, trust_models=trust_models)
     payload = run_benchmark(cfg, policies, progress=progress)
     payload["command"] = command
     if not any(b.learned for b in policies):
