@@ -171,7 +171,7 @@ def test_rerun_with_fewer_trials_removes_stale_csvs(tmp_path):
                                                                                   "trial_001.csv"]
 
 
-def test_interrupted_summary_write_leaves_no_summary(tmp_path, monkeypatch, capsys):
+def test_interrupted_summary_write_keeps_the_previous_run(tmp_path, monkeypatch, capsys):
     real_replace = os.replace
 
     def replace(src, dst):
@@ -179,14 +179,16 @@ def test_interrupted_summary_write_leaves_no_summary(tmp_path, monkeypatch, caps
             raise KeyboardInterrupt
         return real_replace(src, dst)
 
-    code, _ = simulate(tmp_path)   # a complete earlier run
-    assert code == 0 and (tmp_path / "summary.json").exists()
-    monkeypatch.setattr(cli.os, "replace", replace)
-    assert cli.main(["simulate", *SMALL, "--out", str(tmp_path)]) == 130
+    out = tmp_path / "run"
+    code, _ = simulate(out)   # a complete earlier run
+    assert code == 0 and (out / "summary.json").exists()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    monkeypatch.setattr(os, "replace", replace)
+    assert cli.main(["simulate", *SMALL, "--seed", "4", "--out", str(out)]) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "Traceback" not in err
-    assert not (tmp_path / "summary.json").exists()    # the old one described the old CSVs
-    assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before   # the old run, whole
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]             # no staging directory left
 
 
 def test_interrupt_during_simulation_keeps_previous_outputs(tmp_path, monkeypatch, capsys):
@@ -309,7 +311,7 @@ def test_import_compiles_nothing():
 # errors and help
 # ---------------------------------------------------------------------------
 BAD = [
-    (["simulate", "--robots", "0"], "n_robots"),
+    (["simulate", "--robots", "0"], "--robots must be in [1, 1000], got 0"),
     (["simulate", "--param", "grab_success=1.5"], "grab_success"),
     (["simulate", "--param", "nosuch=1"], "nosuch"),
     (["simulate", "--hours", "-1"], "--hours"),
@@ -323,9 +325,17 @@ BAD = [
     (["simulate", "--robots", "4", "--param", "n_robots=3"], "n_robots"),
     (["simulate", "--trials", "0"], "--trials"),
     (["simulate", "--robots", "x"], "--robots"),
-    (["simulate", "--fixed-length", "0.5"], "fixed_length"),
+    (["simulate", "--fixed-length", "0.5"], "--fixed-length must be in [1, 10000] BL"),
     (["info", "--param", "speed_in=-1"], "speed_in"),
     (["bench", "--seconds", "0"], "--seconds"),
+    (["simulate", "--param", "n_robots=1e9"], "parameter n_robots needs an integer, got '1e9'"),
+    (["simulate", "--param", "n_robots=2.0"], "parameter n_robots needs an integer, got '2.0'"),
+    (["simulate", "--protocol", "lorenz", "--policy-arg", "L0=Infinity"],
+     "policy argument L0 must be a finite number, got Infinity"),
+    (["simulate", "--policy-arg", "eta=NaN"], "policy argument eta must be a finite number, got NaN"),
+    (["simulate", "--param", "dt=1", "--param", "dt=0.5"], "parameter dt is given twice"),
+    (["simulate", "--seed", "-1"], "--seed must be a non-negative integer"),
+    (["train", "--recipe", "ppo", "--timesteps", "10", "--out", __file__], "exists and is not a directory"),
     (["nosuchcommand"], "nosuchcommand"),
 ]
 

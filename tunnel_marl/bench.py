@@ -185,7 +185,7 @@ def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int
 def bench_pettingzoo(params: TunnelParams, event_driven: bool, wall_s: float, warmup_s: float,
                      seed: int = 0) -> dict[str, Any]:
     """Env steps and robot-ticks per second of the PettingZoo ParallelEnv, random legal actions."""
-    from .env import parallel_env
+    from .pettingzoo_env import parallel_env
 
     env = parallel_env(params=params, event_driven=event_driven)
     coin = np.random.default_rng(seed).integers(0, 2, 1 << 16).tolist()
@@ -251,7 +251,7 @@ def bench_mpe(wall_s: float, warmup_s: float, seed: int = 0) -> dict[str, Any]:
 def first_use() -> None:
     """What a first session does: one small evaluation of a scripted controller (compiled whole
     trials) and of the Python loop, event-driven stepping of a batch, and a PettingZoo step."""
-    from .env import parallel_env
+    from .pettingzoo_env import parallel_env
     from .evaluate import evaluate
 
     params = make_params(trial_duration=120.0)

@@ -8,7 +8,9 @@ Contract
   extra is installed; otherwise a note is printed and the run goes on; ``shipped=False``
   skips it) and each ``--model`` zip as ``"learned:<stem>"``, or ``"learned:<directory>"``
   for the generic names ``model.zip`` / ``best.zip`` of a training run (made unique with ``-2``,
-  ``-3`` ...). A ``--model`` that is missing or cannot be loaded, or a shipped file that
+  ``-3`` ...). Model files load without unpickling anything unless ``trust_models``
+  (``--trust-model``; see :func:`tunnel_marl.learned.load_policy`). A ``--model`` that is
+  missing or cannot be loaded, or a shipped file that
   exists but cannot be loaded, is a ``ValueError`` raised by :func:`resolve_policies`
   before any evaluation starts.
 * Evaluation: :func:`tunnel_marl.evaluate.evaluate` with the same ``seed`` for every
@@ -30,12 +32,13 @@ Contract
   log (``evaluate(..., log_decisions=True)``): the fraction of entry decisions that
   rested and of contact decisions that gave up, per bin of 1 BL of the true tunnel
   length ``[L, L + 1)``, only bins with at least ``min_bin_decisions`` decisions.
-* Output (:func:`write_outputs`), after every evaluation has finished: an old
-  ``benchmark.json`` is removed first, then ``benchmark.md`` (:func:`markdown_report`,
-  built from the JSON payload only), ``mass_vs_time.png``, ``learned_behaviour.png`` and
-  last ``benchmark.json``, each written to a temporary file and moved into place with
-  ``os.replace``. An interrupted run therefore never leaves a half-written file, and a
-  ``benchmark.json`` present describes the files beside it.
+* Output, after every evaluation has finished (``out`` is checked by
+  :func:`tunnel_marl.outputs.check_out_dir` before any): :func:`write_outputs` writes
+  ``benchmark.md`` (:func:`markdown_report`, built from the JSON payload only),
+  ``mass_vs_time.png``, ``learned_behaviour.png`` and ``benchmark.json`` into a staging
+  directory that replaces ``out`` as one step (:class:`tunnel_marl.outputs.replace_dir`).
+  An interrupted run therefore leaves the previous outputs whole, and files the user put
+  in ``out`` stay.
 * Speed: while evaluating, torch (when a learned policy loaded it) runs on one thread
   (restored afterwards): the batches are small, and on a shared 2-core machine torch's
   intra-op threads made each ``predict`` call about 20 times slower.
@@ -60,6 +63,7 @@ import tunnel_marl
 
 from . import __version__
 from .evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from .limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, check_count, check_seed
 from .metrics import mean_ci95
 from .params import TunnelParams, make_params
 from .policies import make_policy
@@ -133,13 +137,14 @@ class BenchmarkConfig:
                       **overrides})
 
     def __post_init__(self) -> None:
-        for name in ("trials", "robots", "min_bin_decisions"):
-            _check_int(name, getattr(self, name), 1)
-        _check_int("seed", self.seed, 0)
+        check_count("trials", self.trials, MAX_TRIALS)
+        check_count("robots", self.robots, MAX_ROBOTS)
+        check_count("min_bin_decisions", self.min_bin_decisions, MAX_TRIALS * MAX_TICKS)
+        check_seed(self.seed)
         if self.generalization_trials is not None:
-            _check_int("generalization_trials", self.generalization_trials, 1)
+            check_count("generalization_trials", self.generalization_trials, MAX_TRIALS)
         for n in self.generalization_robots:
-            _check_int("generalization_robots", n, 1)
+            check_count("generalization_robots", n, MAX_ROBOTS)
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0 s, got {self.duration_s!r}")
         make_params(n_robots=self.robots, fixed_length=self.fixed_length)  # validates fixed_length
@@ -160,11 +165,6 @@ class BenchmarkConfig:
         return {**dataclasses.asdict(self), "duration_s": self.duration,
                 "hours": self.duration / SECONDS_PER_HOUR, "generalization_trials": self.gen_trials,
                 "generalization_robots": list(self.generalization_robots), "params": self.params().to_dict()}
-
-
-def _check_int(name: str, value: Any, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -218,11 +218,11 @@ def _train_extra_installed() -> bool:
     return all(importlib.util.find_spec(m) is not None for m in ("torch", "stable_baselines3"))
 
 
-def _load(path: Path, what: str) -> Any:
+def _load(path: Path, what: str, trust: bool = False) -> Any:
     from .learned import load_policy
 
     try:
-        return load_policy(path)
+        return load_policy(path, trust=trust)
     except ValueError as exc:
         raise ValueError(f"{what} {path}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - a corrupt zip may raise anything inside SB3
@@ -242,8 +242,13 @@ def model_label(path: Path) -> str:
 
 
 def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
-                     note: Callable[[str], None] = print) -> list[BenchPolicy]:
-    """Every policy of the run, loaded (ValueError for a missing or unloadable model)."""
+                     note: Callable[[str], None] = print, trust_models: bool = False) -> list[BenchPolicy]:
+    """Every policy of the run, loaded (ValueError for a missing or unloadable model).
+
+    The ``models`` are loaded without unpickling anything unless ``trust_models``
+    (:func:`tunnel_marl.learned.load_policy`, which then runs their code); the shipped
+    policy always loads the safe way.
+    """
     paths = [Path(m) for m in models]
     for p in paths:   # check them all before loading anything slow
         if not p.is_file():
@@ -260,7 +265,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
         while label in labels:
             label, i = f"{base}-{i}", i + 1
         labels.add(label)
-        models_.append(BenchPolicy(label, _load(p, "--model"), "learned", str(p)))
+        models_.append(BenchPolicy(label, _load(p, "--model", trust=trust_models), "learned", str(p)))
     ship: list[BenchPolicy] = []
     if shipped:
         if not SHIPPED_POLICY.is_file():
@@ -409,18 +414,18 @@ def run_benchmark(cfg: BenchmarkConfig, policies: list[BenchPolicy], progress: b
 
 def benchmark(out: str | Path, cfg: BenchmarkConfig, models: Sequence[str | Path] = (), shipped: bool = True,
               progress: bool = True, note: Callable[[str], None] = print,
-              command: list[str] | None = None) -> dict[str, Any]:
+              command: list[str] | None = None, trust_models: bool = False) -> dict[str, Any]:
     """Resolve the policies (errors first), evaluate everything, write the outputs; returns the payload."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a directory")
-    policies = resolve_policies(models, shipped=shipped, note=note)
-    out.mkdir(parents=True, exist_ok=True)
+    from .outputs import check_out_dir, replace_dir
+
+    out = check_out_dir(out, kind="benchmark")
+    policies = resolve_policies(models, shipped=shipped, note=note, trust_models=trust_models)
     payload = run_benchmark(cfg, policies, progress=progress)
     payload["command"] = command
     if not any(b.learned for b in policies):
         payload["notes"] = ["no learned policy was evaluated (no shipped policy, no --model)"]
-    write_outputs(out, payload)
+    with replace_dir(out, "benchmark") as tx:   # the new outputs replace the old ones as one step
+        write_outputs(tx.path, payload)
     return payload
 
 
@@ -598,12 +603,11 @@ def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
 
 
 def write_outputs(out: str | Path, payload: dict[str, Any]) -> None:
-    """Write benchmark.md, the two PNGs and, last, benchmark.json (each atomically) into ``out``."""
-    from .experiments.common import write_json_atomic, write_text_atomic
+    """Write benchmark.md, the two PNGs and benchmark.json (each atomically) into the directory ``out``."""
+    from .outputs import write_json_atomic, write_text_atomic
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / JSON_NAME).unlink(missing_ok=True)   # it would describe files about to be replaced
     write_text_atomic(out / MD_NAME, markdown_report(payload))
     plot_mass_vs_time(payload, out / MASS_PNG)
     plot_behaviour(payload, out / BEHAVIOUR_PNG)

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from . import core, kernel
+from .limits import MAX_TUNNELS, check_count, check_evaluation, check_seed
 from .metrics import gini, mean_ci95
 from .params import TunnelParams
 from .policies import ControllerKind, Policy, ScriptedState, make_policy
@@ -233,15 +234,14 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     :attr:`EvalResult.decisions` (see the module docstring); it changes no other result.
     ``threads`` (1 .. ``numba.config.NUMBA_NUM_THREADS``; default: numba's setting) is how
     many threads step the tunnels; it changes no result. ``compiled=False`` runs a scripted
-    controller through its Python ``act`` (same numbers, slower).
+    controller through its Python ``act`` (same numbers, slower). Sizes and the memory the
+    run needs are checked first (:func:`tunnel_marl.limits.check_evaluation`).
     """
     if isinstance(policy, str):
         policy = make_policy(policy)
     if not (hasattr(policy, "act") and hasattr(policy, "initial_state")):
         raise ValueError(f"policy must implement initial_state() and act(), got {policy!r}")
-    K = _check_count("num_trials", num_trials)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = check_seed(seed)
     threads = core.check_threads(threads)
     duration = float(params.trial_duration if duration is None else duration)
     if not (0.0 < duration <= params.trial_duration + 1e-9) or not math.isfinite(duration):
@@ -250,7 +250,9 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     record_every = float(record_every)
     if not (record_every > 0.0 and math.isfinite(record_every)):
         raise ValueError(f"record_every must be > 0 s, got {record_every:g}")
-    batch = K if batch_size is None else _check_count("batch_size", batch_size)
+    K = check_evaluation(params.n_robots, num_trials, duration, record_every,
+                         traces=callable(getattr(policy, "traces", None)))
+    batch = K if batch_size is None else check_count("batch_size", batch_size, MAX_TUNNELS)
     batch = min(batch, K)
 
     n_ticks = int(math.ceil(duration / params.dt - 1e-9))
@@ -278,12 +280,6 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         if bar is not None:
             bar.close()
     return _assemble(policy, params, int(seed), duration, batch, chunks, record_ticks, hour_ticks)
-
-
-def _check_count(name: str, value: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
 
 
 def _schedule(times: np.ndarray, duration: float, dt: float, n_ticks: int) -> np.ndarray:

@@ -33,7 +33,9 @@ Contract
 * ``state()`` is :func:`core.global_state` of the tunnel, within ``state_space``.
 * Randomness: one stream per trial (:mod:`tunnel_marl.stream`). ``reset(seed=s)``
   starts trial 0 of seed s; each later reset without a seed starts the next trial (1,
-  2, ...) of the same seed. A first reset without a seed picks a random 64-bit seed.
+  2, ...) of the same seed. A first reset without a seed picks a random seed. A seed
+  must be None or an integer in [0, 2**63 - 1] (:func:`tunnel_marl.limits.check_seed`;
+  bool, float and str raise ``ValueError``).
   ``options`` of ``reset`` are accepted and ignored.
 * Rendering (``render_mode``): ``"ansi"`` returns a text view, ``"rgb_array"`` an
   ``(H, W, 3)`` uint8 image; both drawn by :mod:`tunnel_marl.render`.
@@ -56,10 +58,10 @@ from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from . import core
+from .limits import check_seed
 from .params import PARAM_NAMES, TunnelParams, make_params
 from .render import render_ansi, render_rgb
 from .spaces import N_ACTIONS, OBS_DIM, OBS_FIELDS, Action
-from .stream import check_seed
 
 ENV_OPTIONS: tuple[str, ...] = ("params", "event_driven", "reward", "render_mode", "max_cycles")
 """Keyword arguments that are options of the adapter rather than model parameters."""
@@ -235,10 +237,11 @@ class TunnelParallelEnv(ParallelEnv):
     # ---- episode --------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None,
               ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
+        seed = check_seed(seed, allow_none=True)
         if seed is not None:
-            self._seed, self._trial = check_seed(seed), 0
+            self._seed, self._trial = seed, 0
         elif self._seed is None:
-            self._seed, self._trial = secrets.randbits(64), 0
+            self._seed, self._trial = secrets.randbits(63), 0
         else:
             self._trial += 1
         self._state = core.init_state(self.params, 1, self._seed, np.array([self._trial]))
@@ -324,12 +327,31 @@ def parallel_env(**kwargs: Any) -> TunnelParallelEnv:
     return TunnelParallelEnv(**kwargs)
 
 
+class _CheckedAEC(wrappers.BaseWrapper):
+    """AEC wrapper: ``ValueError`` for a bad action (at once) and for an unknown agent in ``observe``."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        done = self.terminations[agent] or self.truncations[agent]
+        if not (action is None and done):
+            _as_action(agent, action)
+        super().step(action)
+
+    def observe(self, agent: str) -> Any:
+        if agent not in self.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; allowed: {', '.join(self.possible_agents)}")
+        return super().observe(agent)
+
+    def __str__(self) -> str:
+        return str(self.env)
+
+
 def env(**kwargs: Any) -> AECEnv:
-    """The AEC env: PettingZoo's conversion of :func:`parallel_env`, with its usual wrappers.
+    """The AEC env: PettingZoo's conversion of :func:`parallel_env`, with its order wrapper.
 
     Agents act in turn; the parallel step runs when the last live agent has acted. An
-    action outside ``Discrete(2)`` fails at once (``AssertOutOfBoundsWrapper``).
+    action that the ParallelEnv would refuse fails at once with the same ``ValueError``
+    (``None`` only for an agent that is done), and so does ``observe`` of an unknown agent.
     """
-    aec = parallel_to_aec(parallel_env(**kwargs))
-    aec = wrappers.AssertOutOfBoundsWrapper(aec)
+    aec = _CheckedAEC(parallel_to_aec(parallel_env(**kwargs)))
     return wrappers.OrderEnforcingWrapper(aec)
