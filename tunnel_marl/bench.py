@@ -251,8 +251,8 @@ def bench_mpe(wall_s: float, warmup_s: float, seed: int = 0) -> dict[str, Any]:
 def first_use() -> None:
     """What a first session does: one small evaluation of a scripted controller (compiled whole
     trials) and of the Python loop, event-driven stepping of a batch, and a PettingZoo step."""
-    from .pettingzoo_env import parallel_env
     from .evaluate import evaluate
+    from .pettingzoo_env import parallel_env
 
     params = make_params(trial_duration=120.0)
     evaluate("adaptive", params, 2, seed=0)
