@@ -31,8 +31,9 @@ Contract
 * Infos per agent: ``{"decision": Decision pending (int), "ticks": ticks advanced by
   this step, "time_s": elapsed robot time, s}``.
 * ``state()`` is :func:`core.global_state` of the tunnel, within ``state_space``.
-* Randomness: ``reset(seed=s)`` starts ``np.random.default_rng(s)``; a reset without a
-  seed continues the current generator (an unseeded one on the first reset). A seed
+* Randomness: one stream per trial (:mod:`tunnel_marl.stream`). ``reset(seed=s)``
+  starts trial 0 of seed s; each later reset without a seed starts the next trial (1,
+  2, ...) of the same seed. A first reset without a seed picks a random seed. A seed
   must be None or an integer in [0, 2**63 - 1] (:func:`tunnel_marl.limits.check_seed`;
   bool, float and str raise ``ValueError``).
   ``options`` of ``reset`` are accepted and ignored.
@@ -47,6 +48,7 @@ any :class:`tunnel_marl.params.TunnelParams` field, ``params`` (a base
 
 from __future__ import annotations
 
+import secrets
 from typing import Any
 
 import gymnasium
@@ -145,14 +147,18 @@ def step_rewards(gained: np.ndarray, reward: str) -> np.ndarray:
     return gained
 
 
+_ALLOWED_ACTIONS = ", ".join(f"{int(a)} ({a.name})" for a in Action)
+
+
 def _as_action(agent: str, value: Any) -> int:
     """One agent's action as an int in {0, 1}; ValueError naming the agent otherwise."""
-    allowed = ", ".join(f"{int(a)} ({a.name})" for a in Action)
+    if type(value) is int and 0 <= value < N_ACTIONS:   # the common case, checked first
+        return value
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
     if not ok and isinstance(value, np.ndarray) and value.shape == ():
         ok = bool(np.issubdtype(value.dtype, np.integer))
     if not ok or not 0 <= int(value) < N_ACTIONS:
-        raise ValueError(f"invalid action {value!r} for agent {agent}; allowed: {allowed}")
+        raise ValueError(f"invalid action {value!r} for agent {agent}; allowed: {_ALLOWED_ACTIONS}")
     return int(value)
 
 
@@ -194,7 +200,8 @@ class TunnelParallelEnv(ParallelEnv):
         s_low, s_high = state_bounds(n)
         self.state_space = gymnasium.spaces.Box(s_low, s_high, s_low.shape, np.float32)
 
-        self._rng: np.random.Generator | None = None
+        self._seed: int | None = None   # the stream's seed
+        self._trial = 0                 # trial index of the current episode
         self._state: core.TunnelState | None = None
         self._steps = 0
         self._ticks = 0
@@ -232,10 +239,13 @@ class TunnelParallelEnv(ParallelEnv):
               ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
         seed = check_seed(seed, allow_none=True)
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        elif self._rng is None:
-            self._rng = np.random.default_rng()
-        self._state = core.init_state(self.params, num_envs=1)
+            self._seed, self._trial = seed, 0
+        elif self._seed is None:
+            self._seed, self._trial = secrets.randbits(63), 0
+        else:
+            self._trial += 1
+        self._state = core.init_state(self.params, 1, self._seed, np.array([self._trial]))
+        self._stepper = core.Stepper(self.params, self._state)
         self._steps = 0
         self._ticks = 0
         self.agents = list(self.possible_agents)
@@ -250,22 +260,21 @@ class TunnelParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over (all agents truncated); call reset() before step()")
         a = self._action_array(actions)
         s = self._state
-        before = s.deposited.copy()
-        if self.event_driven:
-            self._ticks = int(core.step_until_decision(self.params, s, a, self._rng)[0])
-        else:
-            core.tick(self.params, s, a, core.draw_random(self._rng, 1, s.n_robots))
-            self._ticks = 1
+        before = s.deposited[0].tolist()
+        ticks, obs, mask = self._stepper.step(a, self.event_driven)
+        self._ticks = int(ticks[0])
         self._steps += 1
 
-        gained = step_rewards(s.deposited - before, self.reward_mode)[0]  # (N,) g this step
-        rewards = {agent: float(gained[self._index[agent]]) for agent in self.agents}
+        gained = [after - was for after, was in zip(s.deposited[0].tolist(), before, strict=True)]  # g
+        if self.reward_mode == "team":
+            gained = [sum(gained)] * len(gained)
+        rewards = {agent: gained[self._index[agent]] for agent in self.agents}
         self._check_max_cycles(self.max_cycles)
-        done = bool(core.truncated(self.params, s)[0])
+        done = float(s.t[0]) >= self.params.trial_duration - 1e-9   # core.truncated, one tunnel
         done |= self.max_cycles is not None and self._steps >= self.max_cycles
         terminations = dict.fromkeys(self.agents, False)
         truncations = dict.fromkeys(self.agents, done)
-        observations, infos = self._observations(), self._infos()
+        observations, infos = self._observations(obs, mask), self._infos()
         if done:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
@@ -274,20 +283,22 @@ class TunnelParallelEnv(ParallelEnv):
         """(1, N) int64 actions; missing agents play GO."""
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict keyed by agent, got {type(actions).__name__}")
-        a = np.full((1, len(self.possible_agents)), int(Action.GO), np.int64)
+        a = np.zeros((1, len(self.possible_agents)), np.int64)   # Action.GO
         for agent, value in actions.items():
             a[0, self._check_agent(agent)] = _as_action(agent, value)
-        return core.check_actions(a, a.shape)
+        return a
 
     # ---- views ----------------------------------------------------------
-    def _observations(self) -> dict[str, dict[str, np.ndarray]]:
-        obs, mask = core.observe(self.params, self._state)
-        return {agent: {"observation": obs[0, i].copy(), "action_mask": mask[0, i].copy()}
+    def _observations(self, obs: np.ndarray | None = None, mask: np.ndarray | None = None,
+                      ) -> dict[str, dict[str, np.ndarray]]:
+        if obs is None:
+            obs, mask = self._stepper.observe()   # new arrays each call: the rows can be handed out
+        return {agent: {"observation": obs[0, i], "action_mask": mask[0, i]}
                 for i, agent in enumerate(self.possible_agents)}
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        s = self._state
-        return {agent: {"decision": int(s.decision[0, i]), "ticks": self._ticks, "time_s": float(s.t[0])}
+        decision, t, ticks = self._state.decision[0].tolist(), float(self._state.t[0]), self._ticks
+        return {agent: {"decision": decision[i], "ticks": ticks, "time_s": t}
                 for i, agent in enumerate(self.possible_agents)}
 
     def state(self) -> np.ndarray:
