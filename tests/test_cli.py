@@ -263,6 +263,29 @@ def test_bench_quick_json(capsys):
     assert per_tick["ticks"] == per_tick["env_steps"]   # one step is one tick
 
 
+def test_bench_out_writes_a_page_generated_from_its_data(tmp_path, capsys):
+    from tunnel_marl import bench
+
+    out = tmp_path / "speed"
+    assert cli.main(["bench", "--quick", "--threads", "1", "--out", str(out)]) == 0
+    data = json.loads((out / cli.SPEED_JSON).read_text())
+    assert data["command"] == ["tunnel-marl", "bench", "--quick", "--threads", "1", "--out", str(out)]
+    page = (out / cli.SPEED_MD).read_text()
+    # the page is exactly what its data formats to: nothing in it is copied by hand
+    assert page == cli.speed_page(data["title"], data["command"], bench.format_table(data["records"]))
+    assert "core (B=1024) / reference" in page
+
+
+def test_bench_out_is_checked_before_measuring(tmp_path, capsys, monkeypatch):
+    from tunnel_marl import bench
+
+    monkeypatch.setattr(bench, "run_bench", lambda **kw: pytest.fail("measured before checking --out"))
+    afile = tmp_path / "file"
+    afile.write_text("x")
+    assert cli.main(["bench", "--quick", "--out", str(afile / "speed")]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
 def test_bench_table_has_ratio_and_targets():
     from tunnel_marl import bench
 
