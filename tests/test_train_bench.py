@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from tunnel_marl import cli, parallel_env
-from tunnel_marl.train_bench import SETUPS, ObservationOnly, format_table
+from tunnel_marl.train_bench import SETUPS, ObservationOnly, check_targets, format_table, ratio_bound
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +51,19 @@ def test_table_lists_setups_and_ratio(quick_records):
         assert setup in text
     assert "env share %" in text and "torch threads" in text
     assert "native VecEnv / PettingZoo + SuperSuit" in text
+    targets = {t["name"]: t for t in check_targets(quick_records)}
+    native = next(r for r in quick_records if r["setup"] == "native")
+    ss = next(r for r in quick_records if r["setup"] == "supersuit")
+    assert targets["env_share"]["value"] == pytest.approx(native["env_share"])
+    ratio = native["steps_per_s"] / ss["steps_per_s"]
+    assert targets["native_over_supersuit"]["value"] == pytest.approx(ratio)
+    assert all(t["what"] in text for t in targets.values())
+
+
+def test_ratio_bound_is_the_supersuit_time_outside_the_env():
+    # a run that spends 30% of its time in the env can be sped up at most 1 / 0.7 times
+    assert ratio_bound({"env_share": 0.3}) == pytest.approx(1 / 0.7)
+    assert ratio_bound({"env_share": 1.0}) == float("inf")
 
 
 @pytest.mark.parametrize("argv, flag", [

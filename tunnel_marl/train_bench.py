@@ -327,4 +327,44 @@ def format_table(records: list[dict[str, Any]]) -> str:
         if native and ss:
             ratio = native[0]["steps_per_s"] / ss[0]["steps_per_s"]
             lines.append(f"native VecEnv / PettingZoo + SuperSuit: {ratio:.1f}x training steps/s")
+            lines.append(f"  at most {ratio_bound(ss[0]):.2f}x with an env that took no time: the SuperSuit "
+                         f"run spends {100 * (1 - ss[0]['env_share']):.0f}% of its time outside the env")
+        lines.append("targets (issue 12):")
+        for t in check_targets(records):
+            value = "not measured" if t["value"] is None else f"{t['value']:,.3g}"
+            verdict = "-" if t["met"] is None else ("met" if t["met"] else "MISSED")
+            lines.append(f"  {t['what']}: {value} (target {t['op']} {t['target']:,.3g}): {verdict}")
     return "\n".join(lines)
+
+
+TARGETS: dict[str, tuple[str, float, str]] = {
+    "env_share": ("<=", 0.10, "share of native SB3 PPO training time spent in the env"),
+    "native_over_supersuit": (">=", 10.0, "native VecEnv / PettingZoo + SuperSuit, training steps/s"),
+}
+"""name -> (comparison, target, what is measured), the training figures of issue 12."""
+
+
+def ratio_bound(supersuit: dict[str, Any]) -> float:
+    """The largest native / SuperSuit ratio possible: SuperSuit's time if the env cost nothing.
+
+    Both setups run the same PPO updates, so a native run is at least as long as the part of
+    the SuperSuit run spent outside the env: the ratio is at most ``1 / (1 - env_share)``.
+    """
+    outside = 1.0 - supersuit["env_share"]
+    return math.inf if outside <= 0 else 1.0 / outside
+
+
+def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per :data:`TARGETS` entry: ``name``, ``what``, ``value`` (None if not measured),
+    ``op``, ``target``, ``met`` (None if not measured)."""
+    native = next((r for r in records if r["setup"] == "native"), None)
+    ss = next((r for r in records if r["setup"] == "supersuit"), None)
+    values = {"env_share": None if native is None else native["env_share"],
+              "native_over_supersuit": (None if native is None or ss is None
+                                        else native["steps_per_s"] / ss["steps_per_s"])}
+    rows = []
+    for name, (op, target, what) in TARGETS.items():
+        v = values[name]
+        met = None if v is None else (v >= target if op == ">=" else v <= target)
+        rows.append({"name": name, "what": what, "value": v, "op": op, "target": target, "met": met})
+    return rows
