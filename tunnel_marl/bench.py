@@ -359,12 +359,30 @@ def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         "pettingzoo_over_mpe2": (pz["env_steps_per_s"] / mpe["env_steps_per_s"]
                                  if pz is not None and mpe is not None and not mpe.get("missing") else None),
     }
+    return judge_targets(TARGETS, values)
+
+
+def judge_targets(targets: dict[str, tuple[str, float, str]],
+                  values: dict[str, float | None]) -> list[dict[str, Any]]:
+    """One row per entry of ``targets`` (name -> (``">="`` or ``"<="``, target, what)):
+    ``name``, ``what``, ``value`` (``values[name]``, None if not measured), ``op``, ``target``,
+    ``met`` (None if not measured)."""
     rows = []
-    for name, (op, target, what) in TARGETS.items():
+    for name, (op, target, what) in targets.items():
         v = values[name]
         met = None if v is None else (v >= target if op == ">=" else v <= target)
         rows.append({"name": name, "what": what, "value": v, "op": op, "target": target, "met": met})
     return rows
+
+
+def format_targets(rows: list[dict[str, Any]]) -> list[str]:
+    """The lines that print the rows of :func:`judge_targets`, each with met or MISSED."""
+    lines = ["targets (issue 12):"]
+    for t in rows:
+        value = "not measured" if t["value"] is None else f"{t['value']:,.3g}"
+        verdict = "-" if t["met"] is None else ("met" if t["met"] else "MISSED")
+        lines.append(f"  {t['what']}: {value} (target {t['op']} {t['target']:,.3g}): {verdict}")
+    return lines
 
 
 def format_table(records: list[dict[str, Any]]) -> str:
@@ -394,9 +412,5 @@ def format_table(records: list[dict[str, Any]]) -> str:
         lines.append(f"first use in a fresh process: cold {up['cold_s']:.1f} s (empty numba cache: "
                      f"compiles the kernels), warm {up['warm_s']:.2f} s (cached); "
                      f"import tunnel_marl {up['import_s']:.2f} s")
-    lines.append("targets (issue 12):")
-    for t in check_targets(records):
-        value = "not measured" if t["value"] is None else f"{t['value']:,.3g}"
-        verdict = "-" if t["met"] is None else ("met" if t["met"] else "MISSED")
-        lines.append(f"  {t['what']}: {value} (target {t['op']} {t['target']:,.3g}): {verdict}")
+    lines += format_targets(check_targets(records))
     return "\n".join(lines)

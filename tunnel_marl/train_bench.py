@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from .bench import format_targets, judge_targets
 from .params import TunnelParams, make_params
 
 __all__ = ["SETUPS", "PPO_KWARGS", "DEFAULT_TIMESTEPS", "DEFAULT_NUM_ENVS", "ObservationOnly",
@@ -329,11 +330,7 @@ def format_table(records: list[dict[str, Any]]) -> str:
             lines.append(f"native VecEnv / PettingZoo + SuperSuit: {ratio:.1f}x training steps/s")
             lines.append(f"  at most {ratio_bound(ss[0]):.2f}x with an env that took no time: the SuperSuit "
                          f"run spends {100 * (1 - ss[0]['env_share']):.0f}% of its time outside the env")
-        lines.append("targets (issue 12):")
-        for t in check_targets(records):
-            value = "not measured" if t["value"] is None else f"{t['value']:,.3g}"
-            verdict = "-" if t["met"] is None else ("met" if t["met"] else "MISSED")
-            lines.append(f"  {t['what']}: {value} (target {t['op']} {t['target']:,.3g}): {verdict}")
+        lines += format_targets(check_targets(records))
     return "\n".join(lines)
 
 
@@ -362,9 +359,4 @@ def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     values = {"env_share": None if native is None else native["env_share"],
               "native_over_supersuit": (None if native is None or ss is None
                                         else native["steps_per_s"] / ss["steps_per_s"])}
-    rows = []
-    for name, (op, target, what) in TARGETS.items():
-        v = values[name]
-        met = None if v is None else (v >= target if op == ">=" else v <= target)
-        rows.append({"name": name, "what": what, "value": v, "op": op, "target": target, "met": met})
-    return rows
+    return judge_targets(TARGETS, values)
