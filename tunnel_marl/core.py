@@ -41,7 +41,18 @@ import numpy as np
 
 from . import kernel
 from .params import TunnelParams
-from .spaces import N_MODES, OBS, OBS_DIM, Action, Decision, Mode, Outcome
+from .spaces import (
+    N_ACTIVITIES,
+    N_LENGTH_BINS,
+    N_LIFETIME_BINS,
+    N_MODES,
+    OBS,
+    OBS_DIM,
+    Action,
+    Decision,
+    Mode,
+    Outcome,
+)
 from .stream import MAX_ROBOTS, keys_for
 
 TOUCH = kernel.TOUCH
@@ -103,6 +114,14 @@ class TunnelState:
     time_contact: np.ndarray   # (B, N) float64, s in the tunnel touching another robot
     jam_count: np.ndarray      # (B, N+1) int64, jams formed or grown, by size (index = robots)
     jam_time: np.ndarray       # (B, N+1) float64, s of cluster presence, by cluster size
+    # diagnostics (docs/model.md, "Diagnostics"): written by the rules, never read by them
+    activity_time: np.ndarray  # (B, N, N_ACTIVITIES) float64, s spent on each Activity (sums to t)
+    give_up_time: np.ndarray   # (B, N) float64, s in the tunnel before each give-up, summed (wasted)
+    trip_start: np.ndarray     # (B, N) float64, s, t at the start of the tick of the last entry
+    jam_since: np.ndarray      # (B, N+1) float64, s, start of the open episode of a cluster >= k, -1 if none
+    jam_lifetimes: np.ndarray  # (B, N+1, N_LIFETIME_BINS) int64, ended episodes of size >= k by lifetime bin
+    jam_starts_by_length: np.ndarray  # (B, N+1, N_LENGTH_BINS) int64, episodes of size >= k begun, by length bin
+    time_at_length: np.ndarray  # (B, N_LENGTH_BINS) float64, s of trial time at each length bin
 
     @property
     def num_envs(self) -> int:
@@ -208,6 +227,11 @@ def init_state(params: TunnelParams, num_envs: int, seed: int = 0,
         give_ups=i8(), drops=i8(), contact_decisions=i8(), deposited=f8(), time_outside=f8(),
         time_in_tunnel=f8(), time_contact=f8(),
         jam_count=np.zeros((B, N + 1), np.int64), jam_time=np.zeros((B, N + 1)),
+        activity_time=np.zeros((B, N, N_ACTIVITIES)), give_up_time=f8(), trip_start=f8(),
+        jam_since=np.full((B, N + 1), -1.0),
+        jam_lifetimes=np.zeros((B, N + 1, N_LIFETIME_BINS), np.int64),
+        jam_starts_by_length=np.zeros((B, N + 1, N_LENGTH_BINS), np.int64),
+        time_at_length=np.zeros((B, N_LENGTH_BINS)),
     )
     return state
 

@@ -118,6 +118,11 @@ class EvalResult:
     jam_count: np.ndarray        # (K, N + 1) int64, jams formed, by size
     jam_time: np.ndarray         # (K, N + 1) float64, s of cluster presence, by size
     deposited: np.ndarray        # (K, N) float64, g dumped by each robot
+    activity_time: np.ndarray    # (K, N, N_ACTIVITIES) float64, s per Activity (docs/model.md, Diagnostics)
+    give_up_time: np.ndarray     # (K, N) float64, s in the tunnel on trips that ended in a give-up
+    jam_lifetimes: np.ndarray    # (K, N + 1, N_LIFETIME_BINS) int64, ended episodes of size >= k by lifetime
+    jam_starts_by_length: np.ndarray  # (K, N + 1, N_LENGTH_BINS) int64, episodes of size >= k begun, by length
+    time_at_length: np.ndarray   # (K, N_LENGTH_BINS) float64, s of trial time at each length bin
     traces: dict[str, np.ndarray] | None = field(default=None)
     """Policy traces (e.g. ``length_estimate``, ``p_reverse``, ``p_enter``), each (K, T, N)."""
     decisions: dict[str, np.ndarray] | None = field(default=None)
@@ -483,5 +488,8 @@ def _assemble(policy: Policy, params: TunnelParams, seed: int, duration: float, 
         hour_edges=hour_edges, trips_per_hour=trips_per_hour,
         gini_trips_per_hour=np.asarray(gini(trips_per_hour), np.float64).reshape(trips_per_hour.shape[:2]),
         jam_count=cat("jam_count"), jam_time=cat("jam_time"), deposited=cat("deposited"),
+        activity_time=cat("activity_time"), give_up_time=cat("give_up_time"),
+        jam_lifetimes=cat("jam_lifetimes"), jam_starts_by_length=cat("jam_starts_by_length"),
+        time_at_length=cat("time_at_length"),
         traces=traces, decisions=decisions,
     )

@@ -27,12 +27,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .spaces import Action, Decision, Mode, Outcome
+from .spaces import LIFETIME_EDGES, N_LENGTH_BINS, Action, Activity, Decision, Mode, Outcome
 from .stream import POLICY_USE, uniform
 
 kjit = njit(cache=True, _nrt=False)
 """The decorator of the kernel's non-allocating functions: compiled without numba's reference
-counting (``_nrt=False``). Passing the state tuple of 32 arrays to a function with reference
+counting (``_nrt=False``). Passing the state tuple of ~40 arrays to a function with reference
 counting costs an atomic increment and decrement per array per call, about 0.7 us, which is
 more than a whole tick of one tunnel; these functions never allocate, so they need none."""
 
@@ -46,11 +46,15 @@ STATE_FIELDS: tuple[str, ...] = (
     "t", "length", "mass", "key", "tick", "mode", "decision", "x", "timer", "stall", "partner",
     "carrying", "load", "odo", "length_meas", "measured_trip", "contact", "wall", "cluster",
     "last_outcome", "trips", "successes", "rests", "give_ups", "drops", "contact_decisions",
-    "deposited", "time_outside", "time_in_tunnel", "time_contact", "jam_count", "jam_time")
+    "deposited", "time_outside", "time_in_tunnel", "time_contact", "jam_count", "jam_time",
+    "activity_time", "give_up_time", "trip_start", "jam_since", "jam_lifetimes", "jam_starts_by_length",
+    "time_at_length")
 (F_T, F_LENGTH, F_MASS, F_KEY, F_TICK, F_MODE, F_DECISION, F_X, F_TIMER, F_STALL, F_PARTNER,
  F_CARRYING, F_LOAD, F_ODO, F_LENGTH_MEAS, F_MEASURED, F_CONTACT, F_WALL, F_CLUSTER,
  F_OUTCOME, F_TRIPS, F_SUCCESSES, F_RESTS, F_GIVE_UPS, F_DROPS, F_CONTACT_DECISIONS,
- F_DEPOSITED, F_TIME_OUTSIDE, F_TIME_IN, F_TIME_CONTACT, F_JAM_COUNT, F_JAM_TIME) = range(len(STATE_FIELDS))
+ F_DEPOSITED, F_TIME_OUTSIDE, F_TIME_IN, F_TIME_CONTACT, F_JAM_COUNT, F_JAM_TIME,
+ F_ACTIVITY, F_GIVE_UP_TIME, F_TRIP_START, F_JAM_SINCE, F_JAM_LIFETIMES, F_JAM_STARTS,
+ F_TIME_AT_LENGTH) = range(len(STATE_FIELDS))
 
 # --- scalar parameters in P ---------------------------------------------------------------
 PARAM_SLOTS: tuple[str, ...] = (
@@ -66,6 +70,11 @@ PARAM_SLOTS: tuple[str, ...] = (
 HOME, RESTING, ENTERING, GOING_IN, DIGGING, EXIT_FACE, GOING_OUT, DUMPING, EXIT_HOME = (int(m) for m in Mode)
 D_NONE, D_ENTER, D_CONTACT = (int(d) for d in Decision)
 GO, YIELD = int(Action.GO), int(Action.YIELD)
+(A_TRAVEL, A_WAITING, A_HEAD_ON, A_TURN, A_ENTRANCE, A_DIG, A_EXIT_FACE, A_REST,
+ A_HOME) = (int(a) for a in Activity)
+EDGES = np.array(LIFETIME_EDGES, np.float64)
+"""s, lower edges of the jam-lifetime bins (a compile-time constant array)."""
+LAST_LENGTH_BIN = N_LENGTH_BINS - 1
 O_SUCCESS, O_UNSUCCESSFUL, O_RESTED = int(Outcome.SUCCESS), int(Outcome.UNSUCCESSFUL), int(Outcome.RESTED)
 # columns of tunnel_marl.core.R (asserted there)
 U_DURATION, U_GRAB, U_MANEUVER, U_PASS, U_WALL, U_ODOMETRY = range(6)
@@ -152,9 +161,65 @@ def tick_row(b, M, S, act, W):
             S[F_TIME_OUTSIDE][b, i] += dt
         if S[F_CONTACT][b, i]:
             S[F_TIME_CONTACT][b, i] += dt
+        S[F_ACTIVITY][b, i, _activity(b, S, W, i)] += dt
+    S[F_TIME_AT_LENGTH][b, _length_bin(S, b)] += dt
     _grow(b, M, S)
     S[F_T][b] += dt
     S[F_TICK][b] += 1
+
+
+@kjit_inline
+def _length_bin(S, b):
+    """Bin of tunnel b's current length: [k, k+1) BL is bin k, the last bin open-ended."""
+    return min(int(S[F_LENGTH][b]), LAST_LENGTH_BIN)
+
+
+@kjit_inline
+def _activity(b, S, W, i):
+    """Activity of robot i at the end of the tick (diagnostics only); W[3], W[4]: its position before
+    and after this tick's move phase."""
+    m = S[F_MODE][b, i]
+    if m == GOING_IN or m == GOING_OUT:
+        if S[F_PARTNER][b, i] >= 0:
+            return A_HEAD_ON
+        if S[F_STALL][b, i] > 0.0:
+            return A_TURN
+        return A_TRAVEL if W[4][i] != W[3][i] else A_WAITING
+    if m == ENTERING:
+        return A_ENTRANCE
+    if m == DIGGING:
+        return A_DIG
+    if m == EXIT_FACE:
+        return A_EXIT_FACE
+    if m == RESTING:
+        return A_REST
+    return A_HOME   # DUMPING, EXIT_HOME, HOME
+
+
+@kjit_inline
+def _lifetime_bin(life):
+    """Bin of a jam lifetime (s) in EDGES: the last edge <= life (bin 0 for shorter ones)."""
+    k = 0
+    while k + 1 < EDGES.size and life >= EDGES[k + 1]:
+        k += 1
+    return k
+
+
+@kjit_inline
+def _jam_episodes(b, S, biggest):
+    """Diagnostics of phase 5: for each k >= 2, an episode of size >= k lasts while the tunnel has a
+    cluster of at least k robots (``biggest`` this tick); it starts (counted by the tunnel's length
+    bin) in the first tick with one and ends, its lifetime binned, in the first tick without."""
+    t = S[F_T][b]
+    since = S[F_JAM_SINCE]
+    for k in range(2, since.shape[1]):
+        if biggest >= k:
+            if since[b, k] < 0.0:
+                since[b, k] = t
+                S[F_JAM_STARTS][b, k, _length_bin(S, b)] += 1
+        elif since[b, k] >= 0.0:
+            S[F_JAM_LIFETIMES][b, k, _lifetime_bin(t - since[b, k])] += 1
+            since[b, k] = -1.0
 
 
 @kjit_inline
@@ -179,6 +244,7 @@ def _decide(b, M, S, act):
             j = partner[b, i]       # >= 0 after a failed head-on attempt
             if a == YIELD:
                 S[F_GIVE_UPS][b, i] += 1
+                S[F_GIVE_UP_TIME][b, i] += S[F_T][b] - S[F_TRIP_START][b, i]   # s in, wasted
                 mode[b, i] = GOING_OUT
                 stall[b, i] = P[P_TURN] * (0.5 + _u(S, b, i, U_MANEUVER))
                 if j >= 0:
@@ -307,6 +373,7 @@ def _enter(b, M, S):
         timer[b, best] = 0.0
         S[F_TRIPS][b, best] += 1
         S[F_MEASURED][b, best] = False
+        S[F_TRIP_START][b, best] = S[F_T][b]
     for i in range(N):
         if mode[b, i] == ENTERING:
             timer[b, i] += dt
@@ -447,11 +514,13 @@ def _contacts(b, M, S, W):
         size[i] = 0
     # clusters: runs of touching robots (touch: the next one is within 1 BL + TOUCH)
     start = 0
+    biggest = 0
     while start < n:
         end = start
         while end + 1 < n and x[b, inside[end + 1]] - x[b, inside[end]] <= 1.0 + TOUCH:
             end += 1
         c = end - start + 1
+        biggest = max(biggest, c)
         grew = False
         for k in range(start, end + 1):
             i = inside[k]
@@ -464,6 +533,7 @@ def _contacts(b, M, S, W):
             if grew:   # formed or grew this tick
                 S[F_JAM_COUNT][b, c] += 1
         start = end + 1
+    _jam_episodes(b, S, biggest)
     # a free robot going in is asked when a contact starts, and (unless it decides once per
     # contact) again every contact_time s that it stays blocked in contact (a new collision)
     once = P[P_ONCE] != 0.0

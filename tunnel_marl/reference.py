@@ -17,7 +17,17 @@ import numpy as np
 
 from .core import N_RANDOM, OUTSIDE, SQRT12, TOUCH, R, TunnelState
 from .params import TunnelParams
-from .spaces import Action, Decision, Mode, Outcome
+from .spaces import (
+    LIFETIME_EDGES,
+    N_ACTIVITIES,
+    N_LENGTH_BINS,
+    N_LIFETIME_BINS,
+    Action,
+    Activity,
+    Decision,
+    Mode,
+    Outcome,
+)
 from .stream import uniform_py
 
 f64 = np.float64
@@ -50,6 +60,10 @@ class Robot:
     time_outside: float = 0.0
     time_in_tunnel: float = 0.0
     time_contact: float = 0.0
+    # diagnostics (never read by the rules)
+    activity_time: list[float] = field(default_factory=lambda: [f64(0.0)] * N_ACTIVITIES)
+    give_up_time: float = 0.0
+    trip_start: float = 0.0
 
     @property
     def in_tunnel(self) -> bool:
@@ -80,6 +94,11 @@ class ReferenceTunnel:
     robots: list[Robot] = field(default_factory=list)
     jam_count: list[int] = field(default_factory=list)
     jam_time: list[float] = field(default_factory=list)
+    # diagnostics: episodes of a cluster of size >= k (index k), docs/model.md "Diagnostics"
+    jam_since: list[float] = field(default_factory=list)
+    jam_lifetimes: list[list[int]] = field(default_factory=list)
+    jam_starts_by_length: list[list[int]] = field(default_factory=list)
+    time_at_length: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n = self.params.n_robots
@@ -89,6 +108,10 @@ class ReferenceTunnel:
         self.robots = [Robot(length_meas=f64(self.params.initial_length), x=f64(OUTSIDE)) for _ in range(n)]
         self.jam_count = [0] * (n + 1)
         self.jam_time = [f64(0.0)] * (n + 1)
+        self.jam_since = [f64(-1.0)] * (n + 1)
+        self.jam_lifetimes = [[0] * N_LIFETIME_BINS for _ in range(n + 1)]
+        self.jam_starts_by_length = [[0] * N_LENGTH_BINS for _ in range(n + 1)]
+        self.time_at_length = [f64(0.0)] * N_LENGTH_BINS
 
     # ------------------------------------------------------------------
     def random_block(self) -> np.ndarray:
@@ -107,16 +130,51 @@ class ReferenceTunnel:
         self._enter(u)
         order = self._move(u)
         self._contacts(u, order)
-        for r in self.robots:
+        for i, r in enumerate(self.robots):
             if r.in_tunnel:
                 r.time_in_tunnel += dt
             else:
                 r.time_outside += dt
             if r.contact:
                 r.time_contact += dt
+            a = self._activity(i, r)
+            r.activity_time = [v + dt if k == a else v for k, v in enumerate(r.activity_time)]
+        self.time_at_length[self._length_bin()] += dt
         self._grow()
         self.t += dt
         self.ticks += 1
+
+    # Diagnostics --------------------------------------------------------
+    def _length_bin(self) -> int:
+        """Bin of the current length: [k, k+1) BL is bin k, the last bin open-ended."""
+        return min(int(self.length), N_LENGTH_BINS - 1)
+
+    def _activity(self, i: int, r: Robot) -> Activity:
+        """What robot i did this tick, from its state at the end of the tick and whether the move
+        phase changed its position."""
+        if r.mode in (Mode.GOING_IN, Mode.GOING_OUT):
+            if r.partner >= 0:
+                return Activity.HEAD_ON
+            if r.stall > 0.0:
+                return Activity.TURN
+            return Activity.TRAVEL if i in self._moved else Activity.WAITING
+        outside = {Mode.ENTERING: Activity.ENTRANCE, Mode.DIGGING: Activity.DIG,
+                   Mode.EXIT_FACE: Activity.EXIT_FACE, Mode.RESTING: Activity.REST}
+        return outside.get(r.mode, Activity.HOME)   # HOME: dumping, leaving the deposit area, deciding
+
+    def _jam_episodes(self, biggest: int) -> None:
+        """For each k >= 2: an episode of size >= k lasts while some cluster has at least k robots; it
+        starts (counted in the current length bin) in the first tick with one, and ends (its
+        lifetime, now minus start, counted in its bin of LIFETIME_EDGES) in the first tick without."""
+        for k in range(2, len(self.jam_since)):
+            if biggest >= k and self.jam_since[k] < 0.0:
+                self.jam_since[k] = self.t
+                self.jam_starts_by_length[k][self._length_bin()] += 1
+            elif biggest < k and self.jam_since[k] >= 0.0:
+                life = self.t - self.jam_since[k]
+                bin_ = max([j for j, edge in enumerate(LIFETIME_EDGES) if life >= edge] or [0])
+                self.jam_lifetimes[k][bin_] += 1
+                self.jam_since[k] = f64(-1.0)
 
     # Phase 1 ----------------------------------------------------------
     def _decide(self, actions, u) -> None:
@@ -137,6 +195,7 @@ class ReferenceTunnel:
                 q = self.robots[r.partner] if r.partner >= 0 else None   # after a failed head-on attempt
                 if a == Action.YIELD:
                     r.give_ups += 1
+                    r.give_up_time += self.t - r.trip_start   # s in the tunnel, wasted
                     r.mode = Mode.GOING_OUT
                     r.stall = f64(p.turn_time) * (f64(0.5) + u[i, R.MANEUVER])
                     if q is not None:
@@ -233,6 +292,7 @@ class ReferenceTunnel:
             r.mode, r.x, r.odo, r.timer = Mode.GOING_IN, f64(0.0), f64(0.0), f64(0.0)
             r.trips += 1
             r.measured_trip = False
+            r.trip_start = self.t
         for r in self.robots:
             if r.mode == Mode.ENTERING:
                 r.timer += dt
@@ -260,6 +320,7 @@ class ReferenceTunnel:
         inward = {i for i in chain if rs[i].mode == Mode.GOING_IN and rs[i].free}
         outward = {i for i in chain if rs[i].mode == Mode.GOING_OUT and rs[i].free}
         arrived, exited = set(), set()
+        self._moved: set[int] = set()   # diagnostics: robots whose position this phase changes
         # pass A: inward movers, the one nearest the face first
         for k in range(len(chain) - 1, -1, -1):
             i = chain[k]
@@ -306,6 +367,8 @@ class ReferenceTunnel:
         for i in chain:
             r = rs[i]
             if i in inward or i in outward:
+                if new[i] != x0[i]:
+                    self._moved.add(i)
                 dx = new[i] - x0[i]
                 r.odo = r.odo + dx * (f64(1.0) + f64(p.odometry_noise) * SQRT12 * (u[i, R.ODOMETRY] - 0.5))
                 r.x = new[i]
@@ -351,6 +414,7 @@ class ReferenceTunnel:
                 self.jam_time[len(c)] += dt
                 if any(rs[i].cluster < len(c) for i in c):   # formed or grew this tick
                     self.jam_count[len(c)] += 1
+        self._jam_episodes(max([len(c) for c in clusters] or [0]))
         # a free robot going in is asked when a contact starts, and (unless it decides once per
         # contact) again every contact_time s that it stays blocked in contact (a new collision)
         ask = {}
@@ -407,7 +471,10 @@ class ReferenceTunnel:
     _ROBOT_FIELDS = ("mode", "decision", "x", "timer", "stall", "partner", "carrying", "load", "odo",
                      "length_meas", "measured_trip", "contact", "wall", "cluster", "last_outcome", "trips",
                      "successes", "rests", "give_ups", "drops", "contact_decisions", "deposited",
-                     "time_outside", "time_in_tunnel", "time_contact")
+                     "time_outside", "time_in_tunnel", "time_contact", "activity_time", "give_up_time",
+                     "trip_start")
+    _TUNNEL_LISTS = ("jam_count", "jam_time", "jam_since", "jam_lifetimes", "jam_starts_by_length",
+                     "time_at_length")
 
     @classmethod
     def from_state(cls, params: TunnelParams, state: TunnelState, row: int) -> ReferenceTunnel:
@@ -418,10 +485,14 @@ class ReferenceTunnel:
         for i, robot in enumerate(t.robots):
             for name in cls._ROBOT_FIELDS:
                 value = getattr(state, name)[row, i]
+                if name == "activity_time":
+                    setattr(robot, name, [f64(v) for v in value])
+                    continue
                 value = kinds[name](int(value)) if name in kinds else value.item()
                 setattr(robot, name, f64(value) if isinstance(value, float) else value)
-        t.jam_count = [int(v) for v in state.jam_count[row]]
-        t.jam_time = [f64(v) for v in state.jam_time[row]]
+        for name in cls._TUNNEL_LISTS:
+            a = getattr(state, name)[row]
+            setattr(t, name, a.tolist() if a.dtype.kind == "i" else [f64(v) for v in a])
         return t
 
     def to_state(self) -> TunnelState:
@@ -433,6 +504,6 @@ class ReferenceTunnel:
         s.t[0], s.length[0], s.mass[0] = self.t, self.length, self.mass
         for name in self._ROBOT_FIELDS:
             getattr(s, name)[0] = [getattr(r, name) for r in self.robots]
-        s.jam_count[0] = self.jam_count
-        s.jam_time[0] = self.jam_time
+        for name in self._TUNNEL_LISTS:
+            getattr(s, name)[0] = getattr(self, name)
         return s

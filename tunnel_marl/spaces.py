@@ -92,3 +92,31 @@ def obs_index(name: str) -> int:
     if s.stop - s.start != 1:
         raise ValueError(f"observation field {name!r} is {s.stop - s.start} wide; use OBS[{name!r}]")
     return s.start
+
+
+# Diagnostics (docs/model.md, "Diagnostics"): instrumentation only, never read by the dynamics.
+class Activity(IntEnum):
+    """What a robot spends a tick on, classified at the end of the tick (``TunnelState.activity_time``)."""
+
+    TRAVEL = 0      # in the tunnel's lane (going in or out), free, and its position changed this tick
+    WAITING = 1     # in the lane, free, and did not move (blocked behind or by another robot, queueing)
+    HEAD_ON = 2     # in a head-on maneuver with a robot coming the other way
+    TURN = 3        # turning round after a give-up
+    ENTRANCE = 4    # decided to enter, waiting for room at the entrance
+    DIG = 5         # at the face, grabbing pellets
+    EXIT_FACE = 6   # turning maneuver that leaves the face (includes waiting for a clear lane)
+    REST = 7        # in the resting bay
+    HOME = 8        # dumping, leaving the deposit area, or at home deciding
+
+
+N_ACTIVITIES = len(Activity)
+
+LIFETIME_EDGES: tuple[float, ...] = tuple(2.0 ** k for k in range(-1, 14))
+"""s, lower edges of the bins of jam lifetimes (``TunnelState.jam_lifetimes``): powers of 2 from 0.5 s
+to 8192 s. Bin k holds lifetimes in [edge k, edge k+1); bin 0 also holds shorter ones and the last
+bin everything from 8192 s on."""
+N_LIFETIME_BINS = len(LIFETIME_EDGES)
+
+N_LENGTH_BINS = 32
+"""Bins of the tunnel length for ``TunnelState.jam_starts_by_length`` and ``time_at_length``: bin k
+holds lengths in [k, k+1) BL, the last bin everything from 31 BL on."""
