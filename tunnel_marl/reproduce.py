@@ -110,6 +110,10 @@ SCRIPTS: tuple[Script, ...] = (
            "another robot, per protocol."),
     Script("fig9_workload", "Fig. 9",
            "Lorenz curves and Gini coefficients of the trips per robot in each hour, Reversal and Adaptive."),
+    Script("fig_diagnostics", "Diagnostics",
+           "Jam dissolution times by size and protocol, excavation rate against the mean number of robots "
+           "in the tunnel (with fixed entrance probabilities), 3-robot clogs begun per hour against the "
+           "tunnel length, and each protocol's time per robot by activity (docs/model.md, Diagnostics)."),
     Script("sensitivity", "Sensitivity",
            "How the measures behind findings 1-6 move when eta, xi, alpha, the jam cost, the pellet loss, "
            "the robots' speed spread or the number of robots changes, one at a time."),
@@ -122,7 +126,8 @@ SCRIPTS: tuple[Script, ...] = (
 
 EXPECTED: dict[str, tuple[int, ...]] = {
     "fig3a_reversal_sweep": (7,), "fig5_adaptive_traces": (8,), "fig6_excavation": (1, 2, 3),
-    "fig7_space_time": (), "fig8_time_budget": (4, 5), "fig9_workload": (6,), "sensitivity": (),
+    "fig7_space_time": (), "fig8_time_budget": (4, 5), "fig9_workload": (6,), "fig_diagnostics": (),
+    "sensitivity": (),
     "misses": (),
 }
 """Which findings each script measures (used only to explain a "not measured" row)."""
