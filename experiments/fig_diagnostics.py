@@ -147,10 +147,12 @@ def fixed_length_rates(cfg: Config, params: Any) -> dict[str, Any]:
 
 def entrance_sweep(cfg: Config, params: Any) -> dict[str, Any]:
     """Flux against density of fixed entrance probabilities (growing tunnel)."""
-    return {f"{pe:g}": flux_density(evaluate(make_policy("random", p_enter=float(pe),
-                                                         p_reverse=cfg.sweep_p_reverse),
-                                             params, cfg.sweep_trials, cfg.seed, record_every=cfg.record_every))
-            for pe in cfg.entrance_probs}
+    out = {}
+    for pe in cfg.entrance_probs:
+        policy = make_policy("random", p_enter=float(pe), p_reverse=cfg.sweep_p_reverse)
+        out[f"{pe:g}"] = flux_density(evaluate(policy, params, cfg.sweep_trials, cfg.seed,
+                                               record_every=cfg.record_every))
+    return out
 
 
 def diagnostics(cfg: Config, params: Any, results: dict[str, EvalResult]) -> dict[str, Any]:
@@ -184,7 +186,8 @@ def table(data: dict[str, Any]) -> str:
         two, three = d.get("2", {}), d.get("3", {})
         cells = [common.PROTOCOL_LABELS.get(name, name), f"{np.mean(fd['excavation_g_per_h']):.0f}",
                  f"{np.mean(fd['robots_in_tunnel']):.2f}",
-                 _fmt(two.get("begun_per_hour", {}).get("mean"), ".1f"), _fmt(two.get("mean_lifetime_s"), ".1f"),
+                 _fmt(two.get("begun_per_hour", {}).get("mean"), ".1f"),
+                 _fmt(two.get("mean_lifetime_s"), ".1f"),
                  _fmt(three.get("begun_per_hour", {}).get("mean"), ".2f"),
                  _fmt(three.get("mean_lifetime_s"), ".1f"),
                  f"{share['travel']:.0f}%", f"{share['waiting']:.0f}%", f"{share['head_on']:.0f}%",
@@ -229,7 +232,8 @@ def plot(data: dict[str, Any], path: Path) -> None:
     ax.legend(fontsize=7)
     ax = axes[1, 0]
     for name, c in d["clogs_growing"].items():
-        keep = [i for i, h in enumerate(c["hours"]) if h >= MIN_HOURS_AT_LENGTH and c["per_hour"][i] is not None]
+        keep = [i for i, h in enumerate(c["hours"])
+                if h >= MIN_HOURS_AT_LENGTH and c["per_hour"][i] is not None]
         ax.plot([c["length_bl"][i] + 0.5 for i in keep], [c["per_hour"][i] for i in keep], "-",
                 color=common.PROTOCOL_COLORS[name], label=f"{common.PROTOCOL_LABELS[name]}, growing")
     for name, rows in d["clogs_fixed"].items():
@@ -245,7 +249,8 @@ def plot(data: dict[str, Any], path: Path) -> None:
     bottom = np.zeros(len(names))
     for a in Activity:
         v = np.array([d["time_lost"][n]["activity_s"][a.name.lower()] for n in names]) / SECONDS_PER_HOUR
-        ax.bar(range(len(names)), v, bottom=bottom, width=0.55, color=ACTIVITY_COLORS[a], label=a.name.lower())
+        ax.bar(range(len(names)), v, bottom=bottom, width=0.55, color=ACTIVITY_COLORS[a],
+               label=a.name.lower())
         bottom += v
     gu = np.array([d["time_lost"][n]["give_up_trip_s"] for n in names]) / SECONDS_PER_HOUR
     ax.bar(np.arange(len(names)) + 0.38, gu, width=0.18, color="black", label="give-up trips (in tunnel)")

@@ -115,7 +115,8 @@ def test_diagnostics_figure_quick(tmp_path) -> None:
         assert tl["total_s"] == pytest.approx(3600.0)
         assert tl["activity_s"]["rest"] == pytest.approx(r.activity_time[..., Activity.REST].mean())
         np.testing.assert_allclose(d["flux_density"][name]["excavation_g_per_h"], r.mass_g)   # 1 h trials
-        assert d["dissolution"][name]["2"]["ended_per_trial_by_bin"] == r.jam_lifetimes[:, 2].mean(axis=0).tolist()
+        ended = d["dissolution"][name]["2"]["ended_per_trial_by_bin"]
+        assert ended == r.jam_lifetimes[:, 2].mean(axis=0).tolist()
     assert d["time_lost"]["active"]["activity_s"]["rest"] == 0.0          # Active never rests
     assert d["time_lost"]["active"]["give_up_trip_s"] == 0.0              # nor gives up
     assert d["time_lost"]["reversal"]["give_up_trip_s"] > 0.0

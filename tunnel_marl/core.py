@@ -120,7 +120,7 @@ class TunnelState:
     trip_start: np.ndarray     # (B, N) float64, s, t at the start of the tick of the last entry
     jam_since: np.ndarray      # (B, N+1) float64, s, start of the open episode of a cluster >= k, -1 if none
     jam_lifetimes: np.ndarray  # (B, N+1, N_LIFETIME_BINS) int64, ended episodes of size >= k by lifetime bin
-    jam_starts_by_length: np.ndarray  # (B, N+1, N_LENGTH_BINS) int64, episodes of size >= k begun, by length bin
+    jam_starts_by_length: np.ndarray  # (B, N+1, N_LENGTH_BINS) int64, episodes >= k begun by length bin
     time_at_length: np.ndarray  # (B, N_LENGTH_BINS) float64, s of trial time at each length bin
 
     @property

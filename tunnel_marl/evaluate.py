@@ -121,7 +121,7 @@ class EvalResult:
     activity_time: np.ndarray    # (K, N, N_ACTIVITIES) float64, s per Activity (docs/model.md, Diagnostics)
     give_up_time: np.ndarray     # (K, N) float64, s in the tunnel on trips that ended in a give-up
     jam_lifetimes: np.ndarray    # (K, N + 1, N_LIFETIME_BINS) int64, ended episodes of size >= k by lifetime
-    jam_starts_by_length: np.ndarray  # (K, N + 1, N_LENGTH_BINS) int64, episodes of size >= k begun, by length
+    jam_starts_by_length: np.ndarray  # (K, N + 1, N_LENGTH_BINS) int64, episodes >= k begun by length
     time_at_length: np.ndarray   # (K, N_LENGTH_BINS) float64, s of trial time at each length bin
     traces: dict[str, np.ndarray] | None = field(default=None)
     """Policy traces (e.g. ``length_estimate``, ``p_reverse``, ``p_enter``), each (K, T, N)."""
