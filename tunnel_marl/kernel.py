@@ -75,6 +75,13 @@ GO, YIELD = int(Action.GO), int(Action.YIELD)
 EDGES = np.array(LIFETIME_EDGES, np.float64)
 """s, lower edges of the jam-lifetime bins (a compile-time constant array)."""
 LAST_LENGTH_BIN = N_LENGTH_BINS - 1
+MODE_ACTIVITY = np.array([A_HOME if m == Mode.HOME else A_REST if m == Mode.RESTING
+                          else A_ENTRANCE if m == Mode.ENTERING else A_DIG if m == Mode.DIGGING
+                          else A_EXIT_FACE if m == Mode.EXIT_FACE
+                          else A_TRAVEL if m in (Mode.GOING_IN, Mode.GOING_OUT) else A_HOME
+                          for m in Mode], np.int64)
+"""Activity of each Mode (a compile-time constant array); TRAVEL for the lane's modes is refined by
+:func:`_activity` (HOME: dumping, leaving the deposit area, deciding at home)."""
 O_SUCCESS, O_UNSUCCESSFUL, O_RESTED = int(Outcome.SUCCESS), int(Outcome.UNSUCCESSFUL), int(Outcome.RESTED)
 # columns of tunnel_marl.core.R (asserted there)
 U_DURATION, U_GRAB, U_MANEUVER, U_PASS, U_WALL, U_ODOMETRY = range(6)
@@ -178,22 +185,15 @@ def _length_bin(S, b):
 def _activity(b, S, W, i):
     """Activity of robot i at the end of the tick (diagnostics only); W[3], W[4]: its position before
     and after this tick's move phase."""
-    m = S[F_MODE][b, i]
-    if m == GOING_IN or m == GOING_OUT:
+    a = MODE_ACTIVITY[S[F_MODE][b, i]]
+    if a == A_TRAVEL:   # in the lane
         if S[F_PARTNER][b, i] >= 0:
-            return A_HEAD_ON
-        if S[F_STALL][b, i] > 0.0:
-            return A_TURN
-        return A_TRAVEL if W[4][i] != W[3][i] else A_WAITING
-    if m == ENTERING:
-        return A_ENTRANCE
-    if m == DIGGING:
-        return A_DIG
-    if m == EXIT_FACE:
-        return A_EXIT_FACE
-    if m == RESTING:
-        return A_REST
-    return A_HOME   # DUMPING, EXIT_HOME, HOME
+            a = A_HEAD_ON
+        elif S[F_STALL][b, i] > 0.0:
+            a = A_TURN
+        elif W[4][i] == W[3][i]:
+            a = A_WAITING
+    return a
 
 
 @kjit_inline
@@ -210,8 +210,10 @@ def _jam_episodes(b, S, biggest):
     """Diagnostics of phase 5: for each k >= 2, an episode of size >= k lasts while the tunnel has a
     cluster of at least k robots (``biggest`` this tick); it starts (counted by the tunnel's length
     bin) in the first tick with one and ends, its lifetime binned, in the first tick without."""
-    t = S[F_T][b]
     since = S[F_JAM_SINCE]
+    if biggest < 2 and (since.shape[1] < 3 or since[b, 2] < 0.0):   # no jam, none open (most ticks)
+        return
+    t = S[F_T][b]
     for k in range(2, since.shape[1]):
         if biggest >= k:
             if since[b, k] < 0.0:
@@ -764,7 +766,7 @@ def _learn(b, i, A, Q, S):
     rests_seen[b, i] = max(rests, rests_seen[b, i])
 
 
-@kjit
+@kjit_inline
 def decide_row(b, kind, A, Q, S, act):
     """The controller's actions ``act`` (N,) int64 for tunnel b's pending decisions (GO elsewhere):
     enter iff u < P_e, give up iff u < P_r, u from the controller's stream (one number per
