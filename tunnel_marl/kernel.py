@@ -38,8 +38,9 @@ more than a whole tick of one tunnel; these functions never allocate, so they ne
 
 kjit_inline = njit(cache=True, _nrt=False, inline="always")
 """:data:`kjit` for the phases of a tick and their helpers, inlined (in numba's IR) into
-:func:`tick_row`: a call that passes the state tuple passes its arrays' ~250 fields one by one,
-so the tick makes one such call, not one per phase and per random number."""
+:func:`tick_row`: a call that passes the state tuple passes its arrays' ~300 fields one by one,
+so the tick makes one such call, not one per phase and per random number. The controller's
+:func:`decide_row` is inlined too (into the whole-trial loop), for the same reason."""
 
 # --- state fields (order of TunnelState) -------------------------------------------------
 STATE_FIELDS: tuple[str, ...] = (
