@@ -30,6 +30,7 @@ import ast
 import dataclasses
 import inspect
 import textwrap
+import time
 import typing
 from collections.abc import Sequence
 from pathlib import Path
@@ -55,7 +56,8 @@ __all__ = [
     "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
     "evaluate_protocols", "clear_cache", "cache_info", "model_params", "adaptive_policy", "jsonable",
     "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
-    "parse_float_overrides", "field_docs", "time_hours", "payload", "run_main", "config_dict", "final_path",
+    "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "run_main",
+    "config_dict", "final_path",
 ]
 
 PROTOCOLS: tuple[str, ...] = ("active", "reversal", "adaptive")
@@ -322,6 +324,22 @@ def parse_config(config_cls: type[C], doc: str | None = None, argv: Sequence[str
 def time_hours(result: EvalResult) -> np.ndarray:
     """(T,) record times of an evaluation, hours."""
     return result.times / SECONDS_PER_HOUR
+
+
+def finish_figure(data: dict[str, Any], out: Path, figure: str, data_name: str, measured: Sequence[Any],
+                  start: float, notes: Sequence[str] = ()) -> dict[str, Any]:
+    """The end of every figure script's ``main``, after its figure is plotted: record the wall
+    time since ``start`` (``time.perf_counter()``), write ``out / data_name`` atomically, print
+    each measured finding and ``notes``, then where the files went; returns ``data``."""
+    data["wall_time_s"] = time.perf_counter() - start
+    write_json_atomic(out / data_name, data)
+    for m in measured:
+        print(f"finding {m.finding.id} ({'holds' if m.holds else 'does not hold'}): {m.value}")
+    for line in notes:
+        print(line)
+    print(f"wrote {final_path(out / figure)} and {final_path(out / data_name)} "
+          f"in {data['wall_time_s']:.1f} s")
+    return data
 
 
 def payload(script: str, figure: str, cfg: Any, params: TunnelParams, results: dict[str, EvalResult],

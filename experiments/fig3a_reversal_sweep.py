@@ -231,12 +231,7 @@ def main(cfg: Config) -> dict[str, Any]:
     data["policies"] = {PerTunnelReversal.name: "always enter; give up on contact with the tunnel's P_r"}
     data["params_note"] = "fixed_length takes each value of data.lengths_bl"
     plot(data, out / FIGURE)
-    data["wall_time_s"] = time.perf_counter() - start
-    common.write_json_atomic(out / DATA, data)
-    print(f"finding 7 ({'holds' if f7.holds else 'does not hold'}): {f7.value}")
-    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
-          f"in {data['wall_time_s']:.1f} s")
-    return data
+    return common.finish_figure(data, out, FIGURE, DATA, [f7], start)
 
 if __name__ == "__main__":
     common.run_main(main, common.parse_config(Config, __doc__))

@@ -110,13 +110,7 @@ def main(cfg: Config) -> dict[str, Any]:
     data = common.payload("fig6_excavation", FIGURE, cfg, params, results, series(results, cfg.single_trials),
                           measured, 0.0)
     plot(data, out / FIGURE)
-    data["wall_time_s"] = time.perf_counter() - start
-    common.write_json_atomic(out / DATA, data)
-    for m in measured:
-        print(f"finding {m.finding.id} ({'holds' if m.holds else 'does not hold'}): {m.value}")
-    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
-          f"in {time.perf_counter() - start:.1f} s")
-    return data
+    return common.finish_figure(data, out, FIGURE, DATA, measured, start)
 
 
 if __name__ == "__main__":

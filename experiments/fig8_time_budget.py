@@ -113,13 +113,7 @@ def main(cfg: Config) -> dict[str, Any]:
     measured = [findings.finding_4(results), findings.finding_5(results)]
     data = common.payload("fig8_time_budget", FIGURE, cfg, params, results, budget(results), measured, 0.0)
     plot(data, out / FIGURE, cfg.seed)
-    data["wall_time_s"] = time.perf_counter() - start
-    common.write_json_atomic(out / DATA, data)
-    for m in measured:
-        print(f"finding {m.finding.id} ({'holds' if m.holds else 'does not hold'}): {m.value}")
-    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
-          f"in {time.perf_counter() - start:.1f} s")
-    return data
+    return common.finish_figure(data, out, FIGURE, DATA, measured, start)
 
 
 if __name__ == "__main__":

@@ -116,13 +116,7 @@ def main(cfg: Config) -> dict[str, Any]:
     measured = [findings.finding_6(results)]
     data = common.payload("fig9_workload", FIGURE, cfg, params, results, workload(results), measured, 0.0)
     plot(data, out / FIGURE)
-    data["wall_time_s"] = time.perf_counter() - start
-    common.write_json_atomic(out / DATA, data)
-    for m in measured:
-        print(f"finding {m.finding.id} ({'holds' if m.holds else 'does not hold'}): {m.value}")
-    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
-          f"in {time.perf_counter() - start:.1f} s")
-    return data
+    return common.finish_figure(data, out, FIGURE, DATA, measured, start)
 
 
 if __name__ == "__main__":

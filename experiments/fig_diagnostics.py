@@ -276,12 +276,7 @@ def main(cfg: Config) -> dict[str, Any]:
                           [], 0.0)
     data["table"] = table(data["data"])
     plot(data, out / FIGURE)
-    data["wall_time_s"] = time.perf_counter() - start
-    common.write_json_atomic(out / DATA, data)
-    print(data["table"])
-    print(f"wrote {common.final_path(out / FIGURE)} and {common.final_path(out / DATA)} "
-          f"in {time.perf_counter() - start:.1f} s")
-    return data
+    return common.finish_figure(data, out, FIGURE, DATA, [], start, notes=[data["table"]])
 
 
 if __name__ == "__main__":
