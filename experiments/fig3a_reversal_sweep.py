@@ -130,8 +130,8 @@ def by_cell(per_tunnel: np.ndarray, n_p: int, trials: int) -> np.ndarray:
     return np.asarray(per_tunnel).reshape(int(n_p), int(trials))
 
 
-def run_sweep(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(lengths (n_L,), p_grid (n_P,), rate (n_L, n_P, trials) g/h)."""
+def run_sweep(cfg: Config, threads: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lengths (n_L,), p_grid (n_P,), rate (n_L, n_P, trials) g/h); ``threads`` as in evaluate."""
     lengths = np.asarray(cfg.lengths, np.float64)
     p_grid = np.asarray(cfg.p_grid, np.float64)
     if lengths.size < 2 or p_grid.size < 2 or cfg.trials < 1:
@@ -147,7 +147,7 @@ def run_sweep(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
         for i, length in enumerate(lengths):
             r = evaluate(policy, sweep_params(cfg, float(length)), num_trials=K, seed=cfg.seed + i,
-                         batch_size=K, record_every=cfg.hours * SECONDS_PER_HOUR)
+                         batch_size=K, record_every=cfg.hours * SECONDS_PER_HOUR, threads=threads)
             rate[i] = by_cell(r.mass_g / cfg.hours, p_grid.size, cfg.trials)
             if bar is not None:
                 bar.set_postfix(L=f"{length:g}", refresh=False)

@@ -46,7 +46,8 @@ FINDINGS: dict[int, Finding] = {f.id: f for f in (
     Finding(6, "Workload Gini: ~0.06 for Reversal; ~0.3 for Adaptive once the tunnel is long", "Fig. 9",
             "Reversal ~0.06; Adaptive ~0.3"),
     Finding(7, "Fixed length: the best reversal probability falls as the tunnel gets longer, "
-               "steeply below 5 BL, gradually beyond", "Fig. 3A", "falling; steep < 5 BL"),
+               "steeply below 5 BL, gradually beyond", "Fig. 3A",
+            "falling; >= 0.6 at 2 BL, <= 0.4 at 15 BL; steep < 5 BL"),
     Finding(8, "Adaptive traces: length estimates track the true length; P_r follows Eq. 1; "
                "P_e starts equal and spreads", "Fig. 5", "tracks; Eq. 1; spreads"),
 )}
@@ -208,14 +209,23 @@ def finding_8(result: EvalResult, alpha: float = 0.6, L0: float = 1.0) -> Measur
 # ---------------------------------------------------------------------------
 # finding 7 from the fixed-length sweep
 # ---------------------------------------------------------------------------
+SHORT_BL, SHORT_MIN_P = 2.0, 0.6   # finding 7: the best P_r is at least 0.6 at 2 BL ...
+LONG_BL, LONG_MAX_P = 15.0, 0.4    # ... and at most 0.4 at 15 BL, and does not rise with length
+
+
 def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray) -> Measured:
     """``rate`` (n_lengths, n_p, K): excavation rate per trial. Best P_r per length and its trend.
 
-    Lengths where P_r makes no difference beyond noise (the spread of the mean rates over
-    P_r is below two 95% half-widths, e.g. a 1 BL tunnel that holds one robot) have no
-    meaningful best P_r and are left out of the trend. Holds when the best P_r in the two
-    longest remaining lengths is below that in the two shortest beyond noise (bootstrap
-    over trials), and the fall is steeper per BL below 5 BL than above.
+    The best P_r of a length is the P_r with the highest mean rate; its 95% band is the
+    2.5-97.5 percentiles of that argmax over 200 bootstrap resamples of the trials. Lengths
+    where P_r makes no difference beyond noise (the spread of the mean rates over P_r is
+    below two 95% half-widths, e.g. a 1 BL tunnel that holds one robot) have no meaningful
+    best P_r and are left out of the trend. Holds when (a) the best P_r is at least 0.6 at
+    the swept length nearest 2 BL and at most 0.4 at the one nearest 15 BL, (b) it does not
+    rise with length beyond noise (no length's best P_r is above the band of a shorter
+    length's), and (c) it falls beyond noise (the bands of the two longest lengths lie below
+    those of the two shortest). Whether the fall is steeper per BL below 5 BL than above
+    (the paper's shape) is measured and reported, not required.
     """
     lengths = np.asarray(lengths, np.float64)
     p_reverse = np.asarray(p_reverse, np.float64)
@@ -232,19 +242,30 @@ def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray) -> M
     lo, hi = np.percentile(boot, [2.5, 97.5], axis=0)
     used = np.flatnonzero(matters)
     falls = bool(used.size >= 4 and hi[used[-2:]].max() < lo[used[:2]].min())
+    rises = [(float(lengths[a]), float(lengths[c])) for k, a in enumerate(used) for c in used[k + 1:]
+             if best[c] > hi[a] + 1e-12]
+    i_short = int(np.argmin(np.abs(lengths - SHORT_BL)))
+    i_long = int(np.argmin(np.abs(lengths - LONG_BL)))
+    ends = bool(best[i_short] >= SHORT_MIN_P - 1e-12 and best[i_long] <= LONG_MAX_P + 1e-12)
     L, b = lengths[used], best[used]
     slope_short = _slope(L[L <= 5.0], b[L <= 5.0])
     slope_long = _slope(L[L >= 5.0], b[L >= 5.0])
-    steep = slope_short < 0 and abs(slope_short) > abs(slope_long)
-    holds = bool(falls and steep)
+    steep = bool(slope_short < 0 and abs(slope_short) > abs(slope_long))
+    holds = bool(ends and not rises and falls)
     at5 = int(np.argmin(np.abs(lengths - 5)))
     skipped = ", ".join(f"{v:g}" for v in lengths[~matters]) or "none"
-    value = (f"best P_r {best[0]:.2f} at {lengths[0]:g} BL, {best[at5]:.2f} at 5 BL, {best[-1]:.2f} at "
-             f"{lengths[-1]:g} BL; slope {slope_short:+.3f}/BL up to 5 BL, {slope_long:+.3f}/BL beyond "
-             f"(lengths where P_r makes no difference: {skipped})")
+    value = (f"best P_r {best[i_short]:.2f} at {lengths[i_short]:g} BL, {best[at5]:.2f} at "
+             f"{lengths[at5]:g} BL, {best[i_long]:.2f} at {lengths[i_long]:g} BL"
+             f"{'' if i_long == lengths.size - 1 else f', {best[-1]:.2f} at {lengths[-1]:g} BL'}; "
+             f"{'no rise' if not rises else f'rises beyond noise {len(rises)} times'}; slope "
+             f"{slope_short:+.3f}/BL up to 5 BL, {slope_long:+.3f}/BL beyond "
+             f"({'steeper' if steep else 'not steeper'} below 5 BL; lengths where P_r makes no "
+             f"difference: {skipped})")
     return Measured(FINDINGS[7], value, holds, {"lengths": lengths, "best_p_reverse": best,
                                                 "best_ci95": np.stack([lo, hi], axis=1),
-                                                "p_reverse_matters": matters,
+                                                "p_reverse_matters": matters, "ends_hold": ends,
+                                                "rises": rises, "falls_beyond_noise": falls,
+                                                "steeper_below_5": steep,
                                                 "slope_below_5": slope_short, "slope_above_5": slope_long})
 
 

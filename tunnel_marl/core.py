@@ -59,6 +59,8 @@ TOUCH = kernel.TOUCH
 """Two robots touch when their centres are at most 1 BL + TOUCH apart."""
 OUTSIDE = kernel.OUTSIDE
 """Position stored for robots that are not in the tunnel."""
+ATTEMPT = kernel.ATTEMPT
+"""``stall`` of the two robots of a head-on pair while an attempt is under way."""
 
 
 class R(IntEnum):
@@ -66,7 +68,7 @@ class R(IntEnum):
 
     DURATION = 0   # duration of the timed mode the robot enters this tick
     GRAB = 1       # does a grab attempt succeed; if it does, u / grab_success sets the load
-    MANEUVER = 2   # duration of a head-on maneuver attempt (lower robot of the pair) or a turn
+    MANEUVER = 2   # does a head-on attempt end this tick (lower robot of the pair); a turn's duration
     PASS = 3       # does a head-on maneuver attempt succeed (lower robot of the pair)
     WALL = 4       # robot-wall contact this tick; if one, u / p_wall sets the slip error
     ODOMETRY = 5   # odometry error on this tick's travel
@@ -169,14 +171,23 @@ def model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     return arrays
 
 
+def attempt_mean(p: TunnelParams, size: int) -> np.float64:
+    """Mean duration, s, of a head-on attempt in a cluster of ``size`` robots:
+    contact_time x (max(size, 2) - 1)^jam_exponent (a pair: contact_time)."""
+    f64 = np.float64
+    return f64(p.contact_time) * np.power(f64(max(size, 2) - 1.0), f64(p.jam_exponent))
+
+
 @functools.lru_cache(maxsize=64)
 def _build_model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     """The kernel's view of the parameters, built once per TunnelParams (read-only arrays).
 
-    ``(P, vin, vout, man_mean, p_wall)``: ``P`` float64 by :data:`kernel.PARAM_SLOTS`;
-    ``vin``, ``vout`` (N,) BL travelled per tick going in / out, by robot; ``man_mean``
-    (N+1,) s, mean head-on attempt in a cluster of that size, contact_time x
-    (max(size, 2) - 1)^jam_exponent; ``p_wall`` (2,) probability of a wall contact per
+    ``(P, vin, vout, p_attempt_end, p_wall)``: ``P`` float64 by :data:`kernel.PARAM_SLOTS`;
+    ``vin``, ``vout`` (N,) BL travelled per tick going in / out, by robot; ``p_attempt_end``
+    (N+1,) probability per tick that a head-on attempt in a cluster of that size ends,
+    1 - exp(-dt / mean) with mean = contact_time x (max(size, 2) - 1)^jam_exponent s (the
+    attempt lasts a geometric number of ticks with about that mean); ``p_wall`` (2,)
+    probability of a wall contact per
     tick travelling and maneuvering, 1 - exp(-rate dt). Computed with numpy here, so the
     kernel and the reference share these numbers exactly.
     """
@@ -186,11 +197,10 @@ def _build_model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     factor = np.asarray(p.speed_factors, np.float64)
     vin, vout = p.speed_in * p.dt * factor, p.speed_out * p.dt * factor
     f64 = np.float64
-    man_mean = np.array([f64(p.contact_time) * np.power(f64(max(size, 2) - 1.0), f64(p.jam_exponent))
-                         for size in range(p.n_robots + 1)])
+    p_attempt_end = np.array([-np.expm1(-f64(p.dt) / attempt_mean(p, size)) for size in range(p.n_robots + 1)])
     p_wall = np.array([-np.expm1(-f64(p.wall_rate_move) * f64(p.dt)),
                        -np.expm1(-f64(p.wall_rate_maneuver) * f64(p.dt))])
-    out = (P, vin, vout, man_mean, p_wall)
+    out = (P, vin, vout, p_attempt_end, p_wall)
     for a in out:
         a.flags.writeable = False
     return out

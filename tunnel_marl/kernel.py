@@ -7,10 +7,11 @@ Contract
   constants) and writes it in place; the batched entry points spread the tunnels over
   threads with ``prange``. Tunnels never read each other, so a tunnel's result does not
   depend on the batch, the thread count or the order the threads take the tunnels in.
-* ``M = (P, vin, vout, man_mean, p_wall)`` holds the model parameters, built once per
+* ``M = (P, vin, vout, p_attempt_end, p_wall)`` holds the model parameters, built once per
   :class:`~tunnel_marl.params.TunnelParams` by :func:`tunnel_marl.core.model_arrays`:
   ``P`` float64 scalars indexed by the ``P_*`` constants, ``vin``/``vout`` (N,) BL per
-  tick by robot, ``man_mean`` (N+1,) s, mean head-on maneuver attempt by cluster size,
+  tick by robot, ``p_attempt_end`` (N+1,) the per-tick probability that a head-on attempt
+  ends, by the size of the cluster it is in,
   ``p_wall`` (2,) the per-tick wall-contact probability travelling / maneuvering.
 * Random numbers are drawn on demand from the tunnel's stream
   (:func:`tunnel_marl.stream.uniform` of the row's key, its tick count, the robot and a
@@ -126,10 +127,16 @@ def _free(S, b, i):
     return S[F_STALL][b, i] <= 0.0 and S[F_PARTNER][b, i] < 0
 
 
+ATTEMPT = 1.0
+"""``stall`` of both robots of a head-on pair while an attempt is under way (a flag: an attempt
+has no drawn duration, it ends by the hazard of :func:`_attempt_ends`)."""
+
+
 @kjit_inline
-def _maneuver_duration(M, size, u):
-    """Head-on maneuver attempt, s: exponential with the mean of a cluster of ``size``."""
-    return -M[3][size] * np.log1p(-u)
+def _attempt_ends(M, size, u):
+    """A head-on attempt in a cluster of ``size`` robots ends this tick: ``u`` below the per-tick
+    end probability of that size (memoryless, so a cluster that shrinks dissolves faster at once)."""
+    return u < M[3][size]
 
 
 def scratch(n_robots: int):
@@ -255,9 +262,8 @@ def _decide(b, M, S, act):
                     stall[b, j] = 0.0
                     partner[b, i] = -1
             elif j >= 0:            # try the maneuver again
-                d2 = _maneuver_duration(M, S[F_CLUSTER][b, i], _u(S, b, i, U_MANEUVER))
-                stall[b, i] = d2
-                stall[b, j] = d2
+                stall[b, i] = ATTEMPT
+                stall[b, j] = ATTEMPT
         decision[b, i] = D_NONE
 
 
@@ -322,10 +328,15 @@ def _timers(b, M, S):
     # in-tunnel maneuvers
     stall, partner, odo = S[F_STALL], S[F_PARTNER], S[F_ODO]
     for i in range(N):
-        if stall[b, i] > 0.0 or partner[b, i] >= 0:
-            stall[b, i] -= dt
-            if stall[b, i] <= 1e-9:
+        if partner[b, i] < 0:
+            if stall[b, i] > 0.0:   # a turn after a give-up
+                stall[b, i] -= dt
+                if stall[b, i] <= 1e-9:
+                    stall[b, i] = 0.0
+        elif mode[b, i] == GOING_IN and stall[b, i] > 0.0:   # a head-on attempt, by the cluster's size now
+            if _attempt_ends(M, S[F_CLUSTER][b, i], _u(S, b, i, U_MANEUVER)):
                 stall[b, i] = 0.0
+                stall[b, partner[b, i]] = 0.0
     for i in range(N):
         if partner[b, i] < 0 or mode[b, i] != GOING_IN or stall[b, i] > 0.0:
             continue
@@ -339,9 +350,8 @@ def _timers(b, M, S):
             partner[b, i] = -1
             partner[b, j] = -1
         elif P[P_ONCE] != 0.0:                 # the pair tries again at once
-            d2 = _maneuver_duration(M, S[F_CLUSTER][b, i], _u(S, b, i, U_MANEUVER))
-            stall[b, i] = d2
-            stall[b, j] = d2
+            stall[b, i] = ATTEMPT
+            stall[b, j] = ATTEMPT
         else:   # a failed attempt is a new collision: the robot going in decides again
             decision[b, i] = D_CONTACT
         if carrying[b, j] and _u(S, b, j, U_PASS) < P[P_DROP]:   # the loaded robot drops its pellets
@@ -564,11 +574,10 @@ def _contacts(b, M, S, W):
         i, j = inside[k], inside[k + 1]
         if (x[b, j] - x[b, i] <= 1.0 + TOUCH and mode[b, i] == GOING_IN and _free(S, b, i)
                 and not ask[i] and mode[b, j] == GOING_OUT and _free(S, b, j)):
-            d = _maneuver_duration(M, size[i], _u(S, b, i, U_MANEUVER))
             partner[b, i] = j
             partner[b, j] = i
-            stall[b, i] = d
-            stall[b, j] = d
+            stall[b, i] = ATTEMPT
+            stall[b, j] = ATTEMPT
     # robot-wall contacts and wheel slip
     p_move, p_man = M[4][0], M[4][1]
     for i in range(N):

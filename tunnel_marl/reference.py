@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core import N_RANDOM, OUTSIDE, SQRT12, TOUCH, R, TunnelState
+from .core import ATTEMPT, N_RANDOM, OUTSIDE, SQRT12, TOUCH, R, TunnelState, attempt_mean
 from .params import TunnelParams
 from .spaces import (
     LIFETIME_EDGES,
@@ -201,7 +201,7 @@ class ReferenceTunnel:
                     if q is not None:
                         q.partner, q.stall, r.partner = -1, f64(0.0), -1
                 elif q is not None:   # try the maneuver again
-                    r.stall = q.stall = self._maneuver_duration(r.cluster, u[i, R.MANEUVER])
+                    r.stall = q.stall = f64(ATTEMPT)
             r.decision = Decision.NONE
 
     # Phase 2 ----------------------------------------------------------
@@ -251,11 +251,15 @@ class ReferenceTunnel:
                 r.mode = Mode.EXIT_HOME
                 r.timer = f64(p.exit_home_time) * (f64(0.5) + ud)
         # in-tunnel maneuvers
-        for r in self.robots:
-            if r.stall > 0.0 or r.partner >= 0:
-                r.stall -= dt
-                if r.stall <= 1e-9:
-                    r.stall = f64(0.0)
+        for i, r in enumerate(self.robots):
+            if r.partner < 0:
+                if r.stall > 0.0:   # a turn after a give-up
+                    r.stall -= dt
+                    if r.stall <= 1e-9:
+                        r.stall = f64(0.0)
+            elif r.mode == Mode.GOING_IN and r.stall > 0.0:   # a head-on attempt ends by its hazard
+                if u[i, R.MANEUVER] < self._p_attempt_end(r.cluster):
+                    r.stall = self.robots[r.partner].stall = f64(0.0)
         for i, r in enumerate(self.robots):
             if r.partner < 0 or r.mode != Mode.GOING_IN or r.stall > 0.0:
                 continue
@@ -268,17 +272,16 @@ class ReferenceTunnel:
                 q.odo += xi - xj
                 r.partner = q.partner = -1
             elif p.one_decision_per_contact:   # the pair tries again at once
-                r.stall = q.stall = self._maneuver_duration(r.cluster, u[i, R.MANEUVER])
+                r.stall = q.stall = f64(ATTEMPT)
             else:   # a failed attempt is a new collision: the robot going in decides again
                 r.decision = Decision.CONTACT
             if q.carrying and u[j, R.PASS] < p.drop_prob:   # the loaded robot drops its pellets
                 q.carrying, q.load = False, f64(0.0)
                 q.drops += 1
 
-    def _maneuver_duration(self, size: int, ui: float) -> float:
-        p = self.params
-        mean = f64(p.contact_time) * np.power(f64(max(size, 2) - 1.0), f64(p.jam_exponent))
-        return -mean * np.log1p(-ui)
+    def _p_attempt_end(self, size: int) -> float:
+        """Probability that a head-on attempt in a cluster of ``size`` ends in one tick."""
+        return -np.expm1(-f64(self.params.dt) / attempt_mean(self.params, size))
 
     # Phase 3 ----------------------------------------------------------
     def _enter(self, u) -> None:
@@ -442,9 +445,8 @@ class ReferenceTunnel:
             if ask[i]:
                 r.decision = Decision.CONTACT
         for i, j in starts:
-            d = self._maneuver_duration(size[i], u[i, R.MANEUVER])
             rs[i].partner, rs[j].partner = j, i
-            rs[i].stall = rs[j].stall = d
+            rs[i].stall = rs[j].stall = f64(ATTEMPT)
         for i, r in enumerate(rs):
             maneuvering = r.stall > 0.0 or r.partner >= 0 or r.mode == Mode.EXIT_FACE
             rate = p.wall_rate_maneuver if maneuvering else p.wall_rate_move
