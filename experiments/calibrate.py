@@ -447,7 +447,8 @@ def _or_usage_error(ap: argparse.ArgumentParser, fn: Any, *args: Any, **kwargs: 
 def run_search(argv: list[str]) -> dict[str, Any]:
     """``calibrate.py search ...``: parse ``argv`` and run :func:`search`."""
     d, fd = Search(), Fidelity()
-    ap = argparse.ArgumentParser(prog="calibrate.py search", description=(search.__doc__ or "").split("\n")[0])
+    ap = argparse.ArgumentParser(prog="calibrate.py search",
+                                 description=(search.__doc__ or "").split("\n")[0])
     ap.add_argument("--candidates", type=int, default=d.candidates, help="candidates to score in all")
     ap.add_argument("--seed", type=int, default=d.seed, help="seed of the sampler and the simulations")
     ap.add_argument("--startup", type=int, default=d.startup, help="random candidates before TPE")

@@ -275,6 +275,19 @@ def _slope(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
+def protocol_measures(results: dict[str, EvalResult]) -> dict[str, float]:
+    """The means behind findings 1-6 for each protocol of ``results``, flat: ``mass_<p>_g``,
+    ``outside_<p>``, ``contact_<p>``, ``adaptive_length_bl``, ``gini_reversal`` (whole trial) and
+    ``gini_adaptive_last_hour``."""
+    out = {f"mass_{p}_g": float(r.mass_g.mean()) for p, r in results.items()}
+    out.update({f"outside_{p}": float(r.fraction_outside.mean()) for p, r in results.items()})
+    out.update({f"contact_{p}": float(r.fraction_contact.mean()) for p, r in results.items()})
+    out.update(adaptive_length_bl=float(results["adaptive"].tunnel_length_bl.mean()),
+               gini_reversal=float(results["reversal"].gini_trips.mean()),
+               gini_adaptive_last_hour=float(results["adaptive"].gini_trips_per_hour[:, -1].mean()))
+    return out
+
+
 def protocol_findings(results: dict[str, EvalResult]) -> list[Measured]:
     """Findings 1-6 from Active, Reversal and Adaptive evaluated on the same seeds."""
     return [finding_1(results), finding_2(results), finding_3(results), finding_4(results),
@@ -286,5 +299,5 @@ def as_dicts(measured: list[Measured]) -> list[dict[str, Any]]:
 
 
 __all__ = ["FINDINGS", "Finding", "Measured", "finding_1", "finding_2", "finding_3", "finding_4",
-           "finding_5", "finding_6", "finding_7", "finding_8", "protocol_findings", "as_dicts", "ci",
-           "fmt", "diff_ci", "asdict"]
+           "finding_5", "finding_6", "finding_7", "finding_8", "protocol_findings", "protocol_measures",
+           "as_dicts", "ci", "fmt", "diff_ci", "asdict"]

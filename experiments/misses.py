@@ -112,12 +112,29 @@ def check(cfg: Config) -> None:
         raise ValueError(f"sweep_p must hold probabilities in [0, 1], got {tuple(cfg.sweep_p)}")
 
 
+TIME_FIELDS = ("dig_time", "exit_face_time", "dump_time", "exit_home_time", "turn_time", "contact_time")
+"""The durations a time scale divides (the rest time T_r = 60 s and the 3 h trial are the paper's)."""
+
+
+def rescaled(model: dict[str, float], scale: float) -> dict[str, float]:
+    """``model`` run ``scale`` times faster: speeds multiplied and the durations of ``TIME_FIELDS``
+    divided by ``scale``, each kept inside the calibration's searched range
+    (``calibrate.MODEL_RANGES``), so no robot becomes faster, and no maneuver shorter, than a
+    small wheeled robot allows."""
+    out = dict(model)
+    for name in TIME_FIELDS:
+        out[name] = calibrate.in_range(name, float(model[name]) / scale)
+    for name in ("speed_in", "speed_out"):
+        out[name] = calibrate.in_range("speed", float(model[name]) * scale)
+    return out
+
+
 def variants(cfg: Config) -> list[Variant]:
     """The defaults first, then the variants aimed at findings 7, 4 and 2."""
     base = make_params(**cfg.params)
-    names = (*calibrate.TIME_FIELDS, "speed_in", "speed_out")
+    names = (*TIME_FIELDS, "speed_in", "speed_out")
     time_and_speed = {name: float(getattr(base, name)) for name in names}
-    slower = calibrate.rescaled(time_and_speed, 1.0 / cfg.slower, base.load_mean)
+    slower = rescaled(time_and_speed, 1.0 / cfg.slower)
     return [
         Variant("defaults", None, {}, True),
         # finding 7: pushing past a robot should cost a fixed time, not a trip (pellet loss)
@@ -133,7 +150,7 @@ def variants(cfg: Config) -> list[Variant]:
                                          "exit_home_time": 5.0 * base.exit_home_time}, False),
         # finding 2: a tunnel that stays short for longer
         Variant(f"robots {cfg.slower:g}x slower", 2, {k: v for k, v in slower.items()
-                                                       if v != time_and_speed.get(k, base.load_mean)}, False),
+                                                       if v != time_and_speed[k]}, False),
     ]
 
 
@@ -159,7 +176,7 @@ def measure(cfg: Config, variant: Variant) -> dict[str, Any]:
     """One variant's row: its measures, each finding's value and whether it holds."""
     results = common.evaluate_protocols(variant_params(cfg, variant), cfg.trials, cfg.seed,
                                         record_every=300.0, progress=False)
-    _, measured = calibrate.finding_losses(results)
+    measured = findings.protocol_measures(results)
     rows = findings.protocol_findings(results)
     measured["early_spread"] = next(m for m in rows if m.finding.id == 2).numbers["early_spread"]
     if variant.sweep:

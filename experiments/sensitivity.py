@@ -3,10 +3,9 @@
 One parameter at a time is moved away from the calibrated defaults (eta and xi halved
 and doubled, alpha 0.4 and 0.8, the jam exponent -1 and +1, no and twice the pellet loss
 in collisions and identical robots when the defaults have them, 2 and 5 robots); for each
-variant Active, Reversal and Adaptive run on the same seeds and the measures behind
-findings 1-6 are recomputed with the calibration's scoring (a finding's loss is 0 when it
-holds at the stated tolerance). Writes ``sensitivity.md`` (the table), ``sensitivity.json``
-and ``sensitivity.png``.
+variant Active, Reversal and Adaptive run on the same seeds and findings 1-6 are checked
+by the report's own functions (``experiments/findings.py``). Writes ``sensitivity.md`` (the
+table), ``sensitivity.json`` and ``sensitivity.png``.
 
     python experiments/sensitivity.py --out runs/sensitivity
 """
@@ -21,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from tunnel_marl.experiments import common
-from tunnel_marl.experiments.calibrate import finding_losses
+from tunnel_marl.experiments import findings as F
 from tunnel_marl.params import make_params
 from tunnel_marl.policies import Adaptive
 
@@ -110,10 +109,11 @@ def measure(job: tuple[Config, tuple[str, dict[str, Any], dict[str, float]]]) ->
     params = make_params(**{**cfg.params, **model, "n_robots": robots, "trial_duration": cfg.hours * 3600.0})
     results = common.evaluate_protocols(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
                                         record_every=300.0, progress=False)
-    losses, measured = finding_losses(results)
+    measured = F.protocol_measures(results)
+    checked = F.protocol_findings(results)
     return {"variant": label, "model": {"n_robots": robots, **model}, "adaptive": adaptive,
-            "measured": measured, "losses": losses,
-            "holds": [k.split("_")[0] for k, v in losses.items() if v == 0.0]}
+            "measured": measured, "findings": F.as_dicts(checked),
+            "holds": [str(m.finding.id) for m in checked if m.holds]}
 
 
 def _asdict(cfg: Config) -> dict[str, Any]:
@@ -124,8 +124,8 @@ def render(cfg: Config, rows: list[dict[str, Any]]) -> str:
     head = "| variant | " + " | ".join(t for _, t, _ in COLUMNS) + " | findings holding |"
     sep = "|---|" + "---:|" * len(COLUMNS) + "---|"
     lines = [f"Sensitivity: {cfg.trials} trials x {cfg.hours:g} h per protocol per variant, seed {cfg.seed}; "
-             "means over trials. The last column lists the findings (1-6) that hold at the calibration's "
-             "tolerances.", "", head, sep]
+             "means over trials. The last column lists the findings (1-6) that hold, by the report's "
+             "checks.", "", head, sep]
     for r in rows:
         cells = [f"{r['measured'][k]:.{d}f}" for k, _, d in COLUMNS]
         lines.append(f"| {r['variant']} | " + " | ".join(cells) + f" | {', '.join(r['holds']) or 'none'} |")

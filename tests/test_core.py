@@ -927,3 +927,31 @@ def test_one_decision_per_contact_must_be_a_bool():
     assert parse_overrides(["one_decision_per_contact=true"]) == {"one_decision_per_contact": True}
     with pytest.raises(ValueError, match="needs true or false"):
         parse_overrides(["one_decision_per_contact=maybe"])
+
+
+@pytest.mark.parametrize("third_in_cluster", [False, True])
+def test_head_on_attempt_ends_by_the_hazard_of_its_cluster_now(third_in_cluster):
+    """A head-on attempt has no drawn duration: each tick it ends with probability
+    1 - exp(-dt / (contact_time (n - 1)^jam_exponent)) for the size n of its cluster at that
+    moment, so a jam whose third member has left dissolves at the pair's rate at once."""
+    p = make_params(n_robots=3, fixed_length=10.0, contact_time=4.0, jam_exponent=2.0, dt=1.0)
+    K = 20000
+    s = core.init_state(p, K, seed=3)
+    s.decision[:] = Decision.NONE
+    s.mode[:, 0], s.x[:, 0] = Mode.GOING_IN, 4.0
+    s.mode[:, 1], s.x[:, 1] = Mode.GOING_OUT, 5.0
+    s.partner[:, 0], s.partner[:, 1] = 1, 0
+    s.stall[:, :2] = core.ATTEMPT
+    if third_in_cluster:   # a third robot touching the pair from behind, waiting
+        s.mode[:, 2], s.x[:, 2] = Mode.GOING_IN, 3.0
+    else:                  # the third robot is resting outside
+        s.mode[:, 2], s.timer[:, 2] = Mode.RESTING, 1000.0
+    n = 3 if third_in_cluster else 2
+    s.cluster[:, :n] = n
+    s.contact[:, :n] = True
+    core.tick(p, s, np.zeros((K, 3), np.int64))
+    ended = s.stall[:, 0] == 0.0
+    expected = -math.expm1(-p.dt / (p.contact_time * (n - 1) ** p.jam_exponent))
+    assert core.model_arrays(p)[3][n] == expected
+    half = 4.0 * math.sqrt(expected * (1 - expected) / K)
+    assert abs(ended.mean() - expected) < half, (ended.mean(), expected)

@@ -65,55 +65,75 @@ def test_compare_protocols_quick(tmp_path):
     assert data["protocols"]["reversal"]["measures"]["give_ups"]["mean"] > 0
 
 
-def test_calibrate_quick_scores_every_finding(tmp_path):
-    from tunnel_marl.experiments import calibrate
+def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
+    from tunnel_marl.experiments import calibrate as C
 
-    report = calibrate.main(calibrate.Config.quick(out=str(tmp_path / "cal")))
-    saved = json.loads((tmp_path / "cal" / "calibration.json").read_text())
-    assert len(saved["candidates"]) == calibrate.Config.quick().candidates
-    for cand in saved["candidates"]:
-        assert set(cand["losses"]) == set(calibrate.WEIGHTS)
-        assert all(v >= 0.0 for v in cand["losses"].values())
-        assert cand["score"] == pytest.approx(calibrate.score(cand["losses"]))
-        # every searched parameter stayed inside its plausible range
-        for name, (lo, hi, _) in calibrate.MODEL_RANGES.items():
-            value = cand["model"]["speed_in" if name == "speed" else name]
-            assert lo <= value <= hi
-    assert saved["best"]["score"] == min(c["score"] for c in saved["candidates"])
-    assert report["best"]["score"] == saved["best"]["score"]
-    assert {"rate_2bl_pr0", "rate_8bl_pr0.8"} <= set(saved["best"]["measured"])
+    out = tmp_path / "cal"
+    quick = dataclasses.replace(C.QUICK, candidates=2)
+    summary = C.search(str(out), quick, workers=1, progress=False)
+    records = C.scored(out)
+    assert summary["scored"] == len(records) == 2
+    for rec in records.values():
+        assert set(rec["losses"]) == set(C.WEIGHTS)
+        assert sorted(rec["values"]) == [str(k) for k in range(1, 9)]   # all eight findings measured
+        assert set(rec["holds"]) <= set(range(1, 9))
+        assert rec["score"] == pytest.approx(C.score(rec["losses"]))
+        for name, (lo, hi, _) in C.MODEL_RANGES.items():   # inside the plausible ranges
+            assert lo <= rec["model"]["speed_in" if name == "speed" else name] <= hi
+    # the first candidate is the current defaults
+    assert records[0]["model"] == pytest.approx(C.split(C.defaults_as_values())[0])
+    saved = json.loads((out / "calibration.json").read_text())
+    assert saved["best"][0]["score"] == min(r["score"] for r in records.values())
+    counts = {str(k): sum(k in r["holds"] for r in records.values()) for k in range(1, 9)}
+    assert saved["holds_count"] == counts
 
-    # a refining search starts from the best candidates of the first
-    refine = dataclasses.replace(calibrate.Config.quick(out=str(tmp_path / "refine")),
-                                 start_from=(str(tmp_path / "cal" / "calibration.json"),), start_top=1)
-    first = calibrate.main(refine)["candidates"][0]
-    assert first["model"] == pytest.approx(saved["best"]["model"])
-    assert first["adaptive"] == pytest.approx(saved["best"]["adaptive"])
+    # a search is resumed: the scored candidates are kept, only the missing ones run
+    before = {n: r["score"] for n, r in records.items()}
+    C.search(str(out), dataclasses.replace(quick, candidates=3), workers=1, progress=False)
+    after = C.scored(out)
+    assert len(after) == 3 and {n: after[n]["score"] for n in before} == before
+    # a cut last line (an interrupted write) is skipped, not fatal
+    with open(out / "candidates-0.jsonl", "a") as f:
+        f.write('{"number": 99, "sco')
+    assert len(C.scored(out)) == 3
 
-    # validate re-scores the best candidate on another seed with all seven findings
-    val = calibrate.validate([str(tmp_path / "cal" / "calibration.json")], top=1, trials=3, seed=5,
-                             out=str(tmp_path / "val"), progress=False, hours=0.5, sweep_trials=2,
-                             sweep_hours=0.1)
+    # other settings in the same directory, or a directory that holds something else: refused
+    with pytest.raises(ValueError, match="other settings"):
+        C.search(str(out), dataclasses.replace(quick, seed=1), workers=1, progress=False)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="holds no calibration search"):
+        C.search(str(tmp_path / "other"), quick, workers=1, progress=False)
+
+    # validate re-scores the best candidate on another seed, all eight findings
+    fid = dataclasses.replace(quick.fidelity, trials=3)
+    val = C.validate([str(out)], top=1, seed=5, out=str(tmp_path / "val"), progress=False, fidelity=fid)
     (entry,) = json.loads((tmp_path / "val" / "validation.json").read_text())["finalists"]
-    assert entry["number"] == saved["best"]["number"] and entry == json.loads(json.dumps(val["finalists"][0]))
-    assert [f["id"] for f in entry["findings"]] == list(range(1, 8))
-    assert entry["holds"] == sum(f["holds"] for f in entry["findings"])
+    assert entry["number"] == saved["best"][0]["number"]
+    assert entry == json.loads(json.dumps(val["finalists"][0]))
+    assert [f["id"] for f in entry["findings"]] == list(range(1, 9))
+    assert entry["holds"] == [f["id"] for f in entry["findings"] if f["holds"]]
 
 
-def test_calibrate_sweep_loss_and_bad_inputs(tmp_path):
-    from tunnel_marl.experiments import calibrate
+def test_calibrate_losses_and_bad_inputs(tmp_path, capsys):
+    from tunnel_marl.experiments import calibrate as C
 
-    pays_short = {"rate_2bl_pr0": 100.0, "rate_2bl_pr0.8": 110.0,
-                  "rate_8bl_pr0": 100.0, "rate_8bl_pr0.8": 90.0}
-    assert calibrate.sweep_loss(pays_short) == 0.0
-    never_pays = dict(pays_short, **{"rate_2bl_pr0.8": 95.0})
-    assert calibrate.sweep_loss(never_pays) == pytest.approx((0.03 + 0.05) / 0.05)
+    assert C.score({k: 0.0 for k in C.WEIGHTS}) == 0.0
+    nan = dict.fromkeys(C.WEIGHTS, 0.0) | {"8_traces": float("nan")}
+    assert C.score(nan) == C.WEIGHTS["8_traces"] * C.UNMEASURED_LOSS ** 2
     bad = tmp_path / "calibration.json"
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not a readable calibration.json"):
-        calibrate.finalists([str(bad)], 3)
+        C.finalists([str(bad)], 3)
     with pytest.raises(ValueError, match="not a readable calibration.json"):
-        calibrate.finalists([str(tmp_path / "missing.json")], 3)
+        C.finalists([str(tmp_path / "missing.json")], 3)
+    for argv in (["search", "--candidates", "0"], ["search", "--sweep-hours", "9"], ["nothing"]):
+        with pytest.raises(SystemExit) as exc:
+            C.main(argv)
+        assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        C.main(["summarize", str(tmp_path)])
+    assert "holds no calibration search" in capsys.readouterr().err
 
 
 def test_sensitivity_quick_table_from_data(tmp_path):
@@ -151,64 +171,6 @@ def test_sensitivity_varies_the_collision_losses_when_the_model_has_them():
     assert by_label["identical robots"] == {"speed_spread": 0.0}
 
 
-def test_calibrate_rescale_runs_the_model_faster_within_its_ranges(tmp_path):
-    from tunnel_marl.experiments import calibrate
-
-    base = {"model": {"dig_time": 21.0, "exit_face_time": 3.7, "dump_time": 22.0, "exit_home_time": 6.4,
-                      "turn_time": 5.0, "contact_time": 2.9, "speed_in": 0.1, "speed_out": 0.1,
-                      "load_mean": 16.0},
-            "adaptive": {"eta": 0.88, "xi": 0.007}}
-    fast = calibrate.rescaled(base["model"], 2.0, 30.0)
-    assert fast["dig_time"] == pytest.approx(10.5) and fast["dump_time"] == pytest.approx(11.0)
-    assert fast["turn_time"] == pytest.approx(2.5) and fast["speed_in"] == pytest.approx(0.2)
-    # no maneuver shorter than its plausible range
-    assert fast["exit_face_time"] == calibrate.MODEL_RANGES["exit_face_time"][0] == 3.0
-    assert fast["contact_time"] == 2.0 and fast["exit_home_time"] == 5.0
-    assert fast["load_mean"] == 30.0
-    assert calibrate.rescaled(base["model"], 1.0, 16.0) == pytest.approx(base["model"])
-
-    path = tmp_path / "base.json"
-    path.write_text(json.dumps(base))
-    report = calibrate.rescale(str(path), [1.0, 2.0], [16.0], trials=2, seed=3, out=str(tmp_path / "r"),
-                               workers=1, progress=False, hours=0.2)
-    saved = json.loads((tmp_path / "r" / "rescale.json").read_text())
-    assert saved == json.loads(json.dumps(report))
-    assert [(c["scale"], c["load_mean"]) for c in saved["cells"]] == [(1.0, 16.0), (2.0, 16.0)]
-    slow, quick = (c["findings"][0]["numbers"] for c in saved["cells"])
-    assert quick["adaptive"][0] > 1.3 * slow["adaptive"][0]     # twice as fast digs more in the same time
-    assert [f["id"] for f in saved["cells"][0]["findings"]] == list(range(1, 7))
-    assert saved["cells"][1]["model"]["dig_time"] == pytest.approx(10.5)
-    # the rescale file names its base, so it can be the base of the next run
-    again = calibrate.rescale(str(tmp_path / "r" / "rescale.json"), [1.0], [16.0], trials=2, seed=3,
-                              out=str(tmp_path / "r2"), workers=1, progress=False, hours=0.2)
-    assert again["cells"][0]["findings"] == saved["cells"][0]["findings"]
-
-    with pytest.raises(ValueError, match="outside the searched range"):
-        calibrate.rescale(str(path), [1.0], [80.0], trials=2, out=str(tmp_path / "bad"), progress=False)
-    with pytest.raises(ValueError, match="positive number"):
-        calibrate.rescale(str(path), [0.0], [16.0], trials=2, out=str(tmp_path / "bad"), progress=False)
-    (tmp_path / "broken.json").write_text("{not json")
-    with pytest.raises(ValueError, match="not a readable base parameter file"):
-        calibrate.rescale(str(tmp_path / "broken.json"), [1.0], [16.0], trials=2, progress=False)
-    assert not (tmp_path / "bad").exists()
-
-
-def test_calibrate_subcommands_reject_bad_arguments_with_a_message(tmp_path, capsys):
-    from tunnel_marl.experiments import calibrate
-
-    base = tmp_path / "base.json"
-    base.write_text(json.dumps({"model": {"load_mean": 16.0}}))
-    for argv, message in [([str(base), "--load", "80"], "outside the searched range"),
-                          ([str(base), "--trials", "1"], "--trials must be >= 2"),
-                          ([str(tmp_path / "missing.json")], "not a readable base parameter file")]:
-        with pytest.raises(SystemExit) as exc:
-            calibrate.run_rescale(argv)
-        assert exc.value.code == 2 and message in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        calibrate.run_validate([str(tmp_path / "missing.json")])
-    assert "not a readable calibration.json" in capsys.readouterr().err
-
-
 def _square(x: int) -> int:
     return x * x
 
@@ -221,35 +183,6 @@ def test_map_in_processes_keeps_the_order_of_the_items():
     pooled = common.map_in_processes(_square, items, 2, "squares", progress=False)
     assert serial == pooled == [x * x for x in items]
     assert common.map_in_processes(_square, [], 2, "squares", progress=False) == []
-
-
-def test_calibrate_focus_scores_only_the_chosen_findings():
-    from tunnel_marl.experiments import calibrate
-
-    losses = {"1_ordering": 1.0, "2_early_alike": 2.0, "3_adaptive_length": 0.0, "4_outside": 3.0,
-              "5_contact": 0.0, "6_gini": 0.0, "7_sweep_probe": 0.5}
-    assert calibrate.score(losses) == pytest.approx(2 * 1 + 4 + 9 + 0.25)
-    assert calibrate.score(losses, (1, 7)) == pytest.approx(2 * 1 + 0.25)
-    cfg = calibrate.parse_args(["--focus", "7", "1", "7", "--one-decision-per-contact"])
-    assert cfg.focus == (1, 7) and cfg.one_decision_per_contact
-    with pytest.raises(SystemExit):
-        calibrate.parse_args(["--focus", "8"])
-
-
-def test_calibrate_quick_search_with_one_decision_per_contact(tmp_path):
-    import dataclasses
-
-    from tunnel_marl.experiments import calibrate
-
-    cfg = dataclasses.replace(calibrate.Config.quick(out=str(tmp_path)), focus=(1, 7),
-                              one_decision_per_contact=True)
-    report = calibrate.main(cfg)
-    saved = json.loads((tmp_path / "calibration.json").read_text())
-    assert saved["config"]["focus"] == [1, 7]
-    for cand in saved["candidates"]:
-        assert cand["model"]["one_decision_per_contact"] is True
-        assert cand["score"] == pytest.approx(calibrate.score(cand["losses"], (1, 7)))
-    assert report["best"]["score"] == min(c["score"] for c in saved["candidates"])
 
 
 def test_map_in_processes_rejects_a_bad_worker_count():

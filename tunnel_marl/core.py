@@ -197,7 +197,8 @@ def _build_model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     factor = np.asarray(p.speed_factors, np.float64)
     vin, vout = p.speed_in * p.dt * factor, p.speed_out * p.dt * factor
     f64 = np.float64
-    p_attempt_end = np.array([-np.expm1(-f64(p.dt) / attempt_mean(p, size)) for size in range(p.n_robots + 1)])
+    p_attempt_end = np.array([-np.expm1(-f64(p.dt) / attempt_mean(p, size))
+                              for size in range(p.n_robots + 1)])
     p_wall = np.array([-np.expm1(-f64(p.wall_rate_move) * f64(p.dt)),
                        -np.expm1(-f64(p.wall_rate_maneuver) * f64(p.dt))])
     out = (P, vin, vout, p_attempt_end, p_wall)
