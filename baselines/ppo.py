@@ -1,6 +1,6 @@
 """Train one shared plain-PPO policy for every robot (parameter sharing), without action masks.
 
-CleanRL-style single file: the config below, ``main(cfg)``, and flags::
+CleanRL-style single file: the recipe's ``Config``, ``main(cfg)``, and flags::
 
     python baselines/ppo.py --timesteps 2000000 --out runs/ppo
     python baselines/ppo.py --quick --out runs/ppo_smoke                # a few hundred steps
@@ -15,37 +15,31 @@ from advantages they did not cause, which only adds noise (and the entropy bonus
 pushing them towards 50/50), so plain PPO learns slower than MaskablePPO from the same
 samples. It is the baseline that shows what the masks buy. The hyperparameters are
 MaskablePPO's, so the two recipes differ only by masking. Environment, reward scaling,
-outputs and resume: :func:`tunnel_marl.training.train`.
+outputs and resume: :func:`tunnel_marl.training.driver.train`.
+
+The recipe itself, its config with each default's reason, is
+:class:`tunnel_marl.training.recipes.PPOConfig` (what ``tunnel-marl train --recipe ppo``
+runs); this file is its CleanRL-style entry point.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from tunnel_marl.training.recipes import RECIPES
+from tunnel_marl.training.recipes import PPOConfig as Config
 
-from tunnel_marl.training import CHECKPOINT_PREFIX, REWARD_SCALE, RecipeConfig, latest_checkpoint, train
-from tunnel_marl.training import parse_args as _parse_args
+__all__ = ["Config", "main", "parse_args"]
 
-__all__ = ["ALGO", "CHECKPOINT_PREFIX", "REWARD_SCALE", "Config", "latest_checkpoint", "main", "parse_args"]
-
-ALGO = "ppo"
-
-
-@dataclass
-class Config(RecipeConfig):
-    """Settings of one plain-PPO run: MaskablePPO's hyperparameters, for a like-for-like comparison."""
-
-    out: str = "runs/ppo"
-    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+RECIPE = RECIPES["ppo"]
 
 
 def main(cfg: Config) -> str:
     """Train (or resume) and return the path of the final ``out/model.zip``."""
-    return train(cfg, ALGO)
+    return RECIPE.main(cfg)
 
 
 def parse_args(argv: list[str] | None = None) -> Config:
     """A :class:`Config` from command-line flags (one per field; ``--quick`` for a smoke run)."""
-    return _parse_args(Config, argv, __doc__)
+    return RECIPE.parse_args(argv)
 
 
 if __name__ == "__main__":

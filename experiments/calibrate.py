@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import EvalResult
+from tunnel_marl.evaluation.evaluate import EvalResult
 from tunnel_marl.experiments import common
-from tunnel_marl.params import TunnelParams, make_params
+from tunnel_marl.model.params import TunnelParams, make_params
 from tunnel_marl.policies import Adaptive
 
 # (low, high, log scale) of each searched model parameter; the paper's fixed values
@@ -130,7 +130,7 @@ def split(values: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]
 
 def finding_losses(results: dict[str, EvalResult]) -> tuple[dict[str, float], dict[str, float]]:
     """Per-finding losses (0 when the finding holds at the stated tolerance) and the measured values."""
-    from tunnel_marl.experiments import findings as F
+    from tunnel_marl.evaluation import findings as F
 
     m = {p: float(results[p].mass_g.mean()) for p in PROTOCOLS}
     early_hours = min(F.EARLY_HOURS, results["active"].times[-1] / 3600.0)
@@ -176,7 +176,7 @@ WEIGHTS = {"1_ordering": 2.0, "2_early_alike": 1.0, "3_adaptive_length": 1.0, "4
 
 def sweep_probe(params: TunnelParams, trials: int, seed: int, hours: float = SWEEP_HOURS) -> dict[str, float]:
     """Finding 7 in brief: excavation rate (g/h) of Reversal, P_r 0 and 0.8, on fixed 2 and 8 BL tunnels."""
-    from tunnel_marl.evaluate import evaluate
+    from tunnel_marl.evaluation.evaluate import evaluate
     from tunnel_marl.policies import make_policy
 
     rate = {}
@@ -294,10 +294,10 @@ def validate(paths: list[str], top: int = 5, trials: int = 100, seed: int = 100,
     Each finalist is evaluated on ``trials`` trials of ``hours`` per protocol (seed ``seed``,
     which no search used) and on the Fig. 3A sweep of 1-20 BL (``sweep_trials`` trials of
     ``sweep_hours`` per cell), and findings 1-7 are measured as the report measures them
-    (``experiments/findings.py``). Writes ``OUT/validation.json`` atomically after each finalist.
+    (``tunnel_marl/evaluation/findings.py``). Writes ``OUT/validation.json`` atomically after each finalist.
     """
+    from tunnel_marl.evaluation import findings as F
     from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
-    from tunnel_marl.experiments import findings as F
 
     chosen = finalists(paths, top)
     outdir = Path(out)
@@ -348,7 +348,7 @@ def rescaled(model: dict[str, float], scale: float, load: float) -> dict[str, fl
 
 def _rescale_cell(args: tuple[dict[str, float], dict[str, float], float, float, int, int, float]
                   ) -> dict[str, Any]:
-    from tunnel_marl.experiments import findings as F
+    from tunnel_marl.evaluation import findings as F
     model, adaptive, scale, load, trials, seed, hours = args
     values = rescaled(model, scale, load)
     params = make_params(trial_duration=hours * 3600.0, **values)

@@ -3,16 +3,19 @@
 Contract:
 
 * :func:`evaluate_protocols` evaluates named controllers with one seed (common random
-  numbers) and keeps every :class:`~tunnel_marl.evaluate.EvalResult` in an in-process
+  numbers) and keeps every :class:`~tunnel_marl.evaluation.evaluate.EvalResult` in an in-process
   cache keyed on (protocol, params, trials, seed, record_every, and for ``adaptive``
   its keyword arguments). Scripts run in one process with the same settings (the
   ``reproduce`` command running fig6, fig8, fig9 and fig5) therefore evaluate each
   protocol once. Cached results are shared objects: read them, never modify them.
   :func:`clear_cache` empties the cache.
 * :func:`write_json_atomic`, :func:`write_text_atomic`, :func:`save_figure_atomic` and
-  :func:`jsonable` are :mod:`tunnel_marl.outputs`' (the project's one writer), re-exported.
+  :func:`jsonable` are :mod:`tunnel_marl.util.outputs`' (the project's one writer), re-exported.
   :func:`run_main` runs a script's ``main`` from its command line into a staging
-  directory that replaces ``--out`` as one step (:class:`tunnel_marl.outputs.replace_dir`).
+  directory that replaces ``--out`` as one step (:class:`tunnel_marl.util.outputs.replace_dir`).
+  :data:`PROTOCOL_LABELS`, :data:`PROTOCOL_COLORS` and :func:`pyplot` are
+  :mod:`tunnel_marl.evaluation.plotting`'s and :func:`field_docs` is
+  :mod:`tunnel_marl.util.dataclass_docs`' (the library uses them too), re-exported.
 * :func:`parse_config` builds the command line of a script from its ``Config``
   dataclass: the common flags (``--out``, ``--seed``, ``--trials``, ``--hours``,
   ``--robots``, ``--param NAME=VALUE``, ``--adaptive NAME=VALUE``, ``--quick``,
@@ -20,16 +23,14 @@ Contract:
   docstring as help. ``--quick`` starts from ``Config.quick()``; flags given
   explicitly override it.
 * :func:`model_params` turns a config's ``robots``, ``hours`` and ``params`` into
-  :class:`~tunnel_marl.params.TunnelParams` (defaults for everything else).
+  :class:`~tunnel_marl.model.params.TunnelParams` (defaults for everything else).
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import inspect
-import textwrap
 import time
 import typing
 from collections.abc import Sequence
@@ -38,8 +39,12 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
-from tunnel_marl.outputs import (
+from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot
+from tunnel_marl.model.params import TunnelParams, make_params, parse_overrides
+from tunnel_marl.policies import make_policy
+from tunnel_marl.util.dataclass_docs import field_docs
+from tunnel_marl.util.outputs import (
     check_out_dir,
     config_dict,
     final_path,
@@ -49,8 +54,6 @@ from tunnel_marl.outputs import (
     write_json_atomic,
     write_text_atomic,
 )
-from tunnel_marl.params import TunnelParams, make_params, parse_overrides
-from tunnel_marl.policies import make_policy
 
 __all__ = [
     "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
@@ -62,11 +65,6 @@ __all__ = [
 
 PROTOCOLS: tuple[str, ...] = ("active", "reversal", "adaptive")
 """The paper's three controllers, in the order of its figures."""
-PROTOCOL_LABELS: dict[str, str] = {"active": "Active", "reversal": "Reversal", "adaptive": "Adaptive",
-                                   "lorenz": "Lorenz", "random": "Random"}
-PROTOCOL_COLORS: dict[str, str] = {"active": "tab:gray", "reversal": "tab:blue", "adaptive": "tab:red",
-                                   "lorenz": "tab:purple", "random": "tab:brown"}
-"""One colour per controller, the same in every figure."""
 
 
 # ---------------------------------------------------------------------------
@@ -177,23 +175,13 @@ def model_params(cfg: Any, **fixed: Any) -> TunnelParams:
 def run_main(main: Any, cfg: Any) -> Any:
     """``main(cfg)`` of a script run from its command line: ``cfg.out`` is checked before any work,
     ``main`` writes into a staging directory, and that replaces ``cfg.out`` as one step
-    (:class:`tunnel_marl.outputs.replace_dir`; the kind is the script's module name)."""
+    (:class:`tunnel_marl.util.outputs.replace_dir`; the kind is the script's module name)."""
     kind = Path(inspect.getfile(main)).stem
     target = check_out_dir(cfg.out, kind=kind)
     with replace_dir(target, kind) as tx:
         result = main(dataclasses.replace(cfg, out=str(tx.path)))
     print(f"results in {target}")
     return result
-
-
-def pyplot():
-    """``matplotlib.pyplot`` on the non-interactive Agg backend."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 # ---------------------------------------------------------------------------
@@ -238,28 +226,6 @@ _COMMON_HELP = {
     "params": "model parameter override NAME=VALUE (repeatable)",
     "adaptive": "Adaptive controller argument NAME=VALUE, e.g. eta=0.3 (repeatable)",
 }
-
-
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstring written under each field of a dataclass and of its bases (read from their source).
-
-    A field redefined in a subclass takes the subclass's docstring.
-    """
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if klass is object:
-            continue
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError, SyntaxError):
-            continue
-        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for stmt, nxt in zip(body[:-1], body[1:], strict=True):
-            if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
-                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                    and isinstance(nxt.value.value, str)):
-                docs[stmt.target.id] = " ".join(nxt.value.value.split())
-    return docs
 
 
 def parse_float_overrides(items: Sequence[str]) -> dict[str, float]:

@@ -12,7 +12,7 @@ the best P_r falls as the tunnel gets longer, steeply below 5 BL, gradually beyo
 that sweep (Fig. 3B). Here the tunnel keeps a fixed length L (``fixed_length``), every
 robot always enters (P_e = 1) and, on a contact decision, gives up with its tunnel's
 P_r. For each length, all P_r values x trials run as ONE batch of
-``len(p_grid) x trials`` tunnels through :func:`tunnel_marl.evaluate.evaluate` with
+``len(p_grid) x trials`` tunnels through :func:`tunnel_marl.evaluation.evaluate.evaluate` with
 :class:`PerTunnelReversal`, whose P_r is a per-tunnel array: tunnel
 ``i_p * trials + j`` is trial j of ``p_grid[i_p]``.
 
@@ -32,9 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import SECONDS_PER_HOUR, evaluate
-from tunnel_marl.experiments import common, findings
-from tunnel_marl.params import TunnelParams
+from tunnel_marl.evaluation import findings
+from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, evaluate
+from tunnel_marl.experiments import common
+from tunnel_marl.model.params import TunnelParams
 from tunnel_marl.policies import Reversal, ScriptedState, scripted_state
 
 FIGURE = "fig3a.png"

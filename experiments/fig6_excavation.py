@@ -15,7 +15,7 @@ first ones of the seed, thin lines), (B) the mean over all trials with a ±1 sd 
 (sd over trials, ddof = 1), (C) the mean true tunnel length (±1 sd).
 
 Writes into ``--out``: ``fig6.png`` and ``fig6.json`` (config, seed, model parameters,
-the plotted series and findings 1-3 of ``experiments/findings.py``).
+the plotted series and findings 1-3 of ``tunnel_marl/evaluation/findings.py``).
 """
 
 from __future__ import annotations
@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import EvalResult
-from tunnel_marl.experiments import common, findings
+from tunnel_marl.evaluation import findings
+from tunnel_marl.evaluation.evaluate import EvalResult
+from tunnel_marl.experiments import common
 
 FIGURE = "fig6.png"
 DATA = "fig6.json"

@@ -9,13 +9,13 @@ CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags:
 The paper's Fig. 7 shows, for one trial of each protocol, where the robots are along the
 tunnel (x, BL) against time (y, minutes), with the face drawn as a white line: "Robots
 start from the Home area (right side) and transit to the Digging area (left side)".
-Here the core (:mod:`tunnel_marl.core`) is stepped tick by tick with each controller
+Here the core (:mod:`tunnel_marl.model.core`) is stepped tick by tick with each controller
 (:func:`tunnel_marl.policies.make_policy`) on ``trials`` growing tunnels, and the centre
 position ``state.x`` of every robot in the tunnel (modes GOING_IN ... GOING_OUT) is
 counted once per tick in a cell of ``cell_bl`` BL and a time bin of ``bin_minutes``:
 ``occupancy[t, c]`` is robot-ticks, summed over the trials, so it sums to the robot-ticks
 spent in the tunnel. The x axis runs from the face side (left) to the entrance and home
-(right, x = 0). Randomness follows :func:`tunnel_marl.evaluate.evaluate` with all trials
+(right, x = 0). Randomness follows :func:`tunnel_marl.evaluation.evaluate.evaluate` with all trials
 in one chunk (``SeedSequence(seed)`` spawns one child, which spawns the core's generator
 and the policy's seed), so trial k here is trial k of ``evaluate(protocol, params,
 trials, seed)``; every protocol uses the same seed.
@@ -35,11 +35,11 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl import core
 from tunnel_marl.experiments import common
-from tunnel_marl.params import TunnelParams
+from tunnel_marl.model import core
+from tunnel_marl.model.params import TunnelParams
+from tunnel_marl.model.spaces import TUNNEL_MODES, Action, Decision
 from tunnel_marl.policies import make_policy
-from tunnel_marl.spaces import TUNNEL_MODES, Action, Decision
 
 FIGURE = "fig7.png"
 DATA = "fig7.json"

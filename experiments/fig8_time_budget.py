@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import EvalResult
-from tunnel_marl.experiments import common, findings
+from tunnel_marl.evaluation import findings
+from tunnel_marl.evaluation.evaluate import EvalResult
+from tunnel_marl.experiments import common
 
 FIGURE = "fig8.png"
 DATA = "fig8.json"

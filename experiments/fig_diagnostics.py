@@ -6,7 +6,7 @@ CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags:
     python experiments/fig_diagnostics.py --quick --out /tmp/diag      # seconds
 
 Four panels, each defined in ``docs/model.md`` ("Diagnostics"), all read from the core's
-counters through :func:`tunnel_marl.evaluate.evaluate` (no extra simulation logic here):
+counters through :func:`tunnel_marl.evaluation.evaluate.evaluate` (no extra simulation logic here):
 
 * A. Dissolution times: ended jam episodes of size >= k (k = 2 and 3) by lifetime, per trial,
   per protocol (``EvalResult.jam_lifetimes``, log-2 bins of ``spaces.LIFETIME_EDGES``).
@@ -15,7 +15,7 @@ counters through :func:`tunnel_marl.evaluate.evaluate` (no extra simulation logi
   entrance probabilities P_e (``RandomPolicy(p_enter=P_e, p_reverse=sweep_p_reverse)``).
 * C. Clogs against length: episodes of size >= ``clog_size`` begun per hour spent at each tunnel
   length, on the growing tunnel (binned by the current length) and on fixed-length tunnels.
-* D. Where the time goes: seconds per robot by :class:`tunnel_marl.spaces.Activity`, stacked per
+* D. Where the time goes: seconds per robot by :class:`tunnel_marl.model.spaces.Activity`, stacked per
   protocol, with the in-tunnel time of trips that ended in a give-up beside it.
 
 The protocol evaluations use fig6's settings, so ``reproduce`` serves them from the cache.
@@ -33,11 +33,11 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.evaluation.metrics import mean_ci95
 from tunnel_marl.experiments import common
-from tunnel_marl.metrics import mean_ci95
+from tunnel_marl.model.spaces import LIFETIME_EDGES, N_LENGTH_BINS, Activity
 from tunnel_marl.policies import make_policy
-from tunnel_marl.spaces import LIFETIME_EDGES, N_LENGTH_BINS, Activity
 
 FIGURE = "diagnostics.png"
 DATA = "diagnostics.json"
@@ -77,7 +77,7 @@ class Config(common.ProtocolRunConfig):
 
 
 def _stat(values: np.ndarray) -> dict[str, float]:
-    """``{"mean", "ci95"}`` over trials (:func:`tunnel_marl.metrics.mean_ci95`)."""
+    """``{"mean", "ci95"}`` over trials (:func:`tunnel_marl.evaluation.metrics.mean_ci95`)."""
     mean, ci = mean_ci95(values)
     return {"mean": mean, "ci95": ci}
 

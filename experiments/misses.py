@@ -30,9 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.experiments import calibrate, common, findings
+from tunnel_marl.evaluation import findings
+from tunnel_marl.experiments import calibrate, common
 from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
-from tunnel_marl.params import TunnelParams, make_params
+from tunnel_marl.model.params import TunnelParams, make_params
 
 FIGURE = "misses.png"
 DATA = "misses.json"

@@ -22,7 +22,7 @@ import numpy as np
 
 from tunnel_marl.experiments import common
 from tunnel_marl.experiments.calibrate import finding_losses
-from tunnel_marl.params import make_params
+from tunnel_marl.model.params import make_params
 from tunnel_marl.policies import Adaptive
 
 FIGURE = "sensitivity.png"

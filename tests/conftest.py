@@ -9,6 +9,6 @@ import pytest
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels() -> None:
-    from tunnel_marl.bench import first_use
+    from tunnel_marl.perf.throughput import first_use
 
     first_use()

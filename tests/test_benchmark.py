@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tunnel_marl import benchmark as bm
 from tunnel_marl import cli
-from tunnel_marl.evaluate import DECISION_LOG_FIELDS, evaluate
-from tunnel_marl.metrics import mean_ci95
-from tunnel_marl.outputs import MANIFEST_NAME
-from tunnel_marl.params import make_params
-from tunnel_marl.spaces import Action, Decision
+from tunnel_marl.evaluation import benchmark as bm
+from tunnel_marl.evaluation.evaluate import DECISION_LOG_FIELDS, evaluate
+from tunnel_marl.evaluation.metrics import mean_ci95
+from tunnel_marl.model.params import make_params
+from tunnel_marl.model.spaces import Action, Decision
+from tunnel_marl.util.outputs import MANIFEST_NAME
 
 TINY = bm.BenchmarkConfig(trials=3, duration_s=900.0, generalization_trials=2, min_bin_decisions=5)
 SETTINGS = {("growing", 3), ("growing", 2), ("growing", 5), ("growing", 8), ("fixed_10BL", 3)}

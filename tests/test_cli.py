@@ -16,9 +16,9 @@ import pytest
 
 import tunnel_marl
 from tunnel_marl import cli
-from tunnel_marl.params import PARAM_NAMES, make_params
+from tunnel_marl.model.params import PARAM_NAMES, make_params
+from tunnel_marl.model.spaces import OBS, OBS_FIELDS, Action, Decision, Mode
 from tunnel_marl.policies import POLICY_NAMES, make_policy
-from tunnel_marl.spaces import OBS, OBS_FIELDS, Action, Decision, Mode
 
 ROOT = Path(__file__).resolve().parents[1]
 HOURS = 0.25
@@ -264,7 +264,7 @@ def test_bench_quick_json(capsys):
 
 
 def test_bench_out_writes_a_page_generated_from_its_data(tmp_path, capsys):
-    from tunnel_marl import bench
+    from tunnel_marl.perf import throughput as bench
 
     out = tmp_path / "speed"
     assert cli.main(["bench", "--quick", "--threads", "1", "--out", str(out)]) == 0
@@ -277,7 +277,7 @@ def test_bench_out_writes_a_page_generated_from_its_data(tmp_path, capsys):
 
 
 def test_bench_out_is_checked_before_measuring(tmp_path, capsys, monkeypatch):
-    from tunnel_marl import bench
+    from tunnel_marl.perf import throughput as bench
 
     monkeypatch.setattr(bench, "run_bench", lambda **kw: pytest.fail("measured before checking --out"))
     afile = tmp_path / "file"
@@ -287,7 +287,7 @@ def test_bench_out_is_checked_before_measuring(tmp_path, capsys, monkeypatch):
 
 
 def test_bench_table_has_ratio_and_targets():
-    from tunnel_marl import bench
+    from tunnel_marl.perf import throughput as bench
 
     records = bench.run_bench(quick=True, sizes=(1, 1024))
     text = bench.format_table(records)
@@ -306,7 +306,7 @@ def test_bench_table_has_ratio_and_targets():
 
 
 def test_bench_reports_a_missing_mpe2(monkeypatch):
-    from tunnel_marl import bench
+    from tunnel_marl.perf import throughput as bench
 
     monkeypatch.setattr(bench, "_mpe_module", lambda: None)
     record = bench.bench_mpe(0.01, 0.0)
@@ -317,14 +317,14 @@ def test_bench_reports_a_missing_mpe2(monkeypatch):
 
 @pytest.mark.slow   # compiles every kernel in a fresh process (about a minute)
 def test_bench_startup_times_fresh_processes():
-    from tunnel_marl import bench
+    from tunnel_marl.perf import throughput as bench
 
     record = bench.bench_startup()
     assert record["cold_s"] > record["warm_s"] > 0 and record["import_s"] > 0
 
 
 def test_import_compiles_nothing():
-    code = ("import sys, tunnel_marl; import tunnel_marl.params; "
+    code = ("import sys, tunnel_marl; import tunnel_marl.model.params; "
             "print(any(m.startswith('numba') for m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

@@ -1,6 +1,6 @@
 """The compiled core on its own: invariants, batching, resets, determinism, stepping, observations.
 
-Every check is a property of the model stated in ``tunnel_marl.core``'s docstrings (or the
+Every check is a property of the model stated in ``tunnel_marl.model.core``'s docstrings (or the
 brief in MODEL.md); parameters that a check relies on are set explicitly, so that the
 owner's tuning of the defaults cannot make a check vacuous or wrong. Odd sizes (B = 5,
 N in {1, 3, 7, 16}) make axis mix-ups fail.
@@ -14,12 +14,12 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from tunnel_marl import core
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.model import core
+from tunnel_marl.model.params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
+from tunnel_marl.model.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
+from tunnel_marl.model.stream import stream_key_py, uniform_py
 from tunnel_marl.policies import make_policy
-from tunnel_marl.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
-from tunnel_marl.stream import stream_key_py, uniform_py
 
 B = 5
 SIZES = [1, 3, 7, 16]

@@ -14,12 +14,12 @@ import json
 import numpy as np
 import pytest
 
-from tunnel_marl.evaluate import evaluate
+from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.experiments import common
 from tunnel_marl.experiments import fig_diagnostics as diag
-from tunnel_marl.params import make_params
+from tunnel_marl.model.params import make_params
+from tunnel_marl.model.spaces import LIFETIME_EDGES, N_LENGTH_BINS, N_LIFETIME_BINS, Activity
 from tunnel_marl.policies import make_policy
-from tunnel_marl.spaces import LIFETIME_EDGES, N_LENGTH_BINS, N_LIFETIME_BINS, Activity
 
 IN_TUNNEL = [Activity.TRAVEL, Activity.WAITING, Activity.HEAD_ON, Activity.TURN, Activity.DIG,
              Activity.EXIT_FACE]

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 from pettingzoo.test import api_test, parallel_api_test
 
-from tunnel_marl import core, parallel_env
 from tunnel_marl import env as aec_env
-from tunnel_marl.core import GLOBAL_PER_TUNNEL
-from tunnel_marl.params import make_params
-from tunnel_marl.render import MODE_LETTERS, render_ansi, render_rgb
-from tunnel_marl.spaces import OBS, Action, Decision, Mode
+from tunnel_marl import parallel_env
+from tunnel_marl.envs.render import MODE_LETTERS, render_ansi, render_rgb
+from tunnel_marl.model import core
+from tunnel_marl.model.core import GLOBAL_PER_TUNNEL
+from tunnel_marl.model.params import make_params
+from tunnel_marl.model.spaces import OBS, Action, Decision, Mode
 
 SHORT = {"trial_duration": 1800.0}
 MASS_KG = GLOBAL_PER_TUNNEL.index("mass_kg")

@@ -4,19 +4,17 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tunnel_marl import core
-from tunnel_marl.evaluate import ON_TRIP_MODES, EvalResult, evaluate, unsuccessful_trips
-from tunnel_marl.metrics import gini
-from tunnel_marl.params import make_params
+from tunnel_marl.evaluation.evaluate import ON_TRIP_MODES, EvalResult, evaluate, unsuccessful_trips
+from tunnel_marl.evaluation.metrics import gini
+from tunnel_marl.model import core
+from tunnel_marl.model.params import make_params
+from tunnel_marl.model.spaces import Mode
 from tunnel_marl.policies import POLICY_NAMES, Adaptive, Reversal, make_policy
-from tunnel_marl.spaces import Mode
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = make_params(trial_duration=1800.0)
@@ -187,18 +185,11 @@ def test_progress_bar_runs(capsys):
     assert "evaluate random" in capsys.readouterr().err
 
 
-def test_baseline_script_quick_end_to_end(tmp_path):
-    out = tmp_path / "scripted.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "evaluate_scripted.py"), "--quick",
-                           "--output", str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    for name in POLICY_NAMES:
-        assert name in proc.stdout
-    payload = json.loads(out.read_text())
-    assert payload["config"]["quick"] is True and payload["config"]["seed"] == 0
-    assert [s["policy"] for s in payload["summaries"]] == list(POLICY_NAMES)
-    assert all(s["num_trials"] == 3 and s["duration_s"] == 1800.0 for s in payload["summaries"])
-    assert set(payload["trials"]) == set(POLICY_NAMES)
+def test_every_scripted_controller_excavates_and_only_active_never_gives_up(results):
+    """What the deleted baselines/evaluate_scripted.py smoke run checked of the library: every
+    controller runs and digs; Active never gives up on contact, Reversal does."""
+    assert all(results[name].mass_g.mean() > 0 for name in POLICY_NAMES)
+    assert results["active"].give_ups.sum() == 0 and results["reversal"].give_ups.sum() > 0
 
 
 EVAL_FIELDS = ("times", "mass", "length", "mass_g", "tunnel_length_bl", "trips", "successful_trips",

@@ -4,65 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOLS = ("active", "reversal", "adaptive")
-
-
-def cell(stat: dict, decimals: int) -> str:
-    text = f"{stat['mean']:.{decimals}f}"
-    return text if stat["ci95"] is None else f"{text} ± {stat['ci95']:.{decimals}f}"
-
-
-def test_compare_protocols_quick(tmp_path):
-    out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "compare_protocols.py"), "--quick",
-                           "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    md, js, png = (out / "comparison.md", out / "comparison.json", out / "mass_vs_time.png")
-    assert md.exists() and js.exists() and png.exists()
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
-
-    data = json.loads(js.read_text())
-    assert data["config"]["quick"] is True and data["seed"] == 0 == data["config"]["seed"]
-    assert data["trials"] == 4 and data["hours"] == 1.0
-    assert data["params"]["trial_duration"] == 3600.0 and data["params"]["n_robots"] == 3
-    assert list(data["protocols"]) == list(PROTOCOLS)
-
-    # the markdown table: header, separator, one row per protocol, built from comparison.json
-    lines = [line for line in md.read_text().splitlines() if line.startswith("|")]
-    assert len(lines) == 2 + len(PROTOCOLS)
-    columns = data["columns"]
-    head = [c.strip() for c in lines[0].strip("|").split("|")]
-    assert head == ["protocol"] + [c["title"] for c in columns]
-    for line in lines[2:]:
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        name = cells[0]
-        res = data["protocols"][name]
-        assert res["num_trials"] == 4
-        for text, col in zip(cells[1:], columns, strict=True):
-            assert text == cell(res["measures"][col["key"]], col["decimals"]), (name, col["key"])
-        assert line in proc.stdout   # the same table is printed
-    assert sorted(line.split("|")[1].strip() for line in lines[2:]) == sorted(PROTOCOLS)
-
-    for name, res in data["protocols"].items():
-        m = res["measures"]
-        for key, stat in m.items():
-            assert len(stat["per_trial"]) == 4, key
-            assert np.isclose(stat["mean"], np.mean(stat["per_trial"]), rtol=1e-12), (name, key)
-        series = res["series"]
-        assert series["time_h"][0] == 0.0 and series["time_h"][-1] == 1.0
-        assert np.isclose(series["mass_mean_g"][-1], m["mass_g"]["mean"])
-        assert np.isclose(series["length_mean_bl"][-1], m["tunnel_length_bl"]["mean"])
-        assert m["mass_g"]["mean"] > 0
-    assert data["protocols"]["active"]["measures"]["give_ups"]["mean"] == 0.0   # Active never gives up
-    assert data["protocols"]["reversal"]["measures"]["give_ups"]["mean"] > 0
 
 
 def test_calibrate_quick_scores_every_finding(tmp_path):
@@ -118,7 +65,7 @@ def test_calibrate_sweep_loss_and_bad_inputs(tmp_path):
 
 def test_sensitivity_quick_table_from_data(tmp_path):
     from tunnel_marl import make_params
-    from tunnel_marl.evaluate import evaluate
+    from tunnel_marl.evaluation.evaluate import evaluate
     from tunnel_marl.experiments import sensitivity
 
     cfg = sensitivity.Config.quick(out=str(tmp_path / "sens"))

@@ -1,7 +1,7 @@
 """The figure scripts (fig5, fig6, fig8, fig9) run end to end on their quick configs.
 
 Each script's plotted data is checked against an independent recomputation from a
-direct :func:`tunnel_marl.evaluate.evaluate` of the same settings (not through the
+direct :func:`tunnel_marl.evaluation.evaluate.evaluate` of the same settings (not through the
 shared cache of ``experiments/common.py``).
 """
 
@@ -16,14 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.experiments import common, findings
+from tunnel_marl.evaluation import findings
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.evaluation.metrics import lorenz_curve
+from tunnel_marl.experiments import common
 from tunnel_marl.experiments import fig5_adaptive_traces as fig5
 from tunnel_marl.experiments import fig6_excavation as fig6
 from tunnel_marl.experiments import fig8_time_budget as fig8
 from tunnel_marl.experiments import fig9_workload as fig9
-from tunnel_marl.metrics import lorenz_curve
-from tunnel_marl.params import make_params
+from tunnel_marl.model.params import make_params
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOLS = ("active", "reversal", "adaptive")

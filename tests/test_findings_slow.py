@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from tunnel_marl import TunnelParams
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.experiments import findings as F
+from tunnel_marl.evaluation import findings as F
+from tunnel_marl.evaluation.evaluate import evaluate
 
 pytestmark = pytest.mark.slow
 
@@ -59,8 +59,8 @@ def test_adaptive_traces_finding_holds(protocols):
 def test_shipped_policy_at_least_matches_the_adaptive_rule(protocols):
     """The learned policy shipped in tunnel_marl/data digs at least as much as the Adaptive rule."""
     pytest.importorskip("sb3_contrib")
-    from tunnel_marl.benchmark import SHIPPED_POLICY
-    from tunnel_marl.learned import load_policy
+    from tunnel_marl.evaluation.benchmark import SHIPPED_POLICY
+    from tunnel_marl.policies.learned import load_policy
 
     assert SHIPPED_POLICY.is_file(), f"no shipped policy at {SHIPPED_POLICY}"
     learned = evaluate(load_policy(SHIPPED_POLICY), TunnelParams(), num_trials=200, seed=123)

@@ -1,4 +1,4 @@
-"""Bounds on sizes and parameters (tunnel_marl.limits): refused up front, one line, naming the flag."""
+"""Bounds on sizes and parameters (tunnel_marl.model.limits): refused up front, one line, naming the flag."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 import tunnel_marl
-from tunnel_marl import cli, limits
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, PARAM_BOUNDS, SIZE_LIMITS
-from tunnel_marl.params import INT_FIELDS, PARAM_NAMES, TunnelParams, make_params
+from tunnel_marl import cli
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.model import limits
+from tunnel_marl.model.limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, PARAM_BOUNDS, SIZE_LIMITS
+from tunnel_marl.model.params import INT_FIELDS, PARAM_NAMES, TunnelParams, make_params
 
 ROOT = Path(__file__).resolve().parents[1]
 

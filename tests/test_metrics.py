@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tunnel_marl.metrics import _T975, gini, lorenz_curve, mean_ci95, t_quantile_975
+from tunnel_marl.evaluation.metrics import _T975, gini, lorenz_curve, mean_ci95, t_quantile_975
 
 
 @pytest.mark.parametrize("x, expected", [

@@ -8,8 +8,9 @@ import json
 import pytest
 
 from tunnel_marl import make_params
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.experiments import calibrate, common, findings, misses
+from tunnel_marl.evaluation import findings
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.experiments import calibrate, common, misses
 from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
 from tunnel_marl.reproduce import _why_the_misses
 

@@ -20,9 +20,9 @@ import cloudpickle  # noqa: E402
 
 import tunnel_marl  # noqa: E402
 from tunnel_marl import cli  # noqa: E402
-from tunnel_marl.benchmark import SHIPPED_POLICY  # noqa: E402
-from tunnel_marl.learned import load_policy  # noqa: E402
-from tunnel_marl.spaces import OBS_DIM  # noqa: E402
+from tunnel_marl.evaluation.benchmark import SHIPPED_POLICY  # noqa: E402
+from tunnel_marl.model.spaces import OBS_DIM  # noqa: E402
+from tunnel_marl.policies.learned import load_policy  # noqa: E402
 
 
 class _CreatesFile:
@@ -82,7 +82,7 @@ def saved_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     from sb3_contrib import MaskablePPO, RecurrentPPO
     from stable_baselines3 import PPO
 
-    from tunnel_marl.sb3_features import ScaledObservation
+    from tunnel_marl.envs.sb3_features import ScaledObservation
 
     venv = tunnel_marl.vec_env(2, trial_duration=600.0)
     out = tmp_path_factory.mktemp("models")

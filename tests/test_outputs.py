@@ -54,12 +54,13 @@ def bad_outs(tmp_path: Path) -> dict[str, str]:
                                      ["train", "--recipe", "ppo", "--timesteps", "64", "--quick",
                                       "--no-progress"]], ids=lambda c: c[0])
 def test_unwritable_out_is_a_usage_error_before_any_work(tmp_path, monkeypatch, capsys, command, case):
-    from tunnel_marl import benchmark, reproduce
+    from tunnel_marl import reproduce
+    from tunnel_marl.evaluation import benchmark
 
     monkeypatch.setattr(cli, "evaluate", no_work)
     monkeypatch.setattr(reproduce, "_run_script", no_work)
     monkeypatch.setattr(benchmark, "run_benchmark", no_work)
-    monkeypatch.setattr(cli, "load_recipe", no_work)
+    monkeypatch.setattr(cli, "get_recipe", no_work)
     monkeypatch.chdir(tmp_path)
     out = bad_outs(tmp_path)[case]
     before = snapshot(tmp_path)
@@ -180,7 +181,7 @@ def test_failure_after_the_first_file_keeps_the_previous_run(tmp_path, monkeypat
 # the writer itself
 # ---------------------------------------------------------------------------
 def test_stale_staging_directories_are_recognised_by_name_and_manifest(tmp_path):
-    from tunnel_marl import outputs
+    from tunnel_marl.util import outputs
 
     target = tmp_path / "res"
     dead = 2**22 + 12345   # above the default pid_max: no such process
@@ -200,7 +201,7 @@ def test_stale_staging_directories_are_recognised_by_name_and_manifest(tmp_path)
 
 
 def test_swap_without_renameat2_and_its_recovery(tmp_path, monkeypatch):
-    from tunnel_marl import outputs
+    from tunnel_marl.util import outputs
 
     target = tmp_path / "res"
     for text in ("old\n", "new\n"):
@@ -219,7 +220,7 @@ def test_swap_without_renameat2_and_its_recovery(tmp_path, monkeypatch):
 
 
 def test_stale_temporary_files_of_a_killed_writer_are_removed(tmp_path):
-    from tunnel_marl import outputs
+    from tunnel_marl.util import outputs
 
     dead = 2**22 + 12345
     (tmp_path / f".curve.csv.tmp-{dead}-0123abcd.csv").write_text("half")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tunnel_marl import policies
+from tunnel_marl.model.spaces import OBS, OBS_DIM, Action, Mode
 from tunnel_marl.policies import (
     POLICY_NAMES,
     Active,
@@ -20,8 +20,8 @@ from tunnel_marl.policies import (
     RandomPolicy,
     Reversal,
     make_policy,
+    scripted,
 )
-from tunnel_marl.spaces import OBS, OBS_DIM, Action, Mode
 
 B, N = 2, 3  # odd sizes so axis mix-ups fail
 
@@ -96,7 +96,7 @@ def test_go_wherever_no_decision_is_pending(name):
 
 
 def test_policies_module_reads_observations_only():
-    tree = ast.parse(Path(policies.__file__).read_text())
+    tree = ast.parse(Path(scripted.__file__).read_text())
     imported = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):

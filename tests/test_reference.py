@@ -7,10 +7,10 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from tunnel_marl import core
-from tunnel_marl.params import TunnelParams
-from tunnel_marl.reference import ReferenceTunnel
-from tunnel_marl.stream import stream_key_py
+from tunnel_marl.model import core
+from tunnel_marl.model.params import TunnelParams
+from tunnel_marl.model.reference import ReferenceTunnel
+from tunnel_marl.model.stream import stream_key_py
 
 
 def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:

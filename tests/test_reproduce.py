@@ -9,16 +9,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tunnel_marl import cli, core, reproduce
-from tunnel_marl.evaluate import evaluate
+from tunnel_marl import cli, reproduce
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.evaluation.findings import FINDINGS
 from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
 from tunnel_marl.experiments import fig6_excavation
 from tunnel_marl.experiments import fig7_space_time as fig7
-from tunnel_marl.experiments.findings import FINDINGS
-from tunnel_marl.outputs import MANIFEST_NAME
-from tunnel_marl.params import make_params
-from tunnel_marl.spaces import OBS, OBS_DIM, Action
-from tunnel_marl.stream import POLICY_USE, stream_key_py, uniform_py
+from tunnel_marl.model import core
+from tunnel_marl.model.params import make_params
+from tunnel_marl.model.spaces import OBS, OBS_DIM, Action
+from tunnel_marl.model.stream import POLICY_USE, stream_key_py, uniform_py
+from tunnel_marl.util.outputs import MANIFEST_NAME
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CONTRACT_KEYS = {"figure", "findings", "config", "seed", "trials", "hours", "params"}

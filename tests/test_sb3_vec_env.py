@@ -15,9 +15,9 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize  # noqa: E
 
 import tunnel_marl  # noqa: E402
 from tunnel_marl import parallel_env  # noqa: E402
-from tunnel_marl.pettingzoo_env import observation_bounds  # noqa: E402
-from tunnel_marl.sb3_vec_env import TunnelVecEnv  # noqa: E402
-from tunnel_marl.spaces import OBS, OBS_DIM, Action, Mode  # noqa: E402
+from tunnel_marl.envs.sb3_vec_env import TunnelVecEnv  # noqa: E402
+from tunnel_marl.envs.shared import observation_bounds  # noqa: E402
+from tunnel_marl.model.spaces import OBS, OBS_DIM, Action, Mode  # noqa: E402
 
 SHORT = {"trial_duration": 600.0}
 
@@ -279,6 +279,7 @@ def test_set_attr_reward_mode_is_checked():
 
 def test_import_tunnel_marl_does_not_import_sb3_or_torch():
     code = ("import sys, tunnel_marl; tunnel_marl.parallel_env(); "
-            "print(any(m in sys.modules for m in ('torch', 'stable_baselines3', 'tunnel_marl.sb3_vec_env')))")
+            "print(any(m in sys.modules for m in "
+            "('torch', 'stable_baselines3', 'tunnel_marl.envs.sb3_vec_env')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from numba import njit
 
-from tunnel_marl import core, stream
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.params import make_params
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.model import core, stream
+from tunnel_marl.model.params import make_params
 from tunnel_marl.policies import make_policy
 
 SHORT = make_params(trial_duration=900.0)

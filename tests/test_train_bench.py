@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from tunnel_marl import cli, parallel_env
-from tunnel_marl.train_bench import SETUPS, ObservationOnly, check_targets, format_table, ratio_bound
+from tunnel_marl.perf.training_throughput import (
+    SETUPS,
+    ObservationOnly,
+    check_targets,
+    format_table,
+    ratio_bound,
+)
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +101,7 @@ def test_observation_only_wrapper_marks_truncation():
 
 
 def test_import_needs_no_training_packages():
-    code = ("import sys, tunnel_marl, tunnel_marl.train_bench; "
+    code = ("import sys, tunnel_marl, tunnel_marl.perf.training_throughput; "
             "names = ('torch', 'stable_baselines3', 'sb3_contrib', 'supersuit'); "
             "bad = [m for m in names if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")

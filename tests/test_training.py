@@ -1,5 +1,6 @@
-"""Training recipes (baselines/{maskable_ppo,ppo,recurrent_ppo}.py) over tunnel_marl.training, resume,
-the training curve, SB3Policy / load_policy (deterministic, stochastic, recurrent), ``tunnel-marl train``."""
+"""Training recipes (tunnel_marl.training.recipes, and baselines/*.py over them) on
+tunnel_marl.training.driver, resume, the training curve, SB3Policy / load_policy (deterministic,
+stochastic, recurrent), ``tunnel-marl train``."""
 
 from __future__ import annotations
 
@@ -17,11 +18,14 @@ import pytest
 
 pytest.importorskip("sb3_contrib")
 
-from tunnel_marl import cli, core, training  # noqa: E402
-from tunnel_marl.evaluate import evaluate  # noqa: E402
-from tunnel_marl.learned import SB3Policy, SB3PolicyState, load_policy, saved_algorithm  # noqa: E402
-from tunnel_marl.params import TunnelParams  # noqa: E402
-from tunnel_marl.spaces import OBS, OBS_DIM, Action  # noqa: E402
+from tunnel_marl import cli  # noqa: E402
+from tunnel_marl.evaluation.evaluate import evaluate  # noqa: E402
+from tunnel_marl.model import core  # noqa: E402
+from tunnel_marl.model.params import TunnelParams  # noqa: E402
+from tunnel_marl.model.spaces import OBS, OBS_DIM, Action  # noqa: E402
+from tunnel_marl.policies.learned import SB3Policy, SB3PolicyState, load_policy, saved_algorithm  # noqa: E402
+from tunnel_marl.training import driver as training  # noqa: E402
+from tunnel_marl.training import recipes  # noqa: E402
 
 RECIPES = ("maskable_ppo", "ppo", "recurrent_ppo")
 CLASSES = {"maskable_ppo": "MaskablePPO", "ppo": "PPO", "recurrent_ppo": "RecurrentPPO"}
@@ -56,17 +60,17 @@ def _recorder() -> Any:
 
 def _quick_run(name: str, tmp_path_factory: pytest.TempPathFactory) -> dict:
     """A quick run of one recipe through its ``main`` (FIRST timesteps), then resumed to SECOND."""
-    recipe = cli.load_recipe(name)
+    recipe = recipes.get_recipe(name)
     out = tmp_path_factory.mktemp(name)
-    cfg = recipe.Config.quick(timesteps=FIRST, out=str(out), seed=3)
+    cfg = recipe.config.quick(timesteps=FIRST, out=str(out), seed=3)
     rec = _recorder()
     with pytest.MonkeyPatch.context() as mp:   # main() -> train(cfg, ALGO) with the recorder added
-        mp.setattr(recipe, "train", lambda c, algo: training.train(c, algo, callbacks=[rec]))
+        mp.setattr(recipes, "train", lambda c, algo: training.train(c, algo, callbacks=[rec]))
         path = recipe.main(cfg)
     first = json.loads((out / "config.json").read_text())
     first_curve = training.read_curve(out / "curve.csv")
-    ckpt = recipe.latest_checkpoint(out / "checkpoints")
-    resumed_path = recipe.main(recipe.Config.quick(timesteps=SECOND, out=str(out), seed=3))
+    ckpt = training.latest_checkpoint(out / "checkpoints")
+    resumed_path = recipe.main(recipe.config.quick(timesteps=SECOND, out=str(out), seed=3))
     second = json.loads((out / "config.json").read_text())
     return {"name": name, "recipe": recipe, "out": out, "cfg": cfg, "path": path, "first": first,
             "first_curve": first_curve, "ckpt": ckpt, "recorded": rec.rollouts, "resumed_path": resumed_path,
@@ -196,9 +200,9 @@ def test_cli_train_quick(name: str, tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_resume_with_another_algorithm_raises(run: dict, tmp_path: Path) -> None:
     other = "ppo" if run["name"] != "ppo" else "maskable_ppo"
-    recipe = cli.load_recipe(other)
+    recipe = recipes.get_recipe(other)
     with pytest.raises(ValueError, match=f"trained with {run['name']}"):
-        recipe.main(recipe.Config.quick(timesteps=SECOND + 500, out=str(run["out"])))
+        recipe.main(recipe.config.quick(timesteps=SECOND + 500, out=str(run["out"])))
 
 
 # ---------------------------------------------------------------------------
@@ -254,37 +258,53 @@ def test_bad_config_raises_before_writing(change: dict, match: str, tmp_path: Pa
 def test_unknown_algorithm_and_recurrent_settings_raise(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown algorithm 'a2c'"):
         training.train(training.RecipeConfig.quick(out=str(tmp_path / "a")), "a2c")
-    rppo = cli.load_recipe("recurrent_ppo")
+    rppo = recipes.get_recipe("recurrent_ppo")
     for bad, match in (({"shared_lstm": True}, "exclude each other"),
                        ({"lstm_hidden_size": 0}, "lstm_hidden")):
         with pytest.raises(ValueError, match=match):
-            rppo.main(rppo.Config.quick(out=str(tmp_path / "r"), **bad))
+            rppo.main(rppo.config.quick(out=str(tmp_path / "r"), **bad))
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize("name", RECIPES)
+def test_baselines_files_are_the_package_recipes(name: str) -> None:
+    """``baselines/<name>.py`` is a CleanRL-style entry point over the recipe ``tunnel-marl train`` runs."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "baselines" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"baseline_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    recipe = recipes.get_recipe(name)
+    assert module.Config is recipe.config and module.RECIPE is recipe
+    cfg = module.parse_args(["--quick", "--seed", "2"])
+    assert isinstance(cfg, recipe.config) and cfg.seed == 2 and cfg == recipe.config.quick(seed=2)
+
+
 def test_recipe_defaults_and_quick() -> None:
-    mppo, ppo, rppo = (cli.load_recipe(n) for n in RECIPES)
-    d = mppo.Config()
+    mppo, ppo, rppo = (recipes.get_recipe(n) for n in RECIPES)
+    d = mppo.config()
     assert (d.num_envs, d.n_steps, d.batch_size, d.n_epochs, d.ent_coef) == (16, 64, 512, 10, 0.01)
-    assert ppo.Config().n_steps == d.n_steps and ppo.Config().out == "runs/ppo"
-    r = rppo.Config()
+    assert ppo.config().n_steps == d.n_steps and ppo.config().out == "runs/ppo"
+    r = rppo.config()
     assert (r.n_steps, r.batch_size, r.lstm_hidden_size, r.net_arch) == (128, 1024, 64, (64,))
     assert r.policy_kwargs()["lstm_hidden_size"] == 64
     for n_robots in (1, 2, 3, 5, 7):   # the default batch sizes divide the rollout for any team size
-        for cls in (mppo.Config, ppo.Config, rppo.Config):
+        for cls in (mppo.config, ppo.config, rppo.config):
             cls(n_robots=n_robots).validate()
             cls.quick(n_robots=n_robots).validate()
-    q = rppo.Config.quick()
+    q = rppo.config.quick()
     assert q.timesteps == 300 and q.lstm_hidden_size == 8 and q.param_overrides == {"trial_duration": 600.0}
-    assert rppo.Config.quick().param_overrides is not q.param_overrides
+    assert rppo.config.quick().param_overrides is not q.param_overrides
 
 
 def test_parse_args_builds_flags_from_the_config(capsys: pytest.CaptureFixture[str]) -> None:
-    rppo = cli.load_recipe("recurrent_ppo")
+    rppo = recipes.get_recipe("recurrent_ppo")
     cfg = rppo.parse_args(["--timesteps", "5", "--net-arch", "8,8", "--no-tensorboard", "--robots", "2",
                            "--param", "trial_duration=900", "--lstm-hidden-size", "4", "--learning-rate",
                            "1e-3", "--out", "x"])
-    assert isinstance(cfg, rppo.Config)
+    assert isinstance(cfg, rppo.config)
     assert (cfg.timesteps, cfg.net_arch, cfg.tensorboard, cfg.n_robots) == (5, (8, 8), False, 2)
     assert cfg.param_overrides == {"trial_duration": 900.0} and cfg.lstm_hidden_size == 4
     assert cfg.learning_rate == 1e-3 and cfg.out == "x" and cfg.n_steps == 128
@@ -311,7 +331,7 @@ def test_training_module_imports_without_the_train_extra(tmp_path: Path) -> None
     code = (
         "import sys\n"
         "for m in ('torch', 'stable_baselines3', 'sb3_contrib'): sys.modules[m] = None\n"
-        "import tunnel_marl.training as t, tunnel_marl.learned as l\n"
+        "import tunnel_marl.training.driver as t, tunnel_marl.policies.learned as l\n"
         "t.RecipeConfig.quick().validate()\n"
         "try:\n"
         f"    t.train(t.RecipeConfig.quick(out={str(tmp_path / 'o')!r}), 'ppo')\n"
@@ -327,7 +347,7 @@ def test_plain_ppo_needs_no_sb3_contrib() -> None:
     code = (
         "import sys\n"
         "sys.modules['sb3_contrib'] = None\n"
-        "from tunnel_marl.learned import algorithm_class\n"
+        "from tunnel_marl.policies.learned import algorithm_class\n"
         "print(algorithm_class('ppo').__name__)\n"
         "try:\n"
         "    algorithm_class('maskable_ppo', purpose='training')\n"
@@ -547,9 +567,9 @@ def test_cli_unknown_recipe_exits_2(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 
 def test_recipe_tensorboard_and_progress(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    recipe = cli.load_recipe("ppo")
+    recipe = recipes.get_recipe("ppo")
     out = tmp_path / "tb_run"
-    recipe.main(recipe.Config.quick(timesteps=50, out=str(out), tensorboard=True, progress=True))
+    recipe.main(recipe.config.quick(timesteps=50, out=str(out), tensorboard=True, progress=True))
     captured = capsys.readouterr()
     try:
         import tensorboard  # noqa: F401
@@ -571,13 +591,6 @@ def test_cli_train_missing_dependencies(monkeypatch: pytest.MonkeyPatch, tmp_pat
     assert "train" in err and "pip install" in err and err.count("\n") == 1
 
 
-def test_cli_train_without_baselines_dir(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(cli, "baselines_dir", lambda: tmp_path / "nowhere")
-    code = cli.main(["train", "--recipe", "maskable_ppo", "--timesteps", "10", "--out", str(tmp_path / "o")])
-    assert code == 2
-    assert "not found" in capsys.readouterr().err
-
 
 def test_core_observe_feeds_act(runs: Any) -> None:
     """The evaluation loop's own observations (core.observe of fresh tunnels) go through act."""
@@ -595,9 +608,9 @@ def test_scaled_observation_brings_counters_and_lengths_to_order_one() -> None:
     import gymnasium
     import torch
 
-    from tunnel_marl.pettingzoo_env import observation_bounds
-    from tunnel_marl.sb3_features import ScaledObservation, observation_scale
-    from tunnel_marl.spaces import OBS, OBS_DIM
+    from tunnel_marl.envs.sb3_features import ScaledObservation, observation_scale
+    from tunnel_marl.envs.shared import observation_bounds
+    from tunnel_marl.model.spaces import OBS, OBS_DIM
 
     low, high = observation_bounds()
     extractor = ScaledObservation(gymnasium.spaces.Box(low, high, (OBS_DIM,), np.float32))
@@ -615,7 +628,7 @@ def test_scaled_observation_brings_counters_and_lengths_to_order_one() -> None:
 
 
 def test_learning_rate_schedule_decays_linearly_over_the_budget() -> None:
-    from tunnel_marl.training import RecipeConfig, learning_rate_schedule
+    from tunnel_marl.training.driver import RecipeConfig, learning_rate_schedule
 
     lin = learning_rate_schedule(RecipeConfig(learning_rate=1e-3))
     assert lin(1.0) == pytest.approx(1e-3) and lin(0.25) == pytest.approx(2.5e-4) and lin(0.0) == 0.0
@@ -636,8 +649,8 @@ def test_checkpoint_selection_copies_the_best_evaluated_checkpoint(runs: Any) ->
     assert (out / training.BEST_NAME).read_bytes() == (out / best["checkpoint"]).read_bytes()
     # the recorded mean is the evaluation's
     from tunnel_marl import TunnelParams
-    from tunnel_marl.evaluate import evaluate
-    from tunnel_marl.learned import load_policy
+    from tunnel_marl.evaluation.evaluate import evaluate
+    from tunnel_marl.policies.learned import load_policy
 
     again = evaluate(load_policy(out / best["checkpoint"]), TunnelParams(trial_duration=600.0),
                      num_trials=sel["trials"], seed=sel["seed"])

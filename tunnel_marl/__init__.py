@@ -1,21 +1,30 @@
 """tunnel-marl: robots excavating a narrow tunnel, as a multi-agent RL environment.
 
-The dynamics live in :mod:`tunnel_marl.core` (a numba kernel, compiled on first use and
+The dynamics live in :mod:`tunnel_marl.model.core` (a numba kernel, compiled on first use and
 cached on disk; importing this package compiles nothing); :func:`parallel_env` and
-:func:`env` are PettingZoo adapters over it (module :mod:`tunnel_marl.pettingzoo_env`, named
+:func:`env` are PettingZoo adapters over it (module :mod:`tunnel_marl.envs.pettingzoo_env`, named
 apart from the function ``env`` so that importing the module never rebinds it),
 :func:`vec_env` a Stable-Baselines3 one (imported lazily: it needs the ``train`` extra);
 :mod:`tunnel_marl.policies` holds the paper's controllers as batched policies.
+
+The subpackages are layers; each imports only from the layers below it (checked by
+``tests/test_layering.py``): :mod:`~tunnel_marl.util` (output files, docstrings) <
+:mod:`~tunnel_marl.model` (parameters, spaces, random streams, the compiled core and its
+reference) < :mod:`~tunnel_marl.envs` (PettingZoo and SB3 adapters, rendering) <
+:mod:`~tunnel_marl.policies` (scripted and learned controllers) < :mod:`~tunnel_marl.evaluation`
+(the evaluation loop, metrics, the paper's findings, the policy benchmark) <
+:mod:`~tunnel_marl.training` (the SB3 driver and its recipes) < :mod:`~tunnel_marl.perf`
+(throughput measurements) < :mod:`tunnel_marl.cli` and :mod:`tunnel_marl.reproduce` (the
+commands; ``reproduce`` alone imports the experiment scripts, lazily).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from .params import TunnelParams, make_params
-from .spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
-
-__version__ = "0.1.0"
+from ._version import __version__
+from .model.params import TunnelParams, make_params
+from .model.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
 
 __all__ = [
     "TunnelParams", "make_params", "Action", "Decision", "Mode", "Outcome",
@@ -41,7 +50,7 @@ def vec_env(num_envs: int = 1, **kwargs: Any):
     """Stable-Baselines3 VecEnv of ``num_envs`` tunnels x N robots (needs the ``train`` extra).
 
     Keyword arguments are model parameters or the options ``params``, ``reward`` and
-    ``render_mode``; see :mod:`tunnel_marl.sb3_vec_env`.
+    ``render_mode``; see :mod:`tunnel_marl.envs.sb3_vec_env`.
     """
     from .sb3_vec_env import make_vec_env
 

@@ -9,36 +9,37 @@ Contract
   ``tunnel-marl: error: <message>`` to stderr and returns 2, as argparse does for its
   own errors; an ``OSError`` while writing the output returns 1; Ctrl-C returns 130.
   None of these prints a traceback. Sizes, parameter ranges and the memory a run needs
-  (:mod:`tunnel_marl.limits`) are checked before any work starts, and an error about a
+  (:mod:`tunnel_marl.model.limits`) are checked before any work starts, and an error about a
   value set by a dedicated flag names that flag (``--robots``, not ``n_robots``).
 * ``--out DIR`` of ``simulate``, ``reproduce``, ``benchmark`` and ``train`` is checked
-  by :func:`tunnel_marl.outputs.check_out_dir` before any work starts (a usage error,
+  by :func:`tunnel_marl.util.outputs.check_out_dir` before any work starts (a usage error,
   status 2, when it cannot be written).
-* ``simulate`` runs :func:`tunnel_marl.evaluate.evaluate` and writes, in ``--out DIR``,
+* ``simulate`` runs :func:`tunnel_marl.evaluation.evaluate.evaluate` and writes, in ``--out DIR``,
   one CSV time series per trial (``trial_000.csv``, ...) and ``summary.json`` (the
   config, the parameters actually used, the aggregate and the per-trial records). They
   are written into a staging directory that replaces DIR as one step
-  (:class:`tunnel_marl.outputs.replace_dir`): DIR always holds one complete run, and
+  (:class:`tunnel_marl.util.outputs.replace_dir`): DIR always holds one complete run, and
   of the previous run's files only those its manifest listed are dropped.
 * ``reproduce`` runs every figure script (:func:`tunnel_marl.reproduce.run_reproduce`)
   into ``--out DIR`` and writes ``report.md`` and ``report.json`` there; it returns 1
   when a script failed (after writing everything it could). A rerun skips the scripts
   already complete for the same settings.
 * ``info`` prints the parameters (value and field docstring, read from the source of
-  :mod:`tunnel_marl.params`), the observation layout, the actions at each decision
+  :mod:`tunnel_marl.model.params`), the observation layout, the actions at each decision
   point and the robot modes.
-* ``bench`` prints the throughput measured by :func:`tunnel_marl.bench.run_bench`;
-  ``bench --training`` the training throughput of :func:`tunnel_marl.train_bench.run_train_bench`.
+* ``bench`` prints the throughput measured by :func:`tunnel_marl.perf.throughput.run_bench`;
+  ``bench --training`` the training throughput of
+  :func:`tunnel_marl.perf.training_throughput.run_train_bench`.
 * ``benchmark`` evaluates the scripted controllers, the shipped learned policy and each
-  ``--model`` zip on held-out seeds (:func:`tunnel_marl.benchmark.benchmark`) and writes
+  ``--model`` zip on held-out seeds (:func:`tunnel_marl.evaluation.benchmark.benchmark`) and writes
   ``benchmark.md``, ``mass_vs_time.png``, ``learned_behaviour.png`` and
   ``benchmark.json`` into ``--out DIR`` (swapped in as one step, like ``simulate``'s
   and ``reproduce``'s outputs); a missing or unloadable
   ``--model`` returns 2 before any evaluation. ``--model`` files are read without unpickling
   anything unless ``--trust-model`` (which runs code stored in them).
-* ``train`` loads a recipe file from the checkout's ``baselines/`` directory (not an
-  installed package) and runs its ``main(Config(...))``; an unknown recipe, a missing
-  ``baselines/`` or missing training dependencies (the ``train`` extra) return 2.
+* ``train`` runs a recipe of :mod:`tunnel_marl.training.recipes` (part of the installed
+  package; ``baselines/<name>.py`` are CleanRL-style files over the same recipes); an
+  unknown recipe or missing training dependencies (the ``train`` extra) return 2.
 """
 
 from __future__ import annotations
@@ -58,11 +59,11 @@ import tokenize
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from . import params as params_module
-from . import spaces as spaces_module
-from .evaluate import EvalResult, evaluate
-from .limits import (
+from ._version import __version__
+from .evaluation.evaluate import EvalResult, evaluate
+from .model import params as params_module
+from .model import spaces as spaces_module
+from .model.limits import (
     MAX_ROBOTS,
     MAX_TIMESTEPS,
     MAX_TRIALS,
@@ -74,10 +75,11 @@ from .limits import (
     check_evaluation,
     check_seed,
 )
-from .outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
-from .params import PARAM_NAMES, ParamError, TunnelParams, make_params, parse_overrides
+from .model.params import PARAM_NAMES, ParamError, TunnelParams, make_params, parse_overrides
+from .model.spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
 from .policies import POLICY_NAMES, make_policy
-from .spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
+from .training.recipes import RECIPE_NAMES, get_recipe
+from .util.outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
 
 PROG = "tunnel-marl"
 SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours": 3.0, "trials": 10,
@@ -93,7 +95,7 @@ ACTION_MEANINGS: dict[Decision, dict[Action, str]] = {
     Decision.CONTACT: {Action.GO: "continue towards the face",
                        Action.YIELD: "give up: turn around (turn_time) and go home empty"},
 }
-"""What each action does at each decision point (see :class:`tunnel_marl.spaces.Action`)."""
+"""What each action does at each decision point (see :class:`tunnel_marl.model.spaces.Action`)."""
 
 
 # ---------------------------------------------------------------------------
@@ -233,12 +235,12 @@ def build_parser() -> argparse.ArgumentParser:
     bm.set_defaults(func=cmd_benchmark)
 
     train = sub.add_parser(
-        "train", help="train a learned controller with a recipe from baselines/ (needs the train extra)",
-        description="Train a shared policy with a recipe from the checkout's baselines/ directory "
-        f"({', '.join(TRAIN_RECIPES)}); writes DIR/model.zip, DIR/config.json, DIR/curve.csv, "
+        "train", help="train a learned controller with one of the training recipes (needs the train extra)",
+        description="Train a shared policy with a recipe of tunnel_marl.training.recipes "
+        f"({', '.join(RECIPE_NAMES)}); writes DIR/model.zip, DIR/config.json, DIR/curve.csv, "
         "DIR/curve.png and DIR/checkpoints/, and resumes from the latest checkpoint in DIR.")
     train.add_argument("--recipe", required=True, metavar="NAME",
-                       help=f"training recipe: {', '.join(TRAIN_RECIPES)}")
+                       help=f"training recipe: {', '.join(RECIPE_NAMES)}")
     train.add_argument("--timesteps", type=int, required=True, metavar="N",
                        help="total timesteps (slot-steps over all tunnels x robots)")
     train.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
@@ -260,7 +262,7 @@ def _add_param_arg(p: argparse.ArgumentParser) -> None:
 # parameters and controllers from the command line
 # ---------------------------------------------------------------------------
 MAX_HOURS = PARAM_BOUNDS["trial_duration"].high / SECONDS_PER_HOUR
-"""Largest ``--hours`` (the bound of trial_duration, :data:`tunnel_marl.limits.PARAM_BOUNDS`)."""
+"""Largest ``--hours`` (the bound of trial_duration, :data:`tunnel_marl.model.limits.PARAM_BOUNDS`)."""
 
 
 def build_params(param_items: list[str], robots: int | None = None, hours: float | None = None,
@@ -382,7 +384,8 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 SIMULATE_LABELS = {"num_trials": "--trials", "record_every": "--record-every"}
-"""Flags of ``simulate`` and ``benchmark`` for the sizes of :func:`tunnel_marl.limits.check_evaluation`."""
+"""Flags of ``simulate`` and ``benchmark`` for the sizes of
+:func:`tunnel_marl.model.limits.check_evaluation`."""
 
 
 def trial_csv(result: EvalResult, k: int) -> str:
@@ -496,7 +499,7 @@ def format_info(params: TunnelParams) -> str:
     for name in PARAM_NAMES:
         lines.append(f"  {name.ljust(width)}  {_fmt_value(values[name]).ljust(vwidth)}  "
                      f"{allowed[name].ljust(awidth)}  {docs.get(name, '')}")
-    lines += ["", "Sizes (tunnel_marl.limits; a run may also use at most "
+    lines += ["", "Sizes (tunnel_marl.model.limits; a run may also use at most "
               f"{MEMORY_FRACTION:g} of the available memory)"]
     lines += [f"  {name.ljust(width)}  <= {limit:<{vwidth + awidth - 1}}  {meaning}"
               for name, (limit, meaning) in SIZE_LIMITS.items()]
@@ -550,7 +553,7 @@ def cmd_info(args: argparse.Namespace, argv: list[str]) -> int:
 # bench
 # ---------------------------------------------------------------------------
 def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
-    from .bench import format_table, run_bench
+    from .perf.throughput import format_table, run_bench
 
     if args.training:
         return cmd_bench_training(args, argv)
@@ -595,8 +598,8 @@ def write_speed_page(out: Path, kind: str, title: str, command: list[str], recor
 
 
 def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
-    """``bench --training``: :func:`tunnel_marl.train_bench.run_train_bench`."""
-    from .train_bench import check_dependencies, format_table, run_train_bench
+    """``bench --training``: :func:`tunnel_marl.perf.training_throughput.run_train_bench`."""
+    from .perf.training_throughput import check_dependencies, format_table, run_train_bench
 
     if args.seconds is not None:
         raise ValueError("--seconds does not apply with --training (use --timesteps)")
@@ -622,7 +625,7 @@ def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
 # benchmark
 # ---------------------------------------------------------------------------
 def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
-    from .benchmark import JSON_NAME, MD_NAME, BenchmarkConfig, benchmark, main_table
+    from .evaluation.benchmark import JSON_NAME, MD_NAME, BenchmarkConfig, benchmark, main_table
 
     given = {k: v for k, v in (("trials", args.trials), ("seed", args.seed), ("robots", args.robots))
              if v is not None}
@@ -647,55 +650,22 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
 # ---------------------------------------------------------------------------
 # train
 # ---------------------------------------------------------------------------
-TRAIN_RECIPES: tuple[str, ...] = ("maskable_ppo", "ppo", "recurrent_ppo")
-"""Recipes of ``train``: files ``baselines/<name>.py`` of the source checkout."""
-
-
-def baselines_dir() -> Path:
-    """The checkout's ``baselines/`` directory (next to the package; not installed)."""
-    import tunnel_marl
-
-    return Path(tunnel_marl.__file__).resolve().parent.parent / "baselines"
-
-
-def load_recipe(name: str) -> Any:
-    """Import ``baselines/<name>.py`` as a module (ValueError if unknown or absent)."""
-    import importlib.util
-
-    if name not in TRAIN_RECIPES:
-        raise ValueError(f"unknown recipe {name!r}; recipes: {', '.join(TRAIN_RECIPES)}")
-    path = baselines_dir() / f"{name}.py"
-    if not path.is_file():
-        raise ValueError(f"recipe file {path} not found: training recipes live in the source "
-                         "checkout's baselines/ directory (install from a checkout with pip install -e .)")
-    spec = importlib.util.spec_from_file_location(f"tunnel_marl_recipe_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    sys.modules[spec.name] = module   # dataclasses look their module up while the file executes
-    try:
-        spec.loader.exec_module(module)
-    except BaseException:
-        sys.modules.pop(spec.name, None)
-        raise
-    return module
-
-
 def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     check_count("--timesteps", args.timesteps, MAX_TIMESTEPS)
     check_seed(args.seed, "--seed")
     if args.robots is not None:
         check_count("--robots", args.robots, MAX_ROBOTS)
     check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
-    recipe = load_recipe(args.recipe)
-    from .learned import algorithm_class
+    recipe = get_recipe(args.recipe)
+    from .policies.learned import algorithm_class
 
-    algorithm_class(recipe.ALGO, purpose="training")   # the packages this recipe needs are there
+    algorithm_class(recipe.name, purpose="training")   # the packages this recipe needs are there
     kw: dict[str, Any] = {"timesteps": args.timesteps, "out": args.out, "seed": args.seed}
     if args.robots is not None:
         kw["n_robots"] = args.robots
     if args.no_progress:
         kw["progress"] = False
-    cfg = recipe.Config.quick(**kw) if args.quick else recipe.Config(**kw)
+    cfg = recipe.config.quick(**kw) if args.quick else recipe.config(**kw)
     path = recipe.main(cfg)
     print(f"wrote {path}")
     return 0

@@ -13,7 +13,7 @@ into ``out`` (flat):
 * each script's own ``figN.png`` and ``figN.json`` (and any other file it writes);
 * ``report.json``: the command, the mode, the seed, each script's config, figure,
   wall time and error (if any), and one row per finding of
-  :data:`tunnel_marl.experiments.findings.FINDINGS` in id order, copied from the
+  :data:`tunnel_marl.evaluation.findings.FINDINGS` in id order, copied from the
   ``findings`` list the scripts returned (``measured`` False, ``value`` "not measured"
   for a finding no script measured);
 * ``report.md``: a rendering of ``report.json`` only (:func:`render_markdown`): title,
@@ -32,7 +32,7 @@ traceback) goes in both reports and ``report["ok"]`` is False, which the
 everything it could.
 
 Every file goes into a staging directory beside ``out`` that replaces ``out`` as one
-step at the end (:class:`tunnel_marl.outputs.replace_dir`), so ``out`` always holds one
+step at the end (:class:`tunnel_marl.util.outputs.replace_dir`), so ``out`` always holds one
 complete run: the report never describes figures of other settings. An interrupted run
 (Ctrl-C, a kill) leaves ``out`` as it was and its staging directory, which a rerun with
 the same quick/seed settings adopts. A script whose record, in that staging directory or
@@ -56,8 +56,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .outputs import (
+from ._version import __version__
+from .util.outputs import (
     MANIFEST_NAME,
     check_out_dir,
     config_dict,
@@ -240,7 +240,7 @@ def read_completed(directory: Path) -> dict[str, dict[str, Any]]:
 
 def _finding_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per finding of FINDINGS, in id order, from the scripts' findings (first one wins)."""
-    from tunnel_marl.experiments.findings import FINDINGS
+    from tunnel_marl.evaluation.findings import FINDINGS
 
     measured: dict[int, dict[str, Any]] = {}
     for rec in records:
@@ -427,7 +427,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         "",
         f"{n_hold} of {len(report['findings'])} findings hold ({n_meas} measured). The simulator's value is "
         "mean ± 95% CI over trials unless the cell says otherwise; each finding's test is in "
-        "`experiments/findings.py` and its numbers in `report.json`."
+        "`tunnel_marl/evaluation/findings.py` and its numbers in `report.json`."
         + (QUICK_NOTE if report["quick"] else ""),
         "",
         findings_table(report["findings"]),

@@ -1,17 +1,17 @@
-"""PettingZoo adapter: one tunnel of :mod:`tunnel_marl.core` as a ``ParallelEnv``.
+"""PettingZoo adapter: one tunnel of :mod:`tunnel_marl.model.core` as a ``ParallelEnv``.
 
 Contract
 --------
-* Thin adapter: every rule of the model lives in :mod:`tunnel_marl.core`; this module
+* Thin adapter: every rule of the model lives in :mod:`tunnel_marl.model.core`; this module
   only translates between its ``(B=1, N, ...)`` arrays and PettingZoo's dicts.
 * Agents ``robot_0 .. robot_{N-1}``; ``possible_agents`` never changes. All agents
   leave together when the trial ends.
 * Observation per agent: ``{"observation": (OBS_DIM,) float32, "action_mask": (2,) int8}``.
-  The layout of ``"observation"`` is :data:`tunnel_marl.spaces.OBS_FIELDS` (names,
-  widths, units), sliced by :data:`tunnel_marl.spaces.OBS`. The mask is ``[1, 1]``
+  The layout of ``"observation"`` is :data:`tunnel_marl.model.spaces.OBS_FIELDS` (names,
+  widths, units), sliced by :data:`tunnel_marl.model.spaces.OBS`. The mask is ``[1, 1]``
   exactly when the robot has a decision pending (the ``decision`` field is set),
   ``[1, 0]`` otherwise.
-* Actions: ``Discrete(2)``, :class:`tunnel_marl.spaces.Action`: ``0 = GO`` (at home:
+* Actions: ``Discrete(2)``, :class:`tunnel_marl.model.spaces.Action`: ``0 = GO`` (at home:
   enter the tunnel; on contact: continue to the face), ``1 = YIELD`` (at home: rest
   for ``rest_time``; on contact: give up and go home empty). Actions are read only
   where a decision is pending. An agent missing from the action dict plays ``GO``.
@@ -31,17 +31,17 @@ Contract
 * Infos per agent: ``{"decision": Decision pending (int), "ticks": ticks advanced by
   this step, "time_s": elapsed robot time, s}``.
 * ``state()`` is :func:`core.global_state` of the tunnel, within ``state_space``.
-* Randomness: one stream per trial (:mod:`tunnel_marl.stream`). ``reset(seed=s)``
+* Randomness: one stream per trial (:mod:`tunnel_marl.model.stream`). ``reset(seed=s)``
   starts trial 0 of seed s; each later reset without a seed starts the next trial (1,
   2, ...) of the same seed. A first reset without a seed picks a random seed. A seed
-  must be None or an integer in [0, 2**63 - 1] (:func:`tunnel_marl.limits.check_seed`;
+  must be None or an integer in [0, 2**63 - 1] (:func:`tunnel_marl.model.limits.check_seed`;
   bool, float and str raise ``ValueError``).
   ``options`` of ``reset`` are accepted and ignored.
 * Rendering (``render_mode``): ``"ansi"`` returns a text view, ``"rgb_array"`` an
-  ``(H, W, 3)`` uint8 image; both drawn by :mod:`tunnel_marl.render`.
+  ``(H, W, 3)`` uint8 image; both drawn by :mod:`tunnel_marl.envs.render`.
 
 Keyword arguments of :func:`parallel_env` / :func:`env` / :class:`TunnelParallelEnv`:
-any :class:`tunnel_marl.params.TunnelParams` field, ``params`` (a base
+any :class:`tunnel_marl.model.params.TunnelParams` field, ``params`` (a base
 ``TunnelParams`` the field overrides apply to), and the options ``event_driven``,
 ``reward``, ``render_mode``, ``max_cycles``.
 """
@@ -57,94 +57,21 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from . import core
-from .limits import check_seed
-from .params import PARAM_NAMES, TunnelParams, make_params
+from ..model import core
+from ..model.limits import check_seed
+from ..model.params import TunnelParams
+from ..model.spaces import N_ACTIONS, OBS_DIM, Action
 from .render import render_ansi, render_rgb
-from .spaces import N_ACTIONS, OBS_DIM, OBS_FIELDS, Action
+from .shared import (
+    RENDER_MODES,
+    build_params,
+    check_reward_and_render,
+    observation_bounds,
+    state_bounds,
+)
 
 ENV_OPTIONS: tuple[str, ...] = ("params", "event_driven", "reward", "render_mode", "max_cycles")
 """Keyword arguments that are options of the adapter rather than model parameters."""
-REWARD_MODES: tuple[str, ...] = ("team", "individual")
-RENDER_MODES: tuple[str, ...] = ("ansi", "rgb_array")
-
-_UNIT = (0.0, 1.0)
-_REAL = (-np.inf, np.inf)
-_COUNT = (0.0, np.inf)
-OBS_BOUNDS: dict[str, tuple[float, float]] = {
-    "mode": _UNIT, "decision": _UNIT, "robot_contact": _UNIT, "wall_contact": _UNIT,
-    "carrying": _UNIT,
-    "odometry": _REAL,            # noisy: may be slightly negative or exceed the length
-    "length_measurement": _REAL,  # derived from noisy odometry
-    "measured_this_trip": _UNIT, "last_outcome": _UNIT,
-    "trips": _COUNT, "successful_trips": _COUNT, "rests": _COUNT,
-    "time": _UNIT,
-}
-"""(low, high) of each observation field; a field not listed here is unbounded."""
-
-STATE_BOUNDS: dict[str, tuple[float, float]] = {
-    "time_fraction": _UNIT, "tunnel_length": (0.0, np.inf), "mass_kg": (0.0, np.inf),
-    "x": (core.OUTSIDE, np.inf), "carrying": _UNIT, "in_contact": _UNIT,
-}
-"""(low, high) of each global-state field; ``mode_*`` one-hots are in [0, 1], others unbounded."""
-
-
-def _field_bounds(names_widths: list[tuple[str, int]], table: dict[str, tuple[float, float]],
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    low, high = [], []
-    for name, width in names_widths:
-        lo, hi = table.get(name, _UNIT if name.startswith("mode_") else _REAL)
-        low += [lo] * width
-        high += [hi] * width
-    return np.array(low, np.float32), np.array(high, np.float32)
-
-
-def observation_bounds() -> tuple[np.ndarray, np.ndarray]:
-    """(low, high), each (OBS_DIM,) float32, of the local observation."""
-    low, high = _field_bounds([(name, width) for name, width, _ in OBS_FIELDS], OBS_BOUNDS)
-    assert low.shape == (OBS_DIM,)
-    return low, high
-
-
-def state_bounds(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high), each (global_state_dim(N),) float32, of the global state."""
-    layout = [(name, 1) for name in core.GLOBAL_PER_TUNNEL]
-    layout += [(name, 1) for _ in range(n_robots) for name in core.GLOBAL_PER_ROBOT]
-    low, high = _field_bounds(layout, STATE_BOUNDS)
-    assert low.shape == (core.global_state_dim(n_robots),)
-    return low, high
-
-
-def build_params(params: TunnelParams | None, overrides: dict[str, Any], options: str) -> TunnelParams:
-    """Model parameters of an adapter: ``params`` (or the defaults) with ``overrides`` applied.
-
-    ``options`` names the adapter's own keyword options for the error on an unknown name.
-    """
-    unknown = sorted(set(overrides) - set(PARAM_NAMES))
-    if unknown:
-        raise ValueError(
-            f"unknown argument(s) {', '.join(unknown)}; allowed: {options} "
-            f"and model parameters {', '.join(PARAM_NAMES)}")
-    if params is not None and not isinstance(params, TunnelParams):
-        raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
-    return make_params(params, **overrides)
-
-
-def check_reward_and_render(reward: str, render_mode: str | None) -> None:
-    """ValueError unless ``reward`` is a reward mode and ``render_mode`` None or a render mode."""
-    if reward not in REWARD_MODES:
-        raise ValueError(f"reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
-    if render_mode is not None and render_mode not in RENDER_MODES:
-        raise ValueError(
-            f"render_mode must be None or one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
-
-
-def step_rewards(gained: np.ndarray, reward: str) -> np.ndarray:
-    """Rewards from ``gained`` (B, N) float64, grams each robot dumped this step: with
-    ``reward="team"`` every robot gets its tunnel's total, with ``"individual"`` its own."""
-    if reward == "team":
-        return np.repeat(gained.sum(axis=1, keepdims=True), gained.shape[1], axis=1)
-    return gained
 
 
 _ALLOWED_ACTIONS = ", ".join(f"{int(a)} ({a.name})" for a in Action)

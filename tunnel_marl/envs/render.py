@@ -3,7 +3,7 @@
 Contract
 --------
 * Every function takes ``(params, state, row)``: ``state`` is a
-  :class:`tunnel_marl.core.TunnelState` of any batch size B and ``row`` picks the
+  :class:`tunnel_marl.model.core.TunnelState` of any batch size B and ``row`` picks the
   tunnel to draw, so the same code serves the PettingZoo env (B = 1) and batch states.
 * Drawing reads the state only; it never changes it. numpy only (no matplotlib).
 * :data:`MODE_LETTERS` and :data:`MODE_COLORS` hold one entry per :class:`Mode`.
@@ -28,9 +28,9 @@ import math
 
 import numpy as np
 
-from .core import TunnelState
-from .params import TunnelParams
-from .spaces import TUNNEL_MODES, Mode
+from ..model.core import TunnelState
+from ..model.params import TunnelParams
+from ..model.spaces import TUNNEL_MODES, Mode
 
 MODE_LETTERS: dict[Mode, str] = {
     Mode.HOME: "H",

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from .spaces import OBS, OBS_DIM
+from ..model.spaces import OBS, OBS_DIM
 
 __all__ = ["ScaledObservation", "observation_scale", "COUNTER_SCALE", "LENGTH_SCALE"]
 

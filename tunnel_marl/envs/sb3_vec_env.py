@@ -1,14 +1,14 @@
-"""Stable-Baselines3 adapter: B tunnels x N robots of :mod:`tunnel_marl.core` as one ``VecEnv``.
+"""Stable-Baselines3 adapter: B tunnels x N robots of :mod:`tunnel_marl.model.core` as one ``VecEnv``.
 
 Contract
 --------
-* Thin adapter: every rule of the model lives in :mod:`tunnel_marl.core`. Imports SB3 at
+* Thin adapter: every rule of the model lives in :mod:`tunnel_marl.model.core`. Imports SB3 at
   module level; :func:`tunnel_marl.vec_env` imports this module lazily.
 * Slots: the B*N robots are flattened, slot ``b * N + i`` is robot ``i`` of tunnel ``b``.
   One policy acts for every slot (parameter sharing).
 * Spaces: ``observation_space`` is ``Box(OBS_DIM,)`` float32 with the bounds of
-  :func:`tunnel_marl.pettingzoo_env.observation_bounds` (the ``"observation"`` part of the
-  PettingZoo env); ``action_space`` is ``Discrete(2)`` (:class:`tunnel_marl.spaces.Action`).
+  :func:`tunnel_marl.envs.shared.observation_bounds` (the ``"observation"`` part of the
+  PettingZoo env); ``action_space`` is ``Discrete(2)`` (:class:`tunnel_marl.model.spaces.Action`).
 * Stepping is event-driven: ``step`` applies the (B*N,) actions and advances every tunnel
   until one of its robots must decide or its trial ends (:func:`core.step_until_decision`).
 * Rewards (B*N,) float32, grams deposited on the scale during the step: ``reward="team"``
@@ -20,7 +20,7 @@ Contract
   returned observation is the fresh one.
 * ``action_masks()`` gives (B*N, 2) bool masks (``[True, True]`` while a decision is
   pending, ``[True, False]`` otherwise), for sb3-contrib's ``MaskablePPO``.
-* Randomness: one stream per trial (:mod:`tunnel_marl.stream`). Episode e of tunnel b
+* Randomness: one stream per trial (:mod:`tunnel_marl.model.stream`). Episode e of tunnel b
   (e = 0, 1, ... counted from the last seeded reset) plays trial ``e * B + b`` of the
   seed, so every episode of every tunnel has its own trial. ``seed(s)`` stores ``s``;
   the next ``reset()`` starts episode 0 of every tunnel with seed s. A ``reset()``
@@ -32,8 +32,8 @@ Contract
   requested slot, ``set_attr`` sets it for all slots (a subset raises ``ValueError``),
   ``env_method`` calls the method once (``"action_masks"`` is split per slot).
 * Bad input raises ``ValueError`` naming the problem: ``num_envs`` not an integer in
-  [1, :data:`tunnel_marl.limits.MAX_TUNNELS`] or needing more memory than the machine
-  has (:func:`tunnel_marl.limits.check_memory`), an unknown parameter or option, a seed
+  [1, :data:`tunnel_marl.model.limits.MAX_TUNNELS`] or needing more memory than the machine
+  has (:func:`tunnel_marl.model.limits.check_memory`), an unknown parameter or option, a seed
   that is not None or a non-negative integer (at ``seed()``), actions of the wrong shape,
   not of an integer dtype (floats and strings are refused, as by the ParallelEnv) or out
   of range, and ``set_attr("reward_mode", ...)`` with an unknown mode.
@@ -50,12 +50,12 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
-from . import core
-from .limits import MAX_TUNNELS, SLOT_BYTES, check_count, check_memory, check_seed, tunnels_bytes
-from .params import TunnelParams
-from .pettingzoo_env import build_params, check_reward_and_render, observation_bounds, step_rewards
+from ..model import core
+from ..model.limits import MAX_TUNNELS, SLOT_BYTES, check_count, check_memory, check_seed, tunnels_bytes
+from ..model.params import TunnelParams
+from ..model.spaces import N_ACTIONS, OBS_DIM
 from .render import render_ansi, render_rgb
-from .spaces import N_ACTIONS, OBS_DIM
+from .shared import build_params, check_reward_and_render, observation_bounds, step_rewards
 
 VEC_ENV_OPTIONS: tuple[str, ...] = ("num_envs", "params", "reward", "render_mode")
 """Keyword arguments of :func:`make_vec_env` that are options rather than model parameters."""
@@ -231,7 +231,7 @@ class TunnelVecEnv(VecEnv):
         return [False] * len(self._slot_indices(indices))
 
     def get_images(self) -> Sequence[np.ndarray | None]:
-        """One image per tunnel (not per slot), drawn by :func:`tunnel_marl.render.render_rgb`."""
+        """One image per tunnel (not per slot), drawn by :func:`tunnel_marl.envs.render.render_rgb`."""
         if self._state is None:
             raise RuntimeError("call reset() before rendering")
         if self.render_mode != "rgb_array":

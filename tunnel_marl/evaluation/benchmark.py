@@ -9,11 +9,11 @@ Contract
   skips it) and each ``--model`` zip as ``"learned:<stem>"``, or ``"learned:<directory>"``
   for the generic names ``model.zip`` / ``best.zip`` of a training run (made unique with ``-2``,
   ``-3`` ...). Model files load without unpickling anything unless ``trust_models``
-  (``--trust-model``; see :func:`tunnel_marl.learned.load_policy`). A ``--model`` that is
+  (``--trust-model``; see :func:`tunnel_marl.policies.learned.load_policy`). A ``--model`` that is
   missing or cannot be loaded, or a shipped file that
   exists but cannot be loaded, is a ``ValueError`` raised by :func:`resolve_policies`
   before any evaluation starts.
-* Evaluation: :func:`tunnel_marl.evaluate.evaluate` with the same ``seed`` for every
+* Evaluation: :func:`tunnel_marl.evaluation.evaluate.evaluate` with the same ``seed`` for every
   policy and setting (common random numbers: every policy meets the same tunnels'
   random streams). The default seed 1000 is held out: training runs use seeds 0-99.
   Settings (:func:`settings`): the main one, a growing tunnel with ``robots`` robots
@@ -33,10 +33,10 @@ Contract
   rested and of contact decisions that gave up, per bin of 1 BL of the true tunnel
   length ``[L, L + 1)``, only bins with at least ``min_bin_decisions`` decisions.
 * Output, after every evaluation has finished (``out`` is checked by
-  :func:`tunnel_marl.outputs.check_out_dir` before any): :func:`write_outputs` writes
+  :func:`tunnel_marl.util.outputs.check_out_dir` before any): :func:`write_outputs` writes
   ``benchmark.md`` (:func:`markdown_report`, built from the JSON payload only),
   ``mass_vs_time.png``, ``learned_behaviour.png`` and ``benchmark.json`` into a staging
-  directory that replaces ``out`` as one step (:class:`tunnel_marl.outputs.replace_dir`).
+  directory that replaces ``out`` as one step (:class:`tunnel_marl.util.outputs.replace_dir`).
   An interrupted run therefore leaves the previous outputs whole, and files the user put
   in ``out`` stay.
 * Speed: while evaluating, torch (when a learned policy loaded it) runs on one thread
@@ -59,15 +59,13 @@ from typing import Any
 
 import numpy as np
 
-import tunnel_marl
-
-from . import __version__
+from .._version import __version__
+from ..model.limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, check_count, check_seed
+from ..model.params import TunnelParams, make_params
+from ..model.spaces import Action, Decision
+from ..policies import make_policy
 from .evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
-from .limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, check_count, check_seed
 from .metrics import mean_ci95
-from .params import TunnelParams, make_params
-from .policies import make_policy
-from .spaces import Action, Decision
 
 __all__ = [
     "SHIPPED_POLICY", "SCRIPTED", "BenchmarkConfig", "BenchPolicy", "Setting", "settings",
@@ -76,7 +74,7 @@ __all__ = [
     "RECORD_KEYS", "JSON_NAME", "MD_NAME", "MASS_PNG", "BEHAVIOUR_PNG",
 ]
 
-SHIPPED_POLICY = Path(tunnel_marl.__file__).parent / "data" / "shipped_policy.zip"
+SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.zip"
 """The learned policy shipped as package data (evaluated as ``"shipped"`` when present)."""
 SCRIPTED: tuple[str, ...] = ("active", "reversal", "adaptive", "lorenz", "random")
 """The scripted controllers of every benchmark, in table order."""
@@ -219,7 +217,7 @@ def _train_extra_installed() -> bool:
 
 
 def _load(path: Path, what: str, trust: bool = False) -> Any:
-    from .learned import load_policy
+    from ..policies.learned import load_policy
 
     try:
         return load_policy(path, trust=trust)
@@ -246,7 +244,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
     """Every policy of the run, loaded (ValueError for a missing or unloadable model).
 
     The ``models`` are loaded without unpickling anything unless ``trust_models``
-    (:func:`tunnel_marl.learned.load_policy`, which then runs their code); the shipped
+    (:func:`tunnel_marl.policies.learned.load_policy`, which then runs their code); the shipped
     policy always loads the safe way.
     """
     paths = [Path(m) for m in models]
@@ -416,7 +414,7 @@ def benchmark(out: str | Path, cfg: BenchmarkConfig, models: Sequence[str | Path
               progress: bool = True, note: Callable[[str], None] = print,
               command: list[str] | None = None, trust_models: bool = False) -> dict[str, Any]:
     """Resolve the policies (errors first), evaluate everything, write the outputs; returns the payload."""
-    from .outputs import check_out_dir, replace_dir
+    from ..util.outputs import check_out_dir, replace_dir
 
     out = check_out_dir(out, kind="benchmark")
     policies = resolve_policies(models, shipped=shipped, note=note, trust_models=trust_models)
@@ -540,7 +538,7 @@ _LEARNED_COLORS = ("tab:green", "tab:orange", "tab:cyan", "tab:olive", "tab:pink
 
 
 def _colors(payload: dict[str, Any]) -> dict[str, str]:
-    from .experiments.common import PROTOCOL_COLORS
+    from .plotting import PROTOCOL_COLORS
 
     out, i = {}, 0
     for p in payload["policies"]:
@@ -554,7 +552,8 @@ def _colors(payload: dict[str, Any]) -> dict[str, str]:
 
 def plot_mass_vs_time(payload: dict[str, Any], path: Path) -> None:
     """Mean mass against time with a 95% CI band for every policy (main setting)."""
-    from .experiments.common import pyplot, save_figure_atomic
+    from ..util.outputs import save_figure_atomic
+    from .plotting import pyplot
 
     plt = pyplot()
     c, colors = payload["config"], _colors(payload)
@@ -577,7 +576,8 @@ def plot_mass_vs_time(payload: dict[str, Any], path: Path) -> None:
 
 def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
     """P(rest | entry decision) and P(give up | contact decision) against the true tunnel length."""
-    from .experiments.common import pyplot, save_figure_atomic
+    from ..util.outputs import save_figure_atomic
+    from .plotting import pyplot
 
     plt = pyplot()
     c, colors = payload["config"], _colors(payload)
@@ -604,7 +604,7 @@ def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
 
 def write_outputs(out: str | Path, payload: dict[str, Any]) -> None:
     """Write benchmark.md, the two PNGs and benchmark.json (each atomically) into the directory ``out``."""
-    from .outputs import write_json_atomic, write_text_atomic
+    from ..util.outputs import write_json_atomic, write_text_atomic
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

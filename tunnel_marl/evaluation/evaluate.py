@@ -1,16 +1,16 @@
 """One evaluation loop for every controller: K trials of any :class:`~tunnel_marl.policies.Policy`.
 
-:func:`evaluate` drives :mod:`tunnel_marl.core` on batches of independent tunnels and
+:func:`evaluate` drives :mod:`tunnel_marl.model.core` on batches of independent tunnels and
 returns an :class:`EvalResult` of per-trial arrays (K trials, N robots, T record times,
 H hours). Contract:
 
 * Randomness: trial k runs the model's stream of (``seed``, k) and the controller's
-  stream of (``seed``, k) (:mod:`tunnel_marl.stream`; the two use different counters).
+  stream of (``seed``, k) (:mod:`tunnel_marl.model.stream`; the two use different counters).
   So trial k's result is the same whatever ``batch_size``, ``threads`` and the other
   trials of the call.
 * Scripted controllers (those with ``compiled_controller()``, see
   :mod:`tunnel_marl.policies`) run whole trials in compiled code
-  (:func:`tunnel_marl.kernel.run_trials`); ``compiled=False`` forces the Python loop
+  (:func:`tunnel_marl.model.kernel.run_trials`); ``compiled=False`` forces the Python loop
   below, which gives the same numbers. Any other policy (learned ones) runs in the
   Python loop: the policy is called whenever some robot of the chunk has a decision
   pending (it sees the whole batch; robots without a decision get ``Action.GO``, which
@@ -32,8 +32,8 @@ H hours). Contract:
   same either way): every decision taken, i.e. every robot with a decision pending on
   a tick where the policy was called (the core applies it on that tick), becomes one
   entry of :attr:`EvalResult.decisions`, flat arrays of equal length
-  (:data:`DECISION_LOG_FIELDS`): ``kind`` (:class:`~tunnel_marl.spaces.Decision`),
-  ``action`` (:class:`~tunnel_marl.spaces.Action`), ``length`` (true tunnel length of
+  (:data:`DECISION_LOG_FIELDS`): ``kind`` (:class:`~tunnel_marl.model.spaces.Decision`),
+  ``action`` (:class:`~tunnel_marl.model.spaces.Action`), ``length`` (true tunnel length of
   that tunnel, BL), ``time`` (s, at the start of the tick), ``trial`` and ``robot``.
   Entries are ordered by time, then trial, then robot. Counts match the core's
   counters: per trial and robot, contact entries = ``contact_decisions`` and contact
@@ -50,16 +50,16 @@ from typing import Any
 
 import numpy as np
 
-from . import core, kernel
-from .limits import MAX_TUNNELS, check_count, check_evaluation, check_seed
+from ..model import core, kernel
+from ..model.limits import MAX_TUNNELS, check_count, check_evaluation, check_seed
+from ..model.params import TunnelParams
+from ..model.spaces import Action, Decision, Mode
+from ..policies import ControllerKind, Policy, ScriptedState, make_policy
 from .metrics import gini, mean_ci95
-from .params import TunnelParams
-from .policies import ControllerKind, Policy, ScriptedState, make_policy
-from .spaces import Action, Decision, Mode
 
 assert (int(ControllerKind.FIXED), int(ControllerKind.ADAPTIVE)) == (kernel.FIXED, kernel.ADAPTIVE)
 TRACE_NAMES: tuple[str, ...] = ("length_estimate", "p_reverse", "p_enter")
-"""Traces of the compiled adaptive rule, in the order of :func:`tunnel_marl.kernel.run_trials`."""
+"""Traces of the compiled adaptive rule, in the order of :func:`tunnel_marl.model.kernel.run_trials`."""
 
 __all__ = ["evaluate", "EvalResult", "ON_TRIP_MODES", "unsuccessful_trips", "SECONDS_PER_HOUR",
            "DECISION_LOG_FIELDS"]
@@ -240,7 +240,7 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     ``threads`` (1 .. ``numba.config.NUMBA_NUM_THREADS``; default: numba's setting) is how
     many threads step the tunnels; it changes no result. ``compiled=False`` runs a scripted
     controller through its Python ``act`` (same numbers, slower). Sizes and the memory the
-    run needs are checked first (:func:`tunnel_marl.limits.check_evaluation`).
+    run needs are checked first (:func:`tunnel_marl.model.limits.check_evaluation`).
     """
     if isinstance(policy, str):
         policy = make_policy(policy)

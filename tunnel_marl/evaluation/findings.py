@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import EvalResult
-from tunnel_marl.metrics import mean_ci95
-from tunnel_marl.outputs import jsonable
+from tunnel_marl.evaluation.evaluate import EvalResult
+from tunnel_marl.evaluation.metrics import mean_ci95
+from tunnel_marl.util.outputs import jsonable
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 Contract
 --------
 * This module imports neither gymnasium, pettingzoo nor torch; the rules run in
-  :mod:`tunnel_marl.kernel` (numba, compiled on first use and cached on disk), one
+  :mod:`tunnel_marl.model.kernel` (numba, compiled on first use and cached on disk), one
   tunnel per loop iteration, tunnels spread over threads (``NUMBA_NUM_THREADS``, or
   :func:`threads` around a call). The cache goes to ``tunnel_marl/__pycache__`` (an
   editable install), or, where the package directory is not writable, to numba's
@@ -13,11 +13,11 @@ Contract
 * State is a struct of arrays shaped ``(B,)`` or ``(B, N)`` (:class:`TunnelState`); it is
   updated in place.
 * Randomness: every tunnel (row) has its own stream, named by ``state.key`` (B,) uint64,
-  the key of (seed, trial) from :func:`tunnel_marl.stream.stream_key`. The number a rule
+  the key of (seed, trial) from :func:`tunnel_marl.model.stream.stream_key`. The number a rule
   needs is drawn on demand, a pure function of (key, the row's tick count, robot, use),
   with the uses named by :class:`R`. So trial k of seed s is the same run however many
   trials are in the batch, however many threads run, and whichever tunnels step beside
-  it. :mod:`tunnel_marl.reference` (plain loops, one tunnel at a time) computes the same
+  it. :mod:`tunnel_marl.model.reference` (plain loops, one tunnel at a time) computes the same
   numbers and produces the same trajectory, bit for bit.
 * The core never resets by itself: :func:`truncated` says when a trial is over and
   :func:`reset_rows` resets only the rows of a mask (with the streams of new trials).
@@ -146,7 +146,7 @@ class TunnelState:
             getattr(self, f.name)[index] = getattr(other, f.name)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
-        """The fields in :data:`tunnel_marl.kernel.STATE_FIELDS` order, for the kernel."""
+        """The fields in :data:`tunnel_marl.model.kernel.STATE_FIELDS` order, for the kernel."""
         return tuple(getattr(self, name) for name in kernel.STATE_FIELDS)
 
 

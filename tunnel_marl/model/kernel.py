@@ -3,20 +3,20 @@
 Contract
 --------
 * Each function works on one tunnel ``b`` of the state tuple ``S`` (the arrays of
-  :class:`tunnel_marl.core.TunnelState` in field order, indexed by the ``F_*``
+  :class:`tunnel_marl.model.core.TunnelState` in field order, indexed by the ``F_*``
   constants) and writes it in place; the batched entry points spread the tunnels over
   threads with ``prange``. Tunnels never read each other, so a tunnel's result does not
   depend on the batch, the thread count or the order the threads take the tunnels in.
 * ``M = (P, vin, vout, man_mean, p_wall)`` holds the model parameters, built once per
-  :class:`~tunnel_marl.params.TunnelParams` by :func:`tunnel_marl.core.model_arrays`:
+  :class:`~tunnel_marl.model.params.TunnelParams` by :func:`tunnel_marl.model.core.model_arrays`:
   ``P`` float64 scalars indexed by the ``P_*`` constants, ``vin``/``vout`` (N,) BL per
   tick by robot, ``man_mean`` (N+1,) s, mean head-on maneuver attempt by cluster size,
   ``p_wall`` (2,) the per-tick wall-contact probability travelling / maneuvering.
 * Random numbers are drawn on demand from the tunnel's stream
-  (:func:`tunnel_marl.stream.uniform` of the row's key, its tick count, the robot and a
-  column of :class:`tunnel_marl.core.R`).
+  (:func:`tunnel_marl.model.stream.uniform` of the row's key, its tick count, the robot and a
+  column of :class:`tunnel_marl.model.core.R`).
 * The phases are those of ``docs/model.md`` ("One tick") in the order and with the
-  arithmetic of :mod:`tunnel_marl.reference`, which is the spec: the two agree bit for
+  arithmetic of :mod:`tunnel_marl.model.reference`, which is the spec: the two agree bit for
   bit (no ``fastmath``; IEEE float64 throughout).
 * No allocation inside the tick: the per-tunnel scratch ``W`` (:func:`scratch`) is
   allocated once per tunnel per call.
@@ -84,7 +84,7 @@ MODE_ACTIVITY = np.array([A_HOME if m == Mode.HOME else A_REST if m == Mode.REST
 """Activity of each Mode (a compile-time constant array); TRAVEL for the lane's modes is refined by
 :func:`_activity` (HOME: dumping, leaving the deposit area, deciding at home)."""
 O_SUCCESS, O_UNSUCCESSFUL, O_RESTED = int(Outcome.SUCCESS), int(Outcome.UNSUCCESSFUL), int(Outcome.RESTED)
-# columns of tunnel_marl.core.R (asserted there)
+# columns of tunnel_marl.model.core.R (asserted there)
 U_DURATION, U_GRAB, U_MANEUVER, U_PASS, U_WALL, U_ODOMETRY = range(6)
 TOUCH = 1e-6
 OUTSIDE = -1.0

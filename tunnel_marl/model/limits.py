@@ -5,7 +5,7 @@ Contract
 * :data:`SIZE_LIMITS` bounds the sizes of a run: robots per tunnel, tunnels stepped at
   once, trials, ticks per trial (``trial_duration / dt``) and record times per trial
   (``duration / record_every``). :data:`PARAM_BOUNDS` gives each real model parameter
-  of :class:`tunnel_marl.params.TunnelParams` a finite range, so that every number of a
+  of :class:`tunnel_marl.model.params.TunnelParams` a finite range, so that every number of a
   run (masses, lengths, durations) stays finite.
 * Memory: :func:`check_memory` refuses a run whose estimated memory exceeds
   :data:`MEMORY_FRACTION` of the memory available (``MemAvailable`` of

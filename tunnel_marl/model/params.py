@@ -5,10 +5,10 @@ Derived quantities are properties, never stored fields. Every field is
 documented in ``docs/model.md`` with the paper passage it rests on.
 
 Validation (``__post_init__``): each numeric field must lie in its range of
-:data:`tunnel_marl.limits.PARAM_BOUNDS` (so every number of a run stays finite) and is
+:data:`tunnel_marl.model.limits.PARAM_BOUNDS` (so every number of a run stays finite) and is
 stored as a Python ``int`` or ``float`` (numpy scalars and 0-d arrays are converted;
 bools, strings and floats for integer fields are refused); a trial has at most
-:data:`tunnel_marl.limits.MAX_TICKS` ticks. A bad value raises :class:`ParamError`, a
+:data:`tunnel_marl.model.limits.MAX_TICKS` ticks. A bad value raises :class:`ParamError`, a
 ``ValueError`` whose ``names`` are the fields it concerns. Nothing of size
 ``n_robots`` is built before ``n_robots`` has passed its bound.
 """

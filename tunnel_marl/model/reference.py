@@ -2,9 +2,9 @@
 
 It is the executable statement of the model in ``docs/model.md`` ("One tick"). Each tick
 it draws its random block ``u`` (shape ``(N, N_RANDOM)``, columns named by
-:class:`tunnel_marl.core.R`) from the tunnel's stream with the plain-Python generator of
-:mod:`tunnel_marl.stream` (key, tick count, robot, use), and it produces exactly the
-trajectory of the compiled core (:func:`tunnel_marl.core.tick`) for one row. The tests
+:class:`tunnel_marl.model.core.R`) from the tunnel's stream with the plain-Python generator of
+:mod:`tunnel_marl.model.stream` (key, tick count, robot, use), and it produces exactly the
+trajectory of the compiled core (:func:`tunnel_marl.model.core.tick`) for one row. The tests
 check that tick for tick. Arithmetic goes through numpy float64 scalars so the two agree
 to the last bit.
 """
@@ -85,7 +85,7 @@ class ReferenceTunnel:
 
     params: TunnelParams
     key: int = 0
-    """The tunnel's random stream (:func:`tunnel_marl.stream.stream_key_py` of seed and trial)."""
+    """The tunnel's random stream (:func:`tunnel_marl.model.stream.stream_key_py` of seed and trial)."""
     ticks: int = 0
     """Ticks completed (the counter of the stream)."""
     t: float = 0.0

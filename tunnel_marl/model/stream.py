@@ -17,7 +17,7 @@ Contract
   XOR-ing the key and mixing again decorrelates the streams of different keys (two keys
   never share a run of numbers, unlike the additive SplitMix64 streams).
 * Uses: the model's draws use ``counter = tick`` (ticks the tunnel has completed before
-  this one) and ``use`` = a column of :class:`tunnel_marl.core.R`; the scripted
+  this one) and ``use`` = a column of :class:`tunnel_marl.model.core.R`; the scripted
   controllers use ``counter`` = the robot's decision count and ``use`` =
   :data:`POLICY_USE`, so their numbers never collide with the model's.
 * Two implementations of the same function: the compiled one (numba, for the core's

@@ -7,11 +7,11 @@ Contract
 * ``impl="core"``: the compiled core on B tunnels at once (B in :data:`CORE_SIZES`): every
   tunnel runs :data:`WINDOW_TICKS` ticks from a mid-trial state (t = :data:`START_S`)
   under the Reversal rule (P_r = :data:`P_REVERSE`), in one call of the compiled
-  whole-trial loop (:func:`tunnel_marl.kernel.run_trials`), on ``threads`` threads.
-* ``impl="reference"``: :class:`tunnel_marl.reference.ReferenceTunnel` (plain loops) on the
+  whole-trial loop (:func:`tunnel_marl.model.kernel.run_trials`), on ``threads`` threads.
+* ``impl="reference"``: :class:`tunnel_marl.model.reference.ReferenceTunnel` (plain loops) on the
   same work, one tunnel at a time, the same rule in Python. Core and reference are
   measured in interleaved rounds and each keeps its best round.
-* ``impl="evaluate"``: :func:`tunnel_marl.evaluate.evaluate` of the Adaptive rule,
+* ``impl="evaluate"``: :func:`tunnel_marl.evaluation.evaluate.evaluate` of the Adaptive rule,
   :data:`EVAL_TRIALS` trials x :data:`EVAL_HOURS` h of the default model (``wall_s``).
 * ``impl="pettingzoo"``: :func:`tunnel_marl.parallel_env` with random legal actions,
   ``mode="event_driven"`` (one step per decision) and ``mode="per_tick"``.
@@ -39,10 +39,10 @@ from typing import Any
 
 import numpy as np
 
-from . import core
-from .params import TunnelParams, make_params
-from .spaces import Action, Decision
-from .stream import keys_for
+from ..model import core
+from ..model.params import TunnelParams, make_params
+from ..model.spaces import Action, Decision
+from ..model.stream import keys_for
 
 __all__ = ["CORE_SIZES", "WALL_S", "QUICK_WALL_S", "TARGETS", "run_bench", "format_table",
            "core_reference_ratio", "check_targets", "first_use"]
@@ -107,8 +107,8 @@ def _timed_loop(step, wall_s: float, warmup_s: float) -> tuple[int, int, float]:
 def _run(params: TunnelParams, state: core.TunnelState, ticks: int, seed: int) -> None:
     """``ticks`` ticks of every tunnel of ``state`` under the Reversal rule (its stream: ``seed``),
     in one call of the compiled whole-trial loop (evaluate's)."""
-    from .evaluate import _run_compiled
-    from .policies import Reversal
+    from ..evaluation.evaluate import _run_compiled
+    from ..policies import Reversal
 
     policy = Reversal(P_REVERSE)
     q = policy.initial_state(state.num_envs, state.n_robots, seed=seed)
@@ -144,8 +144,8 @@ def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int,
                     seed: int = 0) -> dict[str, Any]:
     """Robot-ticks per second of the plain-loop reference: ``tunnels`` rows of ``start``, one
     after the other, each for ``window`` ticks, under the same Reversal rule in Python."""
-    from .reference import ReferenceTunnel
-    from .stream import POLICY_USE, stream_key_py, uniform_py
+    from ..model.reference import ReferenceTunnel
+    from ..model.stream import POLICY_USE, stream_key_py, uniform_py
 
     N = params.n_robots
     ticks = 0
@@ -169,7 +169,7 @@ def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int,
 
 def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int | None) -> dict[str, Any]:
     """Wall seconds of :func:`evaluate` of the Adaptive rule on ``trials`` trials of ``hours`` h."""
-    from .evaluate import evaluate
+    from ..evaluation.evaluate import evaluate
 
     duration = min(hours * 3600.0, params.trial_duration)
     t0 = time.perf_counter()
@@ -185,7 +185,7 @@ def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int
 def bench_pettingzoo(params: TunnelParams, event_driven: bool, wall_s: float, warmup_s: float,
                      seed: int = 0) -> dict[str, Any]:
     """Env steps and robot-ticks per second of the PettingZoo ParallelEnv, random legal actions."""
-    from .pettingzoo_env import parallel_env
+    from ..envs.pettingzoo_env import parallel_env
 
     env = parallel_env(params=params, event_driven=event_driven)
     coin = np.random.default_rng(seed).integers(0, 2, 1 << 16).tolist()
@@ -251,8 +251,8 @@ def bench_mpe(wall_s: float, warmup_s: float, seed: int = 0) -> dict[str, Any]:
 def first_use() -> None:
     """What a first session does: one small evaluation of a scripted controller (compiled whole
     trials) and of the Python loop, event-driven stepping of a batch, and a PettingZoo step."""
-    from .evaluate import evaluate
-    from .pettingzoo_env import parallel_env
+    from ..envs.pettingzoo_env import parallel_env
+    from ..evaluation.evaluate import evaluate
 
     params = make_params(trial_duration=120.0)
     evaluate("adaptive", params, 2, seed=0)
@@ -273,7 +273,7 @@ def _fresh_process_s(code: str, env: dict[str, str]) -> float:
 def bench_startup() -> dict[str, Any]:
     """Cold (empty NUMBA_CACHE_DIR) and warm first-use times and the import time, fresh processes."""
     timed = ("import time; t = time.perf_counter(); {body}; print(time.perf_counter() - t)")
-    use = timed.format(body="from tunnel_marl.bench import first_use; first_use()")
+    use = timed.format(body="from tunnel_marl.perf.throughput import first_use; first_use()")
     with tempfile.TemporaryDirectory(prefix="tunnel-marl-numba-") as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
         cold = _fresh_process_s(use, env)

@@ -54,8 +54,8 @@ from typing import Any
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from .bench import format_targets, judge_targets
-from .params import TunnelParams, make_params
+from ..model.params import TunnelParams, make_params
+from .throughput import format_targets, judge_targets
 
 __all__ = ["SETUPS", "PPO_KWARGS", "DEFAULT_TIMESTEPS", "DEFAULT_NUM_ENVS", "ObservationOnly",
            "run_train_bench", "format_table", "check_dependencies"]
@@ -182,7 +182,7 @@ def timed_vec_env(venv: Any) -> Any:
 def make_setup_env(setup: str, num_envs: int, params: TunnelParams, seed: int = SEED) -> Any:
     """The (untimed) SB3 VecEnv of ``setup``: ``num_envs`` tunnels x ``n_robots`` slots, seeded."""
     if setup in ("native", "native_maskable"):
-        from .sb3_vec_env import make_vec_env
+        from ..envs.sb3_vec_env import make_vec_env
 
         venv = make_vec_env(num_envs, params=params, reward="team")
         venv.seed(seed)   # used by the next reset()
@@ -190,7 +190,7 @@ def make_setup_env(setup: str, num_envs: int, params: TunnelParams, seed: int = 
     if setup == "supersuit":
         import supersuit as ss
 
-        from .pettingzoo_env import parallel_env
+        from ..envs.pettingzoo_env import parallel_env
 
         par = ObservationOnly(parallel_env(params=params, event_driven=True, reward="team"))
         markov = ss.pettingzoo_env_to_vec_env_v1(par)

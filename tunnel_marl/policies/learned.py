@@ -3,7 +3,7 @@
 Contract
 --------
 * SB3 (and torch) are imported lazily inside functions, so ``import tunnel_marl`` and
-  ``import tunnel_marl.learned`` never need the ``train`` extra.
+  ``import tunnel_marl.policies.learned`` never need the ``train`` extra.
 * :func:`load_policy` reads which algorithm saved a zip from the zip itself
   (:func:`saved_algorithm`: the module of the stored policy class, and the PPO-only
   ``clip_range`` entry) and loads it with that class: ``MaskablePPO``, ``RecurrentPPO``
@@ -19,14 +19,14 @@ Contract
   and passes SB3 ``custom_objects`` for every pickled entry (:func:`safe_custom_objects`):
   the policy class of the algorithm (checked against the class the pickle names, read
   with :mod:`pickletools` without running it), the spaces of
-  :mod:`tunnel_marl.sb3_vec_env`, ``policy_kwargs`` rebuilt from their readable JSON
+  :mod:`tunnel_marl.envs.sb3_vec_env`, ``policy_kwargs`` rebuilt from their readable JSON
   copies (classes only from :data:`POLICY_KWARG_CLASSES`), constant schedules and empty
   training buffers. A zip with any other pickled entry is refused. Such a model acts
   exactly like the trusted load; its schedules are constants (learning rate 0), so it
   is not meant for further training. ``trust=True`` loads with SB3's own unpickling
   instead, which runs the file's code: only for files you trust.
 * :class:`SB3Policy` flattens ``(B, N, OBS_DIM)`` observations to ``(B*N, OBS_DIM)``
-  (slot ``b * N + i``, as in :mod:`tunnel_marl.sb3_vec_env`) and computes the policy's
+  (slot ``b * N + i``, as in :mod:`tunnel_marl.envs.sb3_vec_env`) and computes the policy's
   action probabilities for the slots it must decide (MaskablePPO gets the action masks;
   for every model the probabilities of masked actions are set to 0 and the rest
   renormalised). ``deterministic=True`` takes the most probable action (ties: GO), as
@@ -43,7 +43,7 @@ Contract
   state.
 * Recurrent timing: in training the event-driven VecEnv gives a tunnel's N slots an
   observation only when some robot *of that tunnel* must decide, while
-  :func:`tunnel_marl.evaluate.evaluate` calls ``act`` on every tick where any robot of
+  :func:`tunnel_marl.evaluation.evaluate.evaluate` calls ``act`` on every tick where any robot of
   the whole batch has a decision pending. So ``act`` advances the LSTM only for the
   tunnels where at least one robot has a decision pending (``action_mask[b, :, 1]``
   true for some robot), feeding all N slots of such a tunnel, and keeps the old state
@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from .spaces import N_ACTIONS, OBS_DIM, Action
+from ..model.spaces import N_ACTIONS, OBS_DIM, Action
 
 __all__ = ["ALGORITHM_CLASSES", "POLICY_KWARG_CLASSES", "SB3Policy", "SB3PolicyState", "algorithm_class",
            "load_policy", "safe_custom_objects", "saved_algorithm"]
@@ -93,7 +93,7 @@ POLICY_KWARG_CLASSES: dict[str, tuple[str, str]] = {
        for n in ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid", "Softplus")},
     **{f"torch.optim.{m}.{n}": ("torch.optim", n)
        for m, n in (("adam", "Adam"), ("adamw", "AdamW"), ("rmsprop", "RMSprop"), ("sgd", "SGD"))},
-    "tunnel_marl.sb3_features.ScaledObservation": ("tunnel_marl.sb3_features", "ScaledObservation"),
+    "tunnel_marl.envs.sb3_features.ScaledObservation": ("tunnel_marl.envs.sb3_features", "ScaledObservation"),
     "stable_baselines3.common.torch_layers.FlattenExtractor":
         ("stable_baselines3.common.torch_layers", "FlattenExtractor"),
 }
@@ -319,7 +319,7 @@ def safe_custom_objects(path: Path, data: dict[str, Any], algo: str) -> dict[str
     """
     import gymnasium
 
-    from .pettingzoo_env import observation_bounds
+    from ..envs.shared import observation_bounds
 
     module, name = _POLICY_CLASSES[algo]
     named = _pickled_global(data.get("policy_class"))

@@ -7,25 +7,25 @@ Every controller, scripted or learned, implements :class:`Policy`::
     state = policy.initial_state(num_envs, n_robots, seed, trials=None)
     actions, state = policy.act(obs, action_mask, state)
 
-* ``obs`` is ``(B, N, OBS_DIM)`` float32 laid out by :data:`tunnel_marl.spaces.OBS`
-  and ``action_mask`` is ``(B, N, 2)`` int8, both from :func:`tunnel_marl.core.observe`.
+* ``obs`` is ``(B, N, OBS_DIM)`` float32 laid out by :data:`tunnel_marl.model.spaces.OBS`
+  and ``action_mask`` is ``(B, N, 2)`` int8, both from :func:`tunnel_marl.model.core.observe`.
   A policy reads these arrays only, never the simulator's state: everything a rule
   needs must be in the observation.
-* ``actions`` is ``(B, N)`` int64 of :class:`~tunnel_marl.spaces.Action` values. Only
+* ``actions`` is ``(B, N)`` int64 of :class:`~tunnel_marl.model.spaces.Action` values. Only
   robots with a decision pending (obs field ``decision``) are acted for; every other
   robot gets ``Action.GO`` (the core ignores it).
 * Randomness (scripted controllers): a counter-based stream per trial. Row b of the
   batch plays trial ``trials[b]`` (default ``b``) of ``seed``; its key is
-  :func:`tunnel_marl.stream.stream_key` ``(seed, trial)``, and robot i's n-th decision
-  uses the number ``uniform(key, n, i, POLICY_USE)`` (:mod:`tunnel_marl.stream`). Only
+  :func:`tunnel_marl.model.stream.stream_key` ``(seed, trial)``, and robot i's n-th decision
+  uses the number ``uniform(key, n, i, POLICY_USE)`` (:mod:`tunnel_marl.model.stream`). Only
   robots with a decision pending draw, one number per decision, so a robot's action
   depends neither on which other robots are deciding nor on the batch it runs in.
   Convention (Algorithm 1): enter iff ``u < P_e``; give up iff ``u < P_r``.
   ``initial_state`` takes ``trials=`` ((B,) int, the trial index of each row); a learned
   policy may ignore it.
 * Compiled path: the scripted controllers also offer ``compiled_controller()``, the
-  kind and parameters of the same rule compiled in :func:`tunnel_marl.kernel.decide_row`,
-  which :func:`tunnel_marl.evaluate.evaluate` uses to run whole trials in compiled code.
+  kind and parameters of the same rule compiled in :func:`tunnel_marl.model.kernel.decide_row`,
+  which :func:`tunnel_marl.evaluation.evaluate.evaluate` uses to run whole trials in compiled code.
   Both work on the same state (:class:`ScriptedState`) and give the same actions.
 * ``act`` may update the state arrays in place; always use the returned state.
 * A caller may skip ``act`` on ticks where no robot of the batch has a decision
@@ -48,8 +48,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .spaces import OBS, OBS_DIM, Action
-from .stream import POLICY_USE, keys_for, uniforms
+from ..model.spaces import OBS, OBS_DIM, Action
+from ..model.stream import POLICY_USE, keys_for, uniforms
 
 __all__ = [
     "Policy", "Active", "Reversal", "Adaptive", "Lorenz", "RandomPolicy",
@@ -153,7 +153,7 @@ def _choose(entry_u: np.ndarray, p_enter: np.ndarray | float, contact_u: np.ndar
 # fixed-probability controllers
 # ---------------------------------------------------------------------------
 class ControllerKind(IntEnum):
-    """Which compiled decision function runs a scripted controller (tunnel_marl.kernel)."""
+    """Which compiled decision function runs a scripted controller (tunnel_marl.model.kernel)."""
 
     FIXED = 0      # constant P_e per robot and P_r
     ADAPTIVE = 1   # Eqs. 1-4, Algorithm 1
@@ -177,7 +177,7 @@ class ScriptedState:
         return self.length.shape  # type: ignore[return-value]
 
     def arrays(self) -> tuple[np.ndarray, ...]:
-        """The fields in order, for the compiled rule (tunnel_marl.kernel ``Q_*``)."""
+        """The fields in order, for the compiled rule (tunnel_marl.model.kernel ``Q_*``)."""
         return (self.key, self.draws, self.length, self.p_enter, self.p_reverse, self.trips_seen,
                 self.rests_seen, self.updates)
 
@@ -424,7 +424,7 @@ class Adaptive:
         return _choose(u, state.p_enter, u, state.p_reverse, obs), state
 
     def compiled_controller(self) -> tuple[int, np.ndarray]:
-        """(kind, parameters) of the compiled rule (tunnel_marl.kernel ``A_*`` order)."""
+        """(kind, parameters) of the compiled rule (tunnel_marl.model.kernel ``A_*`` order)."""
         return int(ControllerKind.ADAPTIVE), np.array(
             [self.alpha, self.gamma, self.eta, self.xi, self.L0, self.pe_floor], np.float64)
 

@@ -3,7 +3,7 @@
 Contract
 --------
 * Torch, Stable-Baselines3 and sb3-contrib are imported lazily inside functions, so
-  ``import tunnel_marl.training`` works without the ``train`` extra (:data:`ScaleReward`
+  ``import tunnel_marl.training.driver`` works without the ``train`` extra (:data:`ScaleReward`
   is built on first access).
 * :class:`RecipeConfig` holds the settings every recipe shares, one docstring line per
   field; a recipe subclasses it, overriding defaults (each with a docstring giving the
@@ -22,8 +22,8 @@ Contract
   wall time; atomic), ``checkpoints/model_<T>_steps.zip`` every ``checkpoint_every``
   timesteps and at the end, ``curve.csv`` and ``curve.png`` (below), ``tb/`` TensorBoard
   logs when enabled and installed (otherwise a note is printed), and last the manifest of
-  :mod:`tunnel_marl.outputs` (so that no other command mistakes the directory for its own).
-  ``cfg.out`` is checked first (:func:`tunnel_marl.outputs.check_out_dir`); every file,
+  :mod:`tunnel_marl.util.outputs` (so that no other command mistakes the directory for its own).
+  ``cfg.out`` is checked first (:func:`tunnel_marl.util.outputs.check_out_dir`); every file,
   checkpoints included, is written atomically, and the temporary files a killed run left
   are removed. Unlike the other commands' outputs the directory is written in place: a
   rerun resumes it.
@@ -62,9 +62,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tunnel_marl.experiments.common import field_docs
-from tunnel_marl.learned import ALGORITHM_CLASSES, algorithm_class, saved_algorithm
-from tunnel_marl.outputs import (
+from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, saved_algorithm
+from tunnel_marl.util.dataclass_docs import field_docs
+from tunnel_marl.util.outputs import (
     atomic_path,
     check_out_dir,
     remove_stale_temp_files,
@@ -133,7 +133,7 @@ class RecipeConfig:
     """Hidden layers of the policy and value MLPs; 24 inputs and 2 actions need little capacity."""
     scale_obs: bool = True
     """Scale the observation to O(1) inside the network (counters / 100, lengths / 10;
-    :class:`tunnel_marl.sb3_features.ScaledObservation`)."""
+    :class:`tunnel_marl.envs.sb3_features.ScaledObservation`)."""
     reward: str = "team"
     """``team`` (each robot gets its tunnel's grams, cooperative) or ``individual``."""
     param_overrides: dict[str, Any] = field(default_factory=dict)
@@ -191,7 +191,7 @@ class RecipeConfig:
         """``policy_kwargs`` of the SB3 model."""
         kwargs: dict[str, Any] = {"net_arch": list(self.net_arch)}
         if self.scale_obs:
-            from tunnel_marl.sb3_features import ScaledObservation
+            from tunnel_marl.envs.sb3_features import ScaledObservation
 
             kwargs["features_extractor_class"] = ScaledObservation
         return kwargs
@@ -268,7 +268,7 @@ def parse_args(config_cls: type[RecipeConfig], argv: Sequence[str] | None = None
     ``param_overrides``, ``--robots`` as an alias of ``--n-robots``, and ``--quick`` for
     ``config_cls.quick(...)``. Only the flags given override the defaults.
     """
-    from .params import parse_overrides
+    from ..model.params import parse_overrides
 
     d = config_cls()
     docs = field_docs(config_cls)
@@ -426,12 +426,12 @@ def make_env(cfg: RecipeConfig) -> Any:
     """``ScaleReward(VecMonitor(tunnel_marl.vec_env(...)))`` for ``cfg`` (needs the train extra)."""
     from stable_baselines3.common.vec_env import VecMonitor
 
-    import tunnel_marl
-    from tunnel_marl.params import make_params
+    from tunnel_marl.envs.sb3_vec_env import make_vec_env
+    from tunnel_marl.model.params import make_params
 
     params = make_params(None, n_robots=cfg.n_robots, **cfg.param_overrides)
-    return _scale_reward_cls()(VecMonitor(tunnel_marl.vec_env(num_envs=cfg.num_envs, params=params,
-                                                              reward=cfg.reward)))
+    return _scale_reward_cls()(VecMonitor(make_vec_env(num_envs=cfg.num_envs, params=params,
+                                                    reward=cfg.reward)))
 
 
 def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, start: int,
@@ -602,7 +602,7 @@ def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, prog
     """Evaluate every checkpoint of ``out/checkpoints`` and copy the best to ``out/best.zip``.
 
     Each checkpoint plays ``trials`` trials of ``params`` with deterministic actions
-    (:func:`tunnel_marl.evaluate.evaluate`, seed ``seed``, the same tunnels for all); the
+    (:func:`tunnel_marl.evaluation.evaluate.evaluate`, seed ``seed``, the same tunnels for all); the
     one with the highest mean excavated mass is copied (tmp file + ``os.replace``) to
     ``best.zip``. ``selection.json`` (written atomically, last) lists every checkpoint's
     mean and 95% CI and names the best.
@@ -611,9 +611,9 @@ def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, prog
 
     import torch
 
-    from tunnel_marl.evaluate import evaluate
-    from tunnel_marl.learned import load_policy
-    from tunnel_marl.metrics import mean_ci95
+    from tunnel_marl.evaluation.evaluate import evaluate
+    from tunnel_marl.evaluation.metrics import mean_ci95
+    from tunnel_marl.policies.learned import load_policy
 
     out = Path(out)
     found = sorted((int(m.group(1)), p) for p in (out / "checkpoints").glob("*.zip")

@@ -278,7 +278,7 @@ def _remove_marked(directory: Path) -> None:
 
 
 def _write_manifest(directory: Path, fields: dict[str, Any]) -> None:
-    from tunnel_marl import __version__
+    from tunnel_marl._version import __version__
 
     write_text_atomic(directory / MANIFEST_NAME, json.dumps(
         {"written_by": WRITTEN_BY, "tunnel_marl_version": __version__, **fields}, indent=1) + "\n")

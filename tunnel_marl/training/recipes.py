@@ -1,0 +1,137 @@
+"""The training recipes ``tunnel-marl train --recipe NAME`` runs, importable from the installed package.
+
+A recipe is a config dataclass (a :class:`~tunnel_marl.training.driver.RecipeConfig`
+subclass whose defaults are the recipe's, each with its reason) and the algorithm the
+driver :func:`~tunnel_marl.training.driver.train` builds for it. :data:`RECIPES` maps each
+name to its :class:`Recipe`; :func:`get_recipe` looks one up (``ValueError`` for an unknown
+name). The files ``baselines/<name>.py`` of the source checkout are CleanRL-style
+single-file views of the same recipes (their config, ``main(cfg)`` and flags), for reading
+or copying; they call this module.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from .driver import RecipeConfig, parse_args, train
+
+__all__ = ["RECIPES", "RECIPE_NAMES", "MaskablePPOConfig", "PPOConfig", "Recipe", "RecurrentPPOConfig",
+           "get_recipe"]
+
+
+@dataclass
+class MaskablePPOConfig(RecipeConfig):
+    """Settings of one MaskablePPO training run.
+
+    The shared defaults of :class:`~tunnel_marl.training.driver.RecipeConfig` are this recipe's
+    (each with its reason there): 16 tunnels x 3 robots, ``n_steps=64`` (a 3072-sample
+    rollout), ``batch_size=512``, 10 epochs, ``learning_rate=3e-4``, ``gamma=0.999``,
+    ``gae_lambda=0.95``, ``clip_range=0.2``, ``ent_coef=0.01``, ``net_arch=(64, 64)``,
+    the observation scaled to O(1) inside the network, a learning rate decaying linearly to
+    0, and the best of the checkpoints on 48 held-out trials copied to ``best.zip``.
+
+    What was measured before fixing them, on the model's earlier calibration (48 trials of
+    3 h, seed 999, deterministic actions): scaling the observation gave 1855 ± 9 g against
+    1846 ± 7 g without it at 0.75M steps; at a constant learning rate a 2M-step run peaked
+    near 1M steps (1850 ± 9 g) and ended at 1822 ± 9 g; with the linear decay a 1.5M-step
+    run also peaked before 1M steps and ended lower, hence the selection.
+    ``tunnel_marl/data/shipped_policy.zip`` is the ``best.zip`` of
+    ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0`` on the
+    current defaults (docs/training/maskable_ppo: its curve, config and selection; best
+    checkpoint at 0.7M steps, 2974 ± 18 g on the selection trials; later checkpoints fall
+    to 2702 ± 44 g at 1.5M).
+    """
+
+    out: str = "runs/maskable_ppo"
+    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+
+
+@dataclass
+class PPOConfig(RecipeConfig):
+    """Settings of one plain-PPO run: MaskablePPO's hyperparameters, for a like-for-like comparison."""
+
+    out: str = "runs/ppo"
+    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+
+
+@dataclass
+class RecurrentPPOConfig(RecipeConfig):
+    """Settings of one RecurrentPPO run (each default that differs from RecipeConfig's gives its reason)."""
+
+    n_steps: int = 128
+    """BPTT window: 128 steps of a slot are about 30 minutes of a 3-h trial (~700 steps), several trips."""
+    batch_size: int = 1024
+    """Steps per minibatch (not sequences): ~8 whole 128-step slot sequences; divides 128 x 16 x N, any N."""
+    n_epochs: int = 5
+    """Half the MLP recipes' 10: every epoch re-runs the LSTM over all sequences, the dominant cost."""
+    net_arch: tuple[int, ...] = (64,)
+    """One layer on top of the LSTM, which already supplies a lstm_hidden_size-dim feature."""
+    lstm_hidden_size: int = 64
+    """LSTM units; SB3's 256 is far more than the few numbers per robot (P_e, a length estimate) to carry."""
+    n_lstm_layers: int = 1
+    """Stacked LSTM layers; one suffices for slowly updated running estimates."""
+    enable_critic_lstm: bool = True
+    """A separate LSTM for the value: the return also depends on history (how long the tunnel has grown)."""
+    shared_lstm: bool = False
+    """Share the actor's LSTM with the critic (exclusive with enable_critic_lstm); off, as in SB3."""
+    out: str = "runs/recurrent_ppo"
+    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+
+    QUICK = dict(lstm_hidden_size=8)
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """``net_arch`` plus the LSTM settings of ``MlpLstmPolicy``."""
+        return {**super().policy_kwargs(), "lstm_hidden_size": self.lstm_hidden_size,
+                "n_lstm_layers": self.n_lstm_layers, "enable_critic_lstm": self.enable_critic_lstm,
+                "shared_lstm": self.shared_lstm}
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("lstm_hidden_size", "n_lstm_layers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.shared_lstm and self.enable_critic_lstm:
+            raise ValueError("shared_lstm and enable_critic_lstm exclude each other: set one of them False")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """One training recipe: its name (the algorithm :func:`train` builds), config class and summary."""
+
+    name: str
+    """Recipe name, also the algorithm (a key of :data:`tunnel_marl.training.driver.ALGOS`)."""
+    config: type[RecipeConfig]
+    """The recipe's settings, with its defaults."""
+    summary: str
+    """One line saying what the recipe trains (the description of its flags)."""
+
+    def main(self, cfg: RecipeConfig) -> str:
+        """Train (or resume) ``cfg`` and return the path of the final ``out/model.zip``."""
+        return train(cfg, self.name)
+
+    def parse_args(self, argv: Sequence[str] | None = None) -> Any:
+        """A :attr:`config` from command-line flags (one per field; ``--quick`` for a smoke run)."""
+        return parse_args(self.config, argv, self.summary)
+
+
+RECIPES: dict[str, Recipe] = {r.name: r for r in (
+    Recipe("maskable_ppo", MaskablePPOConfig,
+           "Train one shared MaskablePPO policy for every robot (parameter sharing) on the batched core."),
+    Recipe("ppo", PPOConfig,
+           "Train one shared plain-PPO policy for every robot (parameter sharing), without action masks."),
+    Recipe("recurrent_ppo", RecurrentPPOConfig,
+           'Train one shared recurrent policy (sb3-contrib RecurrentPPO, "MlpLstmPolicy") for every robot.'),
+)}
+RECIPE_NAMES: tuple[str, ...] = tuple(RECIPES)
+"""Names of the recipes, in the order of :data:`RECIPES`."""
+
+
+def get_recipe(name: str) -> Recipe:
+    """The recipe called ``name`` (ValueError if there is none)."""
+    try:
+        return RECIPES[name]
+    except KeyError:
+        raise ValueError(f"unknown recipe {name!r}; recipes: {', '.join(RECIPE_NAMES)}") from None
