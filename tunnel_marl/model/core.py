@@ -5,7 +5,7 @@ Contract
 * This module imports neither gymnasium, pettingzoo nor torch; the rules run in
   :mod:`tunnel_marl.model.kernel` (numba, compiled on first use and cached on disk), one
   tunnel per loop iteration, tunnels spread over threads (``NUMBA_NUM_THREADS``, or
-  :func:`threads` around a call). The cache goes to ``tunnel_marl/__pycache__`` (an
+  :func:`threads` around a call). The cache goes to ``tunnel_marl/model/__pycache__`` (an
   editable install), or, where the package directory is not writable, to numba's
   user-wide cache directory; ``NUMBA_CACHE_DIR`` overrides both. The first use with an
   empty cache compiles for one to two minutes (``tunnel-marl bench`` reports it); later
