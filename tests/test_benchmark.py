@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import tunnel_marl
 from tunnel_marl import cli
 from tunnel_marl.evaluation import benchmark as bm
 from tunnel_marl.evaluation.evaluate import DECISION_LOG_FIELDS, evaluate
@@ -349,7 +350,7 @@ def test_cli_help_lists_benchmark(capsys):
 
 
 def test_benchmark_module_paths():
-    assert bm.SHIPPED_POLICY == Path(bm.tunnel_marl.__file__).parent / "data" / "shipped_policy.zip"
+    assert bm.SHIPPED_POLICY == Path(tunnel_marl.__file__).resolve().parent / "data" / "shipped_policy.zip"
 
 
 def test_model_labels_name_generic_run_files_after_their_directory():

@@ -209,7 +209,7 @@ def test_interrupt_during_simulation_keeps_previous_outputs(tmp_path, monkeypatc
 # ---------------------------------------------------------------------------
 def source_docstrings() -> dict[str, str]:
     """Field docstrings of TunnelParams read line by line (independently of the CLI's ast parse)."""
-    lines = (ROOT / "tunnel_marl" / "params.py").read_text().splitlines()
+    lines = (ROOT / "tunnel_marl" / "model" / "params.py").read_text().splitlines()
     docs = {}
     for line, nxt in zip(lines, lines[1:], strict=False):
         m = re.match(r"^    (\w+): [^=]+=", line)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,6 @@ from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import Mode
 from tunnel_marl.policies import POLICY_NAMES, Adaptive, Reversal, make_policy
 
-ROOT = Path(__file__).resolve().parents[1]
 PARAMS = make_params(trial_duration=1800.0)
 K = 4
 SEED = 5

@@ -4,12 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-PROTOCOLS = ("active", "reversal", "adaptive")
 
 
 def test_calibrate_quick_scores_every_finding(tmp_path):

@@ -34,14 +34,14 @@ __all__ = [
 
 def parallel_env(**kwargs: Any):
     """PettingZoo ParallelEnv; keyword arguments are model parameters or env options."""
-    from .pettingzoo_env import parallel_env as _parallel_env
+    from .envs.pettingzoo_env import parallel_env as _parallel_env
 
     return _parallel_env(**kwargs)
 
 
 def env(**kwargs: Any):
     """PettingZoo AEC env (PettingZoo's conversion of :func:`parallel_env`)."""
-    from .pettingzoo_env import env as _env
+    from .envs.pettingzoo_env import env as _env
 
     return _env(**kwargs)
 
@@ -52,6 +52,6 @@ def vec_env(num_envs: int = 1, **kwargs: Any):
     Keyword arguments are model parameters or the options ``params``, ``reward`` and
     ``render_mode``; see :mod:`tunnel_marl.envs.sb3_vec_env`.
     """
-    from .sb3_vec_env import make_vec_env
+    from .envs.sb3_vec_env import make_vec_env
 
     return make_vec_env(num_envs=num_envs, **kwargs)

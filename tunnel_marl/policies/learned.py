@@ -55,10 +55,14 @@ Contract
 from __future__ import annotations
 
 import base64
+import contextlib
+import importlib
 import json
 import pickletools
 import re
+import sys
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,10 +98,16 @@ POLICY_KWARG_CLASSES: dict[str, tuple[str, str]] = {
     **{f"torch.optim.{m}.{n}": ("torch.optim", n)
        for m, n in (("adam", "Adam"), ("adamw", "AdamW"), ("rmsprop", "RMSprop"), ("sgd", "SGD"))},
     "tunnel_marl.envs.sb3_features.ScaledObservation": ("tunnel_marl.envs.sb3_features", "ScaledObservation"),
+    # its name in model files saved before the package was split into layers (MOVED_MODULES)
+    "tunnel_marl.sb3_features.ScaledObservation": ("tunnel_marl.envs.sb3_features", "ScaledObservation"),
     "stable_baselines3.common.torch_layers.FlattenExtractor":
         ("stable_baselines3.common.torch_layers", "FlattenExtractor"),
 }
 """Classes a safe load accepts in ``policy_kwargs`` (JSON ``<class 'NAME'>``) -> (module, name)."""
+
+MOVED_MODULES: dict[str, str] = {"tunnel_marl.sb3_features": "tunnel_marl.envs.sb3_features"}
+"""Old -> new name of the project's modules that model files saved before the package was split
+into layers name (the shipped policy among them); a trusted load resolves the old names."""
 
 _ACTING_ONLY: dict[str, Any] = {
     "learning_rate": 0.0, "clip_range": 0.0, "clip_range_vf": None, "_last_obs": None,
@@ -302,13 +312,27 @@ def load_policy(path: str | Path, deterministic: bool = True, trust: bool = Fals
         with zipfile.ZipFile(p) as zf:
             custom = safe_custom_objects(p, json.loads(zf.read("data")), algo)
     try:
-        model = cls.load(str(p), device="cpu", custom_objects=custom)
+        with _moved_modules() if trust else contextlib.nullcontext():
+            model = cls.load(str(p), device="cpu", custom_objects=custom)
     except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt or incompatible file
         raise ValueError(_one_line(f"cannot load a {cls.__name__} model from {p} "
                                    f"({type(exc).__name__}: {exc})")) from None
     if _algo_of(model) != algo:
         raise ValueError(f"{p} loaded as {type(model).__name__}, expected {cls.__name__}")
     return SB3Policy(model, name=f"learned:{p.stem}", deterministic=deterministic)
+
+
+@contextlib.contextmanager
+def _moved_modules() -> Iterator[None]:
+    """While SB3 unpickles a trusted file: each old module name of :data:`MOVED_MODULES` is its new module."""
+    added = [old for old in MOVED_MODULES if old not in sys.modules]
+    for old in added:
+        sys.modules[old] = importlib.import_module(MOVED_MODULES[old])
+    try:
+        yield
+    finally:
+        for old in added:
+            sys.modules.pop(old, None)
 
 
 def safe_custom_objects(path: Path, data: dict[str, Any], algo: str) -> dict[str, Any]:
