@@ -42,12 +42,12 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.evaluation import findings as F
+from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
 from tunnel_marl.experiments import common
-from tunnel_marl.experiments import findings as F
-from tunnel_marl.outputs import atomic_path
-from tunnel_marl.params import TunnelParams, make_params
+from tunnel_marl.model.params import TunnelParams, make_params
 from tunnel_marl.policies import Adaptive, make_policy
+from tunnel_marl.util.outputs import atomic_path
 
 # (low, high, log scale) of each searched model parameter; the paper's fixed values
 # (L0 = 1 BL, 300 g per BL, T_r = 60 s, 3 robots, 3 h, alpha = 0.6, gamma = 0.9) are not searched.

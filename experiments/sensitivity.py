@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from tunnel_marl.evaluation import findings as F
 from tunnel_marl.experiments import common
-from tunnel_marl.experiments import findings as F
-from tunnel_marl.params import make_params
+from tunnel_marl.model.params import make_params
 from tunnel_marl.policies import Adaptive
 
 FIGURE = "sensitivity.png"
