@@ -72,10 +72,12 @@ POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
     "xi": (0.005, 0.2, True),
 }
 PROTOCOLS = ("active", "reversal", "adaptive")
-WEIGHTS = {"1_ordering": 3.0, "2_early_alike": 0.5, "3_adaptive_length": 1.0, "4_outside": 0.5,
-           "5_contact": 0.5, "6_gini": 1.0, "7_sweep": 3.0, "8_traces": 1.0}
-"""MODEL.md's priority: findings 1 and 7 (the ordering and the trade-off behind Eq. 1) first,
-then 3, 6 and 8, then 5, 2 and 4."""
+WEIGHTS = {"1_ordering": 100.0, "7_sweep": 100.0, "3_adaptive_length": 10.0, "6_gini": 10.0,
+           "8_traces": 10.0, "7_shape": 10.0, "5_contact": 1.0, "2_early_alike": 1.0, "4_outside": 1.0}
+"""MODEL.md's priority in three tiers, a factor 10 apart: findings 1 and 7 (the ordering and the
+trade-off behind Eq. 1) first; then 3, 6, 8 and the shape of finding 7 (steeper below 5 BL);
+then 5, 2 and 4. (The first search, seed 30, weighted 1 and 7 by 3, 3, 6 and 8 by 1 and 2, 4
+and 5 by 0.5, on squared losses: findings 4 and 5, which no candidate came near, drove it.)"""
 
 
 @dataclass(frozen=True)
@@ -180,8 +182,7 @@ def losses_of(measured: list[F.Measured]) -> dict[str, float]:
     i_long = int(np.argmin(np.abs(lengths - F.LONG_BL)))
     rise = float(np.maximum(np.diff(best), 0.0).sum())
     sweep = (relu(F.SHORT_MIN_P - best[i_short]) / 0.2 + relu(best[i_long] - F.LONG_MAX_P) / 0.2
-             + rise / 0.2 + (0.0 if n7["falls_beyond_noise"] else 0.5)
-             + (0.0 if n7["steeper_below_5"] else 0.25))
+             + rise / 0.2 + (0.0 if n7["falls_beyond_noise"] else 0.5))
     return {
         "1_ordering": ordering,
         "2_early_alike": relu(m[2]["early_spread"] - F.EARLY_SPREAD) / 0.1,
@@ -195,6 +196,7 @@ def losses_of(measured: list[F.Measured]) -> dict[str, float]:
         "6_gini": (off(n6["reversal"][0], F.GINI_REVERSAL_TARGET, F.GINI_REVERSAL_TOL)
                    + off(n6["adaptive_last_hour"][0], F.GINI_ADAPTIVE_TARGET, F.GINI_ADAPTIVE_TOL)),
         "7_sweep": sweep,
+        "7_shape": 0.0 if n7["steeper_below_5"] else 1.0,
         "8_traces": (relu(n8["relative_error"][0] - 0.25) / 0.1
                      + relu(n8["pe_spread_start"][0] - n8["pe_spread_end"][0] + 0.01) / 0.05),
     }
@@ -205,8 +207,8 @@ UNMEASURED_LOSS = 10.0
 
 
 def score(losses: dict[str, float]) -> float:
-    """Weighted sum of squared losses (a NaN loss counts as :data:`UNMEASURED_LOSS`)."""
-    return float(sum(WEIGHTS[k] * (UNMEASURED_LOSS if math.isnan(v) else v) ** 2 for k, v in losses.items()))
+    """Weighted sum of the losses (a NaN loss counts as :data:`UNMEASURED_LOSS`)."""
+    return float(sum(WEIGHTS[k] * (UNMEASURED_LOSS if math.isnan(v) else v) for k, v in losses.items()))
 
 
 def candidate_record(number: int, values: dict[str, float], fid: Fidelity, seed: int,
@@ -235,6 +237,10 @@ class Search:
     fidelity: Fidelity = Fidelity()
     startup: int = 200
     """Random candidates before TPE takes over."""
+    start_from: tuple[str, ...] = ()
+    """Directories of earlier searches: their ``start_top`` best candidates (by this search's
+    score of their stored losses) are scored first, after the current defaults."""
+    start_top: int = 20
 
     def fingerprint(self) -> str:
         """What a resumed search must share with the stored one (the candidate count may grow)."""
@@ -276,6 +282,26 @@ def scored(out: Path) -> dict[int, dict[str, Any]]:
                 continue
             found[int(rec["number"])] = rec
     return found
+
+
+def current_losses(rec: dict[str, Any]) -> dict[str, float]:
+    """A stored candidate's losses under the current :data:`WEIGHTS` keys. Records of the first
+    search (seed 30) have no ``7_shape``: their ``7_sweep`` added 0.25 when the best P_r did not
+    fall more steeply below 5 BL than beyond, which their finding-7 value states."""
+    losses = dict(rec["losses"])
+    if "7_shape" not in losses:
+        shape = 1.0 if "not steeper below 5 BL" in rec["values"]["7"] else 0.0
+        losses["7_shape"] = shape
+        losses["7_sweep"] = max(losses["7_sweep"] - 0.25 * shape, 0.0)
+    return losses
+
+
+def earlier_best(paths: tuple[str, ...], top: int) -> list[dict[str, Any]]:
+    """The ``top`` candidates of the searches in ``paths`` with the lowest current score."""
+    pool = [rec for path in paths for rec in scored(Path(path)).values()]
+    if paths and not pool:
+        raise ValueError(f"no scored candidates in {', '.join(paths)}")
+    return sorted(pool, key=lambda r: score(current_losses(r)))[:top]
 
 
 def _worker(args: tuple[str, Search, int, int]) -> int:
@@ -326,6 +352,11 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
     done = {t.number for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE}
     if not done:
         study.enqueue_trial(defaults_as_values(), skip_if_exists=True)   # the current defaults first
+        for rec in earlier_best(settings.start_from, settings.start_top):
+            values = {k: v for k, v in rec["model"].items() if k in MODEL_RANGES}
+            values["speed"] = rec["model"]["speed_in"]
+            values.update({k: v for k, v in rec["adaptive"].items() if k in POLICY_RANGES})
+            study.enqueue_trial({k: in_range(k, v) for k, v in values.items()}, skip_if_exists=True)
     # trials cut by an interruption never completed: mark them failed so they are not counted
     storage = _storage(outdir)
     for t in study.get_trials(deepcopy=False):
@@ -456,6 +487,9 @@ def run_search(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--sweep-trials", type=int, default=fd.sweep_trials, help="trials per sweep cell")
     ap.add_argument("--sweep-hours", type=float, default=fd.sweep_hours, help="hours per sweep trial")
     ap.add_argument("--workers", type=int, default=2, help="search processes")
+    ap.add_argument("--start-from", nargs="+", default=(), metavar="DIR",
+                    help="earlier search directories: score their best candidates first")
+    ap.add_argument("--start-top", type=int, default=d.start_top, help="how many of them")
     ap.add_argument("--out", default="runs/calibration", help="search directory (resumed if it holds one)")
     ap.add_argument("--quick", action="store_true", help="smoke run of a few seconds")
     ap.add_argument("--no-progress", action="store_true")
@@ -466,6 +500,7 @@ def run_search(argv: list[str]) -> dict[str, Any]:
         ap.error("--sweep-hours must be in (0, 3]")
     settings = QUICK if a.quick else Search(
         candidates=a.candidates, seed=a.seed, startup=a.startup,
+        start_from=tuple(str(Path(p).resolve()) for p in a.start_from), start_top=a.start_top,
         fidelity=replace(fd, trials=a.trials, sweep_trials=a.sweep_trials, sweep_hours=a.sweep_hours))
     summary = _or_usage_error(ap, search, a.out, settings, workers=a.workers, progress=not a.no_progress)
     print(f"{summary['scored']} candidates in {a.out}; findings held (of 8) by count: "

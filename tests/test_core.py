@@ -622,7 +622,7 @@ def test_observation_layout_has_no_privileged_field() -> None:
 def test_no_observation_column_tracks_true_length_or_mass() -> None:
     p = fast_params(3, growing=True, duration=1500.0, odometry_noise=0.05, slip_noise=0.15)
     rng = np.random.default_rng(6)
-    s = core.init_state(p, B, seed=6)
+    s = core.init_state(p, 2 * B, seed=6)   # enough tunnels that their lengths differ
     equal_length = np.ones(OBS_DIM, bool)
     equal_mass = np.ones(OBS_DIM, bool)
     for _ in range(p.max_ticks):
@@ -843,12 +843,17 @@ def head_on_pair(drop_prob: float, want=lambda u: True) -> tuple[TunnelParams, c
     the tunnel runs the first trial whose first-tick draws satisfy ``want``."""
     p = make_params(n_robots=2, fixed_length=6.0, pass_success=0.5, drop_prob=drop_prob,
                     wall_rate_move=0.0, wall_rate_maneuver=0.0)
-    s = core.init_state(p, 1, seed=0, trials=np.array([trial_where(want, 2)]))
+    ends = core.model_arrays(p)[3][2]   # the attempt of a pair ends this tick: robot 0's MANEUVER draw
+
+    def ending(u):
+        return u[0, core.R.MANEUVER] < ends and want(u)
+
+    s = core.init_state(p, 1, seed=0, trials=np.array([trial_where(ending, 2)]))
     s.mode[0] = [Mode.GOING_IN, Mode.GOING_OUT]
     s.decision[0] = Decision.NONE
     s.x[0] = [2.0, 3.0]
     s.partner[0] = [1, 0]
-    s.stall[0] = [0.5, 0.5]
+    s.stall[0] = [core.ATTEMPT, core.ATTEMPT]
     s.carrying[0, 1] = True
     s.load[0, 1] = 17.0
     s.contact[0] = True

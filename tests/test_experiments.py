@@ -63,7 +63,7 @@ def test_calibrate_losses_and_bad_inputs(tmp_path, capsys):
 
     assert C.score({k: 0.0 for k in C.WEIGHTS}) == 0.0
     nan = dict.fromkeys(C.WEIGHTS, 0.0) | {"8_traces": float("nan")}
-    assert C.score(nan) == C.WEIGHTS["8_traces"] * C.UNMEASURED_LOSS ** 2
+    assert C.score(nan) == C.WEIGHTS["8_traces"] * C.UNMEASURED_LOSS
     bad = tmp_path / "calibration.json"
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not a readable calibration.json"):
