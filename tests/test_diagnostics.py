@@ -25,30 +25,37 @@ IN_TUNNEL = [Activity.TRAVEL, Activity.WAITING, Activity.HEAD_ON, Activity.TURN,
              Activity.EXIT_FACE]
 OUTSIDE = [Activity.ENTRANCE, Activity.REST, Activity.HOME]
 
-# mass_g, trips and give-ups per trial, measured on main (023d8d7) before the diagnostics existed
-MAIN_1H_SEED_123 = {
-    "active": ([934.5520024365752, 975.4392930446766, 1068.8701765163894, 1317.3493622641881],
-               [94, 98, 106, 106], [0, 0, 0, 0]),
-    "reversal": ([1321.3443217176898, 1385.656294631714, 1301.7124972120307, 1524.849600985896],
-                 [270, 254, 272, 254], [210, 195, 213, 195]),
-    "adaptive": ([1346.4493609146487, 1402.4550097878462, 1426.7688885089108, 1463.5607919894028],
-                 [67, 76, 75, 82], [17, 23, 25, 26]),
+# mass_g, trips and give-ups per trial at fixed parameters (the defaults of issue 12), pinned
+# after the head-on hazard of issue 13: the diagnostics counters are never read by the rules, so
+# adding or changing a counter leaves these exactly equal; a change of the rules changes them
+# (and docs/model.md says so).
+PINNED = dict(speed_in=0.175, speed_out=0.175, dig_time=12.0, grab_success=0.52, load_mean=28.0,
+              exit_face_time=3.0, dump_time=12.6, exit_home_time=5.0, turn_time=2.9, contact_time=2.0,
+              pass_success=0.73, jam_exponent=2.0, drop_prob=0.46, follow_gap=0.2, speed_spread=0.3)
+PINNED_1H_SEED_123 = {
+    "active": ([947.071803775578, 1059.1560607702172, 1322.700455828976, 1049.0205882579896],
+               [100, 106, 109, 106], [0, 0, 0, 0]),
+    "reversal": ([1598.0020897015652, 1306.8863647060543, 1335.1808891178703, 1627.8220437451678],
+                 [246, 251, 258, 242], [183, 195, 200, 183]),
+    "adaptive": ([1293.303442823428, 1414.0677684583516, 1410.5832072533208, 1410.5730551109777],
+                 [78, 77, 75, 72], [27, 25, 25, 22]),
 }
-MAIN_FIXED6_REVERSAL_SEED_7 = ([368.61607658495336, 348.661144832835, 408.1599610373253],
-                               [91, 92, 95], [72, 73, 77])
+PINNED_FIXED6_REVERSAL_SEED_7 = ([397.4701318988375, 350.02047401605336, 367.6673479718681],
+                                 [91, 92, 93], [72, 74, 77])
 
 
-@pytest.mark.parametrize("name", list(MAIN_1H_SEED_123))
-def test_trajectories_are_those_of_main(name: str) -> None:
-    r = evaluate(make_policy(name), make_params(trial_duration=3600.0), 4, 123)
-    mass, trips, give_ups = MAIN_1H_SEED_123[name]
+@pytest.mark.parametrize("name", list(PINNED_1H_SEED_123))
+def test_trajectories_are_the_pinned_ones(name: str) -> None:
+    r = evaluate(make_policy(name), make_params(trial_duration=3600.0, **PINNED), 4, 123)
+    mass, trips, give_ups = PINNED_1H_SEED_123[name]
     assert r.mass_g.tolist() == mass
     assert r.trips.sum(axis=1).tolist() == trips and r.give_ups.sum(axis=1).tolist() == give_ups
 
 
-def test_fixed_length_trajectory_is_that_of_main() -> None:
-    r = evaluate(make_policy("reversal"), make_params(trial_duration=1800.0, fixed_length=6.0), 3, 7)
-    mass, trips, give_ups = MAIN_FIXED6_REVERSAL_SEED_7
+def test_fixed_length_trajectory_is_the_pinned_one() -> None:
+    params = make_params(trial_duration=1800.0, fixed_length=6.0, **PINNED)
+    r = evaluate(make_policy("reversal"), params, 3, 7)
+    mass, trips, give_ups = PINNED_FIXED6_REVERSAL_SEED_7
     assert r.mass_g.tolist() == mass
     assert r.trips.sum(axis=1).tolist() == trips and r.give_ups.sum(axis=1).tolist() == give_ups
 

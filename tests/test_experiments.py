@@ -40,6 +40,14 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
         f.write('{"number": 99, "sco')
     assert len(C.scored(out)) == 3
 
+    # a search started from an earlier one scores the defaults, then the earlier best candidate
+    refine = dataclasses.replace(quick, candidates=2, seed=2, start_from=(str(out),), start_top=1)
+    C.search(str(tmp_path / "refine"), refine, workers=1, progress=False)
+    best = min(after.values(), key=lambda r: C.score(C.current_losses(r)))
+    first_two = C.scored(tmp_path / "refine")
+    assert first_two[0]["model"] == pytest.approx(records[0]["model"])   # (the same point is not re-run)
+    assert any(first_two[n]["model"] == pytest.approx(best["model"]) for n in (0, 1))
+
     # other settings in the same directory, or a directory that holds something else: refused
     with pytest.raises(ValueError, match="other settings"):
         C.search(str(out), dataclasses.replace(quick, seed=1), workers=1, progress=False)
