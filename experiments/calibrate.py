@@ -387,14 +387,14 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
 
 
 def summarize(out: str, top: int = 50, elapsed_s: float | None = None) -> dict[str, Any]:
-    """Write ``OUT/calibration.json`` (settings, counts, the ``top`` best) and ``OUT/candidates.jsonl.gz``
-    from the candidates scored in ``out``; returns the summary."""
+    """Write ``OUT/calibration.json`` (settings, counts, the ``top`` best by the current score) and
+    ``OUT/candidates.jsonl.gz`` from the candidates scored in ``out``; returns the summary."""
     outdir = Path(out)
     try:
         settings = json.loads((outdir / SETTINGS).read_text(encoding="utf-8"))["settings"]
     except (OSError, ValueError, KeyError):
         raise ValueError(f"{outdir} holds no calibration search (no readable {SETTINGS})") from None
-    records = sorted(scored(outdir).values(), key=lambda r: r["score"])
+    records = sorted(scored(outdir).values(), key=lambda r: score(current_losses(r)))
     holds = {str(k): sum(k in r["holds"] for r in records) for k in range(1, 9)}
     key = {"1 and 7": (1, 7), "1, 3 and 7": (1, 3, 7), "1, 3, 6, 7 and 8": (1, 3, 6, 7, 8)}
     together = {name: sum(all(k in r["holds"] for k in ks) for r in records) for name, ks in key.items()}
@@ -414,7 +414,8 @@ def summarize(out: str, top: int = 50, elapsed_s: float | None = None) -> dict[s
 # validation on a seed no search used
 # ---------------------------------------------------------------------------
 def finalists(paths: list[str], top: int) -> list[dict[str, Any]]:
-    """The ``top`` best-scored candidates over the searches (directories or calibration.json files)."""
+    """The ``top`` candidates with the lowest current score over the searches (directories or their
+    calibration.json files; each holds its best 50 by its own score)."""
     pool = []
     for path in paths:
         p = Path(path)
@@ -427,7 +428,7 @@ def finalists(paths: list[str], top: int) -> list[dict[str, Any]]:
                              f"({type(exc).__name__}: {exc})") from None
     if not pool:
         raise ValueError(f"no candidates in {', '.join(map(str, paths))}")
-    return sorted(pool, key=lambda c: c["score"])[:top]
+    return sorted(pool, key=lambda c: score(current_losses(c)))[:top]
 
 
 def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
@@ -445,7 +446,8 @@ def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
     for cand in chosen:
         measured = measure(cand["model"], cand["adaptive"], fid, seed)
         losses = losses_of(measured)
-        entry = {"number": cand["number"], "source": cand["source"], "search_score": cand["score"],
+        entry = {"number": cand["number"], "source": cand["source"],
+                 "search_score": score(current_losses(cand)),
                  "search_holds": cand["holds"], "score": score(losses), "losses": losses,
                  "model": cand["model"], "adaptive": cand["adaptive"],
                  "holds": sorted(m.finding.id for m in measured if m.holds), "findings": F.as_dicts(measured)}

@@ -74,11 +74,12 @@ class TunnelParams:
     """T_r: time spent in the resting bay after deciding to rest, s (paper Alg. 1)."""
 
     contact_time: float = 2.0
-    """Mean duration of one head-on maneuver attempt between two robots, s (exponential)."""
+    """Mean duration of one head-on maneuver attempt between two robots alone, s (each tick the
+    attempt ends with probability 1 - exp(-dt / mean), the mean of the cluster's current size)."""
     pass_success: float = 0.73
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
     jam_exponent: float = 2.0
-    """Jam cost: a maneuver in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
+    """Jam cost: an attempt in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
     drop_prob: float = 0.46
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt."""
     one_decision_per_contact: bool = False
