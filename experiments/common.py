@@ -28,21 +28,22 @@ Contract:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import inspect
 import time
-import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 
-from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
 from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot
-from tunnel_marl.model.params import TunnelParams, make_params, parse_overrides
+from tunnel_marl.model.overrides import option, params_from_overrides
+from tunnel_marl.model.params import TunnelParams, parse_overrides
 from tunnel_marl.policies import make_policy
+from tunnel_marl.util import config_flags
+from tunnel_marl.util.config_flags import Flag
 from tunnel_marl.util.dataclass_docs import field_docs
 from tunnel_marl.util.outputs import (
     check_out_dir,
@@ -54,10 +55,12 @@ from tunnel_marl.util.outputs import (
     write_json_atomic,
     write_text_atomic,
 )
+from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 __all__ = [
     "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
-    "evaluate_protocols", "clear_cache", "cache_info", "model_params", "adaptive_policy", "jsonable",
+    "evaluate_protocols", "clear_cache", "cache_info", "model_params", "script_options", "adaptive_policy",
+    "jsonable",
     "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
     "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "run_main",
     "config_dict", "final_path",
@@ -159,14 +162,19 @@ def map_in_processes(fn: Any, items: Sequence[Any], workers: int, desc: str, pro
 def model_params(cfg: Any, **fixed: Any) -> TunnelParams:
     """Parameters of a figure config: ``robots`` robots, trials of ``hours`` h, ``params`` overrides.
 
-    ``fixed`` are further fields set by the script. A field set both by the script (or
-    ``robots``/``hours``) and in ``cfg.params`` is an error rather than a silent choice.
+    ``fixed`` are further fields set by the script. A field that ``cfg.params`` sets to another
+    value than the script (or ``robots``/``hours``) is an error rather than a silent choice
+    (:func:`tunnel_marl.model.overrides.params_from_overrides`).
     """
-    fixed = {"n_robots": int(cfg.robots), "trial_duration": float(cfg.hours) * SECONDS_PER_HOUR, **fixed}
-    clash = sorted(set(cfg.params) & set(fixed))
-    if clash:
-        raise ValueError(f"params must not set {', '.join(clash)} (set by the script's own options)")
-    return make_params(**{**cfg.params, **fixed})
+    return params_from_overrides(cfg.params, set_by=script_options(cfg, **fixed))
+
+
+def script_options(cfg: Any, **fixed: Any) -> dict[str, Any]:
+    """The fields a script's own options set: ``n_robots`` from ``robots``, ``trial_duration`` from
+    ``hours`` and each of ``fixed`` (the ``set_by`` of :func:`params_from_overrides`)."""
+    return {"n_robots": option("robots", int(cfg.robots)),
+            "trial_duration": option("hours", float(cfg.hours) * SECONDS_PER_HOUR, float(cfg.hours)),
+            **{name: option(name, value) for name, value in fixed.items()}}
 
 
 # ---------------------------------------------------------------------------
@@ -222,12 +230,6 @@ class ProtocolRunConfig:
         return cls(out=f"{cls.out}-quick" if out is None else out, trials=6, hours=1.0)  # type: ignore[call-arg]
 
 
-_COMMON_HELP = {
-    "params": "model parameter override NAME=VALUE (repeatable)",
-    "adaptive": "Adaptive controller argument NAME=VALUE, e.g. eta=0.3 (repeatable)",
-}
-
-
 def parse_float_overrides(items: Sequence[str]) -> dict[str, float]:
     """``["eta=0.3", ...]`` -> ``{"eta": 0.3}`` (ValueError on a malformed item)."""
     out: dict[str, float] = {}
@@ -242,49 +244,21 @@ def parse_float_overrides(items: Sequence[str]) -> dict[str, float]:
     return out
 
 
+SCRIPT_FLAGS: dict[str, Flag] = {
+    "params": Flag(("--param",), {"action": "append", "metavar": "NAME=VALUE"}, parse_overrides,
+                   "model parameter override NAME=VALUE (repeatable)"),
+    "adaptive": Flag(("--adaptive",), {"action": "append", "metavar": "NAME=VALUE"},
+                     parse_float_overrides,
+                     "Adaptive controller argument NAME=VALUE, e.g. eta=0.3 (repeatable)"),
+    "progress": Flag(("--no-progress",), {"action": "store_false"}, None, "hide the progress bars"),
+}
+"""The flags of the fields every script shares that the default rule of
+:func:`tunnel_marl.util.config_flags.add_config_flags` does not fit."""
+
+
 def parse_config(config_cls: type[C], doc: str | None = None, argv: Sequence[str] | None = None) -> C:
     """Parse the command line into a ``config_cls`` instance (see the module docstring)."""
-    hints = typing.get_type_hints(config_cls)
-    docs = field_docs(config_cls)
-    p = argparse.ArgumentParser(description=(doc or config_cls.__doc__ or "").strip().splitlines()[0]
-                                if (doc or config_cls.__doc__) else None)
-    converters: dict[str, Any] = {}
-    for f in dataclasses.fields(config_cls):  # type: ignore[arg-type]
-        name, hint = f.name, hints[f.name]
-        help_ = _COMMON_HELP.get(name, docs.get(name, ""))
-        origin, args = typing.get_origin(hint), typing.get_args(hint)
-        if name == "params":
-            p.add_argument("--param", dest="params", action="append", metavar="NAME=VALUE",
-                           default=argparse.SUPPRESS, help=help_)
-            converters[name] = parse_overrides
-        elif name == "adaptive":
-            p.add_argument("--adaptive", dest="adaptive", action="append", metavar="NAME=VALUE",
-                           default=argparse.SUPPRESS, help=help_)
-            converters[name] = parse_float_overrides
-        elif name == "progress":
-            p.add_argument("--no-progress", dest="progress", action="store_false", default=argparse.SUPPRESS,
-                           help="hide the progress bars")
-        elif hint is bool:
-            p.add_argument(f"--{name.replace('_', '-')}", dest=name, action=argparse.BooleanOptionalAction,
-                           default=argparse.SUPPRESS, help=help_)
-        elif origin is tuple and args:
-            p.add_argument(f"--{name.replace('_', '-')}", dest=name, nargs="+", type=args[0],
-                           default=argparse.SUPPRESS, help=help_)
-            converters[name] = tuple
-        elif hint in (int, float, str):
-            p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=hint, default=argparse.SUPPRESS,
-                           help=help_)
-    has_quick = callable(getattr(config_cls, "quick", None))
-    if has_quick:
-        p.add_argument("--quick", action="store_true", help="smoke run of a few seconds (Config.quick())")
-    ns = vars(p.parse_args(argv))
-    quick = ns.pop("quick", False)
-    try:
-        given = {k: converters.get(k, lambda v: v)(v) for k, v in ns.items()}
-    except ValueError as e:
-        p.error(str(e))
-    base = config_cls.quick() if quick else config_cls()  # type: ignore[attr-defined]
-    return dataclasses.replace(base, **given)  # type: ignore[type-var]
+    return config_flags.parse_config(config_cls, argv, doc, special=SCRIPT_FLAGS)
 
 
 def time_hours(result: EvalResult) -> np.ndarray:

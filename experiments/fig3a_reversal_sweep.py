@@ -33,10 +33,11 @@ from typing import Any
 import numpy as np
 
 from tunnel_marl.evaluation import findings
-from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, evaluate
+from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.experiments import common
 from tunnel_marl.model.params import TunnelParams
 from tunnel_marl.policies import Reversal, ScriptedState, scripted_state
+from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 FIGURE = "fig3a.png"
 DATA = "fig3a.json"

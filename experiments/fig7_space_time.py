@@ -40,10 +40,10 @@ from tunnel_marl.model import core
 from tunnel_marl.model.params import TunnelParams
 from tunnel_marl.model.spaces import TUNNEL_MODES, Action, Decision
 from tunnel_marl.policies import make_policy
+from tunnel_marl.util.units import SECONDS_PER_MINUTE
 
 FIGURE = "fig7.png"
 DATA = "fig7.json"
-SECONDS_PER_MINUTE = 60.0
 _TUNNEL_MODES = np.asarray(TUNNEL_MODES, np.int8)
 
 

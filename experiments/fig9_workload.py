@@ -31,9 +31,10 @@ from typing import Any
 import numpy as np
 
 from tunnel_marl.evaluation import findings
-from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult
+from tunnel_marl.evaluation.evaluate import EvalResult
 from tunnel_marl.evaluation.metrics import lorenz_curve, mean_ci95
 from tunnel_marl.experiments import common
+from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 FIGURE = "fig9.png"
 DATA = "fig9.json"

@@ -33,11 +33,12 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
 from tunnel_marl.evaluation.metrics import mean_ci95
 from tunnel_marl.experiments import common
 from tunnel_marl.model.spaces import LIFETIME_EDGES, N_LENGTH_BINS, Activity
 from tunnel_marl.policies import make_policy
+from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 FIGURE = "diagnostics.png"
 DATA = "diagnostics.json"

@@ -12,6 +12,7 @@ table), ``sensitivity.json`` and ``sensitivity.png``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np
 
 from tunnel_marl.evaluation import findings as F
 from tunnel_marl.experiments import common
+from tunnel_marl.model.overrides import params_from_overrides
 from tunnel_marl.model.params import make_params
 from tunnel_marl.policies import Adaptive
 
@@ -106,7 +108,8 @@ def measure(job: tuple[Config, tuple[str, dict[str, Any], dict[str, float]]]) ->
     cfg, (label, model, adaptive) = job
     model = dict(model)
     robots = int(model.pop("n_robots", cfg.robots))
-    params = make_params(**{**cfg.params, **model, "n_robots": robots, "trial_duration": cfg.hours * 3600.0})
+    params = params_from_overrides({**cfg.params, **model},
+                                   set_by=common.script_options(dataclasses.replace(cfg, robots=robots)))
     results = common.evaluate_protocols(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
                                         record_every=300.0, progress=False)
     measured = F.protocol_measures(results)

@@ -75,11 +75,13 @@ from .model.limits import (
     check_evaluation,
     check_seed,
 )
-from .model.params import PARAM_NAMES, ParamError, TunnelParams, make_params, parse_overrides
+from .model.overrides import option, params_from_overrides
+from .model.params import PARAM_NAMES, TunnelParams, parse_overrides
 from .model.spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
 from .policies import POLICY_NAMES, make_policy
 from .training.recipes import RECIPE_NAMES, get_recipe
 from .util.outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
+from .util.units import SECONDS_PER_HOUR
 
 PROG = "tunnel-marl"
 SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours": 3.0, "trials": 10,
@@ -87,7 +89,6 @@ SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours
 """Defaults of ``simulate`` (its own, independent of the model's parameter defaults)."""
 SUMMARY_NAME = "summary.json"
 TRIAL_CSV = "trial_{:03d}.csv"
-SECONDS_PER_HOUR = 3600.0
 
 ACTION_MEANINGS: dict[Decision, dict[Action, str]] = {
     Decision.ENTER: {Action.GO: "enter the tunnel (wait at the entrance until there is room)",
@@ -271,35 +272,19 @@ def build_params(param_items: list[str], robots: int | None = None, hours: float
     """TunnelParams from ``--param`` items and the dedicated flags (which must not contradict them).
 
     ``defaults`` are applied to fields that neither a flag nor ``--param`` sets. An error
-    about a field set by a dedicated flag names the flag (``--robots``, not ``n_robots``).
+    about a field set by a dedicated flag names the flag (``--robots``, not ``n_robots``)
+    (:func:`tunnel_marl.model.overrides.params_from_overrides`).
     """
-    overrides = parse_overrides(param_items)
-    flags: dict[str, tuple[str, Any, str]] = {}   # field -> (flag, field value, the value as typed)
+    set_by: dict[str, Any] = {}
     if robots is not None:
-        flags["n_robots"] = ("--robots", robots, str(robots))
+        set_by["n_robots"] = option("--robots", robots)
     if hours is not None:
         if not (math.isfinite(hours) and 0 < hours <= MAX_HOURS):
             raise ValueError(f"--hours must be in (0, {MAX_HOURS:g}] h, got {hours:g}")
-        flags["trial_duration"] = ("--hours", hours * SECONDS_PER_HOUR, f"{hours:g}")
+        set_by["trial_duration"] = option("--hours", hours * SECONDS_PER_HOUR, float(hours))
     if fixed_length is not None:
-        flags["fixed_length"] = ("--fixed-length", fixed_length, f"{fixed_length:g}")
-    for name, (flag, value, _) in flags.items():
-        if name in overrides and overrides[name] != value:
-            raise ValueError(f"{flag} and --param {name}={overrides[name]} disagree; give only one")
-        overrides[name] = value
-    for name, value in (defaults or {}).items():
-        overrides.setdefault(name, value)
-    try:
-        return make_params(**overrides)
-    except ParamError as exc:
-        named = [n for n in exc.names if n in flags]
-        if not named:
-            raise
-        flag, _, typed = flags[named[0]]
-        text = str(exc)
-        if exc.names == (named[0],):   # "n_robots must be ..." -> "--robots must be ..."
-            raise ValueError(flag + text[len(named[0]):]) from None
-        raise ValueError(f"{flag} {typed}: {text}") from None
+        set_by["fixed_length"] = option("--fixed-length", fixed_length, float(fixed_length))
+    return params_from_overrides(parse_overrides(param_items), set_by=set_by, defaults=defaults)
 
 
 def parse_policy_args(items: list[str]) -> dict[str, Any]:

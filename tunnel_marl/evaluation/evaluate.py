@@ -55,6 +55,7 @@ from ..model.limits import MAX_TUNNELS, check_count, check_evaluation, check_see
 from ..model.params import TunnelParams
 from ..model.spaces import Action, Decision, Mode
 from ..policies import ControllerKind, Policy, ScriptedState, make_policy
+from ..util.units import SECONDS_PER_HOUR
 from .metrics import gini, mean_ci95
 
 assert (int(ControllerKind.FIXED), int(ControllerKind.ADAPTIVE)) == (kernel.FIXED, kernel.ADAPTIVE)
@@ -63,8 +64,6 @@ TRACE_NAMES: tuple[str, ...] = ("length_estimate", "p_reverse", "p_enter")
 
 __all__ = ["evaluate", "EvalResult", "ON_TRIP_MODES", "unsuccessful_trips", "SECONDS_PER_HOUR",
            "DECISION_LOG_FIELDS"]
-
-SECONDS_PER_HOUR = 3600.0
 
 ON_TRIP_MODES: tuple[Mode, ...] = (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, Mode.GOING_OUT,
                                    Mode.DUMPING)

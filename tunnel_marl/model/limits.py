@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from ..util.units import SECONDS_PER_HOUR
+
 __all__ = ["Bound", "PARAM_BOUNDS", "SIZE_LIMITS", "MEMORY_FRACTION", "MAX_ROBOTS", "MAX_TUNNELS",
            "MAX_TRIALS", "MAX_TICKS", "MAX_RECORDS", "MAX_SEED", "MAX_TIMESTEPS", "available_memory",
            "check_count", "check_evaluation", "check_memory", "check_seed", "count_of", "evaluation_bytes",
@@ -206,7 +208,7 @@ def check_evaluation(n_robots: int, num_trials: Any, duration: float, record_eve
     if records > MAX_RECORDS:
         raise ValueError(f"{label['record_every']} {record_every:g} s gives {records:.4g} record times in "
                          f"{duration:g} s, more than the limit of {MAX_RECORDS}; record less often")
-    hours = count_of(duration, 3600.0)
+    hours = count_of(duration, SECONDS_PER_HOUR)
     nbytes = evaluation_bytes(trials, n_robots, records, hours, TRACE_SERIES if traces else 0)
     check_memory(nbytes, f"{label['num_trials']} {trials} with {n_robots} robots and {records} record times "
                          f"({label['record_every']} {record_every:g} s)")

@@ -43,6 +43,7 @@ from ..model import core
 from ..model.params import TunnelParams, make_params
 from ..model.spaces import Action, Decision
 from ..model.stream import keys_for
+from ..util.units import SECONDS_PER_HOUR
 
 __all__ = ["CORE_SIZES", "WALL_S", "QUICK_WALL_S", "TARGETS", "run_bench", "format_table",
            "core_reference_ratio", "check_targets", "first_use"]
@@ -57,7 +58,7 @@ WALL_S = 1.5
 WARMUP_S = 0.2
 QUICK_WALL_S = 0.05
 QUICK_WARMUP_S = 0.01
-START_S = 3600.0
+START_S = SECONDS_PER_HOUR
 """Core and reference are timed from mid-trial states, one hour into a trial."""
 START_TUNNELS = 64
 """Distinct start states, repeated to fill a batch (each copy with its own stream)."""
@@ -171,13 +172,13 @@ def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int
     """Wall seconds of :func:`evaluate` of the Adaptive rule on ``trials`` trials of ``hours`` h."""
     from ..evaluation.evaluate import evaluate
 
-    duration = min(hours * 3600.0, params.trial_duration)
+    duration = min(hours * SECONDS_PER_HOUR, params.trial_duration)
     t0 = time.perf_counter()
     r = evaluate("adaptive", params, trials, seed=0, duration=duration, threads=threads)
     elapsed = time.perf_counter() - t0
     ticks = int(np.ceil(duration / params.dt - 1e-9))
     return {"impl": "evaluate", "policy": "adaptive", "num_envs": trials, "n_robots": params.n_robots,
-            "hours": duration / 3600.0, "ticks": ticks, "wall_s": elapsed,
+            "hours": duration / SECONDS_PER_HOUR, "ticks": ticks, "wall_s": elapsed,
             "robot_ticks_per_s": ticks * trials * params.n_robots / elapsed,
             "mass_g_mean": float(r.mass_g.mean())}
 

@@ -56,14 +56,15 @@ import os
 import re
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
+from tunnel_marl.model.params import parse_overrides
 from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, saved_algorithm
-from tunnel_marl.util.dataclass_docs import field_docs
+from tunnel_marl.util.config_flags import Flag, parse_config
 from tunnel_marl.util.outputs import (
     atomic_path,
     check_out_dir,
@@ -261,48 +262,18 @@ def _check_real(name: str, value: Any, low: float, high: float | None, low_open:
 
 def parse_args(config_cls: type[RecipeConfig], argv: Sequence[str] | None = None,
                description: str | None = None) -> RecipeConfig:
-    """A config from command-line flags, one flag per field of ``config_cls``.
+    """A config from command-line flags, one flag per field of ``config_cls``
+    (:func:`tunnel_marl.util.config_flags.parse_config`).
 
     ``--field-name VALUE`` for numbers and strings, ``--field/--no-field`` for booleans,
     ``--net-arch 64,64`` for layer sizes, ``--param NAME=VALUE`` (repeatable) for
     ``param_overrides``, ``--robots`` as an alias of ``--n-robots``, and ``--quick`` for
     ``config_cls.quick(...)``. Only the flags given override the defaults.
     """
-    from ..model.params import parse_overrides
+    def start(quick: bool, given: dict[str, Any]) -> RecipeConfig:
+        return config_cls.quick(**given) if quick else config_cls(**given)
 
-    d = config_cls()
-    docs = field_docs(config_cls)
-    first = (description or config_cls.__doc__ or "").strip().splitlines()
-    p = argparse.ArgumentParser(description=first[0] if first else None)
-    for f in fields(config_cls):
-        default = getattr(d, f.name)
-        helptext = docs.get(f.name, "").replace("%", "%%")
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(default, bool):
-            p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
-                           default=argparse.SUPPRESS, help=f"{helptext} (default {default})")
-        elif isinstance(default, dict):
-            p.add_argument("--param", dest=f.name, action="append", default=argparse.SUPPRESS,
-                           metavar="NAME=VALUE", help=f"{helptext} (repeatable)")
-        elif isinstance(default, tuple):
-            p.add_argument(flag, dest=f.name, type=_int_tuple, default=argparse.SUPPRESS, metavar="H1,H2,...",
-                           help=f"{helptext} (default {','.join(map(str, default))})")
-        else:
-            names = [flag, "--robots"] if f.name == "n_robots" else [flag]
-            kind = _SCALAR_TYPES.get(f.type if isinstance(f.type, str) else getattr(f.type, "__name__", ""),
-                                     type(default))
-            p.add_argument(*names, dest=f.name, type=kind, default=argparse.SUPPRESS,
-                           help=f"{helptext} (default {default})")
-    p.add_argument("--quick", action="store_true", help="tiny smoke run (Config.quick())")
-    ns = vars(p.parse_args(None if argv is None else list(argv)))
-    quick = ns.pop("quick")
-    for name, value in list(ns.items()):
-        if isinstance(getattr(d, name), dict):
-            ns[name] = parse_overrides(value)
-    return config_cls.quick(**ns) if quick else config_cls(**ns)
-
-
-_SCALAR_TYPES: dict[str, type] = {"int": int, "float": float, "str": str}
+    return parse_config(config_cls, argv, description, special=RECIPE_FLAGS, start=start)
 
 
 def _int_tuple(text: str) -> tuple[int, ...]:
@@ -310,6 +281,16 @@ def _int_tuple(text: str) -> tuple[int, ...]:
         return tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+RECIPE_FLAGS: dict[str, Flag] = {
+    "param_overrides": Flag(("--param",), {"action": "append", "metavar": "NAME=VALUE"}, parse_overrides,
+                            "model parameter override NAME=VALUE (repeatable)"),
+    "net_arch": Flag(("--net-arch",), {"type": _int_tuple, "metavar": "H1,H2,..."}),
+    "n_robots": Flag(("--n-robots", "--robots"), {"type": int, "metavar": "N"}),
+}
+"""The recipe fields whose flags the default rule of :func:`tunnel_marl.util.config_flags.add_config_flags`
+does not fit."""
 
 
 # ---------------------------------------------------------------------------
@@ -427,9 +408,9 @@ def make_env(cfg: RecipeConfig) -> Any:
     from stable_baselines3.common.vec_env import VecMonitor
 
     from tunnel_marl.envs.sb3_vec_env import make_vec_env
-    from tunnel_marl.model.params import make_params
+    from tunnel_marl.model.overrides import option, params_from_overrides
 
-    params = make_params(None, n_robots=cfg.n_robots, **cfg.param_overrides)
+    params = params_from_overrides(cfg.param_overrides, set_by={"n_robots": option("n_robots", cfg.n_robots)})
     return _scale_reward_cls()(VecMonitor(make_vec_env(num_envs=cfg.num_envs, params=params,
                                                     reward=cfg.reward)))
 
