@@ -60,8 +60,8 @@ from pathlib import Path
 from typing import Any
 
 from ._version import __version__
-from .evaluation.evaluate import EvalResult, evaluate
-from .model import params as params_module
+from .evaluation.benchmark import BenchmarkConfig
+from .evaluation.evaluate import MEASURE, EvalResult, evaluate
 from .model import spaces as spaces_module
 from .model.limits import (
     MAX_ROBOTS,
@@ -79,7 +79,11 @@ from .model.overrides import option, params_from_overrides
 from .model.params import PARAM_NAMES, TunnelParams, parse_overrides
 from .model.spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
 from .policies import POLICY_NAMES, make_policy
+from .training.driver import RecipeConfig
 from .training.recipes import RECIPE_NAMES, get_recipe
+from .util.config_flags import Flag, add_config_flags, given_flags
+from .util.dataclass_docs import field_docs
+from .util.formatting import format_ci
 from .util.outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
 from .util.units import SECONDS_PER_HOUR
 
@@ -222,13 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--trust-model", action="store_true",
                     help="load the --model files with SB3's unpickling, which RUNS CODE stored in them: "
                          "only for files you trust (needed for models with custom classes)")
-    bm.add_argument("--trials", type=int, default=None, metavar="K",
-                    help="trials per policy and setting (default 200; 8 with --quick)")
-    bm.add_argument("--seed", type=int, default=None, metavar="S",
-                    help="seed of every evaluation (default 1000: training runs use seeds 0-99, "
-                         "so benchmark seeds are held out)")
-    bm.add_argument("--robots", type=int, default=None, metavar="N",
-                    help="robots in the main setting and the fixed tunnel (default 3)")
+    add_config_flags(bm, BenchmarkConfig, BENCHMARK_FLAGS, only=BENCHMARK_FLAGS)
     bm.add_argument("--quick", action="store_true",
                     help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting")
     bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
@@ -242,15 +240,31 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/curve.png and DIR/checkpoints/, and resumes from the latest checkpoint in DIR.")
     train.add_argument("--recipe", required=True, metavar="NAME",
                        help=f"training recipe: {', '.join(RECIPE_NAMES)}")
-    train.add_argument("--timesteps", type=int, required=True, metavar="N",
-                       help="total timesteps (slot-steps over all tunnels x robots)")
+    add_config_flags(train, RecipeConfig, TRAIN_FLAGS, only=(*TRAIN_FLAGS, "seed"))
     train.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
-    train.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the run (default 0)")
-    train.add_argument("--robots", type=int, default=None, metavar="N", help="robots per tunnel (n_robots)")
     train.add_argument("--quick", action="store_true", help="the recipe's tiny smoke configuration")
     train.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     train.set_defaults(func=cmd_train)
     return parser
+
+
+BENCHMARK_FLAGS: dict[str, Flag] = {
+    "trials": Flag(("--trials",), {"type": int, "metavar": "K"},
+                   help="trials per policy and setting (default 200; 8 with --quick)"),
+    "seed": Flag(("--seed",), {"type": int, "metavar": "S"},
+                 help="seed of every evaluation (default 1000: training runs use seeds 0-99, "
+                      "so benchmark seeds are held out)"),
+    "robots": Flag(("--robots",), {"type": int, "metavar": "N"},
+                   help="robots in the main setting and the fixed tunnel (default 3)"),
+}
+"""The flags of ``benchmark`` that set :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig` fields."""
+TRAIN_FLAGS: dict[str, Flag] = {
+    "timesteps": Flag(("--timesteps",), {"type": int, "required": True, "metavar": "N"},
+                      help="total timesteps (slot-steps over all tunnels x robots)"),
+    "n_robots": Flag(("--robots",), {"type": int, "metavar": "N"}, help="robots per tunnel (n_robots)"),
+}
+"""The flags of ``train`` that set :class:`~tunnel_marl.training.driver.RecipeConfig` fields
+(and ``--seed``)."""
 
 
 def _add_param_arg(p: argparse.ArgumentParser) -> None:
@@ -391,16 +405,9 @@ def trial_csv(result: EvalResult, k: int) -> str:
 
 
 
-AGGREGATE_ROWS: tuple[tuple[str, str, str], ...] = (
-    ("mass_g", "mass excavated, g", "{:.1f}"),
-    ("tunnel_length_bl", "final tunnel length, BL", "{:.2f}"),
-    ("trips_per_robot", "trips per robot", "{:.1f}"),
-    ("gini_trips", "Gini of trips", "{:.3f}"),
-    ("fraction_outside", "fraction of time outside", "{:.3f}"),
-    ("fraction_contact", "fraction of in-tunnel time in contact", "{:.3f}"),
-    ("give_ups_per_trial", "give-ups per trial", "{:.1f}"),
-)
-"""(summary key, label, format) of the rows printed after a simulation."""
+SIMULATE_MEASURES: tuple[str, ...] = ("mass_g", "tunnel_length_bl", "trips_per_robot", "gini_trips",
+                                      "fraction_outside", "fraction_contact", "give_ups_per_trial")
+"""The measures (:data:`tunnel_marl.evaluation.evaluate.MEASURES`) printed after a simulation."""
 
 
 def format_aggregate(result: EvalResult) -> str:
@@ -409,13 +416,11 @@ def format_aggregate(result: EvalResult) -> str:
     hours = result.duration / SECONDS_PER_HOUR
     lines = [f"{result.policy_repr}: {result.num_trials} trial(s) x {hours:g} h, "
              f"{result.n_robots} robots, seed {result.seed} (mean ± 95% CI over trials)"]
-    width = max(len(label) for _, label, _ in AGGREGATE_ROWS)
-    for key, label, fmt in AGGREGATE_ROWS:
-        mean, half = s[key]["mean"], s[key]["ci95"]
-        text = "-" if mean is None else fmt.format(mean)
-        if half is not None:
-            text += " ± " + fmt.format(half)
-        lines.append(f"  {label.ljust(width)}  {text}")
+    rows = [MEASURE[key] for key in SIMULATE_MEASURES]
+    width = max(len(m.label) for m in rows)
+    for m in rows:
+        text = format_ci(s[m.key]["mean"], s[m.key]["ci95"], m.decimals)
+        lines.append(f"  {m.label.ljust(width)}  {text}")
     return "\n".join(lines)
 
 
@@ -439,23 +444,6 @@ def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
 # ---------------------------------------------------------------------------
 # info
 # ---------------------------------------------------------------------------
-def field_docstrings(cls_name: str = "TunnelParams") -> dict[str, str]:
-    """Field name -> docstring (the string literal after the field) of a dataclass in params.py."""
-    tree = ast.parse(inspect.getsource(params_module))
-    out: dict[str, str] = {}
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ClassDef) and node.name == cls_name:
-            body = node.body
-            for stmt, nxt in zip(body, [*body[1:], None], strict=True):
-                if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
-                    doc = ""
-                    if (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                            and isinstance(nxt.value.value, str)):
-                        doc = inspect.cleandoc(nxt.value.value)
-                    out[stmt.target.id] = doc
-    return out
-
-
 def member_comments(module: Any, cls_name: str) -> dict[str, str]:
     """Enum member -> trailing comment on its line in the module source (``HOME = 0  # at home``)."""
     source = inspect.getsource(module)
@@ -473,7 +461,7 @@ def member_comments(module: Any, cls_name: str) -> dict[str, str]:
 
 
 def format_info(params: TunnelParams) -> str:
-    docs = field_docstrings()
+    docs = field_docs(TunnelParams)
     lines = [f"{PROG} {__version__}", "",
              "Parameters (TunnelParams; change with --param NAME=VALUE): value, allowed range, meaning"]
     values = params.to_dict()
@@ -610,16 +598,15 @@ def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
 # benchmark
 # ---------------------------------------------------------------------------
 def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
-    from .evaluation.benchmark import JSON_NAME, MD_NAME, BenchmarkConfig, benchmark, main_table
+    from .evaluation.benchmark import JSON_NAME, MD_NAME, benchmark, main_table
 
-    given = {k: v for k, v in (("trials", args.trials), ("seed", args.seed), ("robots", args.robots))
-             if v is not None}
-    if args.seed is not None:
-        check_seed(args.seed, "--seed")
-    if args.robots is not None:
-        check_count("--robots", args.robots, MAX_ROBOTS)
-    if args.trials is not None:
-        check_count("--trials", args.trials, MAX_TRIALS)
+    given = given_flags(args, {}, BENCHMARK_FLAGS)
+    if "seed" in given:
+        check_seed(given["seed"], "--seed")
+    if "robots" in given:
+        check_count("--robots", given["robots"], MAX_ROBOTS)
+    if "trials" in given:
+        check_count("--trials", given["trials"], MAX_TRIALS)
     cfg = BenchmarkConfig.quick_config(**given) if args.quick else BenchmarkConfig(**given)
     check_evaluation(max(cfg.robots, *cfg.generalization_robots), cfg.trials, cfg.duration, cfg.record_every,
                      traces=True, labels=SIMULATE_LABELS)
@@ -636,18 +623,17 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
 # train
 # ---------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
-    check_count("--timesteps", args.timesteps, MAX_TIMESTEPS)
-    check_seed(args.seed, "--seed")
-    if args.robots is not None:
-        check_count("--robots", args.robots, MAX_ROBOTS)
+    given = given_flags(args, {}, (*TRAIN_FLAGS, "seed"))
+    check_count("--timesteps", given["timesteps"], MAX_TIMESTEPS)
+    check_seed(given.get("seed", 0), "--seed")
+    if "n_robots" in given:
+        check_count("--robots", given["n_robots"], MAX_ROBOTS)
     check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
     recipe = get_recipe(args.recipe)
     from .policies.learned import algorithm_class
 
     algorithm_class(recipe.name, purpose="training")   # the packages this recipe needs are there
-    kw: dict[str, Any] = {"timesteps": args.timesteps, "out": args.out, "seed": args.seed}
-    if args.robots is not None:
-        kw["n_robots"] = args.robots
+    kw: dict[str, Any] = {**given, "out": args.out}
     if args.no_progress:
         kw["progress"] = False
     cfg = recipe.config.quick(**kw) if args.quick else recipe.config(**kw)

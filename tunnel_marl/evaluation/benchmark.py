@@ -64,7 +64,10 @@ from ..model.limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, check_count, check
 from ..model.params import TunnelParams, make_params
 from ..model.spaces import Action, Decision
 from ..policies import make_policy
-from .evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
+from ..util.formatting import format_ci, format_number
+from ..util.outputs import finite_or_none
+from ..util.units import SECONDS_PER_HOUR
+from .evaluate import MEASURE, EvalResult, evaluate
 from .metrics import mean_ci95
 
 __all__ = [
@@ -81,21 +84,17 @@ SCRIPTED: tuple[str, ...] = ("active", "reversal", "adaptive", "lorenz", "random
 JSON_NAME, MD_NAME = "benchmark.json", "benchmark.md"
 MASS_PNG, BEHAVIOUR_PNG = "mass_vs_time.png", "learned_behaviour.png"
 GROWING = "growing"
+RATIO_DECIMALS = 3
+"""Decimals of the ratio to Adaptive in the tables."""
 
-MEASURES: tuple[tuple[str, str], ...] = (
-    ("mass_g", "mass_g"),
-    ("fraction_contact", "fraction_contact"),
-    ("gini_trips", "gini_trips"),
-    ("trips_per_robot", "trips_per_robot"),
-    ("tunnel_length_bl", "tunnel_length_bl"),
-    ("fraction_outside", "fraction_outside"),
-    ("rests_per_robot", "rests_per_robot"),
-    ("give_ups_per_trial", "give_ups_per_trial"),
-)
-"""(record key prefix, :meth:`EvalResult.summary` key): each gives ``<prefix>_mean`` and ``<prefix>_ci95``."""
+RECORD_MEASURES: tuple[str, ...] = ("mass_g", "fraction_contact", "gini_trips", "trips_per_robot",
+                                    "tunnel_length_bl", "fraction_outside", "rests_per_robot",
+                                    "give_ups_per_trial")
+"""The measures (:data:`tunnel_marl.evaluation.evaluate.MEASURES`) of every record: ``<key>_mean`` and
+``<key>_ci95``."""
 RECORD_KEYS: tuple[str, ...] = (
     "policy", "kind", "setting", "main", "robots", "fixed_length_bl", "trials", "duration_s", "seed",
-    *(f"{p}_{s}" for p, _ in MEASURES for s in ("mean", "ci95")), "ratio_to_adaptive", "wall_time_s",
+    *(f"{k}_{s}" for k in RECORD_MEASURES for s in ("mean", "ci95")), "ratio_to_adaptive", "wall_time_s",
 )
 """Keys of every record of ``benchmark.json``."""
 
@@ -289,9 +288,9 @@ def make_record(bp: BenchPolicy, setting: Setting, result: EvalResult,
         "robots": result.n_robots, "fixed_length_bl": setting.fixed_length, "trials": result.num_trials,
         "duration_s": float(result.duration), "seed": int(result.seed),
     }
-    for prefix, key in MEASURES:
-        rec[f"{prefix}_mean"] = s[key]["mean"]
-        rec[f"{prefix}_ci95"] = s[key]["ci95"]
+    for key in RECORD_MEASURES:
+        rec[f"{key}_mean"] = s[key]["mean"]
+        rec[f"{key}_ci95"] = s[key]["ci95"]
     rec["ratio_to_adaptive"] = None
     rec["wall_time_s"] = float(wall_time_s)
     return rec
@@ -310,8 +309,8 @@ def add_ratios(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def mass_series(result: EvalResult) -> dict[str, list[float | None]]:
     """Mean mass and 95% CI half-width over trials at every record time."""
     stats = [mean_ci95(result.mass[:, j]) for j in range(result.times.size)]
-    return {"times_s": result.times.tolist(), "mean_g": [_num(m) for m, _ in stats],
-            "ci95_g": [_num(h) for _, h in stats]}
+    return {"times_s": result.times.tolist(), "mean_g": [finite_or_none(m) for m, _ in stats],
+            "ci95_g": [finite_or_none(h) for _, h in stats]}
 
 
 def behaviour_curves(decisions: dict[str, np.ndarray], min_count: int,
@@ -336,11 +335,6 @@ def behaviour_curves(decisions: dict[str, np.ndarray], min_count: int,
                 p.append(float(yields[in_bin].mean()))
         out[key] = {"length_bl": lengths, "decisions": counts, "p_yield": p}
     return out
-
-
-def _num(v: float) -> float | None:
-    v = float(v)
-    return v if math.isfinite(v) else None
 
 
 # ---------------------------------------------------------------------------
@@ -430,13 +424,10 @@ def benchmark(out: str | Path, cfg: BenchmarkConfig, models: Sequence[str | Path
 # ---------------------------------------------------------------------------
 # markdown (pure functions of the payload)
 # ---------------------------------------------------------------------------
-def _fmt(v: float | None, decimals: int) -> str:
-    return "-" if v is None else f"{v:.{decimals}f}"
-
-
-def _fmt_ci(mean: float | None, ci: float | None, decimals: int) -> str:
-    text = _fmt(mean, decimals)
-    return text if ci is None or mean is None else f"{text} ± {ci:.{decimals}f}"
+def _cell(r: dict[str, Any], key: str, ci: bool = True) -> str:
+    """A record's measure ``key`` as a table cell, with the measure's decimals (and its 95% CI)."""
+    decimals = MEASURE[key].decimals
+    return format_ci(r[f"{key}_mean"], r[f"{key}_ci95"] if ci else None, decimals)
 
 
 def _main_records(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -455,12 +446,12 @@ def main_table(records: list[dict[str, Any]]) -> str:
     for r in rows:
         lines.append(" | ".join([
             f"| {r['policy']}",
-            _fmt_ci(r["mass_g_mean"], r["mass_g_ci95"], 1),
-            _fmt(r["ratio_to_adaptive"], 3),
-            _fmt_ci(r["fraction_contact_mean"], r["fraction_contact_ci95"], 3),
-            _fmt_ci(r["gini_trips_mean"], r["gini_trips_ci95"], 3),
-            _fmt(r["trips_per_robot_mean"], 1),
-            _fmt(r["tunnel_length_bl_mean"], 2),
+            _cell(r, "mass_g"),
+            format_number(r["ratio_to_adaptive"], RATIO_DECIMALS),
+            _cell(r, "fraction_contact"),
+            _cell(r, "gini_trips"),
+            _cell(r, "trips_per_robot", ci=False),
+            _cell(r, "tunnel_length_bl", ci=False),
         ]) + " |")
     return "\n".join(lines)
 
@@ -489,8 +480,8 @@ def generalization_table(records: list[dict[str, Any]]) -> str:
         cells = [p]
         for k in keys:
             r = cell.get((p, k))
-            cells.append("-" if r is None else f"{_fmt_ci(r['mass_g_mean'], r['mass_g_ci95'], 1)} "
-                         f"({_fmt(r['ratio_to_adaptive'], 3)})")
+            cells.append("-" if r is None else f"{_cell(r, 'mass_g')} "
+                         f"({format_number(r['ratio_to_adaptive'], RATIO_DECIMALS)})")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,6 +56,7 @@ from ..model.limits import MAX_TUNNELS, check_count, check_evaluation, check_see
 from ..model.params import TunnelParams
 from ..model.spaces import Action, Decision, Mode
 from ..policies import ControllerKind, Policy, ScriptedState, make_policy
+from ..util.outputs import finite_or_none
 from ..util.units import SECONDS_PER_HOUR
 from .metrics import gini, mean_ci95
 
@@ -62,8 +64,8 @@ assert (int(ControllerKind.FIXED), int(ControllerKind.ADAPTIVE)) == (kernel.FIXE
 TRACE_NAMES: tuple[str, ...] = ("length_estimate", "p_reverse", "p_enter")
 """Traces of the compiled adaptive rule, in the order of :func:`tunnel_marl.model.kernel.run_trials`."""
 
-__all__ = ["evaluate", "EvalResult", "ON_TRIP_MODES", "unsuccessful_trips", "SECONDS_PER_HOUR",
-           "DECISION_LOG_FIELDS"]
+__all__ = ["evaluate", "EvalResult", "Measure", "MEASURES", "MEASURE", "ON_TRIP_MODES", "unsuccessful_trips",
+           "SECONDS_PER_HOUR", "DECISION_LOG_FIELDS"]
 
 ON_TRIP_MODES: tuple[Mode, ...] = (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, Mode.GOING_OUT,
                                    Mode.DUMPING)
@@ -145,7 +147,7 @@ class EvalResult:
         """
         def stat(values: np.ndarray) -> dict[str, float | None]:
             m, h = mean_ci95(values)
-            return {"mean": _num(m), "ci95": _num(h)}
+            return {"mean": finite_or_none(m), "ci95": finite_or_none(h)}
 
         per_hour = [stat(self.gini_trips_per_hour[:, h]) for h in range(self.gini_trips_per_hour.shape[1])]
         return {
@@ -157,27 +159,14 @@ class EvalResult:
             "duration_s": float(self.duration),
             "batch_size": int(self.batch_size),
             "params": self.params.to_dict(),
-            "mass_g": stat(self.mass_g),
-            "tunnel_length_bl": stat(self.tunnel_length_bl),
-            "trips_per_robot": stat(self.trips.mean(axis=1)),
-            "successful_trips_per_robot": stat(self.successful_trips.mean(axis=1)),
-            "unsuccessful_trips_per_robot": stat(self.unsuccessful_trips.mean(axis=1)),
-            "rests_per_robot": stat(self.rests.mean(axis=1)),
-            "give_ups_per_trial": stat(self.give_ups.sum(axis=1)),
-            "drops_per_trial": stat(self.drops.sum(axis=1)),
-            "contact_decisions_per_trial": stat(self.contact_decisions.sum(axis=1)),
-            "fraction_outside": stat(self.fraction_outside.mean(axis=1)),
-            "fraction_outside_robot_sd": stat(self.fraction_outside.std(axis=1)),
-            "fraction_contact": stat(self.fraction_contact.mean(axis=1)),
-            "fraction_contact_robot_sd": stat(self.fraction_contact.std(axis=1)),
-            "gini_trips": stat(self.gini_trips),
+            **{m.key: stat(m.values(self)) for m in MEASURES},
             "hour_edges_s": self.hour_edges.tolist(),
             "gini_trips_per_hour": per_hour,
-            "jam_count_per_trial": [_num(v) for v in self.jam_count.mean(axis=0)],
-            "jam_time_per_trial_s": [_num(v) for v in self.jam_time.mean(axis=0)],
+            "jam_count_per_trial": [finite_or_none(v) for v in self.jam_count.mean(axis=0)],
+            "jam_time_per_trial_s": [finite_or_none(v) for v in self.jam_time.mean(axis=0)],
             "record_times_s": self.times.tolist(),
-            "mass_mean_g": [_num(v) for v in self.mass.mean(axis=0)],
-            "length_mean_bl": [_num(v) for v in self.length.mean(axis=0)],
+            "mass_mean_g": [finite_or_none(v) for v in self.mass.mean(axis=0)],
+            "length_mean_bl": [finite_or_none(v) for v in self.length.mean(axis=0)],
         }
 
     def trial_records(self) -> list[dict[str, Any]]:
@@ -215,10 +204,47 @@ class EvalResult:
         return records
 
 
-def _num(v: float) -> float | None:
-    """A float for JSON: NaN and infinities become None."""
-    v = float(v)
-    return v if math.isfinite(v) else None
+@dataclass(frozen=True)
+class Measure:
+    """One measure of an evaluation: a value per trial, summarised as mean and 95% CI over trials."""
+
+    key: str
+    """Its key in :meth:`EvalResult.summary` and the benchmark's records (``<key>_mean``, ``<key>_ci95``)."""
+    label: str
+    """What it is, with its unit, for tables."""
+    decimals: int
+    """Decimals it is written with."""
+    values: Callable[[EvalResult], np.ndarray]
+    """(K,) float64, its value in each trial."""
+
+
+MEASURES: tuple[Measure, ...] = (
+    Measure("mass_g", "mass excavated, g", 1, lambda r: r.mass_g),
+    Measure("tunnel_length_bl", "final tunnel length, BL", 2, lambda r: r.tunnel_length_bl),
+    Measure("trips_per_robot", "trips per robot", 1, lambda r: r.trips.mean(axis=1)),
+    Measure("successful_trips_per_robot", "successful trips per robot", 1,
+            lambda r: r.successful_trips.mean(axis=1)),
+    Measure("unsuccessful_trips_per_robot", "unsuccessful trips per robot", 1,
+            lambda r: r.unsuccessful_trips.mean(axis=1)),
+    Measure("rests_per_robot", "rests per robot", 1, lambda r: r.rests.mean(axis=1)),
+    Measure("give_ups_per_trial", "give-ups per trial", 1, lambda r: r.give_ups.sum(axis=1)),
+    Measure("drops_per_trial", "loads dropped per trial", 1, lambda r: r.drops.sum(axis=1)),
+    Measure("contact_decisions_per_trial", "contact decisions per trial", 1,
+            lambda r: r.contact_decisions.sum(axis=1)),
+    Measure("fraction_outside", "fraction of time outside", 3, lambda r: r.fraction_outside.mean(axis=1)),
+    Measure("fraction_outside_robot_sd", "sd across robots of the fraction outside", 3,
+            lambda r: r.fraction_outside.std(axis=1)),
+    Measure("fraction_contact", "fraction of in-tunnel time in contact", 3,
+            lambda r: r.fraction_contact.mean(axis=1)),
+    Measure("fraction_contact_robot_sd", "sd across robots of the contact fraction", 3,
+            lambda r: r.fraction_contact.std(axis=1)),
+    Measure("gini_trips", "Gini of trips", 3, lambda r: r.gini_trips),
+)
+"""The measures of every evaluation, in the order of :meth:`EvalResult.summary`: the one table that
+``simulate``'s printout, the benchmark's records and the summaries read. Per-robot measures
+are averaged over the robots of a trial first (trials are the independent samples)."""
+MEASURE: dict[str, Measure] = {m.key: m for m in MEASURES}
+""":data:`MEASURES` by key."""
 
 
 # ---------------------------------------------------------------------------

@@ -19,6 +19,7 @@ import numpy as np
 
 from tunnel_marl.evaluation.evaluate import EvalResult
 from tunnel_marl.evaluation.metrics import mean_ci95
+from tunnel_marl.util.formatting import format_ci
 from tunnel_marl.util.outputs import jsonable
 
 
@@ -86,8 +87,7 @@ def ci(values: np.ndarray) -> tuple[float, float]:
 
 
 def fmt(values: np.ndarray, digits: int = 2) -> str:
-    m, h = ci(values)
-    return f"{m:.{digits}f} ± {h:.{digits}f}"
+    return format_ci(*ci(values), digits)
 
 
 def diff_ci(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:

@@ -53,8 +53,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
-           "jsonable", "check_out_dir", "read_manifest", "write_manifest", "replace_dir", "final_path",
-           "config_dict", "remove_stale_temp_files"]
+           "jsonable", "finite_or_none", "check_out_dir", "read_manifest", "write_manifest", "replace_dir",
+           "final_path", "config_dict", "remove_stale_temp_files"]
 
 MANIFEST_NAME = ".tunnel-marl-manifest.json"
 """The manifest of a result (or staging) directory: who wrote it and which entries it owns."""
@@ -93,6 +93,12 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
         fh.write(text)
 
 
+def finite_or_none(value: Any) -> float | None:
+    """``value`` as a float for JSON: NaN and infinities (an undefined measure) become None."""
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
 def jsonable(x: Any) -> Any:
     """``x`` with numpy arrays and scalars, tuples and non-finite floats (-> None) made JSON-ready."""
     if isinstance(x, dict):
@@ -102,7 +108,7 @@ def jsonable(x: Any) -> Any:
     if isinstance(x, np.ndarray):
         return jsonable(x.tolist())
     if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
+        return finite_or_none(x)
     if isinstance(x, np.integer):
         return int(x)
     if isinstance(x, np.bool_):
