@@ -9,15 +9,13 @@ CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags:
 The paper's Fig. 7 shows, for one trial of each protocol, where the robots are along the
 tunnel (x, BL) against time (y, minutes), with the face drawn as a white line: "Robots
 start from the Home area (right side) and transit to the Digging area (left side)".
-Here the core (:mod:`tunnel_marl.model.core`) is stepped tick by tick with each controller
-(:func:`tunnel_marl.policies.make_policy`) on ``trials`` growing tunnels, and the centre
-position ``state.x`` of every robot in the tunnel (modes GOING_IN ... GOING_OUT) is
-counted once per tick in a cell of ``cell_bl`` BL and a time bin of ``bin_minutes``:
-``occupancy[t, c]`` is robot-ticks, summed over the trials, so it sums to the robot-ticks
-spent in the tunnel. The x axis runs from the face side (left) to the entrance and home
-(right, x = 0). Randomness follows :func:`tunnel_marl.evaluation.evaluate.evaluate` with all trials
-in one chunk (``SeedSequence(seed)`` spawns one child, which spawns the core's generator
-and the policy's seed), so trial k here is trial k of ``evaluate(protocol, params,
+Here each controller (:func:`tunnel_marl.policies.make_policy`) runs ``trials`` growing
+tunnels through :func:`tunnel_marl.evaluation.evaluate.evaluate`, whose per-tick recorder
+keeps the centre position ``state.x`` of every robot in the tunnel (modes GOING_IN ...
+GOING_OUT) after every tick; each is counted in a cell of ``cell_bl`` BL and a time bin
+of ``bin_minutes``: ``occupancy[t, c]`` is robot-ticks, summed over the trials, so it sums
+to the robot-ticks spent in the tunnel. The x axis runs from the face side (left) to the
+entrance and home (right, x = 0). Trial k here is trial k of ``evaluate(protocol, params,
 trials, seed)``; every protocol uses the same seed.
 
 Writes into ``--out``: ``fig7.png`` and ``fig7.json`` (config, seed, parameters, the
@@ -35,10 +33,11 @@ from typing import Any
 
 import numpy as np
 
+from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.experiments import common
 from tunnel_marl.model import core
 from tunnel_marl.model.params import TunnelParams
-from tunnel_marl.model.spaces import TUNNEL_MODES, Action, Decision
+from tunnel_marl.model.spaces import TUNNEL_MODES
 from tunnel_marl.policies import make_policy
 from tunnel_marl.util.units import SECONDS_PER_MINUTE
 
@@ -80,34 +79,26 @@ class Config:
 
 
 def simulate(params: TunnelParams, protocol: str, trials: int, seed: int) -> dict[str, np.ndarray]:
-    """Run ``trials`` tunnels of one protocol; positions and face per tick.
+    """Run ``trials`` tunnels of one protocol through :func:`evaluate`; positions and face per tick.
 
     Returns ``x`` (T, K, N) float64 robot centres after each tick, NaN when the robot is
     not in the tunnel; ``length`` (T, K) true face position after each tick, BL;
     ``t`` (T,) s, time at the start of each tick; ``robot_ticks_in_tunnel`` (K,) the
     core's own in-tunnel time accounting over dt (robot-ticks); ``mass_g`` (K,).
     """
-    policy = make_policy(protocol)
-    K, N = int(trials), params.n_robots
-    index = np.arange(K)   # evaluate's scheme: trial k runs the streams of (seed, k)
-    pstate = policy.initial_state(K, N, seed=int(seed), trials=index)
-    state = core.init_state(params, K, int(seed), index)
-    go = np.full((K, N), Action.GO, np.int64)
-    T = params.max_ticks
+    K, N, T = int(trials), params.n_robots, params.max_ticks
     x = np.empty((T, K, N))
     length = np.empty((T, K))
-    for k in range(T):
-        actions = go
-        if (state.decision != Decision.NONE).any():
-            obs, mask = core.observe(params, state)
-            actions, pstate = policy.act(obs, mask, pstate)
-        core.tick(params, state, actions)
-        inside = np.isin(state.mode, _TUNNEL_MODES)
-        x[k] = np.where(inside, state.x, np.nan)
-        length[k] = state.length
+
+    def record(state: core.TunnelState, rows: np.ndarray) -> None:
+        tick = state.tick - 1                 # the tick just completed, per row
+        x[tick, rows] = np.where(np.isin(state.mode, _TUNNEL_MODES), state.x, np.nan)
+        length[tick, rows] = state.length
+
+    result = evaluate(protocol, params, K, int(seed), recorder=record)
     return {"x": x, "length": length, "t": params.dt * np.arange(T),
-            "robot_ticks_in_tunnel": np.rint(state.time_in_tunnel.sum(axis=1) / params.dt),
-            "mass_g": state.mass.copy()}
+            "robot_ticks_in_tunnel": np.rint(result.time_in_tunnel.sum(axis=1) / params.dt),
+            "mass_g": result.mass_g.copy()}
 
 
 def occupancy(x: np.ndarray, t: np.ndarray, time_edges: np.ndarray, x_edges: np.ndarray) -> np.ndarray:

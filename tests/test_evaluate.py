@@ -214,3 +214,29 @@ def test_compiled_controllers_equal_their_python_act(name):
         np.testing.assert_array_equal(fast.decisions[k], slow.decisions[k], err_msg=k)
         assert fast.decisions[k].dtype == slow.decisions[k].dtype
     assert fast.decisions["kind"].size > 50 and fast.trips.sum() > 0
+
+
+@pytest.mark.parametrize("protocol", ["adaptive", "reversal"])
+def test_recorder_sees_every_tick_and_changes_no_result(protocol):
+    """``recorder`` is called after every tick of every chunk; the results are the same bit for bit."""
+    import dataclasses
+
+    params = make_params(trial_duration=600.0)
+    calls: list[tuple[int, tuple[int, ...]]] = []
+
+    def record(state, trials):
+        assert np.all(state.tick == state.tick[0])
+        calls.append((int(state.tick[0]), tuple(int(k) for k in trials)))
+
+    plain = evaluate(protocol, params, 3, seed=2, batch_size=2)
+    recorded = evaluate(protocol, params, 3, seed=2, batch_size=2, recorder=record)
+    ticks = params.max_ticks
+    assert calls == [(t, (0, 1)) for t in range(1, ticks + 1)] + [(t, (2,)) for t in range(1, ticks + 1)]
+    for f in dataclasses.fields(plain):
+        a, b = getattr(plain, f.name), getattr(recorded, f.name)
+        if isinstance(a, np.ndarray):
+            assert np.array_equal(a, b), f.name
+        elif isinstance(a, dict):
+            assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), f.name
+        else:
+            assert a == b, f.name

@@ -39,6 +39,11 @@ H hours). Contract:
   counters: per trial and robot, contact entries = ``contact_decisions`` and contact
   YIELDs = ``give_ups``; entry YIELDs = ``rests`` plus 1 for a robot still resting at the
   end, entry GOs = ``trips`` plus 1 for a robot still waiting at the entrance.
+* Per-tick recorder (``recorder=``; off by default): ``recorder(state, trials)`` is called
+  after every tick with the core's state of the chunk (:class:`~tunnel_marl.model.core.TunnelState`,
+  read it, never change it) and the trial index of each of its rows ((B,) int64), so a
+  caller can keep what it needs of every tick (positions, say). It runs the Python loop
+  one tick at a time (scripted controllers too); the results are the same as without it.
 """
 
 from __future__ import annotations
@@ -74,6 +79,10 @@ ON_TRIP_MODES: tuple[Mode, ...] = (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, 
 DECISION_LOG_FIELDS: dict[str, type] = {"kind": np.int8, "action": np.int8, "length": np.float64,
                                         "time": np.float64, "trial": np.int64, "robot": np.int64}
 """Arrays of :attr:`EvalResult.decisions` (``evaluate(..., log_decisions=True)``) and their dtypes."""
+
+
+Recorder = Callable[[core.TunnelState, np.ndarray], None]
+"""``recorder(state, trials)`` of :func:`evaluate`, called after every tick."""
 
 
 def unsuccessful_trips(state: core.TunnelState) -> np.ndarray:
@@ -254,7 +263,7 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
              duration: float | None = None, record_every: float = 60.0,
              batch_size: int | None = None, progress: bool = False,
              log_decisions: bool = False, threads: int | None = None,
-             compiled: bool = True) -> EvalResult:
+             compiled: bool = True, recorder: Recorder | None = None) -> EvalResult:
     """Run ``policy`` on ``num_trials`` independent tunnels for ``duration`` s each.
 
     ``policy`` is a :class:`Policy` or a name for :func:`make_policy`. ``duration``
@@ -264,7 +273,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     :attr:`EvalResult.decisions` (see the module docstring); it changes no other result.
     ``threads`` (1 .. ``numba.config.NUMBA_NUM_THREADS``; default: numba's setting) is how
     many threads step the tunnels; it changes no result. ``compiled=False`` runs a scripted
-    controller through its Python ``act`` (same numbers, slower). Sizes and the memory the
+    controller through its Python ``act`` (same numbers, slower). ``recorder`` is called after
+    every tick (module docstring); it implies the Python loop. Sizes and the memory the
     run needs are checked first (:func:`tunnel_marl.model.limits.check_evaluation`).
     """
     if isinstance(policy, str):
@@ -303,7 +313,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
                 trials = np.arange(start, min(start + batch, K))
                 chunks.append(_run_chunk(policy, params, int(seed), trials, n_ticks, record_ticks,
                                          hour_ticks, log_decisions=bool(log_decisions),
-                                         compiled=bool(compiled)))
+                                         compiled=bool(compiled) and recorder is None,
+                                         recorder=recorder))
                 if bar is not None:
                     bar.update(trials.size)
     finally:
@@ -321,7 +332,7 @@ def _schedule(times: np.ndarray, duration: float, dt: float, n_ticks: int) -> np
 
 def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarray, n_ticks: int,
                record_ticks: np.ndarray, hour_ticks: np.ndarray, log_decisions: bool = False,
-               compiled: bool = True) -> dict[str, Any]:
+               compiled: bool = True, recorder: Recorder | None = None) -> dict[str, Any]:
     """Simulate the trials ``trials`` (B,) of ``seed``; returns the recorded arrays and the final state."""
     B, N = trials.size, params.n_robots
     state = core.init_state(params, B, seed, trials)
@@ -330,7 +341,9 @@ def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarr
     if compiled and scripted:
         out = _run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
     else:
-        out = _run_python(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
+        each_tick = None if recorder is None else (lambda s: recorder(s, trials))
+        out = _run_python(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions,
+                          each_tick)
     if out["decisions"] is not None:
         out["decisions"]["trial"] = trials[out["decisions"]["trial"]]
     out.update(state=state, times=_record_times(params, record_ticks), unsuccessful=unsuccessful_trips(state))
@@ -409,9 +422,11 @@ def _copy_scripted(q: ScriptedState) -> ScriptedState:
 
 def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: Any,
                 n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
-                log_decisions: bool) -> dict[str, Any]:
+                log_decisions: bool, each_tick: Callable[[core.TunnelState], None] | None = None
+                ) -> dict[str, Any]:
     """The Python loop: the policy acts at decisions, the core steps event-driven in between
-    (each tunnel stops at its decisions and at the record and hour ticks)."""
+    (each tunnel stops at its decisions and at the record and hour ticks), or one tick at a
+    time with ``each_tick`` called after each."""
     B, N = state.num_envs, state.n_robots
     T, H = record_ticks.size, hour_ticks.size
     has_traces = callable(getattr(policy, "traces", None))
@@ -453,7 +468,11 @@ def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, p
                 b, i = np.nonzero(pending)
                 log.append((state.decision[b, i], actions[b, i], state.length[b], state.t[b], b, i))
         until = np.minimum(record_ticks[np.minimum(rec, T - 1)], hour_ticks[np.minimum(hour, H - 1)])
+        if each_tick is not None:
+            until = state.tick
         core.step_until_decision(params, state, actions, active=live, until=np.maximum(until, state.tick + 1))
+        if each_tick is not None:
+            each_tick(state)
     decisions = None
     if log is not None:
         cols = [np.concatenate([entry[j] for entry in log]) if log else np.zeros(0) for j in range(6)]
