@@ -1,5 +1,5 @@
-"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench``, ``benchmark``
-and ``train``.
+"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench``, ``benchmark``,
+``render`` and ``train``.
 
 Contract
 --------
@@ -37,6 +37,9 @@ Contract
   and ``reproduce``'s outputs); a missing or unloadable
   ``--model`` returns 2 before any evaluation. ``--model`` files are read without unpickling
   anything unless ``--trust-model`` (which runs code stored in them).
+* ``render`` draws trial 0 of ``--seed`` of each ``--protocol`` (and ``--model``) into one
+  animated ``--out FILE.gif`` (or ``.mp4``) (:mod:`tunnel_marl.evaluation.video`); every input
+  (suffix, directory, ``--fps``, ``--every``, the window, the frames' memory) is checked first.
 * ``train`` runs a recipe of :mod:`tunnel_marl.training.recipes` (part of the installed
   package; ``baselines/<name>.py`` are CleanRL-style files over the same recipes); an
   unknown recipe or missing training dependencies (the ``train`` extra) return 2.
@@ -232,6 +235,36 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
     bm.set_defaults(func=cmd_benchmark)
+
+    ren = sub.add_parser(
+        "render", help="draw one trial of each controller into an animated GIF (or MP4)",
+        description="Run trial 0 of --seed for each --protocol (and --model) with the same random streams "
+        "and write their frames (the tunnel, the robots coloured by mode, contacts, the clock, the length "
+        "and a 1 BL scale), one panel per controller, to FILE.gif or FILE.mp4 (MP4 needs imageio-ffmpeg).")
+    ren.add_argument("--protocol", action="append", default=[], metavar="NAME",
+                     help=f"controller to draw, one panel each: {', '.join(POLICY_NAMES)} "
+                          "(repeatable; default adaptive unless --model is given)")
+    ren.add_argument("--model", action="append", default=[], metavar="PATH",
+                     help="a trained model zip to draw as a panel too (repeatable); read without "
+                          "unpickling anything unless --trust-model")
+    ren.add_argument("--trust-model", action="store_true",
+                     help="load the --model files with SB3's unpickling, which RUNS CODE stored in them")
+    ren.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the trial (default 0)")
+    ren.add_argument("--robots", type=int, default=None, metavar="N", help="number of robots (n_robots)")
+    _add_param_arg(ren)
+    ren.add_argument("--start", type=float, default=0.0, metavar="SECONDS",
+                     help="robot time at which the video starts, s (default 0)")
+    window = ren.add_mutually_exclusive_group()
+    window.add_argument("--seconds", type=float, default=None, metavar="S",
+                        help=f"robot time shown, s (default {RENDER_SECONDS:g})")
+    window.add_argument("--hours", type=float, default=None, metavar="H", help="robot time shown, h")
+    ren.add_argument("--every", type=int, default=RENDER_EVERY, metavar="TICKS",
+                     help=f"ticks of the model per frame (default {RENDER_EVERY})")
+    ren.add_argument("--fps", type=float, default=RENDER_FPS, metavar="F",
+                     help=f"frames per second of the video (default {RENDER_FPS:g})")
+    ren.add_argument("--out", required=True, metavar="FILE",
+                     help="FILE.gif or FILE.mp4 (its directory must exist)")
+    ren.set_defaults(func=cmd_render)
 
     train = sub.add_parser(
         "train", help="train a learned controller with one of the training recipes (needs the train extra)",
@@ -616,6 +649,42 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
                         command=[PROG, *argv], trust_models=args.trust_model)
     print(main_table(payload["records"]))
     print(f"wrote {out / MD_NAME}, {out / JSON_NAME} and the figures in {payload['wall_time_s']:.1f} s")
+    return 0
+
+
+# ---------------------------------------------------------------------------
+# render
+# ---------------------------------------------------------------------------
+RENDER_SECONDS, RENDER_EVERY, RENDER_FPS = 600.0, 5, 12.0
+"""Defaults of ``render``: 10 minutes of robot time, a frame every 5 ticks, 12 frames per second."""
+
+
+def cmd_render(args: argparse.Namespace, argv: list[str]) -> int:
+    from .evaluation.plotting import PROTOCOL_LABELS
+    from .evaluation.video import check_render, render_video
+
+    params = build_params(args.param, robots=args.robots)
+    check_seed(args.seed, "--seed")
+    protocols = args.protocol or ([] if args.model else ["adaptive"])
+    runs = [(PROTOCOL_LABELS.get(policy.name, policy.name), policy)
+            for policy in (build_policy(name, {}) for name in protocols)]
+    if args.hours is not None:
+        seconds = args.hours * SECONDS_PER_HOUR
+    else:
+        seconds = RENDER_SECONDS if args.seconds is None else args.seconds
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"--seconds/--hours must be > 0, got {seconds:g} s")
+    start = float(args.start)
+    out = check_render(args.out, params, start, start + seconds, args.fps, args.every,
+                       len(runs) + len(args.model))
+    if args.model:
+        from .evaluation.benchmark import model_label, resolve_policies
+
+        loaded = resolve_policies(args.model, shipped=False, trust_models=args.trust_model)
+        runs += [(f"learned:{model_label(Path(b.source))}", b.policy) for b in loaded if b.learned]
+    info = render_video(out, runs, params, args.seed, start, start + seconds, args.fps, args.every)
+    print(f"wrote {out}: {info['frames']} frames of {info['width']} x {info['height']} px at "
+          f"{args.fps:g} fps, {info['robot_seconds_per_frame']:g} s of robot time per frame")
     return 0
 
 

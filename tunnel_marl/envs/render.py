@@ -166,6 +166,17 @@ def _slots(img: np.ndarray, box: tuple[int, int, int, int], robots: list[int], n
                bool(state.carrying[row, i]), False)
 
 
+_MARGIN = 6
+_HOME_FRACTION = 0.18
+
+
+def pixels_per_bl(length: float, width: int) -> float:
+    """Pixels per body length of :func:`render_rgb` for a tunnel of ``length`` BL in an image of
+    ``width`` pixels (the scale that fits ``max(length, MIN_VIEW_BL)`` into the tunnel area)."""
+    t_x0, t_x1 = int(width * _HOME_FRACTION) + _MARGIN, width - _MARGIN
+    return (t_x1 - t_x0) / max(float(length), MIN_VIEW_BL)
+
+
 def render_rgb(params: TunnelParams, state: TunnelState, row: int = 0, *,
                width: int = 640, height: int = 160) -> np.ndarray:
     """Image of tunnel ``row``: ``(height, width, 3)`` uint8 (see the module docstring)."""
@@ -177,21 +188,21 @@ def render_rgb(params: TunnelParams, state: TunnelState, row: int = 0, *,
     img[:] = _BACKGROUND
 
     # Layout, in pixels.
-    margin = 6
-    home_x1 = int(width * 0.18)
+    margin = _MARGIN
+    home_x1 = int(width * _HOME_FRACTION)
     bar_h = max(height // 32, 3)
     bottom = height - bar_h - 2 * margin
     bay = (margin, int(bottom * 0.35), margin, home_x1)
     home = (int(bottom * 0.35) + margin, bottom + margin, margin, home_x1)
     tunnel_y = (home[0] + home[1]) / 2
     half = min((home[1] - home[0]) * 0.3, height * 0.15)
-    t_x0, t_x1 = home_x1 + margin, width - margin
+    t_x0 = home_x1 + margin
     length = float(state.length[row])
-    px_per_bl = (t_x1 - t_x0) / max(length, MIN_VIEW_BL)
+    px_per_bl = pixels_per_bl(length, width)
     face_x = t_x0 + length * px_per_bl
 
     # Soil around the tunnel, the tunnel itself, its walls and the face.
-    _fill(img, bay[0], home[1], t_x0, t_x1, _SOIL)
+    _fill(img, bay[0], home[1], t_x0, width - margin, _SOIL)
     _fill(img, tunnel_y - half, tunnel_y + half, home_x1, face_x, _TUNNEL)  # from the home area
     _fill(img, tunnel_y - half - 3, tunnel_y - half, t_x0, face_x, _WALL)
     _fill(img, tunnel_y + half, tunnel_y + half + 3, t_x0, face_x, _WALL)
