@@ -8,8 +8,7 @@ CleanRL-style single file: the recipe's ``Config``, ``main(cfg)``, and flags::
 
 Stable-Baselines3's PPO with ``"MlpPolicy"`` sees no masks. Every VecEnv step asks all
 B*N slots for an action, but only the robots with a decision pending act; on the other
-steps the environment ignores the action (with 3 robots that is about two thirds of the
-slot-steps: 34% had a decision pending in a 3-h trial of random legal actions). PPO
+steps the environment ignores the action (with 3 robots, most of the slot-steps). PPO
 still samples and trains on those ignored actions: their log-probabilities get gradient
 from advantages they did not cause, which only adds noise (and the entropy bonus keeps
 pushing them towards 50/50), so plain PPO learns slower than MaskablePPO from the same

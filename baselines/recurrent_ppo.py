@@ -23,7 +23,7 @@ sequences at slot boundaries and episode starts, each sequence starting from the
 state stored at collection. So ``n_steps`` bounds how far back gradients flow (truncated
 backpropagation through time), and ``batch_size / n_steps`` is about the number of
 whole slot sequences per minibatch. A tunnel's slots get an observation only at the
-tunnel's decision events (a 3-h trial is about 700 steps, a 10-minute one about 25).
+tunnel's decision events.
 Environment, reward scaling, outputs and resume: :func:`tunnel_marl.training.driver.train`.
 
 The recipe itself, its config with each default's reason, is

@@ -142,8 +142,8 @@ def test_cli_refuses_sizes_up_front_naming_the_flag(tmp_path: Path, capsys, argv
     assert not out.exists()
 
 
-def test_readme_states_the_bounds() -> None:
-    readme = (ROOT / "README.md").read_text()
+def test_usage_page_states_the_bounds() -> None:
+    readme = (ROOT / "docs" / "usage.md").read_text()
     section = readme[readme.index("### Bounds"):]
     section = section[:section.index("\n#", 1)]
     for name, (limit, _) in SIZE_LIMITS.items():

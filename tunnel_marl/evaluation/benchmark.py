@@ -40,8 +40,8 @@ Contract
   An interrupted run therefore leaves the previous outputs whole, and files the user put
   in ``out`` stay.
 * Speed: while evaluating, torch (when a learned policy loaded it) runs on one thread
-  (restored afterwards): the batches are small, and on a shared 2-core machine torch's
-  intra-op threads made each ``predict`` call about 20 times slower.
+  (restored afterwards): the batches are small, and torch's intra-op threads cost more than
+  they gain on them (docs/history.md).
 """
 
 from __future__ import annotations

@@ -116,10 +116,8 @@ class RecipeConfig:
     learning_rate: float = 3e-4
     """Adam step; the standard PPO value, the task is low-dimensional."""
     lr_schedule: str = "linear"
-    """``linear`` (from learning_rate down to 0 at the end of the timesteps budget) or ``constant``.
-    Measured (on the model's earlier calibration): at a constant 3e-4 a 2M-step MaskablePPO run
-    climbed to ~1850 g per trial by 0.3M steps and then, after 1.4M, drifted down to ~1600 g as
-    every robot began to rest; a decaying step keeps the late updates small."""
+    """``linear`` (from learning_rate down to 0 at the end of the timesteps budget) or ``constant``;
+    a decaying step keeps the late updates small (docs/history.md)."""
     gamma: float = 0.999
     """High discount: rewards are sparse (grams only at dumps, tens of decisions apart)."""
     gae_lambda: float = 0.95
@@ -150,13 +148,11 @@ class RecipeConfig:
     device: str = "cpu"
     """Torch device; networks this small are fastest on CPU."""
     torch_threads: int = 1
-    """Torch intra-op threads; tiny nets gain nothing from more (2 ran an LSTM 30x slower on busy 2 cores)."""
+    """Torch intra-op threads; tiny nets gain nothing from more (docs/history.md)."""
     select_trials: int = 48
     """After training, evaluate every checkpoint on this many trials (seed ``select_seed``, deterministic
-    actions) and copy the best to ``best.zip``; 0 skips. Measured (earlier calibration): a 1.5M- and a
-    2M-step MaskablePPO run both peaked near 1M steps (~1845 g on 48 such trials) and ended lower
-    (~1810-1820 g). On the current defaults a 0.6M-step plain-PPO run learned to rest: every
-    deterministic checkpoint digs under 50 g, which the selection shows."""
+    actions) and copy the best to ``best.zip``; 0 skips. Runs can peak before their end
+    (docs/history.md), so the last checkpoint is not always the best."""
     select_seed: int = 999
     """Seed of the selection trials: not a training seed (0-99) and not the benchmark's (1000)."""
 

@@ -32,16 +32,10 @@ class MaskablePPOConfig(RecipeConfig):
     the observation scaled to O(1) inside the network, a learning rate decaying linearly to
     0, and the best of the checkpoints on 48 held-out trials copied to ``best.zip``.
 
-    What was measured before fixing them, on the model's earlier calibration (48 trials of
-    3 h, seed 999, deterministic actions): scaling the observation gave 1855 ± 9 g against
-    1846 ± 7 g without it at 0.75M steps; at a constant learning rate a 2M-step run peaked
-    near 1M steps (1850 ± 9 g) and ended at 1822 ± 9 g; with the linear decay a 1.5M-step
-    run also peaked before 1M steps and ended lower, hence the selection.
     ``tunnel_marl/data/shipped_policy.zip`` is the ``best.zip`` of
-    ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0`` on the
-    current defaults (docs/training/maskable_ppo: its curve, config and selection; best
-    checkpoint at 0.7M steps, 2974 ± 18 g on the selection trials; later checkpoints fall
-    to 2702 ± 44 g at 1.5M).
+    ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0``
+    (docs/training/maskable_ppo: its curve, config and selection). The measurements behind
+    these choices are in docs/history.md.
     """
 
     out: str = "runs/maskable_ppo"
