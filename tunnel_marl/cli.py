@@ -1,5 +1,5 @@
-"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench``, ``benchmark``
-and ``train``.
+"""The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench``, ``benchmark``,
+``render`` and ``train``.
 
 Contract
 --------
@@ -37,6 +37,9 @@ Contract
   and ``reproduce``'s outputs); a missing or unloadable
   ``--model`` returns 2 before any evaluation. ``--model`` files are read without unpickling
   anything unless ``--trust-model`` (which runs code stored in them).
+* ``render`` draws trial 0 of ``--seed`` of each ``--protocol`` (and ``--model``) into one
+  animated ``--out FILE.gif`` (or ``.mp4``) (:mod:`tunnel_marl.evaluation.video`); every input
+  (suffix, directory, ``--fps``, ``--every``, the window, the frames' memory) is checked first.
 * ``train`` runs a recipe of :mod:`tunnel_marl.training.recipes` (part of the installed
   package; ``baselines/<name>.py`` are CleanRL-style files over the same recipes); an
   unknown recipe or missing training dependencies (the ``train`` extra) return 2.
@@ -60,8 +63,8 @@ from pathlib import Path
 from typing import Any
 
 from ._version import __version__
-from .evaluation.evaluate import EvalResult, evaluate
-from .model import params as params_module
+from .evaluation.benchmark import BenchmarkConfig
+from .evaluation.evaluate import MEASURE, EvalResult, evaluate
 from .model import spaces as spaces_module
 from .model.limits import (
     MAX_ROBOTS,
@@ -75,11 +78,17 @@ from .model.limits import (
     check_evaluation,
     check_seed,
 )
-from .model.params import PARAM_NAMES, ParamError, TunnelParams, make_params, parse_overrides
+from .model.overrides import option, params_from_overrides
+from .model.params import PARAM_NAMES, TunnelParams, parse_overrides
 from .model.spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
 from .policies import POLICY_NAMES, make_policy
+from .training.driver import RecipeConfig
 from .training.recipes import RECIPE_NAMES, get_recipe
+from .util.config_flags import Flag, add_config_flags, given_flags
+from .util.dataclass_docs import field_docs
+from .util.formatting import format_ci
 from .util.outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
+from .util.units import SECONDS_PER_HOUR
 
 PROG = "tunnel-marl"
 SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours": 3.0, "trials": 10,
@@ -87,7 +96,6 @@ SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours
 """Defaults of ``simulate`` (its own, independent of the model's parameter defaults)."""
 SUMMARY_NAME = "summary.json"
 TRIAL_CSV = "trial_{:03d}.csv"
-SECONDS_PER_HOUR = 3600.0
 
 ACTION_MEANINGS: dict[Decision, dict[Action, str]] = {
     Decision.ENTER: {Action.GO: "enter the tunnel (wait at the entrance until there is room)",
@@ -221,18 +229,42 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--trust-model", action="store_true",
                     help="load the --model files with SB3's unpickling, which RUNS CODE stored in them: "
                          "only for files you trust (needed for models with custom classes)")
-    bm.add_argument("--trials", type=int, default=None, metavar="K",
-                    help="trials per policy and setting (default 200; 8 with --quick)")
-    bm.add_argument("--seed", type=int, default=None, metavar="S",
-                    help="seed of every evaluation (default 1000: training runs use seeds 0-99, "
-                         "so benchmark seeds are held out)")
-    bm.add_argument("--robots", type=int, default=None, metavar="N",
-                    help="robots in the main setting and the fixed tunnel (default 3)")
+    add_config_flags(bm, BenchmarkConfig, BENCHMARK_FLAGS, only=BENCHMARK_FLAGS)
     bm.add_argument("--quick", action="store_true",
                     help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting")
     bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
     bm.set_defaults(func=cmd_benchmark)
+
+    ren = sub.add_parser(
+        "render", help="draw one trial of each controller into an animated GIF (or MP4)",
+        description="Run trial 0 of --seed for each --protocol (and --model) with the same random streams "
+        "and write their frames (the tunnel, the robots coloured by mode, contacts, the clock, the length "
+        "and a 1 BL scale), one panel per controller, to FILE.gif or FILE.mp4 (MP4 needs imageio-ffmpeg).")
+    ren.add_argument("--protocol", action="append", default=[], metavar="NAME",
+                     help=f"controller to draw, one panel each: {', '.join(POLICY_NAMES)} "
+                          "(repeatable; default adaptive unless --model is given)")
+    ren.add_argument("--model", action="append", default=[], metavar="PATH",
+                     help="a trained model zip to draw as a panel too (repeatable); read without "
+                          "unpickling anything unless --trust-model")
+    ren.add_argument("--trust-model", action="store_true",
+                     help="load the --model files with SB3's unpickling, which RUNS CODE stored in them")
+    ren.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the trial (default 0)")
+    ren.add_argument("--robots", type=int, default=None, metavar="N", help="number of robots (n_robots)")
+    _add_param_arg(ren)
+    ren.add_argument("--start", type=float, default=0.0, metavar="SECONDS",
+                     help="robot time at which the video starts, s (default 0)")
+    window = ren.add_mutually_exclusive_group()
+    window.add_argument("--seconds", type=float, default=None, metavar="S",
+                        help=f"robot time shown, s (default {RENDER_SECONDS:g})")
+    window.add_argument("--hours", type=float, default=None, metavar="H", help="robot time shown, h")
+    ren.add_argument("--every", type=int, default=RENDER_EVERY, metavar="TICKS",
+                     help=f"ticks of the model per frame (default {RENDER_EVERY})")
+    ren.add_argument("--fps", type=float, default=RENDER_FPS, metavar="F",
+                     help=f"frames per second of the video (default {RENDER_FPS:g})")
+    ren.add_argument("--out", required=True, metavar="FILE",
+                     help="FILE.gif or FILE.mp4 (its directory must exist)")
+    ren.set_defaults(func=cmd_render)
 
     train = sub.add_parser(
         "train", help="train a learned controller with one of the training recipes (needs the train extra)",
@@ -241,15 +273,31 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/curve.png and DIR/checkpoints/, and resumes from the latest checkpoint in DIR.")
     train.add_argument("--recipe", required=True, metavar="NAME",
                        help=f"training recipe: {', '.join(RECIPE_NAMES)}")
-    train.add_argument("--timesteps", type=int, required=True, metavar="N",
-                       help="total timesteps (slot-steps over all tunnels x robots)")
+    add_config_flags(train, RecipeConfig, TRAIN_FLAGS, only=(*TRAIN_FLAGS, "seed"))
     train.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
-    train.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the run (default 0)")
-    train.add_argument("--robots", type=int, default=None, metavar="N", help="robots per tunnel (n_robots)")
     train.add_argument("--quick", action="store_true", help="the recipe's tiny smoke configuration")
     train.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     train.set_defaults(func=cmd_train)
     return parser
+
+
+BENCHMARK_FLAGS: dict[str, Flag] = {
+    "trials": Flag(("--trials",), {"type": int, "metavar": "K"},
+                   help="trials per policy and setting (default 200; 8 with --quick)"),
+    "seed": Flag(("--seed",), {"type": int, "metavar": "S"},
+                 help="seed of every evaluation (default 1000: training runs use seeds 0-99, "
+                      "so benchmark seeds are held out)"),
+    "robots": Flag(("--robots",), {"type": int, "metavar": "N"},
+                   help="robots in the main setting and the fixed tunnel (default 3)"),
+}
+"""The flags of ``benchmark`` that set :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig` fields."""
+TRAIN_FLAGS: dict[str, Flag] = {
+    "timesteps": Flag(("--timesteps",), {"type": int, "required": True, "metavar": "N"},
+                      help="total timesteps (slot-steps over all tunnels x robots)"),
+    "n_robots": Flag(("--robots",), {"type": int, "metavar": "N"}, help="robots per tunnel (n_robots)"),
+}
+"""The flags of ``train`` that set :class:`~tunnel_marl.training.driver.RecipeConfig` fields
+(and ``--seed``)."""
 
 
 def _add_param_arg(p: argparse.ArgumentParser) -> None:
@@ -271,35 +319,19 @@ def build_params(param_items: list[str], robots: int | None = None, hours: float
     """TunnelParams from ``--param`` items and the dedicated flags (which must not contradict them).
 
     ``defaults`` are applied to fields that neither a flag nor ``--param`` sets. An error
-    about a field set by a dedicated flag names the flag (``--robots``, not ``n_robots``).
+    about a field set by a dedicated flag names the flag (``--robots``, not ``n_robots``)
+    (:func:`tunnel_marl.model.overrides.params_from_overrides`).
     """
-    overrides = parse_overrides(param_items)
-    flags: dict[str, tuple[str, Any, str]] = {}   # field -> (flag, field value, the value as typed)
+    set_by: dict[str, Any] = {}
     if robots is not None:
-        flags["n_robots"] = ("--robots", robots, str(robots))
+        set_by["n_robots"] = option("--robots", robots)
     if hours is not None:
         if not (math.isfinite(hours) and 0 < hours <= MAX_HOURS):
             raise ValueError(f"--hours must be in (0, {MAX_HOURS:g}] h, got {hours:g}")
-        flags["trial_duration"] = ("--hours", hours * SECONDS_PER_HOUR, f"{hours:g}")
+        set_by["trial_duration"] = option("--hours", hours * SECONDS_PER_HOUR, float(hours))
     if fixed_length is not None:
-        flags["fixed_length"] = ("--fixed-length", fixed_length, f"{fixed_length:g}")
-    for name, (flag, value, _) in flags.items():
-        if name in overrides and overrides[name] != value:
-            raise ValueError(f"{flag} and --param {name}={overrides[name]} disagree; give only one")
-        overrides[name] = value
-    for name, value in (defaults or {}).items():
-        overrides.setdefault(name, value)
-    try:
-        return make_params(**overrides)
-    except ParamError as exc:
-        named = [n for n in exc.names if n in flags]
-        if not named:
-            raise
-        flag, _, typed = flags[named[0]]
-        text = str(exc)
-        if exc.names == (named[0],):   # "n_robots must be ..." -> "--robots must be ..."
-            raise ValueError(flag + text[len(named[0]):]) from None
-        raise ValueError(f"{flag} {typed}: {text}") from None
+        set_by["fixed_length"] = option("--fixed-length", fixed_length, float(fixed_length))
+    return params_from_overrides(parse_overrides(param_items), set_by=set_by, defaults=defaults)
 
 
 def parse_policy_args(items: list[str]) -> dict[str, Any]:
@@ -406,16 +438,9 @@ def trial_csv(result: EvalResult, k: int) -> str:
 
 
 
-AGGREGATE_ROWS: tuple[tuple[str, str, str], ...] = (
-    ("mass_g", "mass excavated, g", "{:.1f}"),
-    ("tunnel_length_bl", "final tunnel length, BL", "{:.2f}"),
-    ("trips_per_robot", "trips per robot", "{:.1f}"),
-    ("gini_trips", "Gini of trips", "{:.3f}"),
-    ("fraction_outside", "fraction of time outside", "{:.3f}"),
-    ("fraction_contact", "fraction of in-tunnel time in contact", "{:.3f}"),
-    ("give_ups_per_trial", "give-ups per trial", "{:.1f}"),
-)
-"""(summary key, label, format) of the rows printed after a simulation."""
+SIMULATE_MEASURES: tuple[str, ...] = ("mass_g", "tunnel_length_bl", "trips_per_robot", "gini_trips",
+                                      "fraction_outside", "fraction_contact", "give_ups_per_trial")
+"""The measures (:data:`tunnel_marl.evaluation.evaluate.MEASURES`) printed after a simulation."""
 
 
 def format_aggregate(result: EvalResult) -> str:
@@ -424,13 +449,11 @@ def format_aggregate(result: EvalResult) -> str:
     hours = result.duration / SECONDS_PER_HOUR
     lines = [f"{result.policy_repr}: {result.num_trials} trial(s) x {hours:g} h, "
              f"{result.n_robots} robots, seed {result.seed} (mean ± 95% CI over trials)"]
-    width = max(len(label) for _, label, _ in AGGREGATE_ROWS)
-    for key, label, fmt in AGGREGATE_ROWS:
-        mean, half = s[key]["mean"], s[key]["ci95"]
-        text = "-" if mean is None else fmt.format(mean)
-        if half is not None:
-            text += " ± " + fmt.format(half)
-        lines.append(f"  {label.ljust(width)}  {text}")
+    rows = [MEASURE[key] for key in SIMULATE_MEASURES]
+    width = max(len(m.label) for m in rows)
+    for m in rows:
+        text = format_ci(s[m.key]["mean"], s[m.key]["ci95"], m.decimals)
+        lines.append(f"  {m.label.ljust(width)}  {text}")
     return "\n".join(lines)
 
 
@@ -454,23 +477,6 @@ def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
 # ---------------------------------------------------------------------------
 # info
 # ---------------------------------------------------------------------------
-def field_docstrings(cls_name: str = "TunnelParams") -> dict[str, str]:
-    """Field name -> docstring (the string literal after the field) of a dataclass in params.py."""
-    tree = ast.parse(inspect.getsource(params_module))
-    out: dict[str, str] = {}
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ClassDef) and node.name == cls_name:
-            body = node.body
-            for stmt, nxt in zip(body, [*body[1:], None], strict=True):
-                if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
-                    doc = ""
-                    if (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                            and isinstance(nxt.value.value, str)):
-                        doc = inspect.cleandoc(nxt.value.value)
-                    out[stmt.target.id] = doc
-    return out
-
-
 def member_comments(module: Any, cls_name: str) -> dict[str, str]:
     """Enum member -> trailing comment on its line in the module source (``HOME = 0  # at home``)."""
     source = inspect.getsource(module)
@@ -488,7 +494,7 @@ def member_comments(module: Any, cls_name: str) -> dict[str, str]:
 
 
 def format_info(params: TunnelParams) -> str:
-    docs = field_docstrings()
+    docs = field_docs(TunnelParams)
     lines = [f"{PROG} {__version__}", "",
              "Parameters (TunnelParams; change with --param NAME=VALUE): value, allowed range, meaning"]
     values = params.to_dict()
@@ -625,16 +631,15 @@ def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
 # benchmark
 # ---------------------------------------------------------------------------
 def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
-    from .evaluation.benchmark import JSON_NAME, MD_NAME, BenchmarkConfig, benchmark, main_table
+    from .evaluation.benchmark import JSON_NAME, MD_NAME, benchmark, main_table
 
-    given = {k: v for k, v in (("trials", args.trials), ("seed", args.seed), ("robots", args.robots))
-             if v is not None}
-    if args.seed is not None:
-        check_seed(args.seed, "--seed")
-    if args.robots is not None:
-        check_count("--robots", args.robots, MAX_ROBOTS)
-    if args.trials is not None:
-        check_count("--trials", args.trials, MAX_TRIALS)
+    given = given_flags(args, {}, BENCHMARK_FLAGS)
+    if "seed" in given:
+        check_seed(given["seed"], "--seed")
+    if "robots" in given:
+        check_count("--robots", given["robots"], MAX_ROBOTS)
+    if "trials" in given:
+        check_count("--trials", given["trials"], MAX_TRIALS)
     cfg = BenchmarkConfig.quick_config(**given) if args.quick else BenchmarkConfig(**given)
     check_evaluation(max(cfg.robots, *cfg.generalization_robots), cfg.trials, cfg.duration, cfg.record_every,
                      traces=True, labels=SIMULATE_LABELS)
@@ -648,21 +653,56 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 # ---------------------------------------------------------------------------
+# render
+# ---------------------------------------------------------------------------
+RENDER_SECONDS, RENDER_EVERY, RENDER_FPS = 600.0, 5, 12.0
+"""Defaults of ``render``: 10 minutes of robot time, a frame every 5 ticks, 12 frames per second."""
+
+
+def cmd_render(args: argparse.Namespace, argv: list[str]) -> int:
+    from .evaluation.plotting import PROTOCOL_LABELS
+    from .evaluation.video import check_render, render_video
+
+    params = build_params(args.param, robots=args.robots)
+    check_seed(args.seed, "--seed")
+    protocols = args.protocol or ([] if args.model else ["adaptive"])
+    runs = [(PROTOCOL_LABELS.get(policy.name, policy.name), policy)
+            for policy in (build_policy(name, {}) for name in protocols)]
+    if args.hours is not None:
+        seconds = args.hours * SECONDS_PER_HOUR
+    else:
+        seconds = RENDER_SECONDS if args.seconds is None else args.seconds
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"--seconds/--hours must be > 0, got {seconds:g} s")
+    start = float(args.start)
+    out = check_render(args.out, params, start, start + seconds, args.fps, args.every,
+                       len(runs) + len(args.model))
+    if args.model:
+        from .evaluation.benchmark import model_label, resolve_policies
+
+        loaded = resolve_policies(args.model, shipped=False, trust_models=args.trust_model)
+        runs += [(f"learned:{model_label(Path(b.source))}", b.policy) for b in loaded if b.learned]
+    info = render_video(out, runs, params, args.seed, start, start + seconds, args.fps, args.every)
+    print(f"wrote {out}: {info['frames']} frames of {info['width']} x {info['height']} px at "
+          f"{args.fps:g} fps, {info['robot_seconds_per_frame']:g} s of robot time per frame")
+    return 0
+
+
+# ---------------------------------------------------------------------------
 # train
 # ---------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
-    check_count("--timesteps", args.timesteps, MAX_TIMESTEPS)
-    check_seed(args.seed, "--seed")
-    if args.robots is not None:
-        check_count("--robots", args.robots, MAX_ROBOTS)
+    given = given_flags(args, {}, (*TRAIN_FLAGS, "seed"))
+    check_count("--timesteps", given["timesteps"], MAX_TIMESTEPS)
+    check_seed(given.get("seed", 0), "--seed")
+    if "n_robots" in given:
+        check_count("--robots", given["n_robots"], MAX_ROBOTS)
     check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
     recipe = get_recipe(args.recipe)
     from .policies.learned import algorithm_class
 
     algorithm_class(recipe.name, purpose="training")   # the packages this recipe needs are there
-    kw: dict[str, Any] = {"timesteps": args.timesteps, "out": args.out, "seed": args.seed}
-    if args.robots is not None:
-        kw["n_robots"] = args.robots
+    kw: dict[str, Any] = {**given, "out": args.out}
     if args.no_progress:
         kw["progress"] = False
     cfg = recipe.config.quick(**kw) if args.quick else recipe.config(**kw)

@@ -39,12 +39,18 @@ H hours). Contract:
   counters: per trial and robot, contact entries = ``contact_decisions`` and contact
   YIELDs = ``give_ups``; entry YIELDs = ``rests`` plus 1 for a robot still resting at the
   end, entry GOs = ``trips`` plus 1 for a robot still waiting at the entrance.
+* Per-tick recorder (``recorder=``; off by default): ``recorder(state, trials)`` is called
+  after every tick with the core's state of the chunk (:class:`~tunnel_marl.model.core.TunnelState`,
+  read it, never change it) and the trial index of each of its rows ((B,) int64), so a
+  caller can keep what it needs of every tick (positions, say). It runs the Python loop
+  one tick at a time (scripted controllers too); the results are the same as without it.
 """
 
 from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,16 +61,16 @@ from ..model.limits import MAX_TUNNELS, check_count, check_evaluation, check_see
 from ..model.params import TunnelParams
 from ..model.spaces import Action, Decision, Mode
 from ..policies import ControllerKind, Policy, ScriptedState, make_policy
+from ..util.outputs import finite_or_none
+from ..util.units import SECONDS_PER_HOUR
 from .metrics import gini, mean_ci95
 
 assert (int(ControllerKind.FIXED), int(ControllerKind.ADAPTIVE)) == (kernel.FIXED, kernel.ADAPTIVE)
 TRACE_NAMES: tuple[str, ...] = ("length_estimate", "p_reverse", "p_enter")
 """Traces of the compiled adaptive rule, in the order of :func:`tunnel_marl.model.kernel.run_trials`."""
 
-__all__ = ["evaluate", "EvalResult", "ON_TRIP_MODES", "unsuccessful_trips", "SECONDS_PER_HOUR",
-           "DECISION_LOG_FIELDS"]
-
-SECONDS_PER_HOUR = 3600.0
+__all__ = ["evaluate", "EvalResult", "Measure", "MEASURES", "MEASURE", "ON_TRIP_MODES", "unsuccessful_trips",
+           "SECONDS_PER_HOUR", "DECISION_LOG_FIELDS"]
 
 ON_TRIP_MODES: tuple[Mode, ...] = (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, Mode.GOING_OUT,
                                    Mode.DUMPING)
@@ -73,6 +79,10 @@ ON_TRIP_MODES: tuple[Mode, ...] = (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, 
 DECISION_LOG_FIELDS: dict[str, type] = {"kind": np.int8, "action": np.int8, "length": np.float64,
                                         "time": np.float64, "trial": np.int64, "robot": np.int64}
 """Arrays of :attr:`EvalResult.decisions` (``evaluate(..., log_decisions=True)``) and their dtypes."""
+
+
+Recorder = Callable[[core.TunnelState, np.ndarray], None]
+"""``recorder(state, trials)`` of :func:`evaluate`, called after every tick."""
 
 
 def unsuccessful_trips(state: core.TunnelState) -> np.ndarray:
@@ -146,7 +156,7 @@ class EvalResult:
         """
         def stat(values: np.ndarray) -> dict[str, float | None]:
             m, h = mean_ci95(values)
-            return {"mean": _num(m), "ci95": _num(h)}
+            return {"mean": finite_or_none(m), "ci95": finite_or_none(h)}
 
         per_hour = [stat(self.gini_trips_per_hour[:, h]) for h in range(self.gini_trips_per_hour.shape[1])]
         return {
@@ -158,27 +168,14 @@ class EvalResult:
             "duration_s": float(self.duration),
             "batch_size": int(self.batch_size),
             "params": self.params.to_dict(),
-            "mass_g": stat(self.mass_g),
-            "tunnel_length_bl": stat(self.tunnel_length_bl),
-            "trips_per_robot": stat(self.trips.mean(axis=1)),
-            "successful_trips_per_robot": stat(self.successful_trips.mean(axis=1)),
-            "unsuccessful_trips_per_robot": stat(self.unsuccessful_trips.mean(axis=1)),
-            "rests_per_robot": stat(self.rests.mean(axis=1)),
-            "give_ups_per_trial": stat(self.give_ups.sum(axis=1)),
-            "drops_per_trial": stat(self.drops.sum(axis=1)),
-            "contact_decisions_per_trial": stat(self.contact_decisions.sum(axis=1)),
-            "fraction_outside": stat(self.fraction_outside.mean(axis=1)),
-            "fraction_outside_robot_sd": stat(self.fraction_outside.std(axis=1)),
-            "fraction_contact": stat(self.fraction_contact.mean(axis=1)),
-            "fraction_contact_robot_sd": stat(self.fraction_contact.std(axis=1)),
-            "gini_trips": stat(self.gini_trips),
+            **{m.key: stat(m.values(self)) for m in MEASURES},
             "hour_edges_s": self.hour_edges.tolist(),
             "gini_trips_per_hour": per_hour,
-            "jam_count_per_trial": [_num(v) for v in self.jam_count.mean(axis=0)],
-            "jam_time_per_trial_s": [_num(v) for v in self.jam_time.mean(axis=0)],
+            "jam_count_per_trial": [finite_or_none(v) for v in self.jam_count.mean(axis=0)],
+            "jam_time_per_trial_s": [finite_or_none(v) for v in self.jam_time.mean(axis=0)],
             "record_times_s": self.times.tolist(),
-            "mass_mean_g": [_num(v) for v in self.mass.mean(axis=0)],
-            "length_mean_bl": [_num(v) for v in self.length.mean(axis=0)],
+            "mass_mean_g": [finite_or_none(v) for v in self.mass.mean(axis=0)],
+            "length_mean_bl": [finite_or_none(v) for v in self.length.mean(axis=0)],
         }
 
     def trial_records(self) -> list[dict[str, Any]]:
@@ -216,10 +213,47 @@ class EvalResult:
         return records
 
 
-def _num(v: float) -> float | None:
-    """A float for JSON: NaN and infinities become None."""
-    v = float(v)
-    return v if math.isfinite(v) else None
+@dataclass(frozen=True)
+class Measure:
+    """One measure of an evaluation: a value per trial, summarised as mean and 95% CI over trials."""
+
+    key: str
+    """Its key in :meth:`EvalResult.summary` and the benchmark's records (``<key>_mean``, ``<key>_ci95``)."""
+    label: str
+    """What it is, with its unit, for tables."""
+    decimals: int
+    """Decimals it is written with."""
+    values: Callable[[EvalResult], np.ndarray]
+    """(K,) float64, its value in each trial."""
+
+
+MEASURES: tuple[Measure, ...] = (
+    Measure("mass_g", "mass excavated, g", 1, lambda r: r.mass_g),
+    Measure("tunnel_length_bl", "final tunnel length, BL", 2, lambda r: r.tunnel_length_bl),
+    Measure("trips_per_robot", "trips per robot", 1, lambda r: r.trips.mean(axis=1)),
+    Measure("successful_trips_per_robot", "successful trips per robot", 1,
+            lambda r: r.successful_trips.mean(axis=1)),
+    Measure("unsuccessful_trips_per_robot", "unsuccessful trips per robot", 1,
+            lambda r: r.unsuccessful_trips.mean(axis=1)),
+    Measure("rests_per_robot", "rests per robot", 1, lambda r: r.rests.mean(axis=1)),
+    Measure("give_ups_per_trial", "give-ups per trial", 1, lambda r: r.give_ups.sum(axis=1)),
+    Measure("drops_per_trial", "loads dropped per trial", 1, lambda r: r.drops.sum(axis=1)),
+    Measure("contact_decisions_per_trial", "contact decisions per trial", 1,
+            lambda r: r.contact_decisions.sum(axis=1)),
+    Measure("fraction_outside", "fraction of time outside", 3, lambda r: r.fraction_outside.mean(axis=1)),
+    Measure("fraction_outside_robot_sd", "sd across robots of the fraction outside", 3,
+            lambda r: r.fraction_outside.std(axis=1)),
+    Measure("fraction_contact", "fraction of in-tunnel time in contact", 3,
+            lambda r: r.fraction_contact.mean(axis=1)),
+    Measure("fraction_contact_robot_sd", "sd across robots of the contact fraction", 3,
+            lambda r: r.fraction_contact.std(axis=1)),
+    Measure("gini_trips", "Gini of trips", 3, lambda r: r.gini_trips),
+)
+"""The measures of every evaluation, in the order of :meth:`EvalResult.summary`: the one table that
+``simulate``'s printout, the benchmark's records and the summaries read. Per-robot measures
+are averaged over the robots of a trial first (trials are the independent samples)."""
+MEASURE: dict[str, Measure] = {m.key: m for m in MEASURES}
+""":data:`MEASURES` by key."""
 
 
 # ---------------------------------------------------------------------------
@@ -229,7 +263,7 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
              duration: float | None = None, record_every: float = 60.0,
              batch_size: int | None = None, progress: bool = False,
              log_decisions: bool = False, threads: int | None = None,
-             compiled: bool = True) -> EvalResult:
+             compiled: bool = True, recorder: Recorder | None = None) -> EvalResult:
     """Run ``policy`` on ``num_trials`` independent tunnels for ``duration`` s each.
 
     ``policy`` is a :class:`Policy` or a name for :func:`make_policy`. ``duration``
@@ -239,7 +273,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     :attr:`EvalResult.decisions` (see the module docstring); it changes no other result.
     ``threads`` (1 .. ``numba.config.NUMBA_NUM_THREADS``; default: numba's setting) is how
     many threads step the tunnels; it changes no result. ``compiled=False`` runs a scripted
-    controller through its Python ``act`` (same numbers, slower). Sizes and the memory the
+    controller through its Python ``act`` (same numbers, slower). ``recorder`` is called after
+    every tick (module docstring); it implies the Python loop. Sizes and the memory the
     run needs are checked first (:func:`tunnel_marl.model.limits.check_evaluation`).
     """
     if isinstance(policy, str):
@@ -278,7 +313,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
                 trials = np.arange(start, min(start + batch, K))
                 chunks.append(_run_chunk(policy, params, int(seed), trials, n_ticks, record_ticks,
                                          hour_ticks, log_decisions=bool(log_decisions),
-                                         compiled=bool(compiled)))
+                                         compiled=bool(compiled) and recorder is None,
+                                         recorder=recorder))
                 if bar is not None:
                     bar.update(trials.size)
     finally:
@@ -296,7 +332,7 @@ def _schedule(times: np.ndarray, duration: float, dt: float, n_ticks: int) -> np
 
 def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarray, n_ticks: int,
                record_ticks: np.ndarray, hour_ticks: np.ndarray, log_decisions: bool = False,
-               compiled: bool = True) -> dict[str, Any]:
+               compiled: bool = True, recorder: Recorder | None = None) -> dict[str, Any]:
     """Simulate the trials ``trials`` (B,) of ``seed``; returns the recorded arrays and the final state."""
     B, N = trials.size, params.n_robots
     state = core.init_state(params, B, seed, trials)
@@ -305,7 +341,9 @@ def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarr
     if compiled and scripted:
         out = _run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
     else:
-        out = _run_python(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
+        each_tick = None if recorder is None else (lambda s: recorder(s, trials))
+        out = _run_python(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions,
+                          each_tick)
     if out["decisions"] is not None:
         out["decisions"]["trial"] = trials[out["decisions"]["trial"]]
     out.update(state=state, times=_record_times(params, record_ticks), unsuccessful=unsuccessful_trips(state))
@@ -384,9 +422,11 @@ def _copy_scripted(q: ScriptedState) -> ScriptedState:
 
 def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: Any,
                 n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
-                log_decisions: bool) -> dict[str, Any]:
+                log_decisions: bool, each_tick: Callable[[core.TunnelState], None] | None = None
+                ) -> dict[str, Any]:
     """The Python loop: the policy acts at decisions, the core steps event-driven in between
-    (each tunnel stops at its decisions and at the record and hour ticks)."""
+    (each tunnel stops at its decisions and at the record and hour ticks), or one tick at a
+    time with ``each_tick`` called after each."""
     B, N = state.num_envs, state.n_robots
     T, H = record_ticks.size, hour_ticks.size
     has_traces = callable(getattr(policy, "traces", None))
@@ -428,7 +468,11 @@ def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, p
                 b, i = np.nonzero(pending)
                 log.append((state.decision[b, i], actions[b, i], state.length[b], state.t[b], b, i))
         until = np.minimum(record_ticks[np.minimum(rec, T - 1)], hour_ticks[np.minimum(hour, H - 1)])
+        if each_tick is not None:
+            until = state.tick
         core.step_until_decision(params, state, actions, active=live, until=np.maximum(until, state.tick + 1))
+        if each_tick is not None:
+            each_tick(state)
     decisions = None
     if log is not None:
         cols = [np.concatenate([entry[j] for entry in log]) if log else np.zeros(0) for j in range(6)]
