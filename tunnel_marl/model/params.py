@@ -46,45 +46,45 @@ class TunnelParams:
     face_capacity: int = 1
     """How many robots can dig at the face at once."""
 
-    speed_in: float = 0.175
+    speed_in: float = 0.23
     """Travel speed into the tunnel, BL/s."""
-    speed_out: float = 0.175
+    speed_out: float = 0.23
     """Travel speed out of the tunnel, BL/s."""
-    follow_gap: float = 0.2
+    follow_gap: float = 0.47
     """Distance a robot keeps behind a robot moving the same way, BL (it touches only a stopped one)."""
 
-    dig_time: float = 12.0
+    dig_time: float = 14.7
     """Mean duration of one grab attempt at the face, s (uniform on [0.5, 1.5] x mean)."""
-    grab_success: float = 0.52
+    grab_success: float = 0.72
     """Probability that a grab attempt gets pellets; a failed grab is retried."""
-    load_mean: float = 28.0
+    load_mean: float = 26.2
     """Mean mass of pellets carried out per successful trip, g."""
     load_spread: float = 0.5
     """Relative half-width of the uniform load distribution (load in mean x [1 -/+ spread])."""
 
-    exit_face_time: float = 3.0
+    exit_face_time: float = 27.0
     """Mean duration of the turning maneuver that leaves the face, s."""
-    dump_time: float = 12.6
+    dump_time: float = 6.1
     """Mean duration of dumping the pellets in the bin at home, s."""
-    exit_home_time: float = 5.0
+    exit_home_time: float = 5.2
     """Mean duration of the maneuver that leaves the deposit area, s."""
-    turn_time: float = 2.9
+    turn_time: float = 3.6
     """Mean duration of the turn-around when a robot gives up in the tunnel, s."""
     rest_time: float = 60.0
     """T_r: time spent in the resting bay after deciding to rest, s (paper Alg. 1)."""
 
-    contact_time: float = 2.0
+    contact_time: float = 3.0
     """Mean duration of one head-on maneuver attempt between two robots alone, s (each tick the
     attempt ends with probability 1 - exp(-dt / mean), the mean of the cluster's current size)."""
-    pass_success: float = 0.73
+    pass_success: float = 0.57
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
-    jam_exponent: float = 2.0
+    jam_exponent: float = 1.65
     """Jam cost: an attempt in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
-    drop_prob: float = 0.46
+    drop_prob: float = 0.2
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt."""
     one_decision_per_contact: bool = False
     """Ask the robot going in once per contact, not again after failed attempts or while blocked."""
-    speed_spread: float = 0.3
+    speed_spread: float = 0.17
     """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 
     wall_rate_move: float = 0.01
