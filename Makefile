@@ -20,10 +20,10 @@ demo: $(STAMP)
 	$(VENV)/bin/tunnel-marl benchmark --quick --out runs/demo/benchmark
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -n 2 -m slow
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m slow
 
 bench: $(STAMP)
 	$(VENV)/bin/tunnel-marl bench

@@ -12,3 +12,28 @@ def compiled_kernels() -> None:
     from tunnel_marl.bench import first_use
 
     first_use()
+
+
+@pytest.fixture(scope="session")
+def local_ray(request):
+    """A local Ray of 2 CPUs for this test process (the Ray tests share one xdist group, so one
+    process starts it), shut down at the end of the session. The requesting test's module is
+    pickled by value, so the workers can rebuild the helper classes it defines."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(autouse=True)
+def _ray_pickles_test_modules_by_value(request):
+    """Ray workers cannot import test modules: send the classes they define by value."""
+    import sys
+
+    if "local_ray" in request.fixturenames:
+        from ray import cloudpickle
+
+        cloudpickle.register_pickle_by_value(sys.modules[request.module.__name__])
+    yield

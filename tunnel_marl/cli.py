@@ -108,7 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:   # --help (0) or an argparse error (2, message already printed)
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
-        return int(args.func(args, argv) or 0)
+        if getattr(args, "ray", None) is None:
+            return int(args.func(args, argv) or 0)
+        from .ray_backend import use
+
+        with use(args.ray or None):   # every evaluation of the command runs on Ray
+            return int(args.func(args, argv) or 0)
     except ValueError as exc:
         _error(str(exc))
         return 2
@@ -160,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="controller argument, e.g. p_reverse=0.3 or eta=0.3; VALUE is read as "
                           "JSON (numbers, lists, true/false/null), else as a string (repeatable)")
     sim.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    add_ray_arg(sim)
     sim.set_defaults(func=cmd_simulate)
 
     rep = sub.add_parser(
@@ -172,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="smoke run: each script's Config.quick() (seconds per script)")
     rep.add_argument("--seed", type=int, default=0, metavar="S", help="seed of every script (default 0)")
     rep.add_argument("--no-progress", action="store_true", help="do not show the progress bars")
+    add_ray_arg(rep)
     rep.set_defaults(func=cmd_reproduce)
 
     info = sub.add_parser(
@@ -230,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting")
     bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
+    add_ray_arg(bm)
     bm.set_defaults(func=cmd_benchmark)
 
     train = sub.add_parser(
@@ -248,6 +256,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     train.set_defaults(func=cmd_train)
     return parser
+
+
+def add_ray_arg(p: argparse.ArgumentParser) -> None:
+    """``--ray [ADDRESS]``: run the command's evaluations as Ray tasks (:mod:`tunnel_marl.ray_backend`)."""
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the trials as Ray tasks: on a local Ray, or on the cluster whose head is at "
+                        "ADDRESS (HOST:PORT, ray://HOST:PORT or auto); same results (needs the ray extra)")
 
 
 def _add_param_arg(p: argparse.ArgumentParser) -> None:

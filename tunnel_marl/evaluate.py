@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from . import core, kernel
+from . import core, kernel, ray_backend
 from .limits import MAX_TUNNELS, check_count, check_evaluation, check_seed
 from .metrics import gini, mean_ci95
 from .params import TunnelParams
@@ -229,7 +229,7 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
              duration: float | None = None, record_every: float = 60.0,
              batch_size: int | None = None, progress: bool = False,
              log_decisions: bool = False, threads: int | None = None,
-             compiled: bool = True) -> EvalResult:
+             compiled: bool = True, backend: str | None = None) -> EvalResult:
     """Run ``policy`` on ``num_trials`` independent tunnels for ``duration`` s each.
 
     ``policy`` is a :class:`Policy` or a name for :func:`make_policy`. ``duration``
@@ -241,6 +241,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     many threads step the tunnels; it changes no result. ``compiled=False`` runs a scripted
     controller through its Python ``act`` (same numbers, slower). Sizes and the memory the
     run needs are checked first (:func:`tunnel_marl.limits.check_evaluation`).
+    ``backend="ray"`` runs the chunks of trials as Ray tasks (:mod:`tunnel_marl.ray_backend`;
+    ``None``: "ray" inside a ``ray_backend.use()`` block, else "local"); same results.
     """
     if isinstance(policy, str):
         policy = make_policy(policy)
@@ -257,8 +259,10 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         raise ValueError(f"record_every must be > 0 s, got {record_every:g}")
     K = check_evaluation(params.n_robots, num_trials, duration, record_every,
                          traces=callable(getattr(policy, "traces", None)))
-    batch = K if batch_size is None else check_count("batch_size", batch_size, MAX_TUNNELS)
-    batch = min(batch, K)
+    if batch_size is not None:
+        batch_size = check_count("batch_size", batch_size, MAX_TUNNELS)
+    on_ray = ray_backend.active_backend(backend) == "ray"
+    batch = ray_backend.chunk_size(K, batch_size) if on_ray else min(batch_size or K, K)
 
     n_ticks = int(math.ceil(duration / params.dt - 1e-9))
     record_ticks = _schedule(np.arange(0.0, duration, record_every), duration, params.dt, n_ticks)
@@ -271,14 +275,18 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         from tqdm.auto import tqdm
 
         bar = tqdm(total=K, desc=f"evaluate {getattr(policy, 'name', 'policy')}", unit="trial")
+    args = {"n_ticks": n_ticks, "record_ticks": record_ticks, "hour_ticks": hour_ticks,
+            "log_decisions": bool(log_decisions), "compiled": bool(compiled)}
+    trial_chunks = [np.arange(start, min(start + batch, K)) for start in starts]
     try:
         with core.threads(threads):
+            if on_ray:
+                runs = ray_backend.run_chunks(policy, params, int(seed), trial_chunks, threads, args)
+            else:
+                runs = (_run_chunk(policy, params, int(seed), trials, **args) for trials in trial_chunks)
             chunks = []
-            for start in starts:
-                trials = np.arange(start, min(start + batch, K))
-                chunks.append(_run_chunk(policy, params, int(seed), trials, n_ticks, record_ticks,
-                                         hour_ticks, log_decisions=bool(log_decisions),
-                                         compiled=bool(compiled)))
+            for trials, chunk in zip(trial_chunks, runs, strict=True):
+                chunks.append(chunk)
                 if bar is not None:
                     bar.update(trials.size)
     finally:

@@ -1,0 +1,179 @@
+"""The Ray backend of evaluate (tunnel_marl.ray_backend) on a local Ray of 2 CPUs.
+
+Every test that needs Ray is in the xdist group "ray" (``make test`` runs pytest with
+``--dist loadgroup``), so one pytest worker runs them all against one local Ray, started
+once by the ``local_ray`` fixture of conftest.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tunnel_marl import ray_backend
+from tunnel_marl.cli import main
+from tunnel_marl.evaluate import EvalResult, evaluate
+from tunnel_marl.params import make_params
+from tunnel_marl.policies import Adaptive, make_policy
+
+PARAMS = make_params(trial_duration=1800.0)
+ray_group = pytest.mark.xdist_group("ray")
+
+
+def assert_same_result(a: EvalResult, b: EvalResult) -> None:
+    """Every per-trial array of two results equal (the batch size aside)."""
+    for f in dataclasses.fields(EvalResult):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "batch_size":
+            continue
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y, err_msg=f.name)
+        elif isinstance(x, dict):
+            assert x.keys() == y.keys(), f.name
+            for k in x:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=f"{f.name}[{k}]")
+        else:
+            assert x == y, f.name
+
+
+class DiesOnce(Adaptive):
+    """The Adaptive rule, whose first task kills its own worker process (a lost node, in small)."""
+
+    def __init__(self, marker: str) -> None:
+        super().__init__()
+        self.marker = marker
+
+    def initial_state(self, num_envs, n_robots, seed=None, trials=None):
+        if not os.path.exists(self.marker):
+            Path(self.marker).write_text(str(os.getpid()))
+            os._exit(1)
+        return super().initial_state(num_envs, n_robots, seed, trials)
+
+
+class FailsAlways(Adaptive):
+    """Raises in the simulation itself: an error the backend must not retry."""
+
+    def __init__(self, counter: str) -> None:
+        super().__init__()
+        self.counter = counter
+
+    def initial_state(self, num_envs, n_robots, seed=None, trials=None):
+        with open(self.counter, "a") as f:
+            f.write("x")
+        raise ValueError("policy refused the batch")
+
+
+@ray_group
+@pytest.mark.parametrize("name, kw", [("adaptive", {}), ("reversal", {"compiled": False}),
+                                      ("active", {"log_decisions": True})])
+def test_ray_evaluate_equals_local_trial_by_trial(local_ray, name, kw):
+    local = evaluate(make_policy(name), PARAMS, num_trials=7, seed=5, **kw)
+    on_ray = evaluate(make_policy(name), PARAMS, num_trials=7, seed=5, backend="ray", **kw)
+    chunked = evaluate(make_policy(name), PARAMS, num_trials=7, seed=5, backend="ray", batch_size=3, **kw)
+    assert on_ray.batch_size == 2 and chunked.batch_size == 3   # 7 trials over 2 CPUs x 2 chunks: 4 tasks
+    assert_same_result(local, on_ray)
+    assert_same_result(local, chunked)
+
+
+@ray_group
+def test_use_block_sets_the_default_backend(local_ray, monkeypatch):
+    calls = []
+    real = ray_backend.run_chunks
+    monkeypatch.setattr(ray_backend, "run_chunks", lambda *a: calls.append(len(a[3])) or real(*a))
+    local = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
+    with ray_backend.use():
+        inside = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
+        forced_local = evaluate("adaptive", PARAMS, num_trials=4, seed=2, backend="local")
+    after = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
+    assert calls == [4]                       # only the call inside the block, with its 4 chunks
+    assert_same_result(local, inside)
+    assert_same_result(forced_local, after)
+
+
+@ray_group
+def test_killed_worker_chunk_is_retried_and_the_result_is_unchanged(local_ray, tmp_path):
+    marker = tmp_path / "died"
+    start = time.perf_counter()
+    on_ray = evaluate(DiesOnce(str(marker)), PARAMS, num_trials=6, seed=9, backend="ray", batch_size=2)
+    assert marker.exists(), "no worker died: the test did not exercise a retry"
+    assert int(marker.read_text()) != os.getpid()          # it was a worker, not this process
+    assert time.perf_counter() - start < 120
+    local = evaluate(DiesOnce(str(marker)), PARAMS, num_trials=6, seed=9)   # the marker is there: no death
+    assert_same_result(local, on_ray)
+    assert on_ray.mass_g.shape == (6,)                      # each chunk once: nothing lost or doubled
+
+
+@ray_group
+def test_error_in_the_simulation_is_raised_once_not_retried(local_ray, tmp_path):
+    counter = tmp_path / "calls"
+    with pytest.raises(ValueError, match="policy refused the batch"):
+        evaluate(FailsAlways(str(counter)), PARAMS, num_trials=2, seed=0, backend="ray", batch_size=2)
+    assert counter.read_text() == "x"
+
+
+@ray_group
+def test_cli_simulate_on_ray_writes_what_the_local_run_writes(local_ray, tmp_path, capsys):
+    args = ["simulate", "--trials", "3", "--hours", "0.25", "--seed", "4", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    assert main([*args, "--ray", "--out", str(tmp_path / "ray")]) == 0
+    for k in range(3):
+        name = f"trial_{k:03d}.csv"
+        assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("command", [["simulate", "--out", "OUT"], ["benchmark", "--quick", "--out", "OUT"],
+                                     ["reproduce", "--quick", "--out", "OUT"]])
+def test_unreachable_address_is_a_one_line_error_at_once(tmp_path, command):
+    address = f"127.0.0.1:{_free_port()}"
+    argv = [a.replace("OUT", str(tmp_path / "o")) for a in command]
+    start = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "tunnel_marl.cli", *argv, "--ray", address],
+                         capture_output=True, text=True, timeout=60)
+    assert time.perf_counter() - start < 30
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert lines[0].startswith(f"tunnel-marl: error: cannot reach a Ray cluster at {address}")
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("address, word", [("nohost", "HOST:PORT"), ("http://h:1", "HOST:PORT"),
+                                           ("h:notaport", "HOST:PORT")])
+def test_malformed_address(address, word):
+    with pytest.raises(ValueError, match=word):
+        ray_backend.check_address(address)
+
+
+def test_bad_backend_name():
+    with pytest.raises(ValueError, match="backend must be one of local, ray, got 'dask'"):
+        evaluate("adaptive", PARAMS, num_trials=2, seed=0, backend="dask")
+
+
+def test_import_tunnel_marl_and_the_env_do_not_import_ray():
+    code = ("import sys\n"
+            "sys.modules['ray'] = None\n"
+            "import tunnel_marl, tunnel_marl.evaluate, tunnel_marl.ray_backend, tunnel_marl.learned\n"
+            "env = tunnel_marl.parallel_env(trial_duration=600.0); env.reset(seed=0)\n"
+            "tunnel_marl.evaluate.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, duration=600.0)\n"
+            "try:\n"
+            "    tunnel_marl.evaluate.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, backend='ray')\n"
+            "except ValueError as e:\n"
+            "    print('MISSING', e)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "MISSING running on Ray needs the ray extra" in res.stdout
