@@ -419,7 +419,13 @@ def parse_args(argv: list[str] | None = None) -> Config:
                     help="score only these findings (1-7); all losses are still written")
     ap.add_argument("--one-decision-per-contact", action="store_true",
                     help="run every candidate with the model option one_decision_per_contact")
+    ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                    help="run each candidate's trials as Ray tasks: local Ray, or the cluster at ADDRESS")
     a = ap.parse_args(argv)
+    if a.ray is not None:   # same results, evaluated on Ray
+        from tunnel_marl.ray_backend import use_from_now_on
+
+        _or_usage_error(ap, use_from_now_on, a.ray or None)
     if a.quick:
         return Config.quick(out=a.out if a.out != d.out else Config.quick().out)
     if a.candidates < 1 or a.trials < 2 or not (a.hours > 0 and math.isfinite(a.hours)):

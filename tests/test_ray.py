@@ -8,6 +8,7 @@ once by the ``local_ray`` fixture of conftest.py.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -177,3 +178,30 @@ def test_import_tunnel_marl_and_the_env_do_not_import_ray():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "MISSING running on Ray needs the ray extra" in res.stdout
+
+
+@ray_group
+def test_calibrate_on_ray_writes_the_local_calibration(local_ray, tmp_path, monkeypatch):
+    from tunnel_marl.experiments import calibrate
+
+    monkeypatch.setattr(ray_backend, "_USE", [])     # the flag's setting ends with this test
+    address = local_ray.get_runtime_context().gcs_address
+    runs = {}
+    for where, extra in (("local", []), ("ray", ["--ray", address])):
+        cfg = calibrate.parse_args(["--quick", "--out", str(tmp_path / where), *extra])
+        assert ray_backend.active_backend(None) == where
+        calibrate.main(cfg)
+        runs[where] = json.loads((tmp_path / where / "calibration.json").read_text())
+    for run in runs.values():
+        run.pop("elapsed_s")
+        run["config"].pop("out")
+    assert runs["ray"] == runs["local"] and len(runs["ray"]["candidates"]) == 2
+
+
+def test_calibrate_unreachable_ray_is_a_usage_error(capsys):
+    from tunnel_marl.experiments import calibrate
+
+    with pytest.raises(SystemExit) as exc:
+        calibrate.parse_args(["--quick", "--ray", f"127.0.0.1:{_free_port()}"])
+    assert exc.value.code == 2 and "cannot reach a Ray cluster" in capsys.readouterr().err
+    assert ray_backend.active_backend(None) == "local"

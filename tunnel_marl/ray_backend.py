@@ -15,7 +15,8 @@ Contract
   connects once; a later call with another address is an error.
 * :func:`use` sets the backend of every ``evaluate(..., backend=None)`` inside a
   ``with`` block (the command line's ``--ray [ADDRESS]`` wraps a whole command in it,
-  so every figure script of ``reproduce`` runs its trials on Ray without knowing it).
+  so every figure script of ``reproduce`` runs its trials on Ray without knowing it);
+  :func:`use_from_now_on` does so for the rest of the process (a script's ``--ray``).
 * Results (:func:`run_chunks`): each chunk is the trial indices ``trials`` of one seed,
   run by the same :func:`tunnel_marl.evaluate._run_chunk` as a local run, and trial k
   of a seed is the same run wherever it runs (per-trial random streams,
@@ -44,7 +45,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 __all__ = ["BACKENDS", "CHUNKS_PER_CPU", "CONNECT_TIMEOUT_S", "MAX_RETRIES", "active_backend",
-           "check_address", "chunk_size", "cluster_cpus", "connect", "run_chunks", "use"]
+           "check_address", "chunk_size", "cluster_cpus", "connect", "run_chunks", "use", "use_from_now_on"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 """Values of ``evaluate(..., backend=)``."""
@@ -83,6 +84,12 @@ def use(address: str | None = None) -> Iterator[None]:
         yield
     finally:
         _USE.pop()
+
+
+def use_from_now_on(address: str | None = None) -> None:
+    """Like entering :func:`use` for the rest of the process (for a script's ``--ray`` flag)."""
+    _ray()
+    _USE[:1] = [check_address(address)]
 
 
 def check_address(address: str | None) -> str | None:
