@@ -37,3 +37,13 @@ def _ray_pickles_test_modules_by_value(request):
 
         cloudpickle.register_pickle_by_value(sys.modules[request.module.__name__])
     yield
+
+
+@pytest.fixture
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 nothing listens on (an unreachable Ray address)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -129,18 +129,10 @@ def test_cli_simulate_on_ray_writes_what_the_local_run_writes(local_ray, tmp_pat
         assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.parametrize("command", [["simulate", "--out", "OUT"], ["benchmark", "--quick", "--out", "OUT"],
                                      ["reproduce", "--quick", "--out", "OUT"]])
-def test_unreachable_address_is_a_one_line_error_at_once(tmp_path, command):
-    address = f"127.0.0.1:{_free_port()}"
+def test_unreachable_address_is_a_one_line_error_at_once(tmp_path, command, free_port):
+    address = f"127.0.0.1:{free_port}"
     argv = [a.replace("OUT", str(tmp_path / "o")) for a in command]
     start = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "tunnel_marl.cli", *argv, "--ray", address],
@@ -198,10 +190,10 @@ def test_calibrate_on_ray_writes_the_local_calibration(local_ray, tmp_path, monk
     assert runs["ray"] == runs["local"] and len(runs["ray"]["candidates"]) == 2
 
 
-def test_calibrate_unreachable_ray_is_a_usage_error(capsys):
+def test_calibrate_unreachable_ray_is_a_usage_error(capsys, free_port):
     from tunnel_marl.experiments import calibrate
 
     with pytest.raises(SystemExit) as exc:
-        calibrate.parse_args(["--quick", "--ray", f"127.0.0.1:{_free_port()}"])
+        calibrate.parse_args(["--quick", "--ray", f"127.0.0.1:{free_port}"])
     assert exc.value.code == 2 and "cannot reach a Ray cluster" in capsys.readouterr().err
     assert ray_backend.active_backend(None) == "local"

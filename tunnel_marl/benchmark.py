@@ -229,7 +229,7 @@ def _load(path: Path, what: str, trust: bool = False) -> Any:
         raise ValueError(f"{what} {path} cannot be loaded: {type(exc).__name__}: {exc}") from None
 
 
-GENERIC_MODEL_STEMS: tuple[str, ...] = ("model", "best")
+GENERIC_MODEL_STEMS: tuple[str, ...] = ("model", "best", "checkpoint")
 """File names a training run gives its models; such a model is named after its directory."""
 
 
@@ -251,8 +251,8 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
     """
     paths = [Path(m) for m in models]
     for p in paths:   # check them all before loading anything slow
-        if not p.is_file():
-            raise ValueError(f"--model {p}: no such file" if not p.exists() else f"--model {p}: not a file")
+        if not (p.is_file() or p.is_dir()):   # a zip of SB3, or a checkpoint directory of RLlib
+            raise ValueError(f"--model {p}: no such file or RLlib checkpoint directory")
     if paths and not _train_extra_installed():
         raise ValueError("--model needs the train extra (torch, stable-baselines3): "
                          "pip install -e '.[train]'")

@@ -221,10 +221,10 @@ def build_parser() -> argparse.ArgumentParser:
         "learned_behaviour.png.")
     bm.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
     bm.add_argument("--model", action="append", default=[], metavar="PATH",
-                    help="a trained model zip (MaskablePPO, RecurrentPPO or PPO) to include (repeatable); "
-                         "read without unpickling anything unless --trust-model")
+                    help="a trained model zip (MaskablePPO, RecurrentPPO or PPO) or RLlib checkpoint "
+                         "directory to include (repeatable); read without running code unless --trust-model")
     bm.add_argument("--trust-model", action="store_true",
-                    help="load the --model files with SB3's unpickling, which RUNS CODE stored in them: "
+                    help="load the --model files with SB3's or RLlib's unpickling, which RUNS CODE in them: "
                          "only for files you trust (needed for models with custom classes)")
     bm.add_argument("--trials", type=int, default=None, metavar="K",
                     help="trials per policy and setting (default 200; 8 with --quick)")

@@ -119,7 +119,7 @@ def saved_algorithm(path: str | Path) -> str:
     """
     p = Path(path)
     if not p.is_file():
-        raise ValueError(f"no model file at {p}")
+        raise ValueError(f"no model file (or RLlib checkpoint directory) at {p}")
     try:
         with zipfile.ZipFile(p) as zf:
             data = json.loads(zf.read("data"))
@@ -288,13 +288,18 @@ class SB3Policy:
 
 
 def load_policy(path: str | Path, deterministic: bool = True, trust: bool = False) -> SB3Policy:
-    """Load a saved MaskablePPO, RecurrentPPO or PPO zip as an :class:`SB3Policy` named ``learned:<stem>``.
+    """Load a saved MaskablePPO, RecurrentPPO or PPO zip as an :class:`SB3Policy` named ``learned:<stem>``,
+    or an RLlib checkpoint directory (:func:`tunnel_marl.rllib_policy.load_rllib_policy`).
 
     ``deterministic=False`` samples actions (reproducibly under ``initial_state``'s seed).
     By default nothing in the file is unpickled (module docstring); ``trust=True`` lets
     SB3 unpickle the file's entries, which runs any code they hold.
     """
     p = Path(path)
+    if p.is_dir():   # an RLlib checkpoint (tunnel_marl.rllib_policy)
+        from .rllib_policy import load_rllib_policy
+
+        return load_rllib_policy(p, deterministic=deterministic, trust=trust)
     algo = saved_algorithm(p)
     cls = algorithm_class(algo)
     custom = None

@@ -14,29 +14,12 @@ installed (the training driver does so lazily).
 from __future__ import annotations
 
 import gymnasium
-import numpy as np
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from .spaces import OBS, OBS_DIM
+from .spaces import COUNTER_SCALE, LENGTH_SCALE, OBS_DIM, observation_scale
 
 __all__ = ["ScaledObservation", "observation_scale", "COUNTER_SCALE", "LENGTH_SCALE"]
-
-COUNTER_SCALE = 0.01
-"""Factor of ``trips``, ``successful_trips`` and ``rests`` (a 3 h trial has tens to ~150 of each)."""
-LENGTH_SCALE = 0.1
-"""Factor of ``odometry`` and ``length_measurement`` (BL; tunnels reach ~10 BL in 3 h)."""
-
-
-def observation_scale() -> np.ndarray:
-    """(OBS_DIM,) float32 factors applied to the observation by :class:`ScaledObservation`."""
-    scale = np.ones(OBS_DIM, np.float32)
-    for name in ("trips", "successful_trips", "rests"):
-        scale[OBS[name]] = COUNTER_SCALE
-    for name in ("odometry", "length_measurement"):
-        scale[OBS[name]] = LENGTH_SCALE
-    return scale
-
 
 class ScaledObservation(BaseFeaturesExtractor):
     """Features = observation x :func:`observation_scale` (no learned weights)."""

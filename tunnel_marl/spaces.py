@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+import numpy as np
+
 
 class Mode(IntEnum):
     """Where a robot is in its cycle (paper Fig. 2)."""
@@ -92,6 +94,23 @@ def obs_index(name: str) -> int:
     if s.stop - s.start != 1:
         raise ValueError(f"observation field {name!r} is {s.stop - s.start} wide; use OBS[{name!r}]")
     return s.start
+
+
+COUNTER_SCALE = 0.01
+"""Factor of ``trips``, ``successful_trips`` and ``rests`` (a 3 h trial has tens to ~150 of each)."""
+LENGTH_SCALE = 0.1
+"""Factor of ``odometry`` and ``length_measurement`` (BL; tunnels reach ~10 BL in 3 h)."""
+
+
+def observation_scale() -> np.ndarray:
+    """(OBS_DIM,) float32 factors that bring the observation to O(1) inside a network
+    (:class:`tunnel_marl.sb3_features.ScaledObservation`, the RLlib recipe's network)."""
+    scale = np.ones(OBS_DIM, np.float32)
+    for name in ("trips", "successful_trips", "rests"):
+        scale[OBS[name]] = COUNTER_SCALE
+    for name in ("odometry", "length_measurement"):
+        scale[OBS[name]] = LENGTH_SCALE
+    return scale
 
 
 # Diagnostics (docs/model.md, "Diagnostics"): instrumentation only, never read by the dynamics.

@@ -1,0 +1,142 @@
+"""The RLlib recipe (baselines/rllib_ppo.py over tunnel_marl.rllib_ppo) and its checkpoint as a
+batched policy (tunnel_marl.rllib_policy), on the test session's local Ray (xdist group "ray")."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tunnel_marl.cli import main as cli_main
+from tunnel_marl.evaluate import evaluate
+from tunnel_marl.learned import load_policy
+from tunnel_marl.params import make_params
+from tunnel_marl.rllib_policy import MaskedPolicyNet, RLlibPolicy
+from tunnel_marl.spaces import OBS_DIM
+
+RECIPE = Path(__file__).resolve().parent.parent / "baselines" / "rllib_ppo.py"
+SHORT = make_params(trial_duration=600.0)
+
+
+def recipe():
+    spec = importlib.util.spec_from_file_location("rllib_ppo_recipe", RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def trained(local_ray, tmp_path_factory):
+    """The recipe's --quick run (2 iterations), once for the module."""
+    out = tmp_path_factory.mktemp("rllib") / "run"
+    r = recipe()
+    cfg = r.parse_args(["--quick", "--out", str(out), "--seed", "3"])
+    assert cfg.iterations == 2 and cfg.out == str(out)
+    path = Path(r.main(cfg))
+    return out, path
+
+
+@pytest.mark.xdist_group("ray")
+def test_recipe_trains_2_iterations_and_writes_its_run(trained):
+    out, path = trained
+    assert path == out / "checkpoint" and (path / "rllib_checkpoint.json").is_file()
+    with (out / "curve.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    assert int(rows[1]["env_steps"]) >= 2 * 64
+    assert np.isfinite(float(rows[1]["episode_return_mean_kg"]))
+
+
+@pytest.mark.xdist_group("ray")
+def test_checkpoint_evaluates_as_a_batched_policy(trained):
+    out, path = trained
+    policy = load_policy(path)
+    assert isinstance(policy, RLlibPolicy) and policy.name == "rllib:run" and policy.net.hidden == (16,)
+    a = evaluate(policy, SHORT, num_trials=3, seed=1)
+    b = evaluate(load_policy(path), SHORT, num_trials=3, seed=1, batch_size=1)   # trial k: the same run
+    trusted = evaluate(load_policy(path, trust=True), SHORT, num_trials=3, seed=1)  # RLlib's own loading
+    np.testing.assert_array_equal(a.mass, b.mass)
+    np.testing.assert_array_equal(a.trips, trusted.trips)
+    np.testing.assert_array_equal(a.mass, trusted.mass)
+    assert a.mass_g.shape == (3,) and np.all(a.trips + a.rests > 0)   # every robot decided
+    sampled = evaluate(load_policy(path, deterministic=False), SHORT, num_trials=3, seed=1)
+    again = evaluate(load_policy(path, deterministic=False), SHORT, num_trials=3, seed=1)
+    np.testing.assert_array_equal(sampled.mass, again.mass)
+
+
+@pytest.mark.xdist_group("ray")
+def test_benchmark_takes_the_checkpoint_like_a_zip(trained, tmp_path):
+    from tunnel_marl.benchmark import resolve_policies
+
+    out, path = trained
+    policies = resolve_policies([path], shipped=False, note=lambda m: None)
+    assert [p.label for p in policies if p.kind == "learned"] == ["learned:run"]
+    assert isinstance(policies[-1].policy, RLlibPolicy)
+
+
+@pytest.mark.xdist_group("ray")
+def test_tampered_checkpoint_is_refused_and_its_code_never_runs(trained, tmp_path):
+    import shutil
+
+    out, path = trained
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (Path.touch, (marker,))
+
+    state = bad / "learner_group" / "learner" / "rl_module" / "shared" / "module_state.pkl"
+    state.write_bytes(pickle.dumps({"net.scale": Payload()}))
+    with pytest.raises(ValueError, match=r"holds more than weights .*refused global .*trust=True"):
+        load_policy(bad)
+    assert not marker.exists()
+
+
+def test_missing_or_foreign_checkpoints_are_one_line_errors(tmp_path, capsys):
+    with pytest.raises(ValueError, match="no model file"):
+        load_policy(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="not an RLlib checkpoint of one shared policy"):
+        load_policy(tmp_path / "empty")
+    code = cli_main(["benchmark", "--quick", "--out", str(tmp_path / "o"), "--model", str(tmp_path / "gone")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert err[0] == (f"tunnel-marl: error: --model {tmp_path / 'gone'}: "
+                      "no such file or RLlib checkpoint directory")
+
+
+def test_recipe_bad_input_and_unreachable_address_are_one_line_errors(tmp_path, free_port):
+    address = f"127.0.0.1:{free_port}"
+    for args, word in ((["--minibatch-size", "100"], "minibatch_size=100 must be <= train_batch_size=64"),
+                       (["--address", address], f"cannot reach a Ray cluster at {address}")):
+        res = subprocess.run([sys.executable, str(RECIPE), "--quick", "--out", str(tmp_path / "o"), *args],
+                             capture_output=True, text=True, timeout=120)
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(lines) == 1, res.stderr
+        assert lines[0].startswith("rllib_ppo.py: error: ") and word in lines[0]
+
+
+def test_robots_without_a_decision_give_no_policy_gradient():
+    torch.manual_seed(0)
+    net = MaskedPolicyNet((8,))
+    obs = torch.randn(6, OBS_DIM)
+    mask = torch.tensor([[1.0, 0.0]] * 3 + [[1.0, 1.0]] * 3)
+    logp = torch.log_softmax(net.logits(obs, mask), dim=-1)
+    assert torch.all(logp[:3, 0] == 0)                                 # GO is certain without a decision
+    idle = -(logp[:3, 0].sum() + (logp[:3].exp() * logp[:3]).nan_to_num().sum())
+    idle.backward()
+    assert all(p.grad is None or torch.all(p.grad == 0) for p in net.pi.parameters())
+    net.zero_grad()
+    logp = torch.log_softmax(net.logits(obs, mask), dim=-1)
+    (-logp[3:, 1].sum()).backward()                                    # real decisions do carry gradient
+    assert any(torch.any(p.grad != 0) for p in net.pi.parameters())
