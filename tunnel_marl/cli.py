@@ -207,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--training", action="store_true",
                        help="instead: SB3 PPO training steps/s through the native VecEnv, through "
                             "PettingZoo + SuperSuit, and MaskablePPO (needs the train extra)")
+    bench.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                       help="instead: evaluation throughput on Ray with 1, 2, ... workers against the local "
+                            "run, on a local Ray or the cluster at ADDRESS (writes scaling.png with --out)")
     bench.add_argument("--timesteps", type=int, default=None, metavar="N",
                        help="with --training: timesteps per timed learn() (default 12288, 768 with --quick)")
     bench.add_argument("--num-envs", type=int, default=None, metavar="B",
@@ -569,6 +572,8 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
 
     if args.training:
         return cmd_bench_training(args, argv)
+    if args.ray is not None:
+        return cmd_bench_ray(args, argv)
     for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs)):
         if value is not None:
             raise ValueError(f"{flag} applies only with --training")
@@ -585,7 +590,7 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
-SPEED_MD, SPEED_JSON = "speed.md", "speed.json"
+SPEED_MD, SPEED_JSON, SCALING_PNG = "speed.md", "speed.json", "scaling.png"
 """Names of the generated results page and its data written by ``bench --out DIR``."""
 
 
@@ -596,8 +601,9 @@ def speed_page(title: str, command: list[str], table: str) -> str:
 
 
 def write_speed_page(out: Path, kind: str, title: str, command: list[str], records: list[dict[str, Any]],
-                     table: str) -> None:
-    """Write ``speed.json`` (command, machine, records) and ``speed.md`` into ``out`` as one step."""
+                     table: str, figure: Any = None) -> None:
+    """Write ``speed.json`` (command, machine, records) and ``speed.md`` into ``out`` as one step;
+    ``figure(path)`` draws ``scaling.png`` into the same step (linked from the page)."""
     import platform
 
     data = {"command": command, "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
@@ -605,8 +611,31 @@ def write_speed_page(out: Path, kind: str, title: str, command: list[str], recor
             "title": title, "records": records}
     with replace_dir(out, kind) as tx:
         write_json_atomic(tx.path / SPEED_JSON, data)
-        write_text_atomic(tx.path / SPEED_MD, speed_page(title, command, table))
+        page = speed_page(title, command, table)
+        if figure is not None:
+            figure(tx.path / SCALING_PNG)
+            page += f"\n![trials per second against workers]({SCALING_PNG})\n"
+        write_text_atomic(tx.path / SPEED_MD, page)
     print(f"wrote {Path(out) / SPEED_MD} and {SPEED_JSON}", file=sys.stderr)
+
+
+def cmd_bench_ray(args: argparse.Namespace, argv: list[str]) -> int:
+    """``bench --ray [ADDRESS]``: :func:`tunnel_marl.ray_bench.run_ray_bench`."""
+    from .ray_bench import format_table, plot_scaling, run_ray_bench
+
+    for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs),
+                        ("--seconds", args.seconds), ("--threads", args.threads)):
+        if value is not None:
+            raise ValueError(f"{flag} does not apply with --ray")
+    out = None if args.out is None else check_out_dir(args.out, kind="bench-ray")
+    note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
+    records = run_ray_bench(args.ray or None, quick=args.quick, progress=note)
+    table = format_table(records)
+    print(json.dumps(records, indent=1) if args.json else table)
+    if out is not None:
+        write_speed_page(out, "bench-ray", "Evaluation on Ray: 1 worker against 2", [PROG, *argv], records,
+                         table, figure=lambda path: plot_scaling(records, path))
+    return 0
 
 
 def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
