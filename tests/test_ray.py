@@ -197,3 +197,34 @@ def test_calibrate_unreachable_ray_is_a_usage_error(capsys, free_port):
         calibrate.parse_args(["--quick", "--ray", f"127.0.0.1:{free_port}"])
     assert exc.value.code == 2 and "cannot reach a Ray cluster" in capsys.readouterr().err
     assert ray_backend.active_backend(None) == "local"
+
+
+@ray_group
+def test_cli_benchmark_on_ray_measures_what_the_local_run_measures(local_ray, tmp_path, capsys):
+    runs = {}
+    for where, extra in (("local", []), ("ray", ["--ray"])):
+        out = tmp_path / where
+        assert main(["benchmark", "--quick", "--no-shipped", "--no-progress", "--out", str(out), *extra]) == 0
+        data = json.loads((out / "benchmark.json").read_text())
+        runs[where] = [{k: v for k, v in r.items() if k != "wall_time_s"} for r in data["records"]]
+    assert runs["ray"] == runs["local"] and len(runs["ray"]) > 5
+
+
+@ray_group
+def test_bench_ray_page_is_its_data_formatted(local_ray, tmp_path, capsys):
+    from tunnel_marl.cli import SCALING_PNG, SPEED_JSON, SPEED_MD, speed_page
+    from tunnel_marl.ray_bench import format_table
+
+    out = tmp_path / "speed"
+    assert main(["bench", "--ray", "--quick", "--out", str(out)]) == 0
+    data = json.loads((out / SPEED_JSON).read_text())
+    rays = [r for r in data["records"] if r.get("backend") == "ray"]
+    assert sorted({r["workers"] for r in rays}) == [1, 2]
+    assert {r["workload"] for r in rays} == {"adaptive", "learned"}
+    one = {r["workload"]: r["trials_per_s"] for r in rays if r["workers"] == 1}
+    assert all(r["speedup"] == pytest.approx(r["trials_per_s"] / one[r["workload"]]) for r in rays)
+    page = speed_page(data["title"], data["command"], format_table(data["records"]))
+    assert (out / SPEED_MD).read_text() == page + f"\n![trials per second against workers]({SCALING_PNG})\n"
+    assert (out / SCALING_PNG).read_bytes()[:4] == b"\x89PNG"
+    assert main(["bench", "--ray", "--quick", "--threads", "2"]) == 2
+    assert "--threads does not apply with --ray" in capsys.readouterr().err
