@@ -41,7 +41,7 @@ import numpy as np
 
 __all__ = ["WORKLOADS", "QUICK_WORKLOADS", "format_table", "plot_scaling", "run_ray_bench"]
 
-WORKLOADS: dict[str, tuple[int, float]] = {"adaptive": (2000, 3.0), "learned": (32, 1.0)}
+WORKLOADS: dict[str, tuple[int, float]] = {"adaptive": (2000, 3.0), "learned": (96, 1.0)}
 """Workload -> (trials, hours per trial): a few seconds per run on one core."""
 QUICK_WORKLOADS: dict[str, tuple[int, float]] = {"adaptive": (8, 0.25), "learned": (2, 0.05)}
 
