@@ -140,9 +140,11 @@ def connect(address: str | None = None) -> Any:
             raise ValueError(f"this process is already connected to Ray at {_CONNECTED[0] or 'a local Ray'}; "
                              f"it cannot also join {address}")
         return ray
+    quiet: dict[str, Any] = {"log_to_driver": False, "logging_level": "WARNING"}
+    if not (address or "").startswith("ray://"):   # Ray Client takes fewer options
+        quiet["include_dashboard"] = False
     try:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                 configure_logging=True, logging_level="WARNING")
+        ray.init(address=address, **quiet)
     except (ConnectionError, RuntimeError, TimeoutError) as exc:
         raise ValueError(" ".join(f"cannot connect to Ray at {address or 'a local Ray'}: {exc}".split())[:400]
                          ) from None
