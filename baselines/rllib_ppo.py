@@ -1,6 +1,6 @@
 """Train one shared PPO policy for every robot with RLlib, over the PettingZoo env.
 
-CleanRL-style single file: the config below, ``main(cfg)``, and flags::
+CleanRL-style single file: the config, ``main(cfg)``, and flags::
 
     python baselines/rllib_ppo.py --iterations 200 --out runs/rllib_ppo
     python baselines/rllib_ppo.py --quick --out runs/rllib_smoke           # 2 tiny iterations
@@ -12,31 +12,21 @@ Multi-agent PPO (RLlib's new API stack) over ``tunnel_marl.parallel_env`` throug
 module masks actions the way RLlib's action-masking RLModule does (observations become
 ``{"observations", "action_mask"}``), so robots with no decision pending give no gradient.
 Sampling runs on ``num_env_runners`` Ray actors, on a local Ray or the cluster at
-``--address``. Everything reusable lives in :mod:`tunnel_marl.rllib_ppo` (env wrapper,
-module, training loop, checkpoint and resume); ``out/checkpoint`` loads as a batched
-policy (:func:`tunnel_marl.learned.load_policy`) without unpickling code. Needs the
+``--address``. The recipe itself, its config with each default's reason, the env wrapper,
+the module, the training loop, checkpoints and resume, is
+:mod:`tunnel_marl.training.rllib_ppo` (so it works from an installed wheel); this file is
+its CleanRL-style entry point. ``out/checkpoint`` loads as a batched policy
+(:func:`tunnel_marl.policies.learned.load_policy`) without unpickling code. Needs the
 ``ray`` extra.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from tunnel_marl.rllib_ppo import RLlibConfig, train
-from tunnel_marl.training import parse_args as _parse_args
+from tunnel_marl.training.driver import parse_args as _parse_args
+from tunnel_marl.training.rllib_ppo import RLlibConfig as Config
+from tunnel_marl.training.rllib_ppo import train
 
 __all__ = ["Config", "main", "parse_args"]
-
-
-@dataclass
-class Config(RLlibConfig):
-    """Settings of one RLlib PPO run: the defaults of :class:`tunnel_marl.rllib_ppo.RLlibConfig`
-    (each with its reason there): 4000 env steps per iteration, minibatches of 500, 10 epochs,
-    lr 3e-4, gamma 0.999, GAE lambda 0.95, clip 0.2, entropy 0.01, tanh MLPs of (64, 64) on the
-    scaled observation, team reward in kg, one env runner."""
-
-    out: str = "runs/rllib_ppo"
-    """Output directory (checkpoint/, config.json, curve.csv)."""
 
 
 def main(cfg: Config) -> str:

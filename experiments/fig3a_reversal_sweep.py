@@ -12,7 +12,7 @@ the best P_r falls as the tunnel gets longer, steeply below 5 BL, gradually beyo
 that sweep (Fig. 3B). Here the tunnel keeps a fixed length L (``fixed_length``), every
 robot always enters (P_e = 1) and, on a contact decision, gives up with its tunnel's
 P_r. For each length, all P_r values x trials run as ONE batch of
-``len(p_grid) x trials`` tunnels through :func:`tunnel_marl.evaluate.evaluate` with
+``len(p_grid) x trials`` tunnels through :func:`tunnel_marl.evaluation.evaluate.evaluate` with
 :class:`PerTunnelReversal`, whose P_r is a per-tunnel array: tunnel
 ``i_p * trials + j`` is trial j of ``p_grid[i_p]``.
 
@@ -32,9 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluate import SECONDS_PER_HOUR, evaluate
-from tunnel_marl.experiments import common, findings
-from tunnel_marl.params import TunnelParams
+from tunnel_marl.evaluation import findings
+from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, evaluate
+from tunnel_marl.experiments import common
+from tunnel_marl.model.params import TunnelParams
 from tunnel_marl.policies import Reversal, ScriptedState, scripted_state
 
 FIGURE = "fig3a.png"
@@ -130,8 +131,8 @@ def by_cell(per_tunnel: np.ndarray, n_p: int, trials: int) -> np.ndarray:
     return np.asarray(per_tunnel).reshape(int(n_p), int(trials))
 
 
-def run_sweep(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(lengths (n_L,), p_grid (n_P,), rate (n_L, n_P, trials) g/h)."""
+def run_sweep(cfg: Config, threads: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lengths (n_L,), p_grid (n_P,), rate (n_L, n_P, trials) g/h); ``threads`` as in evaluate."""
     lengths = np.asarray(cfg.lengths, np.float64)
     p_grid = np.asarray(cfg.p_grid, np.float64)
     if lengths.size < 2 or p_grid.size < 2 or cfg.trials < 1:
@@ -147,7 +148,7 @@ def run_sweep(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
         for i, length in enumerate(lengths):
             r = evaluate(policy, sweep_params(cfg, float(length)), num_trials=K, seed=cfg.seed + i,
-                         batch_size=K, record_every=cfg.hours * SECONDS_PER_HOUR)
+                         batch_size=K, record_every=cfg.hours * SECONDS_PER_HOUR, threads=threads)
             rate[i] = by_cell(r.mass_g / cfg.hours, p_grid.size, cfg.trials)
             if bar is not None:
                 bar.set_postfix(L=f"{length:g}", refresh=False)

@@ -9,7 +9,7 @@ import pytest
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels() -> None:
-    from tunnel_marl.bench import first_use
+    from tunnel_marl.perf.throughput import first_use
 
     first_use()
 
@@ -17,8 +17,7 @@ def compiled_kernels() -> None:
 @pytest.fixture(scope="session")
 def local_ray(request):
     """A local Ray of 2 CPUs for this test process (the Ray tests share one xdist group, so one
-    process starts it), shut down at the end of the session. The requesting test's module is
-    pickled by value, so the workers can rebuild the helper classes it defines."""
+    process starts it), shut down at the end of the session."""
     import ray
 
     if not ray.is_initialized():

@@ -1,6 +1,6 @@
 """The compiled core on its own: invariants, batching, resets, determinism, stepping, observations.
 
-Every check is a property of the model stated in ``tunnel_marl.core``'s docstrings (or the
+Every check is a property of the model stated in ``tunnel_marl.model.core``'s docstrings (or the
 brief in MODEL.md); parameters that a check relies on are set explicitly, so that the
 owner's tuning of the defaults cannot make a check vacuous or wrong. Odd sizes (B = 5,
 N in {1, 3, 7, 16}) make axis mix-ups fail.
@@ -14,12 +14,12 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from tunnel_marl import core
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.model import core
+from tunnel_marl.model.params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
+from tunnel_marl.model.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
+from tunnel_marl.model.stream import stream_key_py, uniform_py
 from tunnel_marl.policies import make_policy
-from tunnel_marl.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
-from tunnel_marl.stream import stream_key_py, uniform_py
 
 B = 5
 SIZES = [1, 3, 7, 16]
@@ -622,7 +622,7 @@ def test_observation_layout_has_no_privileged_field() -> None:
 def test_no_observation_column_tracks_true_length_or_mass() -> None:
     p = fast_params(3, growing=True, duration=1500.0, odometry_noise=0.05, slip_noise=0.15)
     rng = np.random.default_rng(6)
-    s = core.init_state(p, B, seed=6)
+    s = core.init_state(p, 2 * B, seed=6)   # enough tunnels that their lengths differ
     equal_length = np.ones(OBS_DIM, bool)
     equal_mass = np.ones(OBS_DIM, bool)
     for _ in range(p.max_ticks):
@@ -843,12 +843,17 @@ def head_on_pair(drop_prob: float, want=lambda u: True) -> tuple[TunnelParams, c
     the tunnel runs the first trial whose first-tick draws satisfy ``want``."""
     p = make_params(n_robots=2, fixed_length=6.0, pass_success=0.5, drop_prob=drop_prob,
                     wall_rate_move=0.0, wall_rate_maneuver=0.0)
-    s = core.init_state(p, 1, seed=0, trials=np.array([trial_where(want, 2)]))
+    ends = core.model_arrays(p)[3][2]   # the attempt of a pair ends this tick: robot 0's MANEUVER draw
+
+    def ending(u):
+        return u[0, core.R.MANEUVER] < ends and want(u)
+
+    s = core.init_state(p, 1, seed=0, trials=np.array([trial_where(ending, 2)]))
     s.mode[0] = [Mode.GOING_IN, Mode.GOING_OUT]
     s.decision[0] = Decision.NONE
     s.x[0] = [2.0, 3.0]
     s.partner[0] = [1, 0]
-    s.stall[0] = [0.5, 0.5]
+    s.stall[0] = [core.ATTEMPT, core.ATTEMPT]
     s.carrying[0, 1] = True
     s.load[0, 1] = 17.0
     s.contact[0] = True
@@ -927,3 +932,31 @@ def test_one_decision_per_contact_must_be_a_bool():
     assert parse_overrides(["one_decision_per_contact=true"]) == {"one_decision_per_contact": True}
     with pytest.raises(ValueError, match="needs true or false"):
         parse_overrides(["one_decision_per_contact=maybe"])
+
+
+@pytest.mark.parametrize("third_in_cluster", [False, True])
+def test_head_on_attempt_ends_by_the_hazard_of_its_cluster_now(third_in_cluster):
+    """A head-on attempt has no drawn duration: each tick it ends with probability
+    1 - exp(-dt / (contact_time (n - 1)^jam_exponent)) for the size n of its cluster at that
+    moment, so a jam whose third member has left dissolves at the pair's rate at once."""
+    p = make_params(n_robots=3, fixed_length=10.0, contact_time=4.0, jam_exponent=2.0, dt=1.0)
+    K = 20000
+    s = core.init_state(p, K, seed=3)
+    s.decision[:] = Decision.NONE
+    s.mode[:, 0], s.x[:, 0] = Mode.GOING_IN, 4.0
+    s.mode[:, 1], s.x[:, 1] = Mode.GOING_OUT, 5.0
+    s.partner[:, 0], s.partner[:, 1] = 1, 0
+    s.stall[:, :2] = core.ATTEMPT
+    if third_in_cluster:   # a third robot touching the pair from behind, waiting
+        s.mode[:, 2], s.x[:, 2] = Mode.GOING_IN, 3.0
+    else:                  # the third robot is resting outside
+        s.mode[:, 2], s.timer[:, 2] = Mode.RESTING, 1000.0
+    n = 3 if third_in_cluster else 2
+    s.cluster[:, :n] = n
+    s.contact[:, :n] = True
+    core.tick(p, s, np.zeros((K, 3), np.int64))
+    ended = s.stall[:, 0] == 0.0
+    expected = -math.expm1(-p.dt / (p.contact_time * (n - 1) ** p.jam_exponent))
+    assert core.model_arrays(p)[3][n] == expected
+    half = 4.0 * math.sqrt(expected * (1 - expected) / K)
+    assert abs(ended.mean() - expected) < half, (ended.mean(), expected)

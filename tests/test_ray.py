@@ -1,4 +1,4 @@
-"""The Ray backend of evaluate (tunnel_marl.ray_backend) on a local Ray of 2 CPUs.
+"""The Ray backend of evaluate (tunnel_marl.evaluation.ray_backend) on a local Ray of 2 CPUs.
 
 Every test that needs Ray is in the xdist group "ray" (``make test`` runs pytest with
 ``--dist loadgroup``), so one pytest worker runs them all against one local Ray, started
@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tunnel_marl import ray_backend
 from tunnel_marl.cli import main
-from tunnel_marl.evaluate import EvalResult, evaluate
-from tunnel_marl.params import make_params
+from tunnel_marl.evaluation import ray_backend
+from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
+from tunnel_marl.model.params import make_params
 from tunnel_marl.policies import Adaptive, make_policy
 
 PARAMS = make_params(trial_duration=1800.0)
@@ -160,11 +160,12 @@ def test_bad_backend_name():
 def test_import_tunnel_marl_and_the_env_do_not_import_ray():
     code = ("import sys\n"
             "sys.modules['ray'] = None\n"
-            "import tunnel_marl, tunnel_marl.evaluate, tunnel_marl.ray_backend, tunnel_marl.learned\n"
+            "import tunnel_marl, tunnel_marl.evaluation.evaluate as E, tunnel_marl.evaluation.ray_backend\n"
+            "import tunnel_marl.policies.learned, tunnel_marl.evaluation.tune_sweep\n"
             "env = tunnel_marl.parallel_env(trial_duration=600.0); env.reset(seed=0)\n"
-            "tunnel_marl.evaluate.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, duration=600.0)\n"
+            "E.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, duration=600.0)\n"
             "try:\n"
-            "    tunnel_marl.evaluate.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, backend='ray')\n"
+            "    E.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, backend='ray')\n"
             "except ValueError as e:\n"
             "    print('MISSING', e)\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -173,30 +174,41 @@ def test_import_tunnel_marl_and_the_env_do_not_import_ray():
 
 
 @ray_group
-def test_calibrate_on_ray_writes_the_local_calibration(local_ray, tmp_path, monkeypatch):
-    from tunnel_marl.experiments import calibrate
+def test_calibrate_search_on_ray_tune_writes_the_search_files(local_ray, tmp_path, capsys):
+    from tunnel_marl.experiments import calibrate as C
+    from tunnel_marl.experiments import calibrate_on_ray as R
 
-    monkeypatch.setattr(ray_backend, "_USE", [])     # the flag's setting ends with this test
-    address = local_ray.get_runtime_context().gcs_address
-    runs = {}
-    for where, extra in (("local", []), ("ray", ["--ray", address])):
-        cfg = calibrate.parse_args(["--quick", "--out", str(tmp_path / where), *extra])
-        assert ray_backend.active_backend(None) == where
-        calibrate.main(cfg)
-        runs[where] = json.loads((tmp_path / where / "calibration.json").read_text())
-    for run in runs.values():
-        run.pop("elapsed_s")
-        run["config"].pop("out")
-    assert runs["ray"] == runs["local"] and len(runs["ray"]["candidates"]) == 2
+    out = tmp_path / "cal"
+    summary = C.run_search(["--quick", "--ray", "--no-progress", "--out", str(out)])
+    records = C.scored(out)
+    assert summary["scored"] == len(records) == C.QUICK.candidates
+    assert sorted(records) == list(range(C.QUICK.candidates))       # numbered in the order TPE drew them
+    assert records[0]["model"] == pytest.approx(C.split(C.defaults_as_values())[0])   # the defaults first
+    for rec in records.values():
+        assert set(rec["losses"]) == set(C.WEIGHTS) and rec["score"] == pytest.approx(C.score(rec["losses"]))
+        for name, (lo, hi, _) in C.MODEL_RANGES.items():
+            assert lo <= rec["model"]["speed_in" if name == "speed" else name] <= hi
+    saved = json.loads((out / "calibration.json").read_text())
+    assert saved["best"][0]["score"] == min(r["score"] for r in records.values())
+    assert (out / R.TUNE_DIR / "sweep.json").is_file() and (out / R.CANDIDATES).is_file()
+    again = C.run_search(["--quick", "--ray", "--no-progress", "--out", str(out)])   # resumed: nothing to run
+    assert C.scored(out) == records and again["scored"] == summary["scored"]
+    with pytest.raises(ValueError, match="other settings"):
+        R.search(str(out), dataclasses.replace(C.QUICK, seed=5), progress=False)
+    (tmp_path / "optuna").mkdir()
+    (tmp_path / "optuna" / C.JOURNAL).write_text("")
+    with pytest.raises(ValueError, match="holds a search run without --ray"):
+        R.search(str(tmp_path / "optuna"), C.QUICK, progress=False)
 
 
-def test_calibrate_unreachable_ray_is_a_usage_error(capsys, free_port):
+def test_calibrate_search_unreachable_ray_is_a_usage_error_before_any_file(tmp_path, capsys, free_port):
     from tunnel_marl.experiments import calibrate
 
     with pytest.raises(SystemExit) as exc:
-        calibrate.parse_args(["--quick", "--ray", f"127.0.0.1:{free_port}"])
-    assert exc.value.code == 2 and "cannot reach a Ray cluster" in capsys.readouterr().err
-    assert ray_backend.active_backend(None) == "local"
+        calibrate.run_search(["--quick", "--out", str(tmp_path / "cal"), "--ray", f"127.0.0.1:{free_port}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and "cannot reach a Ray cluster" in err[-1]
+    assert not (tmp_path / "cal").exists()
 
 
 @ray_group
@@ -213,7 +225,7 @@ def test_cli_benchmark_on_ray_measures_what_the_local_run_measures(local_ray, tm
 @ray_group
 def test_bench_ray_page_is_its_data_formatted(local_ray, tmp_path, capsys):
     from tunnel_marl.cli import SCALING_PNG, SPEED_JSON, SPEED_MD, speed_page
-    from tunnel_marl.ray_bench import format_table
+    from tunnel_marl.perf.ray_scaling import format_table
 
     out = tmp_path / "speed"
     assert main(["bench", "--ray", "--quick", "--out", str(out)]) == 0

@@ -1,5 +1,6 @@
-"""The RLlib recipe (baselines/rllib_ppo.py over tunnel_marl.rllib_ppo) and its checkpoint as a
-batched policy (tunnel_marl.rllib_policy), on the test session's local Ray (xdist group "ray")."""
+"""The RLlib recipe (baselines/rllib_ppo.py over tunnel_marl.training.rllib_ppo) and its checkpoint
+as a batched policy (tunnel_marl.policies.rllib_policy), on the test session's local Ray (xdist group
+"ray")."""
 
 from __future__ import annotations
 
@@ -15,11 +16,11 @@ import pytest
 import torch
 
 from tunnel_marl.cli import main as cli_main
-from tunnel_marl.evaluate import evaluate
-from tunnel_marl.learned import load_policy
-from tunnel_marl.params import make_params
-from tunnel_marl.rllib_policy import MaskedPolicyNet, RLlibPolicy
-from tunnel_marl.spaces import OBS_DIM
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.model.params import make_params
+from tunnel_marl.model.spaces import OBS_DIM
+from tunnel_marl.policies.learned import load_policy
+from tunnel_marl.policies.rllib_policy import MaskedPolicyNet, RLlibPolicy
 
 RECIPE = Path(__file__).resolve().parent.parent / "baselines" / "rllib_ppo.py"
 SHORT = make_params(trial_duration=600.0)
@@ -74,7 +75,7 @@ def test_checkpoint_evaluates_as_a_batched_policy(trained):
 
 @pytest.mark.xdist_group("ray")
 def test_benchmark_takes_the_checkpoint_like_a_zip(trained, tmp_path):
-    from tunnel_marl.benchmark import resolve_policies
+    from tunnel_marl.evaluation.benchmark import resolve_policies
 
     out, path = trained
     policies = resolve_policies([path], shipped=False, note=lambda m: None)

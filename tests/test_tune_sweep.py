@@ -1,4 +1,4 @@
-"""Sweeps on Ray Tune with Optuna's TPE (tunnel_marl.tune_sweep): bad input, and a 4-candidate
+"""Sweeps on Ray Tune with Optuna's TPE (tunnel_marl.evaluation.tune_sweep): bad input, and a 4-candidate
 sweep that is stopped by Ctrl-C after two candidates and resumed from its storage.
 
 The two sweep runs are driver processes of their own (Ctrl-C stops a driver), joined to the
@@ -16,12 +16,12 @@ from pathlib import Path
 
 import pytest
 
-from tunnel_marl.tune_sweep import SWEEP_JSON, check_space, run_sweep
+from tunnel_marl.evaluation.tune_sweep import SWEEP_JSON, check_space, run_sweep
 
 SCRIPT = '''
 import os, sys, time
 from pathlib import Path
-from tunnel_marl.tune_sweep import from_optuna, run_sweep
+from tunnel_marl.evaluation.tune_sweep import from_optuna, run_sweep
 
 LOG = Path(sys.argv[1])
 
@@ -103,3 +103,5 @@ def test_sweep_of_4_runs_stops_and_resumes(local_ray, tmp_path):
         assert c["results"]["score"] == pytest.approx((x - 1.0) ** 2 + y)
     with pytest.raises(ValueError, match="already holds a sweep"):
         run_sweep(lambda c: 0.0, {"x": (0.0, 2.0, False)}, 4, tmp_path / "store", resume=False)
+    with pytest.raises(ValueError, match=r"started with other num_samples, space \(num_samples=4, space="):
+        run_sweep(lambda c: 0.0, {"x": (0.0, 2.0, False)}, 5, tmp_path / "store", seed=3)
