@@ -22,9 +22,9 @@ either. Every run has the same seed, and the
 timed runs' results are checked to be equal (``ValueError`` otherwise). Records: workload,
 backend, workers (threads for local), trials, hours, ``wall_s``, ``trials_per_s`` and
 ``speedup`` (trials/s over the 1-worker Ray run of the workload; local runs too), and the
-machine's load average before and after the workload (``load``: the CPUs other processes
-took are not the run's).
-:func:`format_table` prints them; :func:`plot_scaling` draws trials/s against workers.
+machine's load average before and after the workload (``load``) and its CPUs (``cpus``): the
+CPUs other processes take are not the run's, and :func:`format_table` says so when the load
+before a workload exceeds :data:`BUSY_LOAD`. :func:`plot_scaling` draws trials/s against workers.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ __all__ = ["WORKLOADS", "QUICK_WORKLOADS", "format_table", "plot_scaling", "run_
 WORKLOADS: dict[str, tuple[int, float]] = {"adaptive": (2000, 3.0), "learned": (96, 1.0)}
 """Workload -> (trials, hours per trial): a few seconds per run on one core."""
 QUICK_WORKLOADS: dict[str, tuple[int, float]] = {"adaptive": (8, 0.25), "learned": (2, 0.05)}
+BUSY_LOAD = 1.0
+"""A load average above this before a workload means other processes held CPUs the workers needed."""
 
 
 def _policy(workload: str) -> Any:
@@ -117,7 +119,7 @@ def run_ray_bench(address: str | None = None, quick: bool = False,
         for backend, w, wall, _ in runs:
             records.append({"workload": workload, "backend": backend, "workers": w, "trials": trials,
                             "hours": hours, "wall_s": wall, "trials_per_s": trials / wall,
-                            "speedup": trials / wall / base, "load": load})
+                            "speedup": trials / wall / base, "load": load, "cpus": os.cpu_count()})
     return records
 
 
@@ -135,13 +137,19 @@ def format_table(records: list[dict[str, Any]]) -> str:
     lines = ["  ".join(c.rjust(w) if i >= 2 else c.ljust(w)
                        for i, (c, w) in enumerate(zip(row, widths, strict=True))) for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
+    busy = False
     for r in records:
         if r.get("missing"):
             lines.append(f"{r['workload']}: not measured, {r['note']}")
         elif r["backend"] == "ray" and r["workers"] == 2:
             lines.append(f"{r['workload']}: 2 Ray workers run {r['speedup']:.2f}x the trials/s of 1 "
                          f"(load average {r['load'][0]:g} before, {r['load'][1]:g} after, "
-                         f"on {os.cpu_count()} CPUs)")
+                         f"on {r.get('cpus', os.cpu_count())} CPUs)")
+            busy = busy or r["load"][0] > BUSY_LOAD
+    if busy:
+        lines.append(f"note: other processes held the CPUs (load average above {BUSY_LOAD:g} before a "
+                     "workload): a second worker can add only the CPU time they leave, so these ratios "
+                     "understate the scaling of an idle machine")
     return "\n".join(lines)
 
 
@@ -164,7 +172,8 @@ def plot_scaling(records: list[dict[str, Any]], path: Path) -> None:
             rs = [r for r in measured if r["workload"] == workload and r["backend"] == backend]
             ax.plot([r["workers"] for r in rs], [r["trials_per_s"] for r in rs], marker, label=label)
         r0 = next(r for r in measured if r["workload"] == workload)
-        ax.set_title(f"{workload}: {r0['trials']} trials x {r0['hours']:g} h")
+        ax.set_title(f"{workload}: {r0['trials']} trials x {r0['hours']:g} h\n(load average "
+                     f"{r0['load'][0]:g}-{r0['load'][1]:g} on {r0.get('cpus', '?')} CPUs)", fontsize=10)
         ax.set_xlabel("workers / threads")
         ax.set_ylabel("trials per second")
         ax.set_ylim(bottom=0)
