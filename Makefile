@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev,train,render]'
+	$(PY) -m pip install --quiet -e '.[dev,train,render,ray]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -20,10 +20,10 @@ demo: $(STAMP)
 	$(VENV)/bin/tunnel-marl benchmark --quick --out runs/demo/benchmark
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -n 2 -m slow
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m slow
 
 bench: $(STAMP)
 	$(VENV)/bin/tunnel-marl bench

@@ -495,7 +495,15 @@ def run_search(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--out", default="runs/calibration", help="search directory (resumed if it holds one)")
     ap.add_argument("--quick", action="store_true", help="smoke run of a few seconds")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                    help="score the candidates as Ray Tune trials (--workers at once), on a local Ray "
+                         "or the cluster at ADDRESS (experiments/calibrate_on_ray.py)")
     a = ap.parse_args(argv)
+    run = search
+    if a.ray is not None:   # the same search on Ray Tune, TPE as its search algorithm
+        from tunnel_marl.experiments.calibrate_on_ray import search as on_ray
+
+        run = lambda *args, **kw: on_ray(*args, address=a.ray or None, **kw)
     if a.candidates < 1 or a.trials < 2 or a.sweep_trials < 2 or a.workers < 1 or a.startup < 1:
         ap.error("--candidates, --startup and --workers must be >= 1, --trials and --sweep-trials >= 2")
     if not (0 < a.sweep_hours <= 3 and math.isfinite(a.sweep_hours)):
@@ -504,7 +512,7 @@ def run_search(argv: list[str]) -> dict[str, Any]:
         candidates=a.candidates, seed=a.seed, startup=a.startup,
         start_from=tuple(str(Path(p).resolve()) for p in a.start_from), start_top=a.start_top,
         fidelity=replace(fd, trials=a.trials, sweep_trials=a.sweep_trials, sweep_hours=a.sweep_hours))
-    summary = _or_usage_error(ap, search, a.out, settings, workers=a.workers, progress=not a.no_progress)
+    summary = _or_usage_error(ap, run, a.out, settings, workers=a.workers, progress=not a.no_progress)
     print(f"{summary['scored']} candidates in {a.out}; findings held (of 8) by count: "
           f"{summary['holds_count']}; together: {summary['holds_together']}")
     return summary

@@ -118,7 +118,12 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:   # --help (0) or an argparse error (2, message already printed)
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
-        return int(args.func(args, argv) or 0)
+        if getattr(args, "ray", None) is None:
+            return int(args.func(args, argv) or 0)
+        from .evaluation.ray_backend import use
+
+        with use(args.ray or None):   # every evaluation of the command runs on Ray
+            return int(args.func(args, argv) or 0)
     except ValueError as exc:
         _error(str(exc))
         return 2
@@ -170,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="controller argument, e.g. p_reverse=0.3 or eta=0.3; VALUE is read as "
                           "JSON (numbers, lists, true/false/null), else as a string (repeatable)")
     sim.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    add_ray_arg(sim)
     sim.set_defaults(func=cmd_simulate)
 
     rep = sub.add_parser(
@@ -182,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="smoke run: each script's Config.quick() (seconds per script)")
     rep.add_argument("--seed", type=int, default=0, metavar="S", help="seed of every script (default 0)")
     rep.add_argument("--no-progress", action="store_true", help="do not show the progress bars")
+    add_ray_arg(rep)
     rep.set_defaults(func=cmd_reproduce)
 
     info = sub.add_parser(
@@ -210,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--training", action="store_true",
                        help="instead: SB3 PPO training steps/s through the native VecEnv, through "
                             "PettingZoo + SuperSuit, and MaskablePPO (needs the train extra)")
+    bench.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                       help="instead: evaluation throughput on Ray with 1, 2, ... workers against the local "
+                            "run, on a local Ray or the cluster at ADDRESS (writes scaling.png with --out)")
     bench.add_argument("--timesteps", type=int, default=None, metavar="N",
                        help="with --training: timesteps per timed learn() (default 12288, 768 with --quick)")
     bench.add_argument("--num-envs", type=int, default=None, metavar="B",
@@ -224,16 +234,17 @@ def build_parser() -> argparse.ArgumentParser:
         "learned_behaviour.png.")
     bm.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
     bm.add_argument("--model", action="append", default=[], metavar="PATH",
-                    help="a trained model zip (MaskablePPO, RecurrentPPO or PPO) to include (repeatable); "
-                         "read without unpickling anything unless --trust-model")
+                    help="a trained model zip (MaskablePPO, RecurrentPPO or PPO) or RLlib checkpoint "
+                         "directory to include (repeatable); read without running code unless --trust-model")
     bm.add_argument("--trust-model", action="store_true",
-                    help="load the --model files with SB3's unpickling, which RUNS CODE stored in them: "
+                    help="load the --model files with SB3's or RLlib's unpickling, which RUNS CODE in them: "
                          "only for files you trust (needed for models with custom classes)")
     add_config_flags(bm, BenchmarkConfig, BENCHMARK_FLAGS, only=BENCHMARK_FLAGS)
     bm.add_argument("--quick", action="store_true",
                     help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting")
     bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
+    add_ray_arg(bm)
     bm.set_defaults(func=cmd_benchmark)
 
     ren = sub.add_parser(
@@ -298,6 +309,13 @@ TRAIN_FLAGS: dict[str, Flag] = {
 }
 """The flags of ``train`` that set :class:`~tunnel_marl.training.driver.RecipeConfig` fields
 (and ``--seed``)."""
+
+
+def add_ray_arg(p: argparse.ArgumentParser) -> None:
+    """``--ray [ADDRESS]``: the command's evaluations as Ray tasks (:mod:`.evaluation.ray_backend`)."""
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the trials as Ray tasks: on a local Ray, or on the cluster whose head is at "
+                        "ADDRESS (HOST:PORT, ray://HOST:PORT or auto); same results (needs the ray extra)")
 
 
 def _add_param_arg(p: argparse.ArgumentParser) -> None:
@@ -563,6 +581,8 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
 
     if args.training:
         return cmd_bench_training(args, argv)
+    if args.ray is not None:
+        return cmd_bench_ray(args, argv)
     for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs)):
         if value is not None:
             raise ValueError(f"{flag} applies only with --training")
@@ -579,7 +599,7 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
-SPEED_MD, SPEED_JSON = "speed.md", "speed.json"
+SPEED_MD, SPEED_JSON, SCALING_PNG = "speed.md", "speed.json", "scaling.png"
 """Names of the generated results page and its data written by ``bench --out DIR``."""
 
 
@@ -590,8 +610,9 @@ def speed_page(title: str, command: list[str], table: str) -> str:
 
 
 def write_speed_page(out: Path, kind: str, title: str, command: list[str], records: list[dict[str, Any]],
-                     table: str) -> None:
-    """Write ``speed.json`` (command, machine, records) and ``speed.md`` into ``out`` as one step."""
+                     table: str, figure: Any = None) -> None:
+    """Write ``speed.json`` (command, machine, records) and ``speed.md`` into ``out`` as one step;
+    ``figure(path)`` draws ``scaling.png`` into the same step (linked from the page)."""
     import platform
 
     data = {"command": command, "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
@@ -599,8 +620,31 @@ def write_speed_page(out: Path, kind: str, title: str, command: list[str], recor
             "title": title, "records": records}
     with replace_dir(out, kind) as tx:
         write_json_atomic(tx.path / SPEED_JSON, data)
-        write_text_atomic(tx.path / SPEED_MD, speed_page(title, command, table))
+        page = speed_page(title, command, table)
+        if figure is not None:
+            figure(tx.path / SCALING_PNG)
+            page += f"\n![trials per second against workers]({SCALING_PNG})\n"
+        write_text_atomic(tx.path / SPEED_MD, page)
     print(f"wrote {Path(out) / SPEED_MD} and {SPEED_JSON}", file=sys.stderr)
+
+
+def cmd_bench_ray(args: argparse.Namespace, argv: list[str]) -> int:
+    """``bench --ray [ADDRESS]``: :func:`tunnel_marl.perf.ray_scaling.run_ray_bench`."""
+    from .perf.ray_scaling import format_table, plot_scaling, run_ray_bench
+
+    for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs),
+                        ("--seconds", args.seconds), ("--threads", args.threads)):
+        if value is not None:
+            raise ValueError(f"{flag} does not apply with --ray")
+    out = None if args.out is None else check_out_dir(args.out, kind="bench-ray")
+    note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
+    records = run_ray_bench(args.ray or None, quick=args.quick, progress=note)
+    table = format_table(records)
+    print(json.dumps(records, indent=1) if args.json else table)
+    if out is not None:
+        write_speed_page(out, "bench-ray", "Evaluation on Ray: 1 worker against 2", [PROG, *argv], records,
+                         table, figure=lambda path: plot_scaling(records, path))
+    return 0
 
 
 def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:

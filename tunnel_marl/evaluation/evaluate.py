@@ -63,6 +63,7 @@ from ..model.spaces import Action, Decision, Mode
 from ..policies import ControllerKind, Policy, ScriptedState, make_policy
 from ..util.outputs import finite_or_none
 from ..util.units import SECONDS_PER_HOUR
+from . import ray_backend
 from .metrics import gini, mean_ci95
 
 assert (int(ControllerKind.FIXED), int(ControllerKind.ADAPTIVE)) == (kernel.FIXED, kernel.ADAPTIVE)
@@ -263,7 +264,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
              duration: float | None = None, record_every: float = 60.0,
              batch_size: int | None = None, progress: bool = False,
              log_decisions: bool = False, threads: int | None = None,
-             compiled: bool = True, recorder: Recorder | None = None) -> EvalResult:
+             compiled: bool = True, recorder: Recorder | None = None,
+             backend: str | None = None) -> EvalResult:
     """Run ``policy`` on ``num_trials`` independent tunnels for ``duration`` s each.
 
     ``policy`` is a :class:`Policy` or a name for :func:`make_policy`. ``duration``
@@ -276,6 +278,8 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     controller through its Python ``act`` (same numbers, slower). ``recorder`` is called after
     every tick (module docstring); it implies the Python loop. Sizes and the memory the
     run needs are checked first (:func:`tunnel_marl.model.limits.check_evaluation`).
+    ``backend="ray"`` runs the chunks of trials as Ray tasks (:mod:`tunnel_marl.evaluation.ray_backend`;
+    ``None``: "ray" inside a ``ray_backend.use()`` block, else "local"); same results.
     """
     if isinstance(policy, str):
         policy = make_policy(policy)
@@ -292,8 +296,12 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         raise ValueError(f"record_every must be > 0 s, got {record_every:g}")
     K = check_evaluation(params.n_robots, num_trials, duration, record_every,
                          traces=callable(getattr(policy, "traces", None)))
-    batch = K if batch_size is None else check_count("batch_size", batch_size, MAX_TUNNELS)
-    batch = min(batch, K)
+    if batch_size is not None:
+        batch_size = check_count("batch_size", batch_size, MAX_TUNNELS)
+    on_ray = ray_backend.active_backend(backend) == "ray"
+    if on_ray and recorder is not None:
+        raise ValueError("a recorder is called in this process: it cannot run with backend='ray'")
+    batch = ray_backend.chunk_size(K, batch_size) if on_ray else min(batch_size or K, K)
 
     n_ticks = int(math.ceil(duration / params.dt - 1e-9))
     record_ticks = _schedule(np.arange(0.0, duration, record_every), duration, params.dt, n_ticks)
@@ -306,15 +314,19 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         from tqdm.auto import tqdm
 
         bar = tqdm(total=K, desc=f"evaluate {getattr(policy, 'name', 'policy')}", unit="trial")
+    args = {"n_ticks": n_ticks, "record_ticks": record_ticks, "hour_ticks": hour_ticks,
+            "log_decisions": bool(log_decisions), "compiled": bool(compiled) and recorder is None}
+    trial_chunks = [np.arange(start, min(start + batch, K)) for start in starts]
     try:
         with core.threads(threads):
+            if on_ray:
+                runs = ray_backend.run_chunks(policy, params, int(seed), trial_chunks, threads, args)
+            else:
+                runs = (_run_chunk(policy, params, int(seed), trials, **args, recorder=recorder)
+                        for trials in trial_chunks)
             chunks = []
-            for start in starts:
-                trials = np.arange(start, min(start + batch, K))
-                chunks.append(_run_chunk(policy, params, int(seed), trials, n_ticks, record_ticks,
-                                         hour_ticks, log_decisions=bool(log_decisions),
-                                         compiled=bool(compiled) and recorder is None,
-                                         recorder=recorder))
+            for trials, chunk in zip(trial_chunks, runs, strict=True):
+                chunks.append(chunk)
                 if bar is not None:
                     bar.update(trials.size)
     finally:

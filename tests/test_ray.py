@@ -1,0 +1,242 @@
+"""The Ray backend of evaluate (tunnel_marl.evaluation.ray_backend) on a local Ray of 2 CPUs.
+
+Every test that needs Ray is in the xdist group "ray" (``make test`` runs pytest with
+``--dist loadgroup``), so one pytest worker runs them all against one local Ray, started
+once by the ``local_ray`` fixture of conftest.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tunnel_marl.cli import main
+from tunnel_marl.evaluation import ray_backend
+from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
+from tunnel_marl.model.params import make_params
+from tunnel_marl.policies import Adaptive, make_policy
+
+PARAMS = make_params(trial_duration=1800.0)
+ray_group = pytest.mark.xdist_group("ray")
+
+
+def assert_same_result(a: EvalResult, b: EvalResult) -> None:
+    """Every per-trial array of two results equal (the batch size aside)."""
+    for f in dataclasses.fields(EvalResult):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "batch_size":
+            continue
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y, err_msg=f.name)
+        elif isinstance(x, dict):
+            assert x.keys() == y.keys(), f.name
+            for k in x:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=f"{f.name}[{k}]")
+        else:
+            assert x == y, f.name
+
+
+class DiesOnce(Adaptive):
+    """The Adaptive rule, whose first task kills its own worker process (a lost node, in small)."""
+
+    def __init__(self, marker: str) -> None:
+        super().__init__()
+        self.marker = marker
+
+    def initial_state(self, num_envs, n_robots, seed=None, trials=None):
+        if not os.path.exists(self.marker):
+            Path(self.marker).write_text(str(os.getpid()))
+            os._exit(1)
+        return super().initial_state(num_envs, n_robots, seed, trials)
+
+
+class FailsAlways(Adaptive):
+    """Raises in the simulation itself: an error the backend must not retry."""
+
+    def __init__(self, counter: str) -> None:
+        super().__init__()
+        self.counter = counter
+
+    def initial_state(self, num_envs, n_robots, seed=None, trials=None):
+        with open(self.counter, "a") as f:
+            f.write("x")
+        raise ValueError("policy refused the batch")
+
+
+@ray_group
+@pytest.mark.parametrize("name, kw", [("adaptive", {}), ("reversal", {"compiled": False}),
+                                      ("active", {"log_decisions": True})])
+def test_ray_evaluate_equals_local_trial_by_trial(local_ray, name, kw):
+    local = evaluate(make_policy(name), PARAMS, num_trials=7, seed=5, **kw)
+    on_ray = evaluate(make_policy(name), PARAMS, num_trials=7, seed=5, backend="ray", **kw)
+    chunked = evaluate(make_policy(name), PARAMS, num_trials=7, seed=5, backend="ray", batch_size=3, **kw)
+    assert on_ray.batch_size == 2 and chunked.batch_size == 3   # 7 trials over 2 CPUs x 2 chunks: 4 tasks
+    assert_same_result(local, on_ray)
+    assert_same_result(local, chunked)
+
+
+@ray_group
+def test_use_block_sets_the_default_backend(local_ray, monkeypatch):
+    calls = []
+    real = ray_backend.run_chunks
+    monkeypatch.setattr(ray_backend, "run_chunks", lambda *a: calls.append(len(a[3])) or real(*a))
+    local = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
+    with ray_backend.use():
+        inside = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
+        forced_local = evaluate("adaptive", PARAMS, num_trials=4, seed=2, backend="local")
+    after = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
+    assert calls == [4]                       # only the call inside the block, with its 4 chunks
+    assert_same_result(local, inside)
+    assert_same_result(forced_local, after)
+
+
+@ray_group
+def test_killed_worker_chunk_is_retried_and_the_result_is_unchanged(local_ray, tmp_path):
+    marker = tmp_path / "died"
+    start = time.perf_counter()
+    on_ray = evaluate(DiesOnce(str(marker)), PARAMS, num_trials=6, seed=9, backend="ray", batch_size=2)
+    assert marker.exists(), "no worker died: the test did not exercise a retry"
+    assert int(marker.read_text()) != os.getpid()          # it was a worker, not this process
+    assert time.perf_counter() - start < 120
+    local = evaluate(DiesOnce(str(marker)), PARAMS, num_trials=6, seed=9)   # the marker is there: no death
+    assert_same_result(local, on_ray)
+    assert on_ray.mass_g.shape == (6,)                      # each chunk once: nothing lost or doubled
+
+
+@ray_group
+def test_error_in_the_simulation_is_raised_once_not_retried(local_ray, tmp_path):
+    counter = tmp_path / "calls"
+    with pytest.raises(ValueError, match="policy refused the batch"):
+        evaluate(FailsAlways(str(counter)), PARAMS, num_trials=2, seed=0, backend="ray", batch_size=2)
+    assert counter.read_text() == "x"
+
+
+@ray_group
+def test_cli_simulate_on_ray_writes_what_the_local_run_writes(local_ray, tmp_path, capsys):
+    args = ["simulate", "--trials", "3", "--hours", "0.25", "--seed", "4", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    assert main([*args, "--ray", "--out", str(tmp_path / "ray")]) == 0
+    for k in range(3):
+        name = f"trial_{k:03d}.csv"
+        assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()
+
+
+@pytest.mark.parametrize("command", [["simulate", "--out", "OUT"], ["benchmark", "--quick", "--out", "OUT"],
+                                     ["reproduce", "--quick", "--out", "OUT"]])
+def test_unreachable_address_is_a_one_line_error_at_once(tmp_path, command, free_port):
+    address = f"127.0.0.1:{free_port}"
+    argv = [a.replace("OUT", str(tmp_path / "o")) for a in command]
+    start = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "tunnel_marl.cli", *argv, "--ray", address],
+                         capture_output=True, text=True, timeout=60)
+    assert time.perf_counter() - start < 30
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert lines[0].startswith(f"tunnel-marl: error: cannot reach a Ray cluster at {address}")
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("address, word", [("nohost", "HOST:PORT"), ("http://h:1", "HOST:PORT"),
+                                           ("h:notaport", "HOST:PORT")])
+def test_malformed_address(address, word):
+    with pytest.raises(ValueError, match=word):
+        ray_backend.check_address(address)
+
+
+def test_bad_backend_name():
+    with pytest.raises(ValueError, match="backend must be one of local, ray, got 'dask'"):
+        evaluate("adaptive", PARAMS, num_trials=2, seed=0, backend="dask")
+
+
+def test_import_tunnel_marl_and_the_env_do_not_import_ray():
+    code = ("import sys\n"
+            "sys.modules['ray'] = None\n"
+            "import tunnel_marl, tunnel_marl.evaluation.evaluate as E, tunnel_marl.evaluation.ray_backend\n"
+            "import tunnel_marl.policies.learned, tunnel_marl.evaluation.tune_sweep\n"
+            "env = tunnel_marl.parallel_env(trial_duration=600.0); env.reset(seed=0)\n"
+            "E.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, duration=600.0)\n"
+            "try:\n"
+            "    E.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, backend='ray')\n"
+            "except ValueError as e:\n"
+            "    print('MISSING', e)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "MISSING running on Ray needs the ray extra" in res.stdout
+
+
+@ray_group
+def test_calibrate_search_on_ray_tune_writes_the_search_files(local_ray, tmp_path, capsys):
+    from tunnel_marl.experiments import calibrate as C
+    from tunnel_marl.experiments import calibrate_on_ray as R
+
+    out = tmp_path / "cal"
+    summary = C.run_search(["--quick", "--ray", "--no-progress", "--out", str(out)])
+    records = C.scored(out)
+    assert summary["scored"] == len(records) == C.QUICK.candidates
+    assert sorted(records) == list(range(C.QUICK.candidates))       # numbered in the order TPE drew them
+    assert records[0]["model"] == pytest.approx(C.split(C.defaults_as_values())[0])   # the defaults first
+    for rec in records.values():
+        assert set(rec["losses"]) == set(C.WEIGHTS) and rec["score"] == pytest.approx(C.score(rec["losses"]))
+        for name, (lo, hi, _) in C.MODEL_RANGES.items():
+            assert lo <= rec["model"]["speed_in" if name == "speed" else name] <= hi
+    saved = json.loads((out / "calibration.json").read_text())
+    assert saved["best"][0]["score"] == min(r["score"] for r in records.values())
+    assert (out / R.TUNE_DIR / "sweep.json").is_file() and (out / R.CANDIDATES).is_file()
+    again = C.run_search(["--quick", "--ray", "--no-progress", "--out", str(out)])   # resumed: nothing to run
+    assert C.scored(out) == records and again["scored"] == summary["scored"]
+    with pytest.raises(ValueError, match="other settings"):
+        R.search(str(out), dataclasses.replace(C.QUICK, seed=5), progress=False)
+    (tmp_path / "optuna").mkdir()
+    (tmp_path / "optuna" / C.JOURNAL).write_text("")
+    with pytest.raises(ValueError, match="holds a search run without --ray"):
+        R.search(str(tmp_path / "optuna"), C.QUICK, progress=False)
+
+
+def test_calibrate_search_unreachable_ray_is_a_usage_error_before_any_file(tmp_path, capsys, free_port):
+    from tunnel_marl.experiments import calibrate
+
+    with pytest.raises(SystemExit) as exc:
+        calibrate.run_search(["--quick", "--out", str(tmp_path / "cal"), "--ray", f"127.0.0.1:{free_port}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and "cannot reach a Ray cluster" in err[-1]
+    assert not (tmp_path / "cal").exists()
+
+
+@ray_group
+def test_cli_benchmark_on_ray_measures_what_the_local_run_measures(local_ray, tmp_path, capsys):
+    runs = {}
+    for where, extra in (("local", []), ("ray", ["--ray"])):
+        out = tmp_path / where
+        assert main(["benchmark", "--quick", "--no-shipped", "--no-progress", "--out", str(out), *extra]) == 0
+        data = json.loads((out / "benchmark.json").read_text())
+        runs[where] = [{k: v for k, v in r.items() if k != "wall_time_s"} for r in data["records"]]
+    assert runs["ray"] == runs["local"] and len(runs["ray"]) > 5
+
+
+@ray_group
+def test_bench_ray_page_is_its_data_formatted(local_ray, tmp_path, capsys):
+    from tunnel_marl.cli import SCALING_PNG, SPEED_JSON, SPEED_MD, speed_page
+    from tunnel_marl.perf.ray_scaling import format_table
+
+    out = tmp_path / "speed"
+    assert main(["bench", "--ray", "--quick", "--out", str(out)]) == 0
+    data = json.loads((out / SPEED_JSON).read_text())
+    rays = [r for r in data["records"] if r.get("backend") == "ray"]
+    assert sorted({r["workers"] for r in rays}) == [1, 2]
+    assert {r["workload"] for r in rays} == {"adaptive", "learned"}
+    one = {r["workload"]: r["trials_per_s"] for r in rays if r["workers"] == 1}
+    assert all(r["speedup"] == pytest.approx(r["trials_per_s"] / one[r["workload"]]) for r in rays)
+    page = speed_page(data["title"], data["command"], format_table(data["records"]))
+    assert (out / SPEED_MD).read_text() == page + f"\n![trials per second against workers]({SCALING_PNG})\n"
+    assert (out / SCALING_PNG).read_bytes()[:4] == b"\x89PNG"
+    assert main(["bench", "--ray", "--quick", "--threads", "2"]) == 2
+    assert "--threads does not apply with --ray" in capsys.readouterr().err
