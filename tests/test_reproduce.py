@@ -376,3 +376,23 @@ def test_what_an_interrupted_or_failed_figure_wrote_never_reaches_the_report(tmp
     assert second.calls == 1 and [e["script"] for e in report["errors"]] == ["fig7_space_time"]
     assert sorted(files(out)) == sorted(["fig3a.png", "fig3a.json", "report.json", "report.md",
                                          reproduce.COMPLETED_JSON, MANIFEST_NAME])
+
+
+def test_fingerprint_changes_with_the_model_defaults(monkeypatch):
+    """A figure computed with other default parameters is never reused by a resumed reproduce."""
+    import dataclasses
+
+    from tunnel_marl import reproduce
+    from tunnel_marl.experiments import fig6_excavation as fig6
+    from tunnel_marl.model import params as params_module
+
+    cfg = fig6.Config.quick()
+    before = reproduce.fingerprint("fig6_excavation", cfg)
+    assert reproduce.fingerprint("fig6_excavation", cfg) == before
+
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class Faster(params_module.TunnelParams):
+        speed_in: float = params_module.TunnelParams().speed_in + 0.01
+
+    monkeypatch.setattr(params_module, "TunnelParams", Faster)
+    assert reproduce.fingerprint("fig6_excavation", cfg) != before

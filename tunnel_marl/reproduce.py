@@ -23,7 +23,8 @@ into ``out`` (flat):
   changes.
 
 * ``completed.json`` (:data:`COMPLETED_JSON`): one record per script that completed,
-  with its settings' :func:`fingerprint` (module, version, config without ``out``) and
+  with its settings' :func:`fingerprint` (module, version, the model's defaults and rules,
+  config without ``out``) and
   the ``files`` it wrote.
 
 A script that raises does not stop the others: its error (with the end of the
@@ -158,12 +159,33 @@ def _check_findings(data: Any) -> list[dict[str, Any]]:
     return rows
 
 
+def model_identity() -> str:
+    """16 hex digits identifying the model a script runs: the default parameters, the Adaptive
+    rule's defaults and the source of the model and of the scripted controllers, so that a
+    figure computed before a change of the defaults or of the rules is never reused."""
+    from .model.params import TunnelParams
+    from .policies import Adaptive
+
+    root = Path(__file__).resolve().parent
+    sources = sorted((root / "model").glob("*.py")) + [root / "policies" / "scripted.py"]
+    h = hashlib.sha256()
+    adaptive = Adaptive()
+    h.update(json.dumps({"params": jsonable(dataclasses.asdict(TunnelParams())),
+                         "adaptive": [adaptive.alpha, adaptive.gamma, adaptive.eta, adaptive.xi]},
+                        sort_keys=True).encode())
+    for path in sources:
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def fingerprint(script: str, cfg: Any) -> str:
-    """16 hex digits identifying what a script computes: its module, the package version and its
-    config without ``out`` and ``progress`` (seed, trials, hours, params, quick budgets ...)."""
+    """16 hex digits identifying what a script computes: its module, the package version, the
+    model (:func:`model_identity`) and its config without ``out`` and ``progress`` (seed, trials,
+    hours, params, quick budgets ...)."""
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "progress")}
-    blob = json.dumps({"script": script, "version": __version__, "config": jsonable(settings)},
-                      sort_keys=True)
+    blob = json.dumps({"script": script, "version": __version__, "model": model_identity(),
+                       "config": jsonable(settings)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
