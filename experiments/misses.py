@@ -5,10 +5,10 @@ CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags:
     python experiments/misses.py --out runs/misses
     python experiments/misses.py --quick --out /tmp/misses   # seconds
 
-Each variant moves the defaults the way one missed finding asks for: cheaper pellet
-handling and dearer head-on maneuvers for finding 7 (so that pushing past a robot costs a
-fixed time and giving up costs the way back), longer home maneuvers for finding 4 (more
-time outside), slower robots for finding 2 (a tunnel that stays short longer). Every
+Each variant moves the defaults along one trade-off: the collision costs behind finding 7
+(no pellet loss, dearer maneuvers with more or no pellet loss, one decision per contact),
+longer home maneuvers for finding 4 (more time outside), slower robots for finding 2 (a
+tunnel that stays short longer). Every
 variant runs Active, Reversal and Adaptive on growing tunnels, scored with the report's
 own tests of findings 1-6 (``findings.protocol_findings``), and the collision-cost
 variants also run a small fixed-length sweep scored with finding 7's test
@@ -60,7 +60,7 @@ class Config:
     """Trials per (length, P_r) cell of the fixed-length sweep of the collision-cost variants."""
     sweep_hours: float = 1.0
     """Length of each fixed-length trial, hours."""
-    sweep_lengths: tuple[float, ...] = (2.0, 4.0, 8.0, 12.0)
+    sweep_lengths: tuple[float, ...] = (2.0, 3.0, 5.0, 8.0, 12.0, 15.0)
     """Fixed tunnel lengths of the sweep, BL (finding 7's test needs >= 4: it compares the two
     shortest with the two longest, and the slopes up to and beyond 5 BL)."""
     sweep_p: tuple[float, ...] = (0.0, 0.5, 1.0)

@@ -119,8 +119,8 @@ SCRIPTS: tuple[Script, ...] = (
            "How the measures behind findings 1-6 move when eta, xi, alpha, the jam cost, the pellet loss, "
            "the robots' speed spread or the number of robots changes, one at a time."),
     Script("misses", "Why the misses",
-           "Which findings hold when the defaults move towards one they miss: cheaper pellet handling and "
-           "dearer head-on maneuvers (finding 7), longer home maneuvers (finding 4), slower robots "
+           "Which findings hold when the defaults move: the collision costs behind finding 7 (pellet loss, "
+           "maneuver time, one decision per contact), longer home maneuvers (finding 4), slower robots "
            "(finding 2)."),
 )
 """The scripts, in the order they run and appear in the report."""
