@@ -32,6 +32,7 @@ OUTSIDE = [Activity.ENTRANCE, Activity.REST, Activity.HOME]
 PINNED = dict(speed_in=0.175, speed_out=0.175, dig_time=12.0, grab_success=0.52, load_mean=28.0,
               exit_face_time=3.0, dump_time=12.6, exit_home_time=5.0, turn_time=2.9, contact_time=2.0,
               pass_success=0.73, jam_exponent=2.0, drop_prob=0.46, follow_gap=0.2, speed_spread=0.3)
+PINNED_ADAPTIVE = {"eta": 0.88, "xi": 0.007}
 PINNED_1H_SEED_123 = {
     "active": ([947.071803775578, 1059.1560607702172, 1322.700455828976, 1049.0205882579896],
                [100, 106, 109, 106], [0, 0, 0, 0]),
@@ -46,7 +47,8 @@ PINNED_FIXED6_REVERSAL_SEED_7 = ([397.4701318988375, 350.02047401605336, 367.667
 
 @pytest.mark.parametrize("name", list(PINNED_1H_SEED_123))
 def test_trajectories_are_the_pinned_ones(name: str) -> None:
-    r = evaluate(make_policy(name), make_params(trial_duration=3600.0, **PINNED), 4, 123)
+    policy = make_policy(name, **(PINNED_ADAPTIVE if name == "adaptive" else {}))
+    r = evaluate(policy, make_params(trial_duration=3600.0, **PINNED), 4, 123)
     mass, trips, give_ups = PINNED_1H_SEED_123[name]
     assert r.mass_g.tolist() == mass
     assert r.trips.sum(axis=1).tolist() == trips and r.give_ups.sum(axis=1).tolist() == give_ups

@@ -74,8 +74,7 @@ class TunnelParams:
     """T_r: time spent in the resting bay after deciding to rest, s (paper Alg. 1)."""
 
     contact_time: float = 3.0
-    """Mean duration of one head-on maneuver attempt between two robots alone, s (each tick the
-    attempt ends with probability 1 - exp(-dt / mean), the mean of the cluster's current size)."""
+    """Mean head-on attempt of two robots alone, s (it ends each tick with probability 1 - exp(-dt / mean))."""
     pass_success: float = 0.57
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
     jam_exponent: float = 1.65
