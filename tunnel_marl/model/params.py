@@ -74,7 +74,7 @@ class TunnelParams:
     """T_r: time spent in the resting bay after deciding to rest, s (paper Alg. 1)."""
 
     contact_time: float = 3.0
-    """Mean head-on attempt of two robots alone, s (it ends each tick with probability 1 - exp(-dt / mean))."""
+    """Mean head-on attempt of two robots alone, s (ends each tick with probability 1 - exp(-dt / mean))."""
     pass_success: float = 0.57
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
     jam_exponent: float = 1.65
