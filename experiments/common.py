@@ -59,7 +59,8 @@ from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 __all__ = [
     "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
-    "evaluate_protocols", "clear_cache", "cache_info", "model_params", "script_options", "adaptive_policy",
+    "evaluate_protocols", "figure_inputs", "clear_cache", "cache_info", "model_params", "script_options",
+    "adaptive_policy",
     "jsonable",
     "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
     "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "run_main",
@@ -110,6 +111,19 @@ def evaluate_protocols(params: TunnelParams, trials: int, seed: int,
                                    seed=int(seed), record_every=float(record_every), progress=progress)
         out[key_name] = _CACHE[key]
     return out
+
+
+def figure_inputs(cfg: Any, protocols: Sequence[str] = PROTOCOLS) -> tuple[Path, TunnelParams,
+                                                                          dict[str, EvalResult]]:
+    """What a protocol figure script starts from: ``cfg.out`` (created), the parameters of ``cfg``
+    (:func:`model_params`) and ``protocols`` evaluated on them (:func:`evaluate_protocols`, with
+    ``cfg``'s trials, seed, Adaptive kwargs, record interval and progress setting)."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    params = model_params(cfg)
+    results = evaluate_protocols(params, cfg.trials, cfg.seed, protocols, adaptive_kwargs=cfg.adaptive,
+                                 record_every=cfg.record_every, progress=cfg.progress)
+    return out, params, results
 
 
 def clear_cache() -> None:

@@ -113,13 +113,8 @@ def plot(data: dict[str, Any], path: Path) -> None:
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate the Adaptive rule (or reuse the cache), write fig5.png and fig5.json; returns the JSON."""
     start = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    params = common.model_params(cfg)
+    out, params, results = common.figure_inputs(cfg, ("adaptive",))
     policy = common.adaptive_policy(cfg.adaptive)
-    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, ("adaptive",),
-                                        adaptive_kwargs=cfg.adaptive, record_every=cfg.record_every,
-                                        progress=cfg.progress)
     result = results["adaptive"]
     measured = [findings.finding_8(result, alpha=policy.alpha, L0=policy.L0)]
     data = common.payload("fig5_adaptive_traces", FIGURE, cfg, params, results,

@@ -102,11 +102,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate the three protocols (or reuse the cache), write fig6.png and fig6.json; returns the JSON."""
     start = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    params = common.model_params(cfg)
-    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=cfg.adaptive,
-                                        record_every=cfg.record_every, progress=cfg.progress)
+    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
     measured = [findings.finding_1(results), findings.finding_2(results), findings.finding_3(results)]
     data = common.payload("fig6_excavation", FIGURE, cfg, params, results, series(results, cfg.single_trials),
                           measured, 0.0)

@@ -106,11 +106,7 @@ def plot(data: dict[str, Any], path: Path, seed: int) -> None:
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate the three protocols (or reuse the cache), write fig8.png and fig8.json; returns the JSON."""
     start = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    params = common.model_params(cfg)
-    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=cfg.adaptive,
-                                        record_every=cfg.record_every, progress=cfg.progress)
+    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
     measured = [findings.finding_4(results), findings.finding_5(results)]
     data = common.payload("fig8_time_budget", FIGURE, cfg, params, results, budget(results), measured, 0.0)
     plot(data, out / FIGURE, cfg.seed)

@@ -110,11 +110,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate Reversal and Adaptive (or reuse the cache), write fig9.png and fig9.json; returns the JSON."""
     start = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    params = common.model_params(cfg)
-    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=cfg.adaptive,
-                                        record_every=cfg.record_every, progress=cfg.progress)
+    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
     measured = [findings.finding_6(results)]
     data = common.payload("fig9_workload", FIGURE, cfg, params, results, workload(results), measured, 0.0)
     plot(data, out / FIGURE)

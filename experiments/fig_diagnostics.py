@@ -268,11 +268,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate (or reuse) the protocols and the sweeps, write diagnostics.png and .json; returns the JSON."""
     start = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    params = common.model_params(cfg)
-    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, PROTOCOLS, adaptive_kwargs=cfg.adaptive,
-                                        record_every=cfg.record_every, progress=cfg.progress)
+    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
     data = common.payload("fig_diagnostics", FIGURE, cfg, params, results, diagnostics(cfg, params, results),
                           [], 0.0)
     data["table"] = table(data["data"])
