@@ -123,7 +123,11 @@ def test_error_in_the_simulation_is_raised_once_not_retried(local_ray, tmp_path)
 def test_cli_simulate_on_ray_writes_what_the_local_run_writes(local_ray, tmp_path, capsys):
     args = ["simulate", "--trials", "3", "--hours", "0.25", "--seed", "4", "--no-progress"]
     assert main([*args, "--out", str(tmp_path / "local")]) == 0
-    assert main([*args, "--ray", "--out", str(tmp_path / "ray")]) == 0
+    # the --ray run as a user runs it, in a process of its own that starts its own local Ray (inside this
+    # test process, which already holds the fixture's Ray, the xdist worker died twice in full runs)
+    argv = [sys.executable, "-m", "tunnel_marl.cli", *args, "--ray", "--out", str(tmp_path / "ray")]
+    res = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
     for k in range(3):
         name = f"trial_{k:03d}.csv"
         assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()
