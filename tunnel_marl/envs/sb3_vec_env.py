@@ -16,7 +16,8 @@ Contract
 * Auto-reset: when a tunnel's trial ends (:func:`core.truncated`) its N slots get
   ``dones = True``, ``infos[slot]["terminal_observation"]`` (the robot's last observation)
   and ``infos[slot]["TimeLimit.truncated"] = True`` (trials end by time only, so the
-  value must be bootstrapped); the tunnel is reset (:func:`core.reset_rows`) and the
+  value must be bootstrapped), and ``infos[slot]["terminal_state"]`` (its tunnel's last
+  :func:`core.global_state` row, for a centralised critic); the tunnel is reset (:func:`core.reset_rows`) and the
   returned observation is the fresh one.
 * ``action_masks()`` gives (B*N, 2) bool masks (``[True, True]`` while a decision is
   pending, ``[True, False]`` otherwise), for sb3-contrib's ``MaskablePPO``.
@@ -145,8 +146,18 @@ class TunnelVecEnv(VecEnv):
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return self._obs.copy()
 
-    def _trials(self, tunnels: np.ndarray | None = None) -> np.ndarray:
+    @property
+    def stream_seed(self) -> int:
+        """Seed of the running episodes' trial streams (set by ``reset()``)."""
+        if self._stream_seed is None:
+            raise RuntimeError("call reset() first")
+        return self._stream_seed
+
+    def trials(self, tunnels: np.ndarray | None = None) -> np.ndarray:
         """Trial index of the current episode of each tunnel (all, or ``tunnels``): e * B + b."""
+        return self._trials(tunnels)
+
+    def _trials(self, tunnels: np.ndarray | None = None) -> np.ndarray:
         b = np.arange(self.num_tunnels) if tunnels is None else tunnels
         return self._episodes[b] * self.num_tunnels + b
 
@@ -180,8 +191,10 @@ class TunnelVecEnv(VecEnv):
         if done_tunnels.any():
             done_slots = np.flatnonzero(dones)
             terminal = self._obs[done_slots].copy()
+            last_state = core.global_state(self.params, s)
             for k, slot in enumerate(done_slots):
                 infos[slot]["terminal_observation"] = terminal[k]
+                infos[slot]["terminal_state"] = last_state[slot // N]
                 infos[slot]["TimeLimit.truncated"] = True
             ended = np.flatnonzero(done_tunnels)
             self._episodes[ended] += 1

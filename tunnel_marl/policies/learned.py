@@ -35,6 +35,14 @@ Contract
   seeds from its ``seed`` (torch's global RNG is never used, so evaluation is
   reproducible under a seed). Robots with no decision pending (action mask
   ``[1, 0]``) always get ``Action.GO``. Actions are ``(B, N)`` int64.
+* A MaskablePPO model with :class:`tunnel_marl.envs.sb3_policy.TunnelPolicy` (the
+  symmetry-breaking methods) carries its :class:`~tunnel_marl.envs.sb3_inputs.InputLayout`:
+  ``act`` feeds it the rows of :func:`tunnel_marl.envs.sb3_inputs.network_inputs` (the
+  observation, each robot's latent of the trial, its index for separate networks, zeros
+  where the critic's global state goes), and acts by sampling when it was trained with
+  ``sample_actions`` (unless ``deterministic`` says otherwise). A safe load rebuilds
+  this policy class and its observation space from the layout stored readably in
+  ``policy_kwargs``.
 * State: :class:`SB3PolicyState`, the generator (stochastic mode), and for RecurrentPPO
   the actor's LSTM hidden and cell states of the B*N slots, ``(n_layers, B*N, hidden)``
   float32 each, plus per-slot episode-start flags (all True at first: SB3 resets a
@@ -82,6 +90,7 @@ ALGORITHM_CLASSES: dict[str, tuple[str, str]] = {
 """Algorithm name -> (package, class) of the models :func:`load_policy` loads."""
 _POLICY_MODULES = {
     "sb3_contrib.common.maskable.policies": "maskable_ppo",
+    "tunnel_marl.envs.sb3_policy": "maskable_ppo",
     "sb3_contrib.common.recurrent.policies": "recurrent_ppo",
     "stable_baselines3.common.policies": "ppo",
 }
@@ -91,6 +100,8 @@ _POLICY_CLASSES: dict[str, tuple[str, str]] = {
     "recurrent_ppo": ("sb3_contrib.common.recurrent.policies", "RecurrentActorCriticPolicy"),
 }
 """Algorithm -> (module, class) of the MLP policy a safe load rebuilds (``MlpPolicy`` / ``MlpLstmPolicy``)."""
+_TUNNEL_POLICY = ("tunnel_marl.envs.sb3_policy", "TunnelPolicy")
+"""The MaskablePPO policy of the symmetry-breaking methods, which a safe load also rebuilds."""
 
 POLICY_KWARG_CLASSES: dict[str, tuple[str, str]] = {
     **{f"torch.nn.modules.activation.{n}": ("torch.nn", n)
@@ -185,14 +196,20 @@ class SB3PolicyState:
     """RecurrentPPO: actor LSTM (hidden, cell) states, ``(n_layers, B*N, hidden)`` float32 each."""
     episode_start: np.ndarray | None = None
     """RecurrentPPO: ``(B*N,)`` bool, True until the slot's tunnel has been fed an observation."""
+    latent: np.ndarray | None = None
+    """A policy with a latent input: ``(B, N, latent_dim)`` float32, the robots' latents of these trials."""
 
 
 class SB3Policy:
     """A trained SB3 model (MaskablePPO, RecurrentPPO or PPO) acting for every robot (parameter sharing)."""
 
-    def __init__(self, model: Any, name: str = "learned", deterministic: bool = True) -> None:
+    def __init__(self, model: Any, name: str = "learned", deterministic: bool | None = None) -> None:
         self.model = model
         self.name = name
+        self.layout = getattr(model.policy, "layout", None)
+        """The model's :class:`~tunnel_marl.envs.sb3_inputs.InputLayout` (None: the observation alone)."""
+        if deterministic is None:
+            deterministic = not (self.layout is not None and self.layout.sample_actions)
         self.deterministic = bool(deterministic)
         self.algo = _algo_of(model)
         self.maskable = self.algo == "maskable_ppo"
@@ -205,10 +222,21 @@ class SB3Policy:
     def initial_state(self, num_envs: int, n_robots: int, seed: int | None = None,
                       trials: np.ndarray | None = None) -> SB3PolicyState:
         """Fresh state for ``num_envs`` tunnels of ``n_robots`` robots; ``seed`` seeds the sampling
-        (one generator for the batch: ``trials`` is accepted for the Policy protocol and unused)."""
+        (one generator for the batch). A policy with a latent input draws each robot's latent from
+        (``seed``, trial, robot) (:func:`tunnel_marl.envs.sb3_inputs.latents`; ``trials`` default
+        ``0 .. num_envs-1``, ``seed`` None: a random one). ValueError when the policy has separate
+        networks for another number of robots."""
         state = SB3PolicyState(int(num_envs), int(n_robots))
         if not self.deterministic:
             state.rng = np.random.default_rng(seed)
+        if self.layout is not None:
+            from ..envs.sb3_inputs import latents
+
+            self.layout.check_robots(state.n_robots)
+            if self.layout.latent_dim:
+                trials = np.arange(state.num_envs) if trials is None else np.asarray(trials)
+                latent_seed = np.random.SeedSequence().entropy if seed is None else seed
+                state.latent = latents(self.layout, int(latent_seed) % 2**63, trials, state.n_robots)
         if self.recurrent:
             n_layers, _, hidden = self.model.policy.lstm_hidden_state_shape
             slots = state.num_envs * state.n_robots
@@ -272,8 +300,13 @@ class SB3Policy:
 
         lstm_in = None if state.lstm is None else (state.lstm[0][:, slots], state.lstm[1][:, slots])
         starts = None if state.episode_start is None else state.episode_start[slots]
-        probs, lstm_out = self.action_probs(obs.reshape(B * N, OBS_DIM)[slots], flat_mask[slots],
-                                            lstm_in, starts)
+        if self.layout is not None and self.layout.extended:
+            from ..envs.sb3_inputs import network_inputs
+
+            rows = network_inputs(self.layout, obs, state.latent).reshape(B * N, self.layout.width)[slots]
+        else:
+            rows = obs.reshape(B * N, OBS_DIM)[slots]
+        probs, lstm_out = self.action_probs(rows, flat_mask[slots], lstm_in, starts)
         probs = probs * flat_mask[slots]
         total = probs.sum(axis=1, keepdims=True)
         valid = total[:, 0] > 0
@@ -287,7 +320,7 @@ class SB3Policy:
         actions[slots] = chosen
         actions[~pending.reshape(B * N)] = int(Action.GO)
 
-        new = SB3PolicyState(B, N, state.rng)
+        new = SB3PolicyState(B, N, state.rng, latent=state.latent)
         if self.recurrent:
             h, c = state.lstm[0].copy(), state.lstm[1].copy()
             h[:, slots], c[:, slots] = lstm_out
@@ -297,11 +330,13 @@ class SB3Policy:
         return actions.reshape(B, N), new
 
 
-def load_policy(path: str | Path, deterministic: bool = True, trust: bool = False) -> SB3Policy:
+def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool = False) -> SB3Policy:
     """Load a saved MaskablePPO, RecurrentPPO or PPO zip as an :class:`SB3Policy` named ``learned:<stem>``,
     or an RLlib checkpoint directory (:func:`tunnel_marl.policies.rllib_policy.load_rllib_policy`).
 
-    ``deterministic=False`` samples actions (reproducibly under ``initial_state``'s seed).
+    ``deterministic=False`` samples actions (reproducibly under ``initial_state``'s seed);
+    None (the default) acts as the model was trained to: argmax, or sampling for a
+    ``TunnelPolicy`` trained with ``sample_actions``.
     By default nothing in the file is unpickled (module docstring); ``trust=True`` lets
     SB3 unpickle the file's entries, which runs any code they hold.
     """
@@ -352,17 +387,28 @@ def safe_custom_objects(path: Path, data: dict[str, Any], algo: str) -> dict[str
 
     module, name = _POLICY_CLASSES[algo]
     named = _pickled_global(data.get("policy_class"))
-    if named != (module, name):
+    allowed = [(module, name)] + ([_TUNNEL_POLICY] if algo == "maskable_ppo" else [])
+    if named not in allowed:
         raise ValueError(f"{path}: policy class {named or 'unreadable'} is not the {module}.{name} "
                          f"of a standard MLP policy; {_TRUST_HINT}")
-    _check_space(path, data, "observation_space", {"_shape": [OBS_DIM], "dtype": "float32"})
+    module, name = named
+    policy_kwargs = _policy_kwargs(path, data.get("policy_kwargs", {}))
+    if named == _TUNNEL_POLICY:
+        from ..envs.sb3_inputs import InputLayout
+
+        try:
+            low, high = InputLayout.from_dict(policy_kwargs.get("inputs")).bounds()
+        except (TypeError, ValueError) as exc:
+            raise ValueError(_one_line(f"{path}: policy_kwargs inputs is not an input layout ({exc})")) from None
+    else:
+        low, high = observation_bounds()
+    _check_space(path, data, "observation_space", {"_shape": [low.size], "dtype": "float32"})
     _check_space(path, data, "action_space", {"n": str(N_ACTIONS)})
-    low, high = observation_bounds()
     custom: dict[str, Any] = {
         "policy_class": getattr(__import__(module, fromlist=[name]), name),
-        "observation_space": gymnasium.spaces.Box(low, high, (OBS_DIM,), np.float32),
+        "observation_space": gymnasium.spaces.Box(low, high, (low.size,), np.float32),
         "action_space": gymnasium.spaces.Discrete(N_ACTIONS),
-        "policy_kwargs": _policy_kwargs(path, data.get("policy_kwargs", {})),
+        "policy_kwargs": policy_kwargs,
         "lr_schedule": _zero_schedule,
         **_ACTING_ONLY,
     }

@@ -16,7 +16,10 @@ Contract
   (x :data:`REWARD_SCALE`) so value targets stay O(1); ``action_masks()`` passes through
   both wrappers, so MaskablePPO sees the masks. Models: MaskablePPO ``"MlpPolicy"``,
   PPO ``"MlpPolicy"``, RecurrentPPO ``"MlpLstmPolicy"``, with the config's
-  hyperparameters and ``cfg.policy_kwargs()``.
+  hyperparameters and ``cfg.policy_kwargs()``. A config whose ``input_layout()`` is not
+  None (MaskablePPO's latent, separate networks, central critic or sampled actions)
+  trains :class:`tunnel_marl.envs.sb3_policy.TunnelPolicy` instead, on the rows of
+  :class:`tunnel_marl.envs.sb3_inputs.AugmentInputs` (``ScaleReward(VecMonitor(AugmentInputs(...)))``).
 * Outputs in ``cfg.out``: ``model.zip`` (final model, saved to a temporary name then
   moved with ``os.replace``), ``config.json`` (recipe, config, parameters, timesteps,
   wall time; atomic), ``checkpoints/model_<T>_steps.zip`` every ``checkpoint_every``
@@ -183,6 +186,11 @@ class RecipeConfig:
     def rollout_size(self) -> int:
         """Samples per rollout: n_steps x num_envs x n_robots."""
         return self.n_steps * self.num_envs * self.n_robots
+
+    def input_layout(self) -> Any:
+        """The network's inputs beyond the local observation
+        (:class:`tunnel_marl.envs.sb3_inputs.InputLayout`); None: the observation alone."""
+        return None
 
     def policy_kwargs(self) -> dict[str, Any]:
         """``policy_kwargs`` of the SB3 model."""
@@ -407,8 +415,13 @@ def make_env(cfg: RecipeConfig) -> Any:
     from tunnel_marl.model.overrides import option, params_from_overrides
 
     params = params_from_overrides(cfg.param_overrides, set_by={"n_robots": option("n_robots", cfg.n_robots)})
-    return _scale_reward_cls()(VecMonitor(make_vec_env(num_envs=cfg.num_envs, params=params,
-                                                    reward=cfg.reward)))
+    venv = make_vec_env(num_envs=cfg.num_envs, params=params, reward=cfg.reward)
+    layout = cfg.input_layout()
+    if layout is not None and layout.extended:
+        from tunnel_marl.envs.sb3_inputs import augment_inputs_cls
+
+        venv = augment_inputs_cls()(venv, layout)
+    return _scale_reward_cls()(VecMonitor(venv))
 
 
 def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, start: int,
@@ -530,7 +543,12 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
         model.set_random_seed(cfg.seed + int(model.num_timesteps))
         print(f"resuming from {resume} at {model.num_timesteps} timesteps")
     else:
-        model = cls(_POLICIES[algo], venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+        policy: Any = _POLICIES[algo]
+        if cfg.input_layout() is not None:
+            from tunnel_marl.envs.sb3_policy import TunnelPolicy
+
+            policy = TunnelPolicy
+        model = cls(policy, venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
                     n_epochs=cfg.n_epochs, learning_rate=learning_rate_schedule(cfg), gamma=cfg.gamma,
                     gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, vf_coef=cfg.vf_coef,
                     ent_coef=cfg.ent_coef, policy_kwargs=cfg.policy_kwargs(), seed=cfg.seed,
@@ -557,7 +575,8 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
             model.save(str(tmp))
         plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
         write_json_atomic(out / "config.json", {
-            "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo], "config": asdict(cfg),
+            "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo] if cfg.input_layout() is None else "TunnelPolicy",
+            "config": asdict(cfg),
             "seed": cfg.seed, "params": params.to_dict(), "reward_scale": REWARD_SCALE,
             "resumed_from": None if resume is None else str(resume), "start_timesteps": start,
             "timesteps": cfg.timesteps, "num_timesteps": int(model.num_timesteps), "wall_time_s": wall,
@@ -578,7 +597,8 @@ BEST_NAME = "best.zip"
 def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, progress: bool = False) -> Path:
     """Evaluate every checkpoint of ``out/checkpoints`` and copy the best to ``out/best.zip``.
 
-    Each checkpoint plays ``trials`` trials of ``params`` with deterministic actions
+    Each checkpoint plays ``trials`` trials of ``params`` acting as it was trained to (argmax,
+    or sampling for ``sample_actions``)
     (:func:`tunnel_marl.evaluation.evaluate.evaluate`, seed ``seed``, the same tunnels for all); the
     one with the highest mean excavated mass is copied (tmp file + ``os.replace``) to
     ``best.zip``. ``selection.json`` (written atomically, last) lists every checkpoint's
@@ -607,7 +627,7 @@ def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, prog
 
             iterator = tqdm(found, desc="select checkpoint", unit="ckpt")
         for steps, path in iterator:
-            result = evaluate(load_policy(path, deterministic=True), params, num_trials=trials, seed=seed)
+            result = evaluate(load_policy(path), params, num_trials=trials, seed=seed)
             mean, half = mean_ci95(result.mass_g)
             rows.append({"checkpoint": f"checkpoints/{path.name}", "timesteps": steps,
                          "mass_g_mean": float(mean), "mass_g_ci95": float(half)})
@@ -616,7 +636,7 @@ def select_checkpoint(out: str | Path, params: Any, trials: int, seed: int, prog
     best = max(rows, key=lambda r: r["mass_g_mean"])
     with atomic_path(out / BEST_NAME) as tmp:
         shutil.copyfile(out / best["checkpoint"], tmp)
-    write_json_atomic(out / SELECTION_NAME, {"trials": trials, "seed": seed, "deterministic": True,
+    write_json_atomic(out / SELECTION_NAME, {"trials": trials, "seed": seed,
                                               "best": best, "candidates": rows})
     print(f"best checkpoint: {best['checkpoint']} ({best['mass_g_mean']:.0f} ± {best['mass_g_ci95']:.0f} g "
           f"on {trials} trials, seed {seed}) -> {out / BEST_NAME}")

@@ -40,6 +40,40 @@ class MaskablePPOConfig(RecipeConfig):
 
     out: str = "runs/maskable_ppo"
     """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+    latent_dim: int = 0
+    """Per-robot random latent ("temperament") of this many numbers, drawn at each trial start and
+    read by the policy (0: none; :mod:`tunnel_marl.envs.sb3_inputs`)."""
+    separate_networks: bool = False
+    """One actor network per robot index instead of one shared by all (heterogeneous agents)."""
+    central_critic: bool = False
+    """A critic that reads the tunnel's global state (``env.state()``); actors stay local (MAPPO-style)."""
+    sample_actions: bool = False
+    """The trained policy acts by sampling its probabilities (evaluation included), not by argmax."""
+
+    def input_layout(self) -> Any:
+        """The :class:`~tunnel_marl.envs.sb3_inputs.InputLayout` of these settings (None: the plain MlpPolicy)."""
+        from tunnel_marl.envs.sb3_inputs import InputLayout
+
+        if not (self.latent_dim or self.separate_networks or self.central_critic or self.sample_actions):
+            return None
+        return InputLayout(latent_dim=self.latent_dim, n_heads=self.n_robots if self.separate_networks else 1,
+                           central_critic=self.central_critic, n_robots=self.n_robots,
+                           sample_actions=self.sample_actions)
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """The plain recipe's, or ``net_arch`` and the input layout of :class:`TunnelPolicy`."""
+        layout = self.input_layout()
+        if layout is None:
+            return super().policy_kwargs()
+        return {"net_arch": list(self.net_arch), "inputs": layout.to_dict()}
+
+    def validate(self) -> None:
+        super().validate()
+        if isinstance(self.latent_dim, bool) or not isinstance(self.latent_dim, int) or self.latent_dim < 0:
+            raise ValueError(f"latent_dim must be an integer >= 0, got {self.latent_dim!r}")
+        if self.input_layout() is not None and not self.net_arch:
+            raise ValueError("latent_dim, separate_networks, central_critic and sample_actions need "
+                             "at least one hidden layer (net_arch)")
 
 
 @dataclass
