@@ -1,0 +1,174 @@
+"""The symmetry-breaking methods of issue 15: input layouts, TunnelPolicy (local actors, central
+critic, separate networks), the AugmentInputs wrapper, and their models loaded safely and evaluated."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sb3_contrib")
+
+import torch  # noqa: E402
+
+from tunnel_marl.envs.sb3_inputs import InputLayout, augment_inputs_cls, latents, network_inputs  # noqa: E402
+from tunnel_marl.envs.sb3_vec_env import make_vec_env  # noqa: E402
+from tunnel_marl.evaluation.evaluate import evaluate  # noqa: E402
+from tunnel_marl.model import core  # noqa: E402
+from tunnel_marl.model.params import TunnelParams  # noqa: E402
+from tunnel_marl.model.spaces import OBS_DIM  # noqa: E402
+from tunnel_marl.policies.learned import load_policy  # noqa: E402
+from tunnel_marl.training.recipes import MaskablePPOConfig, get_recipe  # noqa: E402
+
+EVAL = TunnelParams(trial_duration=600.0)
+METHODS = {
+    "latent": dict(latent_dim=2),
+    "separate_networks": dict(separate_networks=True),
+    "central_critic": dict(central_critic=True),
+    "sample_actions": dict(sample_actions=True, ent_coef=0.05),
+    "combined": dict(latent_dim=1, separate_networks=True, central_critic=True),
+}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A quick MaskablePPO run of every method (a few hundred timesteps each)."""
+    root = tmp_path_factory.mktemp("methods")
+    return {name: Path(get_recipe("maskable_ppo").main(MaskablePPOConfig.quick(out=str(root / name), **kw)))
+            for name, kw in METHODS.items()}
+
+
+def test_layout_widths_and_bounds() -> None:
+    layout = InputLayout(latent_dim=3, n_heads=3, central_critic=True, n_robots=3)
+    assert layout.actor_dim == OBS_DIM + 3
+    assert layout.width == OBS_DIM + 3 + 3 + core.global_state_dim(3)
+    low, high = layout.bounds()
+    assert low.shape == high.shape == layout.scale().shape == (layout.width,)
+    assert not InputLayout().extended and InputLayout(sample_actions=True).width == OBS_DIM
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(latent_dim=-1), "latent_dim"), (dict(n_heads=0), "n_heads"),
+    (dict(n_heads=2, n_robots=3), "one per robot"), (dict(latent_dim=True), "latent_dim")])
+def test_layout_refuses_bad_sizes(bad: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        InputLayout(**bad)
+
+
+def test_latents_depend_on_seed_trial_and_robot_only() -> None:
+    layout = InputLayout(latent_dim=2)
+    both = latents(layout, 5, np.array([0, 1, 2, 3]), 3)
+    assert np.array_equal(latents(layout, 5, np.array([2, 3]), 3), both[2:])
+    assert not np.array_equal(latents(layout, 6, np.array([0]), 3), both[:1])
+    assert both.min() >= 0.0 and both.max() < 1.0
+    assert len({tuple(r) for r in both.reshape(-1, 2)}) == 12   # every robot of every trial its own
+
+
+def test_network_inputs_layout() -> None:
+    layout = InputLayout(latent_dim=1, n_heads=3, central_critic=True, n_robots=3)
+    obs = np.random.default_rng(0).random((2, 3, OBS_DIM)).astype(np.float32)
+    lat = np.arange(6, dtype=np.float32).reshape(2, 3, 1)
+    rows = network_inputs(layout, obs, lat)
+    assert rows.shape == (2, 3, layout.width)
+    assert np.array_equal(rows[..., :OBS_DIM], obs) and np.array_equal(rows[..., OBS_DIM], lat[..., 0])
+    assert np.array_equal(rows[1, :, OBS_DIM + 1:OBS_DIM + 4], np.eye(3))
+    assert not rows[..., layout.actor_dim + layout.id_dim:].any()   # no state in evaluation
+    with pytest.raises(ValueError, match="cannot act for 5 robots"):
+        network_inputs(layout, np.zeros((1, 5, OBS_DIM), np.float32), np.zeros((1, 5, 1), np.float32))
+
+
+def _policy(layout: InputLayout) -> object:
+    import gymnasium
+
+    from tunnel_marl.envs.sb3_policy import TunnelPolicy
+
+    low, high = layout.bounds()
+    torch.manual_seed(0)
+    return TunnelPolicy(gymnasium.spaces.Box(low, high, (layout.width,), np.float32),
+                        gymnasium.spaces.Discrete(2), lambda _: 1e-3, net_arch=[16, 16],
+                        inputs=layout.to_dict())
+
+
+def test_actor_never_reads_the_global_state_but_the_critic_does() -> None:
+    layout = InputLayout(central_critic=True, latent_dim=1)
+    policy = _policy(layout)
+    x = torch.rand(8, layout.width)
+    y = x.clone()
+    y[:, layout.actor_dim:] = torch.rand(8, layout.width - layout.actor_dim) * 10
+    with torch.no_grad():
+        assert torch.equal(policy.get_distribution(x).distribution.probs,
+                           policy.get_distribution(y).distribution.probs)
+        assert not torch.allclose(policy.predict_values(x), policy.predict_values(y))
+
+
+def test_separate_networks_share_no_actor_weights() -> None:
+    layout = InputLayout(n_heads=3, n_robots=3)
+    policy = _policy(layout)
+    rows = torch.as_tensor(network_inputs(layout, np.random.default_rng(1).random((4, 3, OBS_DIM),
+                                                                                  ).astype(np.float32)))
+    rows = rows.reshape(12, layout.width)
+    with torch.no_grad():
+        before = policy.get_distribution(rows).distribution.probs.reshape(4, 3, 2)
+        for p in policy.mlp_extractor.actors[0].parameters():
+            p.add_(1.0)
+        after = policy.get_distribution(rows).distribution.probs.reshape(4, 3, 2)
+    assert not torch.allclose(before[:, 0], after[:, 0])
+    assert torch.equal(before[:, 1:], after[:, 1:])
+
+
+def test_augment_inputs_rows_and_terminal_rows() -> None:
+    layout = InputLayout(latent_dim=2, central_critic=True, n_robots=2)
+    venv = augment_inputs_cls()(make_vec_env(3, n_robots=2, trial_duration=120.0), layout)
+    venv.seed(4)
+    obs = venv.reset()
+    assert obs.shape == (6, layout.width) and venv.observation_space.shape == (layout.width,)
+    first = obs[:, OBS_DIM:layout.actor_dim].copy()
+    assert np.array_equal(first.reshape(3, 2, 2), latents(layout, 4, np.arange(3), 2))
+    for _ in range(2000):
+        obs, _, dones, infos = venv.step(np.zeros(6, np.int64))
+        if dones.any():
+            break
+    assert dones.any()
+    slot = int(np.flatnonzero(dones)[0])
+    term = infos[slot]["terminal_observation"]
+    assert term.shape == (layout.width,)
+    assert np.array_equal(term[OBS_DIM:layout.actor_dim], first[slot])           # the ended trial's latent
+    assert term[layout.actor_dim] == pytest.approx(1.0)                           # state: time fraction 1
+    assert not np.array_equal(obs[slot, OBS_DIM:layout.actor_dim], first[slot])   # next trial, new latent
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_method_models_load_safely_and_act_as_trusted(trained: dict[str, Path], name: str) -> None:
+    safe, trusted = load_policy(trained[name]), load_policy(trained[name], trust=True)
+    assert safe.layout == trusted.layout == MaskablePPOConfig.quick(**METHODS[name]).input_layout()
+    assert safe.deterministic == (name != "sample_actions")
+    a = evaluate(safe, EVAL, num_trials=3, seed=2)
+    b = evaluate(trusted, EVAL, num_trials=3, seed=2)
+    assert np.array_equal(a.mass_g, b.mass_g) and np.array_equal(a.trips, b.trips)
+
+
+def test_latent_policy_evaluation_does_not_depend_on_batch_size(trained: dict[str, Path]) -> None:
+    policy = load_policy(trained["latent"])
+    whole = evaluate(policy, EVAL, num_trials=4, seed=3)
+    split = evaluate(policy, EVAL, num_trials=4, seed=3, batch_size=1)
+    assert np.array_equal(whole.mass_g, split.mass_g) and np.array_equal(whole.rests, split.rests)
+
+
+def test_separate_networks_refuse_another_robot_count(trained: dict[str, Path]) -> None:
+    with pytest.raises(ValueError, match="separate network for each of 3 robots"):
+        evaluate(load_policy(trained["separate_networks"]), TunnelParams(n_robots=5, trial_duration=600.0),
+                 num_trials=1, seed=0)
+
+
+def test_central_critic_policy_generalizes_to_other_robot_counts(trained: dict[str, Path]) -> None:
+    result = evaluate(load_policy(trained["central_critic"]), TunnelParams(n_robots=5, trial_duration=600.0),
+                      num_trials=2, seed=0)
+    assert result.n_robots == 5 and np.isfinite(result.mass_g).all()
+
+
+def test_method_flags_are_validated() -> None:
+    with pytest.raises(ValueError, match="latent_dim"):
+        MaskablePPOConfig(latent_dim=-2).validate()
+    with pytest.raises(ValueError, match="hidden layer"):
+        MaskablePPOConfig(central_critic=True, net_arch=()).validate()
