@@ -1,0 +1,280 @@
+"""What each method for breaking the robots' symmetry reached: trained alike, measured alike.
+
+CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags::
+
+    python experiments/methods.py --runs runs/methods-train --out docs/methods   # ~1.5 h on 2 cores
+    python experiments/methods.py --quick --out /tmp/methods                       # a minute
+
+Robots that share one policy and start alike have nothing in their observations that tells
+them apart, while the best fixed split of the work (one robot idle, two that never give
+up) digs far more than the Adaptive rule (the benchmark's ``best_unequal`` row). Each
+method of :data:`METHODS` is one training recipe with its flags, every one trained with the
+same budget (``timesteps``) and seed; a method whose run directory already holds a
+finished run is not trained again (and a killed run resumes, as ``tunnel-marl train``
+does). Nothing is selected: the model of a method is its final ``model.zip``.
+
+Every final model then plays ``trials`` trials of 3 h on the held-out ``eval_seed``
+(the benchmark's), beside the Adaptive rule and the best fixed unequal workload found on
+the benchmark's selection seed (:func:`tunnel_marl.evaluation.benchmark.run_headroom`), all with the same
+seed (common random numbers). Writes into ``--out``: ``methods.json`` (config, for each
+method its recipe, flags, training wall time, training curve and held-out measures),
+``methods.md`` (the table, generated from the JSON by :func:`render`) and ``curves.png``
+(every method's training curve).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tunnel_marl.evaluation.benchmark import BenchmarkConfig, best_unequal, run_headroom
+from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.experiments import common
+from tunnel_marl.model.params import make_params
+from tunnel_marl.policies.learned import load_policy
+from tunnel_marl.training.driver import read_curve
+from tunnel_marl.training.recipes import get_recipe
+
+DATA = "methods.json"
+TABLE = "methods.md"
+FIGURE = "curves.png"
+MEASURED = ("mass_g", "gini_trips", "rests_per_robot", "give_ups_per_trial", "fraction_contact")
+"""Held-out measures of each row (keys of :data:`tunnel_marl.evaluation.evaluate.MEASURES`)."""
+
+
+@dataclass(frozen=True)
+class Method:
+    """One way of training the robots: a recipe and the flags that make the method."""
+
+    name: str
+    recipe: str
+    flags: dict[str, Any]
+    what: str
+    shared: bool = True
+    """One policy for every robot (False: separate networks, a different claim)."""
+
+
+METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("shared", "maskable_ppo", {}, "one shared MLP, argmax actions (the recipe's defaults)"),
+    Method("entropy", "maskable_ppo", {"sample_actions": True, "ent_coef": 0.03},
+           "stochastic: a 3x entropy bonus, and the robots act by sampling (evaluation included)"),
+    Method("recurrent", "recurrent_ppo", {}, "memory: a shared LSTM policy (RecurrentPPO; no action masks)"),
+    Method("latent", "maskable_ppo", {"latent_dim": 4},
+           "a per-robot random latent (4 numbers) drawn at each trial start, read by the shared policy"),
+    Method("central_critic", "maskable_ppo", {"central_critic": True},
+           "MAPPO-style: a critic on the tunnel's global state, local actors"),
+    Method("latent_critic", "maskable_ppo", {"latent_dim": 4, "central_critic": True, "sample_actions": True,
+                                             "ent_coef": 0.03},
+           "latent, central critic and sampled actions together"),
+    Method("separate_networks", "maskable_ppo", {"separate_networks": True},
+           "heterogeneous: one actor network per robot index (not one shared policy)", shared=False),
+)}
+"""The methods, in the order of the table."""
+
+
+@dataclass
+class Config:
+    """Settings of the methods comparison."""
+
+    out: str = "runs/methods"
+    """Output directory for methods.json, methods.md and curves.png."""
+    runs: str = "runs/methods-train"
+    """Directory of the training runs, one subdirectory per method (kept, resumed)."""
+    methods: tuple[str, ...] = tuple(METHODS)
+    """Methods to train and measure (names of METHODS)."""
+    timesteps: int = 2_000_000
+    """Training budget of every method, timesteps."""
+    seed: int = 0
+    """Training seed of every method."""
+    trials: int = 200
+    """Held-out trials per row."""
+    eval_seed: int = 1000
+    """Seed of the held-out trials (the benchmark's)."""
+    headroom_trials: int = 100
+    """Trials per grid point of the best-fixed-unequal-workload search (on the benchmark's selection seed)."""
+    hours: float = 3.0
+    """Trial length of the evaluations, hours (training trials keep the model's 3 h)."""
+    robots: int = 3
+    """Robots per tunnel (training and evaluation)."""
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+    """Extra recipe settings for every method (the quick run's small sizes)."""
+    progress: bool = True
+    """Show the training progress bars."""
+
+    @classmethod
+    def quick(cls, out: str | None = None) -> Config:
+        """A smoke run: every method's recipe in its tiny ``--quick`` form, 4 trials of 10 minutes."""
+        return cls(out=out or "runs/methods-quick", runs=f"{out or 'runs/methods-quick'}-train",
+                   timesteps=300, trials=4, headroom_trials=2, hours=1 / 6, train_overrides={"quick": True},
+                   progress=False)
+
+
+def check(cfg: Config) -> None:
+    """ValueError naming the first bad setting, before any work."""
+    unknown = [m for m in cfg.methods if m not in METHODS]
+    if unknown or not cfg.methods:
+        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; methods: {', '.join(METHODS)}")
+    for name in ("timesteps", "trials", "headroom_trials", "robots"):
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if not (0 < cfg.hours <= 3.0):
+        raise ValueError(f"hours must be in (0, 3], got {cfg.hours!r}")
+
+
+def headroom_config(cfg: Config) -> BenchmarkConfig:
+    """The benchmark settings of the best-fixed-unequal-workload search (its grid; the quick grid for a
+    quick run), on the benchmark's selection seed."""
+    kw = dict(seed=cfg.eval_seed, robots=cfg.robots, headroom_trials=cfg.headroom_trials,
+              duration_s=cfg.hours * common.SECONDS_PER_HOUR)
+    return BenchmarkConfig.quick_config(**kw) if cfg.train_overrides.get("quick") else BenchmarkConfig(**kw)
+
+
+def recipe_config(cfg: Config, method: Method) -> Any:
+    """The recipe config of ``method`` under ``cfg`` (the quick form for a quick run)."""
+    recipe = get_recipe(method.recipe)
+    extra = dict(cfg.train_overrides)
+    quick = extra.pop("quick", False)
+    kw = {**method.flags, **extra, "timesteps": cfg.timesteps, "seed": cfg.seed, "n_robots": cfg.robots,
+          "out": str(Path(cfg.runs) / method.name), "select_trials": 0, "progress": cfg.progress}
+    return recipe.config.quick(**kw) if quick else recipe.config(**kw)
+
+
+def train_method(cfg: Config, method: Method) -> Path:
+    """Train ``method`` unless its run directory holds a finished run of this budget; its model.zip."""
+    rc = recipe_config(cfg, method)
+    final = Path(rc.out) / "model.zip"
+    done = Path(rc.out) / "config.json"
+    if final.is_file() and done.is_file() and json.loads(done.read_text()).get("timesteps") == rc.timesteps:
+        return final
+    return Path(get_recipe(method.recipe).main(rc))
+
+
+def measures(result: Any) -> dict[str, Any]:
+    """The :data:`MEASURED` of an evaluation (mean and 95% CI) and its per-hour workload Gini."""
+    summary = result.summary()
+    return {**{k: summary[k] for k in MEASURED}, "gini_trips_per_hour": summary["gini_trips_per_hour"]}
+
+
+def training_record(run_dir: Path) -> dict[str, Any]:
+    """Wall time, timesteps and curve of a finished run, and how its last tenth compares with its peak."""
+    info = json.loads((run_dir / "config.json").read_text())
+    rows = read_curve(run_dir / "curve.csv")
+    t = np.array([r["timesteps"] for r in rows], float)
+    m = np.array([r["mass_g_mean"] for r in rows], float)
+    w = np.array([r["episodes"] for r in rows], float)
+    record: dict[str, Any] = {"wall_time_s": info["wall_time_s"], "timesteps": info["num_timesteps"],
+                              "curve": {"timesteps": t.tolist(), "mass_g_mean": m.tolist(), "episodes": w.tolist()}}
+    if rows:
+        k = max(len(rows) // 10, 1)
+        smooth = np.convolve(m * w, np.ones(k), "valid") / np.convolve(w, np.ones(k), "valid")
+        record["curve_peak_g"] = float(smooth.max())
+        record["curve_last_g"] = float(smooth[-1])
+    return record
+
+
+def main(cfg: Config) -> dict[str, Any]:
+    """Train what is missing, measure every method; write methods.json, methods.md, curves.png."""
+    check(cfg)
+    started = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    params = make_params(n_robots=cfg.robots)
+    duration = cfg.hours * common.SECONDS_PER_HOUR
+    chosen = [METHODS[m] for m in cfg.methods]
+    paths = {m.name: train_method(cfg, m) for m in chosen}
+
+    adaptive = evaluate(common.adaptive_policy(), params, cfg.trials, cfg.eval_seed, duration=duration)
+    base = float(adaptive.mass_g.mean())
+    rows: list[dict[str, Any]] = [{"name": "adaptive", "what": "the paper's Adaptive rule (reference)",
+                                   "kind": "scripted", **measures(adaptive), "ratio_to_adaptive": 1.0}]
+    headroom = run_headroom(headroom_config(cfg))
+    unequal = best_unequal(headroom).policy
+    r = evaluate(unequal, params, cfg.trials, cfg.eval_seed, duration=duration)
+    rows.append({"name": "best_unequal", "what": f"best fixed unequal workload: {unequal!r}", "kind": "scripted",
+                 **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base})
+    for m in chosen:
+        r = evaluate(load_policy(paths[m.name]), params, cfg.trials, cfg.eval_seed, duration=duration)
+        rows.append({"name": m.name, "what": m.what, "kind": "shared" if m.shared else "separate",
+                     "recipe": m.recipe, "flags": m.flags, **measures(r),
+                     "ratio_to_adaptive": float(r.mass_g.mean()) / base,
+                     "training": training_record(paths[m.name].parent)})
+    data = common.jsonable({"script": "methods", "config": common.config_dict(cfg), "rows": rows,
+                            "headroom": headroom, "wall_time_s": time.perf_counter() - started})
+    data["table"] = render(data)
+    common.write_text_atomic(out / TABLE, data["table"])
+    plot(data, out / FIGURE)
+    common.write_json_atomic(out / DATA, data)
+    print(data["table"])
+    return data
+
+
+def _ci(cell: dict[str, Any], digits: int) -> str:
+    return f"{cell['mean']:.{digits}f} ± {cell['ci95']:.{digits}f}"
+
+
+def render(data: dict[str, Any]) -> str:
+    """``methods.md`` from ``methods.json``'s content (nothing else)."""
+    cfg = data["config"]
+    lines = [
+        "# Methods for breaking the robots' symmetry",
+        "",
+        f"Every method trained for {cfg['timesteps']:,} timesteps with seed {cfg['seed']} and measured by its "
+        f"final model (no checkpoint selection) on {cfg['trials']} held-out trials of {cfg['hours']:g} h "
+        f"(seed {cfg['eval_seed']}), {cfg['robots']} robots, growing tunnel; mean ± 95% CI over trials. "
+        "`best_unequal` is the best fixed unequal workload of a grid searched on another seed: the headroom "
+        "that robots telling themselves apart could reach.",
+        "",
+        "| method | kind | mass at end (g) | ratio to Adaptive | Gini of trips | rests per robot "
+        "| give-ups per trial | training wall time (min) | curve: last / peak |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in data["rows"]:
+        tr = r.get("training")
+        wall = f"{tr['wall_time_s'] / 60:.1f}" if tr else ""
+        drift = (f"{tr['curve_last_g'] / tr['curve_peak_g']:.3f}" if tr and tr.get("curve_peak_g") else "")
+        lines.append(f"| `{r['name']}` | {r['kind']} | {_ci(r['mass_g'], 0)} | {r['ratio_to_adaptive']:.3f} | "
+                     f"{_ci(r['gini_trips'], 3)} | {_ci(r['rests_per_robot'], 1)} | "
+                     f"{_ci(r['give_ups_per_trial'], 0)} | {wall} | {drift} |")
+    lines += ["", "What each row is:", ""]
+    lines += [f"* `{r['name']}`: {r['what']}" + (f" (recipe `{r['recipe']}`, flags `{r['flags']}`)"
+                                                  if r.get("recipe") else "") for r in data["rows"]]
+    lines += ["", "Curve: the training curve's moving mean (a tenth of its rows) at the end, over its peak; "
+              "1 means no drift down from the best point of training.", "",
+              f"![training curves]({FIGURE})", "",
+              f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}`", ""]
+    return "\n".join(lines)
+
+
+def plot(data: dict[str, Any], path: Path) -> None:
+    """Every method's training curve (mass per finished training trial, moving mean) and Adaptive's level."""
+    plt = common.pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for r in data["rows"]:
+        tr = r.get("training")
+        if tr is None:
+            ax.axhline(r["mass_g"]["mean"], ls="--" if r["name"] == "adaptive" else ":", color="grey",
+                       lw=1, label=f"{r['name']} (held-out)")
+            continue
+        c = tr["curve"]
+        m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])
+        if m.size:
+            k = max(m.size // 20, 1)
+            smooth = np.convolve(m * w, np.ones(k), "valid") / np.convolve(w, np.ones(k), "valid")
+            ax.plot(np.asarray(c["timesteps"])[k - 1:], smooth, lw=1.3, label=r["name"])
+    ax.set_xlabel("timesteps")
+    ax.set_ylabel("excavated mass per training trial (g)")
+    ax.set_title("Training curves of the methods (moving mean over finished trials)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    common.save_figure_atomic(fig, path)
+
+
+if __name__ == "__main__":
+    common.run_main(main, common.parse_config(Config, __doc__))
