@@ -34,7 +34,9 @@ H hours). Contract:
   entry of :attr:`EvalResult.decisions`, flat arrays of equal length
   (:data:`DECISION_LOG_FIELDS`): ``kind`` (:class:`~tunnel_marl.model.spaces.Decision`),
   ``action`` (:class:`~tunnel_marl.model.spaces.Action`), ``length`` (true tunnel length of
-  that tunnel, BL), ``time`` (s, at the start of the tick), ``trial`` and ``robot``.
+  that tunnel, BL), ``length_measurement`` (the deciding robot's L', BL: its observation field
+  ``length_measurement`` before the float32 rounding of the observation), ``time`` (s, at the
+  start of the tick), ``trial`` and ``robot``.
   Entries are ordered by time, then trial, then robot. Counts match the core's
   counters: per trial and robot, contact entries = ``contact_decisions`` and contact
   YIELDs = ``give_ups``; entry YIELDs = ``rests`` plus 1 for a robot still resting at the
@@ -78,7 +80,8 @@ ON_TRIP_MODES: tuple[Mode, ...] = (Mode.GOING_IN, Mode.DIGGING, Mode.EXIT_FACE, 
 """Modes of a robot whose current trip is counted in ``trips`` but has not ended."""
 
 DECISION_LOG_FIELDS: dict[str, type] = {"kind": np.int8, "action": np.int8, "length": np.float64,
-                                        "time": np.float64, "trial": np.int64, "robot": np.int64}
+                                        "length_measurement": np.float64, "time": np.float64,
+                                        "trial": np.int64, "robot": np.int64}
 """Arrays of :attr:`EvalResult.decisions` (``evaluate(..., log_decisions=True)``) and their dtypes."""
 
 
@@ -381,9 +384,9 @@ def _record_times(params: TunnelParams, record_ticks: np.ndarray) -> np.ndarray:
     return np.cumsum(t)[record_ticks]
 
 
-def _sorted_log(kind, action, length, time, trial, robot) -> dict[str, np.ndarray]:
+def _sorted_log(kind, action, length, length_measurement, time, trial, robot) -> dict[str, np.ndarray]:
     """The decision log as arrays of :data:`DECISION_LOG_FIELDS`, ordered by time, trial, robot."""
-    cols = (kind, action, length, time, trial, robot)
+    cols = (kind, action, length, length_measurement, time, trial, robot)
     order = np.lexsort((robot, trial, time))
     return {name: np.asarray(col)[order].astype(dtype)
             for (name, dtype), col in zip(DECISION_LOG_FIELDS.items(), cols, strict=True)}
@@ -410,17 +413,18 @@ def _run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState,
                           counts)
         return mass, length, traces, edges, counts
 
-    empty = (np.zeros(0, np.int8), np.zeros(0, np.int8), np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
+    empty = (np.zeros(0, np.int8), np.zeros(0, np.int8), np.zeros(0), np.zeros(0), np.zeros(0),
+             np.zeros(0, np.int64))
     mass, length, traces, edges, counts = run(state, pstate, np.zeros(0, np.int64), empty)
     decisions = None
     if log_decisions:
         offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         total = int(counts.sum())
         logs = (np.zeros(total, np.int8), np.zeros(total, np.int8), np.zeros(total), np.zeros(total),
-                np.zeros(total, np.int64))
+                np.zeros(total), np.zeros(total, np.int64))
         run(start, pstart, offsets, logs)
         trial = np.repeat(np.arange(B), counts)
-        decisions = _sorted_log(logs[0], logs[1], logs[2], logs[3], trial, logs[4])
+        decisions = _sorted_log(logs[0], logs[1], logs[2], logs[3], logs[4], trial, logs[5])
     trace_dict = None
     if kind == kernel.ADAPTIVE:
         trace_dict = {name: traces[j] for j, name in enumerate(TRACE_NAMES)}
@@ -478,7 +482,8 @@ def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, p
             actions = core.check_actions(actions, (B, N))
             if log is not None:
                 b, i = np.nonzero(pending)
-                log.append((state.decision[b, i], actions[b, i], state.length[b], state.t[b], b, i))
+                log.append((state.decision[b, i], actions[b, i], state.length[b], state.length_meas[b, i],
+                            state.t[b], b, i))
         until = np.minimum(record_ticks[np.minimum(rec, T - 1)], hour_ticks[np.minimum(hour, H - 1)])
         if each_tick is not None:
             until = state.tick
@@ -487,7 +492,8 @@ def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, p
             each_tick(state)
     decisions = None
     if log is not None:
-        cols = [np.concatenate([entry[j] for entry in log]) if log else np.zeros(0) for j in range(6)]
+        cols = [np.concatenate([entry[j] for entry in log]) if log else np.zeros(0)
+                for j in range(len(DECISION_LOG_FIELDS))]
         decisions = _sorted_log(*cols)
     return {"mass": mass, "length": length, "traces": traces, "trips_at_edges": edges,
             "decisions": decisions}

@@ -811,7 +811,7 @@ def decide_rows(kind, A, Q, S, actions):
 
 @njit(cache=True, parallel=True)
 def run_trials(M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
+               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
                counts):
     """Whole trials of a compiled controller, every tunnel for ``n_ticks`` ticks.
 
@@ -819,18 +819,19 @@ def run_trials(M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length
     ``length`` (B, T) and, for the adaptive rule, ``traces`` (3, B, T, N) (length estimate,
     P_r, P_e); ``trips_at_edges`` (H+1, B, N) at ``hour_ticks``. Decisions: ``counts`` (B,)
     receives each tunnel's number of decisions; with ``log_offsets`` (B,) of size > 0 the
-    decisions of tunnel b are written from ``log_offsets[b]`` into the ``log_*`` arrays.
+    decisions of tunnel b are written from ``log_offsets[b]`` into the ``log_*`` arrays
+    (``log_length``: the true length; ``log_meas``: the deciding robot's L').
     """
     B, N = S[F_MODE].shape
     for b in prange(B):
         _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-                   trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
+                   trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
                    counts, _scratch(N), np.zeros(N, np.int64))
 
 
 @kjit
 def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_time, log_robot,
+               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
                counts, W, actions):
     """Trial b of :func:`run_trials` (W: scratch, actions: (N,) int64 work array)."""
     N = S[F_MODE].shape[1]
@@ -866,6 +867,7 @@ def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, len
                         log_kind[at] = d
                         log_action[at] = actions[i]
                         log_length[at] = S[F_LENGTH][b]
+                        log_meas[at] = S[F_LENGTH_MEAS][b, i]
                         log_time[at] = S[F_T][b]
                         log_robot[at] = i
                     n_log += 1
