@@ -30,7 +30,8 @@ Contract
 * ``bench`` prints the throughput measured by :func:`tunnel_marl.perf.throughput.run_bench`;
   ``bench --training`` the training throughput of
   :func:`tunnel_marl.perf.training_throughput.run_train_bench`.
-* ``benchmark`` evaluates the scripted controllers, the shipped learned policy and each
+* ``benchmark`` evaluates the scripted controllers, the best fixed unequal workload of a grid
+  search on a selection seed (unless ``--no-headroom``), the shipped learned policy and each
   ``--model`` zip on held-out seeds (:func:`tunnel_marl.evaluation.benchmark.benchmark`) and writes
   ``benchmark.md``, ``mass_vs_time.png``, ``learned_behaviour.png`` and
   ``benchmark.json`` into ``--out DIR`` (swapped in as one step, like ``simulate``'s
@@ -63,7 +64,7 @@ from pathlib import Path
 from typing import Any
 
 from ._version import __version__
-from .evaluation.benchmark import BenchmarkConfig
+from .evaluation.benchmark import BenchmarkConfig, check_values
 from .evaluation.evaluate import MEASURE, EvalResult, evaluate
 from .model import spaces as spaces_module
 from .model.limits import (
@@ -229,9 +230,10 @@ def build_parser() -> argparse.ArgumentParser:
     bm = sub.add_parser(
         "benchmark", help="compare the scripted controllers and learned policies on held-out seeds",
         description="Evaluate Active, Reversal, Adaptive, Lorenz, random, the shipped learned policy and "
-        "each --model on the same held-out seed (growing tunnel; generalization to 2, 5, 8 robots and a "
-        "fixed 10 BL tunnel) and write DIR/benchmark.json, benchmark.md, mass_vs_time.png and "
-        "learned_behaviour.png.")
+        "each --model on the same held-out seed (growing tunnel; generalization to 2, 5, 8 robots and "
+        "fixed 5 and 15 BL tunnels), with the best fixed unequal workload of a grid search on a selection "
+        "seed as best_unequal (unless --no-headroom), and write DIR/benchmark.json, benchmark.md, "
+        "mass_vs_time.png and learned_behaviour.png.")
     bm.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
     bm.add_argument("--model", action="append", default=[], metavar="PATH",
                     help="a trained model zip (MaskablePPO, RecurrentPPO or PPO) or RLlib checkpoint "
@@ -241,7 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "only for files you trust (needed for models with custom classes)")
     add_config_flags(bm, BenchmarkConfig, BENCHMARK_FLAGS, only=BENCHMARK_FLAGS)
     bm.add_argument("--quick", action="store_true",
-                    help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting")
+                    help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting and "
+                         "per point of a tiny headroom grid")
     bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
     add_ray_arg(bm)
@@ -299,7 +302,17 @@ BENCHMARK_FLAGS: dict[str, Flag] = {
                  help="seed of every evaluation (default 1000: training runs use seeds 0-99, "
                       "so benchmark seeds are held out)"),
     "robots": Flag(("--robots",), {"type": int, "metavar": "N"},
-                   help="robots in the main setting and the fixed tunnel (default 3)"),
+                   help="robots in the main setting, the fixed tunnels and the headroom search (default 3)"),
+    "fixed_lengths": Flag(("--fixed-lengths",), {"type": float, "nargs": "+", "metavar": "L"},
+                          help="lengths of the fixed-tunnel settings, BL (default 5 15)"),
+    "headroom": Flag(("--headroom",), {"action": argparse.BooleanOptionalAction},
+                     help="search the best fixed unequal workload (Lorenz probs and p_reverse) on the "
+                          "selection seed and benchmark it as best_unequal (default; --no-headroom: skip "
+                          "it)"),
+    "headroom_seed": Flag(("--headroom-seed",), {"type": int, "metavar": "S"},
+                          help="selection seed of the headroom search (default 999; not --seed)"),
+    "headroom_trials": Flag(("--headroom-trials",), {"type": int, "metavar": "K"},
+                            help="trials per headroom grid point (default 100; 4 with --quick)"),
 }
 """The flags of ``benchmark`` that set :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig` fields."""
 TRAIN_FLAGS: dict[str, Flag] = {
@@ -684,9 +697,18 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
         check_count("--robots", given["robots"], MAX_ROBOTS)
     if "trials" in given:
         check_count("--trials", given["trials"], MAX_TRIALS)
+    if "fixed_lengths" in given:
+        check_values("--fixed-lengths", given["fixed_lengths"], PARAM_BOUNDS["fixed_length"])
+    if "headroom_seed" in given:
+        check_seed(given["headroom_seed"], "--headroom-seed")
+    if "headroom_trials" in given:
+        check_count("--headroom-trials", given["headroom_trials"], MAX_TRIALS)
     cfg = BenchmarkConfig.quick_config(**given) if args.quick else BenchmarkConfig(**given)
     check_evaluation(max(cfg.robots, *cfg.generalization_robots), cfg.trials, cfg.duration, cfg.record_every,
                      traces=True, labels=SIMULATE_LABELS)
+    if cfg.headroom:
+        check_evaluation(cfg.robots, cfg.headroom_trials, cfg.duration, cfg.duration, traces=False,
+                         labels={"num_trials": "--headroom-trials"})
     out = Path(args.out)
     payload = benchmark(out, cfg, models=args.model, shipped=not args.no_shipped,
                         progress=not args.no_progress, note=lambda m: print(m, file=sys.stderr),

@@ -825,8 +825,8 @@ def run_trials(M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length
     B, N = S[F_MODE].shape
     for b in prange(B):
         _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-                   trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
-                   counts, _scratch(N), np.zeros(N, np.int64))
+                   trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time,
+                   log_robot, counts, _scratch(N), np.zeros(N, np.int64))
 
 
 @kjit
