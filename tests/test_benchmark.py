@@ -16,10 +16,17 @@ from tunnel_marl.evaluation.evaluate import DECISION_LOG_FIELDS, evaluate
 from tunnel_marl.evaluation.metrics import mean_ci95
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import Action, Decision
+from tunnel_marl.policies.scripted import Lorenz
 from tunnel_marl.util.outputs import MANIFEST_NAME
 
-TINY = bm.BenchmarkConfig(trials=3, duration_s=900.0, generalization_trials=2, min_bin_decisions=5)
-SETTINGS = {("growing", 3), ("growing", 2), ("growing", 5), ("growing", 8), ("fixed_10BL", 3)}
+TINY = bm.BenchmarkConfig(trials=3, duration_s=900.0, generalization_trials=2, min_bin_decisions=5,
+                          headroom_trials=2, headroom_grid=(0.0, 1.0), headroom_p_reverse=(0.0, 1.0))
+WHERE = [("growing", 2), ("growing", 3), ("growing", 5), ("growing", 8), ("fixed_5BL", 3), ("fixed_15BL", 3)]
+"""The settings of TINY, in table order."""
+SETTINGS = set(WHERE)
+MAIN_COUNT = {("growing", 3), ("fixed_5BL", 3), ("fixed_15BL", 3)}
+"""The settings with the main robot count: the only ones of best_unequal."""
+POLICIES = (*bm.SCRIPTED, bm.HEADROOM_POLICY)
 
 
 @pytest.fixture(scope="module")
@@ -37,14 +44,18 @@ def test_json_records_match_a_direct_evaluate(run):
     assert data["config"]["trials"] == 3 and data["config"]["seed"] == 1000
     assert data["config"]["params"]["n_robots"] == 3 and data["config"]["duration_s"] == 900.0
     records = data["records"]
-    assert {r["policy"] for r in records} == set(bm.SCRIPTED)
+    assert {r["policy"] for r in records} == set(POLICIES)
     for r in records:
         assert set(bm.RECORD_KEYS) <= set(r), set(bm.RECORD_KEYS) - set(r)
+    best = data["headroom"]["grid"][data["headroom"]["best"]]
     checked = 0
     for r in records:
-        if r["policy"] not in ("reversal", "lorenz") or r["robots"] not in (3, 8):
+        if r["policy"] not in ("reversal", "lorenz", bm.HEADROOM_POLICY) or r["robots"] not in (3, 8):
             continue
-        direct = evaluate(r["policy"], make_params(n_robots=r["robots"], fixed_length=r["fixed_length_bl"]),
+        policy = r["policy"]
+        if policy == bm.HEADROOM_POLICY:
+            policy = Lorenz(best["probs"], best["p_reverse"])
+        direct = evaluate(policy, make_params(n_robots=r["robots"], fixed_length=r["fixed_length_bl"]),
                           num_trials=r["trials"], seed=1000, duration=900.0)
         expect = {
             "mass_g": direct.mass_g, "fraction_contact": direct.fraction_contact.mean(axis=1),
@@ -56,7 +67,7 @@ def test_json_records_match_a_direct_evaluate(run):
             assert r[f"{key}_mean"] == pytest.approx(mean, rel=1e-12, abs=1e-12), (r["policy"], key)
             assert r[f"{key}_ci95"] == pytest.approx(half, rel=1e-12, abs=1e-12), (r["policy"], key)
         checked += 1
-    assert checked == 6   # 2 policies x (main, 8 robots, fixed tunnel)
+    assert checked == 11   # 2 policies x (main, 8 robots, 2 fixed tunnels) + best_unequal x 3
 
 
 def test_ratio_to_adaptive(run):
@@ -77,36 +88,157 @@ def test_add_ratios_uses_the_same_setting_only():
             {"policy": "active", "setting": "growing", "robots": 3, "mass_g_mean": 100.0},
             {"policy": "adaptive", "setting": "growing", "robots": 5, "mass_g_mean": 50.0},
             {"policy": "active", "setting": "growing", "robots": 5, "mass_g_mean": 100.0},
-            {"policy": "active", "setting": "fixed_10BL", "robots": 3, "mass_g_mean": 100.0}]
+            {"policy": "active", "setting": "fixed_5BL", "robots": 3, "mass_g_mean": 100.0}]
     assert [r["ratio_to_adaptive"] for r in bm.add_ratios(recs)] == [1.0, 0.5, 1.0, 2.0, None]
 
 
 def test_generalization_records(run):
     _, payload, data = run
     records = data["records"]
-    for name in bm.SCRIPTED:
+    for name in POLICIES:
         mine = [r for r in records if r["policy"] == name]
-        assert {(r["setting"], r["robots"]) for r in mine} == SETTINGS
+        assert {(r["setting"], r["robots"]) for r in mine} == \
+            (MAIN_COUNT if name == bm.HEADROOM_POLICY else SETTINGS)
         for r in mine:
             assert r["main"] == ((r["setting"], r["robots"]) == ("growing", 3))
             assert r["trials"] == (3 if r["main"] else 2)
-            if r["setting"] == "fixed_10BL":
-                assert r["fixed_length_bl"] == 10.0 and r["tunnel_length_bl_mean"] == 10.0
+            if r["setting"].startswith("fixed_"):
+                assert r["setting"] == f"fixed_{r['fixed_length_bl']:g}BL"
+                assert r["fixed_length_bl"] in (5.0, 15.0)
+                assert r["tunnel_length_bl_mean"] == r["fixed_length_bl"]
             else:
-                assert r["fixed_length_bl"] is None and r["tunnel_length_bl_mean"] < 10.0
-    assert set(data["mass_vs_time"]) == set(bm.SCRIPTED)
-    assert set(data["behaviour"]) == {"adaptive"}   # no learned policy in this run
+                assert r["fixed_length_bl"] is None and r["tunnel_length_bl_mean"] < 5.0
+    assert set(data["mass_vs_time"]) == set(POLICIES)
+    assert set(data["behaviour"]["give_up_vs_estimate"]) == {"adaptive"}   # no learned policy in this run
+    assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive", bm.HEADROOM_POLICY}
     assert data == json.loads(json.dumps(payload, allow_nan=False))
 
 
 def test_settings_skip_the_main_robot_count():
     s = bm.settings(bm.BenchmarkConfig(robots=5))
     assert [(x.name, x.robots, x.main) for x in s] == [
-        ("growing", 5, True), ("growing", 2, False), ("growing", 8, False), ("fixed_10BL", 5, False)]
+        ("growing", 5, True), ("growing", 2, False), ("growing", 8, False), ("fixed_5BL", 5, False),
+        ("fixed_15BL", 5, False)]
+    s = bm.settings(bm.BenchmarkConfig(fixed_lengths=[12, 2.5]))   # shortest first, as floats
+    fixed = [(x.name, x.fixed_length) for x in s if x.fixed_length]
+    assert fixed == [("fixed_2.5BL", 2.5), ("fixed_12BL", 12.0)]
+    assert [x.name for x in bm.settings(bm.BenchmarkConfig(fixed_lengths=()))] == ["growing"] * 4
     q = bm.BenchmarkConfig.quick_config()
     assert (q.trials, q.duration, q.gen_trials, q.seed) == (8, 1800.0, 4, 1000)
+    assert q.headroom and q.headroom_size == 18 and q.headroom_seed != q.seed
     d = bm.BenchmarkConfig()
     assert (d.trials, d.duration, d.gen_trials, d.seed, d.robots) == (200, 10800.0, 200, 1000, 3)
+    assert (d.fixed_lengths, d.headroom, d.headroom_seed, d.headroom_trials) == ((5.0, 15.0), True, 999, 100)
+    assert d.headroom_size == len(bm.headroom_points(d)) == 55 * 4
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"fixed_lengths": (0.5,)}, "fixed_lengths must each be in [1, 10000] BL, got 0.5"),
+    ({"fixed_lengths": (5.0, float("nan"))}, "fixed_lengths must each be in [1, 10000] BL, got nan"),
+    ({"fixed_lengths": ("5",)}, "fixed_lengths must each be in [1, 10000] BL, got '5'"),
+    ({"fixed_lengths": (True,)}, "fixed_lengths must each be in [1, 10000] BL, got True"),
+    ({"fixed_lengths": (5, 15, 5.0)}, "fixed_lengths holds 5 more than once"),
+    ({"fixed_lengths": 10.0}, "fixed_lengths must be a sequence of numbers, got 10.0"),
+    ({"headroom_seed": 1000}, "headroom_seed must differ from seed (1000)"),
+    ({"headroom_trials": 0}, "headroom_trials must be in [1, "),
+    ({"headroom_grid": (0.0,)}, "headroom_grid needs a value > 0"),
+    ({"headroom_grid": ()}, "headroom_grid must hold at least one value"),
+    ({"headroom_p_reverse": (0.0, 1.5)}, "headroom_p_reverse must each be in [0, 1], got 1.5"),
+    ({"robots": 16, "headroom_grid": tuple(np.linspace(0.1, 1, 10))}, "the headroom grid has"),
+])
+def test_config_errors_are_one_line(kw, message):
+    with pytest.raises(ValueError) as exc:
+        bm.BenchmarkConfig(**kw)
+    assert str(exc.value).startswith(message) and "\n" not in str(exc.value)
+
+
+def test_config_without_headroom_skips_its_checks():
+    cfg = bm.BenchmarkConfig(headroom=False, headroom_seed=1000, robots=16,
+                             headroom_grid=tuple(np.linspace(0.1, 1, 10)))
+    assert not cfg.headroom and cfg.headroom_size > bm.MAX_HEADROOM_POINTS
+
+
+def test_cli_config_errors(tmp_path, capsys):
+    out = tmp_path / "out"
+    cases = ((["--fixed-lengths", "0.5"], "--fixed-lengths must each be in [1, 10000] BL, got 0.5"),
+             (["--fixed-lengths", "5", "5"], "--fixed-lengths holds 5 more than once"),
+             (["--headroom-trials", "0"], "--headroom-trials must be in [1, "),
+             (["--headroom-seed", "1000"], "headroom_seed must differ from seed (1000)"))
+    for argv, message in cases:
+        assert cli.main(["benchmark", "--out", str(out), "--no-progress", *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"tunnel-marl: error: {message}") and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------
+# headroom
+# ---------------------------------------------------------------------------
+def test_headroom_grid_points():
+    points = bm.headroom_points(TINY)
+    assert points == [((0.0, 0.0, 1.0), 0.0), ((0.0, 0.0, 1.0), 1.0), ((0.0, 1.0, 1.0), 0.0),
+                      ((0.0, 1.0, 1.0), 1.0), ((1.0, 1.0, 1.0), 0.0), ((1.0, 1.0, 1.0), 1.0)]
+    q = bm.BenchmarkConfig.quick_config(robots=2, headroom_grid=(1.0, 0.5, 0.0))
+    probs = [p for p, r in bm.headroom_points(q) if r == 0.0]
+    assert probs == [(0.0, 0.5), (0.0, 1.0), (0.5, 0.5), (0.5, 1.0), (1.0, 1.0)]
+    assert q.headroom_size == len(bm.headroom_points(q)) == 10
+
+
+def test_headroom_picks_the_argmax_of_its_grid(run):
+    out, _, data = run
+    h = data["headroom"]
+    assert (h["seed"], h["trials"], h["robots"], h["policy"]) == (999, 2, 3, bm.HEADROOM_POLICY)
+    assert [(tuple(g["probs"]), g["p_reverse"]) for g in h["grid"]] == bm.headroom_points(TINY)
+    means = [g["mass_g_mean"] for g in h["grid"]]
+    assert len(set(means)) > 1 and h["best"] == int(np.argmax(means))
+    best = h["grid"][h["best"]]
+    listed = {p["policy"]: p for p in data["policies"]}
+    assert listed[bm.HEADROOM_POLICY]["repr"] == repr(Lorenz(best["probs"], best["p_reverse"]))
+    assert listed[bm.HEADROOM_POLICY]["kind"] == "scripted"
+    assert [p["policy"] for p in data["policies"]] == list(POLICIES)
+    # the grid ran on the selection seed, not the held-out one
+    params = make_params(n_robots=3)
+    best_policy = Lorenz(best["probs"], best["p_reverse"])
+    direct = evaluate(best_policy, params, num_trials=2, seed=999, duration=900.0)
+    assert best["mass_g_mean"] == pytest.approx(mean_ci95(direct.mass_g)[0], rel=1e-12)
+    ada = evaluate("adaptive", params, num_trials=2, seed=999, duration=900.0)
+    assert h["adaptive_mass_g_mean"] == pytest.approx(mean_ci95(ada.mass_g)[0], rel=1e-12)
+    # the markdown: the best point, its held-out ratio, the best grid points in order
+    md = (out / bm.MD_NAME).read_text()
+    section = md[md.index("## Headroom"):md.index("## Figures")]
+    main = next(r for r in data["records"] if r["main"] and r["policy"] == bm.HEADROOM_POLICY)
+    assert f"ratio to Adaptive {main['ratio_to_adaptive']:.3f} in the main setting" in section
+    assert "6 grid points, each on 2 trials of 0.25 h of the selection seed 999" in section
+    rows = _table(section, "| probs | p_reverse |")
+    order = sorted(range(len(means)), key=lambda i: (-means[i], i))[:bm.HEADROOM_SHOWN]
+    assert len(rows) == bm.HEADROOM_SHOWN
+    for row, i in zip(rows, order, strict=True):
+        g = h["grid"][i]
+        assert row[0] == "(" + ", ".join(f"{v:g}" for v in g["probs"]) + ")"
+        assert float(row[1]) == g["p_reverse"]
+        assert _same(_shown(row[2])[0], g["mass_g_mean"])
+        assert _same(_shown(row[3])[0], g["mass_g_mean"] / h["adaptive_mass_g_mean"])
+    assert "n/a with other robot counts" in md
+
+
+def test_no_headroom_skips_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(bm.BenchmarkConfig, "quick_config",
+                        classmethod(lambda cls, **kw: cls(**{**TINY.__dict__, "quick": True, "trials": 2,
+                                                             "generalization_robots": (2,), **kw})))
+    monkeypatch.setattr(bm, "run_headroom", lambda *a, **k: pytest.fail("the headroom step ran"))
+    out = tmp_path / "out"
+    assert cli.main(["benchmark", "--quick", "--no-headroom", "--no-shipped", "--no-progress",
+                     "--fixed-lengths", "6", "--out", str(out)]) == 0
+    data = json.loads((out / bm.JSON_NAME).read_text())
+    assert data["config"]["headroom"] is False and data["headroom"] is None
+    assert data["config"]["fixed_lengths"] == [6.0]
+    assert [p["policy"] for p in data["policies"]] == list(bm.SCRIPTED)
+    assert {r["policy"] for r in data["records"]} == set(bm.SCRIPTED)
+    assert {(r["setting"], r["robots"]) for r in data["records"]} == {("growing", 3), ("growing", 2),
+                                                                      ("fixed_6BL", 3)}
+    assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive"}
+    md = (out / bm.MD_NAME).read_text()
+    assert "## Headroom\n\nNot measured in this run (`--no-headroom`)." in md and "n/a" not in md
 
 
 # ---------------------------------------------------------------------------
@@ -141,7 +273,7 @@ def test_markdown_tables_are_the_records(run):
     md = (out / bm.MD_NAME).read_text()
     main = {r["policy"]: r for r in data["records"] if r["main"]}
     rows = _table(md, "| policy | mass at 0.25 h")
-    assert [row[0] for row in rows] == list(bm.SCRIPTED)
+    assert [row[0] for row in rows] == list(POLICIES)
     keys = [("mass_g_mean", "mass_g_ci95"), ("ratio_to_adaptive",),
             ("fraction_contact_mean", "fraction_contact_ci95"), ("gini_trips_mean", "gini_trips_ci95"),
             ("trips_per_robot_mean",), ("tunnel_length_bl_mean",)]
@@ -157,12 +289,15 @@ def test_markdown_tables_are_the_records(run):
     header = next(line for line in md.splitlines() if line.startswith("| policy | growing, 2 robots"))
     cols = [c.strip() for c in header.strip("|").split("|")][1:]
     assert cols == ["growing, 2 robots", "growing, 3 robots (main)", "growing, 5 robots", "growing, 8 robots",
-                    "fixed 10 BL, 3 robots"]
-    where = [("growing", 2), ("growing", 3), ("growing", 5), ("growing", 8), ("fixed_10BL", 3)]
+                    "fixed 5 BL, 3 robots", "fixed 15 BL, 3 robots"]
     by_key = {(r["policy"], r["setting"], r["robots"]): r for r in data["records"]}
+    assert [row[0] for row in gen] == list(POLICIES)
     for row in gen:
-        for cell, (setting, robots) in zip(row[1:], where, strict=True):
-            rec = by_key[(row[0], setting, robots)]
+        for cell, (setting, robots) in zip(row[1:], WHERE, strict=True):
+            rec = by_key.get((row[0], setting, robots))
+            if row[0] == bm.HEADROOM_POLICY and robots != 3:
+                assert rec is None and cell == "n/a"
+                continue
             mass, ci, ratio = _shown(cell)
             assert _same(mass, rec["mass_g_mean"]) and _same(ci, rec["mass_g_ci95"])
             assert _same(ratio, rec["ratio_to_adaptive"])
@@ -258,16 +393,56 @@ def test_decision_log_matches_counters_and_changes_nothing(name):
     j = np.searchsorted(logged.times, d["time"][at_record])
     np.testing.assert_array_equal(d["length"][at_record], logged.length[d["trial"][at_record], j])
     assert at_record.sum() > 10
+    # L' is the robot's: L0 until its first grab, then what it measured (finite, changing)
+    lm = d["length_measurement"]
+    assert np.all(np.isfinite(lm)) and np.unique(lm).size > 10
+    first = np.unique(np.stack([d["trial"], d["robot"]]), axis=1, return_index=True)[1]
+    np.testing.assert_array_equal(lm[first], params.initial_length)
 
 
 def test_behaviour_curves():
+    assert (int(Decision.ENTER), int(Decision.CONTACT), int(Action.YIELD)) == (1, 2, 1)
     d = {"kind": np.array([1, 1, 1, 1, 2, 2, 2, 1], np.int8),
          "action": np.array([1, 0, 0, 1, 1, 1, 0, 1], np.int8),
-         "length": np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 2.0])}
+         "length": np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 2.0]),
+         "length_measurement": np.array([1.0, 1.0, 2.5, 2.0, 0.9, 1.2, 1.9, 2.2])}
     c = bm.behaviour_curves(d, min_count=2)
-    assert c["entry"] == {"length_bl": [1.0, 2.0], "decisions": [3, 2],
-                          "p_yield": [pytest.approx(1 / 3), 1.0]}
-    assert c["contact"] == {"length_bl": [2.0], "decisions": [2], "p_yield": [1.0]}
+    assert set(c) == set(bm.BEHAVIOUR_CURVES)
+    assert c["rest_vs_length"] == {"length_bl": [1.0, 2.0], "decisions": [3, 2],
+                                   "p_yield": [pytest.approx(1 / 3), 1.0]}
+    assert c["rest_vs_estimate"] == {"length_bl": [1.0, 2.0], "decisions": [2, 3],
+                                     "p_yield": [0.5, pytest.approx(2 / 3)]}
+    assert c["give_up_vs_estimate"] == {"length_bl": [1.0], "decisions": [2], "p_yield": [0.5]}
+    assert bm.yield_curve(d, Decision.CONTACT, "length", 2) == {"length_bl": [2.0], "decisions": [2],
+                                                                "p_yield": [1.0]}
+
+
+def test_behaviour_payload_has_its_three_panels(run):
+    _, _, data = run
+    b = data["behaviour"]
+    assert (b["setting"], b["robots"], b["trials"], b["min_bin_decisions"]) == ("growing", 3, 3, 5)
+    for name in bm.BEHAVIOUR_CURVES:   # panels (a) and (b)
+        assert set(b[name]) == {"adaptive"}
+        cur = b[name]["adaptive"]
+        assert cur["length_bl"] and len(cur["length_bl"]) == len(cur["decisions"]) == len(cur["p_yield"])
+        assert all(n >= 5 for n in cur["decisions"])
+        assert all(np.isfinite(p) and 0.0 <= p <= 1.0 for p in cur["p_yield"])
+    assert set(b["gini_per_hour"]) == {"adaptive", bm.HEADROOM_POLICY}   # panel (c)
+    for g in b["gini_per_hour"].values():
+        assert g["hour_start_h"] == [0.0] and g["hour_end_h"] == [0.25]
+        assert all(np.isfinite(v) and 0.0 <= v <= 1.0 for v in g["mean"])
+        assert all(np.isfinite(v) and v >= 0.0 for v in g["ci95"])
+    direct = evaluate("adaptive", make_params(n_robots=3), num_trials=3, seed=1000, duration=900.0)
+    assert b["gini_per_hour"]["adaptive"]["mean"][0] == pytest.approx(direct.gini_trips_per_hour[:, 0].mean())
+
+
+def test_gini_series_hours():
+    result = evaluate("adaptive", make_params(n_robots=3), num_trials=2, seed=3, duration=5400.0)
+    g = bm.gini_series(result)
+    assert g["hour_start_h"] == [0.0, 1.0] and g["hour_end_h"] == [1.0, 1.5]
+    for h in range(2):
+        m, half = mean_ci95(result.gini_trips_per_hour[:, h])
+        assert g["mean"][h] == pytest.approx(m) and g["ci95"][h] == pytest.approx(half)
 
 
 # ---------------------------------------------------------------------------
@@ -322,18 +497,20 @@ def test_model_and_shipped_policy_add_records(tmp_path, monkeypatch, capsys):
     data = json.loads((out / bm.JSON_NAME).read_text())
     assert data["config"]["quick"] is True and data["config"]["trials"] == 3
     learned = ["shipped", "learned:tiny"]
-    assert [p["policy"] for p in data["policies"]] == [*bm.SCRIPTED, *learned]
+    assert [p["policy"] for p in data["policies"]] == [*POLICIES, *learned]
     for label in learned:
         mine = [r for r in data["records"] if r["policy"] == label]
         assert {(r["setting"], r["robots"]) for r in mine} == SETTINGS
         assert all(r["kind"] == "learned" and r["ratio_to_adaptive"] is not None for r in mine)
         assert f"| {label} |" in stdout
-        assert data["behaviour"][label]["entry"]["length_bl"]
+        assert data["behaviour"]["rest_vs_estimate"][label]["length_bl"]
     # the same model under two names acts the same on the same seed
     a = [r["mass_g_mean"] for r in data["records"] if r["policy"] == "shipped"]
     b = [r["mass_g_mean"] for r in data["records"] if r["policy"] == "learned:tiny"]
     assert a == b
-    assert set(data["behaviour"]) == {"adaptive", *learned}
+    for name in bm.BEHAVIOUR_CURVES:
+        assert set(data["behaviour"][name]) == {"adaptive", *learned}
+    assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive", bm.HEADROOM_POLICY, *learned}
     md = (out / bm.MD_NAME).read_text()
     assert "| learned:tiny |" in md and str(path) in md
     for name in (bm.MASS_PNG, bm.BEHAVIOUR_PNG):
@@ -344,7 +521,7 @@ def test_cli_help_lists_benchmark(capsys):
     assert cli.main(["benchmark", "--help"]) == 0
     text = capsys.readouterr().out
     for flag in ("--out", "--model", "--trials", "--seed", "--robots", "--quick", "--no-progress",
-                 "--no-shipped"):
+                 "--no-shipped", "--fixed-lengths", "--no-headroom", "--headroom-seed", "--headroom-trials"):
         assert flag in text
     assert "0-99" in text
 
