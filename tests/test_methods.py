@@ -172,3 +172,37 @@ def test_method_flags_are_validated() -> None:
         MaskablePPOConfig(latent_dim=-2).validate()
     with pytest.raises(ValueError, match="hidden layer"):
         MaskablePPOConfig(central_critic=True, net_arch=()).validate()
+
+
+def test_benchmark_runs_separate_networks_only_with_their_robot_count(trained: dict[str, Path]) -> None:
+    from tunnel_marl.evaluation import benchmark as bm
+
+    cfg = bm.BenchmarkConfig.quick_config(trials=2, generalization_trials=2, duration_s=300.0,
+                                          generalization_robots=(2,), fixed_lengths=(5.0,), headroom=False)
+    policies = bm.resolve_policies([trained["separate_networks"]], shipped=False)
+    payload = bm.run_benchmark(cfg, policies, progress=False)
+    mine = {(r["setting"], r["robots"]) for r in payload["records"] if r["kind"] == "learned"}
+    assert mine == {("growing", 3), ("fixed_5BL", 3)}
+    assert "separate network for each of 3 robots" in bm.markdown_report(payload)
+
+
+def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Path) -> None:
+    from tunnel_marl.experiments import methods
+
+    cfg = methods.Config.quick(out=str(tmp_path / "out"))
+    cfg.methods = ("shared", "separate_networks")
+    data = methods.main(cfg)
+    names = [r["name"] for r in data["rows"]]
+    assert names == ["adaptive", "best_unequal", "shared", "separate_networks"]
+    for r in data["rows"][2:]:
+        run = Path(cfg.runs) / r["name"]
+        assert not (run / "best.zip").exists()            # no checkpoint selection
+        again = evaluate(load_policy(run / "model.zip"), methods.make_params(), cfg.trials, cfg.eval_seed,
+                         duration=cfg.hours * 3600)
+        assert r["mass_g"]["mean"] == pytest.approx(float(again.mass_g.mean()))
+        assert r["ratio_to_adaptive"] == pytest.approx(r["mass_g"]["mean"] / data["rows"][0]["mass_g"]["mean"])
+        assert r["training"]["timesteps"] >= cfg.timesteps
+    assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
+    assert methods.main(cfg)["rows"][2]["training"] == data["rows"][2]["training"]   # finished runs are kept
+    with pytest.raises(ValueError, match="unknown method"):
+        methods.check(methods.Config(methods=("nope",)))

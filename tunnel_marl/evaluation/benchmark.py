@@ -351,6 +351,12 @@ def model_label(path: Path) -> str:
     return path.stem
 
 
+def fixed_robot_count(policy: Any) -> int | None:
+    """The one robot count a learned policy can act for (separate networks per robot), else None."""
+    layout = getattr(policy, "layout", None)
+    return layout.n_heads if layout is not None and layout.n_heads > 1 else None
+
+
 def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
                      note: Callable[[str], None] = print, trust_models: bool = False) -> list[BenchPolicy]:
     """Every policy of the run, loaded (ValueError for a missing or unloadable model).
@@ -375,7 +381,8 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
         while label in labels:
             label, i = f"{base}-{i}", i + 1
         labels.add(label)
-        models_.append(BenchPolicy(label, _load(p, "--model", trust=trust_models), "learned", str(p)))
+        loaded = _load(p, "--model", trust=trust_models)
+        models_.append(BenchPolicy(label, loaded, "learned", str(p), robots=fixed_robot_count(loaded)))
     ship: list[BenchPolicy] = []
     if shipped:
         if not SHIPPED_POLICY.is_file():
@@ -603,8 +610,8 @@ def run_benchmark(cfg: BenchmarkConfig, policies: list[BenchPolicy], progress: b
     return {
         "tunnel_marl_version": __version__,
         "config": cfg.to_dict(),
-        "policies": [{"policy": b.label, "kind": b.kind, "repr": repr(b.policy), "source": b.source}
-                     for b in policies],
+        "policies": [{"policy": b.label, "kind": b.kind, "repr": repr(b.policy), "source": b.source,
+                      "robots": b.robots} for b in policies],
         "settings": [dataclasses.asdict(s) | {"label": s.label} for s in settings(cfg)],
         "records": add_ratios(records),
         "mass_vs_time": series,
@@ -786,6 +793,9 @@ def markdown_report(payload: dict[str, Any]) -> str:
     partial = [p["policy"] for p in policies if p["policy"] == HEADROOM_POLICY]
     na = (f" `{partial[0]}` has one entrance probability per robot of the main setting, so it is n/a with "
           f"other robot counts." if partial else "")
+    na += "".join(f" `{p['policy']}` has a separate network for each of {p['robots']} robots, so it is n/a with "
+                  f"other robot counts." for p in policies
+                  if p.get("robots") is not None and p["policy"] != HEADROOM_POLICY)
     lines = [
         "# tunnel-marl benchmark", "",
         f"Every policy on the same seed {c['seed']} (common random numbers; training runs use seeds 0-99, "
