@@ -118,7 +118,8 @@ def check(cfg: Config) -> None:
     """ValueError naming the first bad setting, before any work."""
     unknown = [m for m in cfg.methods if m not in METHODS]
     if unknown or not cfg.methods:
-        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; methods: {', '.join(METHODS)}")
+        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; "
+                         f"methods: {', '.join(METHODS)}")
     for name in ("timesteps", "trials", "headroom_trials", "robots"):
         value = getattr(cfg, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -169,7 +170,8 @@ def training_record(run_dir: Path) -> dict[str, Any]:
     m = np.array([r["mass_g_mean"] for r in rows], float)
     w = np.array([r["episodes"] for r in rows], float)
     record: dict[str, Any] = {"wall_time_s": info["wall_time_s"], "timesteps": info["num_timesteps"],
-                              "curve": {"timesteps": t.tolist(), "mass_g_mean": m.tolist(), "episodes": w.tolist()}}
+                              "curve": {"timesteps": t.tolist(), "mass_g_mean": m.tolist(),
+                                        "episodes": w.tolist()}}
     if rows:
         k = max(len(rows) // 10, 1)
         smooth = np.convolve(m * w, np.ones(k), "valid") / np.convolve(w, np.ones(k), "valid")
@@ -196,7 +198,8 @@ def main(cfg: Config) -> dict[str, Any]:
     headroom = run_headroom(headroom_config(cfg))
     unequal = best_unequal(headroom).policy
     r = evaluate(unequal, params, cfg.trials, cfg.eval_seed, duration=duration)
-    rows.append({"name": "best_unequal", "what": f"best fixed unequal workload: {unequal!r}", "kind": "scripted",
+    rows.append({"name": "best_unequal", "what": f"best fixed unequal workload: {unequal!r}",
+                 "kind": "scripted",
                  **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base})
     for m in chosen:
         r = evaluate(load_policy(paths[m.name]), params, cfg.trials, cfg.eval_seed, duration=duration)
@@ -224,7 +227,8 @@ def render(data: dict[str, Any]) -> str:
     lines = [
         "# Methods for breaking the robots' symmetry",
         "",
-        f"Every method trained for {cfg['timesteps']:,} timesteps with seed {cfg['seed']} and measured by its "
+        f"Every method trained for {cfg['timesteps']:,} timesteps with seed {cfg['seed']} and measured "
+        "by its "
         f"final model (no checkpoint selection) on {cfg['trials']} held-out trials of {cfg['hours']:g} h "
         f"(seed {cfg['eval_seed']}), {cfg['robots']} robots, growing tunnel; mean ± 95% CI over trials. "
         "`best_unequal` is the best fixed unequal workload of a grid searched on another seed: the headroom "
@@ -238,7 +242,8 @@ def render(data: dict[str, Any]) -> str:
         tr = r.get("training")
         wall = f"{tr['wall_time_s'] / 60:.1f}" if tr else ""
         drift = (f"{tr['curve_last_g'] / tr['curve_peak_g']:.3f}" if tr and tr.get("curve_peak_g") else "")
-        lines.append(f"| `{r['name']}` | {r['kind']} | {_ci(r['mass_g'], 0)} | {r['ratio_to_adaptive']:.3f} | "
+        lines.append(f"| `{r['name']}` | {r['kind']} | {_ci(r['mass_g'], 0)} | "
+                     f"{r['ratio_to_adaptive']:.3f} | "
                      f"{_ci(r['gini_trips'], 3)} | {_ci(r['rests_per_robot'], 1)} | "
                      f"{_ci(r['give_ups_per_trial'], 0)} | {wall} | {drift} |")
     lines += ["", "What each row is:", ""]

@@ -200,7 +200,8 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
         again = evaluate(load_policy(run / "model.zip"), methods.make_params(), cfg.trials, cfg.eval_seed,
                          duration=cfg.hours * 3600)
         assert r["mass_g"]["mean"] == pytest.approx(float(again.mass_g.mean()))
-        assert r["ratio_to_adaptive"] == pytest.approx(r["mass_g"]["mean"] / data["rows"][0]["mass_g"]["mean"])
+        base = data["rows"][0]["mass_g"]["mean"]
+        assert r["ratio_to_adaptive"] == pytest.approx(r["mass_g"]["mean"] / base)
         assert r["training"]["timesteps"] >= cfg.timesteps
     assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
     assert methods.main(cfg)["rows"][2]["training"] == data["rows"][2]["training"]   # finished runs are kept

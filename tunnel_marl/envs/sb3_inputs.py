@@ -143,7 +143,8 @@ def latents(layout: InputLayout, seed: int, trials: np.ndarray, n_robots: int) -
     trials = np.asarray(trials, np.int64).reshape(-1)
     out = np.empty((trials.size, n_robots, layout.latent_dim), np.float32)
     for b, t in enumerate(trials):
-        out[b] = np.random.default_rng([LATENT_STREAM, int(seed), int(t)]).random((n_robots, layout.latent_dim))
+        rng = np.random.default_rng([LATENT_STREAM, int(seed), int(t)])
+        out[b] = rng.random((n_robots, layout.latent_dim))
     return out
 
 

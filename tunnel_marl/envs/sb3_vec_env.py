@@ -17,7 +17,8 @@ Contract
   ``dones = True``, ``infos[slot]["terminal_observation"]`` (the robot's last observation)
   and ``infos[slot]["TimeLimit.truncated"] = True`` (trials end by time only, so the
   value must be bootstrapped), and ``infos[slot]["terminal_state"]`` (its tunnel's last
-  :func:`core.global_state` row, for a centralised critic); the tunnel is reset (:func:`core.reset_rows`) and the
+  :func:`core.global_state` row, for a centralised critic); the tunnel is reset
+  (:func:`core.reset_rows`) and the
   returned observation is the fresh one.
 * ``action_masks()`` gives (B*N, 2) bool masks (``[True, True]`` while a decision is
   pending, ``[True, False]`` otherwise), for sb3-contrib's ``MaskablePPO``.

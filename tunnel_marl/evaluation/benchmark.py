@@ -793,8 +793,8 @@ def markdown_report(payload: dict[str, Any]) -> str:
     partial = [p["policy"] for p in policies if p["policy"] == HEADROOM_POLICY]
     na = (f" `{partial[0]}` has one entrance probability per robot of the main setting, so it is n/a with "
           f"other robot counts." if partial else "")
-    na += "".join(f" `{p['policy']}` has a separate network for each of {p['robots']} robots, so it is n/a with "
-                  f"other robot counts." for p in policies
+    na += "".join(f" `{p['policy']}` has a separate network for each of {p['robots']} robots, so it is "
+                  "n/a with other robot counts." for p in policies
                   if p.get("robots") is not None and p["policy"] != HEADROOM_POLICY)
     lines = [
         "# tunnel-marl benchmark", "",

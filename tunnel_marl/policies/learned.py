@@ -399,7 +399,8 @@ def safe_custom_objects(path: Path, data: dict[str, Any], algo: str) -> dict[str
         try:
             low, high = InputLayout.from_dict(policy_kwargs.get("inputs")).bounds()
         except (TypeError, ValueError) as exc:
-            raise ValueError(_one_line(f"{path}: policy_kwargs inputs is not an input layout ({exc})")) from None
+            raise ValueError(_one_line(f"{path}: policy_kwargs inputs is not an input layout "
+                                       f"({exc})")) from None
     else:
         low, high = observation_bounds()
     _check_space(path, data, "observation_space", {"_shape": [low.size], "dtype": "float32"})

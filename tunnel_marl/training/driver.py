@@ -575,7 +575,8 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
             model.save(str(tmp))
         plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
         write_json_atomic(out / "config.json", {
-            "recipe": algo, "algorithm": cls.__name__, "policy": _POLICIES[algo] if cfg.input_layout() is None else "TunnelPolicy",
+            "recipe": algo, "algorithm": cls.__name__,
+            "policy": _POLICIES[algo] if cfg.input_layout() is None else "TunnelPolicy",
             "config": asdict(cfg),
             "seed": cfg.seed, "params": params.to_dict(), "reward_scale": REWARD_SCALE,
             "resumed_from": None if resume is None else str(resume), "start_timesteps": start,

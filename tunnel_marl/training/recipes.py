@@ -51,7 +51,7 @@ class MaskablePPOConfig(RecipeConfig):
     """The trained policy acts by sampling its probabilities (evaluation included), not by argmax."""
 
     def input_layout(self) -> Any:
-        """The :class:`~tunnel_marl.envs.sb3_inputs.InputLayout` of these settings (None: the plain MlpPolicy)."""
+        """The :class:`~tunnel_marl.envs.sb3_inputs.InputLayout` of these settings (None: plain MlpPolicy)."""
         from tunnel_marl.envs.sb3_inputs import InputLayout
 
         if not (self.latent_dim or self.separate_networks or self.central_critic or self.sample_actions):
