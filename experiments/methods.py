@@ -180,6 +180,36 @@ def training_record(run_dir: Path) -> dict[str, Any]:
     return record
 
 
+def random_roles(cfg: Config, params: Any, duration: float, base: float) -> dict[str, Any]:
+    """The most a shared policy can dig by drawing roles at random: each robot, from its latent alone,
+    works (enters always) with probability ``a`` and idles otherwise, independently of the others.
+
+    ``m_k``, the mass when k robots work and the rest idle, is measured (``Lorenz`` with k ones, the better
+    of never and always giving up, on the held-out trials); the expected mass for ``a`` is then
+    ``sum_k C(N, k) a^k (1 - a)^(N - k) m_k``, maximised over ``a`` in steps of 0.01.
+    """
+    from math import comb
+
+    from tunnel_marl.policies.scripted import Lorenz
+
+    n = cfg.robots
+    m_k = [0.0]
+    for k in range(1, n + 1):
+        probs = [0.0] * (n - k) + [1.0] * k
+        m_k.append(max(float(evaluate(Lorenz(probs, p), params, cfg.trials, cfg.eval_seed,
+                                      duration=duration).mass_g.mean()) for p in (0.0, 1.0)))
+    a = np.linspace(0.0, 1.0, 101)
+    expected = sum(comb(n, k) * a**k * (1 - a)**(n - k) * m_k[k] for k in range(n + 1))
+    best = int(np.argmax(expected))
+    return {"name": "random_roles", "kind": "bound", "mass_k_working_g": m_k, "p_work": float(a[best]),
+            "mass_g": {"mean": float(expected[best]), "ci95": None},
+            "ratio_to_adaptive": float(expected[best]) / base,
+            "what": (f"bound: the best a shared policy gets by drawing roles from a latent (each robot "
+                     f"works with probability {a[best]:.2f}, idles otherwise); computed from the measured "
+                     f"mass with k robots working, "
+                     + ", ".join(f"k={k}: {m:.0f} g" for k, m in enumerate(m_k) if k))}
+
+
 def main(cfg: Config) -> dict[str, Any]:
     """Train what is missing, measure every method; write methods.json, methods.md, curves.png."""
     check(cfg)
@@ -201,6 +231,7 @@ def main(cfg: Config) -> dict[str, Any]:
     rows.append({"name": "best_unequal", "what": f"best fixed unequal workload: {unequal!r}",
                  "kind": "scripted",
                  **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base})
+    rows.append(random_roles(cfg, params, duration, base))
     for m in chosen:
         r = evaluate(load_policy(paths[m.name]), params, cfg.trials, cfg.eval_seed, duration=duration)
         rows.append({"name": m.name, "what": m.what, "kind": "shared" if m.shared else "separate",
@@ -217,7 +248,11 @@ def main(cfg: Config) -> dict[str, Any]:
     return data
 
 
-def _ci(cell: dict[str, Any], digits: int) -> str:
+def _ci(cell: dict[str, Any] | None, digits: int) -> str:
+    if cell is None:
+        return ""
+    if cell.get("ci95") is None:
+        return f"{cell['mean']:.{digits}f}"
     return f"{cell['mean']:.{digits}f} ± {cell['ci95']:.{digits}f}"
 
 
@@ -244,8 +279,8 @@ def render(data: dict[str, Any]) -> str:
         drift = (f"{tr['curve_last_g'] / tr['curve_peak_g']:.3f}" if tr and tr.get("curve_peak_g") else "")
         lines.append(f"| `{r['name']}` | {r['kind']} | {_ci(r['mass_g'], 0)} | "
                      f"{r['ratio_to_adaptive']:.3f} | "
-                     f"{_ci(r['gini_trips'], 3)} | {_ci(r['rests_per_robot'], 1)} | "
-                     f"{_ci(r['give_ups_per_trial'], 0)} | {wall} | {drift} |")
+                     f"{_ci(r.get('gini_trips'), 3)} | {_ci(r.get('rests_per_robot'), 1)} | "
+                     f"{_ci(r.get('give_ups_per_trial'), 0)} | {wall} | {drift} |")
     lines += ["", "What each row is:", ""]
     lines += [f"* `{r['name']}`: {r['what']}" + (f" (recipe `{r['recipe']}`, flags `{r['flags']}`)"
                                                   if r.get("recipe") else "") for r in data["rows"]]
@@ -262,9 +297,11 @@ def plot(data: dict[str, Any], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     for r in data["rows"]:
         tr = r.get("training")
-        if tr is None:
+        if tr is None and r["kind"] == "scripted":
             ax.axhline(r["mass_g"]["mean"], ls="--" if r["name"] == "adaptive" else ":", color="grey",
                        lw=1, label=f"{r['name']} (held-out)")
+            continue
+        if tr is None:
             continue
         c = tr["curve"]
         m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])

@@ -75,13 +75,18 @@ def test_adaptive_traces_finding_holds(protocols):
     assert F.finding_8(protocols["adaptive"]).holds
 
 
-def test_shipped_policy_at_least_matches_the_adaptive_rule(protocols):
-    """The learned policy shipped in tunnel_marl/data digs at least as much as the Adaptive rule."""
+@pytest.mark.parametrize("robots", [3, 2, 5, 8])
+def test_shipped_policy_at_least_matches_the_adaptive_rule(protocols, robots):
+    """The learned policy shipped in tunnel_marl/data digs more than the Adaptive rule, on trials the
+    benchmark never ran (seed 123), with 3 robots and, without retraining, with 2, 5 and 8."""
     pytest.importorskip("sb3_contrib")
     from tunnel_marl.evaluation.benchmark import SHIPPED_POLICY
     from tunnel_marl.policies.learned import load_policy
 
     assert SHIPPED_POLICY.is_file(), f"no shipped policy at {SHIPPED_POLICY}"
-    learned = evaluate(load_policy(SHIPPED_POLICY), TunnelParams(), num_trials=200, seed=123)
-    d, h = F.diff_ci(learned.mass_g, protocols["adaptive"].mass_g)
-    assert d - h > 0, f"shipped - Adaptive = {d:.0f} ± {h:.0f} g"
+    params = TunnelParams(n_robots=robots)
+    adaptive = (protocols["adaptive"] if robots == 3
+                else evaluate("adaptive", params, num_trials=200, seed=123))
+    learned = evaluate(load_policy(SHIPPED_POLICY), params, num_trials=200, seed=123)
+    d, h = F.diff_ci(learned.mass_g, adaptive.mass_g)
+    assert d - h > 0, f"{robots} robots: shipped - Adaptive = {d:.0f} ± {h:.0f} g"

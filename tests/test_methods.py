@@ -193,8 +193,10 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     cfg.methods = ("shared", "separate_networks")
     data = methods.main(cfg)
     names = [r["name"] for r in data["rows"]]
-    assert names == ["adaptive", "best_unequal", "shared", "separate_networks"]
-    for r in data["rows"][2:]:
+    assert names == ["adaptive", "best_unequal", "random_roles", "shared", "separate_networks"]
+    bound = data["rows"][2]
+    assert bound["mass_g"]["mean"] >= max(bound["mass_k_working_g"][-1], 0.0) - 1e-9   # a = 1 is on the grid
+    for r in data["rows"][3:]:
         run = Path(cfg.runs) / r["name"]
         assert not (run / "best.zip").exists()            # no checkpoint selection
         again = evaluate(load_policy(run / "model.zip"), methods.make_params(), cfg.trials, cfg.eval_seed,
@@ -204,6 +206,6 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
         assert r["ratio_to_adaptive"] == pytest.approx(r["mass_g"]["mean"] / base)
         assert r["training"]["timesteps"] >= cfg.timesteps
     assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
-    assert methods.main(cfg)["rows"][2]["training"] == data["rows"][2]["training"]   # finished runs are kept
+    assert methods.main(cfg)["rows"][3]["training"] == data["rows"][3]["training"]   # finished runs are kept
     with pytest.raises(ValueError, match="unknown method"):
         methods.check(methods.Config(methods=("nope",)))
