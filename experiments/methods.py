@@ -147,12 +147,21 @@ def recipe_config(cfg: Config, method: Method) -> Any:
 
 
 def train_method(cfg: Config, method: Method) -> Path:
-    """Train ``method`` unless its run directory holds a finished run of this budget; its model.zip."""
+    """Train ``method`` unless its run directory holds a finished run of this budget; its model.zip.
+
+    A run directory trained with another recipe, seed, robot count or method flags is a ValueError."""
     rc = recipe_config(cfg, method)
     final = Path(rc.out) / "model.zip"
     done = Path(rc.out) / "config.json"
-    if final.is_file() and done.is_file() and json.loads(done.read_text()).get("timesteps") == rc.timesteps:
-        return final
+    if done.is_file():
+        info = json.loads(done.read_text())
+        wanted = {k: getattr(rc, k) for k in ("seed", "n_robots", *method.flags)}
+        found = {k: info.get("config", {}).get(k) for k in wanted}
+        if info.get("recipe") != method.recipe or found != wanted:
+            raise ValueError(f"{rc.out} holds a {info.get('recipe')} run with {found}, not the method "
+                             f"{method.name} ({method.recipe}, {wanted}): use another --runs directory")
+        if final.is_file() and info.get("timesteps") == rc.timesteps:
+            return final
     return Path(get_recipe(method.recipe).main(rc))
 
 

@@ -209,3 +209,14 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     assert methods.main(cfg)["rows"][3]["training"] == data["rows"][3]["training"]   # finished runs are kept
     with pytest.raises(ValueError, match="unknown method"):
         methods.check(methods.Config(methods=("nope",)))
+
+
+def test_methods_script_refuses_a_run_of_another_method(tmp_path: Path) -> None:
+    from tunnel_marl.experiments import methods
+
+    cfg = methods.Config.quick(out=str(tmp_path / "out"))
+    cfg.methods = ("latent",)
+    run = Path(cfg.runs) / "latent"
+    get_recipe("maskable_ppo").main(MaskablePPOConfig.quick(out=str(run), timesteps=cfg.timesteps))
+    with pytest.raises(ValueError, match="not the method latent"):
+        methods.main(cfg)

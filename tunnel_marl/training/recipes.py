@@ -32,10 +32,12 @@ class MaskablePPOConfig(RecipeConfig):
     the observation scaled to O(1) inside the network, a learning rate decaying linearly to
     0, and the best of the checkpoints on 48 held-out trials copied to ``best.zip``.
 
-    ``tunnel_marl/data/shipped_policy.zip`` is the ``best.zip`` of
-    ``tunnel-marl train --recipe maskable_ppo --timesteps 1500000 --out DIR --seed 0``
-    (docs/training/maskable_ppo: its curve, config and selection). The measurements behind
-    these choices are in docs/history.md.
+    ``tunnel_marl/data/shipped_policy.zip`` is the final ``model.zip`` (no checkpoint
+    selection) of ``tunnel-marl train --recipe maskable_ppo --timesteps 2000000 --out DIR --seed 0``
+    (docs/training/maskable_ppo: its curve, config, and the checkpoints' scores, the last one
+    the best). The flags ``latent_dim``, ``separate_networks``, ``central_critic`` and
+    ``sample_actions`` are the symmetry-breaking methods of docs/methods/methods.md. The
+    measurements behind these choices are in docs/history.md.
     """
 
     out: str = "runs/maskable_ppo"
