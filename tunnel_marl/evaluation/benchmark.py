@@ -763,15 +763,9 @@ def _headroom_lines(payload: dict[str, Any]) -> list[str]:
 
 def _behaviour_lines(payload: dict[str, Any]) -> list[str]:
     """The figure of the decisions and the Gini over time, and what it shows."""
-    c, b = payload["config"], payload["behaviour"]
+    b = payload["behaviour"]
     learned = [p["policy"] for p in payload["policies"] if p["kind"] == "learned"]
     who = ", ".join(learned) or "no learned policy"
-    if "gini_per_hour" not in b:   # a payload from before issue 15 (two panels against the true length)
-        return [f"![probability of resting and of giving up against the true tunnel length]({BEHAVIOUR_PNG})",
-                "",
-                f"Behaviour: per bin of 1 BL of the true tunnel length, the fraction of entry decisions that "
-                f"rested and of contact decisions that gave up (bins with >= {c['min_bin_decisions']} "
-                f"decisions), main setting, for {who} and Adaptive."]
     gini_also = [p for p in b["gini_per_hour"] if p not in b["give_up_vs_estimate"]]
     extra = f" (and {', '.join(f'`{p}`' for p in gini_also)} in (c))" if gini_also else ""
     alt = "giving up and resting against the robot's length estimate, workload Gini over time"
