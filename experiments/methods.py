@@ -18,13 +18,14 @@ Every final model then plays ``trials`` trials of 3 h on the held-out ``eval_see
 the benchmark's selection seed (:func:`tunnel_marl.evaluation.benchmark.run_headroom`), all with the same
 seed (common random numbers). Writes into ``--out``: ``methods.json`` (config, for each
 method its recipe, flags, training wall time, training curve and held-out measures),
-``methods.md`` (the table, generated from the JSON by :func:`render`) and ``curves.png``
-(every method's training curve).
+``methods.md`` (the table, generated from the JSON by :func:`render`), ``curves.png``
+(every method's training curve) and ``models/<method>.zip`` (each final model, a copy).
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,10 +40,12 @@ from tunnel_marl.model.params import make_params
 from tunnel_marl.policies.learned import load_policy
 from tunnel_marl.training.driver import read_curve
 from tunnel_marl.training.recipes import get_recipe
+from tunnel_marl.util.outputs import atomic_path
 
 DATA = "methods.json"
 TABLE = "methods.md"
 FIGURE = "curves.png"
+MODELS = "models"
 MEASURED = ("mass_g", "gini_trips", "rests_per_robot", "give_ups_per_trial", "fraction_contact")
 """Held-out measures of each row (keys of :data:`tunnel_marl.evaluation.evaluate.MEASURES`)."""
 
@@ -247,6 +250,10 @@ def main(cfg: Config) -> dict[str, Any]:
                      "recipe": m.recipe, "flags": m.flags, **measures(r),
                      "ratio_to_adaptive": float(r.mass_g.mean()) / base,
                      "training": training_record(paths[m.name].parent)})
+    (out / MODELS).mkdir(exist_ok=True)
+    for m in chosen:   # each final model beside the table, for `tunnel-marl benchmark --model`
+        with atomic_path(out / MODELS / f"{m.name}.zip") as tmp:
+            shutil.copyfile(paths[m.name], tmp)
     data = common.jsonable({"script": "methods", "config": common.config_dict(cfg), "rows": rows,
                             "headroom": headroom, "wall_time_s": time.perf_counter() - started})
     data["table"] = render(data)
@@ -293,7 +300,9 @@ def render(data: dict[str, Any]) -> str:
     lines += ["", "What each row is:", ""]
     lines += [f"* `{r['name']}`: {r['what']}" + (f" (recipe `{r['recipe']}`, flags `{r['flags']}`)"
                                                   if r.get("recipe") else "") for r in data["rows"]]
-    lines += ["", "Curve: the training curve's moving mean (a tenth of its rows) at the end, over its peak; "
+    lines += ["", f"Each method's final model is `{MODELS}/<method>.zip` beside this page "
+              "(`tunnel-marl benchmark --model ...` runs it in every setting).", "",
+              "Curve: the training curve's moving mean (a tenth of its rows) at the end, over its peak; "
               "1 means no drift down from the best point of training.", "",
               f"![training curves]({FIGURE})", "",
               f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}`", ""]

@@ -206,6 +206,8 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
         assert r["ratio_to_adaptive"] == pytest.approx(r["mass_g"]["mean"] / base)
         assert r["training"]["timesteps"] >= cfg.timesteps
     assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
+    copies = sorted(p.name for p in (tmp_path / "out" / methods.MODELS).iterdir())
+    assert copies == ["separate_networks.zip", "shared.zip"]
     assert methods.main(cfg)["rows"][3]["training"] == data["rows"][3]["training"]   # finished runs are kept
     with pytest.raises(ValueError, match="unknown method"):
         methods.check(methods.Config(methods=("nope",)))
