@@ -203,11 +203,13 @@ class SB3PolicyState:
 class SB3Policy:
     """A trained SB3 model (MaskablePPO, RecurrentPPO or PPO) acting for every robot (parameter sharing)."""
 
+    layout: Any = None
+    """The model's :class:`~tunnel_marl.envs.sb3_inputs.InputLayout` (None: the observation alone)."""
+
     def __init__(self, model: Any, name: str = "learned", deterministic: bool | None = None) -> None:
         self.model = model
         self.name = name
-        self.layout = getattr(model.policy, "layout", None)
-        """The model's :class:`~tunnel_marl.envs.sb3_inputs.InputLayout` (None: the observation alone)."""
+        self.layout = getattr(getattr(model, "policy", None), "layout", None)
         if deterministic is None:
             deterministic = not (self.layout is not None and self.layout.sample_actions)
         self.deterministic = bool(deterministic)
@@ -344,7 +346,8 @@ def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool
     if p.is_dir():   # an RLlib checkpoint (tunnel_marl.policies.rllib_policy)
         from .rllib_policy import load_rllib_policy
 
-        return load_rllib_policy(p, deterministic=deterministic, trust=trust)
+        return load_rllib_policy(p, deterministic=True if deterministic is None else deterministic,
+                                 trust=trust)
     algo = saved_algorithm(p)
     cls = algorithm_class(algo)
     custom = None
