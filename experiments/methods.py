@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluation.benchmark import BenchmarkConfig, best_unequal, run_headroom
+from tunnel_marl.evaluation.benchmark import BenchmarkConfig, best_unequal, run_headroom, torch_single_thread
 from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.experiments import common
 from tunnel_marl.model.params import make_params
@@ -222,17 +222,12 @@ def random_roles(cfg: Config, params: Any, duration: float, base: float) -> dict
                      + ", ".join(f"k={k}: {m:.0f} g" for k, m in enumerate(m_k) if k))}
 
 
-def main(cfg: Config) -> dict[str, Any]:
-    """Train what is missing, measure every method; write methods.json, methods.md, curves.png."""
-    check(cfg)
-    started = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+def measure_all(cfg: Config, chosen: list[Method], paths: dict[str, Path]) -> tuple[list[dict[str, Any]],
+                                                                                   dict[str, Any]]:
+    """Adaptive, the best fixed unequal workload, the random-roles bound and every method's final model on
+    the held-out trials; the rows of the table and the headroom search."""
     params = make_params(n_robots=cfg.robots)
     duration = cfg.hours * common.SECONDS_PER_HOUR
-    chosen = [METHODS[m] for m in cfg.methods]
-    paths = {m.name: train_method(cfg, m) for m in chosen}
-
     adaptive = evaluate(common.adaptive_policy(), params, cfg.trials, cfg.eval_seed, duration=duration)
     base = float(adaptive.mass_g.mean())
     rows: list[dict[str, Any]] = [{"name": "adaptive", "what": "the paper's Adaptive rule (reference)",
@@ -250,6 +245,22 @@ def main(cfg: Config) -> dict[str, Any]:
                      "recipe": m.recipe, "flags": m.flags, **measures(r),
                      "ratio_to_adaptive": float(r.mass_g.mean()) / base,
                      "training": training_record(paths[m.name].parent)})
+    return rows, headroom
+
+
+def main(cfg: Config) -> dict[str, Any]:
+    """Train what is missing, measure every method; write methods.json, methods.md, curves.png."""
+    check(cfg)
+    started = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    chosen = [METHODS[m] for m in cfg.methods]
+    paths = {m.name: train_method(cfg, m) for m in chosen}
+    import torch  # noqa: F401 - loaded now, so that the evaluations below run it on one thread
+
+    with torch_single_thread():
+        rows, headroom = measure_all(cfg, chosen, paths)
+
     (out / MODELS).mkdir(exist_ok=True)
     for m in chosen:   # each final model beside the table, for `tunnel-marl benchmark --model`
         with atomic_path(out / MODELS / f"{m.name}.zip") as tmp:

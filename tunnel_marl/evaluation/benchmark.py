@@ -534,7 +534,7 @@ def best_unequal(headroom: dict[str, Any]) -> BenchPolicy:
 # running
 # ---------------------------------------------------------------------------
 @contextlib.contextmanager
-def _torch_single_thread() -> Iterator[None]:
+def torch_single_thread() -> Iterator[None]:
     """torch on one intra-op thread for the duration (only if torch is already imported)."""
     torch = sys.modules.get("torch")
     if torch is None:
@@ -585,7 +585,7 @@ def run_benchmark(cfg: BenchmarkConfig, policies: list[BenchPolicy], progress: b
     records, series, curves, gini = [], {}, {}, {}
     headroom = None
     try:
-        with _torch_single_thread():
+        with torch_single_thread():
             if cfg.headroom:
                 headroom = run_headroom(cfg, tick)
                 policies = _with_best(policies, best_unequal(headroom))

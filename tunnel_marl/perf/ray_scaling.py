@@ -60,11 +60,11 @@ def _policy(workload: str) -> Any:
 
 
 def _timed(policy: Any, trials: int, hours: float, **kw: Any) -> tuple[float, Any]:
-    from ..evaluation.benchmark import _torch_single_thread
+    from ..evaluation.benchmark import torch_single_thread
     from ..evaluation.evaluate import evaluate
     from ..model.params import TunnelParams
 
-    with _torch_single_thread():
+    with torch_single_thread():
         start = time.perf_counter()
         result = evaluate(policy, TunnelParams(), trials, seed=0, duration=hours * 3600.0, **kw)
         return time.perf_counter() - start, result
