@@ -265,7 +265,9 @@ def main(cfg: Config) -> dict[str, Any]:
     for m in chosen:   # each final model beside the table, for `tunnel-marl benchmark --model`
         with atomic_path(out / MODELS / f"{m.name}.zip") as tmp:
             shutil.copyfile(paths[m.name], tmp)
-    data = common.jsonable({"script": "methods", "config": common.config_dict(cfg), "rows": rows,
+    config = common.config_dict(cfg)
+    config.update(out=_shown(config["out"]), runs=_shown(config["runs"]))
+    data = common.jsonable({"script": "methods", "config": config, "rows": rows,
                             "headroom": headroom, "wall_time_s": time.perf_counter() - started})
     data["table"] = render(data)
     common.write_text_atomic(out / TABLE, data["table"])
@@ -273,6 +275,14 @@ def main(cfg: Config) -> dict[str, Any]:
     common.write_json_atomic(out / DATA, data)
     print(data["table"])
     return data
+
+
+def _shown(path: str) -> str:
+    """``path`` relative to the working directory when it lies inside it (the command on the page)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def _ci(cell: dict[str, Any] | None, digits: int) -> str:

@@ -16,6 +16,7 @@ import pytest
 
 from tunnel_marl import cli
 from tunnel_marl.evaluation.benchmark import markdown_report
+from tunnel_marl.experiments import methods
 from tunnel_marl.model.params import PARAM_NAMES
 from tunnel_marl.model.spaces import OBS_FIELDS
 from tunnel_marl.perf import throughput, training_throughput
@@ -23,12 +24,13 @@ from tunnel_marl.reproduce import render_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
-RESULT_PAGES = ("docs/report/report.md", "docs/benchmark/benchmark.md", "docs/speed/speed.md",
-                "docs/speed/training/speed.md")
+RESULT_PAGES = ("docs/report/report.md", "docs/benchmark/benchmark.md", "docs/methods/methods.md",
+                "docs/speed/speed.md", "docs/speed/training/speed.md")
 
 
 def _data(page: str) -> dict:
-    name = {"report.md": "report.json", "benchmark.md": "benchmark.json", "speed.md": "speed.json"}
+    name = {"report.md": "report.json", "benchmark.md": "benchmark.json", "speed.md": "speed.json",
+            "methods.md": "methods.json"}
     path = ROOT / page
     return json.loads((path.parent / name[path.name]).read_text(encoding="utf-8"))
 
@@ -36,6 +38,7 @@ def _data(page: str) -> dict:
 @pytest.mark.parametrize("page, render", [
     ("docs/report/report.md", render_markdown),
     ("docs/benchmark/benchmark.md", markdown_report),
+    ("docs/methods/methods.md", methods.render),
     ("docs/speed/speed.md",
      lambda d: cli.speed_page(d["title"], d["command"], throughput.format_table(d["records"]))),
     ("docs/speed/training/speed.md",
