@@ -222,3 +222,19 @@ def test_methods_script_refuses_a_run_of_another_method(tmp_path: Path) -> None:
     get_recipe("maskable_ppo").main(MaskablePPOConfig.quick(out=str(run), timesteps=cfg.timesteps))
     with pytest.raises(ValueError, match="not the method latent"):
         methods.main(cfg)
+
+
+def test_cli_train_takes_the_method_flags(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import json
+
+    from tunnel_marl import cli
+
+    out = tmp_path / "run"
+    assert cli.main(["train", "--recipe", "maskable_ppo", "--quick", "--timesteps", "200", "--central-critic",
+                     "--latent-dim", "2", "--out", str(out), "--no-progress"]) == 0
+    assert json.loads((out / "config.json").read_text())["policy"] == "TunnelPolicy"
+    assert load_policy(out / "model.zip").layout == InputLayout(latent_dim=2, central_critic=True, n_robots=3)
+    assert cli.main(["train", "--recipe", "ppo", "--quick", "--timesteps", "200", "--separate-networks",
+                     "--out", str(tmp_path / "ppo")]) == 2
+    assert "--separate-networks is a flag of the maskable_ppo recipe" in capsys.readouterr().err
+    assert not (tmp_path / "ppo").exists()

@@ -84,7 +84,7 @@ from .model.params import PARAM_NAMES, TunnelParams, parse_overrides
 from .model.spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
 from .policies import POLICY_NAMES, make_policy
 from .training.driver import RecipeConfig
-from .training.recipes import RECIPE_NAMES, get_recipe
+from .training.recipes import RECIPE_NAMES, MaskablePPOConfig, get_recipe
 from .util.config_flags import Flag, add_config_flags, given_flags
 from .util.dataclass_docs import field_docs
 from .util.formatting import format_ci
@@ -288,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--recipe", required=True, metavar="NAME",
                        help=f"training recipe: {', '.join(RECIPE_NAMES)}")
     add_config_flags(train, RecipeConfig, TRAIN_FLAGS, only=(*TRAIN_FLAGS, "seed"))
+    add_config_flags(train, MaskablePPOConfig, only=METHOD_FLAGS)
     train.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
     train.add_argument("--quick", action="store_true", help="the recipe's tiny smoke configuration")
     train.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
@@ -322,6 +323,8 @@ TRAIN_FLAGS: dict[str, Flag] = {
 }
 """The flags of ``train`` that set :class:`~tunnel_marl.training.driver.RecipeConfig` fields
 (and ``--seed``)."""
+METHOD_FLAGS: tuple[str, ...] = ("latent_dim", "separate_networks", "central_critic", "sample_actions")
+"""The flags of ``train`` for the symmetry-breaking methods (fields of the maskable_ppo recipe only)."""
 
 
 def add_ray_arg(p: argparse.ArgumentParser) -> None:
@@ -763,8 +766,13 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     check_seed(given.get("seed", 0), "--seed")
     if "n_robots" in given:
         check_count("--robots", given["n_robots"], MAX_ROBOTS)
-    check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
     recipe = get_recipe(args.recipe)
+    methods = given_flags(args, {}, METHOD_FLAGS)
+    if methods and recipe.name != "maskable_ppo":
+        flag = "--" + next(iter(methods)).replace("_", "-")
+        raise ValueError(f"{flag} is a flag of the maskable_ppo recipe, not of {recipe.name}")
+    given.update(methods)
+    check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
     from .policies.learned import algorithm_class
 
     algorithm_class(recipe.name, purpose="training")   # the packages this recipe needs are there
