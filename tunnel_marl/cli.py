@@ -766,13 +766,13 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     check_seed(given.get("seed", 0), "--seed")
     if "n_robots" in given:
         check_count("--robots", given["n_robots"], MAX_ROBOTS)
-    recipe = get_recipe(args.recipe)
     methods = given_flags(args, {}, METHOD_FLAGS)
-    if methods and recipe.name != "maskable_ppo":
+    if methods and args.recipe != "maskable_ppo":
         flag = "--" + next(iter(methods)).replace("_", "-")
-        raise ValueError(f"{flag} is a flag of the maskable_ppo recipe, not of {recipe.name}")
+        raise ValueError(f"{flag} is a flag of the maskable_ppo recipe, not of {args.recipe}")
     given.update(methods)
     check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
+    recipe = get_recipe(args.recipe)
     from .policies.learned import algorithm_class
 
     algorithm_class(recipe.name, purpose="training")   # the packages this recipe needs are there
