@@ -174,6 +174,12 @@ def measures(result: Any) -> dict[str, Any]:
     return {**{k: summary[k] for k in MEASURED}, "gini_trips_per_hour": summary["gini_trips_per_hour"]}
 
 
+def moving_mean(values: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
+    """The ``weights``-weighted mean of every ``k`` consecutive ``values`` (a curve's rows, weighted by
+    their finished trials)."""
+    return np.convolve(values * weights, np.ones(k), "valid") / np.convolve(weights, np.ones(k), "valid")
+
+
 def training_record(run_dir: Path) -> dict[str, Any]:
     """Wall time, timesteps and curve of a finished run, and how its last tenth compares with its peak."""
     info = json.loads((run_dir / "config.json").read_text())
@@ -186,7 +192,7 @@ def training_record(run_dir: Path) -> dict[str, Any]:
                                         "episodes": w.tolist()}}
     if rows:
         k = max(len(rows) // 10, 1)
-        smooth = np.convolve(m * w, np.ones(k), "valid") / np.convolve(w, np.ones(k), "valid")
+        smooth = moving_mean(m, w, k)
         record["curve_peak_g"] = float(smooth.max())
         record["curve_last_g"] = float(smooth[-1])
     return record
@@ -346,7 +352,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
         m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])
         if m.size:
             k = max(m.size // 20, 1)
-            smooth = np.convolve(m * w, np.ones(k), "valid") / np.convolve(w, np.ones(k), "valid")
+            smooth = moving_mean(m, w, k)
             ax.plot(np.asarray(c["timesteps"])[k - 1:], smooth, lw=1.3, label=r["name"])
     ax.set_xlabel("timesteps")
     ax.set_ylabel("excavated mass per training trial (g)")

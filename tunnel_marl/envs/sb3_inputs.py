@@ -205,19 +205,16 @@ def augment_inputs_cls() -> type:
             def step_wait(self) -> Any:
                 obs, rewards, dones, infos = self.venv.step_wait()
                 N = self.base.n_robots
-                if dones.any():
-                    for slot in np.flatnonzero(dones):
-                        info = infos[slot]
-                        b, i = divmod(int(slot), N)
-                        row = [np.asarray(info["terminal_observation"], np.float32)]
-                        if self.layout.latent_dim:
-                            row.append(self._latent[b, i])
-                        if self.layout.id_dim:
-                            row.append(np.eye(N, dtype=np.float32)[i])
-                        if self.layout.state_dim:
-                            row.append(np.asarray(info["terminal_state"], np.float32))
-                        info["terminal_observation"] = np.concatenate(row)
+                if dones.any():   # a tunnel's N slots end together; their terminal rows by network_inputs
                     ended = np.flatnonzero(dones.reshape(-1, N).any(axis=1))
+                    slots = (ended[:, None] * N + np.arange(N)).reshape(-1)
+                    last_obs = np.stack([infos[s]["terminal_observation"] for s in slots])
+                    last_state = (np.stack([infos[b * N]["terminal_state"] for b in ended])
+                                  if self.layout.state_dim else None)
+                    rows = network_inputs(self.layout, last_obs.reshape(ended.size, N, OBS_DIM),
+                                          self._latent[ended], last_state)
+                    for s, row in zip(slots, rows.reshape(slots.size, self.layout.width), strict=True):
+                        infos[s]["terminal_observation"] = row
                     if self.layout.latent_dim:
                         self._latent[ended] = latents(self.layout, self.base.stream_seed,
                                                       self.base.trials(ended), N)
