@@ -24,7 +24,12 @@ the candidates that were scored; a search with other settings in OUT is refused.
 end it writes ``OUT/calibration.json`` (the settings, how many candidates hold each finding,
 the best candidates) and ``OUT/candidates.jsonl.gz`` (every candidate). ``validate``
 re-scores the best candidates of finished searches on a seed no search used, with more
-trials and the report's full Fig. 3A sweep (1-20 BL x 11 P_r).
+trials and the report's full Fig. 3A sweep (1-20 BL x 11 P_r), into a directory that
+replaces its ``--out`` as one step, as the figure scripts' (files of yours there are kept,
+under a new name when ``validate`` writes one of that name:
+:class:`tunnel_marl.util.outputs.replace_dir`). ``--out`` of both is checked before any work
+(:func:`tunnel_marl.util.outputs.check_out_dir`); a bad input is one line on stderr and exit
+status 2.
 """
 
 from __future__ import annotations
@@ -47,7 +52,8 @@ from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evalua
 from tunnel_marl.experiments import common
 from tunnel_marl.model.params import TunnelParams, make_params
 from tunnel_marl.policies import Adaptive, make_policy
-from tunnel_marl.util.outputs import atomic_path
+from tunnel_marl.util.config_flags import usage_error
+from tunnel_marl.util.outputs import atomic_path, check_out_dir, replace_dir
 
 # (low, high, log scale) of each searched model parameter; the paper's fixed values
 # (L0 = 1 BL, 300 g per BL, T_r = 60 s, 3 robots, 3 h, alpha = 0.6, gamma = 0.9) are not searched.
@@ -334,6 +340,7 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
     """Run (or resume) a search in ``out`` until ``settings.candidates`` candidates are scored."""
     import optuna
 
+    check_out_dir(out, kind="calibrate", replaced=False)   # a search resumes in place
     outdir = Path(out)
     stored = outdir / SETTINGS
     if stored.exists():
@@ -436,27 +443,30 @@ def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
              fidelity: Fidelity | None = None) -> dict[str, Any]:
     """Re-score the best candidates of finished searches on ``seed`` (which no search used), with all
     eight findings measured as the report measures them (``fidelity``; default the report's, with
-    ``trials`` trials per protocol). Writes ``OUT/validation.json`` atomically after each finalist."""
+    ``trials`` trials per protocol). Writes ``validation.json`` after each finalist into a staging
+    directory that replaces ``out`` as one step at the end
+    (:class:`tunnel_marl.util.outputs.replace_dir`), ``out`` checked first."""
+    target = check_out_dir(out, kind="calibrate-validate")
     fid = fidelity or replace(REPORT_FIDELITY, trials=trials)
     chosen = finalists(paths, top)
-    outdir = Path(out)
-    outdir.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"sources": [str(p) for p in paths], "seed": seed, "fidelity": asdict(fid),
                               "finalists": []}
-    for cand in chosen:
-        measured = measure(cand["model"], cand["adaptive"], fid, seed)
-        losses = losses_of(measured)
-        entry = {"number": cand["number"], "source": cand["source"],
-                 "search_score": score(current_losses(cand)),
-                 "search_holds": cand["holds"], "score": score(losses), "losses": losses,
-                 "model": cand["model"], "adaptive": cand["adaptive"],
-                 "holds": sorted(m.finding.id for m in measured if m.holds), "findings": F.as_dicts(measured)}
-        report["finalists"].append(entry)
-        common.write_json_atomic(outdir / "validation.json", report)
-        if progress:
-            marks = " ".join(f"{m.finding.id}{'+' if m.holds else '-'}" for m in measured)
-            print(f"candidate {cand['number']} of {cand['source']}: {len(entry['holds'])} hold ({marks})",
-                  flush=True)
+    with replace_dir(target, "calibrate-validate") as tx:
+        for cand in chosen:
+            measured = measure(cand["model"], cand["adaptive"], fid, seed)
+            losses = losses_of(measured)
+            entry = {"number": cand["number"], "source": cand["source"],
+                     "search_score": score(current_losses(cand)),
+                     "search_holds": cand["holds"], "score": score(losses), "losses": losses,
+                     "model": cand["model"], "adaptive": cand["adaptive"],
+                     "holds": sorted(m.finding.id for m in measured if m.holds),
+                     "findings": F.as_dicts(measured)}
+            report["finalists"].append(entry)
+            common.write_json_atomic(tx.path / "validation.json", report)
+            if progress:
+                marks = " ".join(f"{m.finding.id}{'+' if m.holds else '-'}" for m in measured)
+                print(f"candidate {cand['number']} of {cand['source']}: {len(entry['holds'])} hold ({marks})",
+                      flush=True)
     return report
 
 
@@ -470,11 +480,11 @@ QUICK = Search(candidates=3, seed=0, startup=2,
 
 
 def _or_usage_error(ap: argparse.ArgumentParser, fn: Any, *args: Any, **kwargs: Any) -> Any:
-    """``fn(*args)``, with a bad input (ValueError) reported as a usage error of ``ap``."""
+    """``fn(*args)``, with a bad input (ValueError) reported as a one-line usage error of ``ap``."""
     try:
         return fn(*args, **kwargs)
     except ValueError as exc:
-        ap.error(str(exc))
+        usage_error(ap.prog, str(exc))
 
 
 def run_search(argv: list[str]) -> dict[str, Any]:

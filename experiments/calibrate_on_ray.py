@@ -27,6 +27,7 @@ from typing import Any
 
 from tunnel_marl.experiments import calibrate as C
 from tunnel_marl.experiments import common
+from tunnel_marl.util.outputs import check_out_dir
 
 __all__ = ["CANDIDATES", "TUNE_DIR", "search"]
 
@@ -52,7 +53,9 @@ def _first_points(settings: C.Search) -> list[dict[str, float]]:
 
 
 def _check_out(outdir: Path, settings: C.Search) -> None:
-    """ValueError unless ``outdir`` is new, empty, or holds a Ray search with these settings."""
+    """ValueError unless ``outdir`` is new, empty, or holds a Ray search with these settings (and
+    can be written: :func:`tunnel_marl.util.outputs.check_out_dir`)."""
+    check_out_dir(outdir, kind="calibrate", replaced=False)
     if (outdir / C.JOURNAL).exists():
         raise ValueError(f"{outdir} holds a search run without --ray: resume it without --ray, "
                          "or choose another --out")
@@ -71,9 +74,9 @@ def search(out: str, settings: C.Search, workers: int = 2, progress: bool = True
     from tunnel_marl.evaluation.ray_backend import check_ready
     from tunnel_marl.evaluation.tune_sweep import run_sweep
 
-    address = check_ready(address)   # an unreachable cluster fails before any file is written
     outdir = Path(out)
     _check_out(outdir, settings)
+    address = check_ready(address)   # an unreachable cluster fails before any file is written
     started = time.time()
     outdir.mkdir(parents=True, exist_ok=True)
     common.write_json_atomic(outdir / C.SETTINGS, {"settings": asdict(settings),

@@ -12,7 +12,11 @@ Contract:
 * :func:`write_json_atomic`, :func:`write_text_atomic`, :func:`save_figure_atomic` and
   :func:`jsonable` are :mod:`tunnel_marl.util.outputs`' (the project's one writer), re-exported.
   :func:`run_main` runs a script's ``main`` from its command line into a staging
-  directory that replaces ``--out`` as one step (:class:`tunnel_marl.util.outputs.replace_dir`).
+  directory that replaces ``--out`` as one step (:class:`tunnel_marl.util.outputs.replace_dir`),
+  after checking the shared flags (:func:`check_config`) and ``--out``
+  (:func:`tunnel_marl.util.outputs.check_out_dir`). A bad input, there or later, is one line
+  ``<script>.py: error: <message>`` and exit status 2; a failed write exit status 1, Ctrl-C
+  130; none prints a traceback (the ``tunnel-marl`` command's rules).
   :data:`PROTOCOL_LABELS`, :data:`PROTOCOL_COLORS` and :func:`pyplot` are
   :mod:`tunnel_marl.evaluation.plotting`'s and :func:`field_docs` is
   :mod:`tunnel_marl.util.dataclass_docs`' (the library uses them too), re-exported.
@@ -30,6 +34,8 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -39,6 +45,7 @@ import numpy as np
 
 from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
 from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot
+from tunnel_marl.model.limits import MAX_TRIALS, check_count, check_seed
 from tunnel_marl.model.overrides import option, params_from_overrides
 from tunnel_marl.model.params import TunnelParams, parse_overrides
 from tunnel_marl.policies import make_policy
@@ -64,7 +71,7 @@ __all__ = [
     "jsonable",
     "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
     "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "run_main",
-    "config_dict", "final_path",
+    "config_dict", "final_path", "check_config",
 ]
 
 PROTOCOLS: tuple[str, ...] = ("active", "reversal", "adaptive")
@@ -186,22 +193,58 @@ def model_params(cfg: Any, **fixed: Any) -> TunnelParams:
 def script_options(cfg: Any, **fixed: Any) -> dict[str, Any]:
     """The fields a script's own options set: ``n_robots`` from ``robots``, ``trial_duration`` from
     ``hours`` and each of ``fixed`` (the ``set_by`` of :func:`params_from_overrides`)."""
-    return {"n_robots": option("robots", int(cfg.robots)),
-            "trial_duration": option("hours", float(cfg.hours) * SECONDS_PER_HOUR, float(cfg.hours)),
+    return {"n_robots": option("--robots", int(cfg.robots)),
+            "trial_duration": option("--hours", float(cfg.hours) * SECONDS_PER_HOUR, float(cfg.hours)),
             **{name: option(name, value) for name, value in fixed.items()}}
 
 
 # ---------------------------------------------------------------------------
 # output (the project's one writer, re-exported for the scripts)
 # ---------------------------------------------------------------------------
+def check_config(cfg: Any) -> None:
+    """The fields the scripts share, checked before any work; ``ValueError`` naming the flag: the
+    seeds (``seed``, ``eval_seed``), ``trials``, ``hours`` and ``record_every`` > 0, the Adaptive
+    controller's arguments (``adaptive``) and the model parameters of ``robots``, ``hours`` and
+    ``params`` (:func:`model_params`)."""
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    for name in ("seed", "eval_seed"):
+        if name in fields:
+            check_seed(getattr(cfg, name), "--" + name.replace("_", "-"))
+    if "trials" in fields:
+        check_count("--trials", cfg.trials, MAX_TRIALS)
+    for name in ("hours", "record_every"):
+        value = getattr(cfg, name, 1.0)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
+    if "adaptive" in fields:
+        try:
+            adaptive_policy(cfg.adaptive)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"--adaptive: {exc}") from None
+    params_from_overrides(getattr(cfg, "params", None), set_by=script_options(cfg))
+
+
 def run_main(main: Any, cfg: Any) -> Any:
-    """``main(cfg)`` of a script run from its command line: ``cfg.out`` is checked before any work,
-    ``main`` writes into a staging directory, and that replaces ``cfg.out`` as one step
-    (:class:`tunnel_marl.util.outputs.replace_dir`; the kind is the script's module name)."""
-    kind = Path(inspect.getfile(main)).stem
-    target = check_out_dir(cfg.out, kind=kind)
-    with replace_dir(target, kind) as tx:
-        result = main(dataclasses.replace(cfg, out=str(tx.path)))
+    """``main(cfg)`` of a script run from its command line: the shared flags (:func:`check_config`)
+    and ``cfg.out`` are checked before any work, ``main`` writes into a staging directory, and that
+    replaces ``cfg.out`` as one step (:class:`tunnel_marl.util.outputs.replace_dir`; the kind is
+    the script's module name). Errors end the process as the module docstring says."""
+    script = Path(inspect.getfile(main))
+    kind = script.stem
+    try:
+        check_config(cfg)
+        target = check_out_dir(cfg.out, kind=kind)
+        with replace_dir(target, kind) as tx:
+            result = main(dataclasses.replace(cfg, out=str(tx.path)))
+    except ValueError as exc:
+        config_flags.usage_error(script.name, str(exc))
+    except OSError as exc:
+        print(f"{script.name}: error: {exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else ""),
+              file=sys.stderr)
+        raise SystemExit(1) from None
+    except KeyboardInterrupt:
+        print(f"\n{script.name}: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
     print(f"results in {target}")
     return result
 

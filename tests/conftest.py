@@ -46,3 +46,26 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture
+def immutable():
+    """``immutable(path)``: ``chattr +i path`` for the rest of the test (undone at its end), a
+    directory that nothing can be written in or renamed, even by root, which directory modes do
+    not stop; the test is skipped where chattr is missing or the file system refuses the flag."""
+    import shutil
+    import subprocess
+
+    locked = []
+
+    def lock(path) -> None:
+        if shutil.which("chattr") is None:
+            pytest.skip("chattr is not installed, and root writes through directory modes")
+        proc = subprocess.run(["chattr", "+i", str(path)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            pytest.skip(f"chattr +i does not work on this file system ({proc.stderr.strip()})")
+        locked.append(path)
+
+    yield lock
+    for path in locked:
+        subprocess.run(["chattr", "-i", str(path)], check=True)

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import runpy
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -56,9 +59,13 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
     with pytest.raises(ValueError, match="holds no calibration search"):
         C.search(str(tmp_path / "other"), quick, workers=1, progress=False)
 
-    # validate re-scores the best candidate on another seed, all eight findings
+    # validate re-scores the best candidate on another seed, all eight findings; a validation.json
+    # it did not write is kept aside, as by every command that writes a result directory
     fid = dataclasses.replace(quick.fidelity, trials=3)
+    (tmp_path / "val").mkdir()
+    (tmp_path / "val" / "validation.json").write_text("mine")
     val = C.validate([str(out)], top=1, seed=5, out=str(tmp_path / "val"), progress=False, fidelity=fid)
+    assert (tmp_path / "val" / "validation.kept.json").read_text() == "mine"
     (entry,) = json.loads((tmp_path / "val" / "validation.json").read_text())["finalists"]
     assert entry["number"] == saved["best"][0]["number"]
     assert entry == json.loads(json.dumps(val["finalists"][0]))
@@ -142,3 +149,78 @@ def test_map_in_processes_rejects_a_bad_worker_count():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="workers must be a positive integer"):
             common.map_in_processes(_square, [1, 2], bad, "squares", progress=False)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(p for p in (ROOT / "experiments").glob("*.py") if "common.run_main(" in p.read_text())
+"""Every script of experiments/ that runs through ``common.run_main`` (the figure scripts and the
+studies beside them)."""
+
+
+def bad_script_inputs(tmp_path: Path, script: Path) -> dict[str, tuple[list[str], str]]:
+    """name -> (flags, the flag the message must name)."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a directory\n")
+    fields = {f.name for f in dataclasses.fields(runpy.run_path(str(script))["Config"])}
+    cases = {"current directory": (["--out", "."], "--out"), "a file": (["--out", str(a_file)], "--out"),
+             "under a file": (["--out", str(a_file / "B")], "--out"), "empty": (["--out", ""], "--out"),
+             "negative seed": (["--seed", "-1"], "--seed"), "no trials": (["--trials", "0"], "--trials"),
+             "negative hours": (["--hours", "-1"], "--hours"), "no robots": (["--robots", "0"], "--robots")}
+    if "params" in fields:
+        cases["unknown parameter"] = (["--param", "no_such_param=1"], "no_such_param")
+    return cases
+
+
+BAD_CASES = ["current directory", "a file", "under a file", "empty", "negative seed", "no trials",
+             "negative hours", "no robots", "unknown parameter", "immutable"]
+
+
+def run_script(script: Path, argv: list[str], monkeypatch) -> int:
+    """Run ``script`` as ``python script argv`` in this process; its exit status."""
+    monkeypatch.setattr(sys, "argv", [str(script), *argv])
+    with pytest.raises(SystemExit) as exc:
+        runpy.run_path(str(script), run_name="__main__")
+    return exc.value.code
+
+
+@pytest.mark.parametrize("case", BAD_CASES)
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.stem)
+def test_script_bad_input_is_one_line_and_exit_2_before_any_work(tmp_path, monkeypatch, capsys, immutable,
+                                                                 script, case):
+    from tunnel_marl.experiments import common
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started before the flags and --out were checked")
+
+    monkeypatch.setattr(common, "replace_dir", no_work)   # main(cfg) runs only inside it
+    monkeypatch.chdir(tmp_path)
+    if case == "immutable":
+        locked = tmp_path / "D"
+        locked.mkdir()
+        immutable(locked)
+        argv, flag = ["--out", str(locked)], "--out"
+    else:
+        cases = bad_script_inputs(tmp_path, script)
+        if case not in cases:
+            pytest.skip(f"{script.name} has no such flag")
+        argv, flag = cases[case]
+        argv = (["--out", str(tmp_path / "out")] if "--out" not in argv else []) + argv
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert run_script(script, ["--quick", "--no-progress", *argv], monkeypatch) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"{script.name}: error: ") and flag in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("argv", [["search", "--quick", "--out", "a_file"],
+                                  ["search", "--quick", "--out", ""],
+                                  ["validate", "cal", "--out", "a_file"]], ids=" ".join)
+def test_calibrate_bad_out_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, argv):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "a_file").write_text("not a directory\n")
+    assert run_script(ROOT / "experiments" / "calibrate.py", argv, monkeypatch) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"calibrate.py {argv[0]}: error: --out"), err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]

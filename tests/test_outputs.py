@@ -48,11 +48,14 @@ def bad_outs(tmp_path: Path) -> dict[str, str]:
             "deeper under a file": str(a_file / "B" / "C")}
 
 
+COMMANDS = [["simulate", *SMALL], ["reproduce", "--quick", "--no-progress"],
+            ["benchmark", "--quick", "--no-progress", "--no-shipped"],
+            ["train", "--recipe", "ppo", "--timesteps", "64", "--quick", "--no-progress"]]
+"""Every command with an ``--out DIR`` (but ``bench``), with small settings."""
+
+
 @pytest.mark.parametrize("case", ["empty", "under a file", "a file", "deeper under a file"])
-@pytest.mark.parametrize("command", [["simulate", *SMALL], ["reproduce", "--quick", "--no-progress"],
-                                     ["benchmark", "--quick", "--no-progress", "--no-shipped"],
-                                     ["train", "--recipe", "ppo", "--timesteps", "64", "--quick",
-                                      "--no-progress"]], ids=lambda c: c[0])
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: c[0])
 def test_unwritable_out_is_a_usage_error_before_any_work(tmp_path, monkeypatch, capsys, command, case):
     from tunnel_marl import reproduce
     from tunnel_marl.evaluation import benchmark
@@ -67,7 +70,32 @@ def test_unwritable_out_is_a_usage_error_before_any_work(tmp_path, monkeypatch, 
     assert cli.main([*command, "--out", out]) == 2
     err = capsys.readouterr().err
     assert err.startswith("tunnel-marl: error: --out") and err.count("\n") == 1 and "Traceback" not in err
+    if case == "empty":   # named as what it is, not as the current directory it would become
+        assert "empty string" in err, err
     assert snapshot(tmp_path) == before and sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: c[0])
+def test_existing_out_that_cannot_be_written_is_a_usage_error_before_any_work(tmp_path, monkeypatch, capsys,
+                                                                               immutable, command):
+    """The run must write in DIR itself (and rename it): an immutable DIR in a writable parent is
+    refused up front, not after the trials."""
+    from tunnel_marl import reproduce
+    from tunnel_marl.evaluation import benchmark
+
+    monkeypatch.setattr(cli, "evaluate", no_work)
+    monkeypatch.setattr(reproduce, "_run_script", no_work)
+    monkeypatch.setattr(benchmark, "run_benchmark", no_work)
+    monkeypatch.setattr(cli, "get_recipe", no_work)
+    locked = tmp_path / "D"
+    locked.mkdir()
+    (locked / "old.txt").write_text("old\n")
+    immutable(locked)
+    assert cli.main([*command, "--out", str(locked)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"tunnel-marl: error: --out {locked}: cannot write in {locked}"), err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["D"]
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes through directory permissions")
@@ -114,6 +142,61 @@ def test_rerun_with_fewer_trials_keeps_files_the_user_put_there(tmp_path):
     assert cli.main(["simulate", *SMALL, "--trials", "1", "--out", str(out)]) == 0
     assert all((out / name).read_bytes() == content for name, content in mine.items())
     assert not (out / "trial_001.csv").exists() and leftovers(out) == []
+
+
+def test_files_a_run_would_replace_are_kept_aside_and_reported(tmp_path, capsys):
+    """A directory the project did not write: the user's files of the names the run writes are
+    kept under new names (and said so), none is replaced; so are the user's files added later to a
+    directory the project did write."""
+    out = tmp_path / "d"
+    out.mkdir()
+    mine = {"summary.json": b"mine\n", "trial_001.csv": b"my trial\n", "notes.txt": b"n\n"}
+    for name, content in mine.items():
+        (out / name).write_bytes(content)
+    assert cli.main(["simulate", *SMALL, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert (out / "summary.kept.json").read_bytes() == b"mine\n"
+    assert (out / "trial_001.kept.csv").read_bytes() == b"my trial\n"
+    assert (out / "notes.txt").read_bytes() == b"n\n"
+    assert json.loads((out / "summary.json").read_text())["trials"] == 2   # the run's own files
+    line = next(line for line in err.splitlines() if "kept" in line)
+    assert "summary.json -> summary.kept.json" in line and "trial_001.csv -> trial_001.kept.csv" in line
+    manifest = json.loads((out / ".tunnel-marl-manifest.json").read_text())
+    assert manifest["kept_aside"] == {"summary.json": "summary.kept.json",
+                                      "trial_001.csv": "trial_001.kept.csv"}
+    # the kept files stay through later runs, and a file added later under a name of the run is kept too
+    (out / "trial_002.csv").write_bytes(b"added by hand\n")
+    assert cli.main(["simulate", *SMALL, "--trials", "3", "--out", str(out)]) == 0
+    assert (out / "trial_002.kept.csv").read_bytes() == b"added by hand\n"
+    assert "kept 1 file(s)" in capsys.readouterr().err
+    assert (out / "summary.kept.json").read_bytes() == b"mine\n"
+    assert not (out / "summary.kept-2.json").exists()
+    assert cli.main(["simulate", *SMALL, "--out", str(out)]) == 0
+    assert "kept" not in capsys.readouterr().err and not (out / "trial_002.csv").exists()
+    assert sorted(p.name for p in out.iterdir()) == [
+        ".tunnel-marl-manifest.json", "notes.txt", "summary.json", "summary.kept.json", "trial_000.csv",
+        "trial_001.csv", "trial_001.kept.csv", "trial_002.kept.csv"]
+
+
+def test_kept_aside_names_never_collide(tmp_path, capsys):
+    from tunnel_marl.util import outputs
+
+    target = tmp_path / "res"
+    (target / "figs").mkdir(parents=True)
+    for name, text in {"a.txt": "mine", "a.kept.txt": "also mine", "figs/x.png": "drawn by hand",
+                       outputs.MANIFEST_NAME: "{\"written_by\": \"someone else\"}"}.items():
+        (target / name).write_text(text)
+    with outputs.replace_dir(target, "simulate") as tx:
+        for name in ("a.txt", "a.kept-2.txt", "figs"):
+            (tx.path / name).write_text("new")
+    assert tx.kept_aside == {"a.txt": "a.kept-3.txt", "figs": "figs.kept",
+                             outputs.MANIFEST_NAME: ".tunnel-marl-manifest.kept.json"}
+    assert (target / "a.kept-3.txt").read_text() == "mine"
+    assert (target / "a.kept.txt").read_text() == "also mine"
+    assert (target / "figs.kept" / "x.png").read_text() == "drawn by hand"
+    assert (target / ".tunnel-marl-manifest.kept.json").read_text() == "{\"written_by\": \"someone else\"}"
+    assert outputs.read_manifest(target)["files"] == ["a.kept-2.txt", "a.txt", "figs"]
+    assert "3 file(s)" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -51,7 +53,9 @@ def test_frames_draw_the_state_of_the_trial():
 
 @pytest.mark.parametrize("extra, needle", [
     (["--protocol", "nosuch"], "unknown protocol"),
-    (["--fps", "0"], "--fps must be > 0"),
+    (["--fps", "0"], "--fps must be in"),
+    (["--fps", "1e9"], "--fps must be in"),       # a GIF cannot play faster than 50 frames per second
+    (["--fps", "0.001"], "--fps must be in"),
     (["--every", "0"], "--every"),
     (["--seconds", "-5"], "--seconds"),
     (["--hours", "1000"], "window"),
@@ -69,6 +73,27 @@ def test_missing_directory_and_bad_suffix(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert cli.main(["render", "--out", str(tmp_path / "x.avi")]) == 2
     assert ".gif" in capsys.readouterr().err
+
+
+def no_work(*args, **kwargs):
+    raise AssertionError("frames were drawn before --out was checked")
+
+
+@pytest.mark.parametrize("case", ["not writable", "a directory"])
+def test_out_that_cannot_be_written_is_refused_before_any_frame(tmp_path, monkeypatch, capsys, case):
+    """``/proc`` accepts no new file, and a directory named like a GIF cannot be replaced by one:
+    one line, exit 2, before the trial runs (not a traceback from imageio, or a temporary file's name,
+    after it)."""
+    monkeypatch.setattr(video, "record_frames", no_work)
+    if case == "a directory":
+        out = tmp_path / "existing.gif"
+        out.mkdir()
+    else:
+        out = Path("/proc/r.gif")
+    assert cli.main(["render", "--seconds", "10", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"tunnel-marl: error: --out {out}:"), err
+    assert err.count("\n") == 1 and "Traceback" not in err and ".tmp-" not in err
 
 
 def test_import_does_not_need_imageio():

@@ -40,7 +40,7 @@ Contract
   anything unless ``--trust-model`` (which runs code stored in them).
 * ``render`` draws trial 0 of ``--seed`` of each ``--protocol`` (and ``--model``) into one
   animated ``--out FILE.gif`` (or ``.mp4``) (:mod:`tunnel_marl.evaluation.video`); every input
-  (suffix, directory, ``--fps``, ``--every``, the window, the frames' memory) is checked first.
+  (suffix, a writable file, ``--fps``, ``--every``, the window, the frames' memory) is checked first.
 * ``train`` runs a recipe of :mod:`tunnel_marl.training.recipes` (part of the installed
   package; ``baselines/<name>.py`` are CleanRL-style files over the same recipes); an
   unknown recipe or missing training dependencies (the ``train`` extra) return 2.
@@ -66,6 +66,7 @@ from typing import Any
 from ._version import __version__
 from .evaluation.benchmark import BenchmarkConfig, check_values
 from .evaluation.evaluate import MEASURE, EvalResult, evaluate
+from .evaluation.video import FPS_RANGE
 from .model import spaces as spaces_module
 from .model.limits import (
     MAX_ROBOTS,
@@ -275,7 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--every", type=int, default=RENDER_EVERY, metavar="TICKS",
                      help=f"ticks of the model per frame (default {RENDER_EVERY})")
     ren.add_argument("--fps", type=float, default=RENDER_FPS, metavar="F",
-                     help=f"frames per second of the video (default {RENDER_FPS:g})")
+                     help=f"frames per second of the video, {FPS_RANGE[0]:g} to {FPS_RANGE[1]:g} "
+                          f"(the fastest a GIF plays; default {RENDER_FPS:g})")
     ren.add_argument("--out", required=True, metavar="FILE",
                      help="FILE.gif or FILE.mp4 (its directory must exist)")
     ren.set_defaults(func=cmd_render)
@@ -498,9 +500,9 @@ def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
     from .reproduce import REPORT_JSON, REPORT_MD, findings_table, run_reproduce
 
     check_seed(args.seed, "--seed")
+    report = run_reproduce(args.out, quick=args.quick, seed=args.seed, progress=not args.no_progress,
+                           command=[PROG, *argv])   # --out as typed: Path("") would read as "."
     out = Path(args.out)
-    report = run_reproduce(str(out), quick=args.quick, seed=args.seed, progress=not args.no_progress,
-                           command=[PROG, *argv])
     print(findings_table(report["findings"]))
     for e in report["errors"]:
         _error(f"{e['script']} failed: {e['error']}")
@@ -712,11 +714,11 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
     if cfg.headroom:
         check_evaluation(cfg.robots, cfg.headroom_trials, cfg.duration, cfg.duration, traces=False,
                          labels={"num_trials": "--headroom-trials"})
-    out = Path(args.out)
-    payload = benchmark(out, cfg, models=args.model, shipped=not args.no_shipped,
+    payload = benchmark(args.out, cfg, models=args.model, shipped=not args.no_shipped,
                         progress=not args.no_progress, note=lambda m: print(m, file=sys.stderr),
                         command=[PROG, *argv], trust_models=args.trust_model)
     print(main_table(payload["records"]))
+    out = Path(args.out)
     print(f"wrote {out / MD_NAME}, {out / JSON_NAME} and the figures in {payload['wall_time_s']:.1f} s")
     return 0
 

@@ -14,10 +14,12 @@ Contract
   random streams) above a legend of the modes and writes them with imageio: ``.gif``
   (imageio's Pillow plugin, looping) or ``.mp4`` (needs ``imageio-ffmpeg``), atomically
   (:func:`tunnel_marl.util.outputs.atomic_path`).
-* :func:`check_render` checks every input before any simulation: the suffix, an existing
-  output directory, ``fps`` > 0, ``every`` >= 1, a window inside the trial, at most
-  :data:`MAX_FRAMES` frames and their memory (:func:`tunnel_marl.model.limits.check_memory`).
-  Each error is a one-line ``ValueError`` naming the flag.
+* :func:`check_render` checks every input before any simulation: the suffix, a file that can
+  be written (:func:`tunnel_marl.util.outputs.check_out_file`: not a directory, in an existing
+  directory that accepts a new file), ``fps`` in :data:`FPS_RANGE`, ``every`` >= 1, a window
+  inside the trial, at most :data:`MAX_FRAMES` frames and their memory
+  (:func:`tunnel_marl.model.limits.check_memory`). Each error is a one-line ``ValueError``
+  naming the flag.
 * imageio is imported only when a file is written (the ``render`` extra), so
   ``import tunnel_marl`` does not need it.
 """
@@ -37,17 +39,23 @@ from ..model.core import TunnelState
 from ..model.limits import check_memory
 from ..model.params import TunnelParams
 from ..model.spaces import Mode
-from ..util.outputs import atomic_path
+from ..util.outputs import atomic_path, check_out_file
 from ..util.units import SECONDS_PER_HOUR
 from .evaluate import evaluate
 
-__all__ = ["SUFFIXES", "MAX_FRAMES", "WIDTH", "HEIGHT", "CAPTION_H", "check_render", "frame_ticks",
-           "record_frames", "legend", "render_video", "write_video"]
+__all__ = ["SUFFIXES", "MAX_FRAMES", "FPS_RANGE", "WIDTH", "HEIGHT", "CAPTION_H", "check_render",
+           "frame_ticks", "record_frames", "legend", "render_video", "write_video"]
 
 SUFFIXES: tuple[str, ...] = (".gif", ".mp4")
 """The files ``render`` writes."""
 MAX_FRAMES = 3_000
 """Most frames one video may hold (4 minutes at 12 frames per second)."""
+FPS_RANGE = (0.1, 50.0)
+"""Allowed ``--fps``. A GIF stores each frame's delay in whole hundredths of a second and viewers
+stretch delays under 2 hundredths to 10, so no GIF plays faster than 50 frames per second (a
+higher rate would come out slower, or be silently rounded); at the other end, one frame per 10 s
+is a slide show (``--every`` shows more robot time per frame instead). MP4 has the same range, so
+that one video plays alike in both formats."""
 WIDTH, HEIGHT = 640, 160
 """Pixels of one panel (:func:`render_rgb`)."""
 CAPTION_H = 18
@@ -68,12 +76,13 @@ def check_render(out: str | Path, params: TunnelParams, start_s: float, end_s: f
     path = Path(out)
     if path.suffix.lower() not in SUFFIXES:
         raise ValueError(f"--out {out}: the file must end in {' or '.join(SUFFIXES)}")
-    if not path.parent.is_dir():
-        raise ValueError(f"--out {out}: the directory {path.parent} does not exist")
+    check_out_file(path)
     if path.suffix.lower() == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
         raise ValueError("--out .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); write a .gif instead")
-    if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"--fps must be > 0, got {fps:g}")
+    low, high = FPS_RANGE
+    if not (math.isfinite(fps) and low <= fps <= high):
+        raise ValueError(f"--fps must be in [{low:g}, {high:g}] frames per second, got {fps:g} "
+                         f"(a GIF plays at most {high:g}; raise --every to show more robot time per frame)")
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise ValueError(f"--every must be a whole number of ticks >= 1, got {every!r}")
     if not (math.isfinite(start_s) and 0.0 <= start_s < end_s <= params.trial_duration + 1e-9):

@@ -12,22 +12,24 @@ of another name) takes a :class:`Flag`; fields without a rule or a :class:`Flag`
 Every flag defaults to ``argparse.SUPPRESS``, so only the flags given appear in the parsed
 namespace and a config keeps its own defaults for the rest. :func:`parse_config` parses a
 command line into the dataclass, with ``--quick`` starting from ``config_cls.quick()`` when
-the class has one.
+the class has one; a value a converter refuses is a usage error (:func:`usage_error`: one
+line ``<prog>: error: <message>`` on stderr, exit status 2, as the ``tunnel-marl`` command).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import types
 import typing
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 from .dataclass_docs import field_docs
 
-__all__ = ["Flag", "add_config_flags", "given_flags", "parse_config"]
+__all__ = ["Flag", "add_config_flags", "given_flags", "parse_config", "usage_error"]
 
 C = TypeVar("C")
 _SCALARS = (int, float, str)
@@ -114,6 +116,12 @@ def _same(v: Any) -> Any:
     return v
 
 
+def usage_error(prog: str, message: str) -> NoReturn:
+    """Print ``<prog>: error: <message>`` as one line to stderr and exit with status 2 (a bad input)."""
+    print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def parse_config(config_cls: type[C], argv: Sequence[str] | None = None, description: str | None = None,
                  special: Mapping[str, Flag] | None = None,
                  start: Callable[[bool, dict[str, Any]], C] | None = None) -> C:
@@ -121,7 +129,7 @@ def parse_config(config_cls: type[C], argv: Sequence[str] | None = None, descrip
 
     ``start(quick, given)`` builds the config from the flags given; by default
     ``dataclasses.replace(config_cls.quick() if quick else config_cls(), **given)``. A
-    converter's ValueError is a usage error (exit 2 with the message).
+    converter's ValueError is a usage error (:func:`usage_error`).
     """
     text = (description or config_cls.__doc__ or "").strip().splitlines()
     p = argparse.ArgumentParser(description=text[0] if text else None)
@@ -133,7 +141,7 @@ def parse_config(config_cls: type[C], argv: Sequence[str] | None = None, descrip
     try:
         given = given_flags(ns, converters)
     except ValueError as e:
-        p.error(str(e))
+        usage_error(p.prog, str(e))
     if start is not None:
         return start(quick, given)
     base = config_cls.quick() if quick else config_cls()  # type: ignore[attr-defined]

@@ -10,15 +10,21 @@ Contract
   process left behind is recognised by that name (:func:`remove_stale_temp_files`).
 * The output directory rule. :func:`check_out_dir` is called before any work starts and
   raises ``ValueError`` (one line naming the flag) when ``--out`` is empty, is or lies
-  under an existing file, cannot be written, is a mount point, the current directory
-  or one of its parents, or holds the results of another command.
+  under an existing file, cannot be written (its parent, and the directory itself when it
+  exists: a probe entry is made and removed in each), is a mount point, the current
+  directory or one of its parents, or holds the results of another command.
+  :func:`check_out_file` is the same check for a command that writes one file.
 * One run replaces the previous one as one step. :class:`replace_dir` is a context
   manager over the directory ``DIR`` that yields a transaction whose ``path`` is a fresh
   staging directory ``.<DIR name>.tmp-<pid>-<8 hex>`` beside ``DIR``; the run writes
   all its outputs there. On a normal exit the staging directory receives the manifest
   :data:`MANIFEST_NAME` (``files``: the entries the run wrote) and a hard link (a copy
   where links fail) of every entry of the old ``DIR`` that the old manifest did not list
-  and the run did not write (files the user put there); then the two directories are
+  (files the user put there; every entry when ``DIR`` has no manifest of tunnel-marl's),
+  under its own name or, when the run wrote an entry of that name, kept aside under
+  ``<stem>.kept<suffix>`` (``.kept-2``, ... when taken): the manifest's ``kept_aside`` maps
+  the old names to the new, ``replace_dir.kept_aside`` too, and one line on stderr says so.
+  No file the project did not write is ever replaced. Then the two directories are
   exchanged in one ``renameat2(RENAME_EXCHANGE)`` (two renames where the system lacks
   it) and the old one is deleted. Only the project's own files, as listed by its
   previous manifest, are ever dropped. On an exception the staging directory is
@@ -45,6 +51,7 @@ import secrets
 import shutil
 import socket
 import stat
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -53,8 +60,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
-           "jsonable", "finite_or_none", "check_out_dir", "read_manifest", "write_manifest", "replace_dir",
-           "final_path", "config_dict", "remove_stale_temp_files"]
+           "jsonable", "finite_or_none", "check_out_dir", "check_out_file", "read_manifest", "write_manifest",
+           "replace_dir", "final_path", "config_dict", "remove_stale_temp_files"]
 
 MANIFEST_NAME = ".tunnel-marl-manifest.json"
 """The manifest of a result (or staging) directory: who wrote it and which entries it owns."""
@@ -175,11 +182,51 @@ def _nearest_existing(path: Path) -> Path:
     return path
 
 
+def _probe(directory: Path, flag: str, text: str, file: bool = False) -> None:
+    """``ValueError`` unless a new entry (a directory, or a file when ``file``) can be made in
+    ``directory`` and removed again: what a run does there, tried before any work."""
+    try:
+        if file:
+            fd, name = tempfile.mkstemp(prefix=".tunnel-marl-probe-", dir=directory)
+            os.close(fd)
+            os.unlink(name)
+        else:
+            Path(tempfile.mkdtemp(prefix=".tunnel-marl-probe-", dir=directory)).rmdir()
+    except OSError as exc:
+        raise ValueError(f"{flag} {text}: cannot write in {directory} ({exc.strerror or exc})") from None
+
+
+def check_out_file(out: str | os.PathLike[str], flag: str = "--out") -> Path:
+    """``out``, the file a command writes (atomically, :func:`atomic_path`), checked before any work.
+
+    ``ValueError`` (``"<flag> <out>: <reason>"``) when ``out`` is empty, an existing directory,
+    in a directory that does not exist, in one that accepts no new file (the temporary file is
+    made there), or an existing file that cannot be replaced (opened for appending, which
+    changes nothing). Nothing is left behind.
+    """
+    text = os.fspath(out)
+    if not text.strip():
+        raise ValueError(f"{flag} must name a file, got an empty string")
+    path = Path(text)
+    if path.is_dir():
+        raise ValueError(f"{flag} {text}: is a directory; give a file name")
+    if not path.parent.is_dir():
+        raise ValueError(f"{flag} {text}: the directory {path.parent} does not exist")
+    _probe(path.parent, flag, text, file=True)
+    if path.exists():
+        try:
+            open(path, "ab").close()   # noqa: SIM115 (a probe: nothing is written)
+        except OSError as exc:
+            raise ValueError(f"{flag} {text}: cannot be replaced ({exc.strerror or exc})") from None
+    return path
+
+
 def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out", replaced: bool = True) -> Path:
     """The absolute, symlink-resolved output directory ``out`` of a ``kind`` run, checked up front.
 
     ``ValueError`` (``"<flag> <out>: <reason>"``) when ``out`` is empty, an existing file,
-    under a file, not writable (its nearest existing ancestor must accept a new entry),
+    under a file, not writable (its nearest existing ancestor must accept a new entry, and
+    so must ``out`` itself when it exists: the run writes, renames or deletes there),
     a mount point, the current directory or one of its parents (the run replaces the
     directory as a whole; these two only when ``replaced``, i.e. the run goes through
     :class:`replace_dir`), or a directory whose manifest says another kind of run wrote it.
@@ -200,10 +247,9 @@ def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out", r
     if replaced and (path == cwd or path in cwd.parents):
         raise ValueError(f"{flag} {text}: is the current directory or one of its parents; give a "
                          "subdirectory (a run replaces its output directory as a whole)")
-    try:
-        Path(tempfile.mkdtemp(prefix=".tunnel-marl-probe-", dir=base)).rmdir()
-    except OSError as exc:
-        raise ValueError(f"{flag} {text}: cannot write in {base} ({exc.strerror or exc})") from None
+    _probe(base, flag, text)
+    if path.is_dir():
+        _probe(path, flag, text)
     manifest = read_manifest(path)
     if manifest is not None and manifest.get("kind") != kind:
         raise ValueError(f"{flag} {text}: holds the results of `tunnel-marl {manifest.get('kind')}`; "
@@ -311,6 +357,8 @@ class replace_dir(contextlib.AbstractContextManager):  # noqa: N801 (used like a
         self.resume_key = resume_key
         self.keep_on_error = keep_on_error
         self.resumed = False
+        self.kept_aside: dict[str, str] = {}
+        """After the swap: the user's entries of names the run wrote, old name -> the name kept under."""
         self.path = self.target.with_name(
             f".{self.target.name}{_TMP_INFIX}{os.getpid()}-{secrets.token_hex(4)}")
 
@@ -375,28 +423,62 @@ class replace_dir(contextlib.AbstractContextManager):  # noqa: N801 (used like a
         return None
 
     def commit(self) -> None:
-        """Write the manifest, carry the user's entries over and swap the staging directory into place."""
+        """Write the manifest, carry the user's entries over (those of a name the run wrote kept
+        aside under a new name) and swap the staging directory into place."""
         owned = sorted(p.name for p in self.path.iterdir() if p.name != MANIFEST_NAME)
         old = read_manifest(self.target) if self.target.is_dir() else None
         listed = set(old.get("files", [])) if old else set()
-        carried = []
-        if self.target.is_dir():
-            for entry in sorted(self.target.iterdir()):
-                if entry.name == MANIFEST_NAME or entry.name in listed or entry.name in owned:
-                    continue
-                _link_tree(entry, self.path / entry.name)
-                carried.append(entry.name)
+        entries = sorted(self.target.iterdir()) if self.target.is_dir() else []
+        taken = {MANIFEST_NAME, *owned, *(entry.name for entry in entries)}
+        carried, aside = [], {}
+        for entry in entries:
+            if entry.name in listed or (entry.name == MANIFEST_NAME and old is not None):
+                continue   # the project's own: replaced
+            name = entry.name
+            if name in owned or name == MANIFEST_NAME:   # a name the run wrote: kept aside
+                name = _aside_name(name, taken)
+                taken.add(name)
+                aside[entry.name] = name
+            _link_tree(entry, self.path / name)
+            carried.append(name)
         _write_manifest(self.path, {"state": "complete", "kind": self.kind, "files": owned,
-                                    "kept_from_before": carried})
-        if not self.target.exists():
+                                    "kept_from_before": carried, "kept_aside": aside})
+        if self.target.exists():
+            self._swap()
+        else:
             os.rename(self.path, self.target)
-            return
+        self.kept_aside = aside
+        if aside:
+            pairs = [f"{a} -> {b}" for a, b in aside.items()]
+            shown = ", ".join(pairs[:_SHOWN_ASIDE]) + (
+                f", and {len(pairs) - _SHOWN_ASIDE} more (kept_aside in {MANIFEST_NAME})"
+                if len(pairs) > _SHOWN_ASIDE else "")
+            print(f"tunnel-marl: kept {len(pairs)} file(s) that tunnel-marl did not write in {self.target} "
+                  f"under new names, as this run wrote files of those names: {shown}", file=sys.stderr)
+
+    def _swap(self) -> None:
+        """Exchange the staging directory and the existing target, then delete the previous run."""
         if not _exchange(self.path, self.target):
             old_dir = self.target.with_name(f".{self.target.name}.old-{os.getpid()}-{secrets.token_hex(4)}")
             os.rename(self.target, old_dir)
             os.rename(self.path, self.target)
             os.rename(old_dir, self.path)
         _remove_marked(self.path)   # now the previous directory
+
+
+_SHOWN_ASIDE = 5
+"""How many kept-aside names the line on stderr shows (the manifest lists them all)."""
+
+
+def _aside_name(name: str, taken: set[str]) -> str:
+    """``<stem>.kept<suffix>`` (``summary.json`` -> ``summary.kept.json``), or ``.kept-2``, ``.kept-3``, ...
+    for the first not in ``taken``."""
+    p = Path(name)
+    stem, suffix = (p.stem, p.suffix) if p.suffix else (name, "")
+    n = 1
+    while (candidate := f"{stem}.kept{'' if n == 1 else f'-{n}'}{suffix}") in taken:
+        n += 1
+    return candidate
 
 
 def glob_escape(name: str) -> str:
