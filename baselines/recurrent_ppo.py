@@ -51,5 +51,9 @@ def parse_args(argv: list[str] | None = None) -> Config:
     return RECIPE.parse_args(argv)
 
 
-if __name__ == "__main__":
-    print(main(parse_args()))
+if __name__ == "__main__":   # bad settings, an unusable --out: one line on stderr, exit status 2
+    import sys
+
+    from tunnel_marl.cli import run_guarded
+
+    sys.exit(run_guarded(lambda: print(main(parse_args())), "recurrent_ppo.py"))

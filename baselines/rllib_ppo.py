@@ -39,11 +39,9 @@ def parse_args(argv: list[str] | None = None) -> Config:
     return _parse_args(Config, argv, __doc__)
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":   # bad settings, an unusable --out, an unreachable --address: one line, exit 2
     import sys
 
-    try:
-        print(main(parse_args()))
-    except ValueError as exc:   # bad settings, an unreachable --address: one line, no traceback
-        print(f"rllib_ppo.py: error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from tunnel_marl.cli import run_guarded
+
+    sys.exit(run_guarded(lambda: print(main(parse_args())), "rllib_ppo.py"))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import pickle
 import subprocess
 import sys
@@ -141,3 +142,137 @@ def test_robots_without_a_decision_give_no_policy_gradient():
     logp = torch.log_softmax(net.logits(obs, mask), dim=-1)
     (-logp[3:, 1].sum()).backward()                                    # real decisions do carry gradient
     assert any(torch.any(p.grad != 0) for p in net.pi.parameters())
+
+
+# ---------------------------------------------------------------------------
+# resuming: only what the run recorded, read without unpickling code, with the run's settings
+# ---------------------------------------------------------------------------
+class _CreatesFile:
+    """Unpickling this creates the file ``path`` (stands for any code a pickle may run)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def _run_recipe(out, *args, cwd=None):
+    """The recipe as a user runs it; (exit code, stderr lines)."""
+    # the timeout is generous: a cold import of ray and torch on a busy machine
+    res = subprocess.run([sys.executable, str(RECIPE), "--quick", "--out", str(out), *args],
+                         capture_output=True, text=True, timeout=300, cwd=cwd)
+    return res.returncode, res.stderr.strip().splitlines()
+
+
+def _plant(ckpt, marker):
+    """Pickles that create ``marker`` where RLlib's own loading unpickles: the class file and the state."""
+    ckpt.mkdir(parents=True, exist_ok=True)
+    for name in ("class_and_ctor_args.pkl", "algorithm_state.pkl"):
+        (ckpt / name).write_bytes(pickle.dumps(_CreatesFile(marker)))
+    meta = {"class_and_ctor_args_file": "class_and_ctor_args.pkl", "state_file": "algorithm_state"}
+    (ckpt / "rllib_checkpoint.json").write_text(json.dumps(meta))
+
+
+def test_resume_refuses_a_checkpoint_the_run_did_not_record(tmp_path):
+    marker = tmp_path / "ran"
+    _plant(tmp_path / "run" / "checkpoint", marker)
+    code, err = _run_recipe(tmp_path / "run")
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith("rllib_ppo.py: error: ") and "not recorded" in err[0]
+    assert "--trust-model" in err[0]
+    assert not marker.exists()
+
+
+def _copy_of(trained, tmp_path):
+    """A copy of the trained run (to change) and the recipe's flags that resume it to 3 iterations."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained[0], run)
+    return run, ["--quick", "--out", str(run), "--seed", "3", "--iterations", "3"]
+
+
+@pytest.mark.xdist_group("ray")
+def test_resume_reads_the_checkpoint_without_unpickling_code(trained, tmp_path):
+    """A forged journal (whoever crafts a run can write one) does not make the resume run code."""
+    from tunnel_marl.training.journal import RunJournal, digest
+
+    run, argv = _copy_of(trained, tmp_path)
+    marker = tmp_path / "ran"
+    (run / "checkpoint" / "algorithm_state.pkl").write_bytes(pickle.dumps(_CreatesFile(marker)))
+    journal = RunJournal.read(run)
+    journal.saved["checkpoint"] = [digest(run / "checkpoint")]
+    journal.write()
+    r = recipe()
+    with pytest.raises(ValueError, match=r"algorithm_state.pkl holds more than .*trust"):
+        r.main(r.parse_args(argv))
+    assert not marker.exists()
+
+
+@pytest.mark.xdist_group("ray")
+def test_resume_restores_the_checkpoint_and_continues(trained, tmp_path):
+    from tunnel_marl.policies.rllib_policy import find_module_dir, read_weights
+    from tunnel_marl.training import rllib_ppo
+
+    run, argv = _copy_of(trained, tmp_path)
+    r = recipe()
+    cfg = r.parse_args(argv)
+    algo = rllib_ppo.build_config(cfg).build_algo()
+    try:
+        rllib_ppo.restore(algo, rllib_ppo.read_checkpoint(run / "checkpoint"))
+        assert algo.iteration == 2
+        saved = read_weights(find_module_dir(run / "checkpoint") / "module_state.pkl")
+        now = algo.get_module(rllib_ppo.POLICY_ID).state_dict()
+        assert saved.keys() == now.keys()
+        for k in saved:
+            np.testing.assert_array_equal(np.asarray(now[k]), saved[k])
+    finally:
+        algo.stop()
+    assert Path(r.main(cfg)) == run / "checkpoint"
+    with (run / "curve.csv").open() as f:
+        assert [int(row["iteration"]) for row in csv.DictReader(f)] == [1, 2, 3]
+    assert load_policy(run / "checkpoint").net.hidden == (16,)
+
+
+def test_resume_with_other_settings_is_refused_naming_them(tmp_path):
+    """Checked before Ray starts: the journal of the run names the settings it was trained with."""
+    from tunnel_marl.training.journal import RunJournal
+    from tunnel_marl.training.rllib_ppo import RLlibConfig, run_settings
+
+    run = tmp_path / "run"
+    (run / "checkpoint").mkdir(parents=True)
+    RunJournal.start(run, "rllib_ppo", run_settings(RLlibConfig.quick(out=str(run))))
+    code, err = _run_recipe(run, "--robots", "5")
+    assert code == 2 and len(err) == 1 and "n_robots" in err[0] and "5" in err[0], err
+
+
+def test_recipe_checks_its_output_directory_and_settings(tmp_path):
+    (tmp_path / "FILE").write_text("not a run\n")
+    sim = tmp_path / "sim"
+    assert cli_main(["simulate", "--trials", "1", "--hours", "0.05", "--out", str(sim)]) == 0
+    for out, args, word, cwd in ((tmp_path / "FILE", [], "not a directory", None),
+                                 (".", [], "current directory", tmp_path),
+                                 (sim, [], "tunnel-marl simulate", None),
+                                 (tmp_path / "o", ["--gamma", "2"], "gamma", None)):
+        code, err = _run_recipe(out, *args, cwd=cwd)
+        assert code == 2 and len(err) == 1, err
+        assert err[0].startswith("rllib_ppo.py: error: ") and word in err[0], err
+    assert not (sim / "config.json").exists() and not (tmp_path / "o").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE", "sim"]
+
+
+@pytest.mark.xdist_group("ray")
+def test_trust_model_resumes_a_run_without_its_journal(trained, tmp_path):
+    from tunnel_marl.training.journal import JOURNAL_NAME, RunJournal
+
+    run, argv = _copy_of(trained, tmp_path)
+    (run / JOURNAL_NAME).unlink()   # e.g. a run of an older version
+    r = recipe()
+    with pytest.raises(ValueError, match="not recorded by this run"):
+        r.main(r.parse_args(argv))
+    r.main(r.parse_args([*argv, "--trust-model"]))
+    with (run / "curve.csv").open() as f:
+        assert [int(row["iteration"]) for row in csv.DictReader(f)] == [1, 2, 3]
+    journal = RunJournal.read(run)
+    assert journal.finished == 3 and list(journal.saved) == ["checkpoint"]

@@ -9,6 +9,7 @@ import json
 import math
 import subprocess
 import sys
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -657,3 +658,222 @@ def test_checkpoint_selection_copies_the_best_evaluated_checkpoint(runs: Any) ->
     assert again.mass_g.mean() == pytest.approx(best["mass_g_mean"])
     with pytest.raises(ValueError, match="no checkpoints"):
         training.select_checkpoint(out / "nowhere", TunnelParams(), 1, 0)
+
+
+# ---------------------------------------------------------------------------
+# resuming: only what the run recorded, through the safe load, with the run's settings
+# ---------------------------------------------------------------------------
+class _CreatesFile:
+    """Unpickling this creates the file ``path`` (stands for any code a pickle may run)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = str(path)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (open, (self.path, "w"))
+
+
+def _plant_payload(src: Path, dst: Path, marker: Path, entry: str = "lr_schedule") -> None:
+    """Copy the model zip ``src`` to ``dst`` with a pickle that creates ``marker`` when unpickled:
+    as the entry ``entry`` of the ``data`` JSON, or as the weights file when ``entry="policy.pth"``."""
+    import base64
+    import pickle
+
+    payload = pickle.dumps(_CreatesFile(marker))
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.namelist():
+            raw = zin.read(item)
+            if item == "data" and entry != "policy.pth":
+                data = json.loads(raw)
+                data[entry] = {":type:": "<class 'function'>",
+                               ":serialized:": base64.b64encode(payload).decode()}
+                raw = json.dumps(data).encode()
+            elif item == "policy.pth" and entry == "policy.pth":
+                raw = payload
+            zout.writestr(item, raw)
+
+
+QUICK_TRAIN = ["train", "--recipe", "maskable_ppo", "--quick", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def quick_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished ``train --quick --timesteps 300`` run (copy it before changing it)."""
+    out = tmp_path_factory.mktemp("quick") / "run"
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "300", "--out", str(out)]) == 0
+    return out
+
+
+def _copy_run(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tunnel-marl: error: "), err
+    return lines[0]
+
+
+def test_resume_refuses_a_checkpoint_the_run_did_not_record(quick_dir: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    marker = tmp_path / "ran"
+    out = _copy_run(quick_dir, tmp_path / "run")
+    latest = training.latest_checkpoint(out / "checkpoints")
+    planted = out / "checkpoints" / "model_99999_steps.zip"       # a file the run never wrote
+    _plant_payload(latest, planted, marker)
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "600", "--out", str(out)]) == 2
+    line = _one_error_line(capsys)
+    assert "model_99999_steps.zip" in line and "--trust-model" in line
+    assert not marker.exists()
+    planted.unlink()
+    _plant_payload(latest, latest.with_suffix(".evil"), marker)   # a recorded file, tampered with
+    latest.with_suffix(".evil").replace(latest)
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "600", "--out", str(out)]) == 2
+    line = _one_error_line(capsys)
+    assert latest.name in line and "sha256" in line
+    assert not marker.exists()
+    bare = _copy_run(quick_dir, tmp_path / "bare")                # a run without its journal
+    (bare / training.JOURNAL_NAME).unlink()
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "600", "--out", str(bare)]) == 2
+    assert "not recorded" in _one_error_line(capsys)
+    assert json.loads((bare / "config.json").read_text())["timesteps"] == 300   # nothing was touched
+
+
+def test_a_forged_journal_still_unpickles_nothing(quick_dir: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Whoever crafts a run directory can also write its journal: the resume's safe load is the guard."""
+    from tunnel_marl.training.journal import RunJournal, digest
+
+    marker = tmp_path / "ran"
+    for entry, word in (("an_extra_entry", "trust"), ("policy.pth", "more than tensors")):
+        out = _copy_run(quick_dir, tmp_path / entry)
+        latest = training.latest_checkpoint(out / "checkpoints")
+        _plant_payload(latest, latest.with_suffix(".evil"), marker, entry)
+        latest.with_suffix(".evil").replace(latest)
+        journal = RunJournal.read(out)
+        journal.saved[f"checkpoints/{latest.name}"] = [digest(latest)]
+        journal.write()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert cli.main([*QUICK_TRAIN, "--timesteps", "600", "--out", str(out)]) == 2
+        line = _one_error_line(capsys)   # no torch warning before it
+        assert latest.name in line and word in line and "weights_only" not in line, line
+        assert not [w for w in caught if "torch" in w.filename], [str(w.message) for w in caught]
+        assert not marker.exists()
+
+
+def test_resume_unpickles_nothing(quick_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pickle
+
+    import cloudpickle
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("unpickled an entry of a checkpoint")
+
+    out = _copy_run(quick_dir, tmp_path / "run")
+    monkeypatch.setattr(cloudpickle, "loads", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+    recipe = recipes.get_recipe("maskable_ppo")
+    recipe.main(recipe.config.quick(timesteps=600, out=str(out), select_trials=0))
+    monkeypatch.undo()
+    config = json.loads((out / "config.json").read_text())
+    assert config["start_timesteps"] == 384 and config["num_timesteps"] >= 600
+    policy = load_policy(out / "model.zip")
+    assert policy.model.num_timesteps == config["num_timesteps"]
+
+
+def test_trust_model_resumes_an_unrecorded_run_and_records_it(quick_dir: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    out = _copy_run(quick_dir, tmp_path / "run")
+    (out / training.JOURNAL_NAME).unlink()
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "600", "--out", str(out), "--trust-model"]) == 0, \
+        capsys.readouterr().err
+    assert "resuming from" in capsys.readouterr().out
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "700", "--out", str(out)]) == 0, capsys.readouterr().err
+    assert json.loads((out / "config.json").read_text())["num_timesteps"] >= 700
+
+
+def test_resume_with_other_settings_is_refused_naming_them(quick_dir: Path, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    out = _copy_run(quick_dir, tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "900", "--robots", "5", "--out", str(out)]) == 2
+    line = _one_error_line(capsys)
+    assert "n_robots" in line and "5" in line and "3" in line
+    for flags, name in ((["--latent-dim", "2"], "latent_dim"), (["--central-critic"], "central_critic"),
+                        (["--seed", "4"], "seed")):
+        assert cli.main([*QUICK_TRAIN, "--timesteps", "900", *flags, "--out", str(out)]) == 2
+        assert name in _one_error_line(capsys)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    # the budget and the progress bar may differ
+    assert cli.main(["train", "--recipe", "maskable_ppo", "--quick", "--timesteps", "500",
+                     "--out", str(out)]) == 0, capsys.readouterr().err
+
+
+def test_a_run_interrupted_before_its_config_finishes_on_rerun(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+
+    def interrupted(*args: Any, **kwargs: Any) -> None:
+        raise KeyboardInterrupt   # Ctrl-C after model.zip is saved, before curve.png and config.json
+
+    monkeypatch.setattr(training, "plot_curve", interrupted)
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "300", "--out", str(out)]) == 130
+    monkeypatch.undo()
+    assert (out / "model.zip").is_file() and not (out / "config.json").exists()
+    capsys.readouterr()
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "300", "--out", str(out)]) == 0
+    assert "already complete" not in capsys.readouterr().out
+    assert (out / "curve.png").is_file() and json.loads((out / "config.json").read_text())["timesteps"] == 300
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "300", "--out", str(out)]) == 0
+    assert "already complete" in capsys.readouterr().out
+
+
+def test_quick_train_has_its_own_budget(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert cli.main([*QUICK_TRAIN, "--out", str(out)]) == 0, capsys.readouterr().err
+    budget = recipes.MaskablePPOConfig.quick().timesteps
+    assert json.loads((out / "config.json").read_text())["timesteps"] == budget
+    assert cli.main(["train", "--recipe", "ppo", "--out", str(tmp_path / "o")]) == 2
+    assert "--timesteps" in _one_error_line(capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_train_refuses_the_current_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "300", "--out", "."]) == 2
+    assert "current directory" in _one_error_line(capsys)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_network_size_is_bounded_before_it_is_built(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from tunnel_marl.model import limits
+
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "300", "--latent-dim", "100000000",
+                     "--out", str(tmp_path / "o")]) == 2
+    assert "--latent-dim" in _one_error_line(capsys)
+    monkeypatch.setattr(limits, "available_memory", lambda: 100_000_000)   # 100 MB: allows 50 MB
+    cfg = recipes.MaskablePPOConfig.quick(net_arch=(4000, 4000), out=str(tmp_path / "o"))
+    with pytest.raises(ValueError, match="memory"):
+        recipes.get_recipe("maskable_ppo").main(cfg)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("args, word", [(["--out", "FILE"], "not a directory"),
+                                        (["--net-arch", "0"], "net_arch")])
+def test_baseline_bad_input_is_one_line(tmp_path: Path, args: list[str], word: str) -> None:
+    (tmp_path / "FILE").write_text("not a run\n")
+    script = Path(__file__).resolve().parents[1] / "baselines" / "maskable_ppo.py"
+    args = [str(tmp_path / a) if a == "FILE" else a for a in args]
+    res = subprocess.run([sys.executable, str(script), "--quick", *(["--out", str(tmp_path / "o")]
+                          if "--out" not in args else []), *args],
+                         capture_output=True, text=True, timeout=300)   # generous: a cold import of torch
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert lines[0].startswith("maskable_ppo.py: error: ") and word in lines[0]

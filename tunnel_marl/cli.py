@@ -42,8 +42,12 @@ Contract
   animated ``--out FILE.gif`` (or ``.mp4``) (:mod:`tunnel_marl.evaluation.video`); every input
   (suffix, directory, ``--fps``, ``--every``, the window, the frames' memory) is checked first.
 * ``train`` runs a recipe of :mod:`tunnel_marl.training.recipes` (part of the installed
-  package; ``baselines/<name>.py`` are CleanRL-style files over the same recipes); an
-  unknown recipe or missing training dependencies (the ``train`` extra) return 2.
+  package; ``baselines/<name>.py`` are CleanRL-style files over the same recipes, whose
+  entry :func:`run_guarded` gives the same one-line errors); an unknown recipe, missing
+  training dependencies (the ``train`` extra), a ``--latent-dim`` over its bound, and a
+  resume the run's journal refuses (:mod:`tunnel_marl.training.journal`: checkpoints it did
+  not record, unless ``--trust-model``; other settings) return 2. ``--timesteps`` is
+  required unless ``--quick``.
 """
 
 from __future__ import annotations
@@ -60,6 +64,7 @@ import os
 import sys
 import time
 import tokenize
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +73,7 @@ from .evaluation.benchmark import BenchmarkConfig, check_values
 from .evaluation.evaluate import MEASURE, EvalResult, evaluate
 from .model import spaces as spaces_module
 from .model.limits import (
+    MAX_LATENT_DIM,
     MAX_ROBOTS,
     MAX_TIMESTEPS,
     MAX_TRIALS,
@@ -118,30 +124,41 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:   # --help (0) or an argparse error (2, message already printed)
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
-    try:
+
+    def run() -> int:
         if getattr(args, "ray", None) is None:
             return int(args.func(args, argv) or 0)
         from .evaluation.ray_backend import use
 
         with use(args.ray or None):   # every evaluation of the command runs on Ray
             return int(args.func(args, argv) or 0)
+
+    return run_guarded(run)
+
+
+def run_guarded(func: Callable[[], int | None], prog: str = PROG) -> int:
+    """``func()``'s exit code (None: 0), with the user errors of the module docstring turned into
+    one line on stderr naming ``prog``: ValueError 2, OSError 1, Ctrl-C 130, a closed pipe 0.
+    Also the entry of the recipe files ``baselines/*.py``."""
+    try:
+        return int(func() or 0)
     except ValueError as exc:
-        _error(str(exc))
+        _error(str(exc), prog)
         return 2
     except BrokenPipeError:   # the reader went away (e.g. `tunnel-marl info | head`): not an error
         with contextlib.suppress(OSError):
             sys.stdout = open(os.devnull, "w")  # so the interpreter does not fail again at exit
         return 0
     except OSError as exc:
-        _error(f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else ""))
+        _error(f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else ""), prog)
         return 1
     except KeyboardInterrupt:
-        print(f"\n{PROG}: interrupted", file=sys.stderr)
+        print(f"\n{prog}: interrupted", file=sys.stderr)
         return 130
 
 
-def _error(message: str) -> None:
-    print(f"{PROG}: error: {message}", file=sys.stderr)
+def _error(message: str, prog: str = PROG) -> None:
+    print(f"{prog}: error: {message}", file=sys.stderr)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -284,7 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train a learned controller with one of the training recipes (needs the train extra)",
         description="Train a shared policy with a recipe of tunnel_marl.training.recipes "
         f"({', '.join(RECIPE_NAMES)}); writes DIR/model.zip, DIR/config.json, DIR/curve.csv, "
-        "DIR/curve.png and DIR/checkpoints/, and resumes from the latest checkpoint in DIR.")
+        "DIR/curve.png, DIR/checkpoints/ and DIR/journal.json, and resumes from the latest checkpoint "
+        "in DIR that the run recorded, with the run's settings (only the budget --timesteps and the "
+        "progress bar may differ).")
     train.add_argument("--recipe", required=True, metavar="NAME",
                        help=f"training recipe: {', '.join(RECIPE_NAMES)}")
     add_config_flags(train, RecipeConfig, TRAIN_FLAGS, only=(*TRAIN_FLAGS, "seed"))
@@ -317,9 +336,14 @@ BENCHMARK_FLAGS: dict[str, Flag] = {
 }
 """The flags of ``benchmark`` that set :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig` fields."""
 TRAIN_FLAGS: dict[str, Flag] = {
-    "timesteps": Flag(("--timesteps",), {"type": int, "required": True, "metavar": "N"},
-                      help="total timesteps (slot-steps over all tunnels x robots)"),
+    "timesteps": Flag(("--timesteps",), {"type": int, "metavar": "N"},
+                      help="total timesteps (slot-steps over all tunnels x robots); required unless --quick "
+                           f"(default then {RecipeConfig.QUICK['timesteps']})"),
     "n_robots": Flag(("--robots",), {"type": int, "metavar": "N"}, help="robots per tunnel (n_robots)"),
+    "trust_model": Flag(("--trust-model",), {"action": "store_true"},
+                        help="resume checkpoints in DIR that this run did not record (another program's, an "
+                             "older version's, or changed since) with SB3's own loading, which runs code "
+                             "stored in them: only for files you trust"),
 }
 """The flags of ``train`` that set :class:`~tunnel_marl.training.driver.RecipeConfig` fields
 (and ``--seed``)."""
@@ -762,7 +786,10 @@ def cmd_render(args: argparse.Namespace, argv: list[str]) -> int:
 # ---------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     given = given_flags(args, {}, (*TRAIN_FLAGS, "seed"))
-    check_count("--timesteps", given["timesteps"], MAX_TIMESTEPS)
+    if "timesteps" in given:
+        check_count("--timesteps", given["timesteps"], MAX_TIMESTEPS)
+    elif not args.quick:
+        raise ValueError("--timesteps N (the total budget) is required, unless --quick")
     check_seed(given.get("seed", 0), "--seed")
     if "n_robots" in given:
         check_count("--robots", given["n_robots"], MAX_ROBOTS)
@@ -770,6 +797,8 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     if methods and args.recipe != "maskable_ppo":
         flag = "--" + next(iter(methods)).replace("_", "-")
         raise ValueError(f"{flag} is a flag of the maskable_ppo recipe, not of {args.recipe}")
+    if "latent_dim" in methods:
+        check_count("--latent-dim", methods["latent_dim"], MAX_LATENT_DIM, low=0)
     given.update(methods)
     check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
     recipe = get_recipe(args.recipe)

@@ -29,7 +29,8 @@ import numpy as np
 from ..util.units import SECONDS_PER_HOUR
 
 __all__ = ["Bound", "PARAM_BOUNDS", "SIZE_LIMITS", "MEMORY_FRACTION", "MAX_ROBOTS", "MAX_TUNNELS",
-           "MAX_TRIALS", "MAX_TICKS", "MAX_RECORDS", "MAX_SEED", "MAX_TIMESTEPS", "available_memory",
+           "MAX_TRIALS", "MAX_TICKS", "MAX_RECORDS", "MAX_SEED", "MAX_TIMESTEPS", "MAX_LATENT_DIM",
+           "available_memory",
            "check_count", "check_evaluation", "check_memory", "check_seed", "count_of", "evaluation_bytes",
            "tunnels_bytes"]
 
@@ -40,6 +41,7 @@ MAX_TICKS = 10_000_000
 MAX_RECORDS = 1_000_000
 MAX_SEED = 2**63 - 1
 MAX_TIMESTEPS = 10**10
+MAX_LATENT_DIM = 1000
 
 SIZE_LIMITS: dict[str, tuple[int, str]] = {
     "n_robots": (MAX_ROBOTS, "robots per tunnel (--robots)"),
@@ -48,6 +50,7 @@ SIZE_LIMITS: dict[str, tuple[int, str]] = {
     "ticks": (MAX_TICKS, "ticks per trial, trial_duration / dt (--hours, --param dt)"),
     "records": (MAX_RECORDS, "record times per trial, duration / record_every (--record-every)"),
     "timesteps": (MAX_TIMESTEPS, "training timesteps (train and bench --training --timesteps)"),
+    "latent_dim": (MAX_LATENT_DIM, "random latent inputs per robot (train --latent-dim)"),
 }
 """Size -> (largest value, what it counts). Memory is checked on top (:func:`check_memory`)."""
 

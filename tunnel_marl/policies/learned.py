@@ -25,6 +25,11 @@ Contract
   exactly like the trusted load; its schedules are constants (learning rate 0), so it
   is not meant for further training. ``trust=True`` loads with SB3's own unpickling
   instead, which runs the file's code: only for files you trust.
+* :func:`load_model` is the one SB3 load, behind :func:`load_policy` and a resumed training
+  run (:mod:`tunnel_marl.training.driver`), which passes the values it trains on (learning
+  rate, clip range) in place of the acting-only constants. Its errors are one line: torch's
+  warnings while it reads the weights are not passed on, and torch's advice to read them
+  with ``weights_only=False`` (running the file) is replaced by what the file holds.
 * :class:`SB3Policy` flattens ``(B, N, OBS_DIM)`` observations to ``(B*N, OBS_DIM)``
   (slot ``b * N + i``, as in :mod:`tunnel_marl.envs.sb3_vec_env`) and computes the policy's
   action probabilities for the slots it must decide (MaskablePPO gets the action masks;
@@ -69,6 +74,7 @@ import json
 import pickletools
 import re
 import sys
+import warnings
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -80,7 +86,7 @@ import numpy as np
 from ..model.spaces import N_ACTIONS, OBS_DIM, Action
 
 __all__ = ["ALGORITHM_CLASSES", "POLICY_KWARG_CLASSES", "SB3Policy", "SB3PolicyState", "algorithm_class",
-           "load_policy", "safe_custom_objects", "saved_algorithm"]
+           "load_model", "load_policy", "safe_custom_objects", "saved_algorithm"]
 
 ALGORITHM_CLASSES: dict[str, tuple[str, str]] = {
     "maskable_ppo": ("sb3_contrib", "MaskablePPO"),
@@ -349,20 +355,62 @@ def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool
         return load_rllib_policy(p, deterministic=True if deterministic is None else deterministic,
                                  trust=trust)
     algo = saved_algorithm(p)
+    model = load_model(p, algo, trust=trust, device="cpu")
+    if _algo_of(model) != algo:
+        raise ValueError(f"{p} loaded as {type(model).__name__}, expected {ALGORITHM_CLASSES[algo][1]}")
+    return SB3Policy(model, name=f"learned:{p.stem}", deterministic=deterministic)
+
+
+def load_model(path: str | Path, algo: str, trust: bool = False, training: dict[str, Any] | None = None,
+               **load_kwargs: Any) -> Any:
+    """The SB3 model of ``algo`` saved at ``path``, loaded as the module docstring says: nothing
+    unpickled (:func:`safe_custom_objects`) unless ``trust``.
+
+    ``training`` replaces acting-only entries of a safe load (``learning_rate``, ``clip_range``,
+    ...: keys of ``_ACTING_ONLY``) by the values the model is to train on, so that a safely
+    loaded model trains on (a resumed run). ``load_kwargs`` go to SB3's ``load`` (``env``,
+    ``device``, ``tensorboard_log``); with an ``env`` its observation width must be the model's.
+    Any failure is a one-line ``ValueError`` naming the file; torch's warnings while it reads the
+    weights, and its advice to load them with ``weights_only=False``, are not passed on.
+    """
+    p = Path(path)
     cls = algorithm_class(algo)
+    with zipfile.ZipFile(p) as zf:
+        data = json.loads(zf.read("data"))
+    env = load_kwargs.get("env")
+    shape = data.get("observation_space", {}).get("_shape") if isinstance(data, dict) else None
+    if env is not None and shape is not None and list(env.observation_space.shape) != list(shape):
+        raise ValueError(f"{p}: the model reads {shape[0] if shape else 0} inputs per robot, this "
+                         f"environment gives {env.observation_space.shape[0]}")
     custom = None
     if not trust:
-        with zipfile.ZipFile(p) as zf:
-            custom = safe_custom_objects(p, json.loads(zf.read("data")), algo)
+        extra = set(training or {}) - set(_ACTING_ONLY)
+        if extra:
+            raise ValueError(f"training may replace only {', '.join(sorted(_ACTING_ONLY))}, not "
+                             f"{', '.join(sorted(extra))}")
+        custom = {**safe_custom_objects(p, data, algo), **(training or {})}
     try:
-        with _moved_modules() if trust else contextlib.nullcontext():
-            model = cls.load(str(p), device="cpu", custom_objects=custom)
+        with warnings.catch_warnings(), (_moved_modules() if trust else contextlib.nullcontext()):
+            warnings.filterwarnings("ignore", module=r"torch(\.|$)")
+            return cls.load(str(p), custom_objects=custom, **load_kwargs)
     except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt or incompatible file
         raise ValueError(_one_line(f"cannot load a {cls.__name__} model from {p} "
-                                   f"({type(exc).__name__}: {exc})")) from None
-    if _algo_of(model) != algo:
-        raise ValueError(f"{p} loaded as {type(model).__name__}, expected {cls.__name__}")
-    return SB3Policy(model, name=f"learned:{p.stem}", deterministic=deterministic)
+                                   f"({_load_error(exc)})")) from None
+
+
+_WEIGHTS_ONLY = re.compile(r"Weights only load failed.*?(WeightsUnpickler error:\s*(?P<why>.*?)\s*"
+                           r"(Check the documentation|$)|$)", re.S)
+
+
+def _load_error(exc: Exception) -> str:
+    """What went wrong in a load, for a message: torch's refusal of a weights file that holds more
+    than tensors is said as such (torch's own text advises ``weights_only=False``, i.e. running the
+    file; SB3 reads weights as tensors only, so no trust would load it)."""
+    m = _WEIGHTS_ONLY.search(str(exc))
+    if m is None:
+        return f"{type(exc).__name__}: {exc}"
+    why = (m.group("why") or "").strip()
+    return f"a weights file holds more than tensors{f': {why}' if why else ''}; it cannot be loaded"
 
 
 @contextlib.contextmanager

@@ -22,6 +22,8 @@ Contract
   own ``RLModule.from_checkpoint`` instead, which unpickles (runs) the checkpoint's code:
   for a trusted checkpoint of another module (it must take the recipe's observation
   dict, ``{"observations", "action_mask"}``, and output action logits).
+* :func:`read_state` reads any state file of a checkpoint the same way (plain data only),
+  for a resumed training run (:func:`tunnel_marl.training.rllib_ppo.read_checkpoint`).
 * A missing directory, a directory that is not such a checkpoint, or unreadable weights
   are a one-line ``ValueError`` naming the path. torch is needed (the ``ray`` or ``train``
   extra), ray is not.
@@ -47,7 +49,7 @@ from ..model.spaces import N_ACTIONS, OBS_DIM
 from .learned import SB3Policy, _one_line
 
 __all__ = ["MODULE_CLASS", "MaskedPolicyNet", "RLlibPolicy", "WeightsUnpickler", "find_module_dir",
-           "load_rllib_policy", "read_weights"]
+           "load_rllib_policy", "read_state", "read_weights"]
 
 MODULE_CLASS = ("tunnel_marl.training.rllib_ppo", "MaskedPPOModule")
 """(module, class) of the recipe's RLModule, which a safe load accepts."""
@@ -119,6 +121,19 @@ def read_weights(path: Path) -> dict[str, np.ndarray]:
     if not isinstance(state, dict) or not all(isinstance(v, np.ndarray) for v in state.values()):
         raise ValueError(f"{path} is not a dict of weight arrays; {_TRUST_HINT}")
     return state
+
+
+def read_state(path: Path, hint: str = _TRUST_HINT) -> Any:
+    """The plain data (numpy arrays, numbers, strings, containers) of an RLlib state file, read by
+    :class:`WeightsUnpickler`; a one-line ValueError naming the file (and ending in ``hint``) for
+    anything else, so that no code in it runs."""
+    try:
+        return WeightsUnpickler(io.BytesIO(path.read_bytes())).load()
+    except OSError as exc:
+        raise ValueError(f"cannot read {path} ({exc.strerror or exc})") from None
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError,
+            IndexError, KeyError) as exc:
+        raise ValueError(_one_line(f"{path} holds more than plain data ({exc}); {hint}")) from None
 
 
 def _named_class(path: Path) -> tuple[str, str] | None:

@@ -20,21 +20,36 @@ Contract
   None (MaskablePPO's latent, separate networks, central critic or sampled actions)
   trains :class:`tunnel_marl.envs.sb3_policy.TunnelPolicy` instead, on the rows of
   :class:`tunnel_marl.envs.sb3_inputs.AugmentInputs` (``ScaleReward(VecMonitor(AugmentInputs(...)))``).
+* Before any work: :meth:`RecipeConfig.validate`, the packages of the algorithm, the
+  memory of the networks and the rollout buffer (:meth:`RecipeConfig.memory_bytes`,
+  :func:`tunnel_marl.model.limits.check_memory`) and ``cfg.out``
+  (:func:`tunnel_marl.util.outputs.check_out_dir`), each a one-line ``ValueError``.
 * Outputs in ``cfg.out``: ``model.zip`` (final model, saved to a temporary name then
   moved with ``os.replace``), ``config.json`` (recipe, config, parameters, timesteps,
   wall time; atomic), ``checkpoints/model_<T>_steps.zip`` every ``checkpoint_every``
-  timesteps and at the end, ``curve.csv`` and ``curve.png`` (below), ``tb/`` TensorBoard
-  logs when enabled and installed (otherwise a note is printed), and last the manifest of
-  :mod:`tunnel_marl.util.outputs` (so that no other command mistakes the directory for its own).
-  ``cfg.out`` is checked first (:func:`tunnel_marl.util.outputs.check_out_dir`); every file,
-  checkpoints included, is written atomically, and the temporary files a killed run left
-  are removed. Unlike the other commands' outputs the directory is written in place: a
-  rerun resumes it.
-* Resume: ``cfg.timesteps`` is the *total* budget. When ``out/checkpoints`` holds a
-  checkpoint, the latest is loaded (it must have been trained by the same algorithm,
-  else ``ValueError``; its stored hyperparameters are used) and training continues
-  with ``reset_num_timesteps=False`` until ``model.num_timesteps >= timesteps`` (SB3
-  overshoots by less than one rollout, ``n_steps * num_envs * n_robots`` timesteps).
+  timesteps and at the end, ``curve.csv`` and ``curve.png`` (below), the run's
+  :mod:`~tunnel_marl.training.journal` ``journal.json`` (settings; the digest of every
+  checkpoint and model, recorded before the file is moved into place; ``finished``),
+  ``tb/`` TensorBoard logs when enabled and installed (otherwise a note is printed), and
+  last the manifest of :mod:`tunnel_marl.util.outputs` (so that no other command mistakes
+  the directory for its own). Every file, checkpoints included, is written atomically,
+  and the temporary files a killed run left are removed. Unlike the other commands'
+  outputs the directory is written in place: a rerun resumes it.
+* Resume: ``cfg.timesteps`` is the *total* budget. When ``out/checkpoints`` holds
+  checkpoints, :func:`tunnel_marl.training.journal.check_resume` first checks that the
+  journal recorded every one of them unchanged (``cfg.trust_model``: records them instead),
+  that the run is of the same algorithm and that ``cfg`` has the run's settings (only
+  :attr:`RecipeConfig.RESUME_MAY_DIFFER` may change), each a one-line ``ValueError``
+  naming what differs. Then the latest is loaded by
+  :func:`tunnel_marl.policies.learned.load_model`: without unpickling anything, its
+  learning-rate schedule and clip range rebuilt from ``cfg`` (``trust_model``: SB3's own
+  loading), and training continues with ``reset_num_timesteps=False`` until
+  ``model.num_timesteps >= timesteps`` (SB3 overshoots by less than one rollout,
+  ``n_steps * num_envs * n_robots`` timesteps).
+* Complete: a run whose budget is reached is complete when the journal's ``finished`` is
+  its last checkpoint's timesteps and every file of :data:`FINAL_FILES` is there (a rerun
+  says so and writes nothing but the checkpoint selection); otherwise the rerun writes
+  the final checkpoint, ``model.zip``, ``curve.png`` and ``config.json``, then ``finished``.
 * Training curve ``out/curve.csv``, columns :data:`CURVE_COLUMNS`: one row per rollout
   (written at the rollout's end) in which at least one trial finished since the
   previous row; rollouts without a finished trial add no row, so every value is
@@ -65,8 +80,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from tunnel_marl.model.limits import check_memory
 from tunnel_marl.model.params import parse_overrides
-from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, saved_algorithm
+from tunnel_marl.model.spaces import N_ACTIONS, OBS_DIM
+from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, load_model, saved_algorithm
+from tunnel_marl.training.journal import JOURNAL_NAME, RunJournal, check_resume, recorded_config, run_settings
 from tunnel_marl.util.config_flags import Flag, parse_config
 from tunnel_marl.util.outputs import (
     atomic_path,
@@ -89,7 +107,9 @@ CHECKPOINT_PREFIX = "model"
 """Checkpoints are ``checkpoints/<prefix>_<timesteps>_steps.zip``."""
 CURVE_COLUMNS: tuple[str, ...] = ("timesteps", "wall_s", "episodes", "mass_g_mean", "mass_g_std")
 """Columns of ``curve.csv``."""
-TRAIN_FILES: list[str] = ["model.zip", "config.json", "curve.csv", "curve.png", "checkpoints/"]
+FINAL_FILES: tuple[str, ...] = ("model.zip", "config.json", "curve.csv", "curve.png")
+"""The files a run writes when its training ends: it is complete only when all are there."""
+TRAIN_FILES: list[str] = [*FINAL_FILES, "checkpoints/", JOURNAL_NAME]
 """What a finished training run writes in its output directory (``tb/`` too when logging)."""
 _CKPT_RE = re.compile(rf"^{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
 _POLICIES = {"maskable_ppo": "MlpPolicy", "ppo": "MlpPolicy", "recurrent_ppo": "MlpLstmPolicy"}
@@ -141,7 +161,7 @@ class RecipeConfig:
     param_overrides: dict[str, Any] = field(default_factory=dict)
     """Model parameter overrides (TunnelParams fields), e.g. ``{"trial_duration": 1800}``."""
     out: str = "runs/train"
-    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, tb/)."""
+    """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, journal.json, tb/)."""
     checkpoint_every: int = 100_000
     """Timesteps between checkpoints (rounded to whole vec-env steps); also used to resume."""
     tensorboard: bool = True
@@ -158,6 +178,15 @@ class RecipeConfig:
     (docs/history.md), so the last checkpoint is not always the best."""
     select_seed: int = 999
     """Seed of the selection trials: not a training seed (0-99) and not the benchmark's (1000)."""
+    trust_model: bool = False
+    """Resume checkpoints in ``out`` that this run did not record (another program's, an older version's,
+    or changed since) with SB3's own loading, which runs code stored in them: only for files you trust."""
+
+    RESUME_MAY_DIFFER: ClassVar[tuple[str, ...]] = (
+        "timesteps", "out", "progress", "tensorboard", "checkpoint_every", "select_trials", "select_seed",
+        "device", "torch_threads", "trust_model")
+    """The fields a resume may change: the budget, where and how the run is shown, saved and
+    selected, and how fast it computes. Every other field must be the run's (:mod:`.journal`)."""
 
     QUICK: ClassVar[dict[str, Any]] = dict(
         timesteps=300, num_envs=2, n_steps=16, n_epochs=2, net_arch=(16,), checkpoint_every=96,
@@ -201,12 +230,30 @@ class RecipeConfig:
             kwargs["features_extractor_class"] = ScaledObservation
         return kwargs
 
+    def network_params(self) -> int:
+        """About how many parameters the trained networks have: an actor MLP per head and a critic MLP
+        over the input rows (an upper bound: actors read fewer columns), and their output layers."""
+        layout = self.input_layout()
+        width, heads = (OBS_DIM, 1) if layout is None else (layout.width, layout.n_heads)
+        sizes = [width, *(int(h) for h in self.net_arch)]
+        mlp = sum((a + 1) * b for a, b in zip(sizes, sizes[1:], strict=False))
+        return (heads + 1) * mlp + (heads * sizes[-1] + 1) * N_ACTIONS + sizes[-1] + 1
+
+    def memory_bytes(self) -> float:
+        """Estimated bytes of training: the parameters four times (weights, gradients and Adam's two
+        moments, float32), the rollout buffer (each sample's input row and a few scalars, float32,
+        twice) and a minibatch's activations (forward and backward)."""
+        layout = self.input_layout()
+        width, heads = (OBS_DIM, 1) if layout is None else (layout.width, layout.n_heads)
+        return (16.0 * self.network_params() + 8.0 * self.rollout_size * (width + 16)
+                + 24.0 * self.batch_size * (heads + 1) * sum(int(h) for h in self.net_arch))
+
     def validate(self) -> None:
         """``ValueError`` naming the first bad setting."""
         for name, low in (("timesteps", 1), ("num_envs", 1), ("n_robots", 1), ("seed", 0), ("n_steps", 1),
                           ("batch_size", 2), ("n_epochs", 1), ("checkpoint_every", 1),
                           ("torch_threads", 1), ("select_trials", 0), ("select_seed", 0)):
-            _check_int(name, getattr(self, name), low)
+            check_int(name, getattr(self, name), low)
         if self.rollout_size < 2:
             raise ValueError("a rollout (n_steps x num_envs x n_robots) needs at least 2 samples, "
                              f"got {self.rollout_size}")
@@ -214,18 +261,16 @@ class RecipeConfig:
             raise ValueError(
                 f"batch_size={self.batch_size} must divide the rollout n_steps x num_envs x n_robots = "
                 f"{self.n_steps} x {self.num_envs} x {self.n_robots} = {self.rollout_size}")
-        _check_real("learning_rate", self.learning_rate, 0.0, None, low_open=True)
+        check_real("learning_rate", self.learning_rate, 0.0, None, low_open=True)
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, "
                              f"got {self.lr_schedule!r}")
-        _check_real("gamma", self.gamma, 0.0, 1.0)
-        _check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
-        _check_real("clip_range", self.clip_range, 0.0, None, low_open=True)
-        _check_real("vf_coef", self.vf_coef, 0.0, None)
-        _check_real("ent_coef", self.ent_coef, 0.0, None)
-        arch = tuple(self.net_arch)
-        if not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1 for h in arch):
-            raise ValueError(f"net_arch must be positive integer layer sizes, got {self.net_arch!r}")
+        check_real("gamma", self.gamma, 0.0, 1.0)
+        check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        check_real("clip_range", self.clip_range, 0.0, None, low_open=True)
+        check_real("vf_coef", self.vf_coef, 0.0, None)
+        check_real("ent_coef", self.ent_coef, 0.0, None)
+        check_layers("net_arch", self.net_arch)
         if self.reward not in ("team", "individual"):
             raise ValueError(f"reward must be 'team' or 'individual', got {self.reward!r}")
         if not isinstance(self.param_overrides, dict):
@@ -250,12 +295,23 @@ def learning_rate_schedule(cfg: RecipeConfig) -> float | Any:
     return lambda progress_remaining: lr * progress_remaining
 
 
-def _check_int(name: str, value: Any, low: int) -> None:
+def check_int(name: str, value: Any, low: int) -> None:
+    """``ValueError`` unless ``value`` is an integer >= ``low`` (bools refused); shared by the recipes."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
 
 
-def _check_real(name: str, value: Any, low: float, high: float | None, low_open: bool = False) -> None:
+def check_layers(name: str, value: Any, empty: bool = True) -> None:
+    """``ValueError`` unless ``value`` lists positive integer layer sizes (or () if ``empty``)."""
+    ok = isinstance(value, (tuple, list)) and (empty or len(value) > 0) and all(
+        isinstance(h, (int, np.integer)) and not isinstance(h, (bool, np.bool_)) and h >= 1 for h in value)
+    if not ok:
+        raise ValueError(f"{name} must be positive integer layer sizes, got {value!r}")
+
+
+def check_real(name: str, value: Any, low: float, high: float | None, low_open: bool = False) -> None:
+    """``ValueError`` unless ``value`` is a finite number in [low, high] (``(low`` when ``low_open``;
+    no upper end when ``high`` is None); shared by the recipes' configs."""
     ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
         and math.isfinite(value) and (value > low if low_open else value >= low) \
         and (high is None or value <= high)
@@ -300,22 +356,36 @@ does not fit."""
 # ---------------------------------------------------------------------------
 # files
 # ---------------------------------------------------------------------------
-def latest_checkpoint(ckpt_dir: Path) -> Path | None:
-    """The checkpoint with the most timesteps in ``ckpt_dir`` (None if there is none)."""
+def checkpoints(ckpt_dir: Path) -> list[Path]:
+    """The checkpoints in ``ckpt_dir``, fewest timesteps first (empty if there are none)."""
     ckpt_dir = Path(ckpt_dir)
     if not ckpt_dir.is_dir():
-        return None
+        return []
     found = [(int(m.group(1)), p) for p in ckpt_dir.iterdir() if (m := _CKPT_RE.match(p.name))]
-    return max(found)[1] if found else None
+    return [p for _, p in sorted(found)]
 
 
-def save_checkpoint(model: Any, ckpt_dir: Path) -> Path:
-    """Save ``model`` to ``ckpt_dir/<prefix>_<num_timesteps>_steps.zip`` atomically (kept if it exists)."""
+def latest_checkpoint(ckpt_dir: Path) -> Path | None:
+    """The checkpoint with the most timesteps in ``ckpt_dir`` (None if there is none)."""
+    found = checkpoints(ckpt_dir)
+    return found[-1] if found else None
+
+
+def save_model(model: Any, path: Path, journal: RunJournal | None = None) -> None:
+    """Save ``model`` to ``path`` atomically, its digest recorded in ``journal`` before the move."""
+    with atomic_path(path) as tmp:
+        model.save(str(tmp))
+        if journal is not None:
+            journal.record(path.relative_to(journal.out).as_posix(), tmp)
+
+
+def save_checkpoint(model: Any, ckpt_dir: Path, journal: RunJournal | None = None) -> Path:
+    """Save ``model`` to ``ckpt_dir/<prefix>_<num_timesteps>_steps.zip`` atomically (kept if it exists),
+    recorded in ``journal`` (:func:`save_model`)."""
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     path = ckpt_dir / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
     if not path.exists():
-        with atomic_path(path) as tmp:
-            model.save(str(tmp))
+        save_model(model, path, journal)
     return path
 
 
@@ -425,7 +495,7 @@ def make_env(cfg: RecipeConfig) -> Any:
 
 
 def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, start: int,
-                    curve_path: Path, curve_rows: list[dict[str, float]]) -> list[Any]:
+                    curve_path: Path, curve_rows: list[dict[str, float]], journal: RunJournal) -> list[Any]:
     from stable_baselines3.common.callbacks import BaseCallback
 
     n_robots = cfg.n_robots
@@ -473,7 +543,7 @@ def _make_callbacks(cfg: RecipeConfig, algo: str, n_slots: int, ckpt_dir: Path, 
 
         def _on_step(self) -> bool:
             if self.n_calls % self.save_freq == 0:
-                save_checkpoint(self.model, ckpt_dir)
+                save_checkpoint(self.model, ckpt_dir, journal)
             return True
 
     callbacks: list[Any] = [AtomicCheckpoint(max(cfg.checkpoint_every // n_slots, 1)), CurveCallback()]
@@ -513,19 +583,27 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
         raise ValueError(f"cfg must be a RecipeConfig, got {type(cfg).__name__}")
     cfg.validate()
     cls = algorithm_class(algo, purpose="training")
+    check_memory(cfg.memory_bytes(), f"training {algo} networks of about {cfg.network_params():,} parameters "
+                                     f"(net_arch {','.join(map(str, cfg.net_arch))})")
     import torch
 
     out = check_out_dir(cfg.out, kind="train", replaced=False)
     ckpt_dir = out / "checkpoints"
     for d in (out, ckpt_dir):   # temporary files of a killed run
         remove_stale_temp_files(d)
-    resume = latest_checkpoint(ckpt_dir)
-    if resume is not None and (found := saved_algorithm(resume)) != algo:
-        raise ValueError(f"checkpoint {resume} was trained with {found}, not {algo}: "
-                         "use another --out directory or the matching recipe")
+    found = checkpoints(ckpt_dir)
+    resume = found[-1] if found else None
+    journal: RunJournal | None = None
+    if resume is not None:   # only what this run recorded, with its settings, before anything is loaded
+        journal = check_resume(out, algo, cfg, found, legacy=recorded_config(out, "config"))
+        if (saved := saved_algorithm(resume)) != algo:
+            raise ValueError(f"checkpoint {resume} was trained with {saved}, not {algo}: "
+                             "use another --out directory or the matching recipe")
     venv = make_env(cfg)   # validates the model parameters before anything is written
     params = venv.unwrapped.params
     out.mkdir(parents=True, exist_ok=True)
+    if journal is None:
+        journal = RunJournal.start(out, algo, run_settings(cfg))
     n_slots = venv.num_envs
 
     tb_dir: str | None = None
@@ -538,7 +616,9 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
 
     torch.set_num_threads(cfg.torch_threads)
     if resume is not None:
-        model = cls.load(str(resume), env=venv, device=cfg.device, tensorboard_log=tb_dir)
+        model = load_model(resume, algo, trust=cfg.trust_model, env=venv, device=cfg.device,
+                           tensorboard_log=tb_dir, training={"learning_rate": learning_rate_schedule(cfg),
+                                                             "clip_range": cfg.clip_range})
         # a fresh stream of tunnels, not a replay of the first run's
         model.set_random_seed(cfg.seed + int(model.num_timesteps))
         print(f"resuming from {resume} at {model.num_timesteps} timesteps")
@@ -554,25 +634,26 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
                     ent_coef=cfg.ent_coef, policy_kwargs=cfg.policy_kwargs(), seed=cfg.seed,
                     device=cfg.device, tensorboard_log=tb_dir, verbose=0)
     start = int(model.num_timesteps)
+    remaining = cfg.timesteps - start
+    complete = remaining <= 0 and journal.finished == start and all((out / f).is_file() for f in FINAL_FILES)
 
     curve_path = out / "curve.csv"
     curve_rows = [r for r in read_curve(curve_path) if r["timesteps"] <= start] if resume is not None else []
     _write_curve(curve_path, curve_rows)
 
-    remaining = cfg.timesteps - start
     t0 = time.perf_counter()
     if remaining > 0:
+        journal.set_finished(None)
         model.learn(total_timesteps=remaining, reset_num_timesteps=resume is None,
-                    callback=[*_make_callbacks(cfg, algo, n_slots, ckpt_dir, start, curve_path, curve_rows),
-                              *callbacks], tb_log_name=algo)
+                    callback=[*_make_callbacks(cfg, algo, n_slots, ckpt_dir, start, curve_path, curve_rows,
+                                               journal), *callbacks], tb_log_name=algo)
     wall = time.perf_counter() - t0
     final = out / "model.zip"
-    if remaining <= 0 and final.is_file():
+    if complete:
         print(f"training already complete at {model.num_timesteps} timesteps (budget {cfg.timesteps})")
-    else:
-        save_checkpoint(model, ckpt_dir)
-        with atomic_path(final) as tmp:
-            model.save(str(tmp))
+    else:   # also the end of a run interrupted while it wrote these files
+        save_checkpoint(model, ckpt_dir, journal)
+        save_model(model, final, journal)
         plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
         write_json_atomic(out / "config.json", {
             "recipe": algo, "algorithm": cls.__name__,
@@ -583,6 +664,7 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
             "timesteps": cfg.timesteps, "num_timesteps": int(model.num_timesteps), "wall_time_s": wall,
             "curve_rows": len(curve_rows),
             "files": TRAIN_FILES + (["tb/"] if tb_dir else [])})
+        journal.set_finished(int(model.num_timesteps))
     venv.close()
     if cfg.select_trials > 0:
         select_checkpoint(out, params, cfg.select_trials, cfg.select_seed, progress=cfg.progress)

@@ -15,6 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from ..model.limits import MAX_LATENT_DIM, check_count
+from ..model.spaces import OBS_DIM
 from .driver import RecipeConfig, parse_args, train
 
 __all__ = ["RECIPES", "RECIPE_NAMES", "MaskablePPOConfig", "PPOConfig", "Recipe", "RecurrentPPOConfig",
@@ -71,8 +73,7 @@ class MaskablePPOConfig(RecipeConfig):
 
     def validate(self) -> None:
         super().validate()
-        if isinstance(self.latent_dim, bool) or not isinstance(self.latent_dim, int) or self.latent_dim < 0:
-            raise ValueError(f"latent_dim must be an integer >= 0, got {self.latent_dim!r}")
+        check_count("latent_dim", self.latent_dim, MAX_LATENT_DIM, low=0)
         if self.input_layout() is not None and not self.net_arch:
             raise ValueError("latent_dim, separate_networks, central_critic and sample_actions need "
                              "at least one hidden layer (net_arch)")
@@ -116,6 +117,12 @@ class RecurrentPPOConfig(RecipeConfig):
         return {**super().policy_kwargs(), "lstm_hidden_size": self.lstm_hidden_size,
                 "n_lstm_layers": self.n_lstm_layers, "enable_critic_lstm": self.enable_critic_lstm,
                 "shared_lstm": self.shared_lstm}
+
+    def network_params(self) -> int:
+        """The MLPs' parameters (on the LSTM's output) and the actor's and the critic's LSTMs."""
+        h, layers = int(self.lstm_hidden_size), int(self.n_lstm_layers)
+        lstm = 4 * h * (OBS_DIM + h + 2) + (layers - 1) * 4 * h * (2 * h + 2)
+        return super().network_params() + (2 if self.enable_critic_lstm else 1) * lstm
 
     def validate(self) -> None:
         super().validate()

@@ -17,13 +17,24 @@ Contract
   RLlib's ``TorchRLModule`` and ``ValueFunctionAPI`` (the action-masking RLModule
   pattern of RLlib's examples, with this project's network). Robots without a pending
   decision take GO with probability 1, so they give the policy no gradient.
-* :func:`train` validates the config first (one-line ``ValueError``), connects to Ray
+* :func:`train` validates the config first (one-line ``ValueError``: the checks of the SB3
+  recipes' :func:`~tunnel_marl.training.driver.check_int` / ``check_real``, and ``cfg.out``
+  by the output-directory rule of :func:`tunnel_marl.util.outputs.check_out_dir`), connects to Ray
   (:func:`tunnel_marl.evaluation.ray_backend.connect`: a local Ray, or the cluster at
   ``cfg.address``), builds PPO, runs ``cfg.iterations`` training iterations and writes,
-  in ``cfg.out``: ``checkpoint/`` (``Algorithm.save_to_path``, every
-  ``checkpoint_every`` iterations and at the end), ``config.json`` and ``curve.csv``
-  (iteration, env steps, episode return mean in kg, wall s). A run finding
-  ``out/checkpoint`` resumes from it up to ``iterations`` in all.
+  in ``cfg.out``: ``checkpoint/`` (``Algorithm.save_to_path`` into a staging directory
+  swapped into place by :class:`tunnel_marl.util.outputs.replace_dir`, every
+  ``checkpoint_every`` iterations and at the end), ``config.json``, ``curve.csv``
+  (iteration, env steps, episode return mean in kg, wall s), the run's
+  :mod:`~tunnel_marl.training.journal` and last the manifest of :mod:`tunnel_marl.util.outputs`.
+* Resume: a run finding ``out/checkpoint`` resumes from it up to ``iterations`` in all,
+  only when the journal recorded that checkpoint (its digest) and the settings are the
+  run's (:func:`tunnel_marl.training.journal.check_resume`; :attr:`RLlibConfig.RESUME_MAY_DIFFER`
+  may change), checked before Ray starts. The checkpoint is then read without unpickling
+  code (:func:`read_checkpoint`: every state file by
+  :class:`~tunnel_marl.policies.rllib_policy.WeightsUnpickler`, the class files not at all)
+  into a PPO built from ``cfg`` (:func:`restore`). ``trust_model`` resumes any checkpoint
+  with RLlib's own ``Algorithm.from_checkpoint``, which runs code stored in it.
 * ``out/checkpoint`` loads as a batched policy:
   ``tunnel_marl.policies.learned.load_policy("out/checkpoint")``, and ``tunnel-marl benchmark
   --model out/checkpoint``, read without unpickling code
@@ -34,10 +45,11 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
@@ -47,12 +59,14 @@ from ray.rllib.core.rl_module.apis.value_function_api import ValueFunctionAPI
 from ray.rllib.core.rl_module.torch import TorchRLModule
 
 from ..model.spaces import N_ACTIONS
-from ..policies.rllib_policy import RECIPE_CHECKPOINT, MaskedPolicyNet
-from ..util.outputs import write_json_atomic, write_text_atomic
-from .driver import REWARD_SCALE
+from ..policies.learned import _one_line
+from ..policies.rllib_policy import RECIPE_CHECKPOINT, MaskedPolicyNet, read_state
+from ..util.outputs import check_out_dir, replace_dir, write_json_atomic, write_manifest, write_text_atomic
+from .driver import REWARD_SCALE, check_int, check_layers, check_real
+from .journal import JOURNAL_NAME, TRUST_HINT, RunJournal, check_resume, recorded_config, run_settings
 
 __all__ = ["CHECKPOINT_DIR", "CURVE_CSV", "ENV_NAME", "POLICY_ID", "MaskedPPOModule", "RLlibConfig",
-           "RLlibObservations", "make_env", "train"]
+           "RLlibObservations", "make_env", "read_checkpoint", "restore", "train"]
 
 ENV_NAME = "tunnel_marl"
 """Name the env is registered under (``ray.tune.register_env``)."""
@@ -61,6 +75,8 @@ POLICY_ID = "shared"
 CHECKPOINT_DIR = RECIPE_CHECKPOINT
 CURVE_CSV = "curve.csv"
 CURVE_COLUMNS = ("iteration", "env_steps", "episode_return_mean_kg", "wall_s")
+RECIPE = "rllib_ppo"
+"""The recipe's name in the run's journal."""
 
 
 class RLlibObservations(BaseParallelWrapper):
@@ -163,6 +179,14 @@ class RLlibConfig:
     """Ray cluster to run on (HOST:PORT, ray://HOST:PORT or auto); empty: a local Ray."""
     progress: bool = True
     """Print one line per iteration."""
+    trust_model: bool = False
+    """Resume a checkpoint in ``out`` that this run did not record (another program's, an older version's,
+    or changed since) with RLlib's own loading, which runs code stored in it: only for files you trust."""
+
+    RESUME_MAY_DIFFER: ClassVar[tuple[str, ...]] = (
+        "iterations", "out", "checkpoint_every", "address", "num_env_runners", "progress", "trust_model")
+    """The fields a resume may change: the budget, where and how often it is saved and shown, and where
+    and on how many actors it samples. Every other field must be the run's (:mod:`.journal`)."""
 
     @classmethod
     def quick(cls, **kw: Any) -> RLlibConfig:
@@ -182,22 +206,23 @@ class RLlibConfig:
         for name, low in (("iterations", 1), ("num_env_runners", 0), ("num_envs_per_env_runner", 1),
                           ("train_batch_size", 2), ("minibatch_size", 1), ("num_epochs", 1),
                           ("checkpoint_every", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+            check_int(name, getattr(self, name), low)
         check_count("n_robots", self.n_robots, MAX_ROBOTS)
         check_seed(self.seed)
         if self.minibatch_size > self.train_batch_size:
             raise ValueError(f"minibatch_size={self.minibatch_size} must be <= train_batch_size="
                              f"{self.train_batch_size}")
-        for name in ("lr", "gamma", "lambda_", "clip_param", "vf_loss_coeff", "entropy_coeff"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
-            raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
+        check_real("lr", self.lr, 0.0, None, low_open=True)
+        check_real("gamma", self.gamma, 0.0, 1.0)
+        check_real("lambda_", self.lambda_, 0.0, 1.0)
+        check_real("clip_param", self.clip_param, 0.0, None, low_open=True)
+        check_real("vf_loss_coeff", self.vf_loss_coeff, 0.0, None)
+        check_real("entropy_coeff", self.entropy_coeff, 0.0, None)
+        check_layers("hidden", self.hidden, empty=False)
         if self.reward not in ("team", "individual"):
             raise ValueError(f"reward must be team or individual, got {self.reward!r}")
+        if not isinstance(self.param_overrides, dict):
+            raise ValueError(f"param_overrides must be a dict, got {type(self.param_overrides).__name__}")
         make_params(**{"n_robots": self.n_robots, **self.param_overrides})
 
     def env_config(self) -> dict[str, Any]:
@@ -237,22 +262,37 @@ def _episode_return(result: dict[str, Any]) -> float:
 
 def train(cfg: RLlibConfig) -> Path:
     """Train (or resume) per the module docstring; returns the path of ``out/checkpoint``."""
+    cfg.validate()
+    out = check_out_dir(cfg.out, kind="train", replaced=False)
+    ckpt = out / CHECKPOINT_DIR
+    journal: RunJournal | None = None
+    state: dict[str, Any] | None = None
+    if ckpt.exists():   # only what this run recorded, with its settings, read before Ray starts
+        journal = check_resume(out, RECIPE, cfg, [ckpt], legacy=recorded_config(out))
+        if not cfg.trust_model:
+            state = read_checkpoint(ckpt)
+
     from ray import tune
-    from ray.rllib.algorithms.algorithm import Algorithm
 
     from ..evaluation.ray_backend import connect
 
-    cfg.validate()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     connect(cfg.address or None)
     tune.register_env(ENV_NAME, make_env)
-    ckpt = out / CHECKPOINT_DIR
-    algo = Algorithm.from_checkpoint(str(ckpt.resolve())) if ckpt.is_dir() else build_config(cfg).build_algo()
-    write_json_atomic(out / "config.json", asdict(cfg))
-    rows = _read_curve(out / CURVE_CSV)
-    started = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    if journal is None:
+        journal = RunJournal.start(out, RECIPE, run_settings(cfg))
+    if ckpt.exists() and cfg.trust_model:
+        algo = _trusted_algorithm(ckpt)
+    else:
+        algo = build_config(cfg).build_algo()
+        if state is not None:
+            restore(algo, state)
     try:
+        write_json_atomic(out / "config.json", asdict(cfg))
+        rows = [r for r in _read_curve(out / CURVE_CSV) if int(r["iteration"]) <= algo.iteration]
+        started = time.perf_counter()
+        if algo.iteration < cfg.iterations:
+            journal.set_finished(None)
         while algo.iteration < cfg.iterations:
             result = algo.train()
             rows.append({"iteration": algo.iteration,
@@ -263,11 +303,64 @@ def train(cfg: RLlibConfig) -> Path:
                 print(f"iteration {algo.iteration}/{cfg.iterations}: return "
                       f"{rows[-1]['episode_return_mean_kg']:.3f} kg", flush=True)
             if algo.iteration % cfg.checkpoint_every == 0 or algo.iteration >= cfg.iterations:
-                algo.save_to_path(str(ckpt.resolve()))
+                with replace_dir(ckpt, "rllib-checkpoint") as tx:   # swapped in whole: never half-written
+                    algo.save_to_path(str(tx.path))
+                    journal.record(CHECKPOINT_DIR, tx.path)
                 _write_curve(out / CURVE_CSV, rows)
+        journal.set_finished(int(algo.iteration))
     finally:
         algo.stop()
+    write_manifest(out, "train", [CHECKPOINT_DIR, "config.json", CURVE_CSV, JOURNAL_NAME])
     return ckpt
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """The state of the Algorithm checkpoint directory ``path``, as the nested dict ``get_state`` gives,
+    read without unpickling code: each directory's state file (named by its ``rllib_checkpoint.json``
+    or ``metadata.json``) by :func:`~tunnel_marl.policies.rllib_policy.read_state`, each
+    subdirectory with a ``metadata.json`` as the component of its name. ValueError on one line otherwise."""
+    def read(directory: Path, meta_name: str) -> dict[str, Any]:
+        try:
+            meta = json.loads((directory / meta_name).read_text(encoding="utf-8"))
+            state_file = directory / f"{meta['state_file']}.pkl"
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            raise ValueError(_one_line(f"{path} is not an RLlib checkpoint of this recipe "
+                                       f"({directory / meta_name}: {type(exc).__name__}: {exc})")) from None
+        state = read_state(state_file, TRUST_HINT)
+        if not isinstance(state, dict):
+            raise ValueError(f"{state_file} holds {type(state).__name__}, not an RLlib component's state")
+        for sub in sorted(directory.iterdir()):
+            if sub.is_dir() and (sub / "metadata.json").is_file():
+                if sub.name in state:
+                    raise ValueError(f"{path}: {sub.name} is a component and an entry of {state_file.name}")
+                state[sub.name] = read(sub, "metadata.json")
+        return state
+
+    if not path.is_dir():
+        raise ValueError(f"{path} is not an RLlib checkpoint directory")
+    return read(path, "rllib_checkpoint.json")
+
+
+def restore(algo: Any, state: dict[str, Any]) -> None:
+    """Set ``algo`` (a PPO of this recipe built from the run's config) to the checkpoint ``state`` of
+    :func:`read_checkpoint`: its learner (weights, optimizer), env runner and counters; the env runners get
+    the weights. ValueError on one line when the state does not fit."""
+    try:
+        algo.set_state(state)
+    except Exception as exc:  # noqa: BLE001 - a state of another network or RLlib version
+        raise ValueError(_one_line(f"the checkpoint's state does not fit this run's PPO "
+                                   f"({type(exc).__name__}: {exc})")) from None
+
+
+def _trusted_algorithm(ckpt: Path) -> Any:
+    """RLlib's own ``Algorithm.from_checkpoint`` (unpickles, i.e. runs, the checkpoint's code)."""
+    from ray.rllib.algorithms.algorithm import Algorithm
+
+    try:
+        return Algorithm.from_checkpoint(str(ckpt.resolve()))
+    except Exception as exc:  # noqa: BLE001 - any failure means an unloadable checkpoint
+        raise ValueError(_one_line(f"cannot resume the RLlib checkpoint {ckpt} ({type(exc).__name__}: {exc})")
+                         ) from None
 
 
 def _read_curve(path: Path) -> list[dict[str, Any]]:

@@ -180,10 +180,10 @@ def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out", r
 
     ``ValueError`` (``"<flag> <out>: <reason>"``) when ``out`` is empty, an existing file,
     under a file, not writable (its nearest existing ancestor must accept a new entry),
-    a mount point, the current directory or one of its parents (the run replaces the
-    directory as a whole; these two only when ``replaced``, i.e. the run goes through
-    :class:`replace_dir`), or a directory whose manifest says another kind of run wrote it.
-    Nothing is created.
+    the current directory or one of its parents (a run would replace it, or mix its files
+    into yours), a mount point (only when ``replaced``, i.e. the run goes through
+    :class:`replace_dir` and replaces the directory as a whole), or a directory whose
+    manifest says another kind of run wrote it. Nothing is created.
     """
     text = os.fspath(out)
     if not text.strip():
@@ -197,9 +197,11 @@ def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out", r
     if replaced and path.is_dir() and os.path.ismount(path):
         raise ValueError(f"{flag} {text}: is a mount point; give a directory inside it")
     cwd = Path(os.path.realpath(os.curdir))
-    if replaced and (path == cwd or path in cwd.parents):
+    if path == cwd or path in cwd.parents:
+        why = ("a run replaces its output directory as a whole" if replaced
+               else "a run writes its files and folders there, beside yours")
         raise ValueError(f"{flag} {text}: is the current directory or one of its parents; give a "
-                         "subdirectory (a run replaces its output directory as a whole)")
+                         f"subdirectory ({why})")
     try:
         Path(tempfile.mkdtemp(prefix=".tunnel-marl-probe-", dir=base)).rmdir()
     except OSError as exc:
