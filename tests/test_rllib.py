@@ -276,3 +276,15 @@ def test_trust_model_resumes_a_run_without_its_journal(trained, tmp_path):
         assert [int(row["iteration"]) for row in csv.DictReader(f)] == [1, 2, 3]
     journal = RunJournal.read(run)
     assert journal.finished == 3 and list(journal.saved) == ["checkpoint"]
+
+
+def test_a_fresh_run_never_writes_into_another_recipes_run(tmp_path):
+    from tunnel_marl.training.journal import RunJournal
+
+    run = tmp_path / "sb3_run"
+    run.mkdir()
+    RunJournal.start(run, "maskable_ppo", {"n_robots": 3})
+    (run / "config.json").write_text("{}\n")
+    code, err = _run_recipe(run)
+    assert code == 2 and len(err) == 1 and "trained with maskable_ppo" in err[0], err
+    assert (run / "config.json").read_text() == "{}\n"

@@ -877,3 +877,17 @@ def test_baseline_bad_input_is_one_line(tmp_path: Path, args: list[str], word: s
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 2 and len(lines) == 1, res.stderr
     assert lines[0].startswith("maskable_ppo.py: error: ") and word in lines[0]
+
+
+def test_a_fresh_run_never_writes_into_another_recipes_run(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """An RLlib run has no checkpoints/ to resume, yet its directory is not free for an SB3 run."""
+    from tunnel_marl.training.journal import RunJournal
+
+    out = tmp_path / "rllib_run"
+    out.mkdir()
+    RunJournal.start(out, "rllib_ppo", {"n_robots": 3})
+    (out / "config.json").write_text("{}\n")
+    assert cli.main([*QUICK_TRAIN, "--out", str(out)]) == 2
+    assert "trained with rllib_ppo" in _one_error_line(capsys)
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", training.JOURNAL_NAME]

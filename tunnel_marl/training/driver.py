@@ -84,7 +84,14 @@ from tunnel_marl.model.limits import check_memory
 from tunnel_marl.model.params import parse_overrides
 from tunnel_marl.model.spaces import N_ACTIONS, OBS_DIM
 from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, load_model, saved_algorithm
-from tunnel_marl.training.journal import JOURNAL_NAME, RunJournal, check_resume, recorded_config, run_settings
+from tunnel_marl.training.journal import (
+    JOURNAL_NAME,
+    RunJournal,
+    check_recipe,
+    check_resume,
+    recorded_config,
+    run_settings,
+)
 from tunnel_marl.util.config_flags import Flag, parse_config
 from tunnel_marl.util.outputs import (
     atomic_path,
@@ -599,6 +606,8 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
         if (saved := saved_algorithm(resume)) != algo:
             raise ValueError(f"checkpoint {resume} was trained with {saved}, not {algo}: "
                              "use another --out directory or the matching recipe")
+    else:
+        check_recipe(out, algo, cfg)
     venv = make_env(cfg)   # validates the model parameters before anything is written
     params = venv.unwrapped.params
     out.mkdir(parents=True, exist_ok=True)

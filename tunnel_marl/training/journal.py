@@ -14,7 +14,8 @@ Contract
 * :func:`digest` of a file is the sha256 of its bytes; of a directory, the sha256 of the
   sorted list of its files' relative paths and digests (the manifest of
   :mod:`tunnel_marl.util.outputs` left out: it is written after the digest).
-* :func:`check_resume` runs before anything of ``out`` is loaded. Without ``trust`` it
+* :func:`check_recipe` refuses a run into a directory whose journal is another recipe's, resumed
+  or not. :func:`check_resume` runs before anything of ``out`` is loaded. Without ``trust`` it
   raises a one-line ``ValueError`` naming the file when a checkpoint to resume is not
   recorded (no journal, an unknown file) or does not match its recorded digest
   (tampered with); with ``trust`` it records them instead (the user vouches for them).
@@ -36,8 +37,8 @@ from typing import Any
 
 from ..util.outputs import MANIFEST_NAME, jsonable, write_json_atomic
 
-__all__ = ["JOURNAL_NAME", "KEEP_DIGESTS", "RunJournal", "check_resume", "digest", "recorded_config",
-           "run_settings"]
+__all__ = ["JOURNAL_NAME", "KEEP_DIGESTS", "RunJournal", "check_recipe", "check_resume", "digest",
+           "recorded_config", "run_settings"]
 
 JOURNAL_NAME = "journal.json"
 """The journal's file name in a training run's output directory."""
@@ -160,6 +161,17 @@ def _differences(recorded: Mapping[str, Any], current: Mapping[str, Any]) -> lis
             for n in names if recorded.get(n, missing) != current.get(n, missing)]
 
 
+def check_recipe(out: Path, recipe: str, cfg: Any, flag: str = "--out") -> RunJournal | None:
+    """The journal of ``out`` (None if it has none); ValueError when it is the journal of a run of
+    another recipe, which a run of ``recipe`` must neither resume nor overwrite (even one without
+    checkpoints of its kind: an RLlib run has no ``checkpoints/``, an SB3 run no ``checkpoint/``)."""
+    journal = RunJournal.read(out)
+    if journal is not None and journal.recipe != recipe:
+        raise ValueError(f"{flag} {cfg.out}: holds a run trained with {journal.recipe}, not {recipe}: "
+                         f"use another {flag} directory or the matching recipe")
+    return journal
+
+
 def check_resume(out: Path, recipe: str, cfg: Any, resumed: Iterable[Path],
                  legacy: Mapping[str, Any] | None = None, flag: str = "--out") -> RunJournal:
     """The journal of the run in ``out`` that a resume of ``resumed`` (its checkpoints) with the
@@ -170,16 +182,13 @@ def check_resume(out: Path, recipe: str, cfg: Any, resumed: Iterable[Path],
     trust = bool(cfg.trust_model)
     where = f"{flag} {cfg.out}"
     settings = run_settings(cfg)
-    journal = RunJournal.read(out)
+    journal = check_recipe(out, recipe, cfg, flag)
     rels = [p.relative_to(out).as_posix() for p in resumed]
     if journal is None:
         if not trust:
             raise ValueError(f"{where}: {rels[-1]} was not recorded by this run (no {JOURNAL_NAME}: "
                              f"written by another program or an older version); {TRUST_HINT}")
         journal = RunJournal(out, recipe, settings if legacy is None else run_settings(cfg, legacy))
-    if journal.recipe != recipe:
-        raise ValueError(f"{where}: holds a run trained with {journal.recipe}, not {recipe}: "
-                         "use another --out directory or the matching recipe")
     differ = _differences(journal.settings, settings)
     if differ:
         allowed = ", ".join(sorted(getattr(cfg, "RESUME_MAY_DIFFER", ())))

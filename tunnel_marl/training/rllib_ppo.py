@@ -63,7 +63,15 @@ from ..policies.learned import _one_line
 from ..policies.rllib_policy import RECIPE_CHECKPOINT, MaskedPolicyNet, read_state
 from ..util.outputs import check_out_dir, replace_dir, write_json_atomic, write_manifest, write_text_atomic
 from .driver import REWARD_SCALE, check_int, check_layers, check_real
-from .journal import JOURNAL_NAME, TRUST_HINT, RunJournal, check_resume, recorded_config, run_settings
+from .journal import (
+    JOURNAL_NAME,
+    TRUST_HINT,
+    RunJournal,
+    check_recipe,
+    check_resume,
+    recorded_config,
+    run_settings,
+)
 
 __all__ = ["CHECKPOINT_DIR", "CURVE_CSV", "ENV_NAME", "POLICY_ID", "MaskedPPOModule", "RLlibConfig",
            "RLlibObservations", "make_env", "read_checkpoint", "restore", "train"]
@@ -271,6 +279,8 @@ def train(cfg: RLlibConfig) -> Path:
         journal = check_resume(out, RECIPE, cfg, [ckpt], legacy=recorded_config(out))
         if not cfg.trust_model:
             state = read_checkpoint(ckpt)
+    else:
+        check_recipe(out, RECIPE, cfg)
 
     from ray import tune
 
