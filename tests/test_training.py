@@ -891,3 +891,19 @@ def test_a_fresh_run_never_writes_into_another_recipes_run(tmp_path: Path,
     assert cli.main([*QUICK_TRAIN, "--out", str(out)]) == 2
     assert "trained with rllib_ppo" in _one_error_line(capsys)
     assert sorted(p.name for p in out.iterdir()) == ["config.json", training.JOURNAL_NAME]
+
+
+def test_a_safe_resume_trains_as_the_trusted_one(quick_dir: Path, tmp_path: Path) -> None:
+    """The safe load rebuilds what training needs (schedules, buffers) from the config: the resumed
+    run's weights are those of a resume through SB3's own unpickling load, bit for bit."""
+    import torch
+
+    recipe = recipes.get_recipe("maskable_ppo")
+    weights = []
+    for trust in (False, True):
+        out = _copy_run(quick_dir, tmp_path / f"trust_{trust}")
+        recipe.main(recipe.config.quick(timesteps=600, out=str(out), select_trials=0, trust_model=trust))
+        weights.append(load_policy(out / "model.zip").model.policy.state_dict())
+    assert weights[0].keys() == weights[1].keys()
+    for key in weights[0]:
+        assert torch.equal(weights[0][key], weights[1][key]), key
