@@ -907,3 +907,4 @@ def test_a_safe_resume_trains_as_the_trusted_one(quick_dir: Path, tmp_path: Path
     assert weights[0].keys() == weights[1].keys()
     for key in weights[0]:
         assert torch.equal(weights[0][key], weights[1][key]), key
+

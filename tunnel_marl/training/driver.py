@@ -613,6 +613,8 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
     out.mkdir(parents=True, exist_ok=True)
     if journal is None:
         journal = RunJournal.start(out, algo, run_settings(cfg))
+    else:
+        journal.write()   # what a trusted resume adopted
     n_slots = venv.num_envs
 
     tb_dir: str | None = None

@@ -20,7 +20,8 @@ Contract
   recorded (no journal, an unknown file) or does not match its recorded digest
   (tampered with); with ``trust`` it records them instead (the user vouches for them).
   Either way it refuses a run of another recipe and a resume whose settings differ from
-  the run's, naming each differing setting with both values.
+  the run's, naming each differing setting with both values. It writes nothing: the
+  caller writes the journal once the rest of its input is checked.
 * The digests tell what the run wrote from what it did not; they are no protection against
   someone who crafts a whole run directory, journal included. That is the job of the loads
   themselves, which unpickle no code unless trusted (the drivers' docstrings).
@@ -177,7 +178,8 @@ def check_resume(out: Path, recipe: str, cfg: Any, resumed: Iterable[Path],
     """The journal of the run in ``out`` that a resume of ``resumed`` (its checkpoints) with the
     config ``cfg`` continues, once every check of the module docstring has passed; nothing is
     loaded before. ``cfg.trust_model`` is the trust; ``legacy`` the recorded config of a run
-    without a journal (its ``config.json``), whose settings a trusted resume must keep.
+    without a journal (its ``config.json``), whose settings a trusted resume must keep. The
+    digests a trusted resume adopts are in the returned journal, which is not written here.
     """
     trust = bool(cfg.trust_model)
     where = f"{flag} {cfg.out}"
@@ -199,6 +201,4 @@ def check_resume(out: Path, recipe: str, cfg: Any, resumed: Iterable[Path],
             journal.saved[rel] = [digest(out / rel)]
         else:
             journal.check_saved(rel, where)
-    if trust:
-        journal.write()
     return journal

@@ -291,6 +291,8 @@ def train(cfg: RLlibConfig) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     if journal is None:
         journal = RunJournal.start(out, RECIPE, run_settings(cfg))
+    else:
+        journal.write()   # what a trusted resume adopted
     if ckpt.exists() and cfg.trust_model:
         algo = _trusted_algorithm(ckpt)
     else:
