@@ -180,3 +180,291 @@ def test_policy_class_must_be_the_algorithms_mlp_policy(tmp_path: Path) -> None:
         {":serialized:": base64.b64encode(fake.getvalue()).decode()}))
     with pytest.raises(ValueError, match="builtins.*dict.*not the sb3_contrib"):
         load_policy(bad)
+
+
+# ---------------------------------------------------------------------------
+# tampered zips: every one is a one-line ValueError naming the file, or (for the entries that
+# acting does not read) a model that acts exactly like the original
+# ---------------------------------------------------------------------------
+def _rewrite_entries(src: Path, dst: Path, change: Any) -> None:
+    """Copy the zip ``src`` to ``dst`` with ``change(entries)`` applied to its {name: bytes}."""
+    with zipfile.ZipFile(src) as zin:
+        entries = {name: zin.read(name) for name in zin.namelist()}
+    change(entries)
+    with zipfile.ZipFile(dst, "w") as zout:
+        for name, raw in entries.items():
+            zout.writestr(name, raw)
+
+
+def _torch_bytes(obj: Any) -> bytes:
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def _change_weights(change: Any, replace: bool = False):
+    """A change of the zip's entries that applies ``change(state)`` to the state dict in policy.pth
+    (``replace``: saves what ``change`` returns instead)."""
+    def apply(entries: dict[str, bytes]) -> None:
+        import torch
+
+        state = torch.load(io.BytesIO(entries["policy.pth"]), weights_only=True)
+        new = change(state)
+        entries["policy.pth"] = _torch_bytes(new if replace else state)
+    return apply
+
+
+def _without(key: str):
+    """A change of a dict (the ``data`` JSON) that removes ``key``."""
+    def change(d: dict[str, Any]) -> None:
+        del d[key]
+    return change
+
+
+def _first(state: dict[str, Any], suffix: str) -> str:
+    return next(k for k in state if k.endswith(suffix))
+
+
+def _set(key_suffix: str, value: Any):
+    """A change of the state dict: its first tensor ending in ``key_suffix`` becomes ``value(old)``."""
+    def change(state: dict[str, Any]) -> None:
+        key = _first(state, key_suffix)
+        state[key] = value(state[key])
+    return change
+
+
+def _poke(key_suffix: str, value: float):
+    """A change of the state dict that sets one element of its first tensor ending in ``key_suffix``."""
+    def change(state: dict[str, Any]) -> None:
+        state[_first(state, key_suffix)].view(-1)[0] = value
+    return change
+
+
+WEIGHT_TAMPERING: dict[str, Any] = {
+    "state is a list": _change_weights(lambda s: list(s.values()), replace=True),
+    "state is None": _change_weights(lambda s: None, replace=True),
+    "state is an int": _change_weights(lambda s: 3, replace=True),
+    "state is empty": _change_weights(lambda s: {}, replace=True),
+    "a tensor missing": _change_weights(lambda s: _without(_first(s, "0.weight"))(s)),
+    "an extra tensor": _change_weights(lambda s: s.update(extra=s[_first(s, "bias")].clone())),
+    "an integer key": _change_weights(lambda s: s.update({1: s[_first(s, "bias")].clone()})),
+    "a wrong shape": _change_weights(_set("0.weight", lambda t: t[:-1].clone())),
+    "a transposed shape": _change_weights(_set("0.weight", lambda t: t.T.contiguous())),
+    "a 0-d tensor": _change_weights(_set("0.weight", lambda t: t.flatten()[0].clone())),
+    "float64 weights": _change_weights(_set("0.weight", lambda t: t.double())),
+    "float16 weights": _change_weights(_set("0.weight", lambda t: t.half())),
+    "int64 weights": _change_weights(_set("0.weight", lambda t: t.long())),
+    "bool weights": _change_weights(_set("0.weight", lambda t: t > 0)),
+    "complex weights": _change_weights(_set("0.weight", lambda t: t.to(__import__("torch").complex64))),
+    "a number for a tensor": _change_weights(_set("bias", lambda t: 1.5)),
+    "a string for a tensor": _change_weights(_set("bias", lambda t: "weights")),
+    "a NaN weight": _change_weights(_poke("0.weight", float("nan"))),
+    "an inf bias": _change_weights(_poke("bias", float("inf"))),
+    "a -inf weight": _change_weights(_poke("action_net.weight", float("-inf"))),
+}
+"""Tamperings of policy.pth that every load (safe or trusted) refuses."""
+
+
+def _data(change: Any, replace: bool = False):
+    """A change of the zip's entries that applies ``change(data)`` to its ``data`` JSON
+    (``replace``: writes what ``change`` returns instead)."""
+    def apply(entries: dict[str, bytes]) -> None:
+        data = json.loads(entries["data"])
+        new = change(data)
+        entries["data"] = json.dumps(new if replace else data).encode()
+    return apply
+
+
+def _entry(name: str, raw: bytes | None):
+    """A change of the zip's entries that replaces (None: removes) the entry ``name``."""
+    def apply(entries: dict[str, bytes]) -> None:
+        if raw is None:
+            entries.pop(name)
+        else:
+            entries[name] = raw
+    return apply
+
+
+def _cut_entry(name: str, fraction: float):
+    def apply(entries: dict[str, bytes]) -> None:
+        entries[name] = entries[name][:int(len(entries[name]) * fraction)]
+    return apply
+
+
+def _net_arch(value: Any):
+    return _data(lambda d: d["policy_kwargs"].update(net_arch=value))
+
+
+ZIP_TAMPERING: dict[str, Any] = {
+    **WEIGHT_TAMPERING,
+    "no data entry": _entry("data", None),
+    "no policy.pth": _entry("policy.pth", None),
+    "empty policy.pth": _entry("policy.pth", b""),
+    "garbage policy.pth": _entry("policy.pth", b"\x80\x04 not torch"),
+    "policy.pth cut to 10 bytes": _cut_entry("policy.pth", 0.0002),
+    "policy.pth cut in half": _cut_entry("policy.pth", 0.5),
+    "policy.pth one byte short": lambda e: e.update({"policy.pth": e["policy.pth"][:-1]}),
+    "empty data": _entry("data", b""),
+    "data cut in half": _cut_entry("data", 0.5),
+    "data not UTF-8": _entry("data", b"\xff\xfe{}"),
+    "data is a list": _data(lambda d: [d], replace=True),
+    "data is a string": _data(lambda d: "data", replace=True),
+    "data is null": _data(lambda d: None, replace=True),
+}
+"""Tamperings that every load (safe or trusted) refuses."""
+
+SAFE_REFUSES: dict[str, Any] = {
+    "no policy_class": _data(_without("policy_class")),
+    "policy_class a string": _data(lambda d: d.update(policy_class="MlpPolicy")),
+    "policy_class null": _data(lambda d: d.update(policy_class=None)),
+    "policy_class module a number": _data(lambda d: d["policy_class"].update(__module__=5)),
+    "policy_class not base64": _data(lambda d: d["policy_class"].update({":serialized:": "!!"})),
+    "policy_class pickle a number": _data(lambda d: d["policy_class"].update({":serialized:": 5})),
+    "no clip_range": _data(_without("clip_range")),
+    "no observation_space": _data(_without("observation_space")),
+    "observation_space a string": _data(lambda d: d.update(observation_space="Box")),
+    "observation shape 25": _data(lambda d: d["observation_space"].update(_shape=[25])),
+    "observation shape a string": _data(lambda d: d["observation_space"].update(_shape="24")),
+    "observation dtype float64": _data(lambda d: d["observation_space"].update(dtype="float64")),
+    "no action_space": _data(_without("action_space")),
+    "3 actions": _data(lambda d: d["action_space"].update(n="3")),
+    "action_space a list": _data(lambda d: d.update(action_space=[2])),
+    "no policy_kwargs": _data(_without("policy_kwargs")),
+    "policy_kwargs a string": _data(lambda d: d.update(policy_kwargs="net_arch")),
+    "policy_kwargs a list": _data(lambda d: d.update(policy_kwargs=[1])),
+    "net_arch a string": _net_arch("64"),
+    "net_arch a number": _net_arch(-1),
+    "net_arch negative": _net_arch([-1]),
+    "net_arch zero": _net_arch([0]),
+    "net_arch another size": _net_arch([17]),
+    "net_arch strings": _net_arch(["a"]),
+    "net_arch floats": _net_arch([1.5]),
+    "net_arch booleans": _net_arch([True]),
+    "net_arch nested": _net_arch([[1]]),
+    "net_arch pi negative": _net_arch({"pi": [-3], "vf": [3]}),
+    "net_arch pi a string": _net_arch({"pi": "x"}),
+    "features extractor a number": _data(lambda d: d["policy_kwargs"].update(features_extractor_class=5)),
+    "activation another class": _data(lambda d: d["policy_kwargs"].update(
+        activation_fn="<class 'builtins.print'>")),
+}
+"""Tamperings of the ``data`` JSON's readable copies: a safe load (which reads them) refuses them;
+a trusted load reads the pickled originals instead (so it may load, and act like the original)."""
+
+HARMLESS: dict[str, Any] = {
+    "no system_info.txt": _entry("system_info.txt", None),
+    "no _stable_baselines3_version": _entry("_stable_baselines3_version", None),
+    "a bad _stable_baselines3_version": _entry("_stable_baselines3_version", b"\xff"),
+    "no pytorch_variables.pth": _entry("pytorch_variables.pth", None),
+    "garbage pytorch_variables.pth": _entry("pytorch_variables.pth", b"garbage"),
+    "no policy.optimizer.pth": _entry("policy.optimizer.pth", None),
+    "garbage policy.optimizer.pth": _entry("policy.optimizer.pth", b"garbage"),
+    "an extra zip entry": _entry("extra", b"1"),
+    "an extra data key": _data(lambda d: d.update(extra=1)),
+    "no gamma": _data(_without("gamma")),
+    "gamma a string": _data(lambda d: d.update(gamma="x")),
+    "batch_size a list": _data(lambda d: d.update(batch_size=[1])),
+    "n_envs 5": _data(lambda d: d.update(n_envs=5)),
+    "no n_envs": _data(_without("n_envs")),
+    "net_arch null": _net_arch(None),
+    "no lr_schedule": _data(_without("lr_schedule")),
+}
+"""Tamperings of entries that acting does not read: refused, or a model that acts like the original."""
+
+
+def _assert_refused(path: Path, trust: bool) -> None:
+    with pytest.raises(ValueError) as err:
+        load_policy(path, trust=trust)
+    message = str(err.value)
+    assert "\n" not in message and path.name in message, message
+
+
+@pytest.mark.parametrize("trust", [False, True], ids=["safe", "trusted"])
+def test_every_tampered_zip_is_refused_in_one_line_or_acts_as_the_original(tmp_path: Path,
+                                                                           trust: bool) -> None:
+    original = _probs(load_policy(SHIPPED_POLICY, trust=trust), OBS)
+    raw = SHIPPED_POLICY.read_bytes()
+    cuts = {f"file cut to {n} bytes": raw[:n]
+            for n in (0, 1, 21, 100, len(raw) // 2, len(raw) - 22, len(raw) - 1)}
+    for name, content in cuts.items():
+        bad = tmp_path / f"{name}.zip"
+        bad.write_bytes(content)
+        _assert_refused(bad, trust)
+    (tmp_path / "a directory.zip").mkdir()
+    _assert_refused(tmp_path / "a directory.zip", trust)
+    for name, change in {**ZIP_TAMPERING, **SAFE_REFUSES, **HARMLESS}.items():
+        bad = tmp_path / f"{name}.zip"
+        _rewrite_entries(SHIPPED_POLICY, bad, change)
+        if name in ZIP_TAMPERING or (name in SAFE_REFUSES and not trust):
+            _assert_refused(bad, trust)
+            continue
+        try:
+            policy = load_policy(bad, trust=trust)
+        except ValueError as exc:
+            assert "\n" not in str(exc) and bad.name in str(exc), str(exc)
+        else:
+            np.testing.assert_array_equal(_probs(policy, OBS), original, err_msg=name)
+
+
+@pytest.mark.parametrize("algo", ["PPO", "MaskablePPO", "RecurrentPPO"])
+@pytest.mark.parametrize("trust", [False, True], ids=["safe", "trusted"])
+def test_tampered_weights_are_refused_for_every_algorithm(saved_models, tmp_path: Path, algo: str,
+                                                          trust: bool) -> None:
+    for name, change in WEIGHT_TAMPERING.items():
+        bad = tmp_path / f"{name}.zip"
+        _rewrite_entries(saved_models[algo], bad, change)
+        _assert_refused(bad, trust)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+@pytest.mark.parametrize("trust", [False, True], ids=["safe", "trusted"])
+def test_non_finite_weights_are_refused_naming_the_file_and_the_tensor(tmp_path: Path, value: float,
+                                                                       trust: bool) -> None:
+    bad = tmp_path / "nan.zip"
+    _rewrite_entries(SHIPPED_POLICY, bad, _change_weights(_poke("action_net.weight", value)))
+    with pytest.raises(ValueError, match=r"nan\.zip.*action_net\.weight.*(NaN|inf)") as err:
+        load_policy(bad, trust=trust)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("trust", [[], ["--trust-model"]], ids=["safe", "trusted"])
+def test_render_refuses_a_model_with_nan_weights_before_any_work(tmp_path: Path, capsys, trust) -> None:
+    bad = tmp_path / "nan.zip"
+    _rewrite_entries(SHIPPED_POLICY, bad, _change_weights(_poke("mlp_extractor.policy_net.0.weight",
+                                                                float("nan"))))
+    out = tmp_path / "robots.gif"
+    code = cli.main(["render", "--model", str(bad), *trust, "--seconds", "60", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, err
+    assert "nan.zip" in err and "mlp_extractor.policy_net.0.weight" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"deterministic": "x"}, {"deterministic": 1}, {"deterministic": 0.0}, {"deterministic": []},
+    {"trust": "yes"}, {"trust": 1}, {"trust": None},
+])
+def test_load_policy_checks_the_type_of_every_argument(kwargs: dict[str, Any]) -> None:
+    name = next(iter(kwargs))
+    with pytest.raises(ValueError, match=f"^{name} must be") as err:
+        load_policy(SHIPPED_POLICY, **kwargs)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("path", [None, 3, 1.5, b"model.zip", ["model.zip"]])
+def test_load_policy_checks_the_path_type(path: Any) -> None:
+    with pytest.raises(ValueError, match="^path must be a str or os.PathLike"):
+        load_policy(path)
+
+
+def test_a_network_whose_outputs_overflow_cannot_act_and_says_so_in_one_line(tmp_path: Path) -> None:
+    """Finite weights pass the load; outputs that overflow to inf stop ``act`` with one line."""
+    huge = tmp_path / "huge.zip"
+    _rewrite_entries(SHIPPED_POLICY, huge, _change_weights(_set("action_net.weight",
+                                                                lambda t: t.sign() * 3e38)))
+    policy = load_policy(huge)
+    obs = np.broadcast_to(OBS[:3], (2, 3, OBS_DIM))
+    with pytest.raises(ValueError, match="learned:huge cannot act") as err:
+        policy.act(obs, np.ones((2, 3, 2), bool), policy.initial_state(2, 3))
+    assert "\n" not in str(err.value)

@@ -141,3 +141,171 @@ def test_robots_without_a_decision_give_no_policy_gradient():
     logp = torch.log_softmax(net.logits(obs, mask), dim=-1)
     (-logp[3:, 1].sum()).backward()                                    # real decisions do carry gradient
     assert any(torch.any(p.grad != 0) for p in net.pi.parameters())
+
+
+# ---------------------------------------------------------------------------
+# tampered checkpoints: every one is a one-line ValueError naming the checkpoint, or (for the files
+# a load does not read) a policy that acts exactly like the original
+# ---------------------------------------------------------------------------
+MODULE = Path("learner_group", "learner", "rl_module", "shared")
+
+
+class _Reduce:
+    """Pickles as ``func(*args)``: what a tampered pickle can make of the globals the weights'
+    unpickler allows."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def _state(change):
+    """A tampering of module_state.pkl: the pickle of ``change(weights)`` (a dict of arrays)."""
+    def write(path: Path, original: dict) -> None:
+        path.write_bytes(pickle.dumps(change(dict(original))))
+    return write
+
+
+def _with(**items):
+    return _state(lambda s: {**s, **{k.replace("__", "."): v for k, v in items.items()}})
+
+
+def _without(key):
+    return _state(lambda s: {k: v for k, v in s.items() if k != key})
+
+
+def _poked(key, value):
+    def change(s):
+        a = s[key].copy()
+        a.flat[0] = value
+        return {**s, key: a}
+    return _state(change)
+
+
+def _bytes(name, cut=None, raw=None):
+    """A tampering of the module's file ``name``: cut to ``cut`` bytes, or replaced by ``raw``."""
+    def write(path: Path, original: dict) -> None:
+        target = path.parent / name
+        target.write_bytes(target.read_bytes()[:cut] if raw is None else raw)
+    return write
+
+
+def _replace_by_directory(name):
+    def write(path: Path, original: dict) -> None:
+        (path.parent / name).unlink()
+        (path.parent / name).mkdir()
+    return write
+
+
+def _remove(name):
+    def write(path: Path, original: dict) -> None:
+        (path.parent / name).unlink()
+    return write
+
+
+W = "net.pi.0.weight"
+F32 = np.dtype("float32")
+RLLIB_TAMPERING = {
+    **{f"state cut to {n} bytes": _bytes("module_state.pkl", cut=n) for n in (0, 1, 10, 100, 2000, -1)},
+    **{f"class file cut to {n} bytes": _bytes("class_and_ctor_args.pkl", cut=n) for n in (0, 1, 50, -1)},
+    "state garbage": _bytes("module_state.pkl", raw=b"\x80\x05 not a pickle"),
+    "state a directory": _replace_by_directory("module_state.pkl"),
+    "class file a directory": _replace_by_directory("class_and_ctor_args.pkl"),
+    "no class file": _remove("class_and_ctor_args.pkl"),
+    "state a list": _state(lambda s: list(s.items())),
+    "state None": _state(lambda s: None),
+    "state an int": _state(lambda s: 3),
+    "state a string": _state(lambda s: "weights"),
+    "state empty": _state(lambda s: {}),
+    "an integer key": _state(lambda s: {**s, 1: s[W]}),
+    "a tuple key": _state(lambda s: {**s, ("net",): s[W]}),
+    "a nested dict": _with(net__pi__0__weight={"a": np.zeros(2, np.float32)}),
+    "a number for an array": _with(net__pi__0__bias=1.5),
+    "a numpy scalar for an array": _with(net__pi__0__weight=np.float32(1.0)),
+    "a 0-d array": _with(net__pi__0__weight=np.array(1.0, np.float32)),
+    "a 1-d weight": _with(net__pi__0__weight=np.zeros(OBS_DIM, np.float32)),
+    "a 3-d weight": _with(net__pi__0__weight=np.zeros((16, OBS_DIM, 1), np.float32)),
+    "a layer index not a number": _with(net__pi__x__weight=np.zeros((16, OBS_DIM), np.float32)),
+    "a layer without an index": _with(net__pi__weight=np.zeros((16, OBS_DIM), np.float32)),
+    "pi weight missing": _without(W),
+    "vf weight missing": _without("net.vf.0.weight"),
+    "scale missing": _without("net.scale"),
+    "an extra network tensor": _with(net__extra=np.zeros(3, np.float32)),
+    "an extra tensor outside the network": _with(other=np.zeros(3, np.float32)),
+    "pi weight of another width": _with(net__pi__0__weight=np.zeros((17, OBS_DIM), np.float32)),
+    "vf weight of another shape": _with(net__vf__0__weight=np.zeros((16, OBS_DIM + 1), np.float32)),
+    "scale of another shape": _with(net__scale=np.zeros(OBS_DIM - 1, np.float32)),
+    "no hidden layer": _with(net__pi__0__weight=np.zeros((0, OBS_DIM), np.float32),
+                             net__pi__2__weight=np.zeros((2, 0), np.float32)),
+    **{f"{dtype} weights": _with(net__pi__0__weight=np.zeros((16, OBS_DIM), dtype))
+       for dtype in ("float64", "float16", "int64", "uint64", "bool", "complex64", "datetime64[s]", "U3")},
+    "object weights": _with(net__pi__0__weight=np.ones((16, OBS_DIM), object)),
+    "structured weights": _with(net__pi__0__weight=np.zeros((16, OBS_DIM), [("a", "f4")])),
+    "a NaN weight": _poked(W, np.nan),
+    "an inf bias": _poked("net.vf.2.bias", np.inf),
+    "a -inf scale": _poked("net.scale", -np.inf),
+    "an array without data": _with(net__pi__0__weight=_Reduce(np.ndarray, (2**22, OBS_DIM), F32)),
+    "an array too large for memory": _with(net__pi__0__weight=_Reduce(np.ndarray, (2**50,), F32)),
+    "a bad dtype name": _with(x=_Reduce(np.dtype, "nonsense")),
+    "a dtype of a number": _with(x=_Reduce(np.dtype, 5)),
+}
+"""Tamperings of the files a load reads, which every load (safe or trusted) refuses."""
+
+RLLIB_HARMLESS = {
+    "no metadata.json": _remove("metadata.json"),
+    "metadata.json not JSON": _bytes("metadata.json", raw=b"{not json"),
+    "metadata.json empty": _bytes("metadata.json", raw=b""),
+    "metadata.json a list": _bytes("metadata.json", raw=b"[1]"),
+}
+"""Tamperings of files a load need not read: refused, or a policy that acts like the original."""
+
+
+def _rllib_probs(policy) -> np.ndarray:
+    obs = np.random.default_rng(0).random((40, OBS_DIM)).astype(np.float32) * 3
+    return policy.action_probs(obs, np.ones((40, 2), bool))[0]
+
+
+@pytest.mark.xdist_group("ray")
+@pytest.mark.parametrize("trust", [False, True], ids=["safe", "trusted"])
+def test_every_tampered_checkpoint_is_refused_in_one_line_or_acts_as_the_original(trained, tmp_path, trust):
+    import shutil
+
+    out, path = trained
+    original_state = pickle.loads((path / MODULE / "module_state.pkl").read_bytes())
+    original = _rllib_probs(load_policy(path, trust=trust))
+    for name, tamper in {**RLLIB_TAMPERING, **RLLIB_HARMLESS}.items():
+        bad = tmp_path / name
+        shutil.copytree(path, bad)
+        tamper(bad / MODULE / "module_state.pkl", original_state)
+        try:
+            policy = load_policy(bad, trust=trust)
+        except ValueError as exc:
+            assert "\n" not in str(exc) and str(bad) in str(exc), (name, str(exc))
+        else:
+            assert name in RLLIB_HARMLESS, f"{name}: loaded"
+            np.testing.assert_array_equal(_rllib_probs(policy), original, err_msg=name)
+
+
+@pytest.mark.xdist_group("ray")
+@pytest.mark.parametrize("trust", [False, True], ids=["safe", "trusted"])
+def test_non_finite_checkpoint_weights_are_refused_naming_the_file_and_the_tensor(trained, tmp_path, trust):
+    import shutil
+
+    out, path = trained
+    bad = tmp_path / "nan"
+    shutil.copytree(path, bad)
+    state = bad / MODULE / "module_state.pkl"
+    _poked("net.pi.2.weight", np.nan)(state, pickle.loads(state.read_bytes()))
+    with pytest.raises(ValueError, match=r"module_state\.pkl.*net\.pi\.2\.weight holds NaN") as err:
+        load_policy(bad, trust=trust)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("kwargs", [{"deterministic": "x"}, {"deterministic": 1}, {"trust": "no"}])
+def test_load_rllib_policy_checks_the_type_of_every_argument(tmp_path, kwargs):
+    from tunnel_marl.policies.rllib_policy import load_rllib_policy
+
+    with pytest.raises(ValueError, match=f"^{next(iter(kwargs))} must be True"):
+        load_rllib_policy(tmp_path, **kwargs)

@@ -10,7 +10,14 @@ Contract
   or ``PPO``. (Trying classes in turn is unsafe: ``PPO.load`` silently accepts a
   RecurrentPPO zip and would then act without the LSTM state.) A missing file, a file
   that is not an SB3 zip, a zip of another algorithm, or a failing load raise a
-  one-line ``ValueError`` naming the file.
+  one-line ``ValueError`` naming the file. So is a bad argument (``path`` not a str or
+  ``os.PathLike``, ``deterministic`` not True, False or None, ``trust`` not True or False).
+* The weights are checked after either load (:func:`check_weights`): ``policy.pth``, read
+  with ``torch.load(weights_only=True)``, must hold exactly the tensors of the policy's
+  network (SB3 itself would fall back to a partial load for a zip missing some of them),
+  each with the network's dtype and shape and every value finite. Anything else (a
+  missing, extra, misshapen or mistyped tensor, a NaN or an inf) is a one-line
+  ``ValueError`` naming the file and the tensor, so a broken model never reaches a run.
 * Model files are data: an SB3 zip stores most attributes as cloudpickle entries
   (``:serialized:`` in its ``data`` JSON), and unpickling one runs whatever code it
   holds. By default :func:`load_policy` unpickles nothing: it reads the ``data`` JSON
@@ -34,7 +41,9 @@ Contract
   probabilities with the ``np.random.Generator`` that :meth:`SB3Policy.initial_state`
   seeds from its ``seed`` (torch's global RNG is never used, so evaluation is
   reproducible under a seed). Robots with no decision pending (action mask
-  ``[1, 0]``) always get ``Action.GO``. Actions are ``(B, N)`` int64.
+  ``[1, 0]``) always get ``Action.GO``. Actions are ``(B, N)`` int64. Should the network
+  still give no finite probabilities (finite weights whose outputs overflow), ``act`` raises
+  a one-line ``ValueError`` naming the policy.
 * A MaskablePPO model with :class:`tunnel_marl.envs.sb3_policy.TunnelPolicy` (the
   symmetry-breaking methods) carries its :class:`~tunnel_marl.envs.sb3_inputs.InputLayout`:
   ``act`` feeds it the rows of :func:`tunnel_marl.envs.sb3_inputs.network_inputs` (the
@@ -65,12 +74,15 @@ from __future__ import annotations
 import base64
 import contextlib
 import importlib
+import io
 import json
+import os
 import pickletools
 import re
 import sys
+import warnings
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -80,7 +92,7 @@ import numpy as np
 from ..model.spaces import N_ACTIONS, OBS_DIM, Action
 
 __all__ = ["ALGORITHM_CLASSES", "POLICY_KWARG_CLASSES", "SB3Policy", "SB3PolicyState", "algorithm_class",
-           "load_policy", "safe_custom_objects", "saved_algorithm"]
+           "check_load_args", "check_weights", "load_policy", "safe_custom_objects", "saved_algorithm"]
 
 ALGORITHM_CLASSES: dict[str, tuple[str, str]] = {
     "maskable_ppo": ("sb3_contrib", "MaskablePPO"),
@@ -308,7 +320,13 @@ class SB3Policy:
             rows = network_inputs(self.layout, obs, state.latent).reshape(B * N, self.layout.width)[slots]
         else:
             rows = obs.reshape(B * N, OBS_DIM)[slots]
-        probs, lstm_out = self.action_probs(rows, flat_mask[slots], lstm_in, starts)
+        try:
+            probs, lstm_out = self.action_probs(rows, flat_mask[slots], lstm_in, starts)
+        except ValueError as exc:   # torch's distributions refuse non-finite logits, in several lines
+            raise ValueError(_one_line(f"{self.name} cannot act: {exc}")) from None
+        if not np.isfinite(probs).all():
+            raise ValueError(f"{self.name} cannot act: its network gives non-finite action probabilities "
+                             f"(its outputs overflow)")
         probs = probs * flat_mask[slots]
         total = probs.sum(axis=1, keepdims=True)
         valid = total[:, 0] > 0
@@ -340,9 +358,10 @@ def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool
     None (the default) acts as the model was trained to: argmax, or sampling for a
     ``TunnelPolicy`` trained with ``sample_actions``.
     By default nothing in the file is unpickled (module docstring); ``trust=True`` lets
-    SB3 unpickle the file's entries, which runs any code they hold.
+    SB3 unpickle the file's entries, which runs any code they hold. Either way the weights
+    are checked (:func:`check_weights`). A one-line ``ValueError`` for a bad argument or file.
     """
-    p = Path(path)
+    p = check_load_args(path, deterministic, trust)
     if p.is_dir():   # an RLlib checkpoint (tunnel_marl.policies.rllib_policy)
         from .rllib_policy import load_rllib_policy
 
@@ -350,19 +369,84 @@ def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool
                                  trust=trust)
     algo = saved_algorithm(p)
     cls = algorithm_class(algo)
+    saved = _saved_weights(p, cls)
     custom = None
     if not trust:
         with zipfile.ZipFile(p) as zf:
             custom = safe_custom_objects(p, json.loads(zf.read("data")), algo)
     try:
-        with _moved_modules() if trust else contextlib.nullcontext():
+        with _moved_modules() if trust else contextlib.nullcontext(), \
+                warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
             model = cls.load(str(p), device="cpu", custom_objects=custom)
     except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt or incompatible file
         raise ValueError(_one_line(f"cannot load a {cls.__name__} model from {p} "
                                    f"({type(exc).__name__}: {exc})")) from None
     if _algo_of(model) != algo:
         raise ValueError(f"{p} loaded as {type(model).__name__}, expected {cls.__name__}")
+    check_weights(f"{p} (policy.pth)", saved, model.policy.state_dict())
+    for w in caught:   # SB3's warnings about a model that passed the checks
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return SB3Policy(model, name=f"learned:{p.stem}", deterministic=deterministic)
+
+
+def check_load_args(path: Any, deterministic: Any, trust: Any) -> Path:
+    """``path`` as a Path; a one-line ValueError unless ``path`` is a str or os.PathLike,
+    ``deterministic`` True, False or None and ``trust`` True or False (the arguments of the loaders)."""
+    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
+        raise ValueError(f"path must be a str or os.PathLike naming a model file, got {path!r:.100}")
+    if deterministic is not None and not isinstance(deterministic, (bool, np.bool_)):
+        raise ValueError(f"deterministic must be True, False or None, got {deterministic!r:.100}")
+    if not isinstance(trust, (bool, np.bool_)):
+        raise ValueError(f"trust must be True or False, got {trust!r:.100}")
+    return Path(path)
+
+
+def _saved_weights(path: Path, cls: type) -> Any:
+    """The object in the zip's ``policy.pth`` (``torch.load(weights_only=True)``, which runs no code)."""
+    import torch
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            raw = zf.read("policy.pth")
+        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt weights entry
+        raise ValueError(_one_line(f"cannot load a {cls.__name__} model from {path} (policy.pth is not "
+                                   f"a readable weights file: {type(exc).__name__}: {exc})")) from None
+
+
+def check_weights(source: str | Path, saved: Any, expected: Mapping[str, Any]) -> None:
+    """A one-line ValueError naming ``source`` (the file) and the tensor unless ``saved`` is a
+    dict holding exactly the tensors of ``expected`` (a network's ``state_dict()``), each a torch
+    tensor or numpy array of the same dtype and shape as the network's, with every value finite."""
+    import torch
+
+    if not isinstance(saved, Mapping):
+        raise ValueError(f"{source} holds {type(saved).__name__}, not a dict of weight tensors")
+    for key in saved:
+        if not isinstance(key, str):
+            raise ValueError(f"{source} names a tensor {key!r:.60}, not by a string")
+    missing = [k for k in expected if k not in saved]
+    if missing:
+        raise ValueError(f"{source} has no tensor {missing[0]} of the network"
+                         + (f" (nor {len(missing) - 1} more)" if len(missing) > 1 else ""))
+    extra = [k for k in saved if k not in expected]
+    if extra:
+        raise ValueError(f"{source}: tensor {extra[0]:.100} is not one of the network's")
+    for key, want in expected.items():
+        got = saved[key]
+        if not isinstance(got, (torch.Tensor, np.ndarray)):
+            raise ValueError(f"{source}: tensor {key} is a {type(got).__name__}, not a tensor")
+        dtype, want_dtype = (str(t.dtype).removeprefix("torch.") for t in (got, want))
+        if dtype != want_dtype:
+            raise ValueError(f"{source}: tensor {key} is {dtype}, the network's is {want_dtype}")
+        if tuple(got.shape) != tuple(want.shape):
+            raise ValueError(f"{source}: tensor {key} has shape {tuple(got.shape)}, the network's "
+                             f"{tuple(want.shape)}")
+        finite = torch.isfinite(got).all() if isinstance(got, torch.Tensor) else np.isfinite(got).all()
+        if not finite:
+            raise ValueError(f"{source}: tensor {key} holds NaN or infinite values; a model with "
+                             f"non-finite weights cannot act")
 
 
 @contextlib.contextmanager

@@ -17,14 +17,19 @@ Contract
   :class:`WeightsUnpickler`, which rebuilds numpy arrays and plain containers only and
   refuses any other global; the class the checkpoint names (``class_and_ctor_args.pkl``)
   is read with :mod:`pickletools` without running it and must be the recipe's module;
-  the network is rebuilt from this file's code with the layer sizes the weights have,
-  and ``load_state_dict(strict=True)`` checks every tensor. ``trust=True`` uses RLlib's
-  own ``RLModule.from_checkpoint`` instead, which unpickles (runs) the checkpoint's code:
+  the network is rebuilt from this file's code with the layer sizes the weights have.
+  The arrays must fill no more memory than the file holds (an array a pickle makes
+  without its data is refused). ``trust=True`` uses RLlib's own
+  ``RLModule.from_checkpoint`` instead, which unpickles (runs) the checkpoint's code:
   for a trusted checkpoint of another module (it must take the recipe's observation
   dict, ``{"observations", "action_mask"}``, and output action logits).
-* A missing directory, a directory that is not such a checkpoint, or unreadable weights
-  are a one-line ``ValueError`` naming the path. torch is needed (the ``ray`` or ``train``
-  extra), ray is not.
+* Either way the weights are checked
+  (:func:`tunnel_marl.policies.learned.check_weights`): ``module_state.pkl`` must hold
+  exactly the tensors of the module's network (RLlib itself loads a partial state without
+  a word), each with the network's dtype and shape and every value finite.
+* A missing directory, a directory that is not such a checkpoint, unreadable or wrong
+  weights (naming the tensor) and a bad argument are a one-line ``ValueError`` naming the
+  path. torch is needed (the ``ray`` or ``train`` extra), ray is not.
 * :class:`RLlibPolicy` acts like :class:`tunnel_marl.policies.learned.SB3Policy` (whose ``act`` it
   inherits): only robots with a decision pending are computed, masked actions get
   probability 0, ``deterministic=True`` takes the most probable action and
@@ -36,6 +41,7 @@ from __future__ import annotations
 import io
 import pickle
 import pickletools
+import re
 from pathlib import Path
 from typing import Any
 
@@ -44,10 +50,10 @@ import torch
 from torch import nn
 
 from ..model.spaces import N_ACTIONS, OBS_DIM
-from .learned import SB3Policy, _one_line
+from .learned import SB3Policy, _one_line, check_load_args, check_weights
 
-__all__ = ["MODULE_CLASS", "MaskedPolicyNet", "RLlibPolicy", "WeightsUnpickler", "find_module_dir",
-           "load_rllib_policy", "read_weights"]
+__all__ = ["MODULE_CLASS", "MaskedPolicyNet", "RLlibPolicy", "RefusedGlobal", "WeightsUnpickler",
+           "find_module_dir", "load_rllib_policy", "read_weights"]
 
 MODULE_CLASS = ("tunnel_marl.training.rllib_ppo", "MaskedPPOModule")
 """(module, class) of the recipe's RLModule, which a safe load accepts."""
@@ -105,19 +111,32 @@ class WeightsUnpickler(pickle.Unpickler):
 
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) not in self.ALLOWED:
-            raise pickle.UnpicklingError(f"refused global {module}.{name}")
+            raise RefusedGlobal(f"refused global {module}.{name}")
         return super().find_class(module, name)
+
+
+class RefusedGlobal(pickle.UnpicklingError):
+    """A pickle names a global that :class:`WeightsUnpickler` does not allow."""
 
 
 def read_weights(path: Path) -> dict[str, np.ndarray]:
     """The arrays of a ``module_state.pkl`` (:class:`WeightsUnpickler`; ValueError otherwise)."""
+    raw = path.read_bytes()
     try:
-        state = WeightsUnpickler(io.BytesIO(path.read_bytes())).load()
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError,
-            IndexError, KeyError) as exc:
+        state = WeightsUnpickler(io.BytesIO(raw)).load()
+    except RefusedGlobal as exc:
         raise ValueError(_one_line(f"{path} holds more than weights ({exc}); {_TRUST_HINT}")) from None
-    if not isinstance(state, dict) or not all(isinstance(v, np.ndarray) for v in state.values()):
-        raise ValueError(f"{path} is not a dict of weight arrays; {_TRUST_HINT}")
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError,
+            IndexError, KeyError, MemoryError) as exc:
+        raise ValueError(_one_line(f"{path} is not a readable pickle of weight arrays "
+                                   f"({type(exc).__name__}: {exc})")) from None
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, np.ndarray)
+                                              for k, v in state.items()):
+        raise ValueError(f"{path} is not a dict of weight arrays named by strings; {_TRUST_HINT}")
+    size = sum(v.nbytes for v in state.values())
+    if size > len(raw):
+        raise ValueError(f"{path}: its arrays take {size} bytes of memory, more than the file's "
+                         f"{len(raw)} bytes hold (arrays made without their data)")
     return state
 
 
@@ -155,13 +174,15 @@ def find_module_dir(path: Path) -> Path:
     return modules[0]
 
 
+_PI_WEIGHT = re.compile(r"^net\.pi\.(\d+)\.weight$")
+
+
 def _hidden_sizes(weights: dict[str, np.ndarray], path: Path) -> tuple[int, ...]:
-    """Hidden layer sizes of the ``pi`` MLP, from the shapes of its Linear weights."""
-    keys = sorted((k for k in weights if k.startswith("net.pi.") and k.endswith(".weight")),
-                  key=lambda k: int(k.split(".")[2]))
-    shapes = [weights[k].shape for k in keys]
-    ok = bool(shapes) and shapes[0][-1] == OBS_DIM and shapes[-1][0] == N_ACTIONS and all(
-        len(s) == 2 for s in shapes) and all(b[1] == a[0] for a, b in zip(shapes, shapes[1:], strict=False))
+    """Hidden layer sizes of the ``pi`` MLP, from the shapes of its Linear weights (``net.pi.<i>.weight``)."""
+    layers = sorted((int(m.group(1)), k) for k in weights if (m := _PI_WEIGHT.match(k)))
+    shapes = [weights[k].shape for _, k in layers]
+    ok = bool(shapes) and all(len(s) == 2 and s[0] > 0 for s in shapes) and shapes[0][1] == OBS_DIM \
+        and shapes[-1][0] == N_ACTIONS and all(b[1] == a[0] for a, b in zip(shapes, shapes[1:], strict=False))
     if not ok:
         raise ValueError(f"{path}: the weights are not those of the recipe's network ({OBS_DIM} inputs, "
                          f"{N_ACTIONS} actions; pi layers {shapes})")
@@ -200,9 +221,12 @@ class RLlibPolicy(SB3Policy):
         return probs, None
 
 
-def load_rllib_policy(path: str | Path, deterministic: bool = True, trust: bool = False) -> RLlibPolicy:
-    """An RLlib checkpoint directory as an :class:`RLlibPolicy` named ``rllib:<run>`` (module docstring)."""
-    p = Path(path)
+def load_rllib_policy(path: str | Path, deterministic: bool | None = True,
+                      trust: bool = False) -> RLlibPolicy:
+    """An RLlib checkpoint directory as an :class:`RLlibPolicy` named ``rllib:<run>`` (module docstring;
+    ``deterministic`` None is True)."""
+    p = check_load_args(path, deterministic, trust)
+    deterministic = True if deterministic is None else bool(deterministic)
     module_dir = find_module_dir(p)
     run = p.resolve()
     name = f"rllib:{run.parent.name if run.name == RECIPE_CHECKPOINT else run.name}"
@@ -211,9 +235,12 @@ def load_rllib_policy(path: str | Path, deterministic: bool = True, trust: bool 
             from ray.rllib.core.rl_module.rl_module import RLModule
 
             module = RLModule.from_checkpoint(str(module_dir))
+            saved = pickle.loads((module_dir / MODULE_STATE).read_bytes())   # trusted: may run its code
         except Exception as exc:  # noqa: BLE001 - any failure here means an unloadable checkpoint
             raise ValueError(_one_line(f"cannot load the RLModule at {module_dir} "
                                        f"({type(exc).__name__}: {exc})")) from None
+        if isinstance(module, nn.Module):
+            check_weights(module_dir / MODULE_STATE, saved, module.state_dict())
         return RLlibPolicy(module, name=name, deterministic=deterministic, module=module)
     named = _named_class(module_dir / CLASS_FILE)
     if named != MODULE_CLASS:
@@ -221,10 +248,6 @@ def load_rllib_policy(path: str | Path, deterministic: bool = True, trust: bool 
                          f"{'.'.join(MODULE_CLASS)}; {_TRUST_HINT}")
     weights = read_weights(module_dir / MODULE_STATE)
     net = MaskedPolicyNet(_hidden_sizes(weights, module_dir))
-    state = {k[len("net."):]: torch.as_tensor(v) for k, v in weights.items() if k.startswith("net.")}
-    try:
-        net.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        raise ValueError(_one_line(f"{module_dir}: the weights do not fit the recipe's network ({exc})")
-                         ) from None
+    check_weights(module_dir / MODULE_STATE, weights, {f"net.{k}": v for k, v in net.state_dict().items()})
+    net.load_state_dict({k[len("net."):]: torch.as_tensor(v) for k, v in weights.items()}, strict=True)
     return RLlibPolicy(net, name=name, deterministic=deterministic)
