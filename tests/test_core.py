@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tunnel_marl.evaluation.evaluate import evaluate
-from tunnel_marl.model import core
+from tunnel_marl.model import core, exact
 from tunnel_marl.model.params import PARAM_NAMES, TunnelParams, make_params, parse_overrides
 from tunnel_marl.model.spaces import OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode, Outcome
 from tunnel_marl.model.stream import stream_key_py, uniform_py
@@ -956,7 +956,7 @@ def test_head_on_attempt_ends_by_the_hazard_of_its_cluster_now(third_in_cluster)
     s.contact[:, :n] = True
     core.tick(p, s, np.zeros((K, 3), np.int64))
     ended = s.stall[:, 0] == 0.0
-    expected = -math.expm1(-p.dt / (p.contact_time * (n - 1) ** p.jam_exponent))
+    expected = exact.one_minus_exp(p.dt / (p.contact_time * (n - 1) ** p.jam_exponent))   # 1 - exp(-x)
     assert core.model_arrays(p)[3][n] == expected
     half = 4.0 * math.sqrt(expected * (1 - expected) / K)
     assert abs(ended.mean() - expected) < half, (ended.mean(), expected)

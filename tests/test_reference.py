@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields
+from typing import Any
 
 import numpy as np
 import pytest
@@ -116,3 +118,118 @@ def test_reference_from_state_continues_the_core() -> None:
             refs[b].tick(actions[b])
     for b in range(3):
         assert_same(state, b, refs[b], "600 ticks after from_state")
+
+
+# ---------------------------------------------------------------------------
+# the transcendental numbers: one function for the kernel and the reference, the same on every CPU
+# ---------------------------------------------------------------------------
+MODEL_SOURCES = ("core.py", "kernel.py", "reference.py", "params.py", "stream.py", "limits.py")
+TRANSCENDENTAL = {"exp", "expm1", "exp2", "log", "log1p", "log2", "log10", "power", "float_power", "pow",
+                  "sin", "cos", "tan", "arcsin", "arccos", "arctan", "arctan2", "sinh", "cosh", "tanh",
+                  "cbrt", "hypot", "asin", "acos", "atan", "atan2", "erf", "erfc", "gamma", "lgamma"}
+"""Functions whose numpy (SIMD, by CPU) and C-library (FMA variants) versions round differently on
+different machines; sqrt is not among them (IEEE 754 rounds it correctly everywhere)."""
+
+
+def _literal(node: Any) -> Any:
+    """The value of a literal expression node (``-53``), None for any other node."""
+    import ast
+
+    try:
+        return ast.literal_eval(node)
+    except ValueError:
+        return None
+
+
+def test_the_model_evaluates_no_transcendental_function_but_through_exact() -> None:
+    """Read from the source: no np./numpy./math. exp, log, pow, ... and no ``**`` of a non-integer in
+    the model's modules (nor the scripted controllers) but in ``tunnel_marl/model/exact.py``."""
+    import ast
+    from pathlib import Path
+
+    root = Path(core.__file__).parent
+    sources = [root / name for name in MODEL_SOURCES] + [root.parent / "policies" / "scripted.py"]
+    found = []
+    for path in sources:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Attribute) and node.attr in TRANSCENDENTAL \
+                    and isinstance(node.value, ast.Name) and node.value.id in ("np", "numpy", "math"):
+                found.append(f"{path.name}:{node.lineno} {node.value.id}.{node.attr}")
+            elif isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow) \
+                    and not isinstance(_literal(node.right), int):   # 2.0 ** -53 is exact
+                found.append(f"{path.name}:{node.lineno} ** {ast.unparse(node.right)}")
+    assert not found, f"transcendental functions outside tunnel_marl/model/exact.py: {found}"
+
+
+def test_kernel_and_reference_take_their_transcendental_numbers_from_one_function(monkeypatch) -> None:
+    """Replace exact.one_minus_exp and exact.power by other functions: the kernel's arrays and the
+    reference change alike, and still agree tick for tick (as they would not if either side computed
+    an exp or a pow of its own)."""
+    from tunnel_marl.model import exact
+
+    calls = {"one_minus_exp": 0, "power": 0}
+    real_ome, real_pow = exact.one_minus_exp, exact.power
+
+    def ome(x: float) -> float:
+        calls["one_minus_exp"] += 1
+        return real_ome(x) * 0.75
+
+    def pw(base: float, exponent: float) -> float:
+        calls["power"] += 1
+        return real_pow(base, exponent) * 1.5
+
+    rng = np.random.default_rng(4242)
+    params = random_params(rng, 3)
+    monkeypatch.setattr(exact, "one_minus_exp", ome)
+    monkeypatch.setattr(exact, "power", pw)
+    try:
+        _, _, _, p_end, p_wall = core.model_arrays(params)
+        assert p_end[3] == real_ome(params.dt / (params.contact_time * real_pow(2.0, params.jam_exponent)
+                                                 * 1.5)) * 0.75
+        assert p_wall[1] == real_ome(params.wall_rate_maneuver * params.dt) * 0.75
+        before = dict(calls)
+        run_against_reference(params, rng)
+        assert calls["one_minus_exp"] > before["one_minus_exp"]   # the reference called it too
+    finally:   # the kernel's arrays of these params were built with the replacements
+        core._MODEL_CACHE.clear()
+        core._build_model_arrays.cache_clear()
+
+
+def _one_minus_exp_exact(x: float) -> float:
+    """1 - exp(-x) to float64, from exact rational arithmetic (a Taylor series with a bound on its
+    tail far below half an ulp), correctly rounded by ``float(Fraction)``."""
+    from fractions import Fraction
+
+    q = Fraction(x)
+    term, total, k = Fraction(1), Fraction(0), 0
+    while True:   # 1 - exp(-x) = -sum_{k >= 1} (-x)^k / k!
+        k += 1
+        term = term * -q / k
+        total -= term
+        if abs(term) * q < abs(total) * Fraction(1, 10**40):
+            return float(total)
+
+
+def test_exact_values_are_the_correctly_rounded_ones() -> None:
+    """The two functions against oracles that use no floating-point library function: exact rational
+    arithmetic for 1 - exp(-x), and pow's exact cases (integer powers; x^0.5 is the correctly
+    rounded sqrt). numpy's expm1 misses the correctly rounded value for about one x in ten."""
+    from fractions import Fraction
+
+    from tunnel_marl.model import exact
+
+    rng = np.random.default_rng(5)
+    xs = [*rng.uniform(0.0, 3.0, 300), *(10.0 ** rng.uniform(-12, 0, 100)), 1e-300, 5e-324, 0.5, 1.0, 40.0]
+    misses = [x for x in xs if exact.one_minus_exp(float(x)) != _one_minus_exp_exact(float(x))]
+    assert not misses, misses[:5]
+    assert exact.one_minus_exp(0.0) == 0.0 and exact.one_minus_exp(1e4) == 1.0
+    for base in (1.0, 2.0, 3.0, 7.0, 999.0):
+        for n in range(11):
+            assert exact.power(base, float(n)) == float(Fraction(base) ** n), (base, n)
+        assert exact.power(base, 0.5) == math.sqrt(base)
+    for bad in ((-1.0, 2.0), (0.0, 1.0), (2.0, float("nan")), (1e300, 2.0)):
+        with pytest.raises(ValueError):
+            exact.power(*bad)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError):
+            exact.one_minus_exp(bad)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 
 import numba
@@ -54,19 +55,20 @@ def test_numbers_are_uniform_and_distinct_across_counters_robots_uses() -> None:
     assert abs(lag) < 0.03
 
 
-def test_numba_log1p_and_sqrt_equal_numpys() -> None:
-    """The kernel's np.log1p (maneuver durations) and the compiled rule's np.sqrt (Eq. 1) are numpy's."""
+def test_numba_sqrt_equals_numpys_and_maths() -> None:
+    """The compiled rule's np.sqrt (Eq. 1) and the Python Adaptive's vectorised np.sqrt are the same
+    function on every machine: IEEE 754 rounds sqrt correctly, in SIMD code as in scalar code (unlike
+    numpy's exp, expm1, log1p or power, which the model therefore never uses: tests/test_reference.py)."""
     @njit
-    def both(x):
-        out = np.empty((2, x.size))
+    def compiled(x):
+        out = np.empty(x.size)
         for k in range(x.size):
-            out[0, k] = np.log1p(-x[k])
-            out[1, k] = np.sqrt(x[k])
+            out[k] = np.sqrt(x[k])
         return out
 
     x = np.random.default_rng(1).random(100_000)
-    got = both(x)
-    assert np.array_equal(got[0], np.log1p(-x)) and np.array_equal(got[1], np.sqrt(x))
+    scalar = np.array([math.sqrt(v) for v in x])
+    assert np.array_equal(compiled(x), scalar) and np.array_equal(np.sqrt(x), scalar)
 
 
 @pytest.mark.parametrize("bad", [-1, 2**64, 1.5, "3", True, None])

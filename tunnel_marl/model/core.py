@@ -18,7 +18,10 @@ Contract
   with the uses named by :class:`R`. So trial k of seed s is the same run however many
   trials are in the batch, however many threads run, and whichever tunnels step beside
   it. :mod:`tunnel_marl.model.reference` (plain loops, one tunnel at a time) computes the same
-  numbers and produces the same trajectory, bit for bit.
+  numbers and produces the same trajectory, bit for bit. The few numbers that need an
+  ``exp`` or a ``pow`` (:func:`attempt_mean`, :func:`attempt_end_probability`,
+  :func:`wall_probability`) come from :mod:`tunnel_marl.model.exact`, for the kernel and
+  the reference alike, and are the same on every machine; so is a trial of a seed.
 * The core never resets by itself: :func:`truncated` says when a trial is over and
   :func:`reset_rows` resets only the rows of a mask (with the streams of new trials).
 * :func:`step_until_decision` is the event-driven loop: one compiled call advances every
@@ -39,7 +42,7 @@ from enum import IntEnum
 import numba
 import numpy as np
 
-from . import kernel
+from . import exact, kernel
 from .params import TunnelParams
 from .spaces import (
     N_ACTIVITIES,
@@ -173,9 +176,23 @@ def model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
 
 def attempt_mean(p: TunnelParams, size: int) -> np.float64:
     """Mean duration, s, of a head-on attempt in a cluster of ``size`` robots:
-    contact_time x (max(size, 2) - 1)^jam_exponent (a pair: contact_time)."""
+    contact_time x (max(size, 2) - 1)^jam_exponent (a pair: contact_time; the power from
+    :func:`tunnel_marl.model.exact.power`)."""
     f64 = np.float64
-    return f64(p.contact_time) * np.power(f64(max(size, 2) - 1.0), f64(p.jam_exponent))
+    return f64(p.contact_time) * f64(exact.power(max(size, 2) - 1.0, p.jam_exponent))
+
+
+def attempt_end_probability(p: TunnelParams, size: int) -> np.float64:
+    """Probability per tick that a head-on attempt in a cluster of ``size`` robots ends:
+    1 - exp(-dt / :func:`attempt_mean`) (:func:`tunnel_marl.model.exact.one_minus_exp`)."""
+    return np.float64(exact.one_minus_exp(np.float64(p.dt) / attempt_mean(p, size)))
+
+
+def wall_probability(p: TunnelParams, maneuvering: bool) -> np.float64:
+    """Probability per tick of a wall contact, 1 - exp(-rate dt), with ``rate`` the
+    maneuvering or the travelling one (:func:`tunnel_marl.model.exact.one_minus_exp`)."""
+    rate = p.wall_rate_maneuver if maneuvering else p.wall_rate_move
+    return np.float64(exact.one_minus_exp(np.float64(rate) * np.float64(p.dt)))
 
 
 @functools.lru_cache(maxsize=64)
@@ -188,19 +205,17 @@ def _build_model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     1 - exp(-dt / mean) with mean = contact_time x (max(size, 2) - 1)^jam_exponent s (the
     attempt lasts a geometric number of ticks with about that mean); ``p_wall`` (2,)
     probability of a wall contact per
-    tick travelling and maneuvering, 1 - exp(-rate dt). Computed with numpy here, so the
-    kernel and the reference share these numbers exactly.
+    tick travelling and maneuvering, 1 - exp(-rate dt). Both by the functions the reference
+    calls (:func:`attempt_end_probability`, :func:`wall_probability`), so the kernel and the
+    reference share these numbers exactly, on every machine.
     """
     values = {name: getattr(p, name) for name in kernel.PARAM_SLOTS if hasattr(p, name)}
     values["growing"] = p.growing
     P = np.array([float(values[name]) for name in kernel.PARAM_SLOTS], np.float64)
     factor = np.asarray(p.speed_factors, np.float64)
     vin, vout = p.speed_in * p.dt * factor, p.speed_out * p.dt * factor
-    f64 = np.float64
-    p_attempt_end = np.array([-np.expm1(-f64(p.dt) / attempt_mean(p, size))
-                              for size in range(p.n_robots + 1)])
-    p_wall = np.array([-np.expm1(-f64(p.wall_rate_move) * f64(p.dt)),
-                       -np.expm1(-f64(p.wall_rate_maneuver) * f64(p.dt))])
+    p_attempt_end = np.array([attempt_end_probability(p, size) for size in range(p.n_robots + 1)])
+    p_wall = np.array([wall_probability(p, False), wall_probability(p, True)])
     out = (P, vin, vout, p_attempt_end, p_wall)
     for a in out:
         a.flags.writeable = False

@@ -15,7 +15,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core import ATTEMPT, N_RANDOM, OUTSIDE, SQRT12, TOUCH, R, TunnelState, attempt_mean
+from .core import (
+    ATTEMPT,
+    N_RANDOM,
+    OUTSIDE,
+    SQRT12,
+    TOUCH,
+    R,
+    TunnelState,
+    attempt_end_probability,
+    wall_probability,
+)
 from .params import TunnelParams
 from .spaces import (
     LIFETIME_EDGES,
@@ -281,7 +291,7 @@ class ReferenceTunnel:
 
     def _p_attempt_end(self, size: int) -> float:
         """Probability that a head-on attempt in a cluster of ``size`` ends in one tick."""
-        return -np.expm1(-f64(self.params.dt) / attempt_mean(self.params, size))
+        return attempt_end_probability(self.params, size)
 
     # Phase 3 ----------------------------------------------------------
     def _enter(self, u) -> None:
@@ -449,8 +459,7 @@ class ReferenceTunnel:
             rs[i].stall = rs[j].stall = f64(ATTEMPT)
         for i, r in enumerate(rs):
             maneuvering = r.stall > 0.0 or r.partner >= 0 or r.mode == Mode.EXIT_FACE
-            rate = p.wall_rate_maneuver if maneuvering else p.wall_rate_move
-            p_wall = -np.expm1(-f64(rate) * dt)
+            p_wall = wall_probability(p, maneuvering)
             r.wall = bool(r.in_tunnel and u[i, R.WALL] < p_wall)
             if r.wall:   # the slip error reuses the wall draw: u / p_wall is uniform given a contact
                 r.odo += f64(p.slip_noise) * SQRT12 * (u[i, R.WALL] / p_wall - 0.5)
