@@ -468,3 +468,16 @@ def test_a_network_whose_outputs_overflow_cannot_act_and_says_so_in_one_line(tmp
     with pytest.raises(ValueError, match="learned:huge cannot act") as err:
         policy.act(obs, np.ones((2, 3, 2), bool), policy.initial_state(2, 3))
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("trust", [False, True], ids=["safe", "trusted"])
+def test_a_shared_features_extractor_saved_once_loads(tmp_path: Path, trust: bool) -> None:
+    """SB3 before 1.7 saved a shared features extractor once (no pi_/vf_features_extractor entries);
+    SB3 loads such a file, and so does load_policy: the weights are all there."""
+    old = tmp_path / "old_sb3.zip"
+    _rewrite_entries(SHIPPED_POLICY, old, _change_weights(
+        lambda s: {k: v for k, v in s.items() if not k.startswith(("pi_features", "vf_features"))},
+        replace=True))
+    with pytest.warns(UserWarning, match="SB3 < 1.7.0"):
+        policy = load_policy(old, trust=trust)
+    np.testing.assert_array_equal(_probs(policy, OBS), _probs(load_policy(SHIPPED_POLICY), OBS))

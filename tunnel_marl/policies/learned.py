@@ -418,7 +418,9 @@ def _saved_weights(path: Path, cls: type) -> Any:
 def check_weights(source: str | Path, saved: Any, expected: Mapping[str, Any]) -> None:
     """A one-line ValueError naming ``source`` (the file) and the tensor unless ``saved`` is a
     dict holding exactly the tensors of ``expected`` (a network's ``state_dict()``), each a torch
-    tensor or numpy array of the same dtype and shape as the network's, with every value finite."""
+    tensor or numpy array of the same dtype and shape as the network's, with every value finite.
+    A tensor the network shares under two names (SB3 before 1.7 saved a shared features
+    extractor once) may be saved under one of them."""
     import torch
 
     if not isinstance(saved, Mapping):
@@ -426,7 +428,10 @@ def check_weights(source: str | Path, saved: Any, expected: Mapping[str, Any]) -
     for key in saved:
         if not isinstance(key, str):
             raise ValueError(f"{source} names a tensor {key!r:.60}, not by a string")
-    missing = [k for k in expected if k not in saved]
+    present = {(t.data_ptr(), tuple(t.shape)) for k, t in expected.items()
+               if k in saved and isinstance(t, torch.Tensor)}
+    missing = [k for k, t in expected.items() if k not in saved   # a tensor shared under two names
+               and not (isinstance(t, torch.Tensor) and (t.data_ptr(), tuple(t.shape)) in present)]
     if missing:
         raise ValueError(f"{source} has no tensor {missing[0]} of the network"
                          + (f" (nor {len(missing) - 1} more)" if len(missing) > 1 else ""))
@@ -434,6 +439,8 @@ def check_weights(source: str | Path, saved: Any, expected: Mapping[str, Any]) -
     if extra:
         raise ValueError(f"{source}: tensor {extra[0]:.100} is not one of the network's")
     for key, want in expected.items():
+        if key not in saved:   # shared with a saved tensor, checked under that name
+            continue
         got = saved[key]
         if not isinstance(got, (torch.Tensor, np.ndarray)):
             raise ValueError(f"{source}: tensor {key} is a {type(got).__name__}, not a tensor")
