@@ -393,10 +393,15 @@ def load_model(path: str | Path, algo: str, trust: bool = False, training: dict[
     p = Path(path)
     cls = algorithm_class(algo)
     saved = _saved_weights(p, cls)
-    with zipfile.ZipFile(p) as zf:
-        data = json.loads(zf.read("data"))
+    try:
+        with zipfile.ZipFile(p) as zf:
+            data = json.loads(zf.read("data"))
+    except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt file
+        raise ValueError(_one_line(f"cannot load a {cls.__name__} model from {p} (its data entry is "
+                                   f"not readable JSON: {type(exc).__name__}: {exc})")) from None
     env = load_kwargs.get("env")
-    shape = data.get("observation_space", {}).get("_shape") if isinstance(data, dict) else None
+    space = data.get("observation_space") if isinstance(data, dict) else None
+    shape = space.get("_shape") if isinstance(space, dict) else None
     if env is not None and shape is not None and list(env.observation_space.shape) != list(shape):
         raise ValueError(f"{p}: the model reads {shape[0] if shape else 0} inputs per robot, this "
                          f"environment gives {env.observation_space.shape[0]}")
@@ -458,10 +463,12 @@ def _saved_weights(path: Path, cls: type) -> Any:
     try:
         with zipfile.ZipFile(path) as zf:
             raw = zf.read("policy.pth")
-        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # torch's warnings about the file are not passed on
+            return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt weights entry
         raise ValueError(_one_line(f"cannot load a {cls.__name__} model from {path} (policy.pth is not "
-                                   f"a readable weights file: {type(exc).__name__}: {exc})")) from None
+                                   f"a readable weights file: {_load_error(exc)})")) from None
 
 
 def check_weights(source: str | Path, saved: Any, expected: Mapping[str, Any]) -> None:
