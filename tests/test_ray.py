@@ -10,9 +10,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +152,93 @@ def test_unreachable_address_is_a_one_line_error_at_once(tmp_path, command, free
     assert not (tmp_path / "o").exists()
 
 
+@pytest.fixture
+def silent_port() -> Iterator[int]:
+    """A port of 127.0.0.1 where a plain TCP listener (not Ray) accepts connections and holds them
+    open without ever answering: the TCP check passes, only a Ray call can tell it is no Ray head."""
+    server = socket.create_server(("127.0.0.1", 0))
+    server.settimeout(0.1)
+    held: list[socket.socket] = []
+    stop = threading.Event()
+
+    def accept() -> None:
+        while not stop.is_set():
+            try:
+                held.append(server.accept()[0])
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    yield server.getsockname()[1]
+    stop.set()
+    thread.join()
+    for conn in held:
+        conn.close()
+    server.close()
+
+
+@pytest.fixture
+def grpc_port() -> Iterator[int]:
+    """A port of 127.0.0.1 where a gRPC server with no services answers every call (UNIMPLEMENTED):
+    a peer that speaks Ray's transport (gRPC over HTTP/2) but is not Ray."""
+    grpc = pytest.importorskip("grpc")
+    from concurrent.futures import ThreadPoolExecutor
+
+    server = grpc.server(ThreadPoolExecutor(max_workers=1))
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    yield port
+    server.stop(0)
+
+
+@pytest.mark.parametrize("peer", ["silent_port", "grpc_port"])
+@pytest.mark.parametrize("scheme", ["", "ray://"])
+def test_an_open_port_that_is_not_ray_is_refused(request, peer, scheme):
+    address = f"{scheme}127.0.0.1:{request.getfixturevalue(peer)}"
+    pytest.importorskip("ray")
+    with pytest.raises(ValueError, match=f"cannot reach a Ray cluster at {address}: ") as exc:
+        ray_backend.check_address(address)
+    assert "\n" not in str(exc.value)
+
+
+def test_cli_with_a_plain_tcp_listener_as_address_is_a_one_line_error(tmp_path, silent_port):
+    pytest.importorskip("ray")
+    address = f"127.0.0.1:{silent_port}"
+    argv = [sys.executable, "-m", "tunnel_marl.cli", "simulate", "--trials", "1", "--hours", "0.01",
+            "--out", str(tmp_path / "o"), "--ray", address]
+    # the check gives up after CONNECT_TIMEOUT_S + PROBE_TIMEOUT_S (15 s); the rest of the 120 s is for
+    # the start of Python and Ray's imports on a busy machine (Ray itself retried for over 600 s)
+    res = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr[-2000:]
+    assert lines[0].startswith(f"tunnel-marl: error: cannot reach a Ray cluster at {address}: ")
+    assert not (tmp_path / "o").exists()
+
+
+@ray_group
+def test_a_real_ray_head_passes_the_check_and_its_gcs_is_no_ray_client_server(local_ray):
+    gcs = local_ray.get_runtime_context().gcs_address
+    assert ray_backend.check_address(gcs) == gcs
+    with pytest.raises(ValueError, match=f"cannot reach a Ray cluster at ray://{gcs}: "):
+        ray_backend.check_address(f"ray://{gcs}")
+
+
+@ray_group
+def test_a_real_ray_client_server_passes_the_check(local_ray, free_port):
+    from ray.util.client.server.server import serve
+
+    server = serve("127.0.0.1", free_port)
+    try:
+        address = f"ray://127.0.0.1:{free_port}"
+        assert ray_backend.check_address(address) == address
+    finally:
+        server.stop(0)
+
+
 @pytest.mark.parametrize("address, word", [("nohost", "HOST:PORT"), ("http://h:1", "HOST:PORT"),
                                            ("h:notaport", "HOST:PORT")])
 def test_malformed_address(address, word):
@@ -244,3 +334,10 @@ def test_bench_ray_page_is_its_data_formatted(local_ray, tmp_path, capsys):
     assert (out / SCALING_PNG).read_bytes()[:4] == b"\x89PNG"
     assert main(["bench", "--ray", "--quick", "--threads", "2"]) == 2
     assert "--threads does not apply with --ray" in capsys.readouterr().err
+
+
+def test_cluster_page_states_the_bound_of_the_address_check():
+    page = (Path(__file__).resolve().parents[1] / "docs" / "cluster.md").read_text()
+    text = " ".join(page.split())
+    for seconds in (ray_backend.CONNECT_TIMEOUT_S, ray_backend.PROBE_TIMEOUT_S, ray_backend.CHECK_BOUND_S):
+        assert f"within {seconds:g} s" in text, seconds

@@ -10,8 +10,12 @@ Contract
   ``"auto"`` joins the cluster this machine belongs to (``ray start`` was run here);
   ``"HOST:PORT"`` joins the cluster whose head listens there (``ray start --head``
   prints it) and ``"ray://HOST:PORT"`` connects through Ray Client. Before Ray is asked,
-  a TCP connection to HOST:PORT must open within :data:`CONNECT_TIMEOUT_S`, so an
-  unreachable address is a one-line ``ValueError`` at once, not a hang. A process
+  the address is checked (:func:`check_address`): a TCP connection to HOST:PORT must open
+  within :data:`CONNECT_TIMEOUT_S`, and the peer must then answer one Ray call within
+  :data:`PROBE_TIMEOUT_S` (the head's GCS its cluster id; a Ray Client server its ping),
+  so an address that is unreachable, or where something other than Ray listens, is a
+  one-line ``ValueError`` within :data:`CHECK_BOUND_S` and nothing of Ray is printed, not
+  a hang (Ray itself retries such an address for minutes, logging each try). A process
   connects once; a later call with another address is an error.
 * :func:`use` sets the backend of every ``evaluate(..., backend=None)`` inside a
   ``with`` block (the command line's ``--ray [ADDRESS]`` wraps a whole command in it,
@@ -36,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import socket
 from collections.abc import Iterator
 from typing import Any
@@ -43,13 +48,19 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-__all__ = ["BACKENDS", "CHUNKS_PER_CPU", "CONNECT_TIMEOUT_S", "MAX_RETRIES", "active_backend",
+__all__ = ["BACKENDS", "CHECK_BOUND_S", "CHUNKS_PER_CPU", "CONNECT_TIMEOUT_S", "MAX_RETRIES",
+           "PROBE_TIMEOUT_S", "active_backend",
            "check_address", "check_ready", "chunk_size", "cluster_cpus", "connect", "run_chunks", "use"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 """Values of ``evaluate(..., backend=)``."""
 CONNECT_TIMEOUT_S = 5.0
 """Seconds a TCP connection to a cluster address may take before it counts as unreachable."""
+PROBE_TIMEOUT_S = 10.0
+"""Seconds the peer at a cluster address has to answer a Ray call (:func:`check_address`) before it
+counts as no Ray cluster (a Ray head answers in milliseconds)."""
+CHECK_BOUND_S = CONNECT_TIMEOUT_S + PROBE_TIMEOUT_S
+"""Seconds :func:`check_address` takes at most for an address that is not a reachable Ray cluster."""
 MAX_RETRIES = 3
 """Re-runs of a chunk whose worker died (Ray's task ``max_retries``)."""
 CHUNKS_PER_CPU = 2
@@ -91,10 +102,11 @@ def check_ready(address: str | None = None) -> str | None:
 
 
 def check_address(address: str | None) -> str | None:
-    """``address`` normalised (None for a local Ray); ValueError unless it can be reached.
+    """``address`` normalised (None for a local Ray); ValueError unless a Ray cluster answers there.
 
     ``HOST:PORT`` and ``ray://HOST:PORT`` must accept a TCP connection within
-    :data:`CONNECT_TIMEOUT_S`; ``auto`` and ``local`` are passed to Ray as they are.
+    :data:`CONNECT_TIMEOUT_S`, then answer a Ray call within :data:`PROBE_TIMEOUT_S`
+    (:func:`_probe`); ``auto`` and ``local`` are passed to Ray as they are.
     """
     if address is None or not str(address).strip():
         return None
@@ -113,9 +125,70 @@ def check_address(address: str | None) -> str | None:
             pass
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
-        raise ValueError(f"cannot reach a Ray cluster at {address} ({reason}): start one with "
-                         "`ray start --head` there, or leave out the address for a local Ray") from None
+        raise ValueError(f"cannot reach a Ray cluster at {address} ({reason}): {_START_ONE}") from None
+    why = _probe(f"{host}:{port}", client=parts.scheme == "ray")
+    if why is not None:
+        message = f"cannot reach a Ray cluster at {address}: {why}; {_START_ONE}"
+        raise ValueError(" ".join(message.split())[:400])
     return address
+
+
+_START_ONE = "start one with `ray start --head` there, or leave out the address for a local Ray"
+
+
+def _probe(target: str, client: bool) -> str | None:
+    """None when the peer at ``target`` (host:port) answers as Ray: a Ray head's GCS returns its cluster
+    id (the first call of every Ray driver), a Ray Client server (``client``) its ping; else why not.
+
+    One gRPC call with a deadline of :data:`PROBE_TIMEOUT_S`, on a channel made as Ray makes its own
+    (TLS and token authentication from Ray's settings); gRPC's own log lines are silenced meanwhile."""
+    _ray()   # the ray extra, or its one-line error
+    import grpc
+    from ray._private.grpc_utils import init_grpc_channel
+    from ray.core.generated import gcs_service_pb2, ray_client_pb2
+
+    if client:
+        what = "a Ray Client server"
+        method, request = "/ray.rpc.RayletDriver/ClusterInfo", ray_client_pb2.ClusterInfoRequest(
+            type=ray_client_pb2.ClusterInfoType.PING)
+        reply_type: Any = ray_client_pb2.ClusterInfoResponse
+    else:
+        what = "a Ray head (its GCS)"
+        method, request = "/ray.rpc.NodeInfoGcsService/GetClusterId", gcs_service_pb2.GetClusterIdRequest()
+        reply_type = gcs_service_pb2.GetClusterIdReply
+    with _quiet_stderr():
+        channel = init_grpc_channel(target)
+        try:
+            call = channel.unary_unary(method, request_serializer=type(request).SerializeToString,
+                                       response_deserializer=reply_type.FromString)
+            reply = call(request, timeout=PROBE_TIMEOUT_S)
+        except grpc.RpcError as exc:
+            code = exc.code()
+            if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+                return f"the port is open, but nothing answered as {what} within {PROBE_TIMEOUT_S:g} s"
+            return f"the peer did not answer as {what} ({getattr(code, 'name', code)}: {exc.details()})"
+        finally:
+            channel.close()
+    if not client and (reply.status.code != 0 or not reply.cluster_id):
+        return f"the GCS there has no cluster id yet ({reply.status.message or reply.status.code})"
+    return None
+
+
+@contextlib.contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """File descriptor 2 on /dev/null inside the block (what gRPC's C core logs goes there)."""
+    try:
+        saved = os.dup(2)
+    except OSError:   # no stderr to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _ray() -> Any:
