@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from tunnel_marl.evaluation import evaluate as evaluate_module
 from tunnel_marl.evaluation.evaluate import ON_TRIP_MODES, EvalResult, evaluate, unsuccessful_trips
 from tunnel_marl.evaluation.metrics import gini
 from tunnel_marl.model import core
@@ -175,6 +176,28 @@ def test_bad_arguments(kwargs, word):
     args = {"num_trials": 2, "seed": 0, **kwargs}
     with pytest.raises(ValueError, match=word):
         evaluate("active", PARAMS, **args)
+
+
+BAD_TYPES = [
+    ("params", None), ("params", {"n_robots": 3}), ("num_trials", 2.0), ("num_trials", "2"),
+    ("seed", 1.5), ("duration", "600"), ("duration", float("nan")), ("record_every", "60"),
+    ("record_every", None), ("batch_size", 2.5), ("batch_size", True), ("threads", "1"),
+    ("threads", 1.0), ("backend", 5), ("backend", ["ray"]), ("progress", "yes"), ("progress", None),
+    ("log_decisions", 1), ("log_decisions", "no"), ("compiled", None), ("compiled", 0), ("recorder", 5),
+    ("recorder", "print"),
+]
+
+
+@pytest.mark.parametrize("name, value", BAD_TYPES, ids=[f"{n}={v!r}" for n, v in BAD_TYPES])
+def test_a_wrong_argument_is_a_one_line_value_error_naming_it_before_any_work(name, value, monkeypatch):
+    def no_work(*args, **kwargs):
+        raise AssertionError("a chunk ran before the arguments were checked")
+
+    monkeypatch.setattr(evaluate_module, "_run_chunk", no_work)
+    args = {"policy": "adaptive", "params": PARAMS, "num_trials": 2, "seed": 0, name: value}
+    with pytest.raises(ValueError, match=rf"^{name} must ") as exc:
+        evaluate(**args)
+    assert "\n" not in str(exc.value)
 
 
 def test_progress_bar_runs(capsys):

@@ -4,6 +4,10 @@
 returns an :class:`EvalResult` of per-trial arrays (K trials, N robots, T record times,
 H hours). Contract:
 
+* Arguments: each argument of :func:`evaluate` is checked, type and value, before any
+  work starts (sizes and memory by :func:`tunnel_marl.model.limits.check_evaluation`); a
+  wrong one is a one-line ``ValueError`` naming it (``params must be a TunnelParams ...``,
+  ``progress must be True or False, got 'yes'``).
 * Randomness: trial k runs the model's stream of (``seed``, k) and the controller's
   stream of (``seed``, k) (:mod:`tunnel_marl.model.stream`; the two use different counters).
   So trial k's result is the same whatever ``batch_size``, ``threads`` and the other
@@ -59,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from ..model import core, kernel
-from ..model.limits import MAX_TUNNELS, check_count, check_evaluation, check_seed
+from ..model.limits import MAX_TUNNELS, check_count, check_evaluation, check_flag, check_real, check_seed
 from ..model.params import TunnelParams
 from ..model.spaces import Action, Decision, Mode
 from ..policies import ControllerKind, Policy, ScriptedState, make_policy
@@ -288,15 +292,21 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         policy = make_policy(policy)
     if not (hasattr(policy, "act") and hasattr(policy, "initial_state")):
         raise ValueError(f"policy must implement initial_state() and act(), got {policy!r}")
+    if not isinstance(params, TunnelParams):
+        raise ValueError(f"params must be a TunnelParams (see make_params), got {params!r}"[:300])
     seed = check_seed(seed)
     threads = core.check_threads(threads)
-    duration = float(params.trial_duration if duration is None else duration)
-    if not (0.0 < duration <= params.trial_duration + 1e-9) or not math.isfinite(duration):
+    duration = params.trial_duration if duration is None else check_real("duration", duration, "s")
+    if not 0.0 < duration <= params.trial_duration + 1e-9:
         raise ValueError(f"duration must be in (0, trial_duration={params.trial_duration:g}] s, "
                          f"got {duration:g}")
-    record_every = float(record_every)
-    if not (record_every > 0.0 and math.isfinite(record_every)):
+    record_every = check_real("record_every", record_every, "s")
+    if not record_every > 0.0:
         raise ValueError(f"record_every must be > 0 s, got {record_every:g}")
+    progress, log_decisions, compiled = (check_flag(name, value) for name, value in (
+        ("progress", progress), ("log_decisions", log_decisions), ("compiled", compiled)))
+    if recorder is not None and not callable(recorder):
+        raise ValueError(f"recorder must be None or a function recorder(state, trials), got {recorder!r}")
     K = check_evaluation(params.n_robots, num_trials, duration, record_every,
                          traces=callable(getattr(policy, "traces", None)))
     if batch_size is not None:

@@ -30,8 +30,8 @@ from ..util.units import SECONDS_PER_HOUR
 
 __all__ = ["Bound", "PARAM_BOUNDS", "SIZE_LIMITS", "MEMORY_FRACTION", "MAX_ROBOTS", "MAX_TUNNELS",
            "MAX_TRIALS", "MAX_TICKS", "MAX_RECORDS", "MAX_SEED", "MAX_TIMESTEPS", "available_memory",
-           "check_count", "check_evaluation", "check_memory", "check_seed", "count_of", "evaluation_bytes",
-           "tunnels_bytes"]
+           "check_count", "check_evaluation", "check_flag", "check_memory", "check_real", "check_seed",
+           "count_of", "evaluation_bytes", "tunnels_bytes"]
 
 MAX_ROBOTS = 1000
 MAX_TUNNELS = 1_000_000
@@ -117,6 +117,22 @@ def check_count(label: str, value: Any, limit: int, low: int = 1) -> int:
     if not low <= int(value) <= limit:
         raise ValueError(f"{label} must be in [{low}, {limit}], got {value}")
     return int(value)
+
+
+def check_flag(label: str, value: Any) -> bool:
+    """``value`` as a bool: True or False (numpy bools too); ValueError naming ``label`` otherwise."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{label} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def check_real(label: str, value: Any, unit: str = "") -> float:
+    """``value`` as a finite float (ints, floats, numpy numbers; bools and strings refused);
+    ValueError naming ``label`` (and ``unit``) otherwise."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value):
+        raise ValueError(f"{label} must be a finite number{f' of {unit}' if unit else ''}, got {value!r}")
+    return float(value)
 
 
 def check_seed(value: Any, label: str = "seed", allow_none: bool = False) -> int | None:
