@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -11,7 +18,7 @@ import pytest
 from tunnel_marl.evaluation import evaluate as evaluate_module
 from tunnel_marl.evaluation.evaluate import ON_TRIP_MODES, EvalResult, evaluate, unsuccessful_trips
 from tunnel_marl.evaluation.metrics import gini
-from tunnel_marl.model import core
+from tunnel_marl.model import core, kernel
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import Mode
 from tunnel_marl.policies import POLICY_NAMES, Adaptive, Reversal, make_policy
@@ -242,8 +249,6 @@ def test_compiled_controllers_equal_their_python_act(name):
 @pytest.mark.parametrize("protocol", ["adaptive", "reversal"])
 def test_recorder_sees_every_tick_and_changes_no_result(protocol):
     """``recorder`` is called after every tick of every chunk; the results are the same bit for bit."""
-    import dataclasses
-
     params = make_params(trial_duration=600.0)
     calls: list[tuple[int, tuple[int, ...]]] = []
 
@@ -255,11 +260,97 @@ def test_recorder_sees_every_tick_and_changes_no_result(protocol):
     recorded = evaluate(protocol, params, 3, seed=2, batch_size=2, recorder=record)
     ticks = params.max_ticks
     assert calls == [(t, (0, 1)) for t in range(1, ticks + 1)] + [(t, (2,)) for t in range(1, ticks + 1)]
-    for f in dataclasses.fields(plain):
-        a, b = getattr(plain, f.name), getattr(recorded, f.name)
-        if isinstance(a, np.ndarray):
-            assert np.array_equal(a, b), f.name
-        elif isinstance(a, dict):
-            assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), f.name
+    assert_same_result(plain, recorded)
+
+
+def assert_same_result(a: EvalResult, b: EvalResult) -> None:
+    """Every field of two results equal, bit for bit (arrays with their dtypes; the traces and the
+    decision log array by array)."""
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and np.array_equal(x, y), f.name
+        elif isinstance(x, dict):
+            assert x.keys() == y.keys(), f.name
+            for k in x:
+                assert x[k].dtype == y[k].dtype and np.array_equal(x[k], y[k]), f"{f.name}[{k}]"
         else:
-            assert a == b, f.name
+            assert x == y, f.name
+
+
+@pytest.mark.parametrize("protocol", ["adaptive", "reversal"])
+@pytest.mark.parametrize("ticks", [1, 7, 100])
+def test_compiled_trials_in_slices_of_ticks_equal_one_call(protocol, ticks, monkeypatch):
+    """The compiled loop run a slice of ticks at a time (resuming the same state) gives the result of one
+    call bit for bit: record and hour ticks on and off the slices' edges, the traces, the decision log."""
+    params = make_params(trial_duration=5400.0)
+    calls = count_calls(monkeypatch)
+    monkeypatch.setattr(evaluate_module, "SLICE_TICKS", params.max_ticks)
+    kw = {"record_every": 700.0, "log_decisions": True, "batch_size": 2}
+    whole = evaluate(protocol, params, 3, seed=4, **kw)
+    assert calls == [params.max_ticks] * 4            # 2 chunks x 2 passes (count, then write the log)
+    calls.clear()
+    monkeypatch.setattr(evaluate_module, "SLICE_TICKS", ticks)
+    sliced = evaluate(protocol, params, 3, seed=4, **kw)
+    assert len(calls) == 4 * math.ceil(params.max_ticks / ticks) and sum(calls) == 4 * params.max_ticks
+    assert_same_result(whole, sliced)
+    assert sliced.decisions["kind"].size > 50 and (sliced.traces is not None) == (protocol == "adaptive")
+
+
+def count_calls(monkeypatch) -> list[int]:
+    """The ticks of each call of the compiled whole-trial loop from now on."""
+    calls: list[int] = []
+    real = kernel.run_trials
+
+    def counted(*args):
+        calls.append(args[5])   # n_ticks
+        return real(*args)
+
+    monkeypatch.setattr(kernel, "run_trials", counted)
+    return calls
+
+
+def test_default_slicing_equals_one_call_on_a_long_run(monkeypatch):
+    """The slices sized by their speed (the default) change no number either."""
+    params = make_params(trial_duration=20 * 3600.0)
+    calls = count_calls(monkeypatch)
+    sliced = evaluate("adaptive", params, 40, seed=1, record_every=600.0, log_decisions=True)
+    assert len(calls) > 2 * 2 and sum(calls) == 2 * params.max_ticks   # both passes in several slices
+    monkeypatch.setattr(evaluate_module, "SLICE_TICKS", params.max_ticks)
+    whole = evaluate("adaptive", params, 40, seed=1, record_every=600.0, log_decisions=True)
+    assert_same_result(whole, sliced)
+
+
+def test_ctrl_c_stops_a_long_compiled_evaluation_at_once_and_the_bar_moves(tmp_path):
+    """SIGINT once the bar shows part of the work done: the CLI stops (130) long before the run's end."""
+    argv = [sys.executable, "-m", "tunnel_marl.cli", "simulate", "--trials", "1000", "--hours", "20",
+            "--record-every", "3600", "--out", str(tmp_path / "o")]
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1"}   # about 10 s of work on one thread
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env)
+    seen = bytearray()
+    moved, ended = threading.Event(), threading.Event()
+
+    def read() -> None:
+        while chunk := proc.stderr.read1(4096):
+            seen.extend(chunk)
+            if any(0 < int(p) < 100 for p in re.findall(rb"(\d+)%\|", bytes(seen))):
+                moved.set()
+        ended.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        for _ in range(6000):   # 300 s, generous: the start of Python and numba, a busy machine
+            if moved.is_set() or ended.wait(0.05):
+                break
+        assert moved.is_set(), f"the bar never showed part of the work done: {bytes(seen)[-1500:]!r}"
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=60)   # generous: the slice under way ends within about a second
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=10)
+    assert code == 130, bytes(seen)[-1500:]
+    assert b"tunnel-marl: interrupted" in bytes(seen)
+    assert not (tmp_path / "o").exists()

@@ -14,12 +14,17 @@ H hours). Contract:
   trials of the call.
 * Scripted controllers (those with ``compiled_controller()``, see
   :mod:`tunnel_marl.policies`) run whole trials in compiled code
-  (:func:`tunnel_marl.model.kernel.run_trials`); ``compiled=False`` forces the Python loop
-  below, which gives the same numbers. Any other policy (learned ones) runs in the
-  Python loop: the policy is called whenever some robot of the chunk has a decision
-  pending (it sees the whole batch; robots without a decision get ``Action.GO``, which
-  the core ignores), and between decisions the core steps event-driven
-  (:func:`core.step_until_decision`, stopping at the record times too).
+  (:func:`tunnel_marl.model.kernel.run_trials`), a slice of ticks at a time: each call
+  resumes the state where the last one stopped and takes about :data:`SLICE_SECONDS`,
+  so Ctrl-C (``KeyboardInterrupt``, raised between calls) lands within about a second and
+  the progress bar moves; the slices change no number (a trial's random numbers are keyed
+  by its tick count, and a slice ends where a record tick would stop the loop anyway).
+  ``compiled=False`` forces the Python loop below, which gives the same numbers. Any
+  other policy (learned ones) runs in the Python loop: the policy is called whenever
+  some robot of the chunk has a decision pending (it sees the whole batch; robots
+  without a decision get ``Action.GO``, which the core ignores), and between decisions
+  the core steps event-driven (:func:`core.step_until_decision`, stopping at the record
+  times too).
 * Recording: every ``record_every`` seconds from t = 0, plus the end of the trial:
   time, mass, true tunnel length and, when the policy has ``traces(state)``, its
   per-robot traces. The ``trips`` counter is snapshotted at every full hour and at the
@@ -56,7 +61,8 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -91,6 +97,17 @@ DECISION_LOG_FIELDS: dict[str, type] = {"kind": np.int8, "action": np.int8, "len
 
 Recorder = Callable[[core.TunnelState, np.ndarray], None]
 """``recorder(state, trials)`` of :func:`evaluate`, called after every tick."""
+Progress = Callable[[float], None]
+"""``progress(done)``: the fraction of a chunk's work done so far, in [0, 1]."""
+
+SLICE_SECONDS = 0.25
+"""Wall seconds each call of the compiled whole-trial loop aims at (the first one runs
+:data:`FIRST_SLICE` robot-ticks; each next one is sized from the speed of the last, at most
+4 times longer): how late a Ctrl-C may land, and how often the bar moves."""
+FIRST_SLICE = 1_000_000
+"""Robot-ticks (tunnels x robots x ticks) of the first call of the compiled loop."""
+SLICE_TICKS: int | None = None
+"""Ticks per call of the compiled loop when set (tests set it); None: sized by :data:`SLICE_SECONDS`."""
 
 
 def unsuccessful_trips(state: core.TunnelState) -> np.ndarray:
@@ -326,22 +343,33 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=K, desc=f"evaluate {getattr(policy, 'name', 'policy')}", unit="trial")
+        # the count is of trials' worth of work, fractional while a chunk runs (shown rounded)
+        bar = tqdm(total=K, desc=f"evaluate {getattr(policy, 'name', 'policy')}", unit="trial",
+                   bar_format="{l_bar}{bar}| {n:.0f}/{total_fmt} [{elapsed}<{remaining}, "
+                              "{rate_fmt}{postfix}]")
+
+    def show(trials_done: float) -> None:
+        if bar is not None:
+            bar.update(trials_done - bar.n)
+
+    def chunk_progress(start: int, size: int) -> Progress | None:
+        return None if bar is None else (lambda done: show(start + done * size))
+
     args = {"n_ticks": n_ticks, "record_ticks": record_ticks, "hour_ticks": hour_ticks,
-            "log_decisions": bool(log_decisions), "compiled": bool(compiled) and recorder is None}
+            "log_decisions": log_decisions, "compiled": compiled and recorder is None}
     trial_chunks = [np.arange(start, min(start + batch, K)) for start in starts]
     try:
         with core.threads(threads):
             if on_ray:
                 runs = ray_backend.run_chunks(policy, params, int(seed), trial_chunks, threads, args)
             else:
-                runs = (_run_chunk(policy, params, int(seed), trials, **args, recorder=recorder)
+                runs = (_run_chunk(policy, params, int(seed), trials, **args, recorder=recorder,
+                                   progress=chunk_progress(int(trials[0]), trials.size))
                         for trials in trial_chunks)
             chunks = []
             for trials, chunk in zip(trial_chunks, runs, strict=True):
                 chunks.append(chunk)
-                if bar is not None:
-                    bar.update(trials.size)
+                show(int(trials[-1]) + 1)
     finally:
         if bar is not None:
             bar.close()
@@ -357,18 +385,21 @@ def _schedule(times: np.ndarray, duration: float, dt: float, n_ticks: int) -> np
 
 def _run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarray, n_ticks: int,
                record_ticks: np.ndarray, hour_ticks: np.ndarray, log_decisions: bool = False,
-               compiled: bool = True, recorder: Recorder | None = None) -> dict[str, Any]:
-    """Simulate the trials ``trials`` (B,) of ``seed``; returns the recorded arrays and the final state."""
+               compiled: bool = True, recorder: Recorder | None = None,
+               progress: Progress | None = None) -> dict[str, Any]:
+    """Simulate the trials ``trials`` (B,) of ``seed``; returns the recorded arrays and the final state.
+    ``progress(done)`` is called as the work goes on."""
     B, N = trials.size, params.n_robots
     state = core.init_state(params, B, seed, trials)
     pstate = _initial_state(policy, B, N, seed, trials)
     scripted = callable(getattr(policy, "compiled_controller", None)) and isinstance(pstate, ScriptedState)
     if compiled and scripted:
-        out = _run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions)
+        out = _run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions,
+                            progress)
     else:
         each_tick = None if recorder is None else (lambda s: recorder(s, trials))
         out = _run_python(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions,
-                          each_tick)
+                          each_tick, progress)
     if out["decisions"] is not None:
         out["decisions"]["trial"] = trials[out["decisions"]["trial"]]
     out.update(state=state, times=_record_times(params, record_ticks), unsuccessful=unsuccessful_trips(state))
@@ -404,35 +435,55 @@ def _sorted_log(kind, action, length, length_measurement, time, trial, robot) ->
 
 def _run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: ScriptedState,
                   n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
-                  log_decisions: bool) -> dict[str, Any]:
-    """Whole trials of a scripted controller in compiled code (two passes with the decision log:
-    one counts each trial's decisions, the second, from the same start, writes them)."""
+                  log_decisions: bool, progress: Progress | None = None) -> dict[str, Any]:
+    """Whole trials of a scripted controller in compiled code, in slices of ticks (:func:`_slices`), each
+    call resuming the state of the last (two passes with the decision log: one counts each trial's
+    decisions, the second, from the same start, writes them)."""
     B, N = state.num_envs, state.n_robots
     kind, A = policy.compiled_controller()  # type: ignore[attr-defined]
     T, H = record_ticks.size, hour_ticks.size
+    record_ticks, hour_ticks = np.asarray(record_ticks, np.int64), np.asarray(hour_ticks, np.int64)
     start, pstart = (state.copy(), _copy_scripted(pstate)) if log_decisions else (None, None)
+    M, A = core.model_arrays(params), np.asarray(A, np.float64)
+    passes = 2 if log_decisions else 1
 
-    def run(s: core.TunnelState, q: ScriptedState, offsets: np.ndarray, logs: tuple) -> tuple:
+    def run(s: core.TunnelState, q: ScriptedState, log_at: np.ndarray, logs: tuple, pass_: int) -> tuple:
+        """One pass; ``log_at`` (B,): where each trial's next decision is written (empty: none)."""
         mass, length = np.zeros((B, T)), np.zeros((B, T))
         traces = np.zeros((3, B, T, N) if kind == kernel.ADAPTIVE else (3, 1, 1, 1))
         edges = np.zeros((H, B, N), np.int64)
         counts = np.zeros(B, np.int64)
-        kernel.run_trials(core.model_arrays(params), s.arrays(), int(kind), np.asarray(A, np.float64),
-                          q.arrays(), int(n_ticks), np.asarray(record_ticks, np.int64),
-                          np.asarray(hour_ticks, np.int64), mass, length, traces, edges, offsets, *logs,
-                          counts)
+        S, Q = s.arrays(), q.arrays()
+        for a, b in _slices(n_ticks, B * N):
+            # the record and hour ticks of [a, b) (and the end, in the last slice), from a
+            r0, r1 = np.searchsorted(record_ticks, a), T if b == n_ticks else np.searchsorted(record_ticks, b)
+            h0, h1 = np.searchsorted(hour_ticks, a), H if b == n_ticks else np.searchsorted(hour_ticks, b)
+            m, ln = np.zeros((B, r1 - r0)), np.zeros((B, r1 - r0))
+            tr = np.zeros((3, B, r1 - r0, N)) if kind == kernel.ADAPTIVE else traces
+            e = np.zeros((h1 - h0, B, N), np.int64)
+            c = np.zeros(B, np.int64)
+            kernel.run_trials(M, S, int(kind), A, Q, int(b - a), record_ticks[r0:r1] - a,
+                              hour_ticks[h0:h1] - a, m, ln, tr, e, log_at, *logs, c)
+            mass[:, r0:r1], length[:, r0:r1], edges[h0:h1] = m, ln, e
+            if kind == kernel.ADAPTIVE:
+                traces[:, :, r0:r1] = tr
+            counts += c
+            if log_at.size:
+                log_at += c
+            if progress is not None:
+                progress((pass_ + b / n_ticks) / passes)
         return mass, length, traces, edges, counts
 
     empty = (np.zeros(0, np.int8), np.zeros(0, np.int8), np.zeros(0), np.zeros(0), np.zeros(0),
              np.zeros(0, np.int64))
-    mass, length, traces, edges, counts = run(state, pstate, np.zeros(0, np.int64), empty)
+    mass, length, traces, edges, counts = run(state, pstate, np.zeros(0, np.int64), empty, 0)
     decisions = None
     if log_decisions:
         offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         total = int(counts.sum())
         logs = (np.zeros(total, np.int8), np.zeros(total, np.int8), np.zeros(total), np.zeros(total),
                 np.zeros(total), np.zeros(total, np.int64))
-        run(start, pstart, offsets, logs)
+        run(start, pstart, offsets, logs, 1)
         trial = np.repeat(np.arange(B), counts)
         decisions = _sorted_log(logs[0], logs[1], logs[2], logs[3], logs[4], trial, logs[5])
     trace_dict = None
@@ -442,17 +493,33 @@ def _run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState,
             "decisions": decisions}
 
 
+def _slices(n_ticks: int, robots: int) -> Iterator[tuple[int, int]]:
+    """Tick ranges [a, b) that cover [0, n_ticks) in order, for a batch of ``robots`` robots in all:
+    :data:`SLICE_TICKS` ticks each when set, else a first one of :data:`FIRST_SLICE` robot-ticks and
+    each next one sized from the wall time the consumer took for the last (about :data:`SLICE_SECONDS`)."""
+    a = 0
+    size = SLICE_TICKS or max(1, FIRST_SLICE // max(robots, 1))
+    while a < n_ticks:
+        b = min(n_ticks, a + size)
+        began = time.perf_counter()
+        yield a, b
+        if SLICE_TICKS is None:
+            took = max(time.perf_counter() - began, 1e-6)
+            size = max(1, min(4 * size, int(size * SLICE_SECONDS / took)))
+        a = b
+
+
 def _copy_scripted(q: ScriptedState) -> ScriptedState:
     return ScriptedState(*(a.copy() for a in q.arrays()))
 
 
 def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: Any,
                 n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
-                log_decisions: bool, each_tick: Callable[[core.TunnelState], None] | None = None
-                ) -> dict[str, Any]:
+                log_decisions: bool, each_tick: Callable[[core.TunnelState], None] | None = None,
+                progress: Progress | None = None) -> dict[str, Any]:
     """The Python loop: the policy acts at decisions, the core steps event-driven in between
     (each tunnel stops at its decisions and at the record and hour ticks), or one tick at a
-    time with ``each_tick`` called after each."""
+    time with ``each_tick`` called after each; ``progress`` gets the ticks done by the slowest tunnel."""
     B, N = state.num_envs, state.n_robots
     T, H = record_ticks.size, hour_ticks.size
     has_traces = callable(getattr(policy, "traces", None))
@@ -484,6 +551,8 @@ def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, p
         live = state.tick < n_ticks
         if not live.any():
             break
+        if progress is not None:
+            progress(float(state.tick.min()) / n_ticks)
         pending = (state.decision != Decision.NONE) & live[:, None]
         actions = go
         if pending.any():
