@@ -85,6 +85,45 @@ def test_bad_flags_are_usage_errors(argv, flag, capsys):
     assert "error" in err and flag in err
 
 
+def test_ray_with_training_is_refused_in_one_line_before_any_work(monkeypatch, capsys):
+    from tunnel_marl.perf import ray_scaling, training_throughput
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("a benchmark ran")
+
+    monkeypatch.setattr(training_throughput, "run_train_bench", no_work)
+    monkeypatch.setattr(ray_scaling, "run_ray_bench", no_work)
+    for ray in (["--ray"], ["--ray", "127.0.0.1:1"]):
+        assert cli.main(["bench", "--training", "--quick", *ray]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1
+        assert err.startswith("tunnel-marl: error: --ray does not apply with --training")
+
+
+def test_too_many_tunnels_for_the_memory_are_refused_before_any_model_is_built(monkeypatch, capsys):
+    from tunnel_marl.model import limits
+    from tunnel_marl.perf import training_throughput
+
+    def no_env(*args, **kwargs):
+        raise AssertionError("an env was built")
+
+    monkeypatch.setattr(limits, "available_memory", lambda: 16 * 10**9)
+    monkeypatch.setattr(training_throughput, "make_setup_env", no_env)
+    assert cli.main(["bench", "--training", "--quick", "--num-envs", "1000000"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert err.startswith("tunnel-marl: error: --num-envs 1000000 ")
+    assert "GB of memory, more than the 8 GB allowed (0.5 of the 16 GB available)" in err
+    with pytest.raises(ValueError, match=r"^num_envs 1000000 .* more than the 8 GB allowed"):
+        training_throughput.run_train_bench(quick=True, num_envs=10**6)
+    # the estimate counts every setup's rollout buffer and env, all kept until the end of the run
+    one = training_throughput.train_bench_bytes(1000, 3, ("native",))
+    assert one < training_throughput.train_bench_bytes(1000, 3) < 4 * training_throughput.train_bench_bytes(
+        1000, 3, ("supersuit",))
+    assert training_throughput.train_bench_bytes(2000, 3) == pytest.approx(
+        2 * training_throughput.train_bench_bytes(1000, 3))
+
+
 def test_observation_only_wrapper_marks_truncation():
     env = ObservationOnly(parallel_env(trial_duration=120.0))
     agent = env.possible_agents[0]

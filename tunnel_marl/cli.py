@@ -29,7 +29,10 @@ Contract
   point and the robot modes.
 * ``bench`` prints the throughput measured by :func:`tunnel_marl.perf.throughput.run_bench`;
   ``bench --training`` the training throughput of
-  :func:`tunnel_marl.perf.training_throughput.run_train_bench`.
+  :func:`tunnel_marl.perf.training_throughput.run_train_bench` (its memory checked first);
+  ``bench --ray [ADDRESS]`` the evaluation throughput on Ray of
+  :func:`tunnel_marl.perf.ray_scaling.run_ray_bench`. ``--ray`` with ``--training`` is a
+  usage error (training is measured on this machine only).
 * ``benchmark`` evaluates the scripted controllers, the best fixed unequal workload of a grid
   search on a selection seed (unless ``--no-headroom``), the shipped learned policy and each
   ``--model`` zip on held-out seeds (:func:`tunnel_marl.evaluation.benchmark.benchmark`) and writes
@@ -205,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Measure, side by side, robot-ticks per second of the compiled core (B = 1, 64, "
         "1024 tunnels) and the plain-loop reference, 200 x 3 h of the Adaptive rule through evaluate, "
         "the PettingZoo env (event-driven and per tick) against MPE's simple_spread (package mpe2), "
-        "and the cold and warm first-use times; each figure of issue 12 with its target.")
+        "and the cold and warm first-use times; each figure with its target.")
     bench.add_argument("--json", action="store_true", help="print the records as a JSON list")
     bench.add_argument("--out", default=None, metavar="DIR",
                        help="also write the generated results page DIR/speed.md and its data "
@@ -218,9 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--training", action="store_true",
                        help="instead: SB3 PPO training steps/s through the native VecEnv, through "
                             "PettingZoo + SuperSuit, and MaskablePPO (needs the train extra)")
-    bench.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+    # its own dest: bench --ray measures Ray itself, and checks ADDRESS after its other flags
+    bench.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS", dest="bench_ray",
                        help="instead: evaluation throughput on Ray with 1, 2, ... workers against the local "
-                            "run, on a local Ray or the cluster at ADDRESS (writes scaling.png with --out)")
+                            "run, on a local Ray or the cluster at ADDRESS (writes scaling.png with --out; "
+                            "not with --training)")
     bench.add_argument("--timesteps", type=int, default=None, metavar="N",
                        help="with --training: timesteps per timed learn() (default 12288, 768 with --quick)")
     bench.add_argument("--num-envs", type=int, default=None, metavar="B",
@@ -595,9 +600,12 @@ def cmd_info(args: argparse.Namespace, argv: list[str]) -> int:
 def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     from .perf.throughput import format_table, run_bench
 
+    if args.training and args.bench_ray is not None:
+        raise ValueError("--ray does not apply with --training (training is measured on this machine; "
+                         "bench --ray measures evaluations on Ray)")
     if args.training:
         return cmd_bench_training(args, argv)
-    if args.ray is not None:
+    if args.bench_ray is not None:
         return cmd_bench_ray(args, argv)
     for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs)):
         if value is not None:
@@ -646,15 +654,17 @@ def write_speed_page(out: Path, kind: str, title: str, command: list[str], recor
 
 def cmd_bench_ray(args: argparse.Namespace, argv: list[str]) -> int:
     """``bench --ray [ADDRESS]``: :func:`tunnel_marl.perf.ray_scaling.run_ray_bench`."""
+    from .evaluation.ray_backend import check_ready
     from .perf.ray_scaling import format_table, plot_scaling, run_ray_bench
 
     for flag, value in (("--timesteps", args.timesteps), ("--num-envs", args.num_envs),
                         ("--seconds", args.seconds), ("--threads", args.threads)):
         if value is not None:
             raise ValueError(f"{flag} does not apply with --ray")
+    address = check_ready(args.bench_ray or None)
     out = None if args.out is None else check_out_dir(args.out, kind="bench-ray")
     note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
-    records = run_ray_bench(args.ray or None, quick=args.quick, progress=note)
+    records = run_ray_bench(address, quick=args.quick, progress=note)
     table = format_table(records)
     print(json.dumps(records, indent=1) if args.json else table)
     if out is not None:
@@ -665,7 +675,12 @@ def cmd_bench_ray(args: argparse.Namespace, argv: list[str]) -> int:
 
 def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
     """``bench --training``: :func:`tunnel_marl.perf.training_throughput.run_train_bench`."""
-    from .perf.training_throughput import check_dependencies, format_table, run_train_bench
+    from .perf.training_throughput import (
+        check_dependencies,
+        check_train_bench_memory,
+        format_table,
+        run_train_bench,
+    )
 
     if args.seconds is not None:
         raise ValueError("--seconds does not apply with --training (use --timesteps)")
@@ -673,6 +688,8 @@ def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
                                ("--num-envs", args.num_envs, MAX_TUNNELS)):
         if value is not None:
             check_count(flag, value, limit)
+    if args.num_envs is not None:
+        check_train_bench_memory(args.num_envs, label="--num-envs")
     out = None if args.out is None else check_out_dir(args.out, kind="bench-training")
     check_dependencies()
     note = None if args.json else (lambda label: print(f"training {label} ...", file=sys.stderr, flush=True))

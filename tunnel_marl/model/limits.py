@@ -10,7 +10,7 @@ Contract
 * Memory: :func:`check_memory` refuses a run whose estimated memory exceeds
   :data:`MEMORY_FRACTION` of the memory available (``MemAvailable`` of
   ``/proc/meminfo``, else ``os.sysconf``; no check when neither is known). The
-  estimates are :func:`evaluation_bytes` and :func:`tunnels_bytes`.
+  estimates are :func:`evaluation_bytes`, :func:`tunnels_bytes` and :func:`rollout_bytes`.
 * Every check raises ``ValueError`` on one line that names the quantity as the caller
   calls it (``label``: ``"--trials"`` on the command line, ``"num_trials"`` in Python),
   the limit and the value.
@@ -31,7 +31,7 @@ from ..util.units import SECONDS_PER_HOUR
 __all__ = ["Bound", "PARAM_BOUNDS", "SIZE_LIMITS", "MEMORY_FRACTION", "MAX_ROBOTS", "MAX_TUNNELS",
            "MAX_TRIALS", "MAX_TICKS", "MAX_RECORDS", "MAX_SEED", "MAX_TIMESTEPS", "available_memory",
            "check_count", "check_evaluation", "check_flag", "check_memory", "check_real", "check_seed",
-           "count_of", "evaluation_bytes", "tunnels_bytes"]
+           "count_of", "evaluation_bytes", "rollout_bytes", "tunnels_bytes"]
 
 MAX_ROBOTS = 1000
 MAX_TUNNELS = 1_000_000
@@ -194,6 +194,13 @@ SLOT_BYTES = 3 * 4 * 24 + 64
 def tunnels_bytes(num_envs: int, n_robots: int, per_slot: int = 0) -> float:
     """Estimated bytes of ``num_envs`` tunnels of ``n_robots`` (state, plus ``per_slot`` per robot)."""
     return float(num_envs) * (n_robots + 1) * (STATE_BYTES_PER_ROBOT + per_slot)
+
+
+def rollout_bytes(slots: int, n_steps: int, values_per_step: int) -> float:
+    """Estimated bytes of an on-policy rollout buffer (SB3's) of ``n_steps`` steps of ``slots`` agents,
+    ``values_per_step`` float32 each (observation, action, reward, value, ...), counted twice: the
+    buffer and the flattened copies its update makes."""
+    return 2.0 * 4 * float(slots) * n_steps * values_per_step
 
 
 def evaluation_bytes(num_trials: int, n_robots: int, records: float, hours: float, traces: int) -> float:

@@ -38,7 +38,9 @@ over this setup's; 1 for ``"native"``, None without a native record), ``torch_th
 and ``hyperparameters``.
 
 SB3, sb3-contrib and SuperSuit are imported when a measurement runs, never at import;
-a missing one raises ``ValueError`` naming the extra to install.
+a missing one raises ``ValueError`` naming the extra to install. Every setup's env and model
+are kept until the end of the run, and their memory (:func:`train_bench_bytes`) is checked
+against the machine's (:func:`tunnel_marl.model.limits.check_memory`) before any is built.
 """
 
 from __future__ import annotations
@@ -54,11 +56,14 @@ from typing import Any
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from ..model.limits import SLOT_BYTES, check_memory, rollout_bytes, tunnels_bytes
 from ..model.params import TunnelParams, make_params
+from ..model.spaces import OBS_DIM
 from .throughput import format_targets, judge_targets
 
 __all__ = ["SETUPS", "PPO_KWARGS", "DEFAULT_TIMESTEPS", "DEFAULT_NUM_ENVS", "ObservationOnly",
-           "run_train_bench", "format_table", "check_dependencies"]
+           "run_train_bench", "format_table", "check_dependencies", "check_train_bench_memory",
+           "train_bench_bytes"]
 
 SETUPS: tuple[str, ...] = ("native", "supersuit", "native_maskable")
 """Setups measured, in this order (the ratio column is native over each)."""
@@ -78,6 +83,12 @@ QUICK_NUM_ENVS, QUICK_TIMESTEPS, QUICK_ROUNDS = 4, 768, 1
 WARMUP_ROLLOUTS = 1
 """Rollouts of the untimed warm-up ``learn`` of each model."""
 SEED = 0
+ROLLOUT_VALUES = 7
+"""float32 values per slot and step of SB3's rollout buffer besides the observation: action, reward,
+return, episode start, value, log-probability, advantage (MaskablePPO adds the 2 mask values)."""
+SUPERSUIT_TUNNEL_BYTES = 50_000
+"""Bytes per tunnel of the ``"supersuit"`` setup's env: one PettingZoo env of Python objects per
+tunnel (measured: about 45 kB each with 3 robots)."""
 
 
 def check_dependencies(setups: tuple[str, ...] = SETUPS) -> None:
@@ -226,6 +237,26 @@ def _positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+def train_bench_bytes(num_envs: int, n_robots: int, setups: tuple[str, ...] = SETUPS) -> float:
+    """Estimated peak bytes of :func:`run_train_bench` on ``num_envs`` tunnels of ``n_robots``: each
+    setup's rollout buffer (:func:`tunnel_marl.model.limits.rollout_bytes`) and env, all kept until the
+    end of the run."""
+    total = 0.0
+    for setup in setups:
+        values = OBS_DIM + ROLLOUT_VALUES + (2 if ALGOS[setup] == "MaskablePPO" else 0)
+        total += rollout_bytes(num_envs * n_robots, PPO_KWARGS["n_steps"], values)
+        total += (float(num_envs) * SUPERSUIT_TUNNEL_BYTES if setup == "supersuit"
+                  else tunnels_bytes(num_envs, n_robots, SLOT_BYTES))
+    return total
+
+
+def check_train_bench_memory(num_envs: int, n_robots: int = N_ROBOTS, setups: tuple[str, ...] = SETUPS,
+                             label: str = "num_envs") -> None:
+    """ValueError naming ``label`` when :func:`train_bench_bytes` exceeds what the machine allows."""
+    check_memory(train_bench_bytes(num_envs, n_robots, setups),
+                 f"{label} {num_envs} with {n_robots} robots in {len(setups)} setup(s)")
+
+
 def run_train_bench(quick: bool = False, timesteps: int | None = None, num_envs: int | None = None,
                     rounds: int | None = None, threads: int = DEFAULT_THREADS,
                     setups: tuple[str, ...] = SETUPS, params: TunnelParams | None = None,
@@ -247,10 +278,11 @@ def run_train_bench(quick: bool = False, timesteps: int | None = None, num_envs:
     unknown = [s for s in setups if s not in SETUPS]
     if unknown or not setups:
         raise ValueError(f"setups must be a non-empty subset of {', '.join(SETUPS)}, got {setups!r}")
+    params = params or make_params(n_robots=N_ROBOTS)
+    check_train_bench_memory(num_envs, params.n_robots, tuple(setups))
     check_dependencies(tuple(setups))
     import torch
 
-    params = params or make_params(n_robots=N_ROBOTS)
     note = progress or (lambda label: None)
     slots = num_envs * params.n_robots
     rollout = PPO_KWARGS["n_steps"] * slots
