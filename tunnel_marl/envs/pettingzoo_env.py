@@ -58,7 +58,7 @@ from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from ..model import core
-from ..model.limits import check_seed
+from ..model.limits import check_flag, check_seed
 from ..model.params import TunnelParams
 from ..model.spaces import N_ACTIONS, OBS_DIM, Action
 from .render import render_ansi, render_rgb
@@ -103,8 +103,7 @@ class TunnelParallelEnv(ParallelEnv):
                  reward: str = "team", render_mode: str | None = None,
                  max_cycles: int | None = None, **overrides: Any) -> None:
         self.params: TunnelParams = build_params(params, overrides, f"env options {', '.join(ENV_OPTIONS)}")
-        if not isinstance(event_driven, (bool, np.bool_)):
-            raise ValueError(f"event_driven must be True or False, got {event_driven!r}")
+        check_flag("event_driven", event_driven)
         check_reward_and_render(reward, render_mode)
         self._check_max_cycles(max_cycles)
 

@@ -84,6 +84,7 @@ from ..model.limits import (
     PARAM_BOUNDS,
     Bound,
     check_count,
+    check_flag,
     check_seed,
 )
 from ..model.params import TunnelParams, make_params
@@ -219,8 +220,7 @@ class BenchmarkConfig:
         object.__setattr__(self, "fixed_lengths",
                            check_values("fixed_lengths", self.fixed_lengths, PARAM_BOUNDS["fixed_length"],
                                         allow_empty=True))
-        if not isinstance(self.headroom, (bool, np.bool_)):
-            raise ValueError(f"headroom must be True or False, got {self.headroom!r}")
+        check_flag("headroom", self.headroom)
         check_seed(self.headroom_seed, "headroom_seed")
         if self.headroom and self.headroom_seed == self.seed:
             raise ValueError(f"headroom_seed must differ from seed ({self.seed}): the headroom search "

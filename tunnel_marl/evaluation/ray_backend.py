@@ -126,7 +126,7 @@ def check_address(address: str | None) -> str | None:
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise ValueError(f"cannot reach a Ray cluster at {address} ({reason}): {_START_ONE}") from None
-    why = _probe(f"{host}:{port}", client=parts.scheme == "ray")
+    why = _probe(f"[{host}]:{port}" if ":" in host else f"{host}:{port}", client=parts.scheme == "ray")
     if why is not None:
         message = f"cannot reach a Ray cluster at {address}: {why}; {_START_ONE}"
         raise ValueError(" ".join(message.split())[:400])
