@@ -196,9 +196,10 @@ def grpc_port() -> Iterator[int]:
 
 @pytest.mark.parametrize("peer", ["silent_port", "grpc_port"])
 @pytest.mark.parametrize("scheme", ["", "ray://"])
-def test_an_open_port_that_is_not_ray_is_refused(request, peer, scheme):
+def test_an_open_port_that_is_not_ray_is_refused(request, peer, scheme, monkeypatch):
     address = f"{scheme}127.0.0.1:{request.getfixturevalue(peer)}"
     pytest.importorskip("ray")
+    monkeypatch.setattr(ray_backend, "PROBE_TIMEOUT_S", 2.0)   # the silent peer never answers: any wait does
     with pytest.raises(ValueError, match=f"cannot reach a Ray cluster at {address}: ") as exc:
         ray_backend.check_address(address)
     assert "\n" not in str(exc.value)
