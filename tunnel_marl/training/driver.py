@@ -80,7 +80,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tunnel_marl.model.limits import check_memory
+from tunnel_marl.model.limits import check_memory, rollout_bytes
 from tunnel_marl.model.params import parse_overrides
 from tunnel_marl.model.spaces import N_ACTIONS, OBS_DIM
 from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, load_model, saved_algorithm
@@ -248,11 +248,12 @@ class RecipeConfig:
 
     def memory_bytes(self) -> float:
         """Estimated bytes of training: the parameters four times (weights, gradients and Adam's two
-        moments, float32), the rollout buffer (each sample's input row and a few scalars, float32,
-        twice) and a minibatch's activations (forward and backward)."""
+        moments, float32), the rollout buffer (:func:`~tunnel_marl.model.limits.rollout_bytes` of each
+        sample's input row and a few scalars) and a minibatch's activations (forward and backward)."""
         layout = self.input_layout()
         width, heads = (OBS_DIM, 1) if layout is None else (layout.width, layout.n_heads)
-        return (16.0 * self.network_params() + 8.0 * self.rollout_size * (width + 16)
+        return (16.0 * self.network_params() + rollout_bytes(self.num_envs * self.n_robots, self.n_steps,
+                                                             width + 16)
                 + 24.0 * self.batch_size * (heads + 1) * sum(int(h) for h in self.net_arch))
 
     def validate(self) -> None:
