@@ -208,7 +208,7 @@ def random_roles(cfg: Config, params: Any, duration: float, base: float) -> dict
     """
     from math import comb
 
-    from tunnel_marl.policies.scripted import Lorenz
+    from tunnel_marl.policies import Lorenz
 
     n = cfg.robots
     m_k = [0.0]

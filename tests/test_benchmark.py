@@ -16,7 +16,7 @@ from tunnel_marl.evaluation.evaluate import DECISION_LOG_FIELDS, evaluate
 from tunnel_marl.evaluation.metrics import mean_ci95
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import Action, Decision
-from tunnel_marl.policies.scripted import Lorenz
+from tunnel_marl.policies import Lorenz
 from tunnel_marl.util.outputs import MANIFEST_NAME
 
 TINY = bm.BenchmarkConfig(trials=3, duration_s=900.0, generalization_trials=2, min_bin_decisions=5,

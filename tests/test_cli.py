@@ -229,10 +229,10 @@ def test_info_lists_params_observation_actions_modes(capsys):
         assert docs[name] in line, name
     assert next(x for x in lines if x.split()[:1] == ["n_robots"]).split()[1] == "5"
     assert next(x for x in lines if x.split()[:1] == ["dig_time"]).split()[1] == "12.5"
-    for name, width, meaning in OBS_FIELDS:
-        s = OBS[name]
-        index = str(s.start) if width == 1 else f"{s.start}-{s.stop - 1}"
-        assert any(x.split()[:2] == [index, name] and meaning in x for x in lines), name
+    for f in OBS_FIELDS:
+        s = OBS[f.name]
+        index = str(s.start) if f.width == 1 else f"{s.start}-{s.stop - 1}"
+        assert any(x.split()[:2] == [index, f.name] and f.meaning in x for x in lines), f.name
     for member in (*Mode, *Action, *Decision):
         assert member.name in out
     assert "give up" in out and "rest" in out

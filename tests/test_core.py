@@ -580,7 +580,7 @@ def busy_state(n_robots: int = 7, ticks: int = 300) -> tuple[TunnelParams, core.
 
 
 def test_observe_shapes_and_fields() -> None:
-    assert OBS_DIM == sum(w for _, w, _ in OBS_FIELDS) and list(OBS) == [n for n, _, _ in OBS_FIELDS]
+    assert OBS_DIM == sum(f.width for f in OBS_FIELDS) and list(OBS) == [f.name for f in OBS_FIELDS]
     p, s = busy_state()
     N = s.n_robots
     rng = np.random.default_rng(5)
@@ -611,7 +611,7 @@ def test_observe_shapes_and_fields() -> None:
 
 
 def test_observation_layout_has_no_privileged_field() -> None:
-    names = [n for n, _, _ in OBS_FIELDS]
+    names = [f.name for f in OBS_FIELDS]
     privileged = set(core.GLOBAL_PER_TUNNEL) | {"x", "position", "mass", "length", "tunnel_length", "partner",
                                                 "cluster", "load"}
     assert not privileged & set(names)

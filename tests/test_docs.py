@@ -23,7 +23,7 @@ from tunnel_marl import cli
 from tunnel_marl.evaluation.benchmark import markdown_report
 from tunnel_marl.experiments import methods
 from tunnel_marl.model.params import PARAM_NAMES
-from tunnel_marl.model.spaces import OBS_FIELDS
+from tunnel_marl.model.spaces import OBS_DIM, OBS_FIELDS, observation_markdown
 from tunnel_marl.perf import throughput, training_throughput
 from tunnel_marl.reproduce import render_markdown
 
@@ -84,10 +84,15 @@ def test_readme_gif_and_its_command():
     assert args.func is cli.cmd_render and args.out == "docs/media/robots.gif"
 
 
+def test_observation_tables_of_the_docs_are_the_observation_table():
+    """The README's and docs/model.md's observation tables are what the one table renders to."""
+    table = observation_markdown()
+    for path in (ROOT / "README.md", ROOT / "docs" / "model.md"):
+        assert table in path.read_text(), f"{path.name}: paste spaces.observation_markdown() in place"
+    assert f"Box({OBS_DIM},)" in README
+
+
 def test_readme_tables_name_the_model():
-    section = README[README.index("### Observation"):README.index("### Rewards")]
-    for name, _, _ in OBS_FIELDS:
-        assert f"`{name}`" in section, name
     params = README[README.index("| group | parameters |"):README.index("## Command line")]
     assert set(re.findall(r"`(\w+)`", params)) <= set(PARAM_NAMES)
     commands = README[README.index("## Command line"):README.index("## Running on a cluster")]
@@ -322,7 +327,7 @@ def test_readme_inline_names_and_values_are_the_projects():
     env = tunnel_marl.parallel_env()
     pyproject = (ROOT / "pyproject.toml").read_text()
     sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
-    names = {*PARAM_NAMES, *(f for f, _, _ in OBS_FIELDS), *ENV_OPTIONS, *RECIPE_NAMES, *sub.choices,
+    names = {*PARAM_NAMES, *(f.name for f in OBS_FIELDS), *ENV_OPTIONS, *RECIPE_NAMES, *sub.choices,
              *tunnel_marl.__all__, *re.findall(r"^(\w+) = \[", pyproject, re.M)}
     python = set(_python_spans())
     unchecked = []

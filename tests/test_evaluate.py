@@ -18,10 +18,10 @@ import pytest
 from tunnel_marl.evaluation import evaluate as evaluate_module
 from tunnel_marl.evaluation.evaluate import ON_TRIP_MODES, EvalResult, evaluate, unsuccessful_trips
 from tunnel_marl.evaluation.metrics import gini
-from tunnel_marl.model import core, kernel
+from tunnel_marl.model import core
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import Mode
-from tunnel_marl.policies import POLICY_NAMES, Adaptive, Reversal, make_policy
+from tunnel_marl.policies import POLICY_NAMES, Adaptive, Reversal, compiled, make_policy
 
 PARAMS = make_params(trial_duration=1800.0)
 K = 4
@@ -300,13 +300,13 @@ def test_compiled_trials_in_slices_of_ticks_equal_one_call(protocol, ticks, monk
 def count_calls(monkeypatch) -> list[int]:
     """The ticks of each call of the compiled whole-trial loop from now on."""
     calls: list[int] = []
-    real = kernel.run_trials
+    real = compiled.run_trials
 
     def counted(*args):
-        calls.append(args[5])   # n_ticks
+        calls.append(args[4])   # n_ticks
         return real(*args)
 
-    monkeypatch.setattr(kernel, "run_trials", counted)
+    monkeypatch.setattr(compiled, "run_trials", counted)
     return calls
 
 

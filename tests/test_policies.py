@@ -19,8 +19,11 @@ from tunnel_marl.policies import (
     Policy,
     RandomPolicy,
     Reversal,
+    adaptive,
+    base,
+    fixed,
     make_policy,
-    scripted,
+    registry,
 )
 
 B, N = 2, 3  # odd sizes so axis mix-ups fail
@@ -95,17 +98,33 @@ def test_go_wherever_no_decision_is_pending(name):
         np.testing.assert_array_equal(actions, Action.GO)
 
 
-def test_policies_module_reads_observations_only():
-    tree = ast.parse(Path(scripted.__file__).read_text())
-    imported = set()
+def _imports(module) -> dict[str, set[str]]:
+    """module -> names imported from it, read from the source of ``module``."""
+    tree = ast.parse(Path(module.__file__).read_text())
+    out: dict[str, set[str]] = {}
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
-            imported.add(node.module or "")
+            out.setdefault("." * node.level + (node.module or ""), set()).update(a.name for a in node.names)
         elif isinstance(node, ast.Import):
-            imported.update(a.name for a in node.names)
+            out.update({a.name: set() for a in node.names})
+    return out
+
+
+@pytest.mark.parametrize("module", [base, fixed, adaptive, registry], ids=lambda m: m.__name__.split(".")[-1])
+def test_controllers_read_what_the_robot_observes_only(module):
+    """The Python forms read observations only; a compiled rule reads only the state fields the
+    observation is written from (kernel.OBSERVED_FIELDS), never the privileged rest of the state."""
+    from tunnel_marl.model import kernel
+
+    imported = _imports(module)
     assert not any("core" in m or "reference" in m or "env" in m for m in imported), imported
-    names = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
-    assert "TunnelState" not in names
+    tree = ast.parse(Path(module.__file__).read_text())
+    assert "TunnelState" not in {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
+    fields_used = {name for name in imported.get("..model.kernel", set()) if name.startswith("F_")}
+    allowed = {name for name in dir(kernel) if name.startswith("F_") and getattr(kernel, name)
+               in kernel.OBSERVED_FIELDS}
+    assert fields_used <= allowed, fields_used - allowed
+    assert module is not adaptive or fields_used   # the check sees the compiled rule's reads
 
 
 def test_shape_mismatch_is_rejected():

@@ -148,7 +148,7 @@ def test_the_model_evaluates_no_transcendental_function_but_through_exact() -> N
     from pathlib import Path
 
     root = Path(core.__file__).parent
-    sources = [root / name for name in MODEL_SOURCES] + [root.parent / "policies" / "scripted.py"]
+    sources = [root / name for name in MODEL_SOURCES] + sorted((root.parent / "policies").glob("*.py"))
     found = []
     for path in sources:
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):

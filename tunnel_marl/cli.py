@@ -56,17 +56,14 @@ Contract
 from __future__ import annotations
 
 import argparse
-import ast
 import contextlib
 import csv
-import inspect
 import io
 import json
 import math
 import os
 import sys
 import time
-import tokenize
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -75,28 +72,24 @@ from ._version import __version__
 from .evaluation.benchmark import BenchmarkConfig, check_values
 from .evaluation.evaluate import MEASURE, EvalResult, evaluate
 from .evaluation.video import FPS_RANGE
-from .model import spaces as spaces_module
+from .model.describe import format_info
 from .model.limits import (
     MAX_LATENT_DIM,
     MAX_ROBOTS,
     MAX_TIMESTEPS,
     MAX_TRIALS,
     MAX_TUNNELS,
-    MEMORY_FRACTION,
     PARAM_BOUNDS,
-    SIZE_LIMITS,
     check_count,
     check_evaluation,
     check_seed,
 )
 from .model.overrides import option, params_from_overrides
-from .model.params import PARAM_NAMES, TunnelParams, parse_overrides
-from .model.spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
+from .model.params import TunnelParams, parse_overrides
 from .policies import POLICY_NAMES, make_policy
 from .training.driver import RecipeConfig
 from .training.recipes import RECIPE_NAMES, MaskablePPOConfig, get_recipe
 from .util.config_flags import Flag, add_config_flags, given_flags
-from .util.dataclass_docs import field_docs
 from .util.formatting import format_ci
 from .util.outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
 from .util.units import SECONDS_PER_HOUR
@@ -108,13 +101,6 @@ SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours
 SUMMARY_NAME = "summary.json"
 TRIAL_CSV = "trial_{:03d}.csv"
 
-ACTION_MEANINGS: dict[Decision, dict[Action, str]] = {
-    Decision.ENTER: {Action.GO: "enter the tunnel (wait at the entrance until there is room)",
-                     Action.YIELD: "rest in the resting bay for rest_time s, then decide again"},
-    Decision.CONTACT: {Action.GO: "continue towards the face",
-                       Action.YIELD: "give up: turn around (turn_time) and go home empty"},
-}
-"""What each action does at each decision point (see :class:`tunnel_marl.model.spaces.Action`)."""
 
 
 # ---------------------------------------------------------------------------
@@ -542,81 +528,8 @@ def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
 # ---------------------------------------------------------------------------
 # info
 # ---------------------------------------------------------------------------
-def member_comments(module: Any, cls_name: str) -> dict[str, str]:
-    """Enum member -> trailing comment on its line in the module source (``HOME = 0  # at home``)."""
-    source = inspect.getsource(module)
-    comments = {tok.start[0]: tok.string.lstrip("#").strip()
-                for tok in tokenize.generate_tokens(io.StringIO(source).readline)
-                if tok.type == tokenize.COMMENT}
-    out: dict[str, str] = {}
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.ClassDef) and node.name == cls_name:
-            for stmt in node.body:
-                targets = stmt.targets if isinstance(stmt, ast.Assign) else []
-                if len(targets) == 1 and isinstance(targets[0], ast.Name):
-                    out[targets[0].id] = comments.get(stmt.lineno, "")
-    return out
-
-
-def format_info(params: TunnelParams) -> str:
-    docs = field_docs(TunnelParams)
-    lines = [f"{PROG} {__version__}", "",
-             "Parameters (TunnelParams; change with --param NAME=VALUE): value, allowed range, meaning"]
-    values = params.to_dict()
-    width = max(len(n) for n in PARAM_NAMES)
-    vwidth = max(len(_fmt_value(v)) for v in values.values())
-    allowed = {name: str(PARAM_BOUNDS.get(name, "True/False")) for name in PARAM_NAMES}
-    awidth = max(len(a) for a in allowed.values())
-    for name in PARAM_NAMES:
-        lines.append(f"  {name.ljust(width)}  {_fmt_value(values[name]).ljust(vwidth)}  "
-                     f"{allowed[name].ljust(awidth)}  {docs.get(name, '')}")
-    lines += ["", "Sizes (tunnel_marl.model.limits; a run may also use at most "
-              f"{MEMORY_FRACTION:g} of the available memory)"]
-    lines += [f"  {name.ljust(width)}  <= {limit:<{vwidth + awidth - 1}}  {meaning}"
-              for name, (limit, meaning) in SIZE_LIMITS.items()]
-    lines += ["", "Derived"]
-    for name in ("max_ticks", "growing", "start_length"):
-        doc = inspect.getdoc(getattr(TunnelParams, name)) or ""
-        lines.append(f"  {name.ljust(width)}  {_fmt_value(getattr(params, name)).ljust(vwidth)}  {doc}")
-
-    lines += ["", f"Observation per robot: {OBS_DIM} float32 values (spaces.OBS_FIELDS)"]
-    rows = [("index", "name", "meaning")]
-    for name, _, meaning in OBS_FIELDS:
-        s = OBS[name]
-        index = str(s.start) if s.stop - s.start == 1 else f"{s.start}-{s.stop - 1}"
-        rows.append((index, name, meaning))
-    w0, w1 = (max(len(r[i]) for r in rows) for i in (0, 1))
-    lines += [f"  {a.ljust(w0)}  {b.ljust(w1)}  {c}" for a, b, c in rows]
-    mode_names = ", ".join(m.name for m in Mode)
-    lines.append(f"  (mode one-hot order: {mode_names})")
-
-    decisions = member_comments(spaces_module, "Decision")
-    lines += ["", f"Actions: Discrete({N_ACTIONS}), read only where a decision is pending"]
-    lines += [f"  {int(a)} = {a.name}" for a in Action]
-    for dec in Decision:
-        if dec not in ACTION_MEANINGS:
-            lines.append(f"  decision {dec.name} ({int(dec)}): no decision pending; the action is "
-                         "ignored (action mask [1, 0]: send GO)")
-            continue
-        lines.append(f"  decision {dec.name} ({int(dec)}): {decisions.get(dec.name, '')}")
-        for a in Action:
-            lines.append(f"    {a.name} ({int(a)}): {ACTION_MEANINGS[dec][a]}")
-
-    modes = member_comments(spaces_module, "Mode")
-    mwidth = max(len(m.name) for m in Mode)
-    lines += ["", "Modes (spaces.Mode)"]
-    lines += [f"  {int(m)}  {m.name.ljust(mwidth)}  {modes.get(m.name, '')}" for m in Mode]
-    return "\n".join(lines)
-
-
-def _fmt_value(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:g}"
-    return str(v)
-
-
 def cmd_info(args: argparse.Namespace, argv: list[str]) -> int:
-    print(format_info(build_params(args.param, robots=args.robots)))
+    print(format_info(build_params(args.param, robots=args.robots), prog=PROG))
     return 0
 
 

@@ -1,7 +1,8 @@
 """What the two adapters (:mod:`tunnel_marl.envs.pettingzoo_env` and
-:mod:`tunnel_marl.envs.sb3_vec_env`) share: the bounds of the observation and of the global
-state, the reward and render modes, building model parameters from keyword arguments, and
-the step rewards of a reward mode."""
+:mod:`tunnel_marl.envs.sb3_vec_env`) share: the bounds of the global state (those of the
+observation come from the observation table, :func:`tunnel_marl.model.spaces.observation_bounds`),
+the reward and render modes, building model parameters from keyword arguments, and the step
+rewards of a reward mode."""
 
 from __future__ import annotations
 
@@ -11,54 +12,31 @@ import numpy as np
 
 from ..model import core
 from ..model.params import PARAM_NAMES, TunnelParams, make_params
-from ..model.spaces import OBS_DIM, OBS_FIELDS
+from ..model.spaces import Mode, observation_bounds
+
+__all__ = ["REWARD_MODES", "RENDER_MODES", "STATE_BOUNDS", "observation_bounds", "state_bounds",
+           "build_params", "check_reward_and_render", "step_rewards"]
 
 REWARD_MODES: tuple[str, ...] = ("team", "individual")
 RENDER_MODES: tuple[str, ...] = ("ansi", "rgb_array")
 
 _UNIT = (0.0, 1.0)
-_REAL = (-np.inf, np.inf)
-_COUNT = (0.0, np.inf)
-OBS_BOUNDS: dict[str, tuple[float, float]] = {
-    "mode": _UNIT, "decision": _UNIT, "robot_contact": _UNIT, "wall_contact": _UNIT,
-    "carrying": _UNIT,
-    "odometry": _REAL,            # noisy: may be slightly negative or exceed the length
-    "length_measurement": _REAL,  # derived from noisy odometry
-    "measured_this_trip": _UNIT, "last_outcome": _UNIT,
-    "trips": _COUNT, "successful_trips": _COUNT, "rests": _COUNT,
-    "time": _UNIT,
-}
-"""(low, high) of each observation field; a field not listed here is unbounded."""
-
 STATE_BOUNDS: dict[str, tuple[float, float]] = {
     "time_fraction": _UNIT, "tunnel_length": (0.0, np.inf), "mass_kg": (0.0, np.inf),
     "x": (core.OUTSIDE, np.inf), "carrying": _UNIT, "in_contact": _UNIT,
+    **{f"mode_{m.name.lower()}": _UNIT for m in Mode},
 }
-"""(low, high) of each global-state field; ``mode_*`` one-hots are in [0, 1], others unbounded."""
-
-
-def _field_bounds(names_widths: list[tuple[str, int]], table: dict[str, tuple[float, float]],
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    low, high = [], []
-    for name, width in names_widths:
-        lo, hi = table.get(name, _UNIT if name.startswith("mode_") else _REAL)
-        low += [lo] * width
-        high += [hi] * width
-    return np.array(low, np.float32), np.array(high, np.float32)
-
-
-def observation_bounds() -> tuple[np.ndarray, np.ndarray]:
-    """(low, high), each (OBS_DIM,) float32, of the local observation."""
-    low, high = _field_bounds([(name, width) for name, width, _ in OBS_FIELDS], OBS_BOUNDS)
-    assert low.shape == (OBS_DIM,)
-    return low, high
+"""(low, high) of each field of the global state (:func:`tunnel_marl.model.core.global_state`)."""
+_missing = sorted(set(core.GLOBAL_PER_TUNNEL + core.GLOBAL_PER_ROBOT) - set(STATE_BOUNDS))
+if _missing:
+    raise ValueError(f"global state fields without bounds: {', '.join(_missing)}")
 
 
 def state_bounds(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
     """(low, high), each (global_state_dim(N),) float32, of the global state."""
-    layout = [(name, 1) for name in core.GLOBAL_PER_TUNNEL]
-    layout += [(name, 1) for _ in range(n_robots) for name in core.GLOBAL_PER_ROBOT]
-    low, high = _field_bounds(layout, STATE_BOUNDS)
+    names = [*core.GLOBAL_PER_TUNNEL, *(name for _ in range(n_robots) for name in core.GLOBAL_PER_ROBOT)]
+    low = np.array([STATE_BOUNDS[n][0] for n in names], np.float32)
+    high = np.array([STATE_BOUNDS[n][1] for n in names], np.float32)
     assert low.shape == (core.global_state_dim(n_robots),)
     return low, high
 

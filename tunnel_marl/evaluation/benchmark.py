@@ -26,7 +26,7 @@ Contract
   the same as in training, and a shorter ``duration_s`` (``--quick``) stops them early.
 * Headroom (:func:`run_headroom`, unless ``headroom=False``, ``--no-headroom``): before the
   policies are evaluated, a grid search over the fixed unequal workloads
-  ``Lorenz(probs, p_reverse)`` (:class:`tunnel_marl.policies.scripted.Lorenz`) in the main
+  ``Lorenz(probs, p_reverse)`` (:class:`tunnel_marl.policies.fixed.Lorenz`) in the main
   setting on the *selection* seed ``headroom_seed`` (not ``seed``, which stays held out),
   ``headroom_trials`` trials per grid point (:func:`headroom_points`: every non-decreasing
   ``robots``-tuple of ``headroom_grid`` values but all zeros, times each of
@@ -90,7 +90,7 @@ from ..model.limits import (
 from ..model.params import TunnelParams, make_params
 from ..model.spaces import Action, Decision
 from ..policies import make_policy
-from ..policies.scripted import Lorenz
+from ..policies.fixed import Lorenz
 from ..util.formatting import format_ci, format_number
 from ..util.outputs import finite_or_none
 from ..util.units import SECONDS_PER_HOUR

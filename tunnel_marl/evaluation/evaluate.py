@@ -14,7 +14,7 @@ H hours). Contract:
   trials of the call.
 * Scripted controllers (those with ``compiled_controller()``, see
   :mod:`tunnel_marl.policies`) run whole trials in compiled code
-  (:func:`tunnel_marl.model.kernel.run_trials`), a slice of ticks at a time: each call
+  (:func:`tunnel_marl.policies.compiled.run_trials`), a slice of ticks at a time: each call
   resumes the state where the last one stopped and takes about :data:`SLICE_SECONDS`,
   so Ctrl-C (``KeyboardInterrupt``, raised between calls) lands within about a second and
   the progress bar moves; the slices change no number (a trial's random numbers are keyed
@@ -68,19 +68,15 @@ from typing import Any
 
 import numpy as np
 
-from ..model import core, kernel
+from ..model import core
 from ..model.limits import MAX_TUNNELS, check_count, check_evaluation, check_flag, check_real, check_seed
 from ..model.params import TunnelParams
 from ..model.spaces import Action, Decision, Mode
-from ..policies import ControllerKind, Policy, ScriptedState, make_policy
+from ..policies import Policy, ScriptedState, compiled, make_policy
 from ..util.outputs import finite_or_none
 from ..util.units import SECONDS_PER_HOUR
 from . import ray_backend
 from .metrics import gini, mean_ci95
-
-assert (int(ControllerKind.FIXED), int(ControllerKind.ADAPTIVE)) == (kernel.FIXED, kernel.ADAPTIVE)
-TRACE_NAMES: tuple[str, ...] = ("length_estimate", "p_reverse", "p_enter")
-"""Traces of the compiled adaptive rule, in the order of :func:`tunnel_marl.model.kernel.run_trials`."""
 
 __all__ = ["evaluate", "EvalResult", "Measure", "MEASURES", "MEASURE", "ON_TRIP_MODES", "unsuccessful_trips",
            "SECONDS_PER_HOUR", "DECISION_LOG_FIELDS"]
@@ -440,17 +436,17 @@ def _run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState,
     call resuming the state of the last (two passes with the decision log: one counts each trial's
     decisions, the second, from the same start, writes them)."""
     B, N = state.num_envs, state.n_robots
-    kind, A = policy.compiled_controller()  # type: ignore[attr-defined]
+    rule = policy.compiled_controller()  # type: ignore[attr-defined]
     T, H = record_ticks.size, hour_ticks.size
     record_ticks, hour_ticks = np.asarray(record_ticks, np.int64), np.asarray(hour_ticks, np.int64)
-    start, pstart = (state.copy(), _copy_scripted(pstate)) if log_decisions else (None, None)
-    M, A = core.model_arrays(params), np.asarray(A, np.float64)
+    start, pstart = (state.copy(), pstate.copy()) if log_decisions else (None, None)
+    M = core.model_arrays(params)
     passes = 2 if log_decisions else 1
 
     def run(s: core.TunnelState, q: ScriptedState, log_at: np.ndarray, logs: tuple, pass_: int) -> tuple:
         """One pass; ``log_at`` (B,): where each trial's next decision is written (empty: none)."""
         mass, length = np.zeros((B, T)), np.zeros((B, T))
-        traces = np.zeros((3, B, T, N) if kind == kernel.ADAPTIVE else (3, 1, 1, 1))
+        traces = compiled.new_traces(rule, B, T, N)
         edges = np.zeros((H, B, N), np.int64)
         counts = np.zeros(B, np.int64)
         S, Q = s.arrays(), q.arrays()
@@ -459,14 +455,13 @@ def _run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState,
             r0, r1 = np.searchsorted(record_ticks, a), T if b == n_ticks else np.searchsorted(record_ticks, b)
             h0, h1 = np.searchsorted(hour_ticks, a), H if b == n_ticks else np.searchsorted(hour_ticks, b)
             m, ln = np.zeros((B, r1 - r0)), np.zeros((B, r1 - r0))
-            tr = np.zeros((3, B, r1 - r0, N)) if kind == kernel.ADAPTIVE else traces
+            tr = compiled.new_traces(rule, B, r1 - r0, N)
             e = np.zeros((h1 - h0, B, N), np.int64)
             c = np.zeros(B, np.int64)
-            kernel.run_trials(M, S, int(kind), A, Q, int(b - a), record_ticks[r0:r1] - a,
-                              hour_ticks[h0:h1] - a, m, ln, tr, e, log_at, *logs, c)
+            compiled.run_trials(M, S, rule.params, Q, int(b - a), record_ticks[r0:r1] - a,
+                                hour_ticks[h0:h1] - a, m, ln, tr, e, log_at, *logs, c)
             mass[:, r0:r1], length[:, r0:r1], edges[h0:h1] = m, ln, e
-            if kind == kernel.ADAPTIVE:
-                traces[:, :, r0:r1] = tr
+            traces[:, :, r0:r1] = tr
             counts += c
             if log_at.size:
                 log_at += c
@@ -487,8 +482,8 @@ def _run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState,
         trial = np.repeat(np.arange(B), counts)
         decisions = _sorted_log(logs[0], logs[1], logs[2], logs[3], logs[4], trial, logs[5])
     trace_dict = None
-    if kind == kernel.ADAPTIVE:
-        trace_dict = {name: traces[j] for j, name in enumerate(TRACE_NAMES)}
+    if rule.traces:
+        trace_dict = {name: traces[j] for j, name in enumerate(rule.traces)}
     return {"mass": mass, "length": length, "traces": trace_dict, "trips_at_edges": edges,
             "decisions": decisions}
 
@@ -507,10 +502,6 @@ def _slices(n_ticks: int, robots: int) -> Iterator[tuple[int, int]]:
             took = max(time.perf_counter() - began, 1e-6)
             size = max(1, min(4 * size, int(size * SLICE_SECONDS / took)))
         a = b
-
-
-def _copy_scripted(q: ScriptedState) -> ScriptedState:
-    return ScriptedState(*(a.copy() for a in q.arrays()))
 
 
 def _run_python(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: Any,

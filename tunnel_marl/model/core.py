@@ -49,12 +49,10 @@ from .spaces import (
     N_LENGTH_BINS,
     N_LIFETIME_BINS,
     N_MODES,
-    OBS,
     OBS_DIM,
     Action,
     Decision,
     Mode,
-    Outcome,
 )
 from .stream import MAX_ROBOTS, keys_for
 
@@ -428,13 +426,13 @@ class Stepper:
         else:
             self._ticks[:] = 1
         self._call(self._M, self._S, actions, self._all, self._never, self._ticks, not event_driven,
-                   self._duration, obs, mask, _OBS_COLUMNS)
+                   self._duration, obs, mask)
         return self._ticks, obs, mask
 
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         """:func:`observe`, in new arrays."""
         obs, mask = self._new_views()
-        kernel.observe_rows(self._S, self._duration, obs, mask, _OBS_COLUMNS)
+        kernel.observe_rows(self._S, self._duration, obs, mask)
         return obs, mask
 
     def _new_views(self) -> tuple[np.ndarray, np.ndarray]:
@@ -453,15 +451,8 @@ def observe(params: TunnelParams, state: TunnelState) -> tuple[np.ndarray, np.nd
     B, N = state.num_envs, state.n_robots
     obs = np.zeros((B, N, OBS_DIM), np.float32)
     mask = np.empty((B, N, 2), np.int8)
-    kernel.observe_rows(state.arrays(), float(params.trial_duration), obs, mask, _OBS_COLUMNS)
+    kernel.observe_rows(state.arrays(), float(params.trial_duration), obs, mask)
     return obs, mask
-
-
-_OBS_COLUMNS = np.array([OBS[name].start for name in (
-    "mode", "decision", "robot_contact", "wall_contact", "carrying", "odometry", "length_measurement",
-    "measured_this_trip", "last_outcome", "trips", "successful_trips", "rests", "time")], np.int64)
-"""Start columns of the observation fields, in the order :func:`kernel.observe_rows` reads them."""
-assert [int(o) for o in (Outcome.SUCCESS, Outcome.UNSUCCESSFUL, Outcome.RESTED)] == [1, 2, 3]
 
 
 GLOBAL_PER_TUNNEL = ("time_fraction", "tunnel_length", "mass_kg")

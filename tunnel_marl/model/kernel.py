@@ -21,6 +21,8 @@ Contract
   bit (no ``fastmath``; IEEE float64 throughout).
 * No allocation inside the tick: the per-tunnel scratch ``W`` (:func:`scratch`) is
   allocated once per tunnel per call.
+* The model only: the controllers' decisions (Python and compiled) and the compiled trial loop
+  that calls them between ticks (:func:`advance`) live in :mod:`tunnel_marl.policies`.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .spaces import LIFETIME_EDGES, N_LENGTH_BINS, Action, Activity, Decision, Mode, Outcome
-from .stream import POLICY_USE, uniform
+from .jit_cache import ensure_fresh
+from .spaces import LIFETIME_EDGES, N_LENGTH_BINS, OBS, Action, Activity, Decision, Mode, Outcome
+from .stream import uniform
 
 kjit = njit(cache=True, _nrt=False)
 """The decorator of the kernel's non-allocating functions: compiled without numba's reference
@@ -40,8 +43,9 @@ more than a whole tick of one tunnel; these functions never allocate, so they ne
 kjit_inline = njit(cache=True, _nrt=False, inline="always")
 """:data:`kjit` for the phases of a tick and their helpers, inlined (in numba's IR) into
 :func:`tick_row`: a call that passes the state tuple passes its arrays' ~300 fields one by one,
-so the tick makes one such call, not one per phase and per random number. The controller's
-:func:`decide_row` is inlined too (into the whole-trial loop), for the same reason."""
+so the tick makes one such call, not one per phase and per random number. The controllers'
+compiled rules use it too (:mod:`tunnel_marl.policies.compiled` inlines them into its trial
+loop), for the same reason."""
 
 # --- state fields (order of TunnelState) -------------------------------------------------
 STATE_FIELDS: tuple[str, ...] = (
@@ -93,15 +97,6 @@ SQRT12 = float(np.sqrt(12.0))
 NEVER = np.iinfo(np.int64).max
 """A tick limit that is never reached."""
 
-# --- scripted controllers --------------------------------------------------------------------
-FIXED, ADAPTIVE = 0, 1
-"""Kinds of compiled controller (tunnel_marl.policies.PolicyKind)."""
-POLICY_SLOTS: tuple[str, ...] = ("alpha", "gamma", "eta", "xi", "L0", "pe_floor")
-A_ALPHA, A_GAMMA, A_ETA, A_XI, A_L0, A_FLOOR = range(len(POLICY_SLOTS))
-(Q_KEY, Q_DRAWS, Q_LENGTH, Q_P_ENTER, Q_P_REVERSE, Q_TRIPS_SEEN, Q_RESTS_SEEN, Q_UPDATES) = range(8)
-"""Fields of a controller's state tuple (tunnel_marl.policies.ControllerState)."""
-
-
 # ---------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------
@@ -139,13 +134,8 @@ def _attempt_ends(M, size, u):
     return u < M[3][size]
 
 
-def scratch(n_robots: int):
-    """Per-tunnel work arrays (see :func:`_scratch`)."""
-    return _scratch(n_robots)
-
-
 @njit(cache=True)
-def _scratch(n):
+def scratch(n):
     """(order, inside, size) int64, (x0, new) float64, (inward, outward, arrived, exited, contact, ask)
     bool, each (N,)."""
     return (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
@@ -612,7 +602,7 @@ def _grow(b, M, S):
 
 
 @kjit_inline
-def _pending(b, S):
+def pending(b, S):
     """Some robot of tunnel b has a decision pending."""
     decision = S[F_DECISION]
     for i in range(decision.shape[1]):
@@ -640,20 +630,21 @@ def _tick_chunk(c, M, S, actions, active, W):
     B = S[F_MODE].shape[0]
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         if active[b]:
-            _advance(b, M, S, actions[b], S[F_TICK][b] + 1, W, False)   # stops after one tick
+            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W, False)   # stops after one tick
 
 
 @njit(cache=True)
 def tick_rows(M, S, actions, active):
     """One tick of every tunnel with ``active`` (B,) bool True, on the calling thread (the
-    event-driven :func:`step_rows` and :func:`run_trials` are the threaded loops)."""
-    W = _scratch(S[F_MODE].shape[1])
+    event-driven :func:`step_rows` and :func:`tunnel_marl.policies.compiled.run_trials` are the
+    threaded loops)."""
+    W = scratch(S[F_MODE].shape[1])
     for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
         _tick_chunk(c, M, S, actions, active, W)
 
 
 @kjit
-def _advance(b, M, S, act, limit, W, stop_at_end):
+def advance(b, M, S, act, limit, W, stop_at_end):
     """Tick tunnel b (the first tick applies ``act`` (N,)) until one of its robots must decide, its
     tick count reaches ``limit`` or, with ``stop_at_end``, its trial ends; returns the ticks done.
 
@@ -663,7 +654,7 @@ def _advance(b, M, S, act, limit, W, stop_at_end):
     while True:
         tick_row(b, M, S, act, W)
         n += 1
-        if _pending(b, S) or S[F_TICK][b] >= limit or (stop_at_end and _over(b, M, S)):
+        if pending(b, S) or S[F_TICK][b] >= limit or (stop_at_end and _over(b, M, S)):
             return n
 
 
@@ -677,7 +668,7 @@ def _step_chunk(c, M, S, actions, active, limit, ticks, W):
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         ticks[b] = 0
         if active[b] and not _over(b, M, S) and S[F_TICK][b] < limit[b]:
-            ticks[b] = _advance(b, M, S, actions[b], limit[b], W, True)
+            ticks[b] = advance(b, M, S, actions[b], limit[b], W, True)
 
 
 @njit(cache=True, parallel=True)
@@ -685,197 +676,71 @@ def step_rows(M, S, actions, active, limit, ticks):
     """Event-driven stepping of every tunnel (:func:`_step_chunk`), ``limit`` (B,) int64, ``ticks``
     (B,) int64 out; chunks of tunnels on threads."""
     for c in prange((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
-        _step_chunk(c, M, S, actions, active, limit, ticks, _scratch(S[F_MODE].shape[1]))
+        _step_chunk(c, M, S, actions, active, limit, ticks, scratch(S[F_MODE].shape[1]))
 
 
 @njit(cache=True)
 def step_rows_serial(M, S, actions, active, limit, ticks):
     """:func:`step_rows` on the calling thread (no thread start-up: for a few tunnels)."""
-    W = _scratch(S[F_MODE].shape[1])
+    W = scratch(S[F_MODE].shape[1])
     for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
         _step_chunk(c, M, S, actions, active, limit, ticks, W)
 
 
 @njit(cache=True)
-def step_observe_rows(M, S, actions, active, limit, ticks, tick_only, duration, obs, mask, cols):
+def step_observe_rows(M, S, actions, active, limit, ticks, tick_only, duration, obs, mask):
     """:func:`step_rows_serial` (or, with ``tick_only``, one tick of the active tunnels), then
     :func:`observe_rows`: one call (one conversion of the state's arrays) per env step."""
-    W = _scratch(S[F_MODE].shape[1])
+    W = scratch(S[F_MODE].shape[1])
     for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
         if tick_only:
             _tick_chunk(c, M, S, actions, active, W)
         else:
             _step_chunk(c, M, S, actions, active, limit, ticks, W)
-    observe_rows(S, duration, obs, mask, cols)
+    observe_rows(S, duration, obs, mask)
+
+
+# the observation's columns (spaces.OBS_FIELDS) and the state fields the writer reads
+(O_MODE, O_DECISION, O_CONTACT, O_WALL, O_CARRYING, O_ODO, O_MEAS, O_MEASURED, O_OUTCOME, O_TRIPS,
+ O_SUCCESSES, O_RESTS, O_TIME) = (OBS[name].start for name in (
+    "mode", "decision", "robot_contact", "wall_contact", "carrying", "odometry", "length_measurement",
+    "measured_this_trip", "last_outcome", "trips", "successful_trips", "rests", "time"))
+assert len(OBS) == 13, "a new observation field needs its line in observe_rows"
+assert (O_SUCCESS, O_UNSUCCESSFUL, O_RESTED) == (1, 2, 3), "last_outcome's one-hot is written as lo - 1"
+OBSERVED_FIELDS: tuple[int, ...] = (F_T, F_MODE, F_DECISION, F_CONTACT, F_WALL, F_CARRYING, F_ODO,
+                                    F_LENGTH_MEAS, F_MEASURED, F_OUTCOME, F_TRIPS, F_SUCCESSES, F_RESTS)
+"""The state fields :func:`observe_rows` reads: all that a robot senses (a controller's compiled rule
+reads no other field of the state)."""
 
 
 @kjit
-def observe_rows(S, duration, obs, mask, cols):
-    """Fill ``obs`` (B, N, OBS_DIM) float32 (zeroed by the caller) and ``mask`` (B, N, 2) int8;
-    ``cols`` (13,) int64 are the start columns of the observation fields (OBS_COLUMN_FIELDS)."""
-    (o_mode, o_decision, o_contact, o_wall, o_carrying, o_odo, o_meas, o_measured, o_outcome, o_trips,
-     o_successes, o_rests, o_time) = (cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6],
-                                       cols[7], cols[8], cols[9], cols[10], cols[11], cols[12])
+def observe_rows(S, duration, obs, mask):
+    """Fill ``obs`` (B, N, OBS_DIM) float32 (zeroed by the caller) and ``mask`` (B, N, 2) int8, in
+    the layout of :data:`tunnel_marl.model.spaces.OBS_FIELDS`."""
     B, N = S[F_MODE].shape
     for b in range(B):
         frac = min(S[F_T][b] / duration, 1.0)
         for i in range(N):
             o = obs[b, i]
-            o[o_mode + S[F_MODE][b, i]] = 1.0
+            o[O_MODE + S[F_MODE][b, i]] = 1.0
             d = S[F_DECISION][b, i]
-            o[o_decision] = 1.0 if d == D_ENTER else 0.0
-            o[o_decision + 1] = 1.0 if d == D_CONTACT else 0.0
-            o[o_contact] = 1.0 if S[F_CONTACT][b, i] else 0.0
-            o[o_wall] = 1.0 if S[F_WALL][b, i] else 0.0
-            o[o_carrying] = 1.0 if S[F_CARRYING][b, i] else 0.0
-            o[o_odo] = S[F_ODO][b, i]
-            o[o_meas] = S[F_LENGTH_MEAS][b, i]
-            o[o_measured] = 1.0 if S[F_MEASURED][b, i] else 0.0
+            o[O_DECISION] = 1.0 if d == D_ENTER else 0.0
+            o[O_DECISION + 1] = 1.0 if d == D_CONTACT else 0.0
+            o[O_CONTACT] = 1.0 if S[F_CONTACT][b, i] else 0.0
+            o[O_WALL] = 1.0 if S[F_WALL][b, i] else 0.0
+            o[O_CARRYING] = 1.0 if S[F_CARRYING][b, i] else 0.0
+            o[O_ODO] = S[F_ODO][b, i]
+            o[O_MEAS] = S[F_LENGTH_MEAS][b, i]
+            o[O_MEASURED] = 1.0 if S[F_MEASURED][b, i] else 0.0
             lo = S[F_OUTCOME][b, i]
             if lo == O_SUCCESS or lo == O_UNSUCCESSFUL or lo == O_RESTED:
-                o[o_outcome + lo - O_SUCCESS] = 1.0
-            o[o_trips] = S[F_TRIPS][b, i]
-            o[o_successes] = S[F_SUCCESSES][b, i]
-            o[o_rests] = S[F_RESTS][b, i]
-            o[o_time] = frac
+                o[O_OUTCOME + lo - O_SUCCESS] = 1.0
+            o[O_TRIPS] = S[F_TRIPS][b, i]
+            o[O_SUCCESSES] = S[F_SUCCESSES][b, i]
+            o[O_RESTS] = S[F_RESTS][b, i]
+            o[O_TIME] = frac
             mask[b, i, GO] = 1
             mask[b, i, YIELD] = 1 if d != D_NONE else 0
 
 
-# ---------------------------------------------------------------------------
-# scripted controllers (tunnel_marl.policies), on the observation fields of the state
-# ---------------------------------------------------------------------------
-@kjit_inline
-def _learn(b, i, A, Q, S):
-    """The adaptive rule's update at robot i's entry decision (Eqs. 3, 4, 2, 1; Algorithm 1).
-
-    Reads only what the robot observes (trips, rests, measured_this_trip, length_measurement as
-    float32, last_outcome), like ``Adaptive._learn``, with the same arithmetic."""
-    trips, rests = S[F_TRIPS][b, i], S[F_RESTS][b, i]
-    trips_seen, rests_seen = Q[Q_TRIPS_SEEN], Q[Q_RESTS_SEEN]
-    new_trip = trips > trips_seen[b, i]
-    new_rest = rests > rests_seen[b, i]
-    pe = Q[Q_P_ENTER][b, i]
-    if new_trip:
-        L = Q[Q_LENGTH][b, i]
-        if S[F_MEASURED][b, i]:
-            l_meas = np.float64(np.float32(S[F_LENGTH_MEAS][b, i]))
-            L = L + A[A_GAMMA] * (l_meas - L)                          # Eq. 3
-            Q[Q_LENGTH][b, i] = L
-        dl = max(L - A[A_L0], 0.0)                                      # Eq. 4
-        sign = 1.0 if S[F_OUTCOME][b, i] == O_SUCCESS else -1.0
-        r = dl / (A[A_L0] + dl)
-        pe = pe + sign * A[A_ETA] * (r * r)                             # Eq. 2
-        Q[Q_P_REVERSE][b, i] = A[A_ALPHA] * np.sqrt(A[A_L0] / (A[A_L0] + dl))   # Eq. 1
-    if new_rest:
-        pe = pe + A[A_XI] * (rests - rests_seen[b, i])                  # Eq. 2, third case
-    if new_trip or new_rest:
-        Q[Q_P_ENTER][b, i] = min(max(pe, A[A_FLOOR]), 1.0)
-    Q[Q_UPDATES][b, i] += np.int64(new_trip) + np.int64(new_rest)
-    trips_seen[b, i] = max(trips, trips_seen[b, i])
-    rests_seen[b, i] = max(rests, rests_seen[b, i])
-
-
-@kjit_inline
-def decide_row(b, kind, A, Q, S, act):
-    """The controller's actions ``act`` (N,) int64 for tunnel b's pending decisions (GO elsewhere):
-    enter iff u < P_e, give up iff u < P_r, u from the controller's stream (one number per
-    decision of a robot)."""
-    decision = S[F_DECISION]
-    keys, draws = Q[Q_KEY], Q[Q_DRAWS]
-    for i in range(decision.shape[1]):
-        d = decision[b, i]
-        if d == D_NONE:
-            act[i] = GO
-            continue
-        if kind == ADAPTIVE and d == D_ENTER:
-            _learn(b, i, A, Q, S)
-        u = uniform(keys[b], draws[b, i], i, POLICY_USE)
-        draws[b, i] += 1
-        if d == D_ENTER:
-            act[i] = GO if u < Q[Q_P_ENTER][b, i] else YIELD
-        else:
-            act[i] = YIELD if u < Q[Q_P_REVERSE][b, i] else GO
-
-
-@njit(cache=True, parallel=True)
-def decide_rows(kind, A, Q, S, actions):
-    """:func:`decide_row` for every tunnel."""
-    for b in prange(actions.shape[0]):
-        if _pending(b, S):
-            decide_row(b, kind, A, Q, S, actions[b])
-        else:
-            for i in range(actions.shape[1]):
-                actions[b, i] = GO
-
-
-@njit(cache=True, parallel=True)
-def run_trials(M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
-               counts):
-    """Whole trials of a compiled controller, every tunnel for ``n_ticks`` ticks.
-
-    Records at the ticks ``record_ticks`` (T,) (before that tick's decisions): ``mass``,
-    ``length`` (B, T) and, for the adaptive rule, ``traces`` (3, B, T, N) (length estimate,
-    P_r, P_e); ``trips_at_edges`` (H+1, B, N) at ``hour_ticks``. Decisions: ``counts`` (B,)
-    receives each tunnel's number of decisions; with ``log_offsets`` (B,) of size > 0 the
-    decisions of tunnel b are written from ``log_offsets[b]`` into the ``log_*`` arrays
-    (``log_length``: the true length; ``log_meas``: the deciding robot's L').
-    """
-    B, N = S[F_MODE].shape
-    for b in prange(B):
-        _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-                   trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time,
-                   log_robot, counts, _scratch(N), np.zeros(N, np.int64))
-
-
-@kjit
-def _run_trial(b, M, S, kind, A, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
-               counts, W, actions):
-    """Trial b of :func:`run_trials` (W: scratch, actions: (N,) int64 work array)."""
-    N = S[F_MODE].shape[1]
-    log = log_offsets.size > 0
-    rec = 0
-    hour = 0
-    n_log = 0
-    t0 = S[F_TICK][b]
-    while True:
-        k = S[F_TICK][b] - t0   # ticks done in this call
-        if rec < record_ticks.size and k == record_ticks[rec]:
-            mass[b, rec] = S[F_MASS][b]
-            length[b, rec] = S[F_LENGTH][b]
-            if kind == ADAPTIVE:
-                for i in range(N):
-                    traces[0, b, rec, i] = Q[Q_LENGTH][b, i]
-                    traces[1, b, rec, i] = Q[Q_P_REVERSE][b, i]
-                    traces[2, b, rec, i] = Q[Q_P_ENTER][b, i]
-            rec += 1
-        if hour < hour_ticks.size and k == hour_ticks[hour]:
-            for i in range(N):
-                trips_at_edges[hour, b, i] = S[F_TRIPS][b, i]
-            hour += 1
-        if k >= n_ticks:
-            break
-        if _pending(b, S):
-            decide_row(b, kind, A, Q, S, actions)
-            for i in range(N):
-                d = S[F_DECISION][b, i]
-                if d != D_NONE:
-                    if log:
-                        at = log_offsets[b] + n_log
-                        log_kind[at] = d
-                        log_action[at] = actions[i]
-                        log_length[at] = S[F_LENGTH][b]
-                        log_meas[at] = S[F_LENGTH_MEAS][b, i]
-                        log_time[at] = S[F_T][b]
-                        log_robot[at] = i
-                    n_log += 1
-        stop = n_ticks   # the next record or hour tick, or the end
-        if rec < record_ticks.size:
-            stop = min(stop, record_ticks[rec])
-        if hour < hour_ticks.size:
-            stop = min(stop, hour_ticks[hour])
-        _advance(b, M, S, actions, t0 + stop, W, False)
-    counts[b] = n_log
-
+ensure_fresh(advance)   # this module's cache holds code of other files too (model/jit_cache.py)

@@ -31,6 +31,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .jit_cache import ensure_fresh
+
 __all__ = ["POLICY_USE", "MAX_ROBOTS", "MAX_COUNTER", "MAX_SEED", "uniform", "uniforms", "stream_keys",
            "uniform_py", "stream_key_py", "mix64_py", "check_seed"]
 
@@ -131,3 +133,6 @@ def keys_for(seed: int, trials: np.ndarray | list[int] | range) -> np.ndarray:
     if t.size and t.min() < 0:
         raise ValueError(f"trial indices must be >= 0, got {int(t.min())}")
     return stream_keys(np.uint64(seed), t)
+
+
+ensure_fresh(stream_keys)   # this module's cache holds code of other files too (model/jit_cache.py)

@@ -7,7 +7,7 @@ Contract
 * ``impl="core"``: the compiled core on B tunnels at once (B in :data:`CORE_SIZES`): every
   tunnel runs :data:`WINDOW_TICKS` ticks from a mid-trial state (t = :data:`START_S`)
   under the Reversal rule (P_r = :data:`P_REVERSE`), in one call of the compiled
-  whole-trial loop (:func:`tunnel_marl.model.kernel.run_trials`), on ``threads`` threads.
+  whole-trial loop (:func:`tunnel_marl.policies.compiled.run_trials`), on ``threads`` threads.
 * ``impl="reference"``: :class:`tunnel_marl.model.reference.ReferenceTunnel` (plain loops) on the
   same work, one tunnel at a time, the same rule in Python. Core and reference are
   measured in interleaved rounds and each keeps its best round.

@@ -1,0 +1,67 @@
+"""numba's disk cache kept in step with every compiled source file of the package.
+
+numba checks a cached function against the source file that defines it only. The compiled code of
+the package calls across files (the trial loop of :mod:`tunnel_marl.policies.compiled` inlines the
+controllers' rules and calls :func:`tunnel_marl.model.kernel.advance`, which inlines the stream of
+:mod:`tunnel_marl.model.stream`), so after an edit of one file the cache of another would still
+hold the old code, silently. :func:`ensure_fresh`, called by each compiled module when it is
+imported, compares a fingerprint of all compiled sources (every ``.py`` file of the package that
+holds numba code) with the one stamped in the cache directory, and on a difference empties that
+directory's numba files first, so everything compiles again from the current sources.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+__all__ = ["STAMP_NAME", "compiled_sources", "ensure_fresh", "sources_fingerprint"]
+
+STAMP_NAME = "tunnel-marl-sources.sha256"
+"""The file in a cache directory that holds the fingerprint its cached code was compiled from."""
+PACKAGE = Path(__file__).resolve().parents[1]
+_MARKERS = (b"@njit", b"@kjit", b"njit(", b"@overload(")
+
+
+def compiled_sources() -> list[Path]:
+    """The package's ``.py`` files that hold numba code (by the decorators they use), sorted."""
+    return sorted(p for p in PACKAGE.rglob("*.py")
+                  if "__pycache__" not in p.parts and any(m in p.read_bytes() for m in _MARKERS))
+
+
+@functools.lru_cache(maxsize=1)
+def sources_fingerprint() -> str:
+    """sha256 over the relative path and the bytes of every :func:`compiled_sources` file."""
+    h = hashlib.sha256()
+    for path in compiled_sources():
+        h.update(path.relative_to(PACKAGE).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def ensure_fresh(dispatcher: Any) -> None:
+    """Empty the cache directory of ``dispatcher`` (a ``numba`` function with ``cache=True``) of its
+    numba files unless it was stamped with the current :func:`sources_fingerprint`; then stamp it."""
+    cache = getattr(dispatcher, "_cache", None)
+    directory = getattr(cache, "_cache_path", None)
+    if directory is None:   # caching off (e.g. NUMBA_DISABLE_JIT)
+        return
+    directory = Path(directory)
+    stamp = directory / STAMP_NAME
+    want = sources_fingerprint()
+    try:
+        if stamp.read_text().strip() == want:
+            return
+    except OSError:
+        pass
+    try:
+        for path in directory.glob("*.nb[ic]"):
+            path.unlink(missing_ok=True)
+        directory.mkdir(parents=True, exist_ok=True)
+        tmp = directory / f".{STAMP_NAME}.{os.getpid()}"
+        tmp.write_text(want + "\n")
+        os.replace(tmp, stamp)
+    except OSError:   # a read-only cache directory: numba falls back to compiling in memory
+        pass
