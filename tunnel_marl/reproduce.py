@@ -163,11 +163,13 @@ def model_identity() -> str:
     """16 hex digits identifying the model a script runs: the default parameters, the Adaptive
     rule's defaults and the source of the model and of the scripted controllers, so that a
     figure computed before a change of the defaults or of the rules is never reused."""
+    from .model.jit_cache import compiled_sources
     from .model.params import TunnelParams
     from .policies import Adaptive
 
     root = Path(__file__).resolve().parent
-    sources = sorted((root / "model").glob("*.py")) + [root / "policies" / "scripted.py"]
+    controllers = [root / "policies" / name for name in ("base.py", "fixed.py", "adaptive.py", "registry.py")]
+    sources = sorted({*(root / "model").glob("*.py"), *compiled_sources(), *controllers})
     h = hashlib.sha256()
     adaptive = Adaptive()
     h.update(json.dumps({"params": jsonable(dataclasses.asdict(TunnelParams())),
