@@ -17,6 +17,9 @@ search minimizes the weighted sum of squared losses.
     python experiments/calibrate.py summarize runs/cal
     python experiments/calibrate.py validate runs/cal --top 5 --trials 200 --seed 100
 
+``search --ray [ADDRESS]`` is the same search with its candidates as Ray Tune trials, on a local
+Ray or the cluster at ADDRESS (:func:`search_on_ray`, whose section below says what it writes).
+
 ``search`` stores its trials in an Optuna journal (``OUT/study.journal``) and every scored
 candidate as one JSON line (``OUT/candidates-<worker>.jsonl``, appended and flushed per
 candidate): run the same command again after an interruption and it resumes, counting only
@@ -35,8 +38,10 @@ status 2.
 from __future__ import annotations
 
 import argparse
+import functools
 import gzip
 import hashlib
+import importlib
 import json
 import math
 import os
@@ -473,6 +478,91 @@ def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
 # ---------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------
+# ---------------------------------------------------------------------------
+# the same search on Ray Tune (calibrate.py search --ray [ADDRESS])
+# ---------------------------------------------------------------------------
+# The same search as :func:`search` (the same ranges, the current defaults and the earlier
+# searches' best scored first, Optuna's TPE with the search's seed and random startup), run by
+# :func:`tunnel_marl.evaluation.tune_sweep.run_sweep`: TPE is Tune's search algorithm, and each
+# candidate is scored by :func:`candidate_record` in a Ray worker (one CPU, one thread),
+# ``workers`` at a time, on a local Ray or the cluster at ``address``. Files in ``OUT``, as
+# ``search`` writes them: ``search.json`` (the settings), ``candidates-ray.jsonl`` (one scored
+# candidate a line, numbered in the order TPE drew them, rewritten when a run ends), then
+# ``calibration.json`` and ``candidates.jsonl.gz`` by :func:`summarize`. Tune's own state is
+# ``OUT/tune/``: run the same command again after an interruption and it resumes there, keeping
+# the scored candidates. A directory that holds a search run without ``--ray`` (an Optuna
+# journal), or one with other settings, is refused.
+RAY_CANDIDATES = "candidates-ray.jsonl"
+"""The scored candidates of a search on Ray Tune, one a line (rewritten when a run ends)."""
+TUNE_DIR = "tune"
+"""Ray Tune's own state of a search on it, inside its directory."""
+
+
+def ray_trial_score(fidelity: Fidelity, seed: int, values: dict[str, float]) -> dict[str, Any]:
+    """One candidate in a Ray worker: its score, and its whole record as JSON text."""
+    rec = candidate_record(-1, values, fidelity, seed, threads=1)
+    return {"score": rec["score"], "record": json.dumps(common.jsonable(rec))}
+
+
+def _first_points(settings: Search) -> list[dict[str, float]]:
+    """The current defaults, then the earlier searches' best candidates, as points of the space."""
+    points = [defaults_as_values()]
+    for rec in earlier_best(settings.start_from, settings.start_top):
+        model, adaptive = rec["model"], rec["adaptive"]
+        values = {k: model["speed_in"] if k == "speed" else model[k] for k in MODEL_RANGES}
+        values.update({k: adaptive[k] for k in POLICY_RANGES})
+        points.append({k: in_range(k, v) for k, v in values.items()})
+    return points
+
+
+def _check_ray_out(outdir: Path, settings: Search) -> None:
+    """ValueError unless ``outdir`` is new, empty, or holds a Ray search with these settings (and
+    can be written: :func:`tunnel_marl.util.outputs.check_out_dir`)."""
+    check_out_dir(outdir, kind="calibrate", replaced=False)
+    if (outdir / JOURNAL).exists():
+        raise ValueError(f"{outdir} holds a search run without --ray: resume it without --ray, "
+                         "or choose another --out")
+    stored = outdir / SETTINGS
+    saved = json.loads(stored.read_text(encoding="utf-8")) if stored.exists() else None
+    if saved is not None and saved.get("fingerprint") != settings.fingerprint():
+        raise ValueError(f"{outdir} holds a search with other settings; use another --out or the same "
+                         "settings to resume it")
+    if saved is None and outdir.is_dir() and any(outdir.iterdir()):
+        raise ValueError(f"--out {outdir} exists and holds no calibration search: choose another directory")
+
+
+def search_on_ray(out: str, settings: Search, workers: int = 2, progress: bool = True,
+                  address: str | None = None) -> dict[str, Any]:
+    """Run (or resume) the search in ``out`` on Ray Tune until ``settings.candidates`` are scored."""
+    from tunnel_marl.evaluation.ray_backend import check_ready
+    from tunnel_marl.evaluation.tune_sweep import run_sweep
+
+    outdir = Path(out)
+    _check_ray_out(outdir, settings)
+    address = check_ready(address)   # an unreachable cluster fails before any file is written
+    started = time.time()
+    outdir.mkdir(parents=True, exist_ok=True)
+    common.write_json_atomic(outdir / SETTINGS, {"settings": asdict(settings),
+                                                   "fingerprint": settings.fingerprint(), "backend": "ray"})
+    # the scoring function of this file under its installed name: run as a script, this module is
+    # __main__, which a Ray worker cannot import by name
+    installed = importlib.import_module("tunnel_marl.experiments.calibrate")
+    objective = functools.partial(installed.ray_trial_score, settings.fidelity, settings.seed)
+    result = run_sweep(objective, {**MODEL_RANGES, **POLICY_RANGES}, settings.candidates, outdir,
+                       seed=settings.seed, name=TUNE_DIR, n_startup_trials=settings.startup,
+                       points_to_evaluate=_first_points(settings), max_concurrent=workers, address=address)
+    lines = []
+    for cand in sorted(result.candidates, key=lambda c: c["index"]):
+        rec = json.loads(cand["results"]["record"])
+        rec["number"] = cand["index"]
+        lines.append(json.dumps(rec) + "\n")
+    common.write_text_atomic(outdir / RAY_CANDIDATES, "".join(lines))
+    if progress:
+        rest = f" ({result.unfinished} to go: run the command again to resume)" if result.unfinished else ""
+        print(f"{len(lines)} of {settings.candidates} candidates scored on Ray{rest}")
+    return summarize(str(outdir), elapsed_s=time.time() - started)
+
+
 QUICK = Search(candidates=3, seed=0, startup=2,
                fidelity=Fidelity(trials=3, hours=1.0, sweep_lengths=(2.0, 5.0, 15.0, 20.0),
                                  sweep_p=(0.0, 0.5, 1.0), sweep_trials=2, sweep_hours=0.1))
@@ -507,13 +597,11 @@ def run_search(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                     help="score the candidates as Ray Tune trials (--workers at once), on a local Ray "
-                         "or the cluster at ADDRESS (experiments/calibrate_on_ray.py)")
+                         "or the cluster at ADDRESS (search_on_ray)")
     a = ap.parse_args(argv)
     run = search
     if a.ray is not None:   # the same search on Ray Tune, TPE as its search algorithm
-        from tunnel_marl.experiments.calibrate_on_ray import search as on_ray
-
-        run = lambda *args, **kw: on_ray(*args, address=a.ray or None, **kw)
+        run = lambda *args, **kw: search_on_ray(*args, address=a.ray or None, **kw)
     if a.candidates < 1 or a.trials < 2 or a.sweep_trials < 2 or a.workers < 1 or a.startup < 1:
         ap.error("--candidates, --startup and --workers must be >= 1, --trials and --sweep-trials >= 2")
     if not (0 < a.sweep_hours <= 3 and math.isfinite(a.sweep_hours)):

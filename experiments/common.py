@@ -28,6 +28,14 @@ Contract:
   explicitly override it.
 * :func:`model_params` turns a config's ``robots``, ``hours`` and ``params`` into
   :class:`~tunnel_marl.model.params.TunnelParams` (defaults for everything else).
+* Where the trials run is the config's: every script config that evaluates (fig7's records
+  every tick in this process, so it has none) derives from :class:`RunsOn`, whose ``backend``
+  (None: in this process; a :class:`~tunnel_marl.evaluation.ray_backend.RayBackend`: as Ray
+  tasks, the same numbers) the script passes to each evaluation (:func:`evaluate_protocols`,
+  :func:`figure_inputs` and its own ``evaluate`` calls). It is set by the script's
+  ``--ray [ADDRESS]`` flag (the address checked while parsing, before any work) or by
+  ``tunnel-marl reproduce --ray``; :func:`local_workers` keeps a script's variants in this
+  process then (Ray spreads their trials; a child process would start a Ray of its own).
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ import numpy as np
 
 from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
 from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot
+from tunnel_marl.evaluation.ray_backend import RayBackend
 from tunnel_marl.model.limits import MAX_TRIALS, check_count, check_seed
 from tunnel_marl.model.overrides import option, params_from_overrides
 from tunnel_marl.model.params import TunnelParams, parse_overrides
@@ -65,7 +74,8 @@ from tunnel_marl.util.outputs import (
 from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 __all__ = [
-    "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig",
+    "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig", "RunsOn",
+    "check_workers", "local_workers",
     "evaluate_protocols", "figure_inputs", "clear_cache", "cache_info", "model_params", "script_options",
     "adaptive_policy",
     "jsonable",
@@ -98,12 +108,14 @@ def adaptive_policy(adaptive_kwargs: dict[str, Any] | None = None):
 def evaluate_protocols(params: TunnelParams, trials: int, seed: int,
                        protocols: Sequence[str] = PROTOCOLS,
                        adaptive_kwargs: dict[str, Any] | None = None,
-                       record_every: float = 60.0, progress: bool = True) -> dict[str, EvalResult]:
+                       record_every: float = 60.0, progress: bool = True,
+                       backend: RayBackend | None = None) -> dict[str, EvalResult]:
     """``{protocol: EvalResult}``: each protocol run on ``trials`` trials with the same ``seed``.
 
     ``adaptive_kwargs`` go to the ``adaptive`` controller only. Results come from the
     in-process cache when the same protocol was evaluated before with the same params,
-    trials, seed, record_every (and adaptive kwargs, for ``adaptive``).
+    trials, seed, record_every (and adaptive kwargs, for ``adaptive``), wherever it ran
+    (``backend``, as in :func:`~tunnel_marl.evaluation.evaluate.evaluate`: the same numbers).
     """
     out: dict[str, EvalResult] = {}
     for name in protocols:
@@ -115,7 +127,8 @@ def evaluate_protocols(params: TunnelParams, trials: int, seed: int,
         else:
             _STATS["misses"] += 1
             _CACHE[key] = evaluate(make_policy(key_name, **kw), params, num_trials=int(trials),
-                                   seed=int(seed), record_every=float(record_every), progress=progress)
+                                   seed=int(seed), record_every=float(record_every), progress=progress,
+                                   backend=backend)
         out[key_name] = _CACHE[key]
     return out
 
@@ -124,12 +137,12 @@ def figure_inputs(cfg: Any, protocols: Sequence[str] = PROTOCOLS) -> tuple[Path,
                                                                           dict[str, EvalResult]]:
     """What a protocol figure script starts from: ``cfg.out`` (created), the parameters of ``cfg``
     (:func:`model_params`) and ``protocols`` evaluated on them (:func:`evaluate_protocols`, with
-    ``cfg``'s trials, seed, Adaptive kwargs, record interval and progress setting)."""
+    ``cfg``'s trials, seed, Adaptive kwargs, record interval, progress setting and backend)."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     params = model_params(cfg)
     results = evaluate_protocols(params, cfg.trials, cfg.seed, protocols, adaptive_kwargs=cfg.adaptive,
-                                 record_every=cfg.record_every, progress=cfg.progress)
+                                 record_every=cfg.record_every, progress=cfg.progress, backend=cfg.backend)
     return out, params, results
 
 
@@ -160,8 +173,7 @@ def map_in_processes(fn: Any, items: Sequence[Any], workers: int, desc: str, pro
     module-level function; the results do not depend on ``workers``."""
     from concurrent.futures import as_completed
 
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    check_workers(workers)
 
     from tqdm.auto import tqdm
 
@@ -178,6 +190,21 @@ def map_in_processes(fn: Any, items: Sequence[Any], workers: int, desc: str, pro
                 out[futures[done]] = done.result()
                 bar.update(1)
     return out
+
+
+def check_workers(workers: Any) -> int:
+    """``workers``, a positive integer (a one-line ValueError otherwise)."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    return workers
+
+
+def local_workers(cfg: Any) -> int:
+    """The processes a script measures its variants in: ``cfg.workers`` (checked), or 1 (this process)
+    when its trials run on Ray (``cfg.backend``): Ray spreads them, and a child process would start a
+    Ray of its own."""
+    workers = check_workers(cfg.workers)
+    return 1 if getattr(cfg, "backend", None) is not None else workers
 
 
 def model_params(cfg: Any, **fixed: Any) -> TunnelParams:
@@ -256,7 +283,16 @@ C = TypeVar("C")
 
 
 @dataclasses.dataclass
-class ProtocolRunConfig:
+class RunsOn:
+    """The field of every script config whose trials may run on Ray (module docstring)."""
+
+    backend: RayBackend | None = None
+    """Where the trials run: None in this process, a RayBackend on Ray (``--ray [ADDRESS]``); the same
+    numbers either way."""
+
+
+@dataclasses.dataclass
+class ProtocolRunConfig(RunsOn):
     """Settings shared by the figure scripts that evaluate the protocols on growing tunnels
     (fig5, fig6, fig8, fig9): the same defaults, so that ``reproduce`` evaluates each protocol
     once and every figure reads the same trials."""
@@ -308,6 +344,9 @@ SCRIPT_FLAGS: dict[str, Flag] = {
                      parse_float_overrides,
                      "Adaptive controller argument NAME=VALUE, e.g. eta=0.3 (repeatable)"),
     "progress": Flag(("--no-progress",), {"action": "store_false"}, None, "hide the progress bars"),
+    "backend": Flag(("--ray",), {"nargs": "?", "const": "", "metavar": "ADDRESS"}, RayBackend.at,
+                    "run the trials as Ray tasks: on a local Ray, or on the cluster at ADDRESS (HOST:PORT, "
+                    "ray://HOST:PORT or auto); same results (needs the ray extra)"),
 }
 """The flags of the fields every script shares that the default rule of
 :func:`tunnel_marl.util.config_flags.add_config_flags` does not fit."""

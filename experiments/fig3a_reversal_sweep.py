@@ -44,7 +44,7 @@ DATA = "fig3a.json"
 
 
 @dataclass
-class Config:
+class Config(common.RunsOn):
     """Settings of the fixed-length reversal-probability sweep."""
 
     out: str = "runs/fig3a"
@@ -149,7 +149,8 @@ def run_sweep(cfg: Config, threads: int | None = None) -> tuple[np.ndarray, np.n
     try:
         for i, length in enumerate(lengths):
             r = evaluate(policy, sweep_params(cfg, float(length)), num_trials=K, seed=cfg.seed + i,
-                         batch_size=K, record_every=cfg.hours * SECONDS_PER_HOUR, threads=threads)
+                         batch_size=K, record_every=cfg.hours * SECONDS_PER_HOUR, threads=threads,
+                         backend=cfg.backend)
             rate[i] = by_cell(r.mass_g / cfg.hours, p_grid.size, cfg.trials)
             if bar is not None:
                 bar.set_postfix(L=f"{length:g}", refresh=False)

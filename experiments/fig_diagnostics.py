@@ -135,7 +135,7 @@ def fixed_length_rates(cfg: Config, params: Any) -> dict[str, Any]:
         for length in cfg.fixed_lengths:
             r = evaluate(make_policy(name, **(cfg.adaptive if name == "adaptive" else {})),
                          params.replace(fixed_length=float(length)), cfg.sweep_trials, cfg.seed,
-                         record_every=cfg.record_every)
+                         record_every=cfg.record_every, backend=cfg.backend)
             size = cfg.clog_size
             begun = r.jam_starts_by_length[:, size:size + 1].sum(axis=(1, 2)) if size <= r.n_robots \
                 else np.zeros(r.num_trials)
@@ -152,7 +152,7 @@ def entrance_sweep(cfg: Config, params: Any) -> dict[str, Any]:
     for pe in cfg.entrance_probs:
         policy = make_policy("random", p_enter=float(pe), p_reverse=cfg.sweep_p_reverse)
         out[f"{pe:g}"] = flux_density(evaluate(policy, params, cfg.sweep_trials, cfg.seed,
-                                               record_every=cfg.record_every))
+                                               record_every=cfg.record_every, backend=cfg.backend))
     return out
 
 

@@ -15,8 +15,10 @@ does). Nothing is selected: the model of a method is its final ``model.zip``.
 
 Every final model then plays ``trials`` trials of 3 h on the held-out ``eval_seed``
 (the benchmark's), beside the Adaptive rule and the best fixed unequal workload found on
-the benchmark's selection seed (:func:`tunnel_marl.evaluation.benchmark.run_headroom`), all with the same
-seed (common random numbers). Writes into ``--out``: ``methods.json`` (config, for each
+the benchmark's selection seed (:func:`tunnel_marl.evaluation.headroom.run_headroom`), all with the same
+seed (common random numbers), on the config's ``backend`` (``--ray [ADDRESS]``: the same numbers).
+Directories are recorded relative to the repository (or the current directory): never an absolute
+path. Writes into ``--out``: ``methods.json`` (config, for each
 method its recipe, flags, training wall time, training curve and held-out measures),
 ``methods.md`` (the table, generated from the JSON by :func:`render`), ``curves.png``
 (every method's training curve) and ``models/<method>.zip`` (each final model, a copy).
@@ -33,13 +35,16 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl.evaluation.benchmark import BenchmarkConfig, best_unequal, run_headroom, torch_single_thread
+from tunnel_marl.evaluation.benchmark import torch_single_thread
+from tunnel_marl.evaluation.benchmark_config import BenchmarkConfig
 from tunnel_marl.evaluation.evaluate import evaluate
+from tunnel_marl.evaluation.headroom import best_unequal, run_headroom
 from tunnel_marl.experiments import common
 from tunnel_marl.model.params import make_params
-from tunnel_marl.policies.learned import load_policy
+from tunnel_marl.policies.load import load_policy
 from tunnel_marl.training.driver import read_curve
 from tunnel_marl.training.recipes import get_recipe
+from tunnel_marl.util.formatting import shown_path
 from tunnel_marl.util.outputs import atomic_path
 
 DATA = "methods.json"
@@ -81,7 +86,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
 
 
 @dataclass
-class Config:
+class Config(common.RunsOn):
     """Settings of the methods comparison."""
 
     out: str = "runs/methods"
@@ -135,7 +140,7 @@ def headroom_config(cfg: Config) -> BenchmarkConfig:
     """The benchmark settings of the best-fixed-unequal-workload search (its grid; the quick grid for a
     quick run), on the benchmark's selection seed."""
     kw = dict(seed=cfg.eval_seed, robots=cfg.robots, headroom_trials=cfg.headroom_trials,
-              duration_s=cfg.hours * common.SECONDS_PER_HOUR)
+              duration_s=cfg.hours * common.SECONDS_PER_HOUR, backend=cfg.backend)
     return BenchmarkConfig.quick_config(**kw) if cfg.train_overrides.get("quick") else BenchmarkConfig(**kw)
 
 
@@ -215,7 +220,8 @@ def random_roles(cfg: Config, params: Any, duration: float, base: float) -> dict
     for k in range(1, n + 1):
         probs = [0.0] * (n - k) + [1.0] * k
         m_k.append(max(float(evaluate(Lorenz(probs, p), params, cfg.trials, cfg.eval_seed,
-                                      duration=duration).mass_g.mean()) for p in (0.0, 1.0)))
+                                      duration=duration, backend=cfg.backend).mass_g.mean())
+                       for p in (0.0, 1.0)))
     a = np.linspace(0.0, 1.0, 101)
     expected = sum(comb(n, k) * a**k * (1 - a)**(n - k) * m_k[k] for k in range(n + 1))
     best = int(np.argmax(expected))
@@ -234,19 +240,21 @@ def measure_all(cfg: Config, chosen: list[Method], paths: dict[str, Path]) -> tu
     the held-out trials; the rows of the table and the headroom search."""
     params = make_params(n_robots=cfg.robots)
     duration = cfg.hours * common.SECONDS_PER_HOUR
-    adaptive = evaluate(common.adaptive_policy(), params, cfg.trials, cfg.eval_seed, duration=duration)
+    adaptive = evaluate(common.adaptive_policy(), params, cfg.trials, cfg.eval_seed, duration=duration,
+                        backend=cfg.backend)
     base = float(adaptive.mass_g.mean())
     rows: list[dict[str, Any]] = [{"name": "adaptive", "what": "the paper's Adaptive rule (reference)",
                                    "kind": "scripted", **measures(adaptive), "ratio_to_adaptive": 1.0}]
     headroom = run_headroom(headroom_config(cfg))
     unequal = best_unequal(headroom).policy
-    r = evaluate(unequal, params, cfg.trials, cfg.eval_seed, duration=duration)
+    r = evaluate(unequal, params, cfg.trials, cfg.eval_seed, duration=duration, backend=cfg.backend)
     rows.append({"name": "best_unequal", "what": f"best fixed unequal workload: {unequal!r}",
                  "kind": "scripted",
                  **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base})
     rows.append(random_roles(cfg, params, duration, base))
     for m in chosen:
-        r = evaluate(load_policy(paths[m.name]), params, cfg.trials, cfg.eval_seed, duration=duration)
+        r = evaluate(load_policy(paths[m.name]), params, cfg.trials, cfg.eval_seed, duration=duration,
+                     backend=cfg.backend)
         rows.append({"name": m.name, "what": m.what, "kind": "shared" if m.shared else "separate",
                      "recipe": m.recipe, "flags": m.flags, **measures(r),
                      "ratio_to_adaptive": float(r.mass_g.mean()) / base,
@@ -272,7 +280,8 @@ def main(cfg: Config) -> dict[str, Any]:
         with atomic_path(out / MODELS / f"{m.name}.zip") as tmp:
             shutil.copyfile(paths[m.name], tmp)
     config = common.config_dict(cfg)
-    config.update(out=_shown(config["out"]), runs=_shown(config["runs"]))
+    config.update(out=shown_path(config["out"]), runs=shown_path(config["runs"]))
+    config.pop("backend", None)   # where the trials ran changes no number
     data = common.jsonable({"script": "methods", "config": config, "rows": rows,
                             "headroom": headroom, "wall_time_s": time.perf_counter() - started})
     data["table"] = render(data)
@@ -281,14 +290,6 @@ def main(cfg: Config) -> dict[str, Any]:
     common.write_json_atomic(out / DATA, data)
     print(data["table"])
     return data
-
-
-def _shown(path: str) -> str:
-    """``path`` relative to the working directory when it lies inside it (the command on the page)."""
-    try:
-        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
 
 
 def _ci(cell: dict[str, Any] | None, digits: int) -> str:

@@ -42,7 +42,7 @@ FINDING_IDS = tuple(range(1, 8))   # findings 1-7 (8 is the Adaptive rule's trac
 
 
 @dataclass
-class Config:
+class Config(common.RunsOn):
     """Settings of the trade-off runs."""
 
     out: str = "runs/misses"
@@ -71,7 +71,8 @@ class Config:
     params: dict[str, Any] = field(default_factory=dict)
     """Model parameter overrides of the defaults (``--param name=value``)."""
     workers: int = 2
-    """Variants measured at once, one process each (1: all in this process)."""
+    """Variants measured at once, one process each (1: all in this process; on Ray always 1, Ray
+    spreading each variant's trials)."""
     progress: bool = True
     """Show progress bars."""
 
@@ -166,7 +167,7 @@ def sweep(cfg: Config, variant: Variant) -> findings.Measured:
     rate of each P_r on the longest tunnel (``rate_mean_longest``, g/h)."""
     sweep_cfg = fig3a.Config(out=cfg.out, seed=cfg.seed, trials=cfg.sweep_trials, hours=cfg.sweep_hours,
                              robots=cfg.robots, lengths=tuple(cfg.sweep_lengths), p_grid=tuple(cfg.sweep_p),
-                             params={**cfg.params, **variant.model}, progress=False)
+                             params={**cfg.params, **variant.model}, progress=False, backend=cfg.backend)
     lengths, p_grid, rate = fig3a.run_sweep(sweep_cfg)
     f7 = findings.finding_7(lengths, p_grid, rate)
     f7.numbers["rate_mean_longest"] = rate[-1].mean(axis=1).tolist()
@@ -176,7 +177,7 @@ def sweep(cfg: Config, variant: Variant) -> findings.Measured:
 def measure(cfg: Config, variant: Variant) -> dict[str, Any]:
     """One variant's row: its measures, each finding's value and whether it holds."""
     results = common.evaluate_protocols(variant_params(cfg, variant), cfg.trials, cfg.seed,
-                                        record_every=300.0, progress=False)
+                                        record_every=300.0, progress=False, backend=cfg.backend)
     measured = findings.protocol_measures(results)
     rows = findings.protocol_findings(results)
     measured["early_spread"] = next(m for m in rows if m.finding.id == 2).numbers["early_spread"]
@@ -192,8 +193,9 @@ def measure(cfg: Config, variant: Variant) -> dict[str, Any]:
 
 
 def measure_all(cfg: Config, chosen: list[Variant]) -> list[dict[str, Any]]:
-    """The rows of ``chosen``, in order, measured ``cfg.workers`` at a time, with a progress bar."""
-    return common.map_in_processes(_measure, [(cfg, v) for v in chosen], cfg.workers,
+    """The rows of ``chosen``, in order, measured ``cfg.workers`` at a time (:func:`common.local_workers`),
+    with a progress bar."""
+    return common.map_in_processes(_measure, [(cfg, v) for v in chosen], common.local_workers(cfg),
                                    "misses variants", cfg.progress)
 
 

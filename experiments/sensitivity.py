@@ -30,7 +30,7 @@ FIGURE = "sensitivity.png"
 
 
 @dataclass
-class Config:
+class Config(common.RunsOn):
     """Settings of the sensitivity run."""
 
     out: str = "runs/sensitivity"
@@ -46,7 +46,8 @@ class Config:
     params: dict[str, float] = field(default_factory=dict)
     """Model parameter overrides of the baseline."""
     workers: int = 2
-    """Variants measured at once, one process each (1: all in this process)."""
+    """Variants measured at once, one process each (1: all in this process; on Ray always 1, Ray
+    spreading each variant's trials)."""
     progress: bool = True
     """Show progress bars."""
 
@@ -91,7 +92,7 @@ def main(cfg: Config) -> dict[str, Any]:
     started = time.time()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = common.map_in_processes(measure, [(cfg, v) for v in variants(cfg)], cfg.workers,
+    rows = common.map_in_processes(measure, [(cfg, v) for v in variants(cfg)], common.local_workers(cfg),
                                    "sensitivity variants", cfg.progress)
     text = render(cfg, rows)
     common.write_text_atomic(out / "sensitivity.md", text)
@@ -111,7 +112,7 @@ def measure(job: tuple[Config, tuple[str, dict[str, Any], dict[str, float]]]) ->
     params = params_from_overrides({**cfg.params, **model},
                                    set_by=common.script_options(dataclasses.replace(cfg, robots=robots)))
     results = common.evaluate_protocols(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
-                                        record_every=300.0, progress=False)
+                                        record_every=300.0, progress=False, backend=cfg.backend)
     measured = F.protocol_measures(results)
     checked = F.protocol_findings(results)
     return {"variant": label, "model": {"n_robots": robots, **model}, "adaptive": adaptive,

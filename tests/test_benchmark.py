@@ -12,28 +12,32 @@ import pytest
 import tunnel_marl
 from tunnel_marl import cli
 from tunnel_marl.evaluation import benchmark as bm
+from tunnel_marl.evaluation import benchmark_config as bc
+from tunnel_marl.evaluation import benchmark_report as report
+from tunnel_marl.evaluation import headroom
 from tunnel_marl.evaluation.evaluate import DECISION_LOG_FIELDS, evaluate
 from tunnel_marl.evaluation.metrics import mean_ci95
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import Action, Decision
-from tunnel_marl.policies.scripted import Lorenz
+from tunnel_marl.policies import POLICY_NAMES, Lorenz, catalog
+from tunnel_marl.util.formatting import REPO_ROOT, shown_path
 from tunnel_marl.util.outputs import MANIFEST_NAME
 
-TINY = bm.BenchmarkConfig(trials=3, duration_s=900.0, generalization_trials=2, min_bin_decisions=5,
+TINY = bc.BenchmarkConfig(trials=3, duration_s=900.0, generalization_trials=2, min_bin_decisions=5,
                           headroom_trials=2, headroom_grid=(0.0, 1.0), headroom_p_reverse=(0.0, 1.0))
 WHERE = [("growing", 2), ("growing", 3), ("growing", 5), ("growing", 8), ("fixed_5BL", 3), ("fixed_15BL", 3)]
 """The settings of TINY, in table order."""
 SETTINGS = set(WHERE)
 MAIN_COUNT = {("growing", 3), ("fixed_5BL", 3), ("fixed_15BL", 3)}
 """The settings with the main robot count: the only ones of best_unequal."""
-POLICIES = (*bm.SCRIPTED, bm.HEADROOM_POLICY)
+POLICIES = (*POLICY_NAMES, bc.HEADROOM_POLICY)
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("benchmark")
     payload = bm.benchmark(out, TINY, shipped=False, progress=False, note=lambda m: None)
-    return out, payload, json.loads((out / bm.JSON_NAME).read_text())
+    return out, payload, json.loads((out / report.JSON_NAME).read_text())
 
 
 # ---------------------------------------------------------------------------
@@ -50,10 +54,10 @@ def test_json_records_match_a_direct_evaluate(run):
     best = data["headroom"]["grid"][data["headroom"]["best"]]
     checked = 0
     for r in records:
-        if r["policy"] not in ("reversal", "lorenz", bm.HEADROOM_POLICY) or r["robots"] not in (3, 8):
+        if r["policy"] not in ("reversal", "lorenz", bc.HEADROOM_POLICY) or r["robots"] not in (3, 8):
             continue
         policy = r["policy"]
-        if policy == bm.HEADROOM_POLICY:
+        if policy == bc.HEADROOM_POLICY:
             policy = Lorenz(best["probs"], best["p_reverse"])
         direct = evaluate(policy, make_params(n_robots=r["robots"], fixed_length=r["fixed_length_bl"]),
                           num_trials=r["trials"], seed=1000, duration=900.0)
@@ -98,7 +102,7 @@ def test_generalization_records(run):
     for name in POLICIES:
         mine = [r for r in records if r["policy"] == name]
         assert {(r["setting"], r["robots"]) for r in mine} == \
-            (MAIN_COUNT if name == bm.HEADROOM_POLICY else SETTINGS)
+            (MAIN_COUNT if name == bc.HEADROOM_POLICY else SETTINGS)
         for r in mine:
             assert r["main"] == ((r["setting"], r["robots"]) == ("growing", 3))
             assert r["trials"] == (3 if r["main"] else 2)
@@ -110,26 +114,26 @@ def test_generalization_records(run):
                 assert r["fixed_length_bl"] is None and r["tunnel_length_bl_mean"] < 5.0
     assert set(data["mass_vs_time"]) == set(POLICIES)
     assert set(data["behaviour"]["give_up_vs_estimate"]) == {"adaptive"}   # no learned policy in this run
-    assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive", bm.HEADROOM_POLICY}
+    assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive", bc.HEADROOM_POLICY}
     assert data == json.loads(json.dumps(payload, allow_nan=False))
 
 
 def test_settings_skip_the_main_robot_count():
-    s = bm.settings(bm.BenchmarkConfig(robots=5))
+    s = bc.settings(bc.BenchmarkConfig(robots=5))
     assert [(x.name, x.robots, x.main) for x in s] == [
         ("growing", 5, True), ("growing", 2, False), ("growing", 8, False), ("fixed_5BL", 5, False),
         ("fixed_15BL", 5, False)]
-    s = bm.settings(bm.BenchmarkConfig(fixed_lengths=[12, 2.5]))   # shortest first, as floats
+    s = bc.settings(bc.BenchmarkConfig(fixed_lengths=[12, 2.5]))   # shortest first, as floats
     fixed = [(x.name, x.fixed_length) for x in s if x.fixed_length]
     assert fixed == [("fixed_2.5BL", 2.5), ("fixed_12BL", 12.0)]
-    assert [x.name for x in bm.settings(bm.BenchmarkConfig(fixed_lengths=()))] == ["growing"] * 4
-    q = bm.BenchmarkConfig.quick_config()
+    assert [x.name for x in bc.settings(bc.BenchmarkConfig(fixed_lengths=()))] == ["growing"] * 4
+    q = bc.BenchmarkConfig.quick_config()
     assert (q.trials, q.duration, q.gen_trials, q.seed) == (8, 1800.0, 4, 1000)
     assert q.headroom and q.headroom_size == 18 and q.headroom_seed != q.seed
-    d = bm.BenchmarkConfig()
+    d = bc.BenchmarkConfig()
     assert (d.trials, d.duration, d.gen_trials, d.seed, d.robots) == (200, 10800.0, 200, 1000, 3)
     assert (d.fixed_lengths, d.headroom, d.headroom_seed, d.headroom_trials) == ((5.0, 15.0), True, 999, 100)
-    assert d.headroom_size == len(bm.headroom_points(d)) == 55 * 4
+    assert d.headroom_size == len(headroom.headroom_points(d)) == 55 * 4
 
 
 @pytest.mark.parametrize("kw, message", [
@@ -148,14 +152,14 @@ def test_settings_skip_the_main_robot_count():
 ])
 def test_config_errors_are_one_line(kw, message):
     with pytest.raises(ValueError) as exc:
-        bm.BenchmarkConfig(**kw)
+        bc.BenchmarkConfig(**kw)
     assert str(exc.value).startswith(message) and "\n" not in str(exc.value)
 
 
 def test_config_without_headroom_skips_its_checks():
-    cfg = bm.BenchmarkConfig(headroom=False, headroom_seed=1000, robots=16,
+    cfg = bc.BenchmarkConfig(headroom=False, headroom_seed=1000, robots=16,
                              headroom_grid=tuple(np.linspace(0.1, 1, 10)))
-    assert not cfg.headroom and cfg.headroom_size > bm.MAX_HEADROOM_POINTS
+    assert not cfg.headroom and cfg.headroom_size > bc.MAX_HEADROOM_POINTS
 
 
 def test_cli_config_errors(tmp_path, capsys):
@@ -175,26 +179,26 @@ def test_cli_config_errors(tmp_path, capsys):
 # headroom
 # ---------------------------------------------------------------------------
 def test_headroom_grid_points():
-    points = bm.headroom_points(TINY)
+    points = headroom.headroom_points(TINY)
     assert points == [((0.0, 0.0, 1.0), 0.0), ((0.0, 0.0, 1.0), 1.0), ((0.0, 1.0, 1.0), 0.0),
                       ((0.0, 1.0, 1.0), 1.0), ((1.0, 1.0, 1.0), 0.0), ((1.0, 1.0, 1.0), 1.0)]
-    q = bm.BenchmarkConfig.quick_config(robots=2, headroom_grid=(1.0, 0.5, 0.0))
-    probs = [p for p, r in bm.headroom_points(q) if r == 0.0]
+    q = bc.BenchmarkConfig.quick_config(robots=2, headroom_grid=(1.0, 0.5, 0.0))
+    probs = [p for p, r in headroom.headroom_points(q) if r == 0.0]
     assert probs == [(0.0, 0.5), (0.0, 1.0), (0.5, 0.5), (0.5, 1.0), (1.0, 1.0)]
-    assert q.headroom_size == len(bm.headroom_points(q)) == 10
+    assert q.headroom_size == len(headroom.headroom_points(q)) == 10
 
 
 def test_headroom_picks_the_argmax_of_its_grid(run):
     out, _, data = run
     h = data["headroom"]
-    assert (h["seed"], h["trials"], h["robots"], h["policy"]) == (999, 2, 3, bm.HEADROOM_POLICY)
-    assert [(tuple(g["probs"]), g["p_reverse"]) for g in h["grid"]] == bm.headroom_points(TINY)
+    assert (h["seed"], h["trials"], h["robots"], h["policy"]) == (999, 2, 3, bc.HEADROOM_POLICY)
+    assert [(tuple(g["probs"]), g["p_reverse"]) for g in h["grid"]] == headroom.headroom_points(TINY)
     means = [g["mass_g_mean"] for g in h["grid"]]
     assert len(set(means)) > 1 and h["best"] == int(np.argmax(means))
     best = h["grid"][h["best"]]
     listed = {p["policy"]: p for p in data["policies"]}
-    assert listed[bm.HEADROOM_POLICY]["repr"] == repr(Lorenz(best["probs"], best["p_reverse"]))
-    assert listed[bm.HEADROOM_POLICY]["kind"] == "scripted"
+    assert listed[bc.HEADROOM_POLICY]["repr"] == repr(Lorenz(best["probs"], best["p_reverse"]))
+    assert listed[bc.HEADROOM_POLICY]["kind"] == "scripted"
     assert [p["policy"] for p in data["policies"]] == list(POLICIES)
     # the grid ran on the selection seed, not the held-out one
     params = make_params(n_robots=3)
@@ -204,14 +208,14 @@ def test_headroom_picks_the_argmax_of_its_grid(run):
     ada = evaluate("adaptive", params, num_trials=2, seed=999, duration=900.0)
     assert h["adaptive_mass_g_mean"] == pytest.approx(mean_ci95(ada.mass_g)[0], rel=1e-12)
     # the markdown: the best point, its held-out ratio, the best grid points in order
-    md = (out / bm.MD_NAME).read_text()
+    md = (out / report.MD_NAME).read_text()
     section = md[md.index("## Headroom"):md.index("## Figures")]
-    main = next(r for r in data["records"] if r["main"] and r["policy"] == bm.HEADROOM_POLICY)
+    main = next(r for r in data["records"] if r["main"] and r["policy"] == bc.HEADROOM_POLICY)
     assert f"ratio to Adaptive {main['ratio_to_adaptive']:.3f} in the main setting" in section
     assert "6 grid points, each on 2 trials of 0.25 h of the selection seed 999" in section
     rows = _table(section, "| probs | p_reverse |")
-    order = sorted(range(len(means)), key=lambda i: (-means[i], i))[:bm.HEADROOM_SHOWN]
-    assert len(rows) == bm.HEADROOM_SHOWN
+    order = sorted(range(len(means)), key=lambda i: (-means[i], i))[:report.HEADROOM_SHOWN]
+    assert len(rows) == report.HEADROOM_SHOWN
     for row, i in zip(rows, order, strict=True):
         g = h["grid"][i]
         assert row[0] == "(" + ", ".join(f"{v:g}" for v in g["probs"]) + ")"
@@ -222,22 +226,22 @@ def test_headroom_picks_the_argmax_of_its_grid(run):
 
 
 def test_no_headroom_skips_it(tmp_path, monkeypatch):
-    monkeypatch.setattr(bm.BenchmarkConfig, "quick_config",
+    monkeypatch.setattr(bc.BenchmarkConfig, "quick_config",
                         classmethod(lambda cls, **kw: cls(**{**TINY.__dict__, "quick": True, "trials": 2,
                                                              "generalization_robots": (2,), **kw})))
     monkeypatch.setattr(bm, "run_headroom", lambda *a, **k: pytest.fail("the headroom step ran"))
     out = tmp_path / "out"
     assert cli.main(["benchmark", "--quick", "--no-headroom", "--no-shipped", "--no-progress",
                      "--fixed-lengths", "6", "--out", str(out)]) == 0
-    data = json.loads((out / bm.JSON_NAME).read_text())
+    data = json.loads((out / report.JSON_NAME).read_text())
     assert data["config"]["headroom"] is False and data["headroom"] is None
     assert data["config"]["fixed_lengths"] == [6.0]
-    assert [p["policy"] for p in data["policies"]] == list(bm.SCRIPTED)
-    assert {r["policy"] for r in data["records"]} == set(bm.SCRIPTED)
+    assert [p["policy"] for p in data["policies"]] == list(POLICY_NAMES)
+    assert {r["policy"] for r in data["records"]} == set(POLICY_NAMES)
     assert {(r["setting"], r["robots"]) for r in data["records"]} == {("growing", 3), ("growing", 2),
                                                                       ("fixed_6BL", 3)}
     assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive"}
-    md = (out / bm.MD_NAME).read_text()
+    md = (out / report.MD_NAME).read_text()
     assert "## Headroom\n\nNot measured in this run (`--no-headroom`)." in md and "n/a" not in md
 
 
@@ -270,7 +274,7 @@ def _same(shown: tuple[float, int], value: float) -> bool:
 
 def test_markdown_tables_are_the_records(run):
     out, _, data = run
-    md = (out / bm.MD_NAME).read_text()
+    md = (out / report.MD_NAME).read_text()
     main = {r["policy"]: r for r in data["records"] if r["main"]}
     rows = _table(md, "| policy | mass at 0.25 h")
     assert [row[0] for row in rows] == list(POLICIES)
@@ -295,7 +299,7 @@ def test_markdown_tables_are_the_records(run):
     for row in gen:
         for cell, (setting, robots) in zip(row[1:], WHERE, strict=True):
             rec = by_key.get((row[0], setting, robots))
-            if row[0] == bm.HEADROOM_POLICY and robots != 3:
+            if row[0] == bc.HEADROOM_POLICY and robots != 3:
                 assert rec is None and cell == "n/a"
                 continue
             mass, ci, ratio = _shown(cell)
@@ -309,12 +313,12 @@ def test_tables_follow_the_records():
            "ratio_to_adaptive": 0.98765,
            "fraction_contact_mean": 0.1234, "fraction_contact_ci95": None, "gini_trips_mean": 0.3333,
            "gini_trips_ci95": 0.0444, "trips_per_robot_mean": 42.25, "tunnel_length_bl_mean": 5.125}
-    table = bm.main_table([rec])
+    table = report.main_table([rec])
     assert "| p | 1234.6 ± 9.9 | 0.988 | 0.123 | 0.333 ± 0.044 | 42.2 | 5.12 |" in table
     assert "mass at 0.5 h" in table
     rec2 = {**rec, "mass_g_mean": 999.94, "ratio_to_adaptive": None}
-    assert "| p | 999.9 ± 9.9 | - |" in bm.main_table([rec2])
-    assert "999.9 ± 9.9 (-)" in bm.generalization_table([rec2])
+    assert "| p | 999.9 ± 9.9 | - |" in report.main_table([rec2])
+    assert "999.9 ± 9.9 (-)" in report.generalization_table([rec2])
 
 
 # ---------------------------------------------------------------------------
@@ -322,26 +326,26 @@ def test_tables_follow_the_records():
 # ---------------------------------------------------------------------------
 def test_files_written_atomically(run, tmp_path, monkeypatch):
     out, payload, _ = run
-    for name in (bm.MASS_PNG, bm.BEHAVIOUR_PNG):
+    for name in (report.MASS_PNG, report.BEHAVIOUR_PNG):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (out / name).stat().st_size > 5000
-    assert sorted(p.name for p in out.iterdir()) == sorted([bm.JSON_NAME, bm.MD_NAME, bm.MASS_PNG,
-                                                            bm.BEHAVIOUR_PNG, MANIFEST_NAME])
+    assert sorted(p.name for p in out.iterdir()) == sorted([report.JSON_NAME, report.MD_NAME, report.MASS_PNG,
+                                                            report.BEHAVIOUR_PNG, MANIFEST_NAME])
     # interrupted while writing: the previous outputs stay whole, no temporary files
     old = tmp_path / "old"
     old.mkdir()
-    (old / bm.JSON_NAME).write_text("{}")
+    (old / report.JSON_NAME).write_text("{}")
     (old / "notes.txt").write_text("mine")
 
     def boom(*args, **kwargs):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(bm, "run_benchmark", lambda *a, **k: dict(payload))
-    monkeypatch.setattr(bm, "plot_behaviour", boom)
+    monkeypatch.setattr(report, "plot_behaviour", boom)
     with pytest.raises(KeyboardInterrupt):
         bm.benchmark(old, TINY, shipped=False, progress=False, note=lambda m: None)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old"]
-    assert sorted(p.name for p in old.iterdir()) == [bm.JSON_NAME, "notes.txt"]
-    assert (old / bm.JSON_NAME).read_text() == "{}"
+    assert sorted(p.name for p in old.iterdir()) == [report.JSON_NAME, "notes.txt"]
+    assert (old / report.JSON_NAME).read_text() == "{}"
 
 
 # ---------------------------------------------------------------------------
@@ -427,7 +431,7 @@ def test_behaviour_payload_has_its_three_panels(run):
         assert cur["length_bl"] and len(cur["length_bl"]) == len(cur["decisions"]) == len(cur["p_yield"])
         assert all(n >= 5 for n in cur["decisions"])
         assert all(np.isfinite(p) and 0.0 <= p <= 1.0 for p in cur["p_yield"])
-    assert set(b["gini_per_hour"]) == {"adaptive", bm.HEADROOM_POLICY}   # panel (c)
+    assert set(b["gini_per_hour"]) == {"adaptive", bc.HEADROOM_POLICY}   # panel (c)
     for g in b["gini_per_hour"].values():
         assert g["hour_start_h"] == [0.0] and g["hour_end_h"] == [0.25]
         assert all(np.isfinite(v) and 0.0 <= v <= 1.0 for v in g["mean"])
@@ -466,13 +470,13 @@ def test_missing_or_corrupt_model_is_a_usage_error(tmp_path, capsys):
 
 
 def test_shipped_policy_absent_gives_a_note(tmp_path, monkeypatch):
-    monkeypatch.setattr(bm, "SHIPPED_POLICY", tmp_path / "missing.zip")
+    monkeypatch.setattr(catalog, "SHIPPED_POLICY", tmp_path / "missing.zip")
     notes: list[str] = []
-    labels = [b.label for b in bm.resolve_policies(shipped=True, note=notes.append)]
-    assert labels == list(bm.SCRIPTED)
+    labels = [b.label for b in catalog.resolve_policies(shipped=True, note=notes.append)]
+    assert labels == list(POLICY_NAMES)
     assert len(notes) == 1 and "no shipped learned policy" in notes[0] and "missing.zip" in notes[0]
     notes.clear()
-    bm.resolve_policies(shipped=False, note=notes.append)
+    catalog.resolve_policies(shipped=False, note=notes.append)
     assert notes == []
 
 
@@ -485,16 +489,21 @@ def test_model_and_shipped_policy_add_records(tmp_path, monkeypatch, capsys):
     model = sb3_contrib.MaskablePPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, seed=0,
                                     verbose=0, device="cpu", policy_kwargs={"net_arch": [16]})
     model.learn(total_timesteps=96)
-    path = tmp_path / "tiny.zip"
+    path = tmp_path / "models" / "tiny.zip"
+    path.parent.mkdir()
     model.save(str(path))
+    shipped = tmp_path / "data" / "shipped_policy.zip"   # the same model as the shipped one
+    shipped.parent.mkdir()
+    shipped.write_bytes(path.read_bytes())
 
-    monkeypatch.setattr(bm, "SHIPPED_POLICY", path)
-    monkeypatch.setattr(bm.BenchmarkConfig, "quick_config",
+    monkeypatch.setattr(catalog, "SHIPPED_POLICY", shipped)
+    monkeypatch.setattr(cli.BenchmarkConfig, "quick_config",
                         classmethod(lambda cls, **kw: cls(**{**TINY.__dict__, "quick": True, **kw})))
+    monkeypatch.chdir(tmp_path)   # outside the repository: paths are named from here
     out = tmp_path / "out"
     assert cli.main(["benchmark", "--quick", "--out", str(out), "--model", str(path), "--no-progress"]) == 0
     stdout = capsys.readouterr().out
-    data = json.loads((out / bm.JSON_NAME).read_text())
+    data = json.loads((out / report.JSON_NAME).read_text())
     assert data["config"]["quick"] is True and data["config"]["trials"] == 3
     learned = ["shipped", "learned:tiny"]
     assert [p["policy"] for p in data["policies"]] == [*POLICIES, *learned]
@@ -510,11 +519,34 @@ def test_model_and_shipped_policy_add_records(tmp_path, monkeypatch, capsys):
     assert a == b
     for name in bm.BEHAVIOUR_CURVES:
         assert set(data["behaviour"][name]) == {"adaptive", *learned}
-    assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive", bm.HEADROOM_POLICY, *learned}
-    md = (out / bm.MD_NAME).read_text()
-    assert "| learned:tiny |" in md and str(path) in md
-    for name in (bm.MASS_PNG, bm.BEHAVIOUR_PNG):
+    assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive", bc.HEADROOM_POLICY, *learned}
+    md = (out / report.MD_NAME).read_text()
+    assert "| learned:tiny |" in md
+    # the shipped policy is named "shipped", a model by its path from the current directory, never an
+    # absolute path of this machine
+    assert {p["policy"]: p["source"] for p in data["policies"] if p["kind"] == "learned"} == \
+        {"shipped": "shipped", "learned:tiny": "models/tiny.zip"}
+    assert "* `learned:tiny`: `SB3Policy(" in md and "from `models/tiny.zip`" in md
+    assert "(shipped with the package)" in md
+    listed = md[md.index("## Policies"):md.index("Command: ")]   # the command is recorded as typed
+    assert str(tmp_path) not in listed and str(tmp_path) not in json.dumps(data["policies"])
+    for name in (report.MASS_PNG, report.BEHAVIOUR_PNG):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_models_are_named_relative_to_the_repository_or_the_current_directory(tmp_path, monkeypatch):
+    assert catalog.model_source(catalog.SHIPPED_POLICY) == "shipped"
+    assert REPO_ROOT is not None   # the tests run from a checkout
+    inside = REPO_ROOT / "docs" / "methods" / "models" / "latent.zip"
+    monkeypatch.chdir(tmp_path)
+    assert catalog.model_source(inside) == "docs/methods/models/latent.zip"   # whatever the directory
+    (tmp_path / "m").mkdir()
+    assert catalog.model_source(tmp_path / "m" / "x.zip") == "m/x.zip"
+    assert catalog.model_source(Path("m/x.zip")) == "m/x.zip"
+    outside = catalog.model_source(tmp_path.parent / "elsewhere" / "y.zip")
+    assert outside == "../elsewhere/y.zip" and not Path(outside).is_absolute()
+    monkeypatch.chdir(REPO_ROOT / "docs")
+    assert shown_path(inside) == "docs/methods/models/latent.zip"   # the repository's path, not docs/'s
 
 
 def test_cli_help_lists_benchmark(capsys):
@@ -527,10 +559,11 @@ def test_cli_help_lists_benchmark(capsys):
 
 
 def test_benchmark_module_paths():
-    assert bm.SHIPPED_POLICY == Path(tunnel_marl.__file__).resolve().parent / "data" / "shipped_policy.zip"
+    shipped = Path(tunnel_marl.__file__).resolve().parent / "data" / "shipped_policy.zip"
+    assert catalog.SHIPPED_POLICY == shipped
 
 
 def test_model_labels_name_generic_run_files_after_their_directory():
-    assert bm.model_label(Path("runs/mppo/model.zip")) == "mppo"
-    assert bm.model_label(Path("runs/rppo/best.zip")) == "rppo"
-    assert bm.model_label(Path("runs/x/policy_a.zip")) == "policy_a"
+    assert catalog.model_label(Path("runs/mppo/model.zip")) == "mppo"
+    assert catalog.model_label(Path("runs/rppo/best.zip")) == "rppo"
+    assert catalog.model_label(Path("runs/x/policy_a.zip")) == "policy_a"

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 from tunnel_marl import cli
-from tunnel_marl.evaluation.benchmark import markdown_report
+from tunnel_marl.evaluation.benchmark_report import markdown_report
 from tunnel_marl.experiments import methods
 from tunnel_marl.model.params import PARAM_NAMES
 from tunnel_marl.model.spaces import OBS_FIELDS
@@ -139,7 +139,7 @@ def test_readme_python_runs_top_down_as_one_session(tmp_path):
     interpreter (as a reader pasting them in turn; a fresh one, so that nothing this test process
     has imported hides a missing import). ``runs/mppo/model.zip``, which the README trains with
     ``tunnel-marl train``, is the shipped policy here."""
-    from tunnel_marl.evaluation.benchmark import SHIPPED_POLICY
+    from tunnel_marl.policies.catalog import SHIPPED_POLICY
 
     snippets: list[tuple[str, str]] = []
     spans = _python_spans()
@@ -365,7 +365,7 @@ def test_readme_inline_names_and_values_are_the_projects():
 def test_load_policy_is_reached_from_a_bare_import_without_torch():
     """``tunnel_marl.load_policy`` and ``tunnel_marl.policies.learned.load_policy`` work after a bare
     ``import tunnel_marl``; importing them needs no torch (an SB3 zip then says what to install)."""
-    from tunnel_marl.evaluation.benchmark import SHIPPED_POLICY
+    from tunnel_marl.policies.catalog import SHIPPED_POLICY
 
     code = (
         "import sys\n"

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tunnel_marl.evaluation import evaluate as evaluate_module
+from tunnel_marl.evaluation import trials as trials_module
 from tunnel_marl.evaluation.evaluate import ON_TRIP_MODES, EvalResult, evaluate, unsuccessful_trips
 from tunnel_marl.evaluation.metrics import gini
 from tunnel_marl.model import core, kernel
@@ -200,7 +201,7 @@ def test_a_wrong_argument_is_a_one_line_value_error_naming_it_before_any_work(na
     def no_work(*args, **kwargs):
         raise AssertionError("a chunk ran before the arguments were checked")
 
-    monkeypatch.setattr(evaluate_module, "_run_chunk", no_work)
+    monkeypatch.setattr(evaluate_module, "run_chunk", no_work)
     args = {"policy": "adaptive", "params": PARAMS, "num_trials": 2, "seed": 0, name: value}
     with pytest.raises(ValueError, match=rf"^{name} must ") as exc:
         evaluate(**args)
@@ -285,12 +286,12 @@ def test_compiled_trials_in_slices_of_ticks_equal_one_call(protocol, ticks, monk
     call bit for bit: record and hour ticks on and off the slices' edges, the traces, the decision log."""
     params = make_params(trial_duration=5400.0)
     calls = count_calls(monkeypatch)
-    monkeypatch.setattr(evaluate_module, "SLICE_TICKS", params.max_ticks)
+    monkeypatch.setattr(trials_module, "SLICE_TICKS", params.max_ticks)
     kw = {"record_every": 700.0, "log_decisions": True, "batch_size": 2}
     whole = evaluate(protocol, params, 3, seed=4, **kw)
     assert calls == [params.max_ticks] * 4            # 2 chunks x 2 passes (count, then write the log)
     calls.clear()
-    monkeypatch.setattr(evaluate_module, "SLICE_TICKS", ticks)
+    monkeypatch.setattr(trials_module, "SLICE_TICKS", ticks)
     sliced = evaluate(protocol, params, 3, seed=4, **kw)
     assert len(calls) == 4 * math.ceil(params.max_ticks / ticks) and sum(calls) == 4 * params.max_ticks
     assert_same_result(whole, sliced)
@@ -316,7 +317,7 @@ def test_default_slicing_equals_one_call_on_a_long_run(monkeypatch):
     calls = count_calls(monkeypatch)
     sliced = evaluate("adaptive", params, 40, seed=1, record_every=600.0, log_decisions=True)
     assert len(calls) > 2 * 2 and sum(calls) == 2 * params.max_ticks   # both passes in several slices
-    monkeypatch.setattr(evaluate_module, "SLICE_TICKS", params.max_ticks)
+    monkeypatch.setattr(trials_module, "SLICE_TICKS", params.max_ticks)
     whole = evaluate("adaptive", params, 40, seed=1, record_every=600.0, log_decisions=True)
     assert_same_result(whole, sliced)
 

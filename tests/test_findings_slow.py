@@ -80,7 +80,7 @@ def test_shipped_policy_at_least_matches_the_adaptive_rule(protocols, robots):
     """The learned policy shipped in tunnel_marl/data digs more than the Adaptive rule, on trials the
     benchmark never ran (seed 123), with 3 robots and, without retraining, with 2, 5 and 8."""
     pytest.importorskip("sb3_contrib")
-    from tunnel_marl.evaluation.benchmark import SHIPPED_POLICY
+    from tunnel_marl.policies.catalog import SHIPPED_POLICY
     from tunnel_marl.policies.learned import load_policy
 
     assert SHIPPED_POLICY.is_file(), f"no shipped policy at {SHIPPED_POLICY}"

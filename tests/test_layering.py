@@ -1,19 +1,27 @@
-"""The package's layers: every import inside ``tunnel_marl/`` goes to the same layer or one below.
+"""The package's layers: every import inside ``tunnel_marl/`` goes to the same layer or one below,
+and no modules of the package import each other in a circle.
 
 Read from the source (``ast``), so a lazy import inside a function counts as much as one at the
-top of a module. The one exception is ``tunnel_marl.reproduce``, which runs the figure scripts
-of ``experiments/`` (installed as ``tunnel_marl.experiments``) and imports them inside a function.
+top of a module. The one exception to the layers is ``tunnel_marl.reproduce``, which runs the
+figure scripts of ``experiments/`` (installed as ``tunnel_marl.experiments``) and imports them
+inside a function. The circle check has no exception: it covers ``tunnel_marl/`` and
+``experiments/``, inside a layer as across layers, lazy imports included (a circle closed only
+by an import inside a function is one all the same: the two modules still need each other).
 """
 
 from __future__ import annotations
 
 import ast
+import functools
+from collections.abc import Collection, Mapping
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "tunnel_marl"
+EXPERIMENTS = ROOT / "experiments"
+"""Installed as ``tunnel_marl.experiments`` (pyproject's package-dir)."""
 
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("tunnel_marl._version", "tunnel_marl.util"),     # version, output files, dataclass docstrings
@@ -42,13 +50,17 @@ def layer_of(module: str) -> int | None:
     return best
 
 
-def _is_module(name: str) -> bool:
-    rel = Path(*name.split(".")[1:]) if "." in name else Path()
-    return (PACKAGE / rel).with_suffix(".py").is_file() or (PACKAGE / rel / "__init__.py").is_file()
+@functools.cache
+def module_names() -> frozenset[str]:
+    """The names of every module of the package (:func:`package_modules`)."""
+    return frozenset(name for name, _ in package_modules())
 
 
-def imports_of(module: str, source: str, is_package: bool = False) -> list[tuple[str, int, bool]]:
-    """``(imported module, line, inside a function)`` for every import of ``source``."""
+def imports_of(module: str, source: str, is_package: bool = False,
+               known: Collection[str] | None = None) -> list[tuple[str, int, bool]]:
+    """``(imported module, line, inside a function)`` for every import of ``source``; ``from P import
+    N`` names the module ``P.N`` when that is one of ``known`` (default: :func:`module_names`)."""
+    known = module_names() if known is None else known
     package = module if is_package else module.rpartition(".")[0]
     out: list[tuple[str, int, bool]] = []
 
@@ -66,7 +78,7 @@ def imports_of(module: str, source: str, is_package: bool = False) -> list[tuple
                     target = child.module or ""
                 for a in child.names:
                     sub = f"{target}.{a.name}"
-                    name = sub if sub.startswith("tunnel_marl.") and _is_module(sub) else target
+                    name = sub if sub in known else target
                     out.append((name, child.lineno, in_function))
             visit(child, inner)
 
@@ -98,6 +110,75 @@ def library_modules() -> list[tuple[str, Path]]:
     return mods
 
 
+def package_modules() -> list[tuple[str, Path]]:
+    """Every module of the installed package: ``tunnel_marl/`` and ``experiments/`` (as
+    ``tunnel_marl.experiments``)."""
+    scripts = [("tunnel_marl.experiments" if p.stem == "__init__" else f"tunnel_marl.experiments.{p.stem}", p)
+               for p in sorted(EXPERIMENTS.glob("*.py"))]
+    return library_modules() + scripts
+
+
+def import_cycles(sources: Mapping[str, tuple[str, bool]]) -> list[str]:
+    """Every circle of imports among the modules of ``sources`` (``{module: (source, is_package)}``), each
+    as one readable line naming every import of it (with its line, and whether it is inside a
+    function); ``[]`` when there is none. An import of a module outside ``sources`` is no edge."""
+    known = set(sources) | module_names()
+    edges: dict[str, dict[str, tuple[int, bool]]] = {}
+    for module, (source, is_package) in sources.items():
+        out = edges.setdefault(module, {})
+        for name, line, lazy in imports_of(module, source, is_package, known):
+            if name in sources and name not in out:
+                out[name] = (line, lazy)
+    # strongly connected components (Tarjan), then one circle through each that has one
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    components: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in edges[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            components.append(comp)
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    lines = []
+    for comp in components:
+        members = set(comp)
+        start = min(comp)
+        if len(comp) == 1 and start not in edges[start]:
+            continue
+        path, seen = [start], {start}   # walk inside the component back to its start
+        while True:
+            nxt = sorted(w for w in edges[path[-1]] if w in members)
+            back = [w for w in nxt if w == start]
+            if back or not (fresh := [w for w in nxt if w not in seen]):
+                path.append(start)
+                break
+            path.append(fresh[0])
+            seen.add(fresh[0])
+        steps = []
+        for a, b in zip(path, path[1:], strict=False):
+            line, lazy = edges[a][b]
+            steps.append(f"{a}:{line} imports {b}" + (" (inside a function)" if lazy else ""))
+        lines.append("; ".join(steps))
+    return lines
+
+
 @pytest.mark.parametrize("module,path", library_modules(), ids=lambda v: v if isinstance(v, str) else "")
 def test_no_upward_import(module: str, path: Path) -> None:
     assert upward_imports(module, path.read_text(encoding="utf-8"), path.name == "__init__.py") == []
@@ -112,6 +193,29 @@ def test_the_check_catches_an_upward_import() -> None:
     assert upward_imports("tunnel_marl.reproduce", "from tunnel_marl.experiments import misses\n")  # eager
     assert not upward_imports("tunnel_marl.reproduce", "def f():\n    import tunnel_marl.experiments.fig6\n")
     assert not upward_imports("tunnel_marl.envs.render", "from ..model.core import TunnelState\n")
+
+
+def test_no_import_cycle_inside_or_between_layers() -> None:
+    sources = {name: (path.read_text(encoding="utf-8"), path.name == "__init__.py")
+               for name, path in package_modules()}
+    cycles = import_cycles(sources)
+    assert not cycles, ("modules that import each other (an import inside a function counts too): "
+                        + " | ".join(cycles))
+
+
+def test_the_cycle_check_catches_a_crafted_cycle() -> None:
+    a, b, c = "tunnel_marl.evaluation.a", "tunnel_marl.evaluation.b", "tunnel_marl.evaluation.c"
+    lazy_back = {a: ("from .b import run\n", False), b: ("def run():\n    from .a import helper\n", False),
+                 c: ("from . import a\n", False)}
+    cycles = import_cycles(lazy_back)
+    assert cycles == [f"{a}:1 imports {b}; {b}:2 imports {a} (inside a function)"]
+    three = {a: ("from . import b\n", False), b: ("import tunnel_marl.evaluation.c\n", False),
+             c: ("from tunnel_marl.evaluation.a import x\n", False)}
+    assert import_cycles(three) == [f"{a}:1 imports {b}; {b}:1 imports {c}; {c}:1 imports {a}"]
+    package = {"tunnel_marl.evaluation": ("from .a import f\n", True), a: ("from . import g\n", False)}
+    assert len(import_cycles(package)) == 1   # a package and its module
+    assert import_cycles({a: ("from .b import run\n", False), b: ("import numpy\n", False)}) == []
+    assert import_cycles({a: ("from . import a\n", False)}) == [f"{a}:1 imports {a}"]
 
 
 def test_every_subpackage_is_in_a_layer_and_installed() -> None:

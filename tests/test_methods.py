@@ -176,14 +176,17 @@ def test_method_flags_are_validated() -> None:
 
 def test_benchmark_runs_separate_networks_only_with_their_robot_count(trained: dict[str, Path]) -> None:
     from tunnel_marl.evaluation import benchmark as bm
+    from tunnel_marl.evaluation.benchmark_config import BenchmarkConfig
+    from tunnel_marl.evaluation.benchmark_report import markdown_report
+    from tunnel_marl.policies.catalog import resolve_policies
 
-    cfg = bm.BenchmarkConfig.quick_config(trials=2, generalization_trials=2, duration_s=300.0,
-                                          generalization_robots=(2,), fixed_lengths=(5.0,), headroom=False)
-    policies = bm.resolve_policies([trained["separate_networks"]], shipped=False)
+    cfg = BenchmarkConfig.quick_config(trials=2, generalization_trials=2, duration_s=300.0,
+                                       generalization_robots=(2,), fixed_lengths=(5.0,), headroom=False)
+    policies = resolve_policies([trained["separate_networks"]], shipped=False)
     payload = bm.run_benchmark(cfg, policies, progress=False)
     mine = {(r["setting"], r["robots"]) for r in payload["records"] if r["kind"] == "learned"}
     assert mine == {("growing", 3), ("fixed_5BL", 3)}
-    assert "separate network for each of 3 robots" in bm.markdown_report(payload)
+    assert "separate network for each of 3 robots" in markdown_report(payload)
 
 
 def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Path) -> None:

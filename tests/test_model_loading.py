@@ -20,8 +20,8 @@ import cloudpickle  # noqa: E402
 
 import tunnel_marl  # noqa: E402
 from tunnel_marl import cli  # noqa: E402
-from tunnel_marl.evaluation.benchmark import SHIPPED_POLICY  # noqa: E402
 from tunnel_marl.model.spaces import OBS_DIM  # noqa: E402
+from tunnel_marl.policies.catalog import SHIPPED_POLICY  # noqa: E402
 from tunnel_marl.policies.learned import load_policy  # noqa: E402
 
 

@@ -1,4 +1,5 @@
-"""The Ray backend of evaluate (tunnel_marl.evaluation.ray_backend) on a local Ray of 2 CPUs.
+"""The Ray backend of evaluate (tunnel_marl.evaluation.ray_backend) on a local Ray of 2 CPUs, and how
+the commands pass it to every evaluation.
 
 Every test that needs Ray is in the xdist group "ray" (``make test`` runs pytest with
 ``--dist loadgroup``), so one pytest worker runs them all against one local Ray, started
@@ -24,6 +25,7 @@ import pytest
 from tunnel_marl.cli import main
 from tunnel_marl.evaluation import ray_backend
 from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
+from tunnel_marl.evaluation.ray_backend import RayBackend
 from tunnel_marl.model.params import make_params
 from tunnel_marl.policies import Adaptive, make_policy
 
@@ -87,18 +89,94 @@ def test_ray_evaluate_equals_local_trial_by_trial(local_ray, name, kw):
 
 
 @ray_group
-def test_use_block_sets_the_default_backend(local_ray, monkeypatch):
+def test_only_the_backend_argument_moves_a_call_onto_ray(local_ray, monkeypatch):
     calls = []
     real = ray_backend.run_chunks
     monkeypatch.setattr(ray_backend, "run_chunks", lambda *a: calls.append(len(a[3])) or real(*a))
     local = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
-    with ray_backend.use():
-        inside = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
-        forced_local = evaluate("adaptive", PARAMS, num_trials=4, seed=2, backend="local")
-    after = evaluate("adaptive", PARAMS, num_trials=4, seed=2)
-    assert calls == [4]                       # only the call inside the block, with its 4 chunks
-    assert_same_result(local, inside)
-    assert_same_result(forced_local, after)
+    on_ray = evaluate("adaptive", PARAMS, num_trials=4, seed=2, backend=RayBackend())
+    by_name = evaluate("adaptive", PARAMS, num_trials=4, seed=2, backend="ray")
+    forced_local = evaluate("adaptive", PARAMS, num_trials=4, seed=2, backend="local")
+    assert calls == [4, 4]                    # the two calls that asked for Ray, with their 4 chunks each
+    for other in (on_ray, by_name, forced_local):
+        assert_same_result(local, other)
+    assert not hasattr(ray_backend, "use")    # no block that moves every evaluation onto Ray unasked
+
+
+class Captured(Exception):
+    """Raised by a stand-in for the work of a command, once it has seen what it was given."""
+
+
+def test_ray_flag_is_passed_to_every_evaluation_of_the_command(tmp_path, monkeypatch):
+    """``--ray`` becomes a RayBackend that simulate passes to evaluate, benchmark puts in its config and
+    reproduce sets on the config of every script that evaluates (none starts Ray here)."""
+    pytest.importorskip("ray")
+    from tunnel_marl import cli, reproduce
+    from tunnel_marl.evaluation import benchmark
+
+    seen: dict[str, object] = {}
+
+    def simulate_evaluate(*args, **kwargs):
+        seen["simulate"] = kwargs["backend"]
+        raise Captured
+
+    def run_benchmark(cfg, *args, **kwargs):
+        seen["benchmark"] = cfg.backend
+        raise Captured
+
+    monkeypatch.setattr(cli, "evaluate", simulate_evaluate)
+    monkeypatch.setattr(benchmark, "run_benchmark", run_benchmark)
+    for extra, expected in (([], None), (["--ray"], RayBackend())):
+        for argv in (["simulate", "--trials", "1", "--hours", "0.01"],
+                     ["benchmark", "--quick", "--no-shipped"]):
+            with pytest.raises(Captured):
+                main([*argv, "--no-progress", "--out", str(tmp_path / "o"), *extra])
+            assert seen.pop(argv[0]) == expected, (argv, extra)
+
+    configs: dict[str, object] = {}
+    for script in reproduce.SCRIPTS:
+        module = __import__(f"tunnel_marl.experiments.{script.module}", fromlist=["main"])
+
+        def record(cfg, name=script.module):
+            configs[name] = getattr(cfg, "backend", "no backend field")
+            raise ValueError("stopped by the test")
+
+        monkeypatch.setattr(module, "main", record)
+    assert main(["reproduce", "--quick", "--no-progress", "--ray", "--out", str(tmp_path / "r")]) == 1
+    assert configs == {s.module: "no backend field" if s.module == "fig7_space_time" else RayBackend()
+                       for s in reproduce.SCRIPTS}   # fig7 records every tick here, so it runs here
+
+
+def test_a_script_takes_ray_from_its_own_flag_checked_before_any_work(free_port, capsys):
+    pytest.importorskip("ray")
+    from tunnel_marl.experiments import common, fig6_excavation, fig7_space_time, sensitivity
+
+    assert common.parse_config(fig6_excavation.Config, argv=["--ray"]).backend == RayBackend()
+    assert common.parse_config(fig6_excavation.Config, argv=[]).backend is None
+    assert not hasattr(common.parse_config(fig7_space_time.Config, argv=[]), "backend")
+    cfg = common.parse_config(sensitivity.Config, argv=["--ray", "--workers", "2"])
+    assert common.local_workers(cfg) == 1 and common.local_workers(sensitivity.Config(workers=2)) == 2
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        common.local_workers(sensitivity.Config(workers=0, backend=RayBackend()))
+    with pytest.raises(SystemExit) as exc:
+        common.parse_config(fig6_excavation.Config, argv=["--ray", f"127.0.0.1:{free_port}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and "cannot reach a Ray cluster" in err[0]
+
+
+@ray_group
+def test_a_figure_script_on_ray_writes_what_it_writes_locally(local_ray, tmp_path, capsys):
+    from tunnel_marl.experiments import common, fig6_excavation
+
+    data = {}
+    for where, backend in (("local", None), ("ray", RayBackend())):
+        common.clear_cache()   # the cache would hand the second run the first one's results
+        cfg = dataclasses.replace(fig6_excavation.Config.quick(out=str(tmp_path / where)), progress=False,
+                                  backend=backend)
+        data[where] = fig6_excavation.main(cfg)
+    common.clear_cache()
+    assert json.dumps(data["ray"]["data"]) == json.dumps(data["local"]["data"])
+    assert data["ray"]["findings"] == data["local"]["findings"]
 
 
 @ray_group
@@ -248,8 +326,10 @@ def test_malformed_address(address, word):
 
 
 def test_bad_backend_name():
-    with pytest.raises(ValueError, match="backend must be one of local, ray, got 'dask'"):
+    with pytest.raises(ValueError, match="backend must be local or ray or a RayBackend, got 'dask'"):
         evaluate("adaptive", PARAMS, num_trials=2, seed=0, backend="dask")
+    with pytest.raises(ValueError, match="a Ray address must be a str or None, got 5"):
+        RayBackend(5)
 
 
 def test_import_tunnel_marl_and_the_env_do_not_import_ray():
@@ -271,7 +351,6 @@ def test_import_tunnel_marl_and_the_env_do_not_import_ray():
 @ray_group
 def test_calibrate_search_on_ray_tune_writes_the_search_files(local_ray, tmp_path, capsys):
     from tunnel_marl.experiments import calibrate as C
-    from tunnel_marl.experiments import calibrate_on_ray as R
 
     out = tmp_path / "cal"
     summary = C.run_search(["--quick", "--ray", "--no-progress", "--out", str(out)])
@@ -285,15 +364,15 @@ def test_calibrate_search_on_ray_tune_writes_the_search_files(local_ray, tmp_pat
             assert lo <= rec["model"]["speed_in" if name == "speed" else name] <= hi
     saved = json.loads((out / "calibration.json").read_text())
     assert saved["best"][0]["score"] == min(r["score"] for r in records.values())
-    assert (out / R.TUNE_DIR / "sweep.json").is_file() and (out / R.CANDIDATES).is_file()
+    assert (out / C.TUNE_DIR / "sweep.json").is_file() and (out / C.RAY_CANDIDATES).is_file()
     again = C.run_search(["--quick", "--ray", "--no-progress", "--out", str(out)])   # resumed: nothing to run
     assert C.scored(out) == records and again["scored"] == summary["scored"]
     with pytest.raises(ValueError, match="other settings"):
-        R.search(str(out), dataclasses.replace(C.QUICK, seed=5), progress=False)
+        C.search_on_ray(str(out), dataclasses.replace(C.QUICK, seed=5), progress=False)
     (tmp_path / "optuna").mkdir()
     (tmp_path / "optuna" / C.JOURNAL).write_text("")
     with pytest.raises(ValueError, match="holds a search run without --ray"):
-        R.search(str(tmp_path / "optuna"), C.QUICK, progress=False)
+        C.search_on_ray(str(tmp_path / "optuna"), C.QUICK, progress=False)
 
 
 def test_calibrate_search_unreachable_ray_is_a_usage_error_before_any_file(tmp_path, capsys, free_port):

@@ -76,7 +76,7 @@ def test_checkpoint_evaluates_as_a_batched_policy(trained):
 
 @pytest.mark.xdist_group("ray")
 def test_benchmark_takes_the_checkpoint_like_a_zip(trained, tmp_path):
-    from tunnel_marl.evaluation.benchmark import resolve_policies
+    from tunnel_marl.policies.catalog import resolve_policies
 
     out, path = trained
     policies = resolve_policies([path], shipped=False, note=lambda m: None)

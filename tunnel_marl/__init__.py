@@ -6,7 +6,7 @@ cached on disk; importing this package compiles nothing); :func:`parallel_env` a
 apart from the function ``env`` so that importing the module never rebinds it),
 :func:`vec_env` a Stable-Baselines3 one (imported lazily: it needs the ``train`` extra);
 :mod:`tunnel_marl.policies` holds the paper's controllers as batched policies, and
-:func:`load_policy` loads a trained model (:func:`tunnel_marl.policies.learned.load_policy`,
+:func:`load_policy` loads a trained model (:func:`tunnel_marl.policies.load.load_policy`,
 imported when called, so ``import tunnel_marl`` needs neither torch nor SB3). The subpackages
 are attributes of the package once imported, and on first access too
 (``tunnel_marl.policies.learned`` after a bare ``import tunnel_marl``).
@@ -66,9 +66,9 @@ def vec_env(num_envs: int = 1, **kwargs: Any):
 
 def load_policy(path: Any, deterministic: bool | None = None, trust: bool = False):
     """A trained model zip or RLlib checkpoint as a batched policy, read without running its code
-    unless ``trust`` (:func:`tunnel_marl.policies.learned.load_policy`; an SB3 zip needs the ``train``
+    unless ``trust`` (:func:`tunnel_marl.policies.load.load_policy`; an SB3 zip needs the ``train``
     extra)."""
-    from .policies.learned import load_policy as _load_policy
+    from .policies.load import load_policy as _load_policy
 
     return _load_policy(path, deterministic=deterministic, trust=trust)
 

@@ -24,6 +24,10 @@ Contract
   into ``--out DIR`` and writes ``report.md`` and ``report.json`` there; it returns 1
   when a script failed (after writing everything it could). A rerun skips the scripts
   already complete for the same settings.
+* ``--ray [ADDRESS]`` of ``simulate``, ``reproduce`` and ``benchmark``: :func:`main` checks the
+  address before any work (:meth:`tunnel_marl.evaluation.ray_backend.RayBackend.at`) and the
+  command passes that backend to each of its evaluations (``evaluate(..., backend=)``, the
+  benchmark's config, ``run_reproduce(..., backend=)``); without the flag they run here.
 * ``info`` prints the parameters (value and field docstring, read from the source of
   :mod:`tunnel_marl.model.params`), the observation layout, the actions at each decision
   point and the robot modes.
@@ -72,7 +76,7 @@ from pathlib import Path
 from typing import Any
 
 from ._version import __version__
-from .evaluation.benchmark import BenchmarkConfig, check_values
+from .evaluation.benchmark_config import BenchmarkConfig, check_values
 from .evaluation.evaluate import MEASURE, EvalResult, evaluate
 from .evaluation.video import FPS_RANGE
 from .model import spaces as spaces_module
@@ -130,12 +134,11 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
 
     def run() -> int:
-        if getattr(args, "ray", None) is None:
-            return int(args.func(args, argv) or 0)
-        from .evaluation.ray_backend import use
+        if getattr(args, "ray", None) is not None:   # checked before any work, passed to every evaluation
+            from .evaluation.ray_backend import RayBackend
 
-        with use(args.ray or None):   # every evaluation of the command runs on Ray
-            return int(args.func(args, argv) or 0)
+            args.backend = RayBackend.at(args.ray)
+        return int(args.func(args, argv) or 0)
 
     return run_guarded(run)
 
@@ -359,10 +362,12 @@ METHOD_FLAGS: tuple[str, ...] = ("latent_dim", "separate_networks", "central_cri
 
 
 def add_ray_arg(p: argparse.ArgumentParser) -> None:
-    """``--ray [ADDRESS]``: the command's evaluations as Ray tasks (:mod:`.evaluation.ray_backend`)."""
+    """``--ray [ADDRESS]``: the command's evaluations as Ray tasks (:mod:`.evaluation.ray_backend`):
+    :func:`main` makes ``args.backend`` of it (None without the flag), which the command passes on."""
     p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                    help="run the trials as Ray tasks: on a local Ray, or on the cluster whose head is at "
                         "ADDRESS (HOST:PORT, ray://HOST:PORT or auto); same results (needs the ray extra)")
+    p.set_defaults(backend=None)
 
 
 def _add_param_arg(p: argparse.ArgumentParser) -> None:
@@ -452,7 +457,7 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
 
     start = time.perf_counter()
     result = evaluate(policy, params, num_trials=args.trials, seed=args.seed,
-                      record_every=args.record_every, progress=not args.no_progress)
+                      record_every=args.record_every, progress=not args.no_progress, backend=args.backend)
     wall = time.perf_counter() - start
 
     csv_names = [TRIAL_CSV.format(k) for k in range(result.num_trials)]
@@ -530,7 +535,7 @@ def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
 
     check_seed(args.seed, "--seed")
     report = run_reproduce(args.out, quick=args.quick, seed=args.seed, progress=not args.no_progress,
-                           command=[PROG, *argv])   # --out as typed: Path("") would read as "."
+                           command=[PROG, *argv], backend=args.backend)   # --out as typed: Path("") is "."
     out = Path(args.out)
     print(findings_table(report["findings"]))
     for e in report["errors"]:
@@ -734,7 +739,8 @@ def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
 # benchmark
 # ---------------------------------------------------------------------------
 def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
-    from .evaluation.benchmark import JSON_NAME, MD_NAME, benchmark, main_table
+    from .evaluation.benchmark import benchmark
+    from .evaluation.benchmark_report import JSON_NAME, MD_NAME, main_table
 
     given = given_flags(args, {}, BENCHMARK_FLAGS)
     if "seed" in given:
@@ -749,6 +755,7 @@ def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
         check_seed(given["headroom_seed"], "--headroom-seed")
     if "headroom_trials" in given:
         check_count("--headroom-trials", given["headroom_trials"], MAX_TRIALS)
+    given["backend"] = args.backend
     cfg = BenchmarkConfig.quick_config(**given) if args.quick else BenchmarkConfig(**given)
     check_evaluation(max(cfg.robots, *cfg.generalization_robots), cfg.trials, cfg.duration, cfg.record_every,
                      traces=True, labels=SIMULATE_LABELS)
@@ -790,10 +797,10 @@ def cmd_render(args: argparse.Namespace, argv: list[str]) -> int:
     out = check_render(args.out, params, start, start + seconds, args.fps, args.every,
                        len(runs) + len(args.model))
     if args.model:
-        from .evaluation.benchmark import model_label, resolve_policies
+        from .policies.catalog import resolve_policies
 
         loaded = resolve_policies(args.model, shipped=False, trust_models=args.trust_model)
-        runs += [(f"learned:{model_label(Path(b.source))}", b.policy) for b in loaded if b.learned]
+        runs += [(b.label, b.policy) for b in loaded if b.learned]
     info = render_video(out, runs, params, args.seed, start, start + seconds, args.fps, args.every)
     print(f"wrote {out}: {info['frames']} frames of {info['width']} x {info['height']} px at "
           f"{args.fps:g} fps, {info['robot_seconds_per_frame']:g} s of robot time per frame")

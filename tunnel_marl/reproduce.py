@@ -5,7 +5,10 @@ Contract
 :func:`run_reproduce` imports the figure scripts, the sensitivity study and the trade-off
 runs (``misses``) of ``tunnel_marl.experiments`` (:data:`SCRIPTS`), runs each ``main(cfg)``
 with ``cfg = Config.quick(out=out)`` (quick) or ``Config(out=out)`` (full), the seed and
-progress flag set on both, one after the other in one process (so fig5, fig6, fig8 and fig9
+progress flag set on both, and ``backend`` (where the trials run: None in this process, a
+:class:`~tunnel_marl.evaluation.ray_backend.RayBackend` on Ray, as ``--ray`` gives) on every
+config that has that field (fig7 has none: it records every tick in this process), one after the
+other in one process (so fig5, fig6, fig8 and fig9
 share the protocol evaluations through ``common.evaluate_protocols``' cache; the
 sensitivity study and ``misses`` measure their variants in child processes), and writes
 into ``out`` (flat):
@@ -58,6 +61,7 @@ from pathlib import Path
 from typing import Any
 
 from ._version import __version__
+from .evaluation.ray_backend import RayBackend
 from .util.outputs import (
     MANIFEST_NAME,
     check_out_dir,
@@ -140,9 +144,13 @@ TRACEBACK_LINES = 12
 # ---------------------------------------------------------------------------
 # running
 # ---------------------------------------------------------------------------
-def _config(module: Any, out: Path, quick: bool, seed: int, progress: bool) -> Any:
+def _config(module: Any, out: Path, quick: bool, seed: int, progress: bool,
+            backend: RayBackend | None = None) -> Any:
     cfg = module.Config.quick(out=str(out)) if quick else module.Config(out=str(out), seed=seed)
-    return dataclasses.replace(cfg, seed=seed, progress=progress)
+    cfg = dataclasses.replace(cfg, seed=seed, progress=progress)
+    if any(f.name == "backend" for f in dataclasses.fields(cfg)):
+        cfg = dataclasses.replace(cfg, backend=backend)
+    return cfg
 
 
 def _check_findings(data: Any) -> list[dict[str, Any]]:
@@ -181,9 +189,9 @@ def model_identity() -> str:
 
 def fingerprint(script: str, cfg: Any) -> str:
     """16 hex digits identifying what a script computes: its module, the package version, the
-    model (:func:`model_identity`) and its config without ``out`` and ``progress`` (seed, trials,
-    hours, params, quick budgets ...)."""
-    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "progress")}
+    model (:func:`model_identity`) and its config without ``out``, ``progress`` and ``backend``, which
+    change no number (seed, trials, hours, params, quick budgets ...)."""
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "progress", "backend")}
     blob = json.dumps({"script": script, "version": __version__, "model": model_identity(),
                        "config": jsonable(settings)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -195,7 +203,7 @@ def _entries(directory: Path) -> dict[str, tuple[int, int]]:
 
 def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: bool,
                 done: dict[str, dict[str, Any]], previous: Path,
-                note: Callable[[str], None]) -> dict[str, Any]:
+                note: Callable[[str], None], backend: RayBackend | None = None) -> dict[str, Any]:
     """Run one script into the staging directory ``out`` unless its record in ``done`` (this
     staging directory) or in ``previous``'s completion records has the same fingerprint; a record
     of what it did (never raises for the script's own errors)."""
@@ -205,7 +213,7 @@ def _run_script(script: Script, out: Path, quick: bool, seed: int, progress: boo
     start = time.perf_counter()
     try:
         module = importlib.import_module(f"tunnel_marl.experiments.{script.module}")
-        cfg = _config(module, out, quick, seed, progress)
+        cfg = _config(module, out, quick, seed, progress, backend)
         record.update(config=config_dict(cfg), fingerprint=fingerprint(script.module, cfg))
         if _reuse(record["fingerprint"], done.get(script.module), out, out):
             note(f"{script.module}: already complete for these settings (resumed), skipped")
@@ -290,18 +298,21 @@ def _finding_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def run_reproduce(out: str, quick: bool = False, seed: int = 0, progress: bool = True,
-                  command: list[str] | None = None,
-                  note: Callable[[str], None] | None = None) -> dict[str, Any]:
+                  command: list[str] | None = None, note: Callable[[str], None] | None = None,
+                  backend: RayBackend | None = None) -> dict[str, Any]:
     """Run every script of :data:`SCRIPTS` into ``out`` and write report.md and report.json.
 
     Returns the content of report.json; ``report["ok"]`` is False when a script failed.
     ``command`` is the command line recorded in the report (by default the equivalent
     ``tunnel-marl reproduce`` call). Scripts already complete for the same settings, in
     ``out`` or in the staging directory an interrupted run left, are skipped, each with one
-    line to ``note`` (default: stderr).
+    line to ``note`` (default: stderr). ``backend`` is where every script's trials run (None: in this
+    process; a :class:`~tunnel_marl.evaluation.ray_backend.RayBackend`: on Ray, the same numbers).
     """
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if backend is not None and not isinstance(backend, RayBackend):
+        raise ValueError(f"backend must be None or a RayBackend, got {backend!r:.100}")
     target = check_out_dir(out, kind="reproduce")
     if command is None:
         command = ["tunnel-marl", "reproduce", "--out", str(out), *(["--quick"] if quick else []),
@@ -323,7 +334,7 @@ def run_reproduce(out: str, quick: bool = False, seed: int = 0, progress: bool =
         try:
             for script in bar:
                 bar.set_postfix_str(script.module)
-                record = _run_script(script, stage, quick, seed, progress, done, target, note)
+                record = _run_script(script, stage, quick, seed, progress, done, target, note, backend)
                 records.append(record)
                 if record["ok"]:
                     done[script.module] = record

@@ -1,15 +1,43 @@
 """What every figure shares: one label and one colour per controller, and ``matplotlib.pyplot``
-on the non-interactive Agg backend (used by the benchmark's figures and the figure scripts)."""
+on the non-interactive Agg backend (used by the benchmark's figures and the figure scripts).
+
+Contract
+--------
+* The controllers are those of the registry (:data:`tunnel_marl.policies.POLICY_NAMES`):
+  :data:`PROTOCOL_LABELS` and :data:`PROTOCOL_COLORS` hold an entry for each of them. A label is
+  the name written as a word (:func:`protocol_label`); a colour comes from :data:`COLORS`, the
+  one table of the paper's colours, and a controller missing from it gets :data:`DEFAULT_COLOR`
+  (:func:`protocol_color`), so a controller added to the registry is drawn, never a KeyError.
+"""
 
 from __future__ import annotations
 
-__all__ = ["PROTOCOL_COLORS", "PROTOCOL_LABELS", "pyplot"]
+from ..policies import POLICY_NAMES
 
-PROTOCOL_LABELS: dict[str, str] = {"active": "Active", "reversal": "Reversal", "adaptive": "Adaptive",
-                                   "lorenz": "Lorenz", "random": "Random"}
-PROTOCOL_COLORS: dict[str, str] = {"active": "tab:gray", "reversal": "tab:blue", "adaptive": "tab:red",
-                                   "lorenz": "tab:purple", "random": "tab:brown"}
-"""One colour per controller, the same in every figure."""
+__all__ = ["COLORS", "DEFAULT_COLOR", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "protocol_color",
+           "protocol_label", "pyplot"]
+
+COLORS: dict[str, str] = {"active": "tab:gray", "reversal": "tab:blue", "adaptive": "tab:red",
+                          "lorenz": "tab:purple", "random": "tab:brown"}
+"""The colour of a controller, the same in every figure (by its registry name)."""
+DEFAULT_COLOR = "dimgray"
+"""The colour of a controller :data:`COLORS` does not name."""
+
+
+def protocol_label(name: str) -> str:
+    """How figures and tables name the controller ``name``: ``adaptive`` -> ``Adaptive``."""
+    return str(name).replace("_", " ").capitalize()
+
+
+def protocol_color(name: str) -> str:
+    """The colour of the controller ``name`` (:data:`COLORS`, else :data:`DEFAULT_COLOR`)."""
+    return COLORS.get(str(name), DEFAULT_COLOR)
+
+
+PROTOCOL_LABELS: dict[str, str] = {name: protocol_label(name) for name in POLICY_NAMES}
+"""The label of every controller of the registry."""
+PROTOCOL_COLORS: dict[str, str] = {name: protocol_color(name) for name in POLICY_NAMES}
+"""The colour of every controller of the registry."""
 
 
 def pyplot():

@@ -17,11 +17,15 @@ Contract
   one-line ``ValueError`` within :data:`CHECK_BOUND_S` and nothing of Ray is printed, not
   a hang (Ray itself retries such an address for minutes, logging each try). A process
   connects once; a later call with another address is an error.
-* :func:`use` sets the backend of every ``evaluate(..., backend=None)`` inside a
-  ``with`` block (the command line's ``--ray [ADDRESS]`` wraps a whole command in it,
-  so every figure script of ``reproduce`` runs its trials on Ray without knowing it).
+* Choosing Ray is the caller's: ``evaluate(..., backend=RayBackend(address))`` (or
+  ``backend="ray"``, a :class:`RayBackend` without an address) runs that call's trials on Ray;
+  nothing else does. The command line's ``--ray [ADDRESS]`` builds one with
+  :meth:`RayBackend.at` (which checks the address before any work) and passes it to every
+  evaluation of the command: ``simulate``'s, ``benchmark``'s
+  (:class:`~tunnel_marl.evaluation.benchmark_config.BenchmarkConfig` ``backend``) and those of
+  the figure scripts ``reproduce`` runs (their configs' ``backend``).
 * Results (:func:`run_chunks`): each chunk is the trial indices ``trials`` of one seed,
-  run by the same :func:`tunnel_marl.evaluation.evaluate._run_chunk` as a local run, and trial k
+  run by the same :func:`tunnel_marl.evaluation.trials.run_chunk` as a local run, and trial k
   of a seed is the same run wherever it runs (per-trial random streams,
   :mod:`tunnel_marl.model.stream`). The chunks come back in order and are assembled by the
   local code, so a Ray run equals the local run bit for bit, whatever the chunk size.
@@ -43,17 +47,22 @@ import math
 import os
 import socket
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
 
+from ..model import core
+from ..util.formatting import one_line
+from .trials import run_chunk
+
 __all__ = ["BACKENDS", "CHECK_BOUND_S", "CHUNKS_PER_CPU", "CONNECT_TIMEOUT_S", "MAX_RETRIES",
-           "PROBE_TIMEOUT_S", "active_backend",
-           "check_address", "check_ready", "chunk_size", "cluster_cpus", "connect", "run_chunks", "use"]
+           "PROBE_TIMEOUT_S", "RayBackend", "check_address", "check_ready", "chunk_size", "cluster_cpus",
+           "connect", "resolve", "run_chunks"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
-"""Values of ``evaluate(..., backend=)``."""
+"""The names ``evaluate(..., backend=)`` takes besides a :class:`RayBackend` (:func:`resolve`)."""
 CONNECT_TIMEOUT_S = 5.0
 """Seconds a TCP connection to a cluster address may take before it counts as unreachable."""
 PROBE_TIMEOUT_S = 10.0
@@ -67,32 +76,42 @@ CHUNKS_PER_CPU = 2
 """Default chunks per CPU of the cluster: enough to even out unequal chunks, few enough
 that a learned policy still sees large batches."""
 
-_USE: list[str | None] = []
-"""Addresses of the :func:`use` blocks entered, innermost last."""
 _CONNECTED: list[str | None] = []
 """The address this process connected to (one entry once :func:`connect` has run)."""
 
 
-def active_backend(backend: str | None) -> str:
-    """``backend`` validated, or the one a :func:`use` block sets ("local" outside any)."""
-    if backend is None:
-        return "ray" if _USE else "local"
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    return backend
+@dataclass(frozen=True)
+class RayBackend:
+    """Where ``evaluate(..., backend=)`` runs its chunks of trials: as Ray tasks on the cluster at
+    ``address`` (:func:`connect`; None: a local Ray, or the Ray this process is connected to).
+
+    Making one checks nothing but the address's type (it may be sent to another process); use
+    :meth:`at` to check that a Ray cluster answers there before any work."""
+
+    address: str | None = None
+    """``HOST:PORT``, ``ray://HOST:PORT``, ``auto``, or None (``""`` is None)."""
+
+    def __post_init__(self) -> None:
+        if self.address is not None and not isinstance(self.address, str):
+            raise ValueError(f"a Ray address must be a str or None, got {self.address!r:.100}")
+        if self.address is not None and not self.address.strip():
+            object.__setattr__(self, "address", None)
+
+    @classmethod
+    def at(cls, address: str | None = None) -> RayBackend:
+        """A backend at ``address``, checked now (:func:`check_ready`: the ``ray`` extra is installed
+        and a Ray cluster answers there), so that a wrong address fails before any work."""
+        return cls(check_ready(address))
 
 
-@contextlib.contextmanager
-def use(address: str | None = None) -> Iterator[None]:
-    """Inside the block, ``evaluate(..., backend=None)`` runs on Ray at ``address`` (see :func:`connect`).
-
-    The address is checked on entry (:func:`check_address`, so an unreachable one fails
-    before any work); Ray itself starts or is joined at the first evaluation."""
-    _USE.append(check_ready(address))
-    try:
-        yield
-    finally:
-        _USE.pop()
+def resolve(backend: Any) -> RayBackend | None:
+    """``backend`` of ``evaluate`` as where it runs: None (this process) for None and ``"local"``, a
+    :class:`RayBackend` for ``"ray"`` (no address) and for a RayBackend; a one-line ValueError otherwise."""
+    if backend is None or isinstance(backend, RayBackend):
+        return backend
+    if isinstance(backend, str) and backend in BACKENDS:
+        return None if backend == "local" else RayBackend()
+    raise ValueError(f"backend must be {' or '.join(BACKENDS)} or a RayBackend, got {backend!r:.100}")
 
 
 def check_ready(address: str | None = None) -> str | None:
@@ -129,7 +148,7 @@ def check_address(address: str | None) -> str | None:
     why = _probe(f"[{host}]:{port}" if ":" in host else f"{host}:{port}", client=parts.scheme == "ray")
     if why is not None:
         message = f"cannot reach a Ray cluster at {address}: {why}; {_START_ONE}"
-        raise ValueError(" ".join(message.split())[:400])
+        raise ValueError(one_line(message))
     return address
 
 
@@ -201,11 +220,9 @@ def _ray() -> Any:
 
 
 def connect(address: str | None = None) -> Any:
-    """The ``ray`` module, connected to the cluster at ``address`` (module docstring); idempotent.
-
-    ``None`` inside a :func:`use` block means the block's address."""
+    """The ``ray`` module, connected to the cluster at ``address`` (module docstring); idempotent."""
     ray = _ray()
-    address = check_address(_USE[-1] if address is None and _USE else address)
+    address = check_address(address)
     if ray.is_initialized():
         if _CONNECTED and address is not None and _CONNECTED[0] != address:
             raise ValueError(f"this process is already connected to Ray at {_CONNECTED[0] or 'a local Ray'}; "
@@ -217,32 +234,29 @@ def connect(address: str | None = None) -> Any:
     try:
         ray.init(address=address, **quiet)
     except (ConnectionError, RuntimeError, TimeoutError) as exc:
-        raise ValueError(" ".join(f"cannot connect to Ray at {address or 'a local Ray'}: {exc}".split())[:400]
-                         ) from None
+        raise ValueError(one_line(f"cannot connect to Ray at {address or 'a local Ray'}: {exc}")) from None
     _CONNECTED[:] = [address]
     return ray
 
 
-def cluster_cpus() -> int:
-    """CPUs of the connected cluster (at least 1)."""
-    return max(1, int(connect().cluster_resources().get("CPU", 1)))
+def cluster_cpus(address: str | None = None) -> int:
+    """CPUs of the cluster at ``address`` (:func:`connect`; at least 1)."""
+    return max(1, int(connect(address).cluster_resources().get("CPU", 1)))
 
 
-def chunk_size(num_trials: int, batch_size: int | None) -> int:
-    """Trials per task: ``batch_size`` when given, else about :data:`CHUNKS_PER_CPU` chunks per CPU."""
+def chunk_size(num_trials: int, batch_size: int | None, address: str | None = None) -> int:
+    """Trials per task: ``batch_size`` when given, else about :data:`CHUNKS_PER_CPU` chunks per CPU of
+    the cluster at ``address``."""
     if batch_size is not None:
         return min(int(batch_size), int(num_trials))
-    return max(1, math.ceil(num_trials / (CHUNKS_PER_CPU * cluster_cpus())))
+    return max(1, math.ceil(num_trials / (CHUNKS_PER_CPU * cluster_cpus(address))))
 
 
 def _chunk_task(policy: Any, params: Any, seed: int, trials: np.ndarray, threads: int, args: dict[str, Any]
                 ) -> dict[str, Any]:
-    """One chunk in a Ray worker: :func:`~tunnel_marl.evaluation.evaluate._run_chunk` on ``threads``."""
-    from ..model import core
-    from .evaluate import _run_chunk
-
+    """One chunk in a Ray worker: :func:`~tunnel_marl.evaluation.trials.run_chunk` on ``threads``."""
     with core.threads(min(threads, _max_threads())):
-        return _run_chunk(policy, params, seed, trials, **args)
+        return run_chunk(policy, params, seed, trials, **args)
 
 
 def _max_threads() -> int:
@@ -252,10 +266,11 @@ def _max_threads() -> int:
 
 
 def run_chunks(policy: Any, params: Any, seed: int, chunks: list[np.ndarray], threads: int | None,
-               args: dict[str, Any]) -> Iterator[dict[str, Any]]:
-    """The results of ``_run_chunk(policy, params, seed, trials, **args)`` for each ``trials`` of
-    ``chunks``, in order, computed as Ray tasks of ``threads`` CPUs (default 1) each."""
-    ray = connect()
+               args: dict[str, Any], address: str | None = None) -> Iterator[dict[str, Any]]:
+    """The results of ``run_chunk(policy, params, seed, trials, **args)`` for each ``trials`` of
+    ``chunks``, in order, computed as Ray tasks of ``threads`` CPUs (default 1) each on the cluster at
+    ``address`` (:func:`connect`)."""
+    ray = connect(address)
     cpus = 1 if threads is None else int(threads)
     task = ray.remote(_chunk_task).options(num_cpus=cpus, max_retries=MAX_RETRIES, retry_exceptions=False)
     policy_ref, params_ref = ray.put(policy), ray.put(params)

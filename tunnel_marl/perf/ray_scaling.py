@@ -51,10 +51,10 @@ def _policy(workload: str) -> Any:
     """The policy of a workload, or None when it cannot be loaded here."""
     if workload == "adaptive":
         return "adaptive"
-    from ..evaluation.benchmark import SHIPPED_POLICY, _train_extra_installed
-    from ..policies.learned import load_policy
+    from ..policies.catalog import SHIPPED_POLICY, train_extra_installed
+    from ..policies.load import load_policy
 
-    if not (SHIPPED_POLICY.is_file() and _train_extra_installed()):
+    if not (SHIPPED_POLICY.is_file() and train_extra_installed()):
         return None
     return load_policy(SHIPPED_POLICY)
 

@@ -108,13 +108,13 @@ def _timed_loop(step, wall_s: float, warmup_s: float) -> tuple[int, int, float]:
 def _run(params: TunnelParams, state: core.TunnelState, ticks: int, seed: int) -> None:
     """``ticks`` ticks of every tunnel of ``state`` under the Reversal rule (its stream: ``seed``),
     in one call of the compiled whole-trial loop (evaluate's)."""
-    from ..evaluation.evaluate import _run_compiled
+    from ..evaluation.trials import run_compiled
     from ..policies import Reversal
 
     policy = Reversal(P_REVERSE)
     q = policy.initial_state(state.num_envs, state.n_robots, seed=seed)
     sched = np.array([0, ticks], np.int64)
-    _run_compiled(policy, params, state, q, ticks, sched, sched, log_decisions=False)
+    run_compiled(policy, params, state, q, ticks, sched, sched, log_decisions=False)
 
 
 def start_state(params: TunnelParams, num_tunnels: int, start_s: float, seed: int = 0) -> core.TunnelState:

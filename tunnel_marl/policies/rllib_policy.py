@@ -24,7 +24,7 @@ Contract
   for a trusted checkpoint of another module (it must take the recipe's observation
   dict, ``{"observations", "action_mask"}``, and output action logits).
 * Either way the weights are checked
-  (:func:`tunnel_marl.policies.learned.check_weights`): ``module_state.pkl`` must hold
+  (:func:`tunnel_marl.policies.network.check_weights`): ``module_state.pkl`` must hold
   exactly the tensors of the module's network (RLlib itself loads a partial state without
   a word), each with the network's dtype and shape and every value finite.
 * :func:`read_state` reads any state file of a checkpoint the same way (plain data only),
@@ -32,10 +32,11 @@ Contract
 * A missing directory, a directory that is not such a checkpoint, unreadable or wrong
   weights (naming the tensor) and a bad argument are a one-line ``ValueError`` naming the
   path. torch is needed (the ``ray`` or ``train`` extra), ray is not.
-* :class:`RLlibPolicy` acts like :class:`tunnel_marl.policies.learned.SB3Policy` (whose ``act`` it
-  inherits): only robots with a decision pending are computed, masked actions get
-  probability 0, ``deterministic=True`` takes the most probable action and
-  ``deterministic=False`` samples with the seeded generator of ``initial_state``.
+* :class:`RLlibPolicy` is a :class:`tunnel_marl.policies.network.NetworkPolicy` (whose ``act`` it
+  has, as :class:`tunnel_marl.policies.sb3_model.SB3Policy` does): only robots with a decision
+  pending are computed, masked actions get probability 0, ``deterministic=True`` takes the most
+  probable action and ``deterministic=False`` samples with the seeded generator of
+  ``initial_state``. It gives the network's action probabilities.
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ import torch
 from torch import nn
 
 from ..model.spaces import N_ACTIONS, OBS_DIM
-from .learned import SB3Policy, _one_line, check_load_args, check_weights
+from ..util.formatting import one_line
+from .network import TRUST_HINT, NetworkPolicy, check_load_args, check_weights
 
 __all__ = ["MODULE_CLASS", "MaskedPolicyNet", "RLlibPolicy", "RefusedGlobal", "WeightsUnpickler",
            "find_module_dir", "load_rllib_policy", "read_state", "read_weights"]
@@ -65,7 +67,6 @@ RECIPE_CHECKPOINT = "checkpoint"
 """Directory name of the recipe's checkpoint in its run directory (a policy is named after the run)."""
 MODULE_STATE = "module_state.pkl"
 CLASS_FILE = "class_and_ctor_args.pkl"
-_TRUST_HINT = "load it with trust=True (benchmark --trust-model), which runs its code, only if you trust it"
 
 
 def _mlp(sizes: tuple[int, ...], out: int) -> nn.Sequential:
@@ -127,14 +128,14 @@ def read_weights(path: Path) -> dict[str, np.ndarray]:
     try:
         state = WeightsUnpickler(io.BytesIO(raw)).load()
     except RefusedGlobal as exc:
-        raise ValueError(_one_line(f"{path} holds more than weights ({exc}); {_TRUST_HINT}")) from None
+        raise ValueError(one_line(f"{path} holds more than weights ({exc}); {TRUST_HINT}")) from None
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError,
             IndexError, KeyError, MemoryError) as exc:
-        raise ValueError(_one_line(f"{path} is not a readable pickle of weight arrays "
+        raise ValueError(one_line(f"{path} is not a readable pickle of weight arrays "
                                    f"({type(exc).__name__}: {exc})")) from None
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, np.ndarray)
                                               for k, v in state.items()):
-        raise ValueError(f"{path} is not a dict of weight arrays named by strings; {_TRUST_HINT}")
+        raise ValueError(f"{path} is not a dict of weight arrays named by strings; {TRUST_HINT}")
     size = sum(v.nbytes for v in state.values())
     if size > len(raw):
         raise ValueError(f"{path}: its arrays take {size} bytes of memory, more than the file's "
@@ -142,7 +143,7 @@ def read_weights(path: Path) -> dict[str, np.ndarray]:
     return state
 
 
-def read_state(path: Path, hint: str = _TRUST_HINT) -> Any:
+def read_state(path: Path, hint: str = TRUST_HINT) -> Any:
     """The plain data (numpy arrays, numbers, strings, containers) of an RLlib state file, read by
     :class:`WeightsUnpickler`; a one-line ValueError naming the file (and ending in ``hint``) for
     anything else, so that no code in it runs."""
@@ -152,7 +153,7 @@ def read_state(path: Path, hint: str = _TRUST_HINT) -> Any:
         raise ValueError(f"cannot read {path} ({exc.strerror or exc})") from None
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError,
             IndexError, KeyError, MemoryError) as exc:
-        raise ValueError(_one_line(f"{path} holds more than plain data ({exc}); {hint}")) from None
+        raise ValueError(one_line(f"{path} holds more than plain data ({exc}); {hint}")) from None
 
 
 def _named_class(path: Path) -> tuple[str, str] | None:
@@ -204,7 +205,7 @@ def _hidden_sizes(weights: dict[str, np.ndarray], path: Path) -> tuple[int, ...]
     return tuple(int(s[0]) for s in shapes[:-1])
 
 
-class RLlibPolicy(SB3Policy):
+class RLlibPolicy(NetworkPolicy):
     """A network of the RLlib recipe (or a trusted RLModule) acting for every robot (parameter sharing)."""
 
     def __init__(self, net: nn.Module, name: str = "rllib", deterministic: bool = True,
@@ -216,7 +217,6 @@ class RLlibPolicy(SB3Policy):
         self.deterministic = bool(deterministic)
         self.algo = "rllib_ppo"
         self.maskable = True
-        self.recurrent = False
 
     def __repr__(self) -> str:
         return f"RLlibPolicy(name={self.name!r}, deterministic={self.deterministic})"
@@ -239,7 +239,8 @@ class RLlibPolicy(SB3Policy):
 def load_rllib_policy(path: str | Path, deterministic: bool | None = True,
                       trust: bool = False) -> RLlibPolicy:
     """An RLlib checkpoint directory as an :class:`RLlibPolicy` named ``rllib:<run>`` (module docstring;
-    ``deterministic`` None is True)."""
+    ``deterministic`` None is True); :func:`tunnel_marl.policies.load.load_policy` calls it for a
+    directory."""
     p = check_load_args(path, deterministic, trust)
     deterministic = True if deterministic is None else bool(deterministic)
     module_dir = find_module_dir(p)
@@ -252,7 +253,7 @@ def load_rllib_policy(path: str | Path, deterministic: bool | None = True,
             module = RLModule.from_checkpoint(str(module_dir))
             saved = pickle.loads((module_dir / MODULE_STATE).read_bytes())   # trusted: may run its code
         except Exception as exc:  # noqa: BLE001 - any failure here means an unloadable checkpoint
-            raise ValueError(_one_line(f"cannot load the RLModule at {module_dir} "
+            raise ValueError(one_line(f"cannot load the RLModule at {module_dir} "
                                        f"({type(exc).__name__}: {exc})")) from None
         if isinstance(module, nn.Module):
             check_weights(module_dir / MODULE_STATE, saved, module.state_dict())
@@ -260,7 +261,7 @@ def load_rllib_policy(path: str | Path, deterministic: bool | None = True,
     named = _named_class(module_dir / CLASS_FILE)
     if named != MODULE_CLASS:
         raise ValueError(f"{module_dir}: the module class {named or 'unreadable'} is not the recipe's "
-                         f"{'.'.join(MODULE_CLASS)}; {_TRUST_HINT}")
+                         f"{'.'.join(MODULE_CLASS)}; {TRUST_HINT}")
     weights = read_weights(module_dir / MODULE_STATE)
     net = MaskedPolicyNet(_hidden_sizes(weights, module_dir))
     check_weights(module_dir / MODULE_STATE, weights, {f"net.{k}": v for k, v in net.state_dict().items()})

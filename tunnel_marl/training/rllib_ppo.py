@@ -59,8 +59,8 @@ from ray.rllib.core.rl_module.apis.value_function_api import ValueFunctionAPI
 from ray.rllib.core.rl_module.torch import TorchRLModule
 
 from ..model.spaces import N_ACTIONS
-from ..policies.learned import _one_line
 from ..policies.rllib_policy import RECIPE_CHECKPOINT, MaskedPolicyNet, read_state
+from ..util.formatting import one_line
 from ..util.outputs import check_out_dir, replace_dir, write_json_atomic, write_manifest, write_text_atomic
 from .driver import REWARD_SCALE, check_int, check_layers, check_real
 from .journal import (
@@ -336,7 +336,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
             meta = json.loads((directory / meta_name).read_text(encoding="utf-8"))
             state_file = directory / f"{meta['state_file']}.pkl"
         except (OSError, ValueError, TypeError, KeyError) as exc:
-            raise ValueError(_one_line(f"{path} is not an RLlib checkpoint of this recipe "
+            raise ValueError(one_line(f"{path} is not an RLlib checkpoint of this recipe "
                                        f"({directory / meta_name}: {type(exc).__name__}: {exc})")) from None
         state = read_state(state_file, TRUST_HINT)
         if not isinstance(state, dict):
@@ -360,7 +360,7 @@ def restore(algo: Any, state: dict[str, Any]) -> None:
     try:
         algo.set_state(state)
     except Exception as exc:  # noqa: BLE001 - a state of another network or RLlib version
-        raise ValueError(_one_line(f"the checkpoint's state does not fit this run's PPO "
+        raise ValueError(one_line(f"the checkpoint's state does not fit this run's PPO "
                                    f"({type(exc).__name__}: {exc})")) from None
 
 
@@ -371,7 +371,7 @@ def _trusted_algorithm(ckpt: Path) -> Any:
     try:
         return Algorithm.from_checkpoint(str(ckpt.resolve()))
     except Exception as exc:  # noqa: BLE001 - any failure means an unloadable checkpoint
-        raise ValueError(_one_line(f"cannot resume the RLlib checkpoint {ckpt} ({type(exc).__name__}: {exc})")
+        raise ValueError(one_line(f"cannot resume the RLlib checkpoint {ckpt} ({type(exc).__name__}: {exc})")
                          ) from None
 
 

@@ -1,0 +1,145 @@
+"""The policies a command runs by name: every controller of the registry, the shipped learned
+policy and the user's model files, each loaded and labelled once (``benchmark`` and ``render``).
+
+Contract
+--------
+* :func:`resolve_policies` returns a :class:`BenchPolicy` per policy, in this order: every
+  controller of the registry (:data:`tunnel_marl.policies.POLICY_NAMES`, built by
+  :func:`~tunnel_marl.policies.make_policy` with its defaults: a controller added there is
+  benchmarked with no change here), the shipped learned policy :data:`SHIPPED_POLICY` as
+  ``"shipped"`` (when asked for, the file exists and the ``train`` extra is installed;
+  otherwise a note, and the run goes on), then each model file as ``"learned:<stem>"``, or
+  ``"learned:<directory>"`` for the generic names :data:`GENERIC_MODEL_STEMS` of a training run
+  (made unique with ``-2``, ``-3`` ...).
+* Model files are data: they load through :func:`tunnel_marl.policies.load.load_policy` without
+  running their code unless ``trust_models``; the shipped policy always loads that safe way. A
+  model that is missing or cannot be loaded, or a shipped file that exists but cannot be loaded,
+  is a one-line ``ValueError`` naming it, raised before any policy is evaluated (all the paths
+  are checked before anything slow is loaded).
+* Names of files (:func:`model_source`): a policy records where it came from as ``"shipped"``
+  for the shipped policy, and any other model by its path relative to the repository (or to
+  the current directory outside it; :func:`tunnel_marl.util.formatting.shown_path`), never by
+  an absolute path of the machine that ran it.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..util.formatting import shown_path
+from . import POLICY_NAMES, make_policy
+from .load import load_policy
+
+__all__ = ["GENERIC_MODEL_STEMS", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy", "fixed_robot_count",
+           "load_model_file", "model_label", "model_source", "resolve_policies", "train_extra_installed"]
+
+SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.zip"
+"""The learned policy shipped as package data (run as ``"shipped"`` when present)."""
+SHIPPED_LABEL = "shipped"
+"""The name of the shipped policy, in the records and as its source."""
+GENERIC_MODEL_STEMS: tuple[str, ...] = ("model", "best", "checkpoint")
+"""File names a training run gives its models; such a model is named after its directory."""
+
+
+@dataclass
+class BenchPolicy:
+    """A policy under test, with its name in the records."""
+
+    label: str
+    """Its name in the records."""
+    policy: Any
+    """The controller (:class:`tunnel_marl.policies.Policy`)."""
+    kind: str
+    """``"scripted"`` or ``"learned"``."""
+    source: str | None = None
+    """Where a learned policy came from (:func:`model_source`: ``"shipped"`` or a relative path)."""
+    robots: int | None = None
+    """The only robot count it applies to (``best_unequal``: one entrance probability per robot);
+    None: every count."""
+
+    @property
+    def learned(self) -> bool:
+        return self.kind == "learned"
+
+
+def train_extra_installed() -> bool:
+    """torch and stable-baselines3 can be imported (the ``train`` extra), without importing them."""
+    return all(importlib.util.find_spec(m) is not None for m in ("torch", "stable_baselines3"))
+
+
+def load_model_file(path: Path, what: str, trust: bool = False) -> Any:
+    """The policy of the model file ``path`` (:func:`~tunnel_marl.policies.load.load_policy`); any
+    failure is a one-line ValueError starting with ``what`` and the path."""
+    try:
+        return load_policy(path, trust=trust)
+    except ValueError as exc:
+        raise ValueError(f"{what} {path}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - a corrupt zip may raise anything inside SB3
+        raise ValueError(f"{what} {path} cannot be loaded: {type(exc).__name__}: {exc}") from None
+
+
+def model_label(path: Path) -> str:
+    """``runs/mppo/model.zip`` -> ``mppo``; ``runs/x/policy_a.zip`` -> ``policy_a``."""
+    path = Path(path)
+    if path.stem in GENERIC_MODEL_STEMS and path.parent.name:
+        return path.parent.name
+    return path.stem
+
+
+def model_source(path: Path) -> str:
+    """How the records name the model file ``path``: ``"shipped"`` for :data:`SHIPPED_POLICY`, else its
+    path relative to the repository or the current directory
+    (:func:`~tunnel_marl.util.formatting.shown_path`)."""
+    if Path(path).resolve() == SHIPPED_POLICY.resolve():
+        return SHIPPED_LABEL
+    return shown_path(path)
+
+
+def fixed_robot_count(policy: Any) -> int | None:
+    """The one robot count a learned policy can act for (separate networks per robot), else None."""
+    layout = getattr(policy, "layout", None)
+    return layout.n_heads if layout is not None and layout.n_heads > 1 else None
+
+
+def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
+                     note: Callable[[str], None] = print, trust_models: bool = False) -> list[BenchPolicy]:
+    """Every policy of the run, loaded (module docstring; ValueError for a missing or unloadable model).
+
+    The ``models`` are loaded without unpickling anything unless ``trust_models``
+    (:func:`tunnel_marl.policies.load.load_policy`, which then runs their code); the shipped
+    policy always loads the safe way.
+    """
+    paths = [Path(m) for m in models]
+    for p in paths:   # check them all before loading anything slow
+        if not (p.is_file() or p.is_dir()):   # a zip of SB3, or a checkpoint directory of RLlib
+            raise ValueError(f"--model {p}: no such file or RLlib checkpoint directory")
+    if paths and not train_extra_installed():
+        raise ValueError("--model needs the train extra (torch, stable-baselines3): "
+                         "pip install -e '.[train]'")
+    scripted = [BenchPolicy(name, make_policy(name), "scripted") for name in POLICY_NAMES]
+    labels = {b.label for b in scripted} | {SHIPPED_LABEL}
+    models_ = []
+    for p in paths:   # the user's models first: their errors come before any note
+        base = label = f"learned:{model_label(p)}"
+        i = 2
+        while label in labels:
+            label, i = f"{base}-{i}", i + 1
+        labels.add(label)
+        loaded = load_model_file(p, "--model", trust=trust_models)
+        models_.append(BenchPolicy(label, loaded, "learned", model_source(p),
+                                   robots=fixed_robot_count(loaded)))
+    ship: list[BenchPolicy] = []
+    if shipped:
+        if not SHIPPED_POLICY.is_file():
+            note(f"note: no shipped learned policy at {SHIPPED_POLICY}; benchmarking without it")
+        elif not train_extra_installed():
+            note("note: the shipped learned policy needs the train extra (torch, stable-baselines3): "
+                 "pip install -e '.[train]'; benchmarking without it")
+        else:
+            loaded = load_model_file(SHIPPED_POLICY, "shipped policy")
+            ship.append(BenchPolicy(SHIPPED_LABEL, loaded, "learned", SHIPPED_LABEL))
+    return scripted + ship + models_
