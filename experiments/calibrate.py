@@ -82,7 +82,7 @@ POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
     "eta": (0.05, 1.0, False),
     "xi": (0.005, 0.2, True),
 }
-PROTOCOLS = ("active", "reversal", "adaptive")
+PROTOCOLS = common.PROTOCOLS   # the paper's three controllers
 WEIGHTS = {"1_ordering": 100.0, "7_sweep": 100.0, "3_adaptive_length": 10.0, "6_gini": 10.0,
            "8_traces": 10.0, "7_shape": 10.0, "5_contact": 1.0, "2_early_alike": 1.0, "4_outside": 1.0}
 """MODEL.md's priority in three tiers, a factor 10 apart: findings 1 and 7 (the ordering and the

@@ -281,7 +281,6 @@ def main(cfg: Config) -> dict[str, Any]:
             shutil.copyfile(paths[m.name], tmp)
     config = common.config_dict(cfg)
     config.update(out=shown_path(config["out"]), runs=shown_path(config["runs"]))
-    config.pop("backend", None)   # where the trials ran changes no number
     data = common.jsonable({"script": "methods", "config": config, "rows": rows,
                             "headroom": headroom, "wall_time_s": time.perf_counter() - started})
     data["table"] = render(data)

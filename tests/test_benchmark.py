@@ -567,3 +567,14 @@ def test_model_labels_name_generic_run_files_after_their_directory():
     assert catalog.model_label(Path("runs/mppo/model.zip")) == "mppo"
     assert catalog.model_label(Path("runs/rppo/best.zip")) == "rppo"
     assert catalog.model_label(Path("runs/x/policy_a.zip")) == "policy_a"
+
+
+def test_every_controller_of_the_registry_has_a_label_and_a_colour():
+    from tunnel_marl.evaluation import plotting
+
+    assert list(plotting.PROTOCOL_LABELS) == list(plotting.PROTOCOL_COLORS) == list(POLICY_NAMES)
+    assert plotting.PROTOCOL_LABELS["adaptive"] == "Adaptive"
+    assert plotting.PROTOCOL_COLORS["adaptive"] == "tab:red"
+    assert plotting.protocol_label("a_new_rule") == "A new rule"   # a controller the table does not know:
+    assert plotting.protocol_color("a_new_rule") == plotting.DEFAULT_COLOR   # drawn, in the default colour
+    assert len(set(plotting.PROTOCOL_COLORS.values())) == len(POLICY_NAMES)   # the table's are distinct

@@ -344,7 +344,8 @@ BENCHMARK_FLAGS: dict[str, Flag] = {
     "headroom_trials": Flag(("--headroom-trials",), {"type": int, "metavar": "K"},
                             help="trials per headroom grid point (default 100; 4 with --quick)"),
 }
-"""The flags of ``benchmark`` that set :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig` fields."""
+"""The flags of ``benchmark`` that set
+:class:`~tunnel_marl.evaluation.benchmark_config.BenchmarkConfig` fields."""
 TRAIN_FLAGS: dict[str, Flag] = {
     "timesteps": Flag(("--timesteps",), {"type": int, "metavar": "N"},
                       help="total timesteps (slot-steps over all tunnels x robots); required unless --quick "

@@ -15,8 +15,7 @@ Contract
   the same as in training, and a shorter ``duration_s`` (``--quick``) stops them early.
 * Where the evaluations run: ``backend`` (None: in this process; a
   :class:`~tunnel_marl.evaluation.ray_backend.RayBackend`: as Ray tasks, the command line's
-  ``--ray``) changes no number, so :meth:`BenchmarkConfig.to_dict` (the config recorded in
-  ``benchmark.json``) leaves it out.
+  ``--ray``) changes no number; ``benchmark.json`` records it with the rest of the config.
 """
 
 from __future__ import annotations
@@ -172,9 +171,8 @@ class BenchmarkConfig:
         return float(self.params().trial_duration if self.duration_s is None else self.duration_s)
 
     def to_dict(self) -> dict[str, Any]:
-        """The config as recorded in ``benchmark.json`` (without ``backend``: module docstring)."""
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "backend"}
-        return {**fields, "duration_s": self.duration,
+        """The config as recorded in ``benchmark.json``."""
+        return {**dataclasses.asdict(self), "duration_s": self.duration,
                 "hours": self.duration / SECONDS_PER_HOUR, "generalization_trials": self.gen_trials,
                 "generalization_robots": list(self.generalization_robots),
                 "fixed_lengths": list(self.fixed_lengths), "headroom_grid": list(self.headroom_grid),

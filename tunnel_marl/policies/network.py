@@ -3,7 +3,7 @@ observation, and the checks of a network loaded from a file.
 
 Contract
 --------
-* :class:`NetworkPolicy` is the base of :class:`tunnel_marl.policies.learned.SB3Policy` (an SB3
+* :class:`NetworkPolicy` is the base of :class:`tunnel_marl.policies.sb3_model.SB3Policy` (an SB3
   model) and :class:`tunnel_marl.policies.rllib_policy.RLlibPolicy` (an RLlib network). A subclass
   gives :meth:`NetworkPolicy.action_probs` (the network's action probabilities of the rows it is
   given) and, when recurrent, :meth:`NetworkPolicy.lstm_shape`; this class does the rest, the
