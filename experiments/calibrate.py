@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from tunnel_marl._version import provenance
 from tunnel_marl.evaluation import findings as F
 from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
 from tunnel_marl.experiments import common
@@ -405,7 +406,7 @@ def summarize(out: str, top: int = 50, elapsed_s: float | None = None) -> dict[s
     holds = {str(k): sum(k in r["holds"] for r in records) for k in range(1, 9)}
     key = {"1 and 7": (1, 7), "1, 3 and 7": (1, 3, 7), "1, 3, 6, 7 and 8": (1, 3, 6, 7, 8)}
     together = {name: sum(all(k in r["holds"] for k in ks) for r in records) for name, ks in key.items()}
-    summary = {"settings": settings, "scored": len(records), "weights": WEIGHTS,
+    summary = {**provenance(), "settings": settings, "scored": len(records), "weights": WEIGHTS,
                "model_ranges": MODEL_RANGES, "policy_ranges": POLICY_RANGES,
                "holds_count": holds, "holds_together": together, "best": records[:top]}
     if elapsed_s is not None:
@@ -449,8 +450,8 @@ def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
     target = check_out_dir(out, kind="calibrate-validate")
     fid = fidelity or replace(REPORT_FIDELITY, trials=trials)
     chosen = finalists(paths, top)
-    report: dict[str, Any] = {"sources": [str(p) for p in paths], "seed": seed, "fidelity": asdict(fid),
-                              "finalists": []}
+    report: dict[str, Any] = {**provenance(), "sources": [str(p) for p in paths], "seed": seed,
+                              "fidelity": asdict(fid), "finalists": []}
     with replace_dir(target, "calibrate-validate") as tx:
         for cand in chosen:
             measured = measure(cand["model"], cand["adaptive"], fid, seed)

@@ -43,6 +43,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from tunnel_marl._version import provenance
 from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
 from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot
 from tunnel_marl.model.limits import MAX_TRIALS, check_count, check_seed
@@ -348,12 +349,10 @@ def payload(script: str, figure: str, cfg: Any, params: TunnelParams, results: d
     the plotted numbers and ``findings`` the :class:`~findings.Measured` dicts.
     ``wall_time_s`` is the time of this ``main`` call (cached evaluations cost nothing).
     """
-    from tunnel_marl import __version__
-
     return jsonable({
         "figure": figure,
         "script": script,
-        "tunnel_marl_version": __version__,
+        **provenance(),
         "config": config_dict(cfg),
         "seed": int(cfg.seed),
         "trials": int(cfg.trials),

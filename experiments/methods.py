@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from tunnel_marl._version import provenance, provenance_line
 from tunnel_marl.evaluation.benchmark import BenchmarkConfig, best_unequal, run_headroom, torch_single_thread
 from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.experiments import common
@@ -273,7 +274,7 @@ def main(cfg: Config) -> dict[str, Any]:
             shutil.copyfile(paths[m.name], tmp)
     config = common.config_dict(cfg)
     config.update(out=_shown(config["out"]), runs=_shown(config["runs"]))
-    data = common.jsonable({"script": "methods", "config": config, "rows": rows,
+    data = common.jsonable({"script": "methods", **provenance(), "config": config, "rows": rows,
                             "headroom": headroom, "wall_time_s": time.perf_counter() - started})
     data["table"] = render(data)
     common.write_text_atomic(out / TABLE, data["table"])
@@ -305,6 +306,7 @@ def render(data: dict[str, Any]) -> str:
     lines = [
         "# Methods for breaking the robots' symmetry",
         "",
+        *([provenance_line(data), ""] if provenance_line(data) else []),
         f"Every method trained for {cfg['timesteps']:,} timesteps with seed {cfg['seed']} and measured "
         "by its "
         f"final model (no checkpoint selection) on {cfg['trials']} held-out trials of {cfg['hours']:g} h "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -16,8 +17,10 @@ import pytest
 
 import tunnel_marl
 from tunnel_marl import cli
+from tunnel_marl._version import ENV_NAME, ENV_VERSION
 from tunnel_marl.model.params import PARAM_NAMES, make_params
 from tunnel_marl.model.spaces import OBS, OBS_FIELDS, Action, Decision, Mode
+from tunnel_marl.perf import pages
 from tunnel_marl.policies import POLICY_NAMES, make_policy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,11 +53,11 @@ def expected_record_times(duration: float, every: float) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict[str, tuple[Path, dict, list[str]]]:
-    """One small simulate run per protocol: (out dir, summary, argv)."""
+    """One small simulate run per policy: (out dir, summary, argv)."""
     out = {}
     for name in POLICY_NAMES:
         d = tmp_path_factory.mktemp(name)
-        extra = ["--protocol", name, "--seed", "7"]
+        extra = ["--policy", name, "--seed", "7"]
         code, summary = simulate(d, *extra)
         assert code == 0, name
         out[name] = (d, summary, ["simulate", *SMALL, "--out", str(d), *extra])
@@ -69,8 +72,9 @@ def test_summary_schema(runs, name):
     _, s, argv = runs[name]
     N = 3
     assert s["tunnel_marl_version"] == tunnel_marl.__version__
+    assert s["environment"] == ENV_NAME == f"tunnel_marl_v{ENV_VERSION}" and s["env_version"] == ENV_VERSION
     assert s["command"] == ["tunnel-marl", *argv]
-    assert s["protocol"] == name and s["seed"] == 7 and s["trials"] == TRIALS
+    assert s["policy"]["name"] == name and s["seed"] == 7 and s["trials"] == TRIALS
     assert math.isclose(s["hours"], HOURS)
     assert s["params"] == make_params(n_robots=N, dt=1.0, trial_duration=DURATION).to_dict()
     assert set(s["params"]) == set(PARAM_NAMES)
@@ -118,7 +122,7 @@ def test_trial_csvs_match_summary(runs, name):
 
 
 def test_prints_aggregate_table(tmp_path, capsys):
-    assert cli.main(["simulate", *SMALL, "--protocol", "active", "--out", str(tmp_path)]) == 0
+    assert cli.main(["simulate", *SMALL, "--policy", "active", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     s = json.loads((tmp_path / "summary.json").read_text())
     assert "mass excavated" in out and "Gini of trips" in out
@@ -135,7 +139,7 @@ def test_same_seed_same_results_other_seed_differs(tmp_path):
 
 
 def test_fixed_length(tmp_path):
-    code, s = simulate(tmp_path, "--fixed-length", "4", "--protocol", "reversal")
+    code, s = simulate(tmp_path, "--fixed-length", "4", "--policy", "reversal")
     assert code == 0 and s["params"]["fixed_length"] == 4.0
     assert [rec["tunnel_length_bl"] for rec in s["per_trial"]] == [4.0] * TRIALS
     _, data = read_csv(tmp_path / "trial_000.csv")
@@ -151,9 +155,9 @@ def test_robots_and_policy_args(tmp_path):
     cols, _ = read_csv(tmp_path / "a" / "trial_000.csv")
     assert "p_enter_4" in cols and "p_enter_5" not in cols
 
-    code, s = simulate(tmp_path / "b", "--protocol", "reversal", "--policy-arg", "p_reverse=0.3")
+    code, s = simulate(tmp_path / "b", "--policy", "reversal", "--policy-arg", "p_reverse=0.3")
     assert code == 0 and s["policy"]["repr"] == "Reversal(p_reverse=0.3)"
-    code, s = simulate(tmp_path / "c", "--protocol", "lorenz", "--policy-arg", "probs=[1, 0.5, 0.25]")
+    code, s = simulate(tmp_path / "c", "--policy", "lorenz", "--policy-arg", "probs=[1, 0.5, 0.25]")
     assert code == 0 and s["policy"]["kwargs"] == {"probs": [1, 0.5, 0.25]}
 
 
@@ -268,11 +272,11 @@ def test_bench_out_writes_a_page_generated_from_its_data(tmp_path, capsys):
 
     out = tmp_path / "speed"
     assert cli.main(["bench", "--quick", "--threads", "1", "--out", str(out)]) == 0
-    data = json.loads((out / cli.SPEED_JSON).read_text())
+    data = json.loads((out / pages.SPEED_JSON).read_text())
     assert data["command"] == ["tunnel-marl", "bench", "--quick", "--threads", "1", "--out", str(out)]
-    page = (out / cli.SPEED_MD).read_text()
+    page = (out / pages.SPEED_MD).read_text()
     # the page is exactly what its data formats to: nothing in it is copied by hand
-    assert page == cli.speed_page(data["title"], data["command"], bench.format_table(data["records"]))
+    assert page == pages.speed_page(data, bench.format_table(data["records"]))
     assert "core (B=1024) / reference" in page
 
 
@@ -339,12 +343,13 @@ BAD = [
     (["simulate", "--param", "nosuch=1"], "nosuch"),
     (["simulate", "--hours", "-1"], "--hours"),
     (["simulate", "--hours", "nan"], "--hours"),
-    (["simulate", "--protocol", "nosuchprotocol"], "nosuchprotocol"),
+    (["simulate", "--policy", "nosuchpolicy"], "unknown policy 'nosuchpolicy'"),
+    (["simulate", "--protocol", "nosuchprotocol"], "unknown policy 'nosuchprotocol'"),   # the old name
     (["simulate", "--param", "dt"], "name=value"),
     (["simulate", "--param", "dt=fast"], "dt"),
     (["simulate", "--policy-arg", "bogus=1"], "bogus"),
     (["simulate", "--policy-arg", "eta"], "name=value"),
-    (["simulate", "--protocol", "reversal", "--policy-arg", "p_reverse=2"], "p_reverse"),
+    (["simulate", "--policy", "reversal", "--policy-arg", "p_reverse=2"], "p_reverse"),
     (["simulate", "--robots", "4", "--param", "n_robots=3"], "n_robots"),
     (["simulate", "--trials", "0"], "--trials"),
     (["simulate", "--robots", "x"], "--robots"),
@@ -353,11 +358,15 @@ BAD = [
     (["bench", "--seconds", "0"], "--seconds"),
     (["simulate", "--param", "n_robots=1e9"], "parameter n_robots needs an integer, got '1e9'"),
     (["simulate", "--param", "n_robots=2.0"], "parameter n_robots needs an integer, got '2.0'"),
-    (["simulate", "--protocol", "lorenz", "--policy-arg", "L0=Infinity"],
+    (["simulate", "--policy", "lorenz", "--policy-arg", "L0=Infinity"],
      "policy argument L0 must be a finite number, got Infinity"),
     (["simulate", "--policy-arg", "eta=NaN"], "policy argument eta must be a finite number, got NaN"),
     (["simulate", "--param", "dt=1", "--param", "dt=0.5"], "parameter dt is given twice"),
     (["simulate", "--seed", "-1"], "--seed must be a non-negative integer"),
+    (["simulate", "--seed", str(2**64)],
+     "--seed must be a non-negative integer <= 2**64 - 1, got 18446744073709551616"),
+    (["train", "--recipe", "ppo", "--quick", "--seed", str(2**32), "--out", "o"],
+     "--seed must be a non-negative integer <= 2**32 - 1, got 4294967296"),
     (["train", "--recipe", "ppo", "--timesteps", "10", "--out", __file__], "exists and is not a directory"),
     (["nosuchcommand"], "nosuchcommand"),
 ]
@@ -384,9 +393,63 @@ def test_help_exits_0(capsys, argv):
     out = capsys.readouterr().out
     assert out.startswith("usage: tunnel-marl")
     if argv[0] == "simulate":
-        for flag in ("--protocol", "--robots", "--hours", "--trials", "--seed", "--out", "--param",
+        for flag in ("--policy", "--robots", "--hours", "--trials", "--seed", "--out", "--param",
                      "--fixed-length", "--record-every", "--policy-arg", "--no-progress"):
             assert flag in out
+        assert "--protocol" not in out   # the old name still works, unlisted
+
+
+def _listed_flags() -> dict[str, dict[str, str]]:
+    """Option string -> {subcommand: help} of every listed (not suppressed) flag of every subcommand."""
+    sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
+    seen: dict[str, dict[str, str]] = {}
+    for name, parser in sub.choices.items():
+        for action in parser._actions:
+            if action.help == argparse.SUPPRESS or isinstance(action, argparse._HelpAction):
+                continue
+            for option in action.option_strings:
+                seen.setdefault(option, {})[name] = action.help
+    return seen
+
+
+def test_a_flag_of_several_subcommands_has_one_help_text():
+    """A flag that several subcommands take is defined once (cli.SHARED_FLAGS), so its help cannot
+    drift between them (each subcommand's default is printed after it, not written into it)."""
+    shared = {option: helps for option, helps in _listed_flags().items() if len(helps) > 1}
+    assert {"--out", "--seed", "--param", "--robots", "--hours", "--trials", "--quick", "--no-progress",
+            "--trust-model", "--ray", "--model", "--policy"} <= set(shared)
+    for option, helps in shared.items():
+        assert len(set(helps.values())) == 1, f"{option} reads differently in {sorted(helps)}: {helps}"
+    table = {flag.names[0]: flag.help for flag in cli.SHARED_FLAGS.values()}
+    for option, helps in shared.items():
+        assert set(helps.values()) == {table.get(option)}, f"{option} of {sorted(helps)} is not a SHARED_FLAG"
+    assert "SB3's or RLlib's" in table["--trust-model"]
+
+
+def test_each_subcommand_shows_its_own_default_of_a_shared_flag(capsys):
+    for argv, shown in ((["simulate", "--help"], "(default 0)"), (["benchmark", "--help"], "(default 1000")):
+        assert cli.main(argv) == 0
+        text = " ".join(capsys.readouterr().out.split())
+        seed = text[text.index("--seed S seed"):]
+        assert seed.startswith(f"--seed S {cli.SHARED_FLAGS['seed'].help} {shown}"), seed[:300]
+
+
+def test_render_takes_the_old_flag_name_too():
+    parser = cli.build_parser()
+    new = parser.parse_args(["render", "--policy", "active", "--policy", "adaptive", "--out", "x.gif"])
+    old = parser.parse_args(["render", "--protocol", "active", "--protocol", "adaptive", "--out", "x.gif"])
+    assert new.policy == old.policy == ["active", "adaptive"]
+    assert parser.parse_args(["render", "--out", "x.gif"]).policy == []
+    assert parser.parse_args(["simulate", "--protocol", "lorenz", "--out", "o"]).policy == "lorenz"
+    assert parser.parse_args(["simulate", "--out", "o"]).policy == "adaptive"
+
+
+def test_seeds_take_every_key_of_the_stream(tmp_path):
+    """A seed is any unsigned 64-bit integer (the stream's key): the largest runs, one more is refused."""
+    code, s = simulate(tmp_path / "top", "--seed", str(2**64 - 1), "--trials", "1")
+    assert code == 0 and s["seed"] == 2**64 - 1 and s["aggregate"]["seed"] == 2**64 - 1
+    code, again = simulate(tmp_path / "again", "--seed", str(2**64 - 1), "--trials", "1")
+    assert again["per_trial"] == s["per_trial"]
 
 
 # ---------------------------------------------------------------------------
@@ -399,7 +462,7 @@ def test_installed_executable(tmp_path):
                          "--param", "dt=1", "--out", str(tmp_path), "--no-progress"],
                         capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0, ok.stderr
-    assert json.loads((tmp_path / "summary.json").read_text())["protocol"] == "reversal"
+    assert json.loads((tmp_path / "summary.json").read_text())["policy"]["name"] == "reversal"   # old flag
     bad = subprocess.run([str(exe), "simulate", "--param", "grab_success=1.5", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2

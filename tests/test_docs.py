@@ -20,11 +20,12 @@ from typing import Any
 import pytest
 
 from tunnel_marl import cli
+from tunnel_marl._version import ENV_NAME, __version__, provenance
 from tunnel_marl.evaluation.benchmark import markdown_report
 from tunnel_marl.experiments import methods
 from tunnel_marl.model.params import PARAM_NAMES
 from tunnel_marl.model.spaces import OBS_FIELDS
-from tunnel_marl.perf import throughput, training_throughput
+from tunnel_marl.perf import pages, throughput, training_throughput
 from tunnel_marl.reproduce import render_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,18 +41,37 @@ def _data(page: str) -> dict:
     return json.loads((path.parent / name[path.name]).read_text(encoding="utf-8"))
 
 
+PAGE_RENDERERS: list[tuple[str, Any]] = [
+    ("docs/report/report.md", render_markdown),
+    ("docs/benchmark/benchmark.md", markdown_report),
+    ("docs/methods/methods.md", methods.render),
+    ("docs/speed/speed.md", lambda d: pages.speed_page(d, throughput.format_table(d["records"]))),
+]
+"""Each generated page with the function that renders it from its data."""
+
+
 @pytest.mark.parametrize("page, render", [
     ("docs/report/report.md", render_markdown),
     ("docs/benchmark/benchmark.md", markdown_report),
     ("docs/methods/methods.md", methods.render),
-    ("docs/speed/speed.md",
-     lambda d: cli.speed_page(d["title"], d["command"], throughput.format_table(d["records"]))),
+    ("docs/speed/speed.md", lambda d: pages.speed_page(d, throughput.format_table(d["records"]))),
     ("docs/speed/training/speed.md",
-     lambda d: cli.speed_page(d["title"], d["command"], training_throughput.format_table(d["records"]))),
+     lambda d: pages.speed_page(d, training_throughput.format_table(d["records"]))),
 ])
 def test_generated_page_equals_its_data(page, render):
     assert (ROOT / page).read_text(encoding="utf-8") == render(_data(page)), \
         f"{page} is not what its data formats to: rerun the command named on the page"
+
+
+@pytest.mark.parametrize("page, render", PAGE_RENDERERS, ids=[p for p, _ in PAGE_RENDERERS])
+def test_generated_page_prints_the_environment_version_of_its_data(page, render):
+    """Every page renderer prints the line of the data's provenance, and no line for data without it
+    (the pages generated before the environment had a version)."""
+    line = f"environment {ENV_NAME}, tunnel-marl {__version__}"
+    old = {k: v for k, v in _data(page).items() if k not in ("environment", "env_version")}
+    assert line not in render(old)
+    rendered = render({**old, **provenance()})
+    assert f"\n{line}\n" in rendered and rendered.count(line) == 1
 
 
 def test_readme_opens_with_the_two_commands():
@@ -113,7 +133,7 @@ EVAL_CAP = {"num_trials": 8, "duration": 1800.0}
 """The README's evaluations run at most 8 trials of at most 0.5 h here (its evaluation of a learned
 policy, 200 trials of 3 h, alone takes about 10 s); everything else runs as written."""
 PLACEHOLDERS = {"K": "2", "N": "2", "S": "0", "DIR": "out", "PATH": "model.zip", "ADDRESS": "auto"}
-NAME_OF_FLAG = {"--protocol": "adaptive", "--recipe": "maskable_ppo"}
+NAME_OF_FLAG = {"--policy": "adaptive", "--recipe": "maskable_ppo"}
 """Sample values for the placeholders of the README's command lines."""
 THIRD_PARTY_NAMES = {"ParallelEnv": "pettingzoo", "VecEnv": "stable_baselines3.common.vec_env"}
 
@@ -213,15 +233,8 @@ def _check_tunnel_marl(command: str) -> None:
 
 def _script_parsers() -> dict[str, Any]:
     """The command-line parser of each script the README names, as a function of its arguments."""
-    import importlib.util
 
     from tunnel_marl.experiments import calibrate, common
-
-    def rllib(args: list[str]) -> Any:
-        spec = importlib.util.spec_from_file_location("rllib_ppo_recipe", ROOT / "baselines" / "rllib_ppo.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module.parse_args(args)
 
     def calibrate_help(args: list[str]) -> Any:
         assert args and args[0] in calibrate.COMMANDS, args
@@ -230,7 +243,6 @@ def _script_parsers() -> dict[str, Any]:
         assert done.value.code == 0
 
     return {
-        "baselines/rllib_ppo.py": rllib,
         "experiments/methods.py": lambda args: common.parse_config(methods.Config, methods.__doc__, args),
         "experiments/calibrate.py": calibrate_help,
     }

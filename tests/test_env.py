@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -172,6 +173,19 @@ def test_spaces_are_cached_and_shaped() -> None:
     assert env.state().shape == env.state_space.shape
     assert all(o["observation"].dtype == np.float32 and o["action_mask"].dtype == np.int8
                for o in obs.values())
+
+
+def test_env_name_carries_the_environment_version() -> None:
+    """PettingZoo's habit: the name ends in the version, which grows whenever a seed's results change;
+    docs/history.md has a section on every version up to the current one."""
+    from tunnel_marl._version import ENV_NAME, ENV_VERSION
+
+    assert ENV_VERSION == 2 and ENV_NAME == "tunnel_marl_v2"
+    for make in (parallel_env, aec_env):
+        assert make(**SHORT).metadata["name"] == ENV_NAME
+    history = (Path(__file__).resolve().parents[1] / "docs" / "history.md").read_text(encoding="utf-8")
+    for version in range(ENV_VERSION + 1):
+        assert f"### tunnel_marl_v{version}" in history, version
 
 
 def test_per_tick_time_advances_by_dt() -> None:

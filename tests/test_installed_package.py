@@ -1,6 +1,6 @@
 """The package works when installed from a wheel, away from the source checkout: ``tunnel-marl
-train`` finds its recipes in the package (not in the checkout's ``baselines/``), and
-``reproduce`` its figure scripts (``experiments/``, installed as ``tunnel_marl.experiments``)."""
+train`` finds every recipe in the package, RLlib's included, and ``reproduce`` its figure scripts
+(``experiments/``, installed as ``tunnel_marl.experiments``)."""
 
 from __future__ import annotations
 
@@ -52,6 +52,7 @@ def test_wheel_holds_the_layers_the_data_and_the_scripts(site: Path) -> None:
     for sub in ("util", "model", "envs", "policies", "evaluation", "training", "perf", "experiments"):
         assert (pkg / sub / "__init__.py").is_file(), sub
     assert (pkg / "training" / "recipes.py").is_file() and (pkg / "data" / "shipped_policy.zip").is_file()
+    assert (pkg / "training" / "rllib_ppo.py").is_file() and (pkg / "training" / "journal.py").is_file()
     assert not (site / "baselines").exists()
 
 
@@ -67,13 +68,21 @@ def test_train_resolves_its_recipe_from_the_installed_package(site: Path, tmp_pa
         "    cli.main(['train', '--help'])\n"
         "except SystemExit:\n"
         "    pass\n"
-        "sys.exit(cli.main(['train', '--recipe', 'recurrent_ppo', '--timesteps', '64', '--quick',\n"
-        "                   '--no-progress', '--out', 'run']))\n"
+        "assert cli.main(['train', '--recipe', 'recurrent_ppo', '--timesteps', '64', '--quick',\n"
+        "                 '--no-progress', '--out', 'run']) == 0\n"
+        "import types\n"
+        "stub = types.ModuleType('tunnel_marl.training.rllib_ppo')   # the trainer, without Ray starting\n"
+        "stub.train = lambda cfg: print('RLLIB', type(cfg).__name__, cfg.iterations, cfg.address) or 'ckpt'\n"
+        "sys.modules[stub.__name__] = stub\n"
+        "sys.exit(cli.main(['train', '--recipe', 'rllib_ppo', '--iterations', '3', '--address', 'auto',\n"
+        "                   '--quick', '--out', 'rllib_run']))\n"
     )
     res = run_outside(site, code, tmp_path)
     assert res.returncode == 0, res.stderr
-    assert "maskable_ppo, ppo, recurrent_ppo" in res.stdout                  # the --help text
+    assert "maskable_ppo, ppo, recurrent_ppo, rllib_ppo" in res.stdout       # the --help text
+    assert "settings of the rllib_ppo recipe" in res.stdout and "--num-env-runners" in res.stdout
     assert "TRAIN recurrent_ppo RecurrentPPOConfig 64" in res.stdout and "wrote m.zip" in res.stdout
+    assert "RLLIB RLlibConfig 3 auto" in res.stdout and "wrote ckpt" in res.stdout
 
 
 def test_reproduce_finds_its_scripts_in_the_installed_package(site: Path, tmp_path: Path) -> None:

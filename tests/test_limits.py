@@ -13,7 +13,7 @@ import pytest
 import tunnel_marl
 from tunnel_marl import cli
 from tunnel_marl.evaluation.evaluate import evaluate
-from tunnel_marl.model import limits
+from tunnel_marl.model import limits, stream
 from tunnel_marl.model.limits import MAX_ROBOTS, MAX_TICKS, MAX_TRIALS, PARAM_BOUNDS, SIZE_LIMITS
 from tunnel_marl.model.params import INT_FIELDS, PARAM_NAMES, TunnelParams, make_params
 
@@ -84,9 +84,67 @@ def test_numpy_scalars_and_zero_d_arrays_become_python_numbers() -> None:
 
 def test_seed_validator() -> None:
     assert limits.check_seed(np.int64(3)) == 3 and limits.check_seed(None, allow_none=True) is None
-    for bad in (-1, 1.5, "abc", True, None, 2**63):
+    assert limits.check_seed(2**64 - 1) == limits.MAX_SEED == 2**64 - 1 == stream.MASK64
+    assert limits.check_seed(np.uint64(2**64 - 1)) == 2**64 - 1
+    for bad in (-1, 1.5, "abc", True, None, 2**64):
         with pytest.raises(ValueError, match="seed must be"):
             limits.check_seed(bad)
+    assert limits.check_seed(2**32 - 1, high=limits.MAX_TRAINING_SEED) == 2**32 - 1
+    with pytest.raises(ValueError, match=r"^seed must be a non-negative integer <= 2\*\*32 - 1, got \d+$"):
+        limits.check_seed(2**32, high=limits.MAX_TRAINING_SEED)
+
+
+def test_one_bound_of_each_kind() -> None:
+    """The seed and robot bounds and their checks are defined in limits alone (every other module imports
+    them); the stream's layout holds them."""
+    import ast
+
+    names = {"MAX_SEED", "MAX_ROBOTS", "MAX_TRAINING_SEED", "check_seed", "check_real"}
+    for path in sorted((ROOT / "tunnel_marl").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            defined = ({t.id for t in node.targets if isinstance(t, ast.Name)} if isinstance(node, ast.Assign)
+                       else {node.name} if isinstance(node, ast.FunctionDef) else set())
+            assert not defined & names or path.name == "limits.py", (path, defined & names)
+    assert limits.MAX_ROBOTS <= stream.ROBOT_CAPACITY and limits.MAX_SEED <= stream.MASK64
+    with pytest.raises(ValueError, match=r"seed must be a non-negative integer <= 2\*\*64 - 1"):
+        stream.keys_for(2**64, [0])
+
+
+@pytest.mark.parametrize("value, kw, message", [
+    ("x", {}, "x must be a finite number, got 'x'"),
+    (True, {}, "x must be a finite number, got True"),
+    (float("nan"), {"unit": "s"}, "x must be a finite number of s, got nan"),
+    (2.0, {"low": 0.0, "high": 1.0}, r"x must be in \[0, 1\], got 2.0"),
+    (0.0, {"low": 0.0, "low_open": True}, r"x must be in \(0, inf\), got 0.0"),
+    (1.0, {"low": 0.0, "high": 1.0, "high_open": True}, r"x must be in \[0, 1\), got 1.0"),
+    (0, {"high": 0.0, "high_open": True, "unit": "BL"}, r"x must be in \(-inf, 0\) BL, got 0"),
+])
+def test_real_checker_names_the_range(value, kw, message) -> None:
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        limits.check_real("x", value, **kw)
+
+
+def test_one_checker_and_one_builder_serve_every_caller() -> None:
+    """The recipes' configs check their reals with limits.check_real, and the command line and the env
+    adapters build parameters with model.overrides.params_from_overrides (no copies of either)."""
+    from tunnel_marl.envs import shared
+    from tunnel_marl.model import overrides
+    from tunnel_marl.training import driver, recipes
+
+    assert driver.check_real is limits.check_real and recipes.check_real is limits.check_real
+    assert not hasattr(cli, "build_params")
+    with pytest.raises(ValueError, match=r"^unknown argument\(s\) bogus; allowed: env options x and model "):
+        shared.build_params(None, {"bogus": 1}, "env options x")
+    with pytest.raises(ValueError, match="params must be a TunnelParams, got dict"):
+        overrides.params_from_overrides({}, base={"n_robots": 3})
+    with pytest.raises(ValueError, match=r"^--robots must be in \[1, 1000\], got 0$"):
+        overrides.params_from_overrides({}, set_by=overrides.flag_options(robots=0))
+
+
+def test_real_checker_returns_floats() -> None:
+    assert limits.check_real("x", np.int64(3)) == 3.0 and type(limits.check_real("x", 3)) is float
+    assert limits.check_real("x", 0.5, 0.0, 1.0, low_open=True, high_open=True) == 0.5
+    assert limits.check_real("x", 1.0, 0.0, 1.0) == 1.0 and limits.check_real("x", 0.0, 0.0, None) == 0.0
 
 
 def test_memory_estimate_refuses_what_the_machine_lacks(monkeypatch) -> None:

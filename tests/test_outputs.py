@@ -245,7 +245,9 @@ def test_failure_after_the_first_file_keeps_the_previous_run(tmp_path, monkeypat
     out = tmp_path / "run"
     assert cli.main(["simulate", *SMALL, "--out", str(out)]) == 0
     before = snapshot(out)
-    real = cli.write_text_atomic
+    from tunnel_marl.evaluation import records
+
+    real = records.write_text_atomic
     written = []
 
     def fail_after_first(path, text):
@@ -254,7 +256,7 @@ def test_failure_after_the_first_file_keeps_the_previous_run(tmp_path, monkeypat
         real(path, text)
         written.append(path)
 
-    monkeypatch.setattr(cli, "write_text_atomic", fail_after_first)
+    monkeypatch.setattr(records, "write_text_atomic", fail_after_first)
     assert cli.main(["simulate", *SMALL, "--seed", "5", "--out", str(out)]) == 1
     assert "No space left" in capsys.readouterr().err
     assert written and snapshot(out) == before and leftovers(out) == []

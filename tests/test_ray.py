@@ -319,7 +319,7 @@ def test_cli_benchmark_on_ray_measures_what_the_local_run_measures(local_ray, tm
 
 @ray_group
 def test_bench_ray_page_is_its_data_formatted(local_ray, tmp_path, capsys):
-    from tunnel_marl.cli import SCALING_PNG, SPEED_JSON, SPEED_MD, speed_page
+    from tunnel_marl.perf.pages import SCALING_PNG, SPEED_JSON, SPEED_MD, speed_page
     from tunnel_marl.perf.ray_scaling import format_table
 
     out = tmp_path / "speed"
@@ -330,8 +330,10 @@ def test_bench_ray_page_is_its_data_formatted(local_ray, tmp_path, capsys):
     assert {r["workload"] for r in rays} == {"adaptive", "learned"}
     one = {r["workload"]: r["trials_per_s"] for r in rays if r["workers"] == 1}
     assert all(r["speedup"] == pytest.approx(r["trials_per_s"] / one[r["workload"]]) for r in rays)
-    page = speed_page(data["title"], data["command"], format_table(data["records"]))
-    assert (out / SPEED_MD).read_text() == page + f"\n![trials per second against workers]({SCALING_PNG})\n"
+    assert data["figure"] == SCALING_PNG
+    page = speed_page(data, format_table(data["records"]))
+    assert (out / SPEED_MD).read_text() == page
+    assert page.endswith(f"\n![trials per second against workers]({SCALING_PNG})\n")
     assert (out / SCALING_PNG).read_bytes()[:4] == b"\x89PNG"
     assert main(["bench", "--ray", "--quick", "--threads", "2"]) == 2
     assert "--threads does not apply with --ray" in capsys.readouterr().err

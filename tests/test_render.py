@@ -18,7 +18,7 @@ imageio = pytest.importorskip("imageio.v2")
 
 def test_render_writes_a_gif_with_one_frame_per_every_ticks(tmp_path, capsys):
     out = tmp_path / "robots.gif"
-    argv = ["render", "--protocol", "active", "--protocol", "adaptive", "--seed", "3", "--start", "30",
+    argv = ["render", "--policy", "active", "--policy", "adaptive", "--seed", "3", "--start", "30",
             "--seconds", "40", "--every", "4", "--fps", "8", "--out", str(out)]
     assert cli.main(argv) == 0
     frames = imageio.mimread(out)
@@ -52,7 +52,7 @@ def test_frames_draw_the_state_of_the_trial():
 
 
 @pytest.mark.parametrize("extra, needle", [
-    (["--protocol", "nosuch"], "unknown protocol"),
+    (["--policy", "nosuch"], "unknown policy"),
     (["--fps", "0"], "--fps must be in"),
     (["--fps", "1e9"], "--fps must be in"),       # a GIF cannot play faster than 50 frames per second
     (["--fps", "0.001"], "--fps must be in"),

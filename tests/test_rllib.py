@@ -1,11 +1,10 @@
-"""The RLlib recipe (baselines/rllib_ppo.py over tunnel_marl.training.rllib_ppo) and its checkpoint
-as a batched policy (tunnel_marl.policies.rllib_policy), on the test session's local Ray (xdist group
-"ray")."""
+"""The RLlib recipe (``tunnel-marl train --recipe rllib_ppo``, tunnel_marl.training.rllib_ppo) and its
+checkpoint as a batched policy (tunnel_marl.policies.rllib_policy), on the test session's local Ray
+(xdist group "ray")."""
 
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import pickle
 import subprocess
@@ -16,23 +15,30 @@ import numpy as np
 import pytest
 import torch
 
+from tunnel_marl import cli
+from tunnel_marl._version import provenance
 from tunnel_marl.cli import main as cli_main
 from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import OBS_DIM
 from tunnel_marl.policies.learned import load_policy
 from tunnel_marl.policies.rllib_policy import MaskedPolicyNet, RLlibPolicy
+from tunnel_marl.training.recipes import get_recipe
 
-RECIPE = Path(__file__).resolve().parent.parent / "baselines" / "rllib_ppo.py"
 SHORT = make_params(trial_duration=600.0)
+TRAIN = ["train", "--recipe", "rllib_ppo"]
 
 
-def recipe():
-    spec = importlib.util.spec_from_file_location("rllib_ppo_recipe", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+class recipe:  # noqa: N801 - used like the module it stands for
+    """The recipe as ``tunnel-marl train --recipe rllib_ppo`` builds and runs it."""
+
+    @staticmethod
+    def parse_args(argv):
+        return cli.train_config(cli.build_parser().parse_args([*TRAIN, *argv]))[1]
+
+    @staticmethod
+    def main(cfg):
+        return get_recipe("rllib_ppo").main(cfg)
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +56,9 @@ def trained(local_ray, tmp_path_factory):
 def test_recipe_trains_2_iterations_and_writes_its_run(trained):
     out, path = trained
     assert path == out / "checkpoint" and (path / "rllib_checkpoint.json").is_file()
+    config = json.loads((out / "config.json").read_text())
+    assert config["recipe"] == "rllib_ppo" and {k: config[k] for k in provenance()} == provenance()
+    assert config["config"]["iterations"] == 2 and config["config"]["seed"] == 3
     with (out / "curve.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [int(r["iteration"]) for r in rows] == [1, 2]
@@ -121,11 +130,9 @@ def test_recipe_bad_input_and_unreachable_address_are_one_line_errors(tmp_path, 
     address = f"127.0.0.1:{free_port}"
     for args, word in ((["--minibatch-size", "100"], "minibatch_size=100 must be <= train_batch_size=64"),
                        (["--address", address], f"cannot reach a Ray cluster at {address}")):
-        res = subprocess.run([sys.executable, str(RECIPE), "--quick", "--out", str(tmp_path / "o"), *args],
-                             capture_output=True, text=True, timeout=120)
-        lines = res.stderr.strip().splitlines()
-        assert res.returncode == 2 and len(lines) == 1, res.stderr
-        assert lines[0].startswith("rllib_ppo.py: error: ") and word in lines[0]
+        code, lines = _run_recipe(tmp_path / "o", *args)
+        assert code == 2 and len(lines) == 1, lines
+        assert lines[0].startswith("tunnel-marl: error: ") and word in lines[0]
 
 
 def test_robots_without_a_decision_give_no_policy_gradient():
@@ -158,9 +165,10 @@ class _CreatesFile:
 
 
 def _run_recipe(out, *args, cwd=None):
-    """The recipe as a user runs it; (exit code, stderr lines)."""
+    """The recipe as a user runs it (the installed ``tunnel-marl``); (exit code, stderr lines)."""
     # the timeout is generous: a cold import of ray and torch on a busy machine
-    res = subprocess.run([sys.executable, str(RECIPE), "--quick", "--out", str(out), *args],
+    exe = Path(sys.executable).with_name("tunnel-marl")
+    res = subprocess.run([str(exe), *TRAIN, "--quick", "--out", str(out), *args],
                          capture_output=True, text=True, timeout=300, cwd=cwd)
     return res.returncode, res.stderr.strip().splitlines()
 
@@ -179,7 +187,7 @@ def test_resume_refuses_a_checkpoint_the_run_did_not_record(tmp_path):
     _plant(tmp_path / "run" / "checkpoint", marker)
     code, err = _run_recipe(tmp_path / "run")
     assert code == 2 and len(err) == 1, err
-    assert err[0].startswith("rllib_ppo.py: error: ") and "not recorded" in err[0]
+    assert err[0].startswith("tunnel-marl: error: ") and "not recorded" in err[0]
     assert "--trust-model" in err[0]
     assert not marker.exists()
 
@@ -257,7 +265,7 @@ def test_recipe_checks_its_output_directory_and_settings(tmp_path):
                                  (tmp_path / "o", ["--gamma", "2"], "gamma", None)):
         code, err = _run_recipe(out, *args, cwd=cwd)
         assert code == 2 and len(err) == 1, err
-        assert err[0].startswith("rllib_ppo.py: error: ") and word in err[0], err
+        assert err[0].startswith("tunnel-marl: error: ") and word in err[0], err
     assert not (sim / "config.json").exists() and not (tmp_path / "o").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE", "sim"]
 

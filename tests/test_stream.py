@@ -30,7 +30,7 @@ def test_compiled_generator_equals_the_plain_python_one() -> None:
         assert [int(k) for k in keys] == [stream.stream_key_py(seed, int(t)) for t in trials]
     keys = rng.integers(0, 2**63, 200).astype(np.uint64) * np.uint64(2) + np.uint64(1)
     counters = rng.integers(0, stream.MAX_COUNTER, 200)
-    robots = rng.integers(0, stream.MAX_ROBOTS, 200)
+    robots = rng.integers(0, stream.ROBOT_CAPACITY, 200)
     for use in (0, 3, stream.POLICY_USE):
         got = stream.uniforms(keys, counters, robots, use)
         want = [stream.uniform_py(int(k), int(c), int(r), use) for k, c, r in zip(keys, counters, robots,
@@ -73,7 +73,7 @@ def test_numba_sqrt_equals_numpys_and_maths() -> None:
 
 @pytest.mark.parametrize("bad", [-1, 2**64, 1.5, "3", True, None])
 def test_seeds_are_checked(bad) -> None:
-    with pytest.raises(ValueError, match="seed must be an integer in"):
+    with pytest.raises(ValueError, match=r"seed must be a non-negative integer <= 2\*\*64 - 1"):
         core.init_state(SHORT, 2, seed=bad)
 
 

@@ -1,10 +1,11 @@
-"""Training recipes (tunnel_marl.training.recipes, and baselines/*.py over them) on
-tunnel_marl.training.driver, resume, the training curve, SB3Policy / load_policy (deterministic,
-stochastic, recurrent), ``tunnel-marl train``."""
+"""Training recipes (tunnel_marl.training.recipes) on tunnel_marl.training.driver, resume, the
+training curve, SB3Policy / load_policy (deterministic, stochastic, recurrent), ``tunnel-marl train``
+(every recipe and every field of its config)."""
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import subprocess
@@ -20,6 +21,7 @@ import pytest
 pytest.importorskip("sb3_contrib")
 
 from tunnel_marl import cli  # noqa: E402
+from tunnel_marl._version import provenance  # noqa: E402
 from tunnel_marl.evaluation.evaluate import evaluate  # noqa: E402
 from tunnel_marl.model import core  # noqa: E402
 from tunnel_marl.model.params import TunnelParams  # noqa: E402
@@ -191,6 +193,7 @@ def test_cli_train_quick(name: str, tmp_path: Path, capsys: pytest.CaptureFixtur
     assert code == 0, capsys.readouterr().err
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["recipe"] == name and cfg["params"]["n_robots"] == 2 and cfg["seed"] == 1
+    assert {k: cfg[k] for k in provenance()} == provenance()
     assert math.isfinite(cfg["wall_time_s"]) and (out / "model.zip").is_file()
     assert str(out / "model.zip") in capsys.readouterr().out
     policy = load_policy(out / "model.zip")
@@ -267,20 +270,39 @@ def test_unknown_algorithm_and_recurrent_settings_raise(tmp_path: Path) -> None:
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize("name", RECIPES)
-def test_baselines_files_are_the_package_recipes(name: str) -> None:
-    """``baselines/<name>.py`` is a CleanRL-style entry point over the recipe ``tunnel-marl train`` runs."""
-    import importlib.util
+def _train_args(*argv: str) -> Any:
+    return cli.build_parser().parse_args(["train", *argv])
 
-    path = Path(__file__).resolve().parents[1] / "baselines" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"baseline_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
+
+@pytest.mark.parametrize("name", recipes.RECIPE_NAMES)
+def test_train_takes_every_field_of_every_recipe(name: str, tmp_path: Path) -> None:
+    """Every recipe, RLlib's included, runs through ``tunnel-marl train --recipe NAME``, and every field
+    of its config but ``out`` and ``progress`` (``--out``, ``--no-progress``) is a flag there."""
     recipe = recipes.get_recipe(name)
-    assert module.Config is recipe.config and module.RECIPE is recipe
-    cfg = module.parse_args(["--quick", "--seed", "2"])
-    assert isinstance(cfg, recipe.config) and cfg.seed == 2 and cfg == recipe.config.quick(seed=2)
+    out = str(tmp_path / "o")
+    got, cfg = cli.train_config(_train_args("--recipe", name, "--quick", "--seed", "2", "--out", out))
+    assert got is recipe and isinstance(cfg, recipe.config) and cfg == recipe.config.quick(seed=2, out=out)
+    flags = {a.dest for a in cli.build_parser()._subparsers._group_actions[0].choices["train"]._actions}
+    fields = {f.name for f in dataclasses.fields(recipe.config)}
+    assert fields - {"out", "progress"} <= flags
+    assert recipe.budget in fields
+    budget = cli.train_flag(recipe.budget)
+    with pytest.raises(ValueError, match=rf"^{budget} N \(the total budget\) is required"):
+        cli.train_config(_train_args("--recipe", name, "--out", out))
+
+
+def test_train_refuses_a_flag_of_another_recipe(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "o")
+    for argv, message in (
+            (["--recipe", "rllib_ppo", "--quick", "--timesteps", "9"],
+             "--timesteps is a flag of the maskable_ppo, ppo and recurrent_ppo recipes, not of rllib_ppo"),
+            (["--recipe", "ppo", "--quick", "--iterations", "9"],
+             "--iterations is a flag of the rllib_ppo recipe"),
+            (["--recipe", "ppo", "--quick", "--lstm-hidden-size", "9"],
+             "--lstm-hidden-size is a flag of the recurrent_ppo recipe, not of ppo")):
+        assert cli.main(["train", *argv, "--out", out]) == 2
+        assert message in _one_error_line(capsys)
+    assert not (tmp_path / "o").exists()
 
 
 def test_recipe_defaults_and_quick() -> None:
@@ -300,23 +322,53 @@ def test_recipe_defaults_and_quick() -> None:
     assert rppo.config.quick().param_overrides is not q.param_overrides
 
 
-def test_parse_args_builds_flags_from_the_config(capsys: pytest.CaptureFixture[str]) -> None:
-    rppo = recipes.get_recipe("recurrent_ppo")
-    cfg = rppo.parse_args(["--timesteps", "5", "--net-arch", "8,8", "--no-tensorboard", "--robots", "2",
-                           "--param", "trial_duration=900", "--lstm-hidden-size", "4", "--learning-rate",
-                           "1e-3", "--out", "x"])
-    assert isinstance(cfg, rppo.config)
+def test_train_builds_the_config_from_its_flags(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "x")
+    recipe, cfg = cli.train_config(_train_args(
+        "--recipe", "recurrent_ppo", "--timesteps", "5", "--net-arch", "8,8", "--no-tensorboard",
+        "--robots", "2", "--param", "trial_duration=900", "--lstm-hidden-size", "4",
+        "--learning-rate", "1e-3", "--out", out))
+    assert isinstance(cfg, recipe.config) and recipe.name == "recurrent_ppo"
     assert (cfg.timesteps, cfg.net_arch, cfg.tensorboard, cfg.n_robots) == (5, (8, 8), False, 2)
     assert cfg.param_overrides == {"trial_duration": 900.0} and cfg.lstm_hidden_size == 4
-    assert cfg.learning_rate == 1e-3 and cfg.out == "x" and cfg.n_steps == 128
-    quick = rppo.parse_args(["--quick", "--seed", "4"])
-    assert quick.timesteps == 300 and quick.seed == 4
-    with pytest.raises(SystemExit):
-        rppo.parse_args(["--help"])
+    assert cfg.learning_rate == 1e-3 and cfg.out == out and cfg.n_steps == 128 and cfg.progress
+    _, quick = cli.train_config(_train_args("--recipe", "recurrent_ppo", "--quick", "--seed", "4",
+                                            "--out", out, "--no-progress"))
+    assert quick.timesteps == 300 and quick.seed == 4 and not quick.progress
+    _, rllib = cli.train_config(_train_args("--recipe", "rllib_ppo", "--iterations", "3", "--hidden", "8,4",
+                                            "--lambda", "0.9", "--address", "auto", "--out", out))
+    assert (rllib.iterations, rllib.hidden, rllib.lambda_, rllib.address) == (3, (8, 4), 0.9, "auto")
+    assert cli.main(["train", "--help"]) == 0
     helptext = capsys.readouterr().out
     assert "BPTT window" in helptext and "--no-shared-lstm" in helptext and "--param NAME=VALUE" in helptext
+    assert "rllib_ppo" in helptext and "--num-env-runners" in helptext
     with pytest.raises(SystemExit):
-        rppo.parse_args(["--net-arch", "a,b"])
+        _train_args("--recipe", "ppo", "--net-arch", "a,b", "--out", out)
+
+
+QUICK_PPO = ["train", "--recipe", "ppo", "--quick", "--no-progress"]
+
+
+def test_training_seeds_fit_numpys_legacy_generator(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """SB3 seeds numpy's legacy generator (32 bits) with the seed, and a resume with the seed plus the
+    timesteps done: the largest seed trains and resumes; one more is refused before any work, as is a
+    selection seed the evaluation would refuse after training."""
+    out = tmp_path / "run"
+    top = str(2**32 - 1)
+    for budget in ("200", "500"):
+        assert cli.main([*QUICK_PPO, "--seed", top, "--timesteps", budget, "--select-trials", "0",
+                         "--out", str(out)]) == 0, capsys.readouterr().err
+    assert json.loads((out / "config.json").read_text())["start_timesteps"] > 0   # it resumed
+    for flags, word in ((["--seed", str(2**32)], "--seed"), (["--select-seed", str(2**64)], "select_seed")):
+        assert cli.main([*QUICK_PPO, *flags, "--out", str(tmp_path / "o")]) == 2
+        assert word in _one_error_line(capsys)
+    assert not (tmp_path / "o").exists()
+    recipes.RLlibConfig(seed=2**32 - 2, num_env_runners=1).validate()
+    with pytest.raises(ValueError, match=r"seed \+ num_env_runners must be <= 2\*\*32 - 1"):
+        recipes.RLlibConfig(seed=2**32 - 1, num_env_runners=1).validate()
+    with pytest.raises(ValueError, match=r"^seed must be a non-negative integer <= 2\*\*32 - 1"):
+        recipes.RLlibConfig(seed=2**32, num_env_runners=0).validate()
 
 
 def test_plot_curve_without_rows_and_bad_curve(tmp_path: Path) -> None:
@@ -867,16 +919,17 @@ def test_network_size_is_bounded_before_it_is_built(tmp_path: Path, monkeypatch:
 
 @pytest.mark.parametrize("args, word", [(["--out", "FILE"], "not a directory"),
                                         (["--net-arch", "0"], "net_arch")])
-def test_baseline_bad_input_is_one_line(tmp_path: Path, args: list[str], word: str) -> None:
+def test_train_bad_input_is_one_line(tmp_path: Path, args: list[str], word: str) -> None:
+    """As a user runs it (the installed ``tunnel-marl``): one line on stderr, exit status 2."""
     (tmp_path / "FILE").write_text("not a run\n")
-    script = Path(__file__).resolve().parents[1] / "baselines" / "maskable_ppo.py"
+    exe = Path(sys.executable).with_name("tunnel-marl")
     args = [str(tmp_path / a) if a == "FILE" else a for a in args]
-    res = subprocess.run([sys.executable, str(script), "--quick", *(["--out", str(tmp_path / "o")]
+    res = subprocess.run([str(exe), *QUICK_TRAIN, *(["--out", str(tmp_path / "o")]
                           if "--out" not in args else []), *args],
                          capture_output=True, text=True, timeout=300)   # generous: a cold import of torch
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 2 and len(lines) == 1, res.stderr
-    assert lines[0].startswith("maskable_ppo.py: error: ") and word in lines[0]
+    assert lines[0].startswith("tunnel-marl: error: ") and word in lines[0]
 
 
 def test_a_fresh_run_never_writes_into_another_recipes_run(tmp_path: Path,

@@ -1,25 +1,26 @@
 """The ``tunnel-marl`` command line: ``simulate``, ``reproduce``, ``info``, ``bench``, ``benchmark``,
-``render`` and ``train``.
+``render`` and ``train``. It parses flags and dispatches; the work and its files are the layers'.
 
 Contract
 --------
 * :func:`main` takes the arguments (``sys.argv[1:]`` by default) and returns the exit
   code; it never raises for a user error. A ``ValueError`` (a bad parameter value, an
-  unknown parameter, protocol or policy argument, a malformed ``name=value``) prints
+  unknown parameter, policy or policy argument, a malformed ``name=value``) prints
   ``tunnel-marl: error: <message>`` to stderr and returns 2, as argparse does for its
   own errors; an ``OSError`` while writing the output returns 1; Ctrl-C returns 130.
-  None of these prints a traceback. Sizes, parameter ranges and the memory a run needs
-  (:mod:`tunnel_marl.model.limits`) are checked before any work starts, and an error about a
-  value set by a dedicated flag names that flag (``--robots``, not ``n_robots``).
-* ``--out DIR`` of ``simulate``, ``reproduce``, ``benchmark`` and ``train`` is checked
-  by :func:`tunnel_marl.util.outputs.check_out_dir` before any work starts (a usage error,
-  status 2, when it cannot be written).
-* ``simulate`` runs :func:`tunnel_marl.evaluation.evaluate.evaluate` and writes, in ``--out DIR``,
-  one CSV time series per trial (``trial_000.csv``, ...) and ``summary.json`` (the
-  config, the parameters actually used, the aggregate and the per-trial records). They
-  are written into a staging directory that replaces DIR as one step
-  (:class:`tunnel_marl.util.outputs.replace_dir`): DIR always holds one complete run, and
-  of the previous run's files only those its manifest listed are dropped.
+  None of these prints a traceback. Sizes, parameter ranges, seeds and the memory a run
+  needs (:mod:`tunnel_marl.model.limits`) are checked before any work starts, and an error
+  about a value set by a dedicated flag names that flag (``--robots``, not ``n_robots``).
+* A flag of several subcommands is defined once, in :data:`SHARED_FLAGS` (its names, help
+  and argparse options; a subcommand sets only its default, shown in its help, and whether
+  it is required), so its help reads the same everywhere.
+* ``--out DIR`` of ``simulate``, ``reproduce``, ``bench``, ``benchmark`` and ``train`` is
+  checked by :func:`tunnel_marl.util.outputs.check_out_dir` before any work starts (a usage
+  error, status 2, when it cannot be written).
+* ``simulate`` runs :func:`tunnel_marl.evaluation.evaluate.evaluate` of ``--policy`` and writes,
+  in ``--out DIR``, one CSV time series per trial and ``summary.json``
+  (:func:`tunnel_marl.evaluation.records.write_simulation`: swapped in as one step). The old
+  flag name ``--protocol`` (of ``simulate`` and ``render``) still works, unlisted.
 * ``reproduce`` runs every figure script (:func:`tunnel_marl.reproduce.run_reproduce`)
   into ``--out DIR`` and writes ``report.md`` and ``report.json`` there; it returns 1
   when a script failed (after writing everything it could). A rerun skips the scripts
@@ -32,7 +33,8 @@ Contract
   :func:`tunnel_marl.perf.training_throughput.run_train_bench` (its memory checked first);
   ``bench --ray [ADDRESS]`` the evaluation throughput on Ray of
   :func:`tunnel_marl.perf.ray_scaling.run_ray_bench`. ``--ray`` with ``--training`` is a
-  usage error (training is measured on this machine only).
+  usage error (training is measured on this machine only). With ``--out DIR`` each writes
+  its page (:func:`tunnel_marl.perf.pages.write_speed_page`).
 * ``benchmark`` evaluates the scripted controllers, the best fixed unequal workload of a grid
   search on a selection seed (unless ``--no-headroom``), the shipped learned policy and each
   ``--model`` zip on held-out seeds (:func:`tunnel_marl.evaluation.benchmark.benchmark`) and writes
@@ -41,16 +43,17 @@ Contract
   and ``reproduce``'s outputs); a missing or unloadable
   ``--model`` returns 2 before any evaluation. ``--model`` files are read without unpickling
   anything unless ``--trust-model`` (which runs code stored in them).
-* ``render`` draws trial 0 of ``--seed`` of each ``--protocol`` (and ``--model``) into one
+* ``render`` draws trial 0 of ``--seed`` of each ``--policy`` (and ``--model``) into one
   animated ``--out FILE.gif`` (or ``.mp4``) (:mod:`tunnel_marl.evaluation.video`); every input
   (suffix, a writable file, ``--fps``, ``--every``, the window, the frames' memory) is checked first.
 * ``train`` runs a recipe of :mod:`tunnel_marl.training.recipes` (part of the installed
-  package; ``baselines/<name>.py`` are CleanRL-style files over the same recipes, whose
-  entry :func:`run_guarded` gives the same one-line errors); an unknown recipe, missing
-  training dependencies (the ``train`` extra), a ``--latent-dim`` over its bound, and a
-  resume the run's journal refuses (:mod:`tunnel_marl.training.journal`: checkpoints it did
-  not record, unless ``--trust-model``; other settings) return 2. ``--timesteps`` is
-  required unless ``--quick``.
+  package, RLlib's ``rllib_ppo`` included); every field of the recipe's config is a flag
+  (:func:`train_config`), and a flag of another recipe's config is a usage error. An
+  unknown recipe, missing training dependencies (the ``train`` extra, or ``ray`` for
+  ``rllib_ppo``), a size over its bound, a training seed over 2**32 - 1, and a resume the
+  run's journal refuses (:mod:`tunnel_marl.training.journal`: checkpoints it did not record,
+  unless ``--trust-model``; other settings) return 2. The recipe's budget (``--timesteps``,
+  ``--iterations``) is required unless ``--quick``.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ from __future__ import annotations
 import argparse
 import ast
 import contextlib
-import csv
+import dataclasses
 import inspect
 import io
 import json
@@ -67,19 +70,22 @@ import os
 import sys
 import time
 import tokenize
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ._version import __version__
 from .evaluation.benchmark import BenchmarkConfig, check_values
-from .evaluation.evaluate import MEASURE, EvalResult, evaluate
+from .evaluation.evaluate import evaluate
+from .evaluation.records import SUMMARY_NAME, format_aggregate, summary, write_simulation
 from .evaluation.video import FPS_RANGE
 from .model import spaces as spaces_module
 from .model.limits import (
     MAX_LATENT_DIM,
     MAX_ROBOTS,
     MAX_TIMESTEPS,
+    MAX_TRAINING_SEED,
     MAX_TRIALS,
     MAX_TUNNELS,
     MEMORY_FRACTION,
@@ -89,24 +95,21 @@ from .model.limits import (
     check_evaluation,
     check_seed,
 )
-from .model.overrides import option, params_from_overrides
+from .model.overrides import flag_options, params_from_overrides
 from .model.params import PARAM_NAMES, TunnelParams, parse_overrides
 from .model.spaces import N_ACTIONS, OBS, OBS_DIM, OBS_FIELDS, Action, Decision, Mode
+from .perf.pages import write_speed_page
 from .policies import POLICY_NAMES, make_policy
-from .training.driver import RecipeConfig
-from .training.recipes import RECIPE_NAMES, MaskablePPOConfig, get_recipe
-from .util.config_flags import Flag, add_config_flags, given_flags
+from .training.recipes import RECIPE_NAMES, RECIPES, get_recipe
+from .util.config_flags import Flag, add_config_flags, default_text, given_flags
 from .util.dataclass_docs import field_docs
-from .util.formatting import format_ci
-from .util.outputs import check_out_dir, replace_dir, write_json_atomic, write_text_atomic
+from .util.outputs import check_out_dir
 from .util.units import SECONDS_PER_HOUR
 
 PROG = "tunnel-marl"
-SIMULATE_DEFAULTS: dict[str, Any] = {"protocol": "adaptive", "robots": 3, "hours": 3.0, "trials": 10,
+SIMULATE_DEFAULTS: dict[str, Any] = {"policy": "adaptive", "robots": 3, "hours": 3.0, "trials": 10,
                                      "seed": 0, "record_every": 60.0}
 """Defaults of ``simulate`` (its own, independent of the model's parameter defaults)."""
-SUMMARY_NAME = "summary.json"
-TRIAL_CSV = "trial_{:03d}.csv"
 
 ACTION_MEANINGS: dict[Decision, dict[Action, str]] = {
     Decision.ENTER: {Action.GO: "enter the tunnel (wait at the entrance until there is room)",
@@ -142,8 +145,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def run_guarded(func: Callable[[], int | None], prog: str = PROG) -> int:
     """``func()``'s exit code (None: 0), with the user errors of the module docstring turned into
-    one line on stderr naming ``prog``: ValueError 2, OSError 1, Ctrl-C 130, a closed pipe 0.
-    Also the entry of the recipe files ``baselines/*.py``."""
+    one line on stderr naming ``prog``: ValueError 2, OSError 1, Ctrl-C 130, a closed pipe 0."""
     try:
         return int(func() or 0)
     except ValueError as exc:
@@ -165,30 +167,116 @@ def _error(message: str, prog: str = PROG) -> None:
     print(f"{prog}: error: {message}", file=sys.stderr)
 
 
+# ---------------------------------------------------------------------------
+# the flags several subcommands share
+# ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SharedFlag:
+    """A flag of several subcommands: defined once, so its help reads the same in each."""
+
+    names: tuple[str, ...]
+    """The flag's option strings."""
+    help: str
+    """Its help, the same in every subcommand (each subcommand's default is shown after it)."""
+    options: Mapping[str, Any] = field(default_factory=dict)
+    """Further ``add_argument`` keywords (``type``, ``metavar``, ``action``, ...)."""
+
+
+SHARED_FLAGS: dict[str, SharedFlag] = {
+    "out": SharedFlag(("--out",), "where the command writes: its output directory (created if needed; the "
+                      "command's description says what it holds), or render's video file",
+                      {"metavar": "DIR"}),
+    "seed": SharedFlag(("--seed",), "seed of the random streams: trial k of a seed is the same run "
+                       "everywhere (an integer in [0, 2**64 - 1]; a training run's in [0, 2**32 - 1])",
+                       {"type": int, "metavar": "S"}),
+    "param": SharedFlag(("--param",), "model parameter override, e.g. grab_success=0.5 (repeatable; see "
+                        "`tunnel-marl info`)", {"action": "append", "metavar": "NAME=VALUE"}),
+    "robots": SharedFlag(("--robots",), "robots per tunnel (sets n_robots)", {"type": int, "metavar": "N"}),
+    "hours": SharedFlag(("--hours",), "hours of robot time: the length of each trial (simulate: sets "
+                        "trial_duration = H x 3600 s), or the time shown (render)",
+                        {"type": float, "metavar": "H"}),
+    "seconds": SharedFlag(("--seconds",), "seconds: of wall time per measurement (bench), or of robot time "
+                          "shown (render)", {"type": float, "metavar": "S"}),
+    "trials": SharedFlag(("--trials",), "independent trials (benchmark: per policy and setting)",
+                         {"type": int, "metavar": "K"}),
+    "quick": SharedFlag(("--quick",), "a smoke run of seconds: the command's smallest settings (its "
+                        "description says which)", {"action": "store_true"}),
+    "no_progress": SharedFlag(("--no-progress",), "do not show progress bars", {"action": "store_true"}),
+    "policy": SharedFlag(("--policy",), f"controller: {', '.join(POLICY_NAMES)} (render: repeatable, one "
+                         "panel each; default adaptive unless --model is given)", {"metavar": "NAME"}),
+    "model": SharedFlag(("--model",), "a trained model to include beside the controllers: an SB3 zip "
+                        "(MaskablePPO, RecurrentPPO or PPO) or an RLlib checkpoint directory (repeatable); "
+                        "read without running code unless --trust-model",
+                        {"action": "append", "default": [], "metavar": "PATH"}),
+    "trust_model": SharedFlag(("--trust-model",), "read --model files and the checkpoints a training run "
+                              "resumes with SB3's or RLlib's own loading, which RUNS CODE stored in them: "
+                              "only for files you trust (a model with custom classes; a run this version did "
+                              "not record)", {"action": "store_true"}),
+    "ray": SharedFlag(("--ray",), "on Ray: a local Ray, or the cluster whose head is at ADDRESS (HOST:PORT, "
+                      "ray://HOST:PORT or auto); the trials run as Ray tasks with the same results (bench: "
+                      "measures that throughput instead; needs the ray extra)",
+                      {"nargs": "?", "const": "", "default": None, "metavar": "ADDRESS"}),
+    "timesteps": SharedFlag(("--timesteps",), "training timesteps (slot-steps over all tunnels x robots): "
+                            "the total budget (train; required unless --quick), or per timed learn() "
+                            "(bench --training)", {"type": int, "metavar": "N"}),
+    "num_envs": SharedFlag(("--num-envs",), "tunnels stepped together (B: B x robots slots of the shared "
+                           "policy)", {"type": int, "metavar": "B"}),
+}
+"""Every flag that more than one subcommand takes (tests/test_cli.py checks that no subcommand defines
+one of its own)."""
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's formatter, with each shared flag's default for this subcommand after its help."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = super()._get_help_string(action)
+        shown = getattr(action, "shown_default", None)
+        return text if shown is None or text is None else f"{text} (default {shown})"
+
+
+def add_flag(parser: Any, key: str, shown_default: Any = None, **options: Any) -> argparse.Action:
+    """Add the shared flag ``key`` of :data:`SHARED_FLAGS` to ``parser`` (or an argument group), with
+    ``options`` (``default``, ``required``, ``dest``, ...) over its own; ``shown_default`` is the
+    default printed after its help."""
+    flag = SHARED_FLAGS[key]
+    action = parser.add_argument(*flag.names, help=flag.help, **{**flag.options, **options})
+    if shown_default is not None:
+        action.shown_default = shown_default   # type: ignore[attr-defined]
+    return action
+
+
+def add_policy_flag(parser: Any, **options: Any) -> None:
+    """``--policy`` (:data:`SHARED_FLAGS`) and its old name ``--protocol``, unlisted, into the same dest."""
+    add_flag(parser, "policy", **options)
+    parser.add_argument("--protocol", dest="policy", default=argparse.SUPPRESS, help=argparse.SUPPRESS,
+                        **{k: v for k, v in options.items() if k in ("action",)})
+
+
+def _subcommand(sub: Any, name: str, help_: str, description: str) -> argparse.ArgumentParser:
+    return sub.add_parser(name, help=help_, description=description, formatter_class=HelpFormatter)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG, description="Robots excavating a narrow tunnel (Aina et al. 2022): "
-        "simulate the paper's controllers, reproduce its figures, inspect the model, measure throughput.")
+        "simulate the paper's controllers, reproduce its figures, inspect the model, measure throughput.",
+        formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     d = SIMULATE_DEFAULTS
-    sim = sub.add_parser(
-        "simulate", help="run K trials of a controller and write summary.json and per-trial CSVs",
-        description="Run K independent trials of one controller and write DIR/trial_000.csv ... "
+    sim = _subcommand(
+        sub, "simulate", "run K trials of a controller and write summary.json and per-trial CSVs",
+        "Run K independent trials of one controller and write DIR/trial_000.csv ... "
         "(time series) and DIR/summary.json (config, parameters, aggregate, per-trial records).")
-    sim.add_argument("--protocol", default=d["protocol"], metavar="NAME",
-                     help=f"controller: {', '.join(POLICY_NAMES)} (default {d['protocol']})")
-    sim.add_argument("--robots", type=int, default=None, metavar="N",
-                     help=f"number of robots, sets n_robots (default {d['robots']})")
-    sim.add_argument("--hours", type=float, default=None, metavar="H",
-                     help=f"trial length in hours, sets trial_duration = H x 3600 s (default {d['hours']:g})")
-    sim.add_argument("--trials", type=int, default=d["trials"], metavar="K",
-                     help=f"number of independent trials (default {d['trials']})")
-    sim.add_argument("--seed", type=int, default=d["seed"], metavar="S",
-                     help=f"seed of the run (default {d['seed']})")
-    sim.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
-    _add_param_arg(sim)
+    add_policy_flag(sim, default=d["policy"], shown_default=d["policy"])
+    add_flag(sim, "robots", default=None, shown_default=d["robots"])
+    add_flag(sim, "hours", default=None, shown_default=f"{d['hours']:g}")
+    add_flag(sim, "trials", default=d["trials"], shown_default=d["trials"])
+    add_flag(sim, "seed", default=d["seed"], shown_default=d["seed"])
+    add_flag(sim, "out", required=True)
+    add_flag(sim, "param", default=[])
     sim.add_argument("--fixed-length", type=float, default=None, metavar="L",
                      help="keep the tunnel at L BL whatever is dug (sets fixed_length)")
     sim.add_argument("--record-every", type=float, default=d["record_every"], metavar="SECONDS",
@@ -196,140 +284,122 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--policy-arg", action="append", default=[], metavar="NAME=VALUE",
                      help="controller argument, e.g. p_reverse=0.3 or eta=0.3; VALUE is read as "
                           "JSON (numbers, lists, true/false/null), else as a string (repeatable)")
-    sim.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
-    add_ray_arg(sim)
+    add_flag(sim, "no_progress")
+    add_flag(sim, "ray")
     sim.set_defaults(func=cmd_simulate)
 
-    rep = sub.add_parser(
-        "reproduce", help="run every figure script and write report.md and report.json",
-        description="Run the figure scripts (Fig. 3A, 5, 6, 7, 8, 9) into DIR and write DIR/report.md "
+    rep = _subcommand(
+        sub, "reproduce", "run every figure script and write report.md and report.json",
+        "Run the figure scripts (Fig. 3A, 5, 6, 7, 8, 9) into DIR and write DIR/report.md "
         "(the findings table built from the measured data, each figure with one sentence) and "
-        "DIR/report.json (the same content as data). Exits 1 if a script failed.")
-    rep.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
-    rep.add_argument("--quick", action="store_true",
-                     help="smoke run: each script's Config.quick() (seconds per script)")
-    rep.add_argument("--seed", type=int, default=0, metavar="S", help="seed of every script (default 0)")
-    rep.add_argument("--no-progress", action="store_true", help="do not show the progress bars")
-    add_ray_arg(rep)
+        "DIR/report.json (the same content as data). Exits 1 if a script failed. --quick runs each "
+        "script's Config.quick() (seconds per script).")
+    add_flag(rep, "out", required=True)
+    add_flag(rep, "quick")
+    add_flag(rep, "seed", default=0, shown_default=0)
+    add_flag(rep, "no_progress")
+    add_flag(rep, "ray")
     rep.set_defaults(func=cmd_reproduce)
 
-    info = sub.add_parser(
-        "info", help="print the parameters, observation layout, actions and modes",
-        description="Print every model parameter (value and meaning), the observation layout, "
+    info = _subcommand(
+        sub, "info", "print the parameters, observation layout, actions and modes",
+        "Print every model parameter (value and meaning), the observation layout, "
         "the actions at each decision point and the robot modes.")
-    info.add_argument("--robots", type=int, default=None, metavar="N", help="number of robots (n_robots)")
-    _add_param_arg(info)
+    add_flag(info, "robots", default=None)
+    add_flag(info, "param", default=[])
     info.set_defaults(func=cmd_info)
 
-    bench = sub.add_parser(
-        "bench", help="measure the throughput of the core, the reference and the PettingZoo env",
-        description="Measure, side by side, robot-ticks per second of the compiled core (B = 1, 64, "
+    bench = _subcommand(
+        sub, "bench", "measure the throughput of the core, the reference and the PettingZoo env",
+        "Measure, side by side, robot-ticks per second of the compiled core (B = 1, 64, "
         "1024 tunnels) and the plain-loop reference, 200 x 3 h of the Adaptive rule through evaluate, "
         "the PettingZoo env (event-driven and per tick) against MPE's simple_spread (package mpe2), "
-        "and the cold and warm first-use times; each figure with its target.")
+        "and the cold and warm first-use times; each figure with its target. With --out DIR it also "
+        "writes the generated results page DIR/speed.md and its data DIR/speed.json (replaced as one "
+        "step, like simulate's --out). --quick: very short measurements.")
     bench.add_argument("--json", action="store_true", help="print the records as a JSON list")
-    bench.add_argument("--out", default=None, metavar="DIR",
-                       help="also write the generated results page DIR/speed.md and its data "
-                            "DIR/speed.json (replaced as one step, like simulate's --out)")
-    bench.add_argument("--quick", action="store_true", help="very short measurements (smoke test)")
-    bench.add_argument("--seconds", type=float, default=None, metavar="S",
-                       help="wall seconds per measurement (default 1.5, or 0.05 with --quick)")
+    add_flag(bench, "out", default=None)
+    add_flag(bench, "quick")
+    add_flag(bench, "seconds", default=None, shown_default="1.5, or 0.05 with --quick")
     bench.add_argument("--threads", type=int, default=None, metavar="T",
                        help="threads for the core (1 .. NUMBA_NUM_THREADS; default: numba's setting)")
     bench.add_argument("--training", action="store_true",
                        help="instead: SB3 PPO training steps/s through the native VecEnv, through "
                             "PettingZoo + SuperSuit, and MaskablePPO (needs the train extra)")
     # its own dest: bench --ray measures Ray itself, and checks ADDRESS after its other flags
-    bench.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS", dest="bench_ray",
-                       help="instead: evaluation throughput on Ray with 1, 2, ... workers against the local "
-                            "run, on a local Ray or the cluster at ADDRESS (writes scaling.png with --out; "
-                            "not with --training)")
-    bench.add_argument("--timesteps", type=int, default=None, metavar="N",
-                       help="with --training: timesteps per timed learn() (default 12288, 768 with --quick)")
-    bench.add_argument("--num-envs", type=int, default=None, metavar="B",
-                       help="with --training: tunnels B (B x 3 robots slots; default 16, or 4 with --quick)")
+    add_flag(bench, "ray", dest="bench_ray")
+    add_flag(bench, "timesteps", default=None, shown_default="12288, or 768 with --quick; --training only")
+    add_flag(bench, "num_envs", default=None, shown_default="16, or 4 with --quick; --training only")
     bench.set_defaults(func=cmd_bench)
 
-    bm = sub.add_parser(
-        "benchmark", help="compare the scripted controllers and learned policies on held-out seeds",
-        description="Evaluate Active, Reversal, Adaptive, Lorenz, random, the shipped learned policy and "
+    bm = _subcommand(
+        sub, "benchmark", "compare the scripted controllers and learned policies on held-out seeds",
+        "Evaluate Active, Reversal, Adaptive, Lorenz, random, the shipped learned policy and "
         "each --model on the same held-out seed (growing tunnel; generalization to 2, 5, 8 robots and "
         "fixed 5 and 15 BL tunnels), with the best fixed unequal workload of a grid search on a selection "
         "seed as best_unequal (unless --no-headroom), and write DIR/benchmark.json, benchmark.md, "
-        "mass_vs_time.png and learned_behaviour.png.")
-    bm.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
-    bm.add_argument("--model", action="append", default=[], metavar="PATH",
-                    help="a trained model zip (MaskablePPO, RecurrentPPO or PPO) or RLlib checkpoint "
-                         "directory to include (repeatable); read without running code unless --trust-model")
-    bm.add_argument("--trust-model", action="store_true",
-                    help="load the --model files with SB3's or RLlib's unpickling, which RUNS CODE in them: "
-                         "only for files you trust (needed for models with custom classes)")
+        "mass_vs_time.png and learned_behaviour.png. --quick: a smoke run in seconds, 8 trials of 0.5 h, "
+        "4 per generalization setting and per point of a tiny headroom grid.")
+    add_flag(bm, "out", required=True)
+    add_flag(bm, "model")
+    add_flag(bm, "trust_model")
+    add_flag(bm, "trials", dest="trials", default=argparse.SUPPRESS, shown_default="200; 8 with --quick")
+    add_flag(bm, "seed", dest="seed", default=argparse.SUPPRESS,
+             shown_default="1000: training runs use seeds 0-99, so benchmark seeds are held out")
+    add_flag(bm, "robots", dest="robots", default=argparse.SUPPRESS,
+             shown_default="3; the main setting, the fixed tunnels and the headroom search")
     add_config_flags(bm, BenchmarkConfig, BENCHMARK_FLAGS, only=BENCHMARK_FLAGS)
-    bm.add_argument("--quick", action="store_true",
-                    help="smoke run in seconds: 8 trials of 0.5 h, 4 per generalization setting and "
-                         "per point of a tiny headroom grid")
-    bm.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    add_flag(bm, "quick")
+    add_flag(bm, "no_progress")
     bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
-    add_ray_arg(bm)
+    add_flag(bm, "ray")
     bm.set_defaults(func=cmd_benchmark)
 
-    ren = sub.add_parser(
-        "render", help="draw one trial of each controller into an animated GIF (or MP4)",
-        description="Run trial 0 of --seed for each --protocol (and --model) with the same random streams "
+    ren = _subcommand(
+        sub, "render", "draw one trial of each controller into an animated GIF (or MP4)",
+        "Run trial 0 of --seed for each --policy (and --model) with the same random streams "
         "and write their frames (the tunnel, the robots coloured by mode, contacts, the clock, the length "
         "and a 1 BL scale), one panel per controller, to FILE.gif or FILE.mp4 (MP4 needs imageio-ffmpeg).")
-    ren.add_argument("--protocol", action="append", default=[], metavar="NAME",
-                     help=f"controller to draw, one panel each: {', '.join(POLICY_NAMES)} "
-                          "(repeatable; default adaptive unless --model is given)")
-    ren.add_argument("--model", action="append", default=[], metavar="PATH",
-                     help="a trained model zip to draw as a panel too (repeatable); read without "
-                          "unpickling anything unless --trust-model")
-    ren.add_argument("--trust-model", action="store_true",
-                     help="load the --model files with SB3's unpickling, which RUNS CODE stored in them")
-    ren.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the trial (default 0)")
-    ren.add_argument("--robots", type=int, default=None, metavar="N", help="number of robots (n_robots)")
-    _add_param_arg(ren)
+    add_policy_flag(ren, action="append", default=[])
+    add_flag(ren, "model")
+    add_flag(ren, "trust_model")
+    add_flag(ren, "seed", default=0, shown_default=0)
+    add_flag(ren, "robots", default=None)
+    add_flag(ren, "param", default=[])
     ren.add_argument("--start", type=float, default=0.0, metavar="SECONDS",
                      help="robot time at which the video starts, s (default 0)")
     window = ren.add_mutually_exclusive_group()
-    window.add_argument("--seconds", type=float, default=None, metavar="S",
-                        help=f"robot time shown, s (default {RENDER_SECONDS:g})")
-    window.add_argument("--hours", type=float, default=None, metavar="H", help="robot time shown, h")
+    add_flag(window, "seconds", default=None, shown_default=f"{RENDER_SECONDS:g}")
+    add_flag(window, "hours", default=None)
     ren.add_argument("--every", type=int, default=RENDER_EVERY, metavar="TICKS",
                      help=f"ticks of the model per frame (default {RENDER_EVERY})")
     ren.add_argument("--fps", type=float, default=RENDER_FPS, metavar="F",
                      help=f"frames per second of the video, {FPS_RANGE[0]:g} to {FPS_RANGE[1]:g} "
                           f"(the fastest a GIF plays; default {RENDER_FPS:g})")
-    ren.add_argument("--out", required=True, metavar="FILE",
-                     help="FILE.gif or FILE.mp4 (its directory must exist)")
+    add_flag(ren, "out", required=True, metavar="FILE")
     ren.set_defaults(func=cmd_render)
 
-    train = sub.add_parser(
-        "train", help="train a learned controller with one of the training recipes (needs the train extra)",
-        description="Train a shared policy with a recipe of tunnel_marl.training.recipes "
-        f"({', '.join(RECIPE_NAMES)}); writes DIR/model.zip, DIR/config.json, DIR/curve.csv, "
-        "DIR/curve.png, DIR/checkpoints/ and DIR/journal.json, and resumes from the latest checkpoint "
-        "in DIR that the run recorded, with the run's settings (only the budget --timesteps and the "
-        "progress bar may differ).")
+    train = _subcommand(
+        sub, "train", "train a learned controller with one of the training recipes (needs the train extra, "
+        "or ray for rllib_ppo)",
+        f"Train a shared policy with a recipe of tunnel_marl.training.recipes ({', '.join(RECIPE_NAMES)}). "
+        "The SB3 recipes write DIR/model.zip, DIR/config.json, DIR/curve.csv, DIR/curve.png, "
+        "DIR/checkpoints/ and DIR/journal.json; rllib_ppo writes DIR/checkpoint/, DIR/config.json, "
+        "DIR/curve.csv and DIR/journal.json. A rerun resumes from the latest checkpoint in DIR that the run "
+        "recorded, with the run's settings (only the budget, the progress display and how the run is "
+        "saved and computed may differ). Every setting of the recipe's config is a flag; the budget "
+        "(--timesteps, or --iterations for rllib_ppo) is required unless --quick, the recipe's tiny smoke "
+        "configuration.")
     train.add_argument("--recipe", required=True, metavar="NAME",
                        help=f"training recipe: {', '.join(RECIPE_NAMES)}")
-    add_config_flags(train, RecipeConfig, TRAIN_FLAGS, only=(*TRAIN_FLAGS, "seed"))
-    add_config_flags(train, MaskablePPOConfig, only=METHOD_FLAGS)
-    train.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
-    train.add_argument("--quick", action="store_true", help="the recipe's tiny smoke configuration")
-    train.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
-    train.set_defaults(func=cmd_train)
+    add_flag(train, "out", required=True, dest="out")
+    add_flag(train, "quick")
+    add_flag(train, "no_progress")
+    train.set_defaults(func=cmd_train, converters=add_train_flags(train))
     return parser
 
 
 BENCHMARK_FLAGS: dict[str, Flag] = {
-    "trials": Flag(("--trials",), {"type": int, "metavar": "K"},
-                   help="trials per policy and setting (default 200; 8 with --quick)"),
-    "seed": Flag(("--seed",), {"type": int, "metavar": "S"},
-                 help="seed of every evaluation (default 1000: training runs use seeds 0-99, "
-                      "so benchmark seeds are held out)"),
-    "robots": Flag(("--robots",), {"type": int, "metavar": "N"},
-                   help="robots in the main setting, the fixed tunnels and the headroom search (default 3)"),
     "fixed_lengths": Flag(("--fixed-lengths",), {"type": float, "nargs": "+", "metavar": "L"},
                           help="lengths of the fixed-tunnel settings, BL (default 5 15)"),
     "headroom": Flag(("--headroom",), {"action": argparse.BooleanOptionalAction},
@@ -341,64 +411,95 @@ BENCHMARK_FLAGS: dict[str, Flag] = {
     "headroom_trials": Flag(("--headroom-trials",), {"type": int, "metavar": "K"},
                             help="trials per headroom grid point (default 100; 4 with --quick)"),
 }
-"""The flags of ``benchmark`` that set :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig` fields."""
-TRAIN_FLAGS: dict[str, Flag] = {
-    "timesteps": Flag(("--timesteps",), {"type": int, "metavar": "N"},
-                      help="total timesteps (slot-steps over all tunnels x robots); required unless --quick "
-                           f"(default then {RecipeConfig.QUICK['timesteps']})"),
-    "n_robots": Flag(("--robots",), {"type": int, "metavar": "N"}, help="robots per tunnel (n_robots)"),
-    "trust_model": Flag(("--trust-model",), {"action": "store_true"},
-                        help="resume checkpoints in DIR that this run did not record (another program's, an "
-                             "older version's, or changed since) with SB3's own loading, which runs code "
-                             "stored in them: only for files you trust"),
-}
-"""The flags of ``train`` that set :class:`~tunnel_marl.training.driver.RecipeConfig` fields
-(and ``--seed``)."""
-METHOD_FLAGS: tuple[str, ...] = ("latent_dim", "separate_networks", "central_critic", "sample_actions")
-"""The flags of ``train`` for the symmetry-breaking methods (fields of the maskable_ppo recipe only)."""
+"""The flags of ``benchmark`` of its own that set :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig`
+fields (``--trials``, ``--seed`` and ``--robots`` are :data:`SHARED_FLAGS`)."""
+BENCHMARK_FIELDS: tuple[str, ...] = ("trials", "seed", "robots", *BENCHMARK_FLAGS)
+"""The :class:`~tunnel_marl.evaluation.benchmark.BenchmarkConfig` fields ``benchmark`` has flags for."""
+TRAIN_SHARED: dict[str, tuple[str, Any]] = {
+    "seed": ("seed", 0), "n_robots": ("robots", 3), "param_overrides": ("param", None),
+    "trust_model": ("trust_model", None), "timesteps": ("timesteps", None), "num_envs": ("num_envs", 16)}
+"""Recipe config fields whose flag is one of :data:`SHARED_FLAGS`: field -> (its key, the default shown)."""
+TRAIN_OWN: tuple[str, ...] = ("out", "progress")
+"""Recipe config fields set by ``train``'s own flags (``--out``, ``--no-progress``)."""
 
 
-def add_ray_arg(p: argparse.ArgumentParser) -> None:
-    """``--ray [ADDRESS]``: the command's evaluations as Ray tasks (:mod:`.evaluation.ray_backend`)."""
-    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                   help="run the trials as Ray tasks: on a local Ray, or on the cluster whose head is at "
-                        "ADDRESS (HOST:PORT, ray://HOST:PORT or auto); same results (needs the ray extra)")
+def _int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
-def _add_param_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                   help="model parameter override, e.g. grab_success=0.5 (repeatable; "
-                        "see `tunnel-marl info`)")
+TRAIN_SPECIAL: dict[str, Flag] = {
+    **{name: Flag((f"--{name.replace('_', '-')}",), {"type": _int_tuple, "metavar": "H1,H2,..."})
+       for name in ("net_arch", "hidden")},
+    "lambda_": Flag(("--lambda",), {"type": float, "metavar": "LAMBDA"})}
+"""The recipe fields whose flag the default rule of :func:`tunnel_marl.util.config_flags.add_config_flags`
+does not fit: hidden layer sizes, typed as ``64,64``, and RLlib's GAE ``lambda_``."""
+
+
+def recipe_fields() -> dict[str, list[str]]:
+    """Every field of a recipe's config -> the recipes whose config has it (in the order of ``RECIPES``)."""
+    out: dict[str, list[str]] = {}
+    for recipe in RECIPES.values():
+        for f in dataclasses.fields(recipe.config):
+            out.setdefault(f.name, []).append(recipe.name)
+    return out
+
+
+TRAIN_FIELDS: tuple[str, ...] = tuple(name for name in recipe_fields() if name not in TRAIN_OWN)
+"""The recipe config fields that are flags of ``train``."""
+
+
+def train_flag(name: str) -> str:
+    """The flag of the recipe config field ``name`` (``--robots`` for ``n_robots``)."""
+    if name in TRAIN_SHARED:
+        return SHARED_FLAGS[TRAIN_SHARED[name][0]].names[0]
+    if name in TRAIN_SPECIAL:
+        return TRAIN_SPECIAL[name].names[0]
+    return f"--{name.replace('_', '-')}"
+
+
+def _field_help(name: str, owners: list[str]) -> dict[str, str]:
+    """``helps`` of :func:`add_config_flags` for ``name``: none when every recipe that has it documents it
+    alike, else each recipe's docstring and default; the budget field says it is required."""
+    budget = any(RECIPES[r].budget == name for r in owners)
+    variants: dict[tuple[str, str], list[str]] = {}
+    for recipe in owners:
+        config = RECIPES[recipe].config
+        f = next(f for f in dataclasses.fields(config) if f.name == name)
+        text = "" if name in TRAIN_SPECIAL or budget else default_text(f)
+        variants.setdefault((field_docs(config).get(name, ""), text), []).append(recipe)
+    if len(variants) == 1 and not budget:
+        return {}
+    parts = [f"{doc}{text}" if len(variants) == 1 else f"{', '.join(names)}: {doc}{text}"
+             for (doc, text), names in variants.items()]
+    return {name: "; ".join(parts) + (" Required unless --quick." if budget else "")}
+
+
+def add_train_flags(train: argparse.ArgumentParser) -> dict[str, Callable[[Any], Any]]:
+    """The flags of every recipe config field (:data:`TRAIN_FIELDS`) into ``train``: the shared ones, then
+    one group per set of recipes with the fields only they have; returns the fields' converters."""
+    fields = recipe_fields()
+    converters: dict[str, Callable[[Any], Any]] = {"param_overrides": parse_overrides}
+    for name, (key, shown) in TRAIN_SHARED.items():
+        add_flag(train, key, dest=name, default=argparse.SUPPRESS, shown_default=shown)
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for name in TRAIN_FIELDS:
+        if name not in TRAIN_SHARED:
+            groups.setdefault(tuple(fields[name]), []).append(name)
+    for owners, names in groups.items():
+        group = train.add_argument_group("settings of " + ("every recipe" if len(owners) == len(RECIPES)
+                                                           else _recipes_text(list(owners))))
+        for name in names:
+            converters.update(add_config_flags(group, RECIPES[owners[0]].config, TRAIN_SPECIAL, only=[name],
+                                               helps=_field_help(name, fields[name])))
+    return converters
 
 
 # ---------------------------------------------------------------------------
-# parameters and controllers from the command line
+# controllers from the command line
 # ---------------------------------------------------------------------------
-MAX_HOURS = PARAM_BOUNDS["trial_duration"].high / SECONDS_PER_HOUR
-"""Largest ``--hours`` (the bound of trial_duration, :data:`tunnel_marl.model.limits.PARAM_BOUNDS`)."""
-
-
-def build_params(param_items: list[str], robots: int | None = None, hours: float | None = None,
-                 fixed_length: float | None = None,
-                 defaults: dict[str, Any] | None = None) -> TunnelParams:
-    """TunnelParams from ``--param`` items and the dedicated flags (which must not contradict them).
-
-    ``defaults`` are applied to fields that neither a flag nor ``--param`` sets. An error
-    about a field set by a dedicated flag names the flag (``--robots``, not ``n_robots``)
-    (:func:`tunnel_marl.model.overrides.params_from_overrides`).
-    """
-    set_by: dict[str, Any] = {}
-    if robots is not None:
-        set_by["n_robots"] = option("--robots", robots)
-    if hours is not None:
-        if not (math.isfinite(hours) and 0 < hours <= MAX_HOURS):
-            raise ValueError(f"--hours must be in (0, {MAX_HOURS:g}] h, got {hours:g}")
-        set_by["trial_duration"] = option("--hours", hours * SECONDS_PER_HOUR, float(hours))
-    if fixed_length is not None:
-        set_by["fixed_length"] = option("--fixed-length", fixed_length, float(fixed_length))
-    return params_from_overrides(parse_overrides(param_items), set_by=set_by, defaults=defaults)
-
-
 def parse_policy_args(items: list[str]) -> dict[str, Any]:
     """``name=value`` strings into keyword arguments; values are JSON if they parse, else strings."""
     out: dict[str, Any] = {}
@@ -422,15 +523,15 @@ def _not_finite(name: str, constant: str) -> None:
     raise ValueError(f"policy argument {name} must be a finite number, got {constant}")
 
 
-def build_policy(protocol: str, kwargs: dict[str, Any]):
-    """The controller ``protocol`` with ``kwargs``; ValueError naming the protocol or the argument."""
-    name = str(protocol).strip().lower()
+def build_policy(policy: str, kwargs: dict[str, Any]):
+    """The controller named ``policy`` with ``kwargs``; ValueError naming the policy or the argument."""
+    name = str(policy).strip().lower()
     if name not in POLICY_NAMES:
-        raise ValueError(f"unknown protocol {protocol!r}; allowed: {', '.join(POLICY_NAMES)}")
+        raise ValueError(f"unknown policy {policy!r}; allowed: {', '.join(POLICY_NAMES)}")
     try:
         return make_policy(name, **kwargs)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"bad --policy-arg for protocol {name!r}: {exc}") from None
+        raise ValueError(f"bad --policy-arg for policy {name!r}: {exc}") from None
 
 
 # ---------------------------------------------------------------------------
@@ -438,11 +539,11 @@ def build_policy(protocol: str, kwargs: dict[str, Any]):
 # ---------------------------------------------------------------------------
 def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
     d = SIMULATE_DEFAULTS
-    params = build_params(args.param, robots=args.robots, hours=args.hours, fixed_length=args.fixed_length,
-                          defaults={"n_robots": d["robots"],
-                                    "trial_duration": d["hours"] * SECONDS_PER_HOUR})
+    params = params_from_overrides(
+        parse_overrides(args.param), set_by=flag_options(args.robots, args.hours, args.fixed_length),
+        defaults={"n_robots": d["robots"], "trial_duration": d["hours"] * SECONDS_PER_HOUR})
     kwargs = parse_policy_args(args.policy_arg)
-    policy = build_policy(args.protocol, kwargs)
+    policy = build_policy(args.policy, kwargs)
     check_seed(args.seed, "--seed")
     if not (math.isfinite(args.record_every) and args.record_every > 0):
         raise ValueError(f"--record-every must be > 0 s, got {args.record_every:g}")
@@ -454,72 +555,19 @@ def cmd_simulate(args: argparse.Namespace, argv: list[str]) -> int:
     result = evaluate(policy, params, num_trials=args.trials, seed=args.seed,
                       record_every=args.record_every, progress=not args.no_progress)
     wall = time.perf_counter() - start
-
-    csv_names = [TRIAL_CSV.format(k) for k in range(result.num_trials)]
-    payload = {
-        "tunnel_marl_version": __version__,
-        "command": [PROG, *argv],
-        "protocol": policy.name,
-        "seed": int(args.seed),
-        "trials": result.num_trials,
-        "hours": params.trial_duration / SECONDS_PER_HOUR,
-        "record_every_s": float(args.record_every),
-        "params": params.to_dict(),
-        "policy": {"name": policy.name, "repr": repr(policy), "kwargs": kwargs},
-        "wall_time_s": wall,
-        "files": csv_names,
-        "aggregate": result.summary(),
-        "per_trial": result.trial_records(),
-    }
-    with replace_dir(out, "simulate") as tx:   # the new run replaces the old one as one step
-        for k, name in enumerate(csv_names):
-            write_text_atomic(tx.path / name, trial_csv(result, k))
-        write_json_atomic(tx.path / SUMMARY_NAME, payload)
+    record = summary(result, {
+        "command": [PROG, *argv], "seed": int(args.seed), "trials": result.num_trials,
+        "hours": params.trial_duration / SECONDS_PER_HOUR, "record_every_s": float(args.record_every),
+        "policy": {"name": policy.name, "repr": repr(policy), "kwargs": kwargs}, "wall_time_s": wall})
+    write_simulation(out, result, record)
     print(format_aggregate(result))
-    print(f"wrote {Path(args.out) / SUMMARY_NAME} and {len(csv_names)} trial CSV file(s) in {wall:.1f} s")
+    print(f"wrote {Path(args.out) / SUMMARY_NAME} and {result.num_trials} trial CSV file(s) in {wall:.1f} s")
     return 0
 
 
 SIMULATE_LABELS = {"num_trials": "--trials", "record_every": "--record-every"}
 """Flags of ``simulate`` and ``benchmark`` for the sizes of
 :func:`tunnel_marl.model.limits.check_evaluation`."""
-
-
-def trial_csv(result: EvalResult, k: int) -> str:
-    """CSV text of trial ``k``: time_s, mass_g, tunnel_length_bl and ``<trace>_<i>`` per robot."""
-    header = ["time_s", "mass_g", "tunnel_length_bl"]
-    traces = result.traces or {}
-    for name in traces:
-        header += [f"{name}_{i}" for i in range(result.n_robots)]
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    for j, t in enumerate(result.times):
-        row: list[float] = [float(t), float(result.mass[k, j]), float(result.length[k, j])]
-        for values in traces.values():
-            row += [float(v) for v in values[k, j]]
-        writer.writerow(row)
-    return buf.getvalue()
-
-
-
-SIMULATE_MEASURES: tuple[str, ...] = ("mass_g", "tunnel_length_bl", "trips_per_robot", "gini_trips",
-                                      "fraction_outside", "fraction_contact", "give_ups_per_trial")
-"""The measures (:data:`tunnel_marl.evaluation.evaluate.MEASURES`) printed after a simulation."""
-
-
-def format_aggregate(result: EvalResult) -> str:
-    """A short table of the aggregate: mean ± 95% CI over trials."""
-    s = result.summary()
-    hours = result.duration / SECONDS_PER_HOUR
-    lines = [f"{result.policy_repr}: {result.num_trials} trial(s) x {hours:g} h, "
-             f"{result.n_robots} robots, seed {result.seed} (mean ± 95% CI over trials)"]
-    rows = [MEASURE[key] for key in SIMULATE_MEASURES]
-    width = max(len(m.label) for m in rows)
-    for m in rows:
-        text = format_ci(s[m.key]["mean"], s[m.key]["ci95"], m.decimals)
-        lines.append(f"  {m.label.ljust(width)}  {text}")
-    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------
@@ -616,13 +664,24 @@ def _fmt_value(v: Any) -> str:
 
 
 def cmd_info(args: argparse.Namespace, argv: list[str]) -> int:
-    print(format_info(build_params(args.param, robots=args.robots)))
+    print(format_info(params_from_overrides(parse_overrides(args.param), set_by=flag_options(args.robots))))
     return 0
 
 
 # ---------------------------------------------------------------------------
 # bench
 # ---------------------------------------------------------------------------
+def _measuring_note(args: argparse.Namespace, verb: str = "measuring") -> Callable[[str], None] | None:
+    """The progress line of a bench run on stderr (none with ``--json``)."""
+    if args.json:
+        return None
+    return lambda label: print(f"{verb} {label} ...", file=sys.stderr, flush=True)
+
+
+def _print_records(args: argparse.Namespace, records: list[dict[str, Any]], table: str) -> None:
+    print(json.dumps(records, indent=1) if args.json else table)
+
+
 def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     from .perf.throughput import format_table, run_bench
 
@@ -639,43 +698,14 @@ def cmd_bench(args: argparse.Namespace, argv: list[str]) -> int:
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise ValueError(f"--seconds must be > 0, got {args.seconds:g}")
     out = None if args.out is None else check_out_dir(args.out, kind="bench")
-    note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
-    records = run_bench(quick=args.quick, wall_s=args.seconds, progress=note, threads=args.threads)
+    records = run_bench(quick=args.quick, wall_s=args.seconds, progress=_measuring_note(args),
+                        threads=args.threads)
     table = format_table(records)
-    print(json.dumps(records, indent=1) if args.json else table)
+    _print_records(args, records, table)
     if out is not None:
         write_speed_page(out, "bench", "Speed of the core, the reference and the PettingZoo env",
                          [PROG, *argv], records, table)
     return 0
-
-
-SPEED_MD, SPEED_JSON, SCALING_PNG = "speed.md", "speed.json", "scaling.png"
-"""Names of the generated results page and its data written by ``bench --out DIR``."""
-
-
-def speed_page(title: str, command: list[str], table: str) -> str:
-    """The Markdown page of a bench run: its command and the table :func:`format_table` printed."""
-    return (f"# {title}\n\nGenerated by `{' '.join(command)}` from `{SPEED_JSON}` beside this page; "
-            f"rerun that command to measure again.\n\n```\n{table}\n```\n")
-
-
-def write_speed_page(out: Path, kind: str, title: str, command: list[str], records: list[dict[str, Any]],
-                     table: str, figure: Any = None) -> None:
-    """Write ``speed.json`` (command, machine, records) and ``speed.md`` into ``out`` as one step;
-    ``figure(path)`` draws ``scaling.png`` into the same step (linked from the page)."""
-    import platform
-
-    data = {"command": command, "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                                            "python": platform.python_version()},
-            "title": title, "records": records}
-    with replace_dir(out, kind) as tx:
-        write_json_atomic(tx.path / SPEED_JSON, data)
-        page = speed_page(title, command, table)
-        if figure is not None:
-            figure(tx.path / SCALING_PNG)
-            page += f"\n![trials per second against workers]({SCALING_PNG})\n"
-        write_text_atomic(tx.path / SPEED_MD, page)
-    print(f"wrote {Path(out) / SPEED_MD} and {SPEED_JSON}", file=sys.stderr)
 
 
 def cmd_bench_ray(args: argparse.Namespace, argv: list[str]) -> int:
@@ -689,10 +719,9 @@ def cmd_bench_ray(args: argparse.Namespace, argv: list[str]) -> int:
             raise ValueError(f"{flag} does not apply with --ray")
     address = check_ready(args.bench_ray or None)
     out = None if args.out is None else check_out_dir(args.out, kind="bench-ray")
-    note = None if args.json else (lambda label: print(f"measuring {label} ...", file=sys.stderr, flush=True))
-    records = run_ray_bench(address, quick=args.quick, progress=note)
+    records = run_ray_bench(address, quick=args.quick, progress=_measuring_note(args))
     table = format_table(records)
-    print(json.dumps(records, indent=1) if args.json else table)
+    _print_records(args, records, table)
     if out is not None:
         write_speed_page(out, "bench-ray", "Evaluation on Ray: 1 worker against 2", [PROG, *argv], records,
                          table, figure=lambda path: plot_scaling(records, path))
@@ -718,11 +747,10 @@ def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
         check_train_bench_memory(args.num_envs, label="--num-envs")
     out = None if args.out is None else check_out_dir(args.out, kind="bench-training")
     check_dependencies()
-    note = None if args.json else (lambda label: print(f"training {label} ...", file=sys.stderr, flush=True))
     records = run_train_bench(quick=args.quick, timesteps=args.timesteps, num_envs=args.num_envs,
-                              progress=note)
+                              progress=_measuring_note(args, "training"))
     table = format_table(records)
-    print(json.dumps(records, indent=1) if args.json else table)
+    _print_records(args, records, table)
     if out is not None:
         write_speed_page(out, "bench-training",
                          "Training throughput: native VecEnv vs PettingZoo + SuperSuit",
@@ -736,7 +764,7 @@ def cmd_bench_training(args: argparse.Namespace, argv: list[str]) -> int:
 def cmd_benchmark(args: argparse.Namespace, argv: list[str]) -> int:
     from .evaluation.benchmark import JSON_NAME, MD_NAME, benchmark, main_table
 
-    given = given_flags(args, {}, BENCHMARK_FLAGS)
+    given = given_flags(args, {}, BENCHMARK_FIELDS)
     if "seed" in given:
         check_seed(given["seed"], "--seed")
     if "robots" in given:
@@ -775,11 +803,11 @@ def cmd_render(args: argparse.Namespace, argv: list[str]) -> int:
     from .evaluation.plotting import PROTOCOL_LABELS
     from .evaluation.video import check_render, render_video
 
-    params = build_params(args.param, robots=args.robots)
+    params = params_from_overrides(parse_overrides(args.param), set_by=flag_options(args.robots))
     check_seed(args.seed, "--seed")
-    protocols = args.protocol or ([] if args.model else ["adaptive"])
+    names = args.policy or ([] if args.model else ["adaptive"])
     runs = [(PROTOCOL_LABELS.get(policy.name, policy.name), policy)
-            for policy in (build_policy(name, {}) for name in protocols)]
+            for policy in (build_policy(name, {}) for name in names)]
     if args.hours is not None:
         seconds = args.hours * SECONDS_PER_HOUR
     else:
@@ -803,33 +831,42 @@ def cmd_render(args: argparse.Namespace, argv: list[str]) -> int:
 # ---------------------------------------------------------------------------
 # train
 # ---------------------------------------------------------------------------
-def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
-    given = given_flags(args, {}, (*TRAIN_FLAGS, "seed"))
-    if "timesteps" in given:
-        check_count("--timesteps", given["timesteps"], MAX_TIMESTEPS)
-    elif not args.quick:
-        raise ValueError("--timesteps N (the total budget) is required, unless --quick")
-    check_seed(given.get("seed", 0), "--seed")
-    if "n_robots" in given:
-        check_count("--robots", given["n_robots"], MAX_ROBOTS)
-    methods = given_flags(args, {}, METHOD_FLAGS)
-    if methods and args.recipe != "maskable_ppo":
-        flag = "--" + next(iter(methods)).replace("_", "-")
-        raise ValueError(f"{flag} is a flag of the maskable_ppo recipe, not of {args.recipe}")
-    if "latent_dim" in methods:
-        check_count("--latent-dim", methods["latent_dim"], MAX_LATENT_DIM, low=0)
-    given.update(methods)
-    check_out_dir(args.out, kind="train", replaced=False)   # before torch is imported
-    recipe = get_recipe(args.recipe)
-    from .policies.learned import algorithm_class
+def _recipes_text(names: list[str]) -> str:
+    return (f"the {names[0]} recipe" if len(names) == 1
+            else f"the {', '.join(names[:-1])} and {names[-1]} recipes")
 
-    algorithm_class(recipe.name, purpose="training")   # the packages this recipe needs are there
+
+def train_config(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The recipe of ``--recipe`` and its config from the flags given (the rest the recipe's defaults,
+    or its ``quick()`` ones), checked before any work: every flag given is a field of the recipe's
+    config, the budget is given unless ``--quick``, sizes and the seed are in their bounds (errors
+    naming the flag), ``--out`` can hold a training run, and the recipe exists (in that order)."""
+    known = RECIPES.get(args.recipe)   # an unknown name is get_recipe's error, once --out is checked
+    owners = recipe_fields()
+    given = given_flags(args, args.converters, TRAIN_FIELDS)
+    for name in given:
+        if known is not None and known.name not in owners[name]:
+            raise ValueError(f"{train_flag(name)} is a flag of {_recipes_text(owners[name])}, "
+                             f"not of {known.name}")
+    if known is not None and known.budget not in given and not args.quick:
+        raise ValueError(f"{train_flag(known.budget)} N (the total budget) is required, unless --quick")
+    for name, limit, low in (("timesteps", MAX_TIMESTEPS, 1), ("n_robots", MAX_ROBOTS, 1),
+                             ("num_envs", MAX_TUNNELS, 1), ("latent_dim", MAX_LATENT_DIM, 0)):
+        if name in given:
+            check_count(train_flag(name), given[name], limit, low=low)
+    check_seed(given.get("seed", 0), "--seed", high=MAX_TRAINING_SEED)
+    check_out_dir(args.out, kind="train", replaced=False)   # before torch or ray is imported
+    recipe = get_recipe(args.recipe)
     kw: dict[str, Any] = {**given, "out": args.out}
     if args.no_progress:
         kw["progress"] = False
-    cfg = recipe.config.quick(**kw) if args.quick else recipe.config(**kw)
-    path = recipe.main(cfg)
-    print(f"wrote {path}")
+    return recipe, recipe.config.quick(**kw) if args.quick else recipe.config(**kw)
+
+
+def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
+    recipe, cfg = train_config(args)
+    recipe.check_dependencies()
+    print(f"wrote {recipe.main(cfg)}")
     return 0
 
 

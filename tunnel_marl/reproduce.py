@@ -57,7 +57,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ._version import __version__
+from ._version import __version__, provenance, provenance_line
 from .util.outputs import (
     MANIFEST_NAME,
     check_out_dir,
@@ -364,7 +364,7 @@ def _report(records: list[dict[str, Any]], command: list[str], quick: bool, seed
               for r in records if not r["ok"]]
     return {
         "title": TITLE,
-        "tunnel_marl_version": __version__,
+        **provenance(),
         "command": list(command),
         "mode": "quick" if quick else "full",
         "quick": bool(quick),
@@ -440,6 +440,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         " ".join(report["command"]),
         "```",
         "",
+        *([provenance_line(report), ""] if provenance_line(report) else []),
         f"tunnel-marl {report['tunnel_marl_version']}, {report['mode']} run, seed {report['seed']}. "
         "Each script's settings (trials per protocol or per cell, hours of robot time per trial):",
         "",

@@ -34,9 +34,11 @@ Contract
 * Randomness: one stream per trial (:mod:`tunnel_marl.model.stream`). ``reset(seed=s)``
   starts trial 0 of seed s; each later reset without a seed starts the next trial (1,
   2, ...) of the same seed. A first reset without a seed picks a random seed. A seed
-  must be None or an integer in [0, 2**63 - 1] (:func:`tunnel_marl.model.limits.check_seed`;
+  must be None or an integer in [0, 2**64 - 1] (:func:`tunnel_marl.model.limits.check_seed`;
   bool, float and str raise ``ValueError``).
   ``options`` of ``reset`` are accepted and ignored.
+* Name: ``metadata["name"]`` is :data:`tunnel_marl._version.ENV_NAME` (``tunnel_marl_v<N>``),
+  whose version grows whenever a seed's results change (docs/history.md).
 * Rendering (``render_mode``): ``"ansi"`` returns a text view, ``"rgb_array"`` an
   ``(H, W, 3)`` uint8 image; both drawn by :mod:`tunnel_marl.envs.render`.
 
@@ -57,6 +59,7 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
+from .._version import ENV_NAME
 from ..model import core
 from ..model.limits import check_flag, check_seed
 from ..model.params import TunnelParams
@@ -93,7 +96,7 @@ class TunnelParallelEnv(ParallelEnv):
     """One tunnel with N robots as a PettingZoo ``ParallelEnv`` (contract: module docstring)."""
 
     metadata = {
-        "name": "tunnel_marl_v0",
+        "name": ENV_NAME,
         "render_modes": list(RENDER_MODES),
         "render_fps": 10,
         "is_parallelizable": True,

@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 
 from ..model import core
-from ..model.params import PARAM_NAMES, TunnelParams, make_params
+from ..model.overrides import params_from_overrides
+from ..model.params import TunnelParams
 from ..model.spaces import OBS_DIM, OBS_FIELDS
 
 REWARD_MODES: tuple[str, ...] = ("team", "individual")
@@ -66,16 +67,10 @@ def state_bounds(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
 def build_params(params: TunnelParams | None, overrides: dict[str, Any], options: str) -> TunnelParams:
     """Model parameters of an adapter: ``params`` (or the defaults) with ``overrides`` applied.
 
-    ``options`` names the adapter's own keyword options for the error on an unknown name.
+    ``options`` names the adapter's own keyword options for the error on an unknown name
+    (:func:`tunnel_marl.model.overrides.params_from_overrides`).
     """
-    unknown = sorted(set(overrides) - set(PARAM_NAMES))
-    if unknown:
-        raise ValueError(
-            f"unknown argument(s) {', '.join(unknown)}; allowed: {options} "
-            f"and model parameters {', '.join(PARAM_NAMES)}")
-    if params is not None and not isinstance(params, TunnelParams):
-        raise ValueError(f"params must be a TunnelParams, got {type(params).__name__}")
-    return make_params(params, **overrides)
+    return params_from_overrides(overrides, base=params, options=options)
 
 
 def check_reward_and_render(reward: str, render_mode: str | None) -> None:

@@ -76,7 +76,7 @@ from typing import Any
 
 import numpy as np
 
-from .._version import __version__
+from .._version import provenance, provenance_line
 from ..model.limits import (
     MAX_ROBOTS,
     MAX_TICKS,
@@ -608,7 +608,7 @@ def run_benchmark(cfg: BenchmarkConfig, policies: list[BenchPolicy], progress: b
         if bar is not None:
             bar.close()
     return {
-        "tunnel_marl_version": __version__,
+        **provenance(),
         "config": cfg.to_dict(),
         "policies": [{"policy": b.label, "kind": b.kind, "repr": repr(b.policy), "source": b.source,
                       "robots": b.robots} for b in policies],
@@ -791,7 +791,7 @@ def markdown_report(payload: dict[str, Any]) -> str:
                   "n/a with other robot counts." for p in policies
                   if p.get("robots") is not None and p["policy"] != HEADROOM_POLICY)
     lines = [
-        "# tunnel-marl benchmark", "",
+        "# tunnel-marl benchmark", "", *([provenance_line(payload), ""] if provenance_line(payload) else []),
         f"Every policy on the same seed {c['seed']} (common random numbers; training runs use seeds 0-99, "
         f"so these are held out), trials of {c['hours']:g} h, mean ± 95% CI over trials.",
         "",

@@ -313,11 +313,11 @@ def evaluate(policy: Policy | str, params: TunnelParams, num_trials: int, seed: 
         raise ValueError(f"params must be a TunnelParams (see make_params), got {params!r}"[:300])
     seed = check_seed(seed)
     threads = core.check_threads(threads)
-    duration = params.trial_duration if duration is None else check_real("duration", duration, "s")
+    duration = params.trial_duration if duration is None else check_real("duration", duration, unit="s")
     if not 0.0 < duration <= params.trial_duration + 1e-9:
         raise ValueError(f"duration must be in (0, trial_duration={params.trial_duration:g}] s, "
                          f"got {duration:g}")
-    record_every = check_real("record_every", record_every, "s")
+    record_every = check_real("record_every", record_every, unit="s")
     if not record_every > 0.0:
         raise ValueError(f"record_every must be > 0 s, got {record_every:g}")
     progress, log_decisions, compiled = (check_flag(name, value) for name, value in (

@@ -56,7 +56,7 @@ from .spaces import (
     Mode,
     Outcome,
 )
-from .stream import MAX_ROBOTS, keys_for
+from .stream import ROBOT_CAPACITY, keys_for
 
 TOUCH = kernel.TOUCH
 """Two robots touch when their centres are at most 1 BL + TOUCH apart."""
@@ -232,8 +232,8 @@ def init_state(params: TunnelParams, num_envs: int, seed: int = 0,
     if isinstance(num_envs, bool) or int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     B, N = int(num_envs), params.n_robots
-    if N > MAX_ROBOTS:
-        raise ValueError(f"n_robots must be <= {MAX_ROBOTS} (the random stream's robot field), got {N}")
+    if N > ROBOT_CAPACITY:
+        raise ValueError(f"n_robots must be <= {ROBOT_CAPACITY} (the random stream's robot field), got {N}")
     trial_index = np.arange(B) if trials is None else np.asarray(trials, np.int64)
     if trial_index.shape != (B,):
         raise ValueError(f"trials must have shape ({B},) (one per tunnel), got {trial_index.shape}")

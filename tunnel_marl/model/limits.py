@@ -7,6 +7,9 @@ Contract
   (``duration / record_every``). :data:`PARAM_BOUNDS` gives each real model parameter
   of :class:`tunnel_marl.model.params.TunnelParams` a finite range, so that every number of a
   run (masses, lengths, durations) stays finite.
+* Seeds (:func:`check_seed`): an integer in [0, :data:`MAX_SEED`] = [0, 2**64 - 1], every key the
+  random stream names; a training run's in [0, :data:`MAX_TRAINING_SEED`] = [0, 2**32 - 1], what
+  the generators SB3 and RLlib seed take.
 * Memory: :func:`check_memory` refuses a run whose estimated memory exceeds
   :data:`MEMORY_FRACTION` of the memory available (``MemAvailable`` of
   ``/proc/meminfo``, else ``os.sysconf``; no check when neither is known). The
@@ -29,16 +32,22 @@ import numpy as np
 from ..util.units import SECONDS_PER_HOUR
 
 __all__ = ["Bound", "PARAM_BOUNDS", "SIZE_LIMITS", "MEMORY_FRACTION", "MAX_ROBOTS", "MAX_TUNNELS",
-           "MAX_TRIALS", "MAX_TICKS", "MAX_RECORDS", "MAX_SEED", "MAX_TIMESTEPS", "MAX_LATENT_DIM",
-           "available_memory", "check_count", "check_evaluation", "check_flag", "check_memory", "check_real",
-           "check_seed", "count_of", "evaluation_bytes", "rollout_bytes", "tunnels_bytes"]
+           "MAX_TRIALS", "MAX_TICKS", "MAX_RECORDS", "MAX_SEED", "MAX_TRAINING_SEED", "MAX_TIMESTEPS",
+           "MAX_LATENT_DIM", "available_memory", "check_count", "check_evaluation", "check_flag",
+           "check_memory", "check_real", "check_seed", "count_of", "evaluation_bytes", "rollout_bytes",
+           "tunnels_bytes"]
 
 MAX_ROBOTS = 1000
 MAX_TUNNELS = 1_000_000
 MAX_TRIALS = 1_000_000
 MAX_TICKS = 10_000_000
 MAX_RECORDS = 1_000_000
-MAX_SEED = 2**63 - 1
+MAX_SEED = 2**64 - 1
+"""Largest seed: a seed names a trial's random stream, whose key is an unsigned 64-bit integer
+(:mod:`tunnel_marl.model.stream`); numpy's generators take any such seed."""
+MAX_TRAINING_SEED = 2**32 - 1
+"""Largest seed of a training run: SB3 and RLlib seed numpy's legacy global generator
+(``np.random.seed``), which takes 32 bits, and Optuna's samplers do the same."""
 MAX_TIMESTEPS = 10**10
 MAX_LATENT_DIM = 1000
 
@@ -128,27 +137,39 @@ def check_flag(label: str, value: Any) -> bool:
     return bool(value)
 
 
-def check_real(label: str, value: Any, unit: str = "") -> float:
-    """``value`` as a finite float (ints, floats, numpy numbers; bools and strings refused);
-    ValueError naming ``label`` (and ``unit``) otherwise."""
+def check_real(label: str, value: Any, low: float | None = None, high: float | None = None, *,
+               low_open: bool = False, high_open: bool = False, unit: str = "") -> float:
+    """``value`` as a finite float (ints, floats, numpy numbers; bools and strings refused) in the range
+    from ``low`` to ``high`` (None: no end; open at an end when ``low_open`` / ``high_open``);
+    ValueError naming ``label`` (and ``unit``) otherwise: ``"<label> must be a finite number, got
+    'x'"`` or ``"<label> must be in (0, 1], got 2"``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)) \
             or not math.isfinite(value):
         raise ValueError(f"{label} must be a finite number{f' of {unit}' if unit else ''}, got {value!r}")
-    return float(value)
+    v = float(value)
+    above = low is None or (v > low if low_open else v >= low)
+    below = high is None or (v < high if high_open else v <= high)
+    if not (above and below):
+        left = "(-inf" if low is None else f"{'(' if low_open else '['}{low:g}"
+        right = "inf)" if high is None else f"{high:g}{')' if high_open else ']'}"
+        raise ValueError(f"{label} must be in {left}, {right}{f' {unit}' if unit else ''}, got {value!r}")
+    return v
 
 
-def check_seed(value: Any, label: str = "seed", allow_none: bool = False) -> int | None:
-    """A seed: an integer in [0, MAX_SEED] (numpy integers too; bool, float, str refused).
+def check_seed(value: Any, label: str = "seed", allow_none: bool = False, high: int = MAX_SEED) -> int | None:
+    """A seed: an integer in [0, ``high``] (:data:`MAX_SEED`, or :data:`MAX_TRAINING_SEED` for a
+    training run; numpy integers too; bool, float, str refused); ValueError naming ``label`` otherwise.
 
     ``None`` passes through when ``allow_none`` (an unseeded generator).
     """
     if value is None and allow_none:
         return None
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        what = "None or " if allow_none else ""
-        raise ValueError(f"{label} must be {what}a non-negative integer, got {value!r}")
-    if not 0 <= int(value) <= MAX_SEED:
-        raise ValueError(f"{label} must be a non-negative integer <= 2**63 - 1, got {value}")
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or not 0 <= int(value) <= high:
+        bits = (high + 1).bit_length() - 1
+        bound = f"2**{bits} - 1" if high + 1 == 1 << bits else f"{high}"
+        raise ValueError(f"{label} must be {'None or ' if allow_none else ''}a non-negative integer "
+                         f"<= {bound}, got {value!r}")
     return int(value)
 
 

@@ -24,6 +24,9 @@ Contract
   kernel, :func:`uniform`, :func:`uniforms`, :func:`stream_keys`) and a plain-Python one
   on integers (:func:`uniform_py`, :func:`stream_key_py`) for the reference; the tests
   check they agree bit for bit.
+* Seeds are checked by :func:`tunnel_marl.model.limits.check_seed` (the one bound,
+  :data:`~tunnel_marl.model.limits.MAX_SEED`); the robot bound of a run is
+  :data:`~tunnel_marl.model.limits.MAX_ROBOTS`, which the layout's :data:`ROBOT_CAPACITY` holds.
 """
 
 from __future__ import annotations
@@ -31,8 +34,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["POLICY_USE", "MAX_ROBOTS", "MAX_COUNTER", "MAX_SEED", "uniform", "uniforms", "stream_keys",
-           "uniform_py", "stream_key_py", "mix64_py", "check_seed"]
+from .limits import MAX_ROBOTS, MAX_SEED, check_seed
+
+__all__ = ["POLICY_USE", "ROBOT_CAPACITY", "MAX_COUNTER", "uniform", "uniforms", "stream_keys",
+           "uniform_py", "stream_key_py", "mix64_py", "keys_for"]
 
 MASK64 = (1 << 64) - 1
 GOLDEN_INT = 0x9E3779B97F4A7C15
@@ -40,12 +45,12 @@ GOLDEN_INT = 0x9E3779B97F4A7C15
 MIX1_INT, MIX2_INT = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
 """SplitMix64's multipliers (Stafford's variant 13)."""
 ROBOT_BITS, USE_BITS = 16, 4
-MAX_ROBOTS = 1 << ROBOT_BITS
-"""Robots per tunnel the counter layout can name."""
+ROBOT_CAPACITY = 1 << ROBOT_BITS
+"""Robots per tunnel the counter layout can name (a run has at most ``limits.MAX_ROBOTS``)."""
 MAX_COUNTER = 1 << (64 - ROBOT_BITS - USE_BITS)
 """Ticks (or decisions) per robot the counter layout can name."""
-MAX_SEED = MASK64
-"""Largest seed: seeds are unsigned 64-bit integers."""
+assert MAX_ROBOTS <= ROBOT_CAPACITY, "every robot of a run needs its own field of the counter word"
+assert MAX_SEED <= MASK64, "every seed must be a key of the generator (an unsigned 64-bit integer)"
 POLICY_USE = 15
 """The ``use`` of the scripted controllers' draws (the model's uses are 0 .. len(R) - 1)."""
 UNIT = 2.0 ** -53
@@ -54,14 +59,6 @@ _GOLDEN = np.uint64(GOLDEN_INT)
 _MIX1, _MIX2 = np.uint64(MIX1_INT), np.uint64(MIX2_INT)
 _S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
 _SHIFT_COUNTER, _SHIFT_ROBOT = np.uint64(ROBOT_BITS + USE_BITS), np.uint64(USE_BITS)
-
-
-def check_seed(seed: object, name: str = "seed") -> int:
-    """``seed`` as an int in [0, 2^64); ValueError naming the problem otherwise."""
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) \
-            or not 0 <= int(seed) <= MAX_SEED:
-        raise ValueError(f"{name} must be an integer in [0, 2^64), got {seed!r}")
-    return int(seed)
 
 
 # ---------------------------------------------------------------------------

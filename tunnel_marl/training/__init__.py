@@ -1,3 +1,4 @@
-"""Training with Stable-Baselines3 (the ``train`` extra, imported lazily): the shared driver
-(:mod:`tunnel_marl.training.driver`) and the recipes ``tunnel-marl train`` runs
-(:mod:`tunnel_marl.training.recipes`; ``baselines/*.py`` are CleanRL-style files over them)."""
+"""Training (imported lazily: the ``train`` extra for Stable-Baselines3, the ``ray`` extra for RLlib):
+the recipes ``tunnel-marl train --recipe NAME`` runs (:mod:`tunnel_marl.training.recipes`), the SB3
+driver (:mod:`tunnel_marl.training.driver`), the RLlib trainer (:mod:`tunnel_marl.training.rllib_ppo`)
+and the run journal that makes resumes safe (:mod:`tunnel_marl.training.journal`)."""

@@ -1,4 +1,5 @@
-"""The training driver shared by the recipes in ``baselines/`` (MaskablePPO, PPO, RecurrentPPO).
+"""The training driver shared by the SB3 recipes of :mod:`tunnel_marl.training.recipes` (MaskablePPO,
+PPO, RecurrentPPO).
 
 Contract
 --------
@@ -25,8 +26,9 @@ Contract
   :func:`tunnel_marl.model.limits.check_memory`) and ``cfg.out``
   (:func:`tunnel_marl.util.outputs.check_out_dir`), each a one-line ``ValueError``.
 * Outputs in ``cfg.out``: ``model.zip`` (final model, saved to a temporary name then
-  moved with ``os.replace``), ``config.json`` (recipe, config, parameters, timesteps,
-  wall time; atomic), ``checkpoints/model_<T>_steps.zip`` every ``checkpoint_every``
+  moved with ``os.replace``), ``config.json`` (recipe, the
+  :func:`~tunnel_marl._version.provenance` of the run, config, parameters, timesteps, wall
+  time; atomic), ``checkpoints/model_<T>_steps.zip`` every ``checkpoint_every``
   timesteps and at the end, ``curve.csv`` and ``curve.png`` (below), the run's
   :mod:`~tunnel_marl.training.journal` ``journal.json`` (settings; the digest of every
   checkpoint and model, recorded before the file is moved into place; ``finished``),
@@ -66,10 +68,8 @@ Contract
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
-import math
 import os
 import re
 import time
@@ -80,8 +80,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tunnel_marl.model.limits import check_memory, rollout_bytes
-from tunnel_marl.model.params import parse_overrides
+from tunnel_marl._version import provenance
+from tunnel_marl.model.limits import MAX_TRAINING_SEED, check_memory, check_real, check_seed, rollout_bytes
 from tunnel_marl.model.spaces import N_ACTIONS, OBS_DIM
 from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, load_model, saved_algorithm
 from tunnel_marl.training.journal import (
@@ -92,7 +92,6 @@ from tunnel_marl.training.journal import (
     recorded_config,
     run_settings,
 )
-from tunnel_marl.util.config_flags import Flag, parse_config
 from tunnel_marl.util.outputs import (
     atomic_path,
     check_out_dir,
@@ -104,10 +103,11 @@ from tunnel_marl.util.outputs import (
 )
 
 __all__ = ["ALGOS", "CHECKPOINT_PREFIX", "CURVE_COLUMNS", "REWARD_SCALE", "RecipeConfig",  # noqa: F822
-           "ScaleReward", "latest_checkpoint", "make_env", "parse_args", "plot_curve", "read_curve", "train"]
+           "ScaleReward", "check_int", "check_layers", "latest_checkpoint", "make_env", "plot_curve",
+           "read_curve", "train"]
 
 ALGOS: tuple[str, ...] = tuple(ALGORITHM_CLASSES)
-"""Algorithms :func:`train` builds (the recipe names of ``baselines/``)."""
+"""Algorithms :func:`train` builds (the names of the SB3 recipes)."""
 REWARD_SCALE = 1e-3
 """Learning reward = grams x REWARD_SCALE (kg)."""
 CHECKPOINT_PREFIX = "model"
@@ -258,10 +258,12 @@ class RecipeConfig:
 
     def validate(self) -> None:
         """``ValueError`` naming the first bad setting."""
-        for name, low in (("timesteps", 1), ("num_envs", 1), ("n_robots", 1), ("seed", 0), ("n_steps", 1),
+        for name, low in (("timesteps", 1), ("num_envs", 1), ("n_robots", 1), ("n_steps", 1),
                           ("batch_size", 2), ("n_epochs", 1), ("checkpoint_every", 1),
-                          ("torch_threads", 1), ("select_trials", 0), ("select_seed", 0)):
+                          ("torch_threads", 1), ("select_trials", 0)):
             check_int(name, getattr(self, name), low)
+        check_seed(self.seed, "seed", high=MAX_TRAINING_SEED)
+        check_seed(self.select_seed, "select_seed")
         if self.rollout_size < 2:
             raise ValueError("a rollout (n_steps x num_envs x n_robots) needs at least 2 samples, "
                              f"got {self.rollout_size}")
@@ -315,50 +317,6 @@ def check_layers(name: str, value: Any, empty: bool = True) -> None:
         isinstance(h, (int, np.integer)) and not isinstance(h, (bool, np.bool_)) and h >= 1 for h in value)
     if not ok:
         raise ValueError(f"{name} must be positive integer layer sizes, got {value!r}")
-
-
-def check_real(name: str, value: Any, low: float, high: float | None, low_open: bool = False) -> None:
-    """``ValueError`` unless ``value`` is a finite number in [low, high] (``(low`` when ``low_open``;
-    no upper end when ``high`` is None); shared by the recipes' configs."""
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
-        and math.isfinite(value) and (value > low if low_open else value >= low) \
-        and (high is None or value <= high)
-    if not ok:
-        rng = f"{'(' if low_open else '['}{low:g}, {'inf)' if high is None else f'{high:g}]'}"
-        raise ValueError(f"{name} must be a number in {rng}, got {value!r}")
-
-
-def parse_args(config_cls: type[RecipeConfig], argv: Sequence[str] | None = None,
-               description: str | None = None) -> RecipeConfig:
-    """A config from command-line flags, one flag per field of ``config_cls``
-    (:func:`tunnel_marl.util.config_flags.parse_config`).
-
-    ``--field-name VALUE`` for numbers and strings, ``--field/--no-field`` for booleans,
-    ``--net-arch 64,64`` for layer sizes, ``--param NAME=VALUE`` (repeatable) for
-    ``param_overrides``, ``--robots`` as an alias of ``--n-robots``, and ``--quick`` for
-    ``config_cls.quick(...)``. Only the flags given override the defaults.
-    """
-    def start(quick: bool, given: dict[str, Any]) -> RecipeConfig:
-        return config_cls.quick(**given) if quick else config_cls(**given)
-
-    return parse_config(config_cls, argv, description, special=RECIPE_FLAGS, start=start)
-
-
-def _int_tuple(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-
-
-RECIPE_FLAGS: dict[str, Flag] = {
-    "param_overrides": Flag(("--param",), {"action": "append", "metavar": "NAME=VALUE"}, parse_overrides,
-                            "model parameter override NAME=VALUE (repeatable)"),
-    "net_arch": Flag(("--net-arch",), {"type": _int_tuple, "metavar": "H1,H2,..."}),
-    "n_robots": Flag(("--n-robots", "--robots"), {"type": int, "metavar": "N"}),
-}
-"""The recipe fields whose flags the default rule of :func:`tunnel_marl.util.config_flags.add_config_flags`
-does not fit."""
 
 
 # ---------------------------------------------------------------------------
@@ -631,8 +589,8 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
         model = load_model(resume, algo, trust=cfg.trust_model, env=venv, device=cfg.device,
                            tensorboard_log=tb_dir, training={"learning_rate": learning_rate_schedule(cfg),
                                                              "clip_range": cfg.clip_range})
-        # a fresh stream of tunnels, not a replay of the first run's
-        model.set_random_seed(cfg.seed + int(model.num_timesteps))
+        # a fresh stream of tunnels, not a replay of the first run's (within numpy's 32-bit seeds)
+        model.set_random_seed((cfg.seed + int(model.num_timesteps)) % (MAX_TRAINING_SEED + 1))
         print(f"resuming from {resume} at {model.num_timesteps} timesteps")
     else:
         policy: Any = _POLICIES[algo]
@@ -668,7 +626,7 @@ def train(cfg: RecipeConfig, algo: str, callbacks: Sequence[Any] = ()) -> str:
         save_model(model, final, journal)
         plot_curve(out, title=f"{algo}: excavated mass per finished training trial")
         write_json_atomic(out / "config.json", {
-            "recipe": algo, "algorithm": cls.__name__,
+            "recipe": algo, **provenance(), "algorithm": cls.__name__,
             "policy": _POLICIES[algo] if cfg.input_layout() is None else "TunnelPolicy",
             "config": asdict(cfg),
             "seed": cfg.seed, "params": params.to_dict(), "reward_scale": REWARD_SCALE,

@@ -1,8 +1,9 @@
 """RLlib training: multi-agent PPO, one shared policy, over the PettingZoo env through RLlib's wrapper.
 
-The recipe ``baselines/rllib_ppo.py`` is a thin entry over this module (so it works from
-an installed wheel too). Imports ray and torch at module level: import it only with the
-``ray`` extra (``tunnel_marl.policies.learned.load_policy`` never imports it).
+The trainer of the recipe ``rllib_ppo`` (``tunnel-marl train --recipe rllib_ppo``; its config
+:class:`~tunnel_marl.training.recipes.RLlibConfig` lives with the other recipes). Imports ray
+and torch at module level: import it only with the ``ray`` extra
+(``tunnel_marl.policies.learned.load_policy`` and :mod:`tunnel_marl.training.recipes` never import it).
 
 Contract
 --------
@@ -18,13 +19,15 @@ Contract
   pattern of RLlib's examples, with this project's network). Robots without a pending
   decision take GO with probability 1, so they give the policy no gradient.
 * :func:`train` validates the config first (one-line ``ValueError``: the checks of the SB3
-  recipes' :func:`~tunnel_marl.training.driver.check_int` / ``check_real``, and ``cfg.out``
+  recipes, :func:`~tunnel_marl.training.driver.check_int` and
+  :func:`~tunnel_marl.model.limits.check_real`, and ``cfg.out``
   by the output-directory rule of :func:`tunnel_marl.util.outputs.check_out_dir`), connects to Ray
   (:func:`tunnel_marl.evaluation.ray_backend.connect`: a local Ray, or the cluster at
   ``cfg.address``), builds PPO, runs ``cfg.iterations`` training iterations and writes,
   in ``cfg.out``: ``checkpoint/`` (``Algorithm.save_to_path`` into a staging directory
   swapped into place by :class:`tunnel_marl.util.outputs.replace_dir`, every
-  ``checkpoint_every`` iterations and at the end), ``config.json``, ``curve.csv``
+  ``checkpoint_every`` iterations and at the end), ``config.json`` (the recipe, the
+  :func:`~tunnel_marl._version.provenance` of the run and its ``config``), ``curve.csv``
   (iteration, env steps, episode return mean in kg, wall s), the run's
   :mod:`~tunnel_marl.training.journal` and last the manifest of :mod:`tunnel_marl.util.outputs`.
 * Resume: a run finding ``out/checkpoint`` resumes from it up to ``iterations`` in all,
@@ -47,9 +50,9 @@ import csv
 import io
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium
 import numpy as np
@@ -58,11 +61,12 @@ from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.apis.value_function_api import ValueFunctionAPI
 from ray.rllib.core.rl_module.torch import TorchRLModule
 
+from .._version import provenance
 from ..model.spaces import N_ACTIONS
 from ..policies.learned import _one_line
 from ..policies.rllib_policy import RECIPE_CHECKPOINT, MaskedPolicyNet, read_state
 from ..util.outputs import check_out_dir, replace_dir, write_json_atomic, write_manifest, write_text_atomic
-from .driver import REWARD_SCALE, check_int, check_layers, check_real
+from .driver import REWARD_SCALE
 from .journal import (
     JOURNAL_NAME,
     TRUST_HINT,
@@ -72,6 +76,7 @@ from .journal import (
     recorded_config,
     run_settings,
 )
+from .recipes import RLlibConfig
 
 __all__ = ["CHECKPOINT_DIR", "CURVE_CSV", "ENV_NAME", "POLICY_ID", "MaskedPPOModule", "RLlibConfig",
            "RLlibObservations", "make_env", "read_checkpoint", "restore", "train"]
@@ -141,103 +146,6 @@ class MaskedPPOModule(TorchRLModule, ValueFunctionAPI):
         return self.net.value(batch[Columns.OBS]["observations"])
 
 
-@dataclass
-class RLlibConfig:
-    """Settings of one RLlib PPO run (multi-agent, one shared policy)."""
-
-    iterations: int = 200
-    """PPO training iterations; each samples ``train_batch_size`` env steps and updates."""
-    n_robots: int = 3
-    """Robots per tunnel (the paper's 3); all share one policy."""
-    seed: int = 0
-    """Seed of RLlib (network initialisation, env seeds, sampling)."""
-    num_env_runners: int = 1
-    """Remote sampling actors (0: sample in the driver); raise it on a cluster."""
-    num_envs_per_env_runner: int = 1
-    """Tunnels each env runner steps."""
-    train_batch_size: int = 4000
-    """Env steps per iteration (each step is one decision point of some robot, event-driven)."""
-    minibatch_size: int = 500
-    """SGD minibatch (agent steps)."""
-    num_epochs: int = 10
-    """PPO epochs per iteration."""
-    lr: float = 3e-4
-    """Adam step."""
-    gamma: float = 0.999
-    """High discount: grams come only at dumps, tens of decisions apart (as the SB3 recipes)."""
-    lambda_: float = 0.95
-    """GAE lambda."""
-    clip_param: float = 0.2
-    """PPO ratio clipping."""
-    vf_loss_coeff: float = 0.5
-    """Weight of the value loss."""
-    entropy_coeff: float = 0.01
-    """Entropy bonus keeps YIELD explored."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layers of the policy and value MLPs."""
-    reward: str = "team"
-    """``team`` or ``individual`` (the env's ``reward`` option)."""
-    param_overrides: dict[str, Any] = field(default_factory=dict)
-    """Model parameter overrides (TunnelParams fields), e.g. ``{"trial_duration": 1800}``."""
-    out: str = "runs/rllib_ppo"
-    """Output directory (checkpoint/, config.json, curve.csv)."""
-    checkpoint_every: int = 10
-    """Iterations between checkpoints (and at the end)."""
-    address: str = ""
-    """Ray cluster to run on (HOST:PORT, ray://HOST:PORT or auto); empty: a local Ray."""
-    progress: bool = True
-    """Print one line per iteration."""
-    trust_model: bool = False
-    """Resume a checkpoint in ``out`` that this run did not record (another program's, an older version's,
-    or changed since) with RLlib's own loading, which runs code stored in it: only for files you trust."""
-
-    RESUME_MAY_DIFFER: ClassVar[tuple[str, ...]] = (
-        "iterations", "out", "checkpoint_every", "address", "num_env_runners", "progress", "trust_model")
-    """The fields a resume may change: the budget, where and how often it is saved and shown, and where
-    and on how many actors it samples. Every other field must be the run's (:mod:`.journal`)."""
-
-    @classmethod
-    def quick(cls, **kw: Any) -> RLlibConfig:
-        """A tiny run for smoke tests: 2 iterations of 64 env steps on 10-minute trials, in the driver."""
-        base: dict[str, Any] = {"iterations": 2, "num_env_runners": 0, "train_batch_size": 64,
-                                "minibatch_size": 32, "num_epochs": 1, "hidden": (16,), "checkpoint_every": 1,
-                                "param_overrides": {"trial_duration": 600.0}, "progress": False,
-                                "out": "runs/rllib_ppo_quick"}
-        base.update(kw)
-        return cls(**base)
-
-    def validate(self) -> None:
-        """``ValueError`` naming the first bad setting."""
-        from ..model.limits import MAX_ROBOTS, check_count, check_seed
-        from ..model.params import make_params
-
-        for name, low in (("iterations", 1), ("num_env_runners", 0), ("num_envs_per_env_runner", 1),
-                          ("train_batch_size", 2), ("minibatch_size", 1), ("num_epochs", 1),
-                          ("checkpoint_every", 1)):
-            check_int(name, getattr(self, name), low)
-        check_count("n_robots", self.n_robots, MAX_ROBOTS)
-        check_seed(self.seed)
-        if self.minibatch_size > self.train_batch_size:
-            raise ValueError(f"minibatch_size={self.minibatch_size} must be <= train_batch_size="
-                             f"{self.train_batch_size}")
-        check_real("lr", self.lr, 0.0, None, low_open=True)
-        check_real("gamma", self.gamma, 0.0, 1.0)
-        check_real("lambda_", self.lambda_, 0.0, 1.0)
-        check_real("clip_param", self.clip_param, 0.0, None, low_open=True)
-        check_real("vf_loss_coeff", self.vf_loss_coeff, 0.0, None)
-        check_real("entropy_coeff", self.entropy_coeff, 0.0, None)
-        check_layers("hidden", self.hidden, empty=False)
-        if self.reward not in ("team", "individual"):
-            raise ValueError(f"reward must be team or individual, got {self.reward!r}")
-        if not isinstance(self.param_overrides, dict):
-            raise ValueError(f"param_overrides must be a dict, got {type(self.param_overrides).__name__}")
-        make_params(**{"n_robots": self.n_robots, **self.param_overrides})
-
-    def env_config(self) -> dict[str, Any]:
-        """Keyword arguments of :func:`tunnel_marl.parallel_env` for this run."""
-        return {**self.param_overrides, "n_robots": self.n_robots, "reward": self.reward}
-
-
 def build_config(cfg: RLlibConfig) -> Any:
     """The ``PPOConfig`` of ``cfg``: one shared :class:`MaskedPPOModule` for every robot."""
     from ray.rllib.algorithms.ppo import PPOConfig
@@ -276,7 +184,8 @@ def train(cfg: RLlibConfig) -> Path:
     journal: RunJournal | None = None
     state: dict[str, Any] | None = None
     if ckpt.exists():   # only what this run recorded, with its settings, read before Ray starts
-        journal = check_resume(out, RECIPE, cfg, [ckpt], legacy=recorded_config(out))
+        legacy = recorded_config(out, "config") or recorded_config(out)   # a config.json of before provenance
+        journal = check_resume(out, RECIPE, cfg, [ckpt], legacy=legacy)
         if not cfg.trust_model:
             state = read_checkpoint(ckpt)
     else:
@@ -300,7 +209,7 @@ def train(cfg: RLlibConfig) -> Path:
         if state is not None:
             restore(algo, state)
     try:
-        write_json_atomic(out / "config.json", asdict(cfg))
+        write_json_atomic(out / "config.json", {"recipe": RECIPE, **provenance(), "config": asdict(cfg)})
         rows = [r for r in _read_curve(out / CURVE_CSV) if int(r["iteration"]) <= algo.iteration]
         started = time.perf_counter()
         if algo.iteration < cfg.iterations:

@@ -29,7 +29,7 @@ from typing import Any, NoReturn, TypeVar
 
 from .dataclass_docs import field_docs
 
-__all__ = ["Flag", "add_config_flags", "given_flags", "parse_config", "usage_error"]
+__all__ = ["Flag", "add_config_flags", "default_text", "given_flags", "parse_config", "usage_error"]
 
 C = TypeVar("C")
 _SCALARS = (int, float, str)
@@ -60,7 +60,8 @@ def _scalar(hint: Any) -> type | None:
     return None
 
 
-def _default_text(f: dataclasses.Field) -> str:
+def default_text(f: dataclasses.Field) -> str:
+    """`` (default V)`` of a field with a plain default (tuples shown as ``64 64``), else ``""``."""
     if f.default is dataclasses.MISSING:
         return ""
     value = f.default
@@ -69,20 +70,22 @@ def _default_text(f: dataclasses.Field) -> str:
     return f" (default {value:g})" if isinstance(value, float) else f" (default {value})"
 
 
-def add_config_flags(parser: argparse.ArgumentParser, config_cls: type,
-                     special: Mapping[str, Flag] | None = None,
-                     only: Collection[str] | None = None) -> dict[str, Callable[[Any], Any]]:
-    """Add the flags of ``config_cls``'s fields (``only`` these, when given) to ``parser``;
-    returns the converters of the fields that have one (module docstring)."""
+def add_config_flags(parser: Any, config_cls: type, special: Mapping[str, Flag] | None = None,
+                     only: Collection[str] | None = None,
+                     helps: Mapping[str, str] | None = None) -> dict[str, Callable[[Any], Any]]:
+    """Add the flags of ``config_cls``'s fields (``only`` these, when given) to ``parser`` (an
+    ``argparse`` parser or argument group); returns the converters of the fields that have one
+    (module docstring). ``helps`` replaces the help (docstring and default) of the fields it names."""
     hints = typing.get_type_hints(config_cls)
     docs = field_docs(config_cls)
     special = dict(special or {})
+    helps = dict(helps or {})
     converters: dict[str, Callable[[Any], Any]] = {}
     for f in dataclasses.fields(config_cls):
         name = f.name
         if only is not None and name not in only:
             continue
-        doc = docs.get(name, "").replace("%", "%%")
+        doc = helps.get(name, docs.get(name, "")).replace("%", "%%")
         hint = hints[name]
         spec = special.get(name)
         if spec is not None:
@@ -92,7 +95,7 @@ def add_config_flags(parser: argparse.ArgumentParser, config_cls: type,
                 converters[name] = spec.convert
             continue
         flag = "--" + name.replace("_", "-")
-        help_ = doc + _default_text(f)
+        help_ = doc if name in helps else doc + default_text(f)
         if hint is bool:
             parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction,
                                 default=argparse.SUPPRESS, help=help_)
