@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from tunnel_marl._version import provenance
 from tunnel_marl.evaluation import findings
 from tunnel_marl.experiments import calibrate, common
 from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
@@ -299,8 +300,8 @@ def main(cfg: Config) -> dict[str, Any]:
     text = render(cfg, rows, why)
     common.write_text_atomic(out / TABLE, text)
     plot(cfg, rows, out / FIGURE)
-    data = common.jsonable({"figure": FIGURE, "script": "misses", "config": common.config_dict(cfg),
-                            "seed": cfg.seed,
+    data = common.jsonable({"figure": FIGURE, "script": "misses", **provenance(),
+                            "config": common.config_dict(cfg), "seed": cfg.seed,
                             "rows": rows, "explanations": why, "table": text, "findings": [],
                             "wall_time_s": time.perf_counter() - started})
     common.write_json_atomic(out / DATA, data)

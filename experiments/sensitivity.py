@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from tunnel_marl._version import provenance
 from tunnel_marl.evaluation import findings as F
 from tunnel_marl.experiments import common
 from tunnel_marl.model.overrides import params_from_overrides
@@ -96,7 +97,7 @@ def main(cfg: Config) -> dict[str, Any]:
     text = render(cfg, rows)
     common.write_text_atomic(out / "sensitivity.md", text)
     plot(rows, out / FIGURE)
-    data = common.jsonable({"figure": FIGURE, "script": "sensitivity", "config": _asdict(cfg),
+    data = common.jsonable({"figure": FIGURE, "script": "sensitivity", **provenance(), "config": _asdict(cfg),
                             "seed": cfg.seed, "rows": rows, "table": text, "findings": [],
                             "wall_time_s": time.time() - started})
     common.write_json_atomic(out / "sensitivity.json", data)

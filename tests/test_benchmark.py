@@ -11,6 +11,7 @@ import pytest
 
 import tunnel_marl
 from tunnel_marl import cli
+from tunnel_marl._version import provenance, provenance_line
 from tunnel_marl.evaluation import benchmark as bm
 from tunnel_marl.evaluation.evaluate import DECISION_LOG_FIELDS, evaluate
 from tunnel_marl.evaluation.metrics import mean_ci95
@@ -40,8 +41,10 @@ def run(tmp_path_factory):
 # records
 # ---------------------------------------------------------------------------
 def test_json_records_match_a_direct_evaluate(run):
-    _, _, data = run
+    out, _, data = run
     assert data["config"]["trials"] == 3 and data["config"]["seed"] == 1000
+    assert {k: data[k] for k in provenance()} == provenance()
+    assert f"\n{provenance_line(data)}\n" in (out / bm.MD_NAME).read_text()
     assert data["config"]["params"]["n_robots"] == 3 and data["config"]["duration_s"] == 900.0
     records = data["records"]
     assert {r["policy"] for r in records} == set(POLICIES)

@@ -12,6 +12,7 @@ import pytest
 
 
 def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
+    from tunnel_marl._version import provenance
     from tunnel_marl.experiments import calibrate as C
 
     out = tmp_path / "cal"
@@ -29,6 +30,7 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
     # the first candidate is the current defaults
     assert records[0]["model"] == pytest.approx(C.split(C.defaults_as_values())[0])
     saved = json.loads((out / "calibration.json").read_text())
+    assert {k: saved[k] for k in provenance()} == provenance()
     assert saved["best"][0]["score"] == min(r["score"] for r in records.values())
     counts = {str(k): sum(k in r["holds"] for r in records.values()) for k in range(1, 9)}
     assert saved["holds_count"] == counts
@@ -66,7 +68,9 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
     (tmp_path / "val" / "validation.json").write_text("mine")
     val = C.validate([str(out)], top=1, seed=5, out=str(tmp_path / "val"), progress=False, fidelity=fid)
     assert (tmp_path / "val" / "validation.kept.json").read_text() == "mine"
-    (entry,) = json.loads((tmp_path / "val" / "validation.json").read_text())["finalists"]
+    validation = json.loads((tmp_path / "val" / "validation.json").read_text())
+    assert {k: validation[k] for k in provenance()} == provenance()
+    (entry,) = validation["finalists"]
     assert entry["number"] == saved["best"][0]["number"]
     assert entry == json.loads(json.dumps(val["finalists"][0]))
     assert [f["id"] for f in entry["findings"]] == list(range(1, 9))

@@ -12,6 +12,7 @@ pytest.importorskip("sb3_contrib")
 
 import torch  # noqa: E402
 
+from tunnel_marl._version import provenance, provenance_line
 from tunnel_marl.envs.sb3_inputs import InputLayout, augment_inputs_cls, latents, network_inputs  # noqa: E402
 from tunnel_marl.envs.sb3_vec_env import make_vec_env  # noqa: E402
 from tunnel_marl.evaluation.evaluate import evaluate  # noqa: E402
@@ -206,6 +207,7 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
         assert r["ratio_to_adaptive"] == pytest.approx(r["mass_g"]["mean"] / base)
         assert r["training"]["timesteps"] >= cfg.timesteps
     assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
+    assert {k: data[k] for k in provenance()} == provenance() and provenance_line(data) in data["table"]
     copies = sorted(p.name for p in (tmp_path / "out" / methods.MODELS).iterdir())
     assert copies == ["separate_networks.zip", "shared.zip"]
     assert methods.main(cfg)["rows"][3]["training"] == data["rows"][3]["training"]   # finished runs are kept

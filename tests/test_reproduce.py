@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from tunnel_marl import cli, reproduce
+from tunnel_marl._version import provenance, provenance_line
 from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.evaluation.findings import FINDINGS
 from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
@@ -198,6 +199,7 @@ def test_reproduce_quick_writes_report_built_from_the_data(quick_report):
     assert stored == json.loads(json.dumps(report))
     assert report["ok"] and report["errors"] == [] and report["quick"] and report["seed"] == 0
     assert md.startswith("# ") and "tunnel-marl reproduce --out" in md and "quick run, seed 0" in md
+    assert {k: stored[k] for k in provenance()} == provenance() and f"\n{provenance_line(stored)}\n" in md
 
     rows = table_rows(md)
     assert [int(r[0]) for r in rows] == list(range(1, 9)) == [f["id"] for f in stored["findings"]]
@@ -205,7 +207,9 @@ def test_reproduce_quick_writes_report_built_from_the_data(quick_report):
     for s in stored["scripts"]:
         assert s["ok"] and (out / s["figure"]).is_file()
         assert f"![]({s['figure']})" in md
-        per_figure.update({f["id"]: f for f in json.loads((out / s["json"]).read_text())["findings"]})
+        figure = json.loads((out / s["json"]).read_text())
+        assert {k: figure[k] for k in provenance()} == provenance(), s["json"]
+        per_figure.update({f["id"]: f for f in figure["findings"]})
     assert sorted(per_figure) == list(range(1, 9))
     for cells, f in zip(rows, stored["findings"], strict=True):
         assert f["measured"] is True
