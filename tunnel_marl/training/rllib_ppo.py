@@ -1,9 +1,9 @@
 """RLlib training: multi-agent PPO, one shared policy, over the PettingZoo env through RLlib's wrapper.
 
-The trainer of the recipe ``rllib_ppo`` (``tunnel-marl train --recipe rllib_ppo``; its config
-:class:`~tunnel_marl.training.recipes.RLlibConfig` lives with the other recipes). Imports ray
-and torch at module level: import it only with the ``ray`` extra
-(``tunnel_marl.policies.learned.load_policy`` and :mod:`tunnel_marl.training.recipes` never import it).
+The trainer of the recipe ``rllib_ppo`` (``tunnel-marl train --recipe rllib_ppo``; its config is
+:class:`~tunnel_marl.training.rllib_config.RLlibConfig`). Imports ray and torch at module level:
+import it only with the ``ray`` extra (``tunnel_marl.policies.learned.load_policy`` never imports
+it, and :mod:`tunnel_marl.training.recipes` only when the recipe trains).
 
 Contract
 --------
@@ -76,7 +76,7 @@ from .journal import (
     recorded_config,
     run_settings,
 )
-from .recipes import RLlibConfig
+from .rllib_config import RLlibConfig
 
 __all__ = ["CHECKPOINT_DIR", "CURVE_CSV", "ENV_NAME", "POLICY_ID", "MaskedPPOModule", "RLlibConfig",
            "RLlibObservations", "make_env", "read_checkpoint", "restore", "train"]
