@@ -66,7 +66,7 @@ def csv_names(result: EvalResult) -> list[str]:
 
 def summary(result: EvalResult, run: dict[str, Any]) -> dict[str, Any]:
     """The content of ``summary.json`` (module docstring); ``run`` holds the fields the caller knows
-    (``command``, ``protocol``, ``seed``, ``policy``, ``wall_time_s``, ...), in its order."""
+    (``command``, ``seed``, ``policy``, ``wall_time_s``, ...), in its order."""
     return {**provenance(), **run, "params": result.params.to_dict(), "files": csv_names(result),
             "aggregate": result.summary(), "per_trial": result.trial_records()}
 

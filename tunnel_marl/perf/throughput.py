@@ -80,7 +80,7 @@ TARGETS: dict[str, tuple[str, float, str]] = {
     "evaluate_s": ("<=", 3.0, f"{EVAL_TRIALS} trials x {EVAL_HOURS:g} h of Adaptive through evaluate, s"),
     "pettingzoo_over_mpe2": (">=", 2.0, "PettingZoo env event-driven steps/s / MPE simple_spread steps/s"),
 }
-"""name -> (comparison, target, what is measured), the figures of issue 12."""
+"""name -> (comparison, target, what is measured): the speed goals set for the compiled core."""
 
 _YIELD, _GO = int(Action.YIELD), int(Action.GO)
 _CONTACT = int(Decision.CONTACT)
@@ -378,7 +378,7 @@ def judge_targets(targets: dict[str, tuple[str, float, str]],
 
 def format_targets(rows: list[dict[str, Any]]) -> list[str]:
     """The lines that print the rows of :func:`judge_targets`, each with met or MISSED."""
-    lines = ["targets (issue 12):"]
+    lines = ["targets:"]
     for t in rows:
         value = "not measured" if t["value"] is None else f"{t['value']:,.3g}"
         verdict = "-" if t["met"] is None else ("met" if t["met"] else "MISSED")

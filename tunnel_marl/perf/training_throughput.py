@@ -370,7 +370,7 @@ TARGETS: dict[str, tuple[str, float, str]] = {
     "env_share": ("<=", 0.10, "share of native SB3 PPO training time spent in the env"),
     "native_over_supersuit": (">=", 10.0, "native VecEnv / PettingZoo + SuperSuit, training steps/s"),
 }
-"""name -> (comparison, target, what is measured), the training figures of issue 12."""
+"""name -> (comparison, target, what is measured): the training speed goals set for the compiled core."""
 
 
 def ratio_bound(supersuit: dict[str, Any]) -> float:
