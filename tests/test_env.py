@@ -186,6 +186,7 @@ def test_env_name_carries_the_environment_version() -> None:
     history = (Path(__file__).resolve().parents[1] / "docs" / "history.md").read_text(encoding="utf-8")
     for version in range(ENV_VERSION + 1):
         assert f"### tunnel_marl_v{version}" in history, version
+    assert ENV_NAME in (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
 
 
 def test_per_tick_time_advances_by_dt() -> None:

@@ -364,7 +364,11 @@ def test_training_seeds_fit_numpys_legacy_generator(tmp_path: Path,
         assert cli.main([*QUICK_PPO, *flags, "--out", str(tmp_path / "o")]) == 2
         assert word in _one_error_line(capsys)
     assert not (tmp_path / "o").exists()
+    with pytest.raises(ValueError, match=r"^select_seed must be a non-negative integer <= 2\*\*64 - 1"):
+        recipes.PPOConfig.quick(select_seed=2**64).validate()   # refused before training, not after
     recipes.RLlibConfig(seed=2**32 - 2, num_env_runners=1).validate()
+    with pytest.raises(ValueError, match=r"n_robots and --param n_robots=5 disagree"):   # one value, not two
+        recipes.RLlibConfig(n_robots=3, param_overrides={"n_robots": 5}).validate()
     with pytest.raises(ValueError, match=r"seed \+ num_env_runners must be <= 2\*\*32 - 1"):
         recipes.RLlibConfig(seed=2**32 - 1, num_env_runners=1).validate()
     with pytest.raises(ValueError, match=r"^seed must be a non-negative integer <= 2\*\*32 - 1"):
