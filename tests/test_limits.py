@@ -129,9 +129,9 @@ def test_one_checker_and_one_builder_serve_every_caller() -> None:
     adapters build parameters with model.overrides.params_from_overrides (no copies of either)."""
     from tunnel_marl.envs import shared
     from tunnel_marl.model import overrides
-    from tunnel_marl.training import driver, recipes
+    from tunnel_marl.training import driver, rllib_config
 
-    assert driver.check_real is limits.check_real and recipes.check_real is limits.check_real
+    assert driver.check_real is limits.check_real and rllib_config.check_real is limits.check_real
     assert not hasattr(cli, "build_params")
     with pytest.raises(ValueError, match=r"^unknown argument\(s\) bogus; allowed: env options x and model "):
         shared.build_params(None, {"bogus": 1}, "env options x")
