@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from .._version import __version__
+from .._version import provenance
 from ..model.spaces import Action, Decision
 from ..policies.catalog import BenchPolicy, resolve_policies
 from ..util.outputs import check_out_dir, finite_or_none, replace_dir
@@ -257,7 +257,7 @@ def run_benchmark(cfg: BenchmarkConfig, policies: list[BenchPolicy], progress: b
         if bar is not None:
             bar.close()
     return {
-        "tunnel_marl_version": __version__,
+        **provenance(),
         "config": cfg.to_dict(),
         "policies": [{"policy": b.label, "kind": b.kind, "repr": repr(b.policy), "source": b.source,
                       "robots": b.robots} for b in policies],

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from .._version import provenance_line
 from ..policies import POLICY_NAMES
 from ..policies.catalog import SHIPPED_LABEL
 from ..util.formatting import format_ci, format_number
@@ -204,7 +205,7 @@ def markdown_report(payload: dict[str, Any]) -> str:
                   "n/a with other robot counts." for p in policies
                   if p.get("robots") is not None and p["policy"] != HEADROOM_POLICY)
     lines = [
-        "# tunnel-marl benchmark", "",
+        "# tunnel-marl benchmark", "", *([provenance_line(payload), ""] if provenance_line(payload) else []),
         f"Every policy on the same seed {c['seed']} (common random numbers; training runs use seeds 0-99, "
         f"so these are held out), trials of {c['hours']:g} h, mean ± 95% CI over trials.",
         "",

@@ -1,26 +1,35 @@
 """The training recipes ``tunnel-marl train --recipe NAME`` runs, importable from the installed package.
 
-A recipe is a config dataclass (a :class:`~tunnel_marl.training.driver.RecipeConfig`
-subclass whose defaults are the recipe's, each with its reason) and the algorithm the
-driver :func:`~tunnel_marl.training.driver.train` builds for it. :data:`RECIPES` maps each
-name to its :class:`Recipe`; :func:`get_recipe` looks one up (``ValueError`` for an unknown
-name). The files ``baselines/<name>.py`` of the source checkout are CleanRL-style
-single-file views of the same recipes (their config, ``main(cfg)`` and flags), for reading
-or copying; they call this module.
+Contract
+--------
+* A recipe is a config dataclass, whose defaults are the recipe's, each with its reason,
+  and the trainer that runs it. :data:`RECIPES` maps each name to its :class:`Recipe`;
+  :func:`get_recipe` looks one up (``ValueError`` for an unknown name).
+* The SB3 recipes (``maskable_ppo``, ``ppo``, ``recurrent_ppo``) subclass
+  :class:`~tunnel_marl.training.driver.RecipeConfig` and train with the driver
+  :func:`~tunnel_marl.training.driver.train` (the ``train`` extra); ``rllib_ppo``'s config is
+  :class:`~tunnel_marl.training.rllib_config.RLlibConfig`, trained by
+  :func:`tunnel_marl.training.rllib_ppo.train` (the ``ray`` extra). Importing this module
+  needs neither: each trainer is imported when it runs, and
+  :meth:`Recipe.check_dependencies` says in one line what is missing.
+* Every field of a recipe's config is a flag of ``tunnel-marl train --recipe NAME``; the
+  recipe's :attr:`Recipe.budget` field (``timesteps``, ``iterations``) must be given unless
+  ``--quick``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import importlib.util
 from dataclasses import dataclass
 from typing import Any
 
 from ..model.limits import MAX_LATENT_DIM, check_count
 from ..model.spaces import OBS_DIM
-from .driver import RecipeConfig, parse_args, train
+from .driver import RecipeConfig, train
+from .rllib_config import RLlibConfig
 
-__all__ = ["RECIPES", "RECIPE_NAMES", "MaskablePPOConfig", "PPOConfig", "Recipe", "RecurrentPPOConfig",
-           "get_recipe"]
+__all__ = ["RECIPES", "RECIPE_NAMES", "MaskablePPOConfig", "PPOConfig", "RLlibConfig", "Recipe",
+           "RecurrentPPOConfig", "get_recipe"]
 
 
 @dataclass
@@ -136,22 +145,41 @@ class RecurrentPPOConfig(RecipeConfig):
 
 @dataclass(frozen=True)
 class Recipe:
-    """One training recipe: its name (the algorithm :func:`train` builds), config class and summary."""
+    """One training recipe: its name, config class, summary, budget and trainer."""
 
     name: str
-    """Recipe name, also the algorithm (a key of :data:`tunnel_marl.training.driver.ALGOS`)."""
-    config: type[RecipeConfig]
+    """Recipe name; an SB3 recipe's is its algorithm (a key of :data:`tunnel_marl.training.driver.ALGOS`)."""
+    config: type[Any]
     """The recipe's settings, with its defaults."""
     summary: str
-    """One line saying what the recipe trains (the description of its flags)."""
+    """One line saying what the recipe trains."""
+    budget: str = "timesteps"
+    """The config field of the total budget, required on the command line unless ``--quick``."""
 
-    def main(self, cfg: RecipeConfig) -> str:
-        """Train (or resume) ``cfg`` and return the path of the final ``out/model.zip``."""
+    @property
+    def on_ray(self) -> bool:
+        """Whether the recipe trains with RLlib (the ``ray`` extra) rather than SB3 (the ``train`` extra)."""
+        return self.config is RLlibConfig
+
+    def check_dependencies(self) -> None:
+        """``ValueError`` naming the missing package and the extra to install, when one is missing."""
+        if self.on_ray:
+            missing = [m for m in ("ray", "torch") if importlib.util.find_spec(m) is None]
+            if missing:
+                raise ValueError(f"training with {self.name} needs ray[rllib] and torch ({missing[0]} is "
+                                 "missing): pip install -e '.[ray]'")
+            return
+        from ..policies.learned import algorithm_class
+
+        algorithm_class(self.name, purpose="training")
+
+    def main(self, cfg: Any) -> str:
+        """Train (or resume) ``cfg``; the path of the final ``out/model.zip`` (RLlib: ``out/checkpoint``)."""
+        if self.on_ray:
+            from .rllib_ppo import train as train_rllib
+
+            return str(train_rllib(cfg))
         return train(cfg, self.name)
-
-    def parse_args(self, argv: Sequence[str] | None = None) -> Any:
-        """A :attr:`config` from command-line flags (one per field; ``--quick`` for a smoke run)."""
-        return parse_args(self.config, argv, self.summary)
 
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
@@ -161,6 +189,9 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
            "Train one shared plain-PPO policy for every robot (parameter sharing), without action masks."),
     Recipe("recurrent_ppo", RecurrentPPOConfig,
            'Train one shared recurrent policy (sb3-contrib RecurrentPPO, "MlpLstmPolicy") for every robot.'),
+    Recipe("rllib_ppo", RLlibConfig,
+           "Train one shared PPO policy for every robot with RLlib over the PettingZoo env, locally or on a "
+           "Ray cluster.", budget="iterations"),
 )}
 RECIPE_NAMES: tuple[str, ...] = tuple(RECIPES)
 """Names of the recipes, in the order of :data:`RECIPES`."""
