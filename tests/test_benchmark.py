@@ -48,7 +48,7 @@ def test_json_records_match_a_direct_evaluate(run):
     out, _, data = run
     assert data["config"]["trials"] == 3 and data["config"]["seed"] == 1000
     assert {k: data[k] for k in provenance()} == provenance()
-    assert f"\n{provenance_line(data)}\n" in (out / bm.MD_NAME).read_text()
+    assert f"\n{provenance_line(data)}\n" in (out / report.MD_NAME).read_text()
     assert data["config"]["params"]["n_robots"] == 3 and data["config"]["duration_s"] == 900.0
     records = data["records"]
     assert {r["policy"] for r in records} == set(POLICIES)

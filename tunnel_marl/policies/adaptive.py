@@ -34,6 +34,7 @@ from ..model.kernel import (
     O_SUCCESS,
     kjit_inline,
 )
+from ..model.limits import check_real
 from .base import (
     Q_LENGTH,
     Q_P_ENTER,
@@ -43,7 +44,6 @@ from .base import (
     Q_UPDATES,
     ScriptedState,
     check_obs,
-    check_real,
     choose,
     contact_pending,
     count,

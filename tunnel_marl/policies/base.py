@@ -36,18 +36,18 @@ Every controller, scripted or learned, implements :class:`Policy`::
 
 from __future__ import annotations
 
-import math
 import secrets
 from dataclasses import dataclass, fields
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..model.limits import check_real
 from ..model.spaces import OBS, OBS_DIM, Action
 from ..model.stream import POLICY_USE, keys_for, uniforms
 
 __all__ = ["Policy", "ScriptedState", "scripted_state", "entry_pending", "contact_pending",
-           "check_prob", "check_real", "check_obs", "check_shape", "draw", "choose", "scalar", "count",
+           "check_prob", "check_obs", "check_shape", "draw", "choose", "scalar", "count",
            "last_success", "Q_KEY", "Q_DRAWS", "Q_LENGTH", "Q_P_ENTER", "Q_P_REVERSE", "Q_TRIPS_SEEN",
            "Q_RESTS_SEEN", "Q_UPDATES"]
 
@@ -119,27 +119,8 @@ def check_obs(obs: np.ndarray, action_mask: np.ndarray, shape: tuple[int, int]) 
 # argument checks and the scripted choice
 # ---------------------------------------------------------------------------
 def check_prob(name: str, value: float) -> float:
-    """``value`` as a float; ValueError naming ``name`` unless it is a probability."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
-    v = float(value)
-    if not (0.0 <= v <= 1.0):
-        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
-    return v
-
-
-def check_real(name: str, value: float, low: float, high: float, low_open: bool = False) -> float:
-    """``value`` as a float; ValueError naming ``name`` unless it is finite and in [low, high]
-    (``(low, high]`` with ``low_open``)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if v > high or (v <= low if low_open else v < low):
-        left = "(" if low_open else "["
-        raise ValueError(f"{name} must be in {left}{low:g}, {high:g}], got {value!r}")
-    return v
+    """``value`` as a float; ValueError naming ``name`` unless it is a probability, in [0, 1]."""
+    return check_real(name, value, 0.0, 1.0)
 
 
 def choose(entry_u: np.ndarray, p_enter: np.ndarray | float, contact_u: np.ndarray,
