@@ -281,7 +281,7 @@ def main(cfg: Config) -> dict[str, Any]:
         with atomic_path(out / MODELS / f"{m.name}.zip") as tmp:
             shutil.copyfile(paths[m.name], tmp)
     config = common.config_dict(cfg)
-    config.update(out=shown_path(config["out"]), runs=shown_path(config["runs"]))
+    config.update(runs=shown_path(config["runs"]))
     data = common.jsonable({"script": "methods", **provenance(), "config": config, "rows": rows,
                             "headroom": headroom, "wall_time_s": time.perf_counter() - started})
     data["table"] = render(data)

@@ -25,8 +25,8 @@ IN_TUNNEL = [Activity.TRAVEL, Activity.WAITING, Activity.HEAD_ON, Activity.TURN,
              Activity.EXIT_FACE]
 OUTSIDE = [Activity.ENTRANCE, Activity.REST, Activity.HOME]
 
-# mass_g, trips and give-ups per trial at fixed parameters (the defaults of issue 12), pinned
-# after the head-on hazard of issue 13: the diagnostics counters are never read by the rules, so
+# mass_g, trips and give-ups per trial at fixed parameters (the defaults of tunnel_marl_v1), pinned
+# on tunnel_marl_v2 (the head-on hazard): the diagnostics counters are never read by the rules, so
 # adding or changing a counter leaves these exactly equal; a change of the rules changes them
 # (and docs/model.md says so).
 PINNED = dict(speed_in=0.175, speed_out=0.175, dig_time=12.0, grab_success=0.52, load_mean=28.0,

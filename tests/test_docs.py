@@ -399,3 +399,76 @@ def test_load_policy_is_reached_from_a_bare_import_without_torch():
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("REFUSED loading a learned policy with maskable_ppo needs torch"), res.stdout
     assert res.stdout.count("\n") == 1
+
+
+# ---------------------------------------------------------------------------
+# the project speaks of itself: no machine paths, no tracker numbers
+# ---------------------------------------------------------------------------
+ABSOLUTE_PATH = re.compile(r"""(?:^|[\s"'`(=])(/(?:home|root|tmp|work|Users|mnt|var|opt|usr|srv)/[\w.-]+)""")
+"""An absolute path of a machine (a generated page or JSON names files relative to the repo)."""
+TRACKER = re.compile(r"\b[Ii]ssues?[ -]?#?\d+|(?<![\w/&])#\d{2,}\b|\bbefore-issue")
+"""A tracker number (the project says what changed, not which ticket asked)."""
+
+
+def _text_files(*roots: str) -> list[Path]:
+    out = []
+    for root in roots:
+        base = ROOT / root
+        paths = [base] if base.is_file() else base.rglob("*")
+        out += [p for p in paths if p.is_file() and p.suffix in (".md", ".json", ".csv", ".py", ".toml", ".txt")
+                and "__pycache__" not in p.parts]
+    return sorted(out)
+
+
+def test_no_generated_page_or_json_names_a_path_of_the_machine_that_made_it():
+    found = [f"{p.relative_to(ROOT)}: {m.group(1)}" for p in _text_files("docs")
+             for m in ABSOLUTE_PATH.finditer(p.read_text(encoding="utf-8"))]
+    assert not found, found[:10]
+    assert ABSOLUTE_PATH.search('"out": "/work/main/docs/report"')   # the check can fail
+
+
+def test_no_tracker_numbers_anywhere_in_the_tree():
+    found = [f"{p.relative_to(ROOT)}:{i}" for p in _text_files("docs", "tunnel_marl", "experiments", "tests",
+                                                                "baselines", "README.md", "pyproject.toml",
+                                                                "Makefile")
+             for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
+             if TRACKER.search(line) and "TRACKER" not in line]
+    assert not found, found[:20]
+    assert TRACKER.search("targets (issue 12)") and TRACKER.search("see #15")
+    assert not any(TRACKER.search(p.as_posix()) for p in (ROOT / "docs").rglob("*"))
+
+
+def _layout_map() -> dict[str, str]:
+    """docs/usage.md's project layout: folder (``model/``, ``experiments/``, ...) -> its paragraph."""
+    text = (ROOT / "docs" / "usage.md").read_text()
+    block = text[text.index("## Project layout"):]
+    block = block[block.index("```") + 3:]
+    block = block[:block.index("```")]
+    out: dict[str, str] = {}
+    key = None
+    for line in block.splitlines():
+        m = re.match(r"^\s{0,2}([\w.]+/)\s", line)
+        if m:
+            key = m.group(1)
+        if key is not None:
+            out[key] = out.get(key, "") + " " + line
+    return out
+
+
+def test_the_layout_map_names_every_module():
+    """Every module of the package (by folder) and every script of experiments/ is named in
+    docs/usage.md's layout map, in its folder's paragraph."""
+    layout = _layout_map()
+    missing = []
+    for folder in sorted(p for p in (ROOT / "tunnel_marl").iterdir() if p.is_dir() and p.name != "__pycache__"
+                         and p.name != "data"):
+        words = set(re.findall(r"\w+", layout.get(f"{folder.name}/", "")))
+        missing += [f"{folder.name}/{m.stem}" for m in folder.glob("*.py")
+                    if m.stem != "__init__" and m.stem not in words]
+    words = set(re.findall(r"\w+", layout.get("experiments/", "")))
+    missing += [f"experiments/{m.stem}" for m in (ROOT / "experiments").glob("*.py")
+                if m.stem != "__init__" and m.stem not in words]
+    top = " ".join(layout.values())
+    missing += [m.name for m in (ROOT / "tunnel_marl").glob("*.py") if m.name not in top]
+    assert not missing, f"docs/usage.md's project layout leaves out {missing}"
+    assert set(layout) >= {"tunnel_marl/", "model/", "policies/", "experiments/", "docs/", "tests/"}

@@ -239,7 +239,7 @@ def test_fig6_runs_as_a_script_with_the_same_json(tmp_path, runs):
     assert [f["id"] for f in data["findings"]] == [1, 2, 3]
     assert "finding 1" in proc.stdout
     mine = json.loads((runs["fig6"]["dir"] / "fig6.json").read_text())
-    assert data["config"]["out"] == str(out) and mine["config"]["out"] != str(out)
+    assert data["config"]["out"] == "fig6" and mine["config"]["out"] != "fig6"   # relative to the cwd
     for d in (data, mine):
         d.pop("wall_time_s")
         d["config"].pop("out")

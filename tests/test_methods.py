@@ -1,4 +1,4 @@
-"""The symmetry-breaking methods of issue 15: input layouts, TunnelPolicy (local actors, central
+"""The symmetry-breaking methods: input layouts, TunnelPolicy (local actors, central
 critic, separate networks), the AugmentInputs wrapper, and their models loaded safely and evaluated."""
 
 from __future__ import annotations

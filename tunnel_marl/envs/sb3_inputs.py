@@ -1,6 +1,6 @@
 """What a learned robot's network reads beyond its local observation, in training and in evaluation.
 
-The methods of issue 15 that break the symmetry between robots sharing one policy add inputs
+The methods that break the symmetry between robots sharing one policy add inputs
 to the network; :class:`InputLayout` says which, and :func:`network_inputs` builds them, so
 that the training wrapper :class:`AugmentInputs` and the evaluation policy
 (:class:`tunnel_marl.policies.learned.SB3Policy`) feed a network the same numbers.

@@ -59,6 +59,8 @@ from typing import Any
 
 import numpy as np
 
+from .formatting import shown_path
+
 __all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
            "jsonable", "finite_or_none", "check_out_dir", "check_out_file", "read_manifest", "write_manifest",
            "replace_dir", "final_path", "config_dict", "remove_stale_temp_files"]
@@ -261,10 +263,12 @@ def check_out_dir(out: str | os.PathLike[str], kind: str, flag: str = "--out", r
 
 def config_dict(cfg: Any) -> dict[str, Any]:
     """``dataclasses.asdict(cfg)`` with ``out`` naming the final directory, not a staging one
-    (:func:`final_path`): the config a run records beside its outputs."""
+    (:func:`final_path`), by its path relative to the repository (or the current directory;
+    :func:`tunnel_marl.util.formatting.shown_path`): the config a run records beside its outputs,
+    which names no path of the machine that ran it."""
     d = dataclasses.asdict(cfg)
     if "out" in d:
-        d["out"] = str(final_path(d["out"]))
+        d["out"] = shown_path(final_path(d["out"]))
     return d
 
 
