@@ -415,8 +415,8 @@ def _text_files(*roots: str) -> list[Path]:
     for root in roots:
         base = ROOT / root
         paths = [base] if base.is_file() else base.rglob("*")
-        out += [p for p in paths if p.is_file() and p.suffix in (".md", ".json", ".csv", ".py", ".toml", ".txt")
-                and "__pycache__" not in p.parts]
+        out += [p for p in paths if p.is_file() and "__pycache__" not in p.parts
+                and p.suffix in (".md", ".json", ".csv", ".py", ".toml", ".txt")]
     return sorted(out)
 
 
