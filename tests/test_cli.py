@@ -23,6 +23,9 @@ from tunnel_marl.model.spaces import OBS, OBS_FIELDS, Action, Decision, Mode
 from tunnel_marl.perf import pages
 from tunnel_marl.policies import POLICY_NAMES, make_policy
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 ROOT = Path(__file__).resolve().parents[1]
 HOURS = 0.25
 DURATION = HOURS * 3600.0
@@ -460,11 +463,11 @@ def test_installed_executable(tmp_path):
     assert exe.exists(), f"entry point not installed next to {sys.executable}"
     ok = subprocess.run([str(exe), "simulate", "--protocol", "reversal", "--trials", "1", "--hours", "0.1",
                          "--param", "dt=1", "--out", str(tmp_path), "--no-progress"],
-                        capture_output=True, text=True, timeout=120)
+                        capture_output=True, text=True, timeout=WAIT_S)
     assert ok.returncode == 0, ok.stderr
     assert json.loads((tmp_path / "summary.json").read_text())["policy"]["name"] == "reversal"   # old flag
     bad = subprocess.run([str(exe), "simulate", "--param", "grab_success=1.5", "--out", str(tmp_path / "x")],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=WAIT_S)
     assert bad.returncode == 2
     assert bad.stderr.startswith("tunnel-marl: error:") and "grab_success" in bad.stderr
     assert "Traceback" not in bad.stderr

@@ -28,6 +28,9 @@ from tunnel_marl.model.spaces import OBS_DIM, OBS_FIELDS, observation_markdown
 from tunnel_marl.perf import pages, throughput, training_throughput
 from tunnel_marl.reproduce import render_markdown
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
 RESULT_PAGES = ("docs/report/report.md", "docs/benchmark/benchmark.md", "docs/methods/methods.md",
@@ -395,7 +398,7 @@ def test_load_policy_is_reached_from_a_bare_import_without_torch():
         "except ValueError as e:\n"
         "    print('REFUSED', e)\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=WAIT_S)
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("REFUSED loading a learned policy with maskable_ppo needs torch"), res.stdout
     assert res.stdout.count("\n") == 1

@@ -20,6 +20,9 @@ from tunnel_marl.model.core import GLOBAL_PER_TUNNEL
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import OBS, Action, Decision, Mode
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 SHORT = {"trial_duration": 1800.0}
 MASS_KG = GLOBAL_PER_TUNNEL.index("mass_kg")
 
@@ -233,7 +236,7 @@ def test_package_env_stays_callable_in_a_fresh_interpreter() -> None:
             "    e = tunnel_marl.env(trial_duration=60.0)\n"
             "    e.reset(seed=0)\n"
             "print(type(e).__name__, len(e.possible_agents))\n")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=WAIT_S)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["OrderEnforcingWrapper", "3"]
 

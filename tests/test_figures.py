@@ -26,6 +26,9 @@ from tunnel_marl.experiments import fig8_time_budget as fig8
 from tunnel_marl.experiments import fig9_workload as fig9
 from tunnel_marl.model.params import make_params
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOLS = ("active", "reversal", "adaptive")
 SCRIPTS = {"fig6": (fig6, [1, 2, 3]), "fig8": (fig8, [4, 5]), "fig9": (fig9, [6]), "fig5": (fig5, [8])}
@@ -231,8 +234,8 @@ def test_fig6_runs_as_a_script_with_the_same_json(tmp_path, runs):
     """A fresh process with the same seed writes the same JSON as the in-process run (but out and time)."""
     out = tmp_path / "fig6"
     proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "fig6_excavation.py"), "--quick",
-                           "--no-progress", "--out", str(out)], capture_output=True, text=True, timeout=120,
-                          cwd=tmp_path)
+                           "--no-progress", "--out", str(out)], capture_output=True, text=True,
+                          timeout=WAIT_S, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     data = json.loads((out / "fig6.json").read_text())
     assert (out / "fig6.png").stat().st_size > 10_000

@@ -14,6 +14,9 @@ import pytest
 
 from tunnel_marl import cli
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 SMALL = ["--trials", "2", "--hours", "0.05", "--param", "dt=1", "--record-every", "60", "--no-progress"]
 
 
@@ -212,7 +215,9 @@ DRIVER = textwrap.dedent("""
     def replace(src, dst, *args, **kwargs):   # every result file goes through os.replace
         real_replace(src, dst, *args, **kwargs)
         if Path(dst).name.startswith(when):
-            os.kill(os.getpid(), sig)
+            # to this thread, at once: os.kill of the process may reach a kernel thread first,
+            # and on a busy machine the main thread could finish before the signal is seen
+            signal.raise_signal(sig)
 
     os.replace = replace
     from tunnel_marl import cli
@@ -229,7 +234,7 @@ def test_interrupted_rerun_leaves_the_previous_run_whole(tmp_path, sig, when):
     before = snapshot(out)
     argv = ["simulate", *SMALL, "--trials", "3", "--seed", "2", "--out", str(out)]
     proc = subprocess.run([sys.executable, "-c", DRIVER, str(int(sig)), when, *argv],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=WAIT_S)
     assert proc.returncode == (130 if sig == signal.SIGINT else -signal.SIGKILL), proc.stderr
     assert "Traceback" not in proc.stderr
     assert snapshot(out) == before                    # the old run, complete, and the user's file

@@ -29,6 +29,9 @@ from tunnel_marl.evaluation.ray_backend import RayBackend
 from tunnel_marl.model.params import make_params
 from tunnel_marl.policies import Adaptive, make_policy
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 PARAMS = make_params(trial_duration=1800.0)
 ray_group = pytest.mark.xdist_group("ray")
 
@@ -290,7 +293,7 @@ def test_cli_with_a_plain_tcp_listener_as_address_is_a_one_line_error(tmp_path, 
             "--out", str(tmp_path / "o"), "--ray", address]
     # the check gives up after CONNECT_TIMEOUT_S + PROBE_TIMEOUT_S (15 s); the rest of the 120 s is for
     # the start of Python and Ray's imports on a busy machine (Ray itself retried for over 600 s)
-    res = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(argv, capture_output=True, text=True, timeout=WAIT_S)
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1, res.stderr[-2000:]
@@ -343,7 +346,7 @@ def test_import_tunnel_marl_and_the_env_do_not_import_ray():
             "    E.evaluate('adaptive', tunnel_marl.TunnelParams(), 2, 0, backend='ray')\n"
             "except ValueError as e:\n"
             "    print('MISSING', e)\n")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=WAIT_S)
     assert res.returncode == 0, res.stderr
     assert "MISSING running on Ray needs the ray extra" in res.stdout
 

@@ -13,6 +13,9 @@ from tunnel_marl.evaluation import video
 from tunnel_marl.model import core
 from tunnel_marl.model.params import make_params
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 imageio = pytest.importorskip("imageio.v2")
 
 
@@ -102,4 +105,4 @@ def test_import_does_not_need_imageio():
 
     code = ("import sys, tunnel_marl, tunnel_marl.cli, tunnel_marl.evaluation.video; "
             "assert 'imageio' not in sys.modules")
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=WAIT_S)

@@ -21,6 +21,9 @@ from tunnel_marl.perf.training_throughput import (
     ratio_bound,
 )
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 
 @pytest.fixture(scope="module")
 def quick_records():
@@ -144,5 +147,5 @@ def test_import_needs_no_training_packages():
             "names = ('torch', 'stable_baselines3', 'sb3_contrib', 'supersuit'); "
             "bad = [m for m in names if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=WAIT_S)
     assert done.returncode == 0, done.stdout + done.stderr

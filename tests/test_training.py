@@ -30,6 +30,9 @@ from tunnel_marl.policies.learned import SB3Policy, SB3PolicyState, load_policy,
 from tunnel_marl.training import driver as training  # noqa: E402
 from tunnel_marl.training import recipes  # noqa: E402
 
+WAIT_S = 600
+"""s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
+
 RECIPES = ("maskable_ppo", "ppo", "recurrent_ppo")
 CLASSES = {"maskable_ppo": "MaskablePPO", "ppo": "PPO", "recurrent_ppo": "RecurrentPPO"}
 FIRST, SECOND = 200, 500
@@ -395,7 +398,7 @@ def test_training_module_imports_without_the_train_extra(tmp_path: Path) -> None
         "except ValueError as e:\n"
         "    print('MISSING', e)\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=WAIT_S)
     assert res.returncode == 0, res.stderr
     assert "MISSING training with ppo needs torch" in res.stdout and "pip install" in res.stdout
 
@@ -411,7 +414,7 @@ def test_plain_ppo_needs_no_sb3_contrib() -> None:
         "except ValueError as e:\n"
         "    print('MISSING', e)\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=WAIT_S)
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("PPO\n")
     assert "MISSING training with maskable_ppo needs torch and sb3-contrib" in res.stdout

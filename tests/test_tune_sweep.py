@@ -18,12 +18,31 @@ import pytest
 
 from tunnel_marl.evaluation.tune_sweep import SWEEP_JSON, check_space, run_sweep
 
+WAIT_S = 600
+"""s a step of the sweep may take: seconds alone, generous for a busy 2-core machine."""
+
 SCRIPT = '''
 import os, sys, time
 from pathlib import Path
 from tunnel_marl.evaluation.tune_sweep import from_optuna, run_sweep
 
 LOG = Path(sys.argv[1])
+
+
+def hold():
+    """With SWEEP_HOLD set (the first run), the candidates after the first two wait until the driver
+    is stopped, so that exactly two finish however slow the machine is."""
+    if not os.environ.get("SWEEP_HOLD"):
+        return
+    k = 0
+    while True:   # claim the next slot, one file each, whichever process gets there first
+        try:
+            os.close(os.open(LOG / f"slot-{k}", os.O_CREAT | os.O_EXCL))
+            break
+        except FileExistsError:
+            k += 1
+    if k >= 2:
+        time.sleep(600)   # Tune stops this trial when the driver is stopped (Ctrl-C)
 
 
 def objective(trial):
@@ -33,7 +52,7 @@ def objective(trial):
     tag = f"{x:.12g},{y:.12g}"
     with open(LOG / "started", "a") as f:
         f.write(tag + "\\n")
-    time.sleep(float(os.environ.get("SWEEP_SLEEP", "0")))
+    hold()
     with open(LOG / "finished", "a") as f:
         f.write(tag + "\\n")
     trial.set_user_attr("tag", tag)
@@ -73,19 +92,19 @@ def test_sweep_of_4_runs_stops_and_resumes(local_ray, tmp_path):
     script.write_text(SCRIPT)
     cmd = [sys.executable, str(script), str(tmp_path), address]
 
-    first = subprocess.Popen(cmd, env=dict(os.environ, SWEEP_SLEEP="3"), stdout=subprocess.PIPE,
+    first = subprocess.Popen(cmd, env=dict(os.environ, SWEEP_HOLD="1"), stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + WAIT_S
     while len(_lines(tmp_path / "finished")) < 2 and time.monotonic() < deadline and first.poll() is None:
-        time.sleep(0.2)
+        time.sleep(0.2)   # until two candidates finished (the others are held, see SCRIPT)
     first.send_signal(signal.SIGINT)             # Ctrl-C: Tune saves its state and stops
-    out, _ = first.communicate(timeout=120)
+    out, _ = first.communicate(timeout=WAIT_S)
     done_first = _lines(tmp_path / "finished")
-    assert 2 <= len(done_first) < 4, out[-2000:]
+    assert len(done_first) == 2, out[-2000:]
     saved = json.loads((tmp_path / "store" / "sweep" / SWEEP_JSON).read_text())
     assert len(saved["candidates"]) == len(done_first) and saved["unfinished"] == 4 - len(done_first)
 
-    second = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=WAIT_S)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
     assert "SWEEP 4 0" in second.stdout
     finished = _lines(tmp_path / "finished")
