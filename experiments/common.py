@@ -17,9 +17,10 @@ Contract:
   (:func:`tunnel_marl.util.outputs.check_out_dir`). A bad input, there or later, is one line
   ``<script>.py: error: <message>`` and exit status 2; a failed write exit status 1, Ctrl-C
   130; none prints a traceback (the ``tunnel-marl`` command's rules).
-  :data:`PROTOCOL_LABELS`, :data:`PROTOCOL_COLORS` and :func:`pyplot` are
-  :mod:`tunnel_marl.evaluation.plotting`'s and :func:`field_docs` is
-  :mod:`tunnel_marl.util.dataclass_docs`' (the library uses them too), re-exported.
+  :data:`PROTOCOL_LABELS`, :data:`PROTOCOL_COLORS`, :func:`pyplot` and :func:`save_plot` (how
+  every figure ends: title, tight layout, atomic write) are :mod:`tunnel_marl.evaluation.plotting`'s
+  and :func:`field_docs` is :mod:`tunnel_marl.util.dataclass_docs`' (the library uses them too),
+  re-exported.
 * :func:`parse_config` builds the command line of a script from its ``Config``
   dataclass: the common flags (``--out``, ``--seed``, ``--trials``, ``--hours``,
   ``--robots``, ``--param NAME=VALUE``, ``--adaptive NAME=VALUE``, ``--quick``,
@@ -28,8 +29,13 @@ Contract:
   explicitly override it.
 * :func:`model_params` turns a config's ``robots``, ``hours`` and ``params`` into
   :class:`~tunnel_marl.model.params.TunnelParams` (defaults for everything else).
+* Every figure script's ``Config`` derives from :class:`ScriptConfig` (``out``, ``seed``,
+  ``trials``, ``hours``, ``robots`` and ``quick()``, the smoke run of its ``QUICK`` settings);
+  :class:`ProtocolRunConfig` holds the settings of the protocol figures (fig5, fig6, fig8, fig9,
+  diagnostics). The end of a figure script's ``main`` is :func:`finish_figure` (the JSON written,
+  the findings printed), and :func:`protocol_figure` is the whole ``main`` of a protocol figure.
 * Where the trials run is the config's: every script config that evaluates (fig7's records
-  every tick in this process, so it has none) derives from :class:`RunsOn`, whose ``backend``
+  every tick in this process, so it has none) derives from :class:`RunsOnConfig`, whose ``backend``
   (None: in this process; a :class:`~tunnel_marl.evaluation.ray_backend.RayBackend`: as Ray
   tasks, the same numbers) the script passes to each evaluation (:func:`evaluate_protocols`,
   :func:`figure_inputs` and its own ``evaluate`` calls). It is set by the script's
@@ -47,13 +53,13 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
 from tunnel_marl._version import provenance
 from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
-from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot
+from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot, save_plot
 from tunnel_marl.evaluation.ray_backend import RayBackend
 from tunnel_marl.model.limits import MAX_TRIALS, check_count, check_seed
 from tunnel_marl.model.overrides import option, params_from_overrides
@@ -76,12 +82,14 @@ from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 __all__ = [
     "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig", "RunsOn",
+    "RunsOnConfig", "ScriptConfig",
     "check_workers", "local_workers",
     "evaluate_protocols", "figure_inputs", "clear_cache", "cache_info", "model_params", "script_options",
     "adaptive_policy",
     "jsonable",
-    "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "parse_config",
-    "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "run_main",
+    "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "save_plot", "parse_config",
+    "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "protocol_figure",
+    "run_main",
     "config_dict", "final_path", "check_config",
 ]
 
@@ -293,12 +301,12 @@ class RunsOn:
 
 
 @dataclasses.dataclass
-class ProtocolRunConfig(RunsOn):
-    """Settings shared by the figure scripts that evaluate the protocols on growing tunnels
-    (fig5, fig6, fig8, fig9): the same defaults, so that ``reproduce`` evaluates each protocol
-    once and every figure reads the same trials."""
+class ScriptConfig:
+    """The settings every figure script's config starts with, which :func:`check_config`,
+    :func:`model_params` and :func:`payload` read. A script redeclares a field to give it a default
+    or a docstring of its own, and sets its smoke run in ``QUICK``."""
 
-    out: str = "runs/protocols"
+    out: str = "runs/experiment"
     """Output directory (created if needed)."""
     seed: int = 0
     """Seed of the run; every protocol is evaluated with this same seed."""
@@ -308,6 +316,29 @@ class ProtocolRunConfig(RunsOn):
     """Length of each trial, hours of robot time (the paper's trials last 3 h)."""
     robots: int = 3
     """Number of robots sharing the tunnel."""
+
+    QUICK: ClassVar[dict[str, Any]] = {}
+    """The settings of :meth:`quick` that differ from the defaults."""
+
+    @classmethod
+    def quick(cls: type[C], out: str | None = None) -> C:
+        """The script's smoke run of a few seconds (``QUICK``), into ``<out>-quick`` by default."""
+        return cls(out=f"{cls.out}-quick" if out is None else out, **cls.QUICK)  # type: ignore[attr-defined, call-arg]
+
+
+@dataclasses.dataclass
+class RunsOnConfig(ScriptConfig, RunsOn):
+    """The config of a script whose trials may run on Ray: :class:`RunsOn`'s ``backend`` first,
+    then :class:`ScriptConfig`'s fields."""
+
+
+@dataclasses.dataclass
+class ProtocolRunConfig(RunsOnConfig):
+    """Settings shared by the figure scripts that evaluate the protocols on growing tunnels
+    (fig5, fig6, fig8, fig9): the same defaults, so that ``reproduce`` evaluates each protocol
+    once and every figure reads the same trials."""
+
+    out: str = "runs/protocols"
     record_every: float = 60.0
     """Interval of the recorded time series, s of robot time (part of the evaluation cache key)."""
     adaptive: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -318,10 +349,8 @@ class ProtocolRunConfig(RunsOn):
     progress: bool = True
     """Show a tqdm progress bar per evaluated protocol."""
 
-    @classmethod
-    def quick(cls: type[C], out: str | None = None) -> C:
-        """A smoke run of a few seconds: 6 trials of 1 h per protocol (into ``<out>-quick`` by default)."""
-        return cls(out=f"{cls.out}-quick" if out is None else out, trials=6, hours=1.0)  # type: ignore[call-arg]
+    QUICK: ClassVar[dict[str, Any]] = {"trials": 6, "hours": 1.0}
+    """A smoke run of a few seconds: 6 trials of 1 h per protocol."""
 
 
 def parse_float_overrides(items: Sequence[str]) -> dict[str, float]:
@@ -377,6 +406,22 @@ def finish_figure(data: dict[str, Any], out: Path, figure: str, data_name: str, 
     print(f"wrote {final_path(out / figure)} and {final_path(out / data_name)} "
           f"in {data['wall_time_s']:.1f} s")
     return data
+
+
+def protocol_figure(cfg: Any, script: str, protocols: Sequence[str], figure: str, data_name: str,
+                    analyse: Any, plot: Any, annotate: Any = None) -> dict[str, Any]:
+    """The ``main`` of a figure script that plots evaluations of the protocols (fig5, fig6, fig8, fig9,
+    diagnostics): ``protocols`` evaluated on ``cfg`` (:func:`figure_inputs`, cached), ``analyse(params,
+    results)`` -> (the plotted numbers, the measured findings), the figure's JSON content
+    (:func:`payload`), ``annotate(data)`` (when given: adds its own keys to it and returns the lines to
+    print), ``plot(data, out / figure)``, then :func:`finish_figure`; returns the JSON content."""
+    start = time.perf_counter()
+    out, params, results = figure_inputs(cfg, protocols)
+    plotted, measured = analyse(params, results)
+    data = payload(script, figure, cfg, params, results, plotted, measured, 0.0)
+    notes = annotate(data) if annotate is not None else ()
+    plot(data, out / figure)
+    return finish_figure(data, out, figure, data_name, measured, start, notes=notes)
 
 
 def payload(script: str, figure: str, cfg: Any, params: TunnelParams, results: dict[str, EvalResult],

@@ -28,7 +28,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -44,7 +44,7 @@ DATA = "fig3a.json"
 
 
 @dataclass
-class Config(common.RunsOn):
+class Config(common.RunsOnConfig):
     """Settings of the fixed-length reversal-probability sweep."""
 
     out: str = "runs/fig3a"
@@ -56,8 +56,6 @@ class Config(common.RunsOn):
     trials of 1 h) takes ~95 s of one core (16 trials: ~70 s; the batch is vectorized)."""
     hours: float = 1.0
     """Length of each trial, hours of robot time; the rate is mass / hours."""
-    robots: int = 3
-    """Number of robots sharing the tunnel."""
     lengths: tuple[float, ...] = tuple(float(v) for v in range(1, 21))
     """Fixed tunnel lengths, BL (``fixed_length``)."""
     p_grid: tuple[float, ...] = tuple(round(0.1 * i, 10) for i in range(11))
@@ -72,10 +70,9 @@ class Config(common.RunsOn):
     progress: bool = True
     """Show a tqdm progress bar over the lengths."""
 
-    @classmethod
-    def quick(cls, out: str = "runs/fig3a-quick") -> Config:
-        """A smoke run of a few seconds: 4 lengths x 3 P_r x 4 trials of 0.1 h."""
-        return cls(out=out, trials=4, hours=0.1, lengths=(1.0, 2.0, 5.0, 8.0), p_grid=(0.0, 0.5, 1.0))
+    QUICK: ClassVar[dict[str, Any]] = {"trials": 4, "hours": 0.1, "lengths": (1.0, 2.0, 5.0, 8.0),
+                                       "p_grid": (0.0, 0.5, 1.0)}
+    """A smoke run of a few seconds: 4 lengths x 3 P_r x 4 trials of 0.1 h."""
 
 
 # ---------------------------------------------------------------------------
@@ -204,10 +201,9 @@ def plot(data: dict[str, Any], path: Path) -> None:
     ax_b.set_title("B. excavation rate", fontsize=10)
     ax_b.grid(alpha=0.3, which="both")
     ax_b.legend(fontsize=8)
-    fig.suptitle(f"Fig. 3A: fixed-length tunnels, {data['trials']} trials x {data['hours']:g} h per cell, "
-                 f"{data['params']['n_robots']} robots, seed {data['seed']}", fontsize=11)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path,
+                     f"Fig. 3A: fixed-length tunnels, {data['trials']} trials x {data['hours']:g} h per "
+                     f"cell, {data['params']['n_robots']} robots, seed {data['seed']}", fontsize=11)
 
 
 def main(cfg: Config) -> dict[str, Any]:

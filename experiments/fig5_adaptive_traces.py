@@ -24,7 +24,6 @@ the traces of the trial shown, finding 8).
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -103,24 +102,22 @@ def plot(data: dict[str, Any], path: Path) -> None:
     for ax in axes:
         ax.legend(loc="best", fontsize=8, ncol=2)
     axes[-1].set_xlabel("time (h)")
-    fig.suptitle(f"Fig. 5: Adaptive rule, trial index {d['trial']} of {data['trials']} (median mass, "
-                 f"{d['trial_mass_g']:.0f} g), {data['params']['n_robots']} robots, seed {data['seed']}",
-                 fontsize=10)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path,
+                     f"Fig. 5: Adaptive rule, trial index {d['trial']} of {data['trials']} (median mass, "
+                     f"{d['trial_mass_g']:.0f} g), {data['params']['n_robots']} robots, seed {data['seed']}",
+                     fontsize=10)
 
 
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate the Adaptive rule (or reuse the cache), write fig5.png and fig5.json; returns the JSON."""
-    start = time.perf_counter()
-    out, params, results = common.figure_inputs(cfg, ("adaptive",))
     policy = common.adaptive_policy(cfg.adaptive)
-    result = results["adaptive"]
-    measured = [findings.finding_8(result, alpha=policy.alpha, L0=policy.L0)]
-    data = common.payload("fig5_adaptive_traces", FIGURE, cfg, params, results,
-                          traces(result, policy.alpha, policy.L0), measured, 0.0)
-    plot(data, out / FIGURE)
-    return common.finish_figure(data, out, FIGURE, DATA, measured, start)
+
+    def analyse(params: Any, results: dict[str, EvalResult]) -> tuple[dict[str, Any], list[Any]]:
+        result = results["adaptive"]
+        measured = [findings.finding_8(result, alpha=policy.alpha, L0=policy.L0)]
+        return traces(result, policy.alpha, policy.L0), measured
+
+    return common.protocol_figure(cfg, "fig5_adaptive_traces", ("adaptive",), FIGURE, DATA, analyse, plot)
 
 
 if __name__ == "__main__":

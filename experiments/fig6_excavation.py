@@ -20,7 +20,6 @@ the plotted series and findings 1-3 of ``tunnel_marl/evaluation/findings.py``).
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,22 +91,19 @@ def plot(data: dict[str, Any], path: Path) -> None:
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", fontsize=8)
-    fig.suptitle(f"Fig. 6: excavated pellets vs time, {data['params']['n_robots']} robots, "
-                 f"{data['trials']} trials x {data['hours']:g} h per protocol, seed {data['seed']}",
-                 fontsize=11)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path,
+                     f"Fig. 6: excavated pellets vs time, {data['params']['n_robots']} robots, "
+                     f"{data['trials']} trials x {data['hours']:g} h per protocol, seed {data['seed']}",
+                     fontsize=11)
 
 
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate the three protocols (or reuse the cache), write fig6.png and fig6.json; returns the JSON."""
-    start = time.perf_counter()
-    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
-    measured = [findings.finding_1(results), findings.finding_2(results), findings.finding_3(results)]
-    data = common.payload("fig6_excavation", FIGURE, cfg, params, results, series(results, cfg.single_trials),
-                          measured, 0.0)
-    plot(data, out / FIGURE)
-    return common.finish_figure(data, out, FIGURE, DATA, measured, start)
+    def analyse(params: Any, results: dict[str, EvalResult]) -> tuple[dict[str, Any], list[Any]]:
+        measured = [findings.finding_1(results), findings.finding_2(results), findings.finding_3(results)]
+        return series(results, cfg.single_trials), measured
+
+    return common.protocol_figure(cfg, "fig6_excavation", PROTOCOLS, FIGURE, DATA, analyse, plot)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -47,19 +47,13 @@ _TUNNEL_MODES = np.asarray(TUNNEL_MODES, np.int8)
 
 
 @dataclass
-class Config:
+class Config(common.ScriptConfig):
     """Settings of the space-time plots."""
 
     out: str = "runs/fig7"
     """Output directory for fig7.png and fig7.json (created if needed)."""
-    seed: int = 0
-    """Seed of the run; every protocol runs with this same seed."""
     trials: int = 1
     """Trials per protocol; the occupancy is summed over them (the paper shows one trial)."""
-    hours: float = 3.0
-    """Length of each trial, hours of robot time (the paper's trials last 3 h)."""
-    robots: int = 3
-    """Number of robots sharing the tunnel."""
     protocols: tuple[str, ...] = ("active", "reversal", "adaptive")
     """Controllers, one panel each (``tunnel_marl.policies.POLICY_NAMES``)."""
     bin_minutes: float = 1.0
@@ -72,10 +66,8 @@ class Config:
     progress: bool = True
     """Show a tqdm progress bar over the protocols."""
 
-    @classmethod
-    def quick(cls, out: str = "runs/fig7-quick") -> Config:
-        """A smoke run of a few seconds: one trial of 0.5 h per protocol (the tunnel grows to ~3 BL)."""
-        return cls(out=out, hours=0.5)
+    QUICK: ClassVar[dict[str, Any]] = {"hours": 0.5}
+    """A smoke run of a few seconds: one trial of 0.5 h per protocol (the tunnel grows to ~3 BL)."""
 
 
 def simulate(params: TunnelParams, protocol: str, trials: int, seed: int) -> dict[str, np.ndarray]:
@@ -167,9 +159,9 @@ def plot(data: dict[str, Any], path: Path) -> None:
     if mesh is not None:
         fig.colorbar(mesh, ax=axes[0].tolist(), label=f"robots per {d['cell_bl']:g} BL cell, "
                      f"mean over {d['bin_minutes']:g} min")
-    fig.suptitle(f"Fig. 7: {data['trials']} trial(s) x {data['hours']:g} h, {data['params']['n_robots']} "
-                 f"robots, seed {data['seed']} (white: tunnel face)", fontsize=10)
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path,
+                     f"Fig. 7: {data['trials']} trial(s) x {data['hours']:g} h, {data['params']['n_robots']} "
+                     f"robots, seed {data['seed']} (white: tunnel face)", tight=False, fontsize=10)
 
 
 def main(cfg: Config) -> dict[str, Any]:

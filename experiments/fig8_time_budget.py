@@ -20,7 +20,6 @@ every robot's fractions, the box statistics, findings 4 and 5).
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -96,21 +95,20 @@ def plot(data: dict[str, Any], path: Path, seed: int) -> None:
                plt.Line2D([], [], color="gray", marker="o", mfc="none", ls="none",
                           label="one robot of one trial")]
     axes[1].legend(handles=handles, loc="upper right", fontsize=8)
-    fig.suptitle(f"Fig. 8: time budget per robot, {data['params']['n_robots']} robots x "
-                 f"{data['trials']} trials x {data['hours']:g} h (box 25-75%, whiskers min-max), "
-                 f"seed {data['seed']}", fontsize=10)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path,
+                     f"Fig. 8: time budget per robot, {data['params']['n_robots']} robots x "
+                     f"{data['trials']} trials x {data['hours']:g} h (box 25-75%, whiskers min-max), "
+                     f"seed {data['seed']}", fontsize=10)
 
 
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate the three protocols (or reuse the cache), write fig8.png and fig8.json; returns the JSON."""
-    start = time.perf_counter()
-    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
-    measured = [findings.finding_4(results), findings.finding_5(results)]
-    data = common.payload("fig8_time_budget", FIGURE, cfg, params, results, budget(results), measured, 0.0)
-    plot(data, out / FIGURE, cfg.seed)
-    return common.finish_figure(data, out, FIGURE, DATA, measured, start)
+    def analyse(params: Any, results: dict[str, EvalResult]) -> tuple[dict[str, Any], list[Any]]:
+        measured = [findings.finding_4(results), findings.finding_5(results)]
+        return budget(results), measured
+
+    return common.protocol_figure(cfg, "fig8_time_budget", PROTOCOLS, FIGURE, DATA, analyse,
+                                  lambda data, path: plot(data, path, cfg.seed))
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ the curves, the per-trial Gini of every hour and finding 6).
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -101,20 +100,18 @@ def plot(data: dict[str, Any], path: Path) -> None:
                      fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", fontsize=8, title="Gini: mean ± 95% CI", title_fontsize=8)
-    fig.suptitle(f"Fig. 9: workload (trips per robot) per hour, {data['params']['n_robots']} robots, "
-                 f"{data['trials']} trials x {data['hours']:g} h, seed {data['seed']}", fontsize=10)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path,
+                     f"Fig. 9: workload (trips per robot) per hour, {data['params']['n_robots']} robots, "
+                     f"{data['trials']} trials x {data['hours']:g} h, seed {data['seed']}", fontsize=10)
 
 
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate Reversal and Adaptive (or reuse the cache), write fig9.png and fig9.json; returns the JSON."""
-    start = time.perf_counter()
-    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
-    measured = [findings.finding_6(results)]
-    data = common.payload("fig9_workload", FIGURE, cfg, params, results, workload(results), measured, 0.0)
-    plot(data, out / FIGURE)
-    return common.finish_figure(data, out, FIGURE, DATA, measured, start)
+    def analyse(params: Any, results: dict[str, EvalResult]) -> tuple[dict[str, Any], list[Any]]:
+        measured = [findings.finding_6(results)]
+        return workload(results), measured
+
+    return common.protocol_figure(cfg, "fig9_workload", PROTOCOLS, FIGURE, DATA, analyse, plot)
 
 
 if __name__ == "__main__":

@@ -25,11 +25,9 @@ parameters, every plotted number, and the markdown table shown in the report).
 
 from __future__ import annotations
 
-import dataclasses
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -70,11 +68,9 @@ class Config(common.ProtocolRunConfig):
     clog_size: int = 3
     """Robots of a clog (panel C counts episodes of a cluster of at least this many)."""
 
-    @classmethod
-    def quick(cls, out: str | None = None) -> Config:
-        """A smoke run of a few seconds: 6 trials of 1 h per protocol, 4 per sweep point, 2 lengths."""
-        return dataclasses.replace(super().quick(out), sweep_trials=4, entrance_probs=(0.2, 0.7),
-                                   fixed_lengths=(2.0, 6.0))
+    QUICK: ClassVar[dict[str, Any]] = {**common.ProtocolRunConfig.QUICK, "sweep_trials": 4,
+                                       "entrance_probs": (0.2, 0.7), "fixed_lengths": (2.0, 6.0)}
+    """A smoke run of a few seconds: 6 trials of 1 h per protocol, 4 per sweep point, 2 lengths."""
 
 
 def _stat(values: np.ndarray) -> dict[str, float]:
@@ -201,6 +197,16 @@ def table(data: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _label(ax: Any, xlabel: str | None, ylabel: str, title: str, **legend: Any) -> None:
+    """A panel's axis labels (no x label when None), its title and its legend (``legend`` over the
+    panels' common options)."""
+    if xlabel is not None:
+        ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.legend(**{"fontsize": 7, **legend})
+
+
 def plot(data: dict[str, Any], path: Path) -> None:
     """Four panels: dissolution times, flux-density, clogs against length, stacked time budget."""
     plt = common.pyplot()
@@ -215,10 +221,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
     ax.set_xscale("log")
     ax.set_yscale("symlog", linthresh=0.1)
     ax.set_ylim(bottom=0.0)
-    ax.set_xlabel("jam lifetime (s, log-2 bins)")
-    ax.set_ylabel("ended episodes per trial")
-    ax.set_title("A. dissolution times by jam size", fontsize=10)
-    ax.legend(fontsize=7)
+    _label(ax, "jam lifetime (s, log-2 bins)", "ended episodes per trial", "A. dissolution times by jam size")
     ax = axes[0, 1]
     for pe, fd in d["entrance_sweep"].items():
         ax.scatter(fd["robots_in_tunnel"], fd["excavation_g_per_h"], s=8, marker="s", color="0.6", alpha=0.6)
@@ -227,10 +230,8 @@ def plot(data: dict[str, Any], path: Path) -> None:
     for name, fd in d["flux_density"].items():
         ax.scatter(fd["robots_in_tunnel"], fd["excavation_g_per_h"], s=8, alpha=0.6,
                    color=common.PROTOCOL_COLORS[name], label=common.PROTOCOL_LABELS[name])
-    ax.set_xlabel("mean robots in the tunnel")
-    ax.set_ylabel("excavation rate (g/h)")
-    ax.set_title("B. flux against density (one point per trial; grey: fixed P_e)", fontsize=10)
-    ax.legend(fontsize=7)
+    _label(ax, "mean robots in the tunnel", "excavation rate (g/h)",
+           "B. flux against density (one point per trial; grey: fixed P_e)")
     ax = axes[1, 0]
     for name, c in d["clogs_growing"].items():
         keep = [i for i, h in enumerate(c["hours"])
@@ -241,10 +242,8 @@ def plot(data: dict[str, Any], path: Path) -> None:
         ax.errorbar([r["length_bl"] for r in rows], [r["per_hour"]["mean"] for r in rows],
                     yerr=[r["per_hour"]["ci95"] for r in rows], fmt="o", ms=4, capsize=2,
                     color=common.PROTOCOL_COLORS[name], label=f"{common.PROTOCOL_LABELS[name]}, fixed")
-    ax.set_xlabel("tunnel length (BL)")
-    ax.set_ylabel(f"clogs (>= {d['clog_size']} robots) begun per hour")
-    ax.set_title("C. clog frequency against tunnel length", fontsize=10)
-    ax.legend(fontsize=7)
+    _label(ax, "tunnel length (BL)", f"clogs (>= {d['clog_size']} robots) begun per hour",
+           "C. clog frequency against tunnel length")
     ax = axes[1, 1]
     names = list(d["time_lost"])
     bottom = np.zeros(len(names))
@@ -256,24 +255,23 @@ def plot(data: dict[str, Any], path: Path) -> None:
     gu = np.array([d["time_lost"][n]["give_up_trip_s"] for n in names]) / SECONDS_PER_HOUR
     ax.bar(np.arange(len(names)) + 0.38, gu, width=0.18, color="black", label="give-up trips (in tunnel)")
     ax.set_xticks(range(len(names)), [common.PROTOCOL_LABELS[n] for n in names])
-    ax.set_ylabel("hours per robot")
-    ax.set_title("D. where the time goes, per robot", fontsize=10)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.suptitle(f"Diagnostics: {data['params']['n_robots']} robots x {data['trials']} trials x "
-                 f"{data['hours']:g} h per protocol, seed {data['seed']}", fontsize=10)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    _label(ax, None, "hours per robot", "D. where the time goes, per robot", loc="upper left",
+           bbox_to_anchor=(1.0, 1.0))
+    common.save_plot(fig, path,
+                     f"Diagnostics: {data['params']['n_robots']} robots x {data['trials']} trials x "
+                     f"{data['hours']:g} h per protocol, seed {data['seed']}", fontsize=10)
 
 
 def main(cfg: Config) -> dict[str, Any]:
     """Evaluate (or reuse) the protocols and the sweeps, write diagnostics.png and .json; returns the JSON."""
-    start = time.perf_counter()
-    out, params, results = common.figure_inputs(cfg, PROTOCOLS)
-    data = common.payload("fig_diagnostics", FIGURE, cfg, params, results, diagnostics(cfg, params, results),
-                          [], 0.0)
-    data["table"] = table(data["data"])
-    plot(data, out / FIGURE)
-    return common.finish_figure(data, out, FIGURE, DATA, [], start, notes=[data["table"]])
+    def annotate(data: dict[str, Any]) -> list[str]:
+        data["table"] = table(data["data"])
+        return [data["table"]]
+
+    def analyse(params: Any, results: dict[str, Any]) -> tuple[dict[str, Any], list[Any]]:
+        return diagnostics(cfg, params, results), []
+
+    return common.protocol_figure(cfg, "fig_diagnostics", PROTOCOLS, FIGURE, DATA, analyse, plot, annotate)
 
 
 if __name__ == "__main__":

@@ -361,8 +361,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
     ax.set_title("Training curves of the methods (moving mean over finished trials)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -43,7 +43,7 @@ FINDING_IDS = tuple(range(1, 8))   # findings 1-7 (8 is the Adaptive rule's trac
 
 
 @dataclass
-class Config(common.RunsOn):
+class Config(common.RunsOnConfig):
     """Settings of the trade-off runs."""
 
     out: str = "runs/misses"
@@ -55,8 +55,6 @@ class Config(common.RunsOn):
     to separate Adaptive from Reversal at the defaults (with 20 it does not)."""
     hours: float = 3.0
     """Length of each growing-tunnel trial, hours."""
-    robots: int = 3
-    """Number of robots."""
     sweep_trials: int = 16
     """Trials per (length, P_r) cell of the fixed-length sweep of the collision-cost variants."""
     sweep_hours: float = 1.0
@@ -77,10 +75,9 @@ class Config(common.RunsOn):
     progress: bool = True
     """Show progress bars."""
 
-    @classmethod
-    def quick(cls, out: str = "runs/misses-quick") -> Config:
-        """A smoke run of a few seconds."""
-        return cls(out=out, trials=3, hours=0.5, sweep_trials=2, sweep_hours=0.1, workers=1)
+    QUICK: ClassVar[dict[str, Any]] = {"trials": 3, "hours": 0.5, "sweep_trials": 2, "sweep_hours": 0.1,
+                                       "workers": 1}
+    """A smoke run of a few seconds."""
 
 
 @dataclass(frozen=True)
@@ -286,8 +283,7 @@ def plot(cfg: Config, rows: list[dict[str, Any]], path: Path) -> None:
                                      for r in rows], fontsize=9)
     ax.set_title(f"Findings that hold as the defaults move towards a missed one (→ N)\n"
                  f"{cfg.trials} trials x {cfg.hours:g} h per protocol, seed {cfg.seed}", fontsize=10)
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path)
 
 
 def main(cfg: Config) -> dict[str, Any]:

@@ -16,7 +16,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -31,7 +31,7 @@ FIGURE = "sensitivity.png"
 
 
 @dataclass
-class Config(common.RunsOn):
+class Config(common.RunsOnConfig):
     """Settings of the sensitivity run."""
 
     out: str = "runs/sensitivity"
@@ -40,8 +40,6 @@ class Config(common.RunsOn):
     """Seed of every evaluation (all variants see the same seeds)."""
     trials: int = 20
     """Trials per protocol per variant."""
-    hours: float = 3.0
-    """Trial length, hours."""
     robots: int = 3
     """Number of robots of the baseline (the robot-count variants replace it)."""
     params: dict[str, float] = field(default_factory=dict)
@@ -52,10 +50,8 @@ class Config(common.RunsOn):
     progress: bool = True
     """Show progress bars."""
 
-    @classmethod
-    def quick(cls, out: str = "runs/sensitivity-quick") -> Config:
-        """A smoke run of a few seconds."""
-        return cls(out=out, trials=3, hours=0.5, workers=1)
+    QUICK: ClassVar[dict[str, Any]] = {"trials": 3, "hours": 0.5, "workers": 1}
+    """A smoke run of a few seconds."""
 
 
 def variants(cfg: Config) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
@@ -151,9 +147,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_xticks(x, labels, rotation=45, ha="right")
         ax.grid(alpha=0.3)
         ax.legend()
-    fig.suptitle("One parameter at a time, away from the defaults")
-    fig.tight_layout()
-    common.save_figure_atomic(fig, path)
+    common.save_plot(fig, path, "One parameter at a time, away from the defaults")
 
 
 if __name__ == "__main__":

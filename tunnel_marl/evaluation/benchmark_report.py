@@ -27,11 +27,11 @@ from .._version import provenance_line
 from ..policies import POLICY_NAMES
 from ..policies.catalog import SHIPPED_LABEL
 from ..util.formatting import format_ci, format_number
-from ..util.outputs import save_figure_atomic, write_json_atomic, write_text_atomic
+from ..util.outputs import write_json_atomic, write_text_atomic
 from ..util.units import SECONDS_PER_HOUR
 from .benchmark_config import GROWING, HEADROOM_POLICY
 from .evaluate import MEASURE
-from .plotting import protocol_color, pyplot
+from .plotting import protocol_color, pyplot, save_plot
 
 __all__ = ["BEHAVIOUR_PNG", "HEADROOM_SHOWN", "JSON_NAME", "MASS_PNG", "MD_NAME", "RATIO_DECIMALS",
            "generalization_table", "headroom_table", "main_table", "markdown_report", "plot_behaviour",
@@ -277,8 +277,7 @@ def plot_mass_vs_time(payload: dict[str, Any], path: Path) -> None:
                  f"seed {c['seed']}", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    save_figure_atomic(fig, path)
+    save_plot(fig, path)
 
 
 def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
@@ -318,10 +317,8 @@ def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
     ax.legend(fontsize=7)
     learned = [p["policy"] for p in payload["policies"] if p["kind"] == "learned"]
     none = "" if learned else " (no learned policy evaluated)"
-    fig.suptitle(f"decisions and workload, main setting ({b['robots']} robots, {b['trials']} trials), bins "
-                 f"with >= {b['min_bin_decisions']} decisions{none}", fontsize=10)
-    fig.tight_layout()
-    save_figure_atomic(fig, path)
+    save_plot(fig, path, f"decisions and workload, main setting ({b['robots']} robots, {b['trials']} "
+              f"trials), bins with >= {b['min_bin_decisions']} decisions{none}", fontsize=10)
 
 
 def write_outputs(out: str | Path, payload: dict[str, Any]) -> None:

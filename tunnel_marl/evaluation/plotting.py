@@ -8,14 +8,20 @@ Contract
   the name written as a word (:func:`protocol_label`); a colour comes from :data:`COLORS`, the
   one table of the paper's colours, and a controller missing from it gets :data:`DEFAULT_COLOR`
   (:func:`protocol_color`), so a controller added to the registry is drawn, never a KeyError.
+* :func:`save_plot` is how every figure ends: its title, the layout tightened, the file written
+  atomically (:func:`tunnel_marl.util.outputs.save_figure_atomic`).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 from ..policies import POLICY_NAMES
+from ..util.outputs import save_figure_atomic
 
 __all__ = ["COLORS", "DEFAULT_COLOR", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "protocol_color",
-           "protocol_label", "pyplot"]
+           "protocol_label", "pyplot", "save_plot"]
 
 COLORS: dict[str, str] = {"active": "tab:gray", "reversal": "tab:blue", "adaptive": "tab:red",
                           "lorenz": "tab:purple", "random": "tab:brown"}
@@ -48,3 +54,15 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_plot(fig: Any, path: str | Path, title: str | None = None, dpi: int = 120, tight: bool = True,
+              **title_options: Any) -> None:
+    """The end of a figure: ``title`` over its panels (``fig.suptitle(title, **title_options)``, none
+    when None), the layout tightened (unless ``tight`` is False: a figure that places its own colour
+    bar), and the file written atomically at ``dpi`` (the figure is closed)."""
+    if title is not None:
+        fig.suptitle(title, **title_options)
+    if tight:
+        fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=dpi)

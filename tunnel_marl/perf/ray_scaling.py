@@ -155,13 +155,9 @@ def format_table(records: list[dict[str, Any]]) -> str:
 
 def plot_scaling(records: list[dict[str, Any]], path: Path) -> None:
     """Trials/s against workers (Ray) and threads (local), one panel per workload, saved to ``path``."""
-    import matplotlib
+    from ..evaluation.plotting import pyplot, save_plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..util.outputs import save_figure_atomic
-
+    plt = pyplot()
     measured = [r for r in records if not r.get("missing")]
     workloads = list(dict.fromkeys(r["workload"] for r in measured))
     panels = max(1, len(workloads))
@@ -179,6 +175,4 @@ def plot_scaling(records: list[dict[str, Any]], path: Path) -> None:
         ax.set_ylim(bottom=0)
         ax.set_xticks(sorted({r["workers"] for r in measured}))
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure_atomic(fig, path)
-    plt.close(fig)
+    save_plot(fig, path)
