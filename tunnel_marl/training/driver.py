@@ -6,9 +6,11 @@ Contract
 * Torch, Stable-Baselines3 and sb3-contrib are imported lazily inside functions, so
   ``import tunnel_marl.training.driver`` works without the ``train`` extra (:data:`ScaleReward`
   is built on first access).
-* :class:`RecipeConfig` holds the settings every recipe shares, one docstring line per
-  field; a recipe subclasses it, overriding defaults (each with a docstring giving the
-  reason) and adding its own fields. :meth:`RecipeConfig.validate` raises ``ValueError``
+* :class:`RecipeConfig` holds the settings every SB3 recipe shares, one docstring line per
+  field, after those of every recipe (:class:`tunnel_marl.training.config.TrainingConfig`:
+  ``n_robots``, ``seed``, ``param_overrides``, ``out``, ``progress``, ``trust_model``); a recipe
+  subclasses it, overriding defaults (each with a docstring giving the reason) and adding its
+  own fields. :meth:`RecipeConfig.validate` raises ``ValueError``
   for values SB3 would reject deep inside (or silently mishandle).
 * :func:`train` ``(cfg, algo)`` with ``algo`` in :data:`ALGOS` builds the environment
   ``ScaleReward(VecMonitor(tunnel_marl.vec_env(...)))``: B tunnels x N robots = B*N slots,
@@ -74,16 +76,18 @@ import os
 import re
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
 from tunnel_marl._version import provenance
+from tunnel_marl.evaluation.plotting import save_plot
 from tunnel_marl.model.limits import MAX_TRAINING_SEED, check_memory, check_real, check_seed, rollout_bytes
 from tunnel_marl.model.spaces import N_ACTIONS, OBS_DIM
 from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, load_model, saved_algorithm
+from tunnel_marl.training.config import TrainingConfig
 from tunnel_marl.training.journal import (
     JOURNAL_NAME,
     RunJournal,
@@ -96,7 +100,6 @@ from tunnel_marl.util.outputs import (
     atomic_path,
     check_out_dir,
     remove_stale_temp_files,
-    save_figure_atomic,
     write_json_atomic,
     write_manifest,
     write_text_atomic,
@@ -126,17 +129,14 @@ _POLICIES = {"maskable_ppo": "MlpPolicy", "ppo": "MlpPolicy", "recurrent_ppo": "
 # config
 # ---------------------------------------------------------------------------
 @dataclass
-class RecipeConfig:
-    """Settings every training recipe shares (a recipe subclasses this and overrides defaults)."""
+class RecipeConfig(TrainingConfig):
+    """Settings every SB3 training recipe shares (a recipe subclasses this and overrides defaults), after
+    those of every recipe (:class:`~tunnel_marl.training.config.TrainingConfig`)."""
 
     timesteps: int = 1_000_000
     """Total timesteps (slot-steps, summed over all B*N slots); a resumed run stops at this total."""
     num_envs: int = 16
     """Tunnels stepped together; 16 x 3 robots = 48 slots gives diverse rollouts at numpy speed."""
-    n_robots: int = 3
-    """Robots per tunnel (the paper's 3); all share one policy."""
-    seed: int = 0
-    """Seed of the policy initialisation and of the tunnels' generator."""
     n_steps: int = 64
     """Steps per slot per rollout; small because a rollout is n_steps x B*N (64 x 48 = 3072) samples."""
     batch_size: int = 512
@@ -165,16 +165,12 @@ class RecipeConfig:
     :class:`tunnel_marl.envs.sb3_features.ScaledObservation`)."""
     reward: str = "team"
     """``team`` (each robot gets its tunnel's grams, cooperative) or ``individual``."""
-    param_overrides: dict[str, Any] = field(default_factory=dict)
-    """Model parameter overrides (TunnelParams fields), e.g. ``{"trial_duration": 1800}``."""
     out: str = "runs/train"
     """Output directory (model.zip, config.json, curve.csv, curve.png, checkpoints/, journal.json, tb/)."""
     checkpoint_every: int = 100_000
     """Timesteps between checkpoints (rounded to whole vec-env steps); also used to resume."""
     tensorboard: bool = True
     """Log to out/tb (skipped with a note when tensorboard is not installed)."""
-    progress: bool = True
-    """Show a tqdm progress bar of timesteps."""
     device: str = "cpu"
     """Torch device; networks this small are fastest on CPU."""
     torch_threads: int = 1
@@ -185,9 +181,6 @@ class RecipeConfig:
     (docs/history.md), so the last checkpoint is not always the best."""
     select_seed: int = 999
     """Seed of the selection trials: not a training seed (0-99) and not the benchmark's (1000)."""
-    trust_model: bool = False
-    """Resume checkpoints in ``out`` that this run did not record (another program's, an older version's,
-    or changed since) with SB3's own loading, which runs code stored in them: only for files you trust."""
 
     RESUME_MAY_DIFFER: ClassVar[tuple[str, ...]] = (
         "timesteps", "out", "progress", "tensorboard", "checkpoint_every", "select_trials", "select_seed",
@@ -401,9 +394,8 @@ def plot_curve(out_dir: str | Path, title: str | None = None) -> Path:
     ax.set_ylabel("excavated mass per trial (g)")
     ax.set_title(title or f"training curve: {out_dir.name}", fontsize=10)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
     png = out_dir / "curve.png"
-    save_figure_atomic(fig, png, dpi=110)
+    save_plot(fig, png, dpi=110)
     return png
 
 

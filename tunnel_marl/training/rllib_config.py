@@ -2,36 +2,34 @@
 :mod:`tunnel_marl.training.recipes` lists the recipe and ``tunnel-marl train`` checks its flags without
 the ``ray`` extra (:mod:`tunnel_marl.training.rllib_ppo` trains it).
 
-Contract: :meth:`RLlibConfig.validate` raises a one-line ``ValueError`` naming the first bad setting,
-with the checks the SB3 recipes use (:func:`~tunnel_marl.training.driver.check_int`,
+Contract: :class:`RLlibConfig` derives from :class:`~tunnel_marl.training.config.TrainingConfig` (the
+settings of every recipe); :meth:`RLlibConfig.validate` raises a one-line ``ValueError`` naming the
+first bad setting, with the checks the SB3 recipes use (:func:`~tunnel_marl.training.driver.check_int`,
 :func:`~tunnel_marl.model.limits.check_real`, :func:`~tunnel_marl.model.limits.check_seed` with the
 training bound, and the model parameters by :func:`~tunnel_marl.model.overrides.params_from_overrides`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from ..model.limits import MAX_ROBOTS, MAX_TRAINING_SEED, check_count, check_real, check_seed
 from ..model.overrides import option, params_from_overrides
+from .config import TrainingConfig
 from .driver import check_int, check_layers
 
 __all__ = ["RLlibConfig"]
 
 
 @dataclass
-class RLlibConfig:
+class RLlibConfig(TrainingConfig):
     """Settings of one RLlib PPO run (multi-agent, one shared policy): the ``rllib_ppo`` recipe
     (:mod:`tunnel_marl.training.rllib_ppo`), whose sampling runs on Ray actors, locally or on the
     cluster at ``address``."""
 
     iterations: int = 200
     """PPO training iterations; each samples ``train_batch_size`` env steps and updates."""
-    n_robots: int = 3
-    """Robots per tunnel (the paper's 3); all share one policy."""
-    seed: int = 0
-    """Seed of RLlib (network initialisation, env seeds, sampling)."""
     num_env_runners: int = 1
     """Remote sampling actors (0: sample in the driver); raise it on a cluster."""
     num_envs_per_env_runner: int = 1
@@ -58,19 +56,12 @@ class RLlibConfig:
     """Hidden layers of the policy and value MLPs."""
     reward: str = "team"
     """``team`` or ``individual`` (the env's ``reward`` option)."""
-    param_overrides: dict[str, Any] = field(default_factory=dict)
-    """Model parameter overrides (TunnelParams fields), e.g. ``{"trial_duration": 1800}``."""
     out: str = "runs/rllib_ppo"
     """Output directory (checkpoint/, config.json, curve.csv)."""
     checkpoint_every: int = 10
     """Iterations between checkpoints (and at the end)."""
     address: str = ""
     """Ray cluster to run on (HOST:PORT, ray://HOST:PORT or auto); empty: a local Ray."""
-    progress: bool = True
-    """Print one line per iteration."""
-    trust_model: bool = False
-    """Resume a checkpoint in ``out`` that this run did not record (another program's, an older version's,
-    or changed since) with RLlib's own loading, which runs code stored in it: only for files you trust."""
 
     RESUME_MAY_DIFFER: ClassVar[tuple[str, ...]] = (
         "iterations", "out", "checkpoint_every", "address", "num_env_runners", "progress", "trust_model")
