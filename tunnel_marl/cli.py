@@ -236,6 +236,27 @@ def add_flag(parser: Any, key: str, shown_default: Any = None, **options: Any) -
     return action
 
 
+def add_flags(parser: Any, *keys: str, **options: Mapping[str, Any]) -> None:
+    """Add the shared flags ``keys`` of :data:`SHARED_FLAGS` to ``parser``, in this order, each with
+    the :func:`add_flag` keywords ``options[key]`` (``default``, ``required``, ``shown_default`` ...)
+    when given."""
+    unknown = sorted(set(options) - set(keys))
+    if unknown:
+        raise TypeError(f"options for flags not added: {', '.join(unknown)}")
+    for key in keys:
+        add_flag(parser, key, **options.get(key, {}))
+
+
+def shown(value: Any, text: Any = None) -> dict[str, Any]:
+    """The :func:`add_flag` keywords of a flag whose default is ``value``, shown after its help as
+    ``text`` (default: the value itself)."""
+    return {"default": value, "shown_default": value if text is None else text}
+
+
+REQUIRED: Mapping[str, Any] = {"required": True}
+"""The :func:`add_flag` keywords of a flag the subcommand requires."""
+
+
 def add_policy_flag(parser: Any, **options: Any) -> None:
     """``--policy`` (:data:`SHARED_FLAGS`) and its old name ``--protocol``, unlisted, into the same dest."""
     add_flag(parser, "policy", **options)
@@ -243,8 +264,12 @@ def add_policy_flag(parser: Any, **options: Any) -> None:
                         **{k: v for k, v in options.items() if k in ("action",)})
 
 
-def _subcommand(sub: Any, name: str, help_: str, description: str) -> argparse.ArgumentParser:
-    return sub.add_parser(name, help=help_, description=description, formatter_class=HelpFormatter)
+def _subcommand(sub: Any, name: str, func: Callable[..., int], help_: str,
+                description: str) -> argparse.ArgumentParser:
+    """The subcommand ``name``, run by ``func(args, argv)``."""
+    parser = sub.add_parser(name, help=help_, description=description, formatter_class=HelpFormatter)
+    parser.set_defaults(func=func)
+    return parser
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -257,16 +282,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = SIMULATE_DEFAULTS
     sim = _subcommand(
-        sub, "simulate", "run K trials of a controller and write summary.json and per-trial CSVs",
+        sub, "simulate", cmd_simulate,
+        "run K trials of a controller and write summary.json and per-trial CSVs",
         "Run K independent trials of one controller and write DIR/trial_000.csv ... "
         "(time series) and DIR/summary.json (config, parameters, aggregate, per-trial records).")
     add_policy_flag(sim, default=d["policy"], shown_default=d["policy"])
-    add_flag(sim, "robots", default=None, shown_default=d["robots"])
-    add_flag(sim, "hours", default=None, shown_default=f"{d['hours']:g}")
-    add_flag(sim, "trials", default=d["trials"], shown_default=d["trials"])
-    add_flag(sim, "seed", default=d["seed"], shown_default=d["seed"])
-    add_flag(sim, "out", required=True)
-    add_flag(sim, "param", default=[])
+    add_flags(sim, "robots", "hours", "trials", "seed", "out", "param", robots=shown(None, d["robots"]),
+              hours=shown(None, f"{d['hours']:g}"), trials=shown(d["trials"]), seed=shown(d["seed"]),
+              out=REQUIRED, param={"default": []})
     sim.add_argument("--fixed-length", type=float, default=None, metavar="L",
                      help="keep the tunnel at L BL whatever is dug (sets fixed_length)")
     sim.add_argument("--record-every", type=float, default=d["record_every"], metavar="SECONDS",
@@ -274,33 +297,24 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--policy-arg", action="append", default=[], metavar="NAME=VALUE",
                      help="controller argument, e.g. p_reverse=0.3 or eta=0.3; VALUE is read as "
                           "JSON (numbers, lists, true/false/null), else as a string (repeatable)")
-    add_flag(sim, "no_progress")
-    add_flag(sim, "ray")
-    sim.set_defaults(func=cmd_simulate)
+    add_flags(sim, "no_progress", "ray")
 
     rep = _subcommand(
-        sub, "reproduce", "run every figure script and write report.md and report.json",
+        sub, "reproduce", cmd_reproduce, "run every figure script and write report.md and report.json",
         "Run the figure scripts (Fig. 3A, 5, 6, 7, 8, 9) into DIR and write DIR/report.md "
         "(the findings table built from the measured data, each figure with one sentence) and "
         "DIR/report.json (the same content as data). Exits 1 if a script failed. --quick runs each "
         "script's Config.quick() (seconds per script).")
-    add_flag(rep, "out", required=True)
-    add_flag(rep, "quick")
-    add_flag(rep, "seed", default=0, shown_default=0)
-    add_flag(rep, "no_progress")
-    add_flag(rep, "ray")
-    rep.set_defaults(func=cmd_reproduce)
+    add_flags(rep, "out", "quick", "seed", "no_progress", "ray", out=REQUIRED, seed=shown(0))
 
     info = _subcommand(
-        sub, "info", "print the parameters, observation layout, actions and modes",
+        sub, "info", cmd_info, "print the parameters, observation layout, actions and modes",
         "Print every model parameter (value and meaning), the observation layout, "
         "the actions at each decision point and the robot modes.")
-    add_flag(info, "robots", default=None)
-    add_flag(info, "param", default=[])
-    info.set_defaults(func=cmd_info)
+    add_flags(info, "robots", "param", robots={"default": None}, param={"default": []})
 
     bench = _subcommand(
-        sub, "bench", "measure the throughput of the core, the reference and the PettingZoo env",
+        sub, "bench", cmd_bench, "measure the throughput of the core, the reference and the PettingZoo env",
         "Measure, side by side, robot-ticks per second of the compiled core (B = 1, 64, "
         "1024 tunnels) and the plain-loop reference, 200 x 3 h of the Adaptive rule through evaluate, "
         "the PettingZoo env (event-driven and per tick) against MPE's simple_spread (package mpe2), "
@@ -308,69 +322,60 @@ def build_parser() -> argparse.ArgumentParser:
         "writes the generated results page DIR/speed.md and its data DIR/speed.json (replaced as one "
         "step, like simulate's --out). --quick: very short measurements.")
     bench.add_argument("--json", action="store_true", help="print the records as a JSON list")
-    add_flag(bench, "out", default=None)
-    add_flag(bench, "quick")
-    add_flag(bench, "seconds", default=None, shown_default="1.5, or 0.05 with --quick")
+    add_flags(bench, "out", "quick", "seconds", out={"default": None},
+              seconds=shown(None, "1.5, or 0.05 with --quick"))
     bench.add_argument("--threads", type=int, default=None, metavar="T",
                        help="threads for the core (1 .. NUMBA_NUM_THREADS; default: numba's setting)")
     bench.add_argument("--training", action="store_true",
                        help="instead: SB3 PPO training steps/s through the native VecEnv, through "
                             "PettingZoo + SuperSuit, and MaskablePPO (needs the train extra)")
     # its own dest: bench --ray measures Ray itself, and checks ADDRESS after its other flags
-    add_flag(bench, "ray", dest="bench_ray")
-    add_flag(bench, "timesteps", default=None, shown_default="12288, or 768 with --quick; --training only")
-    add_flag(bench, "num_envs", default=None, shown_default="16, or 4 with --quick; --training only")
-    bench.set_defaults(func=cmd_bench)
+    add_flags(bench, "ray", "timesteps", "num_envs", ray={"dest": "bench_ray"},
+              timesteps=shown(None, "12288, or 768 with --quick; --training only"),
+              num_envs=shown(None, "16, or 4 with --quick; --training only"))
 
     bm = _subcommand(
-        sub, "benchmark", "compare the scripted controllers and learned policies on held-out seeds",
+        sub, "benchmark", cmd_benchmark,
+        "compare the scripted controllers and learned policies on held-out seeds",
         "Evaluate Active, Reversal, Adaptive, Lorenz, random, the shipped learned policy and "
         "each --model on the same held-out seed (growing tunnel; generalization to 2, 5, 8 robots and "
         "fixed 5 and 15 BL tunnels), with the best fixed unequal workload of a grid search on a selection "
         "seed as best_unequal (unless --no-headroom), and write DIR/benchmark.json, benchmark.md, "
         "mass_vs_time.png and learned_behaviour.png. --quick: a smoke run in seconds, 8 trials of 0.5 h, "
         "4 per generalization setting and per point of a tiny headroom grid.")
-    add_flag(bm, "out", required=True)
-    add_flag(bm, "model")
-    add_flag(bm, "trust_model")
-    add_flag(bm, "trials", dest="trials", default=argparse.SUPPRESS, shown_default="200; 8 with --quick")
-    add_flag(bm, "seed", dest="seed", default=argparse.SUPPRESS,
-             shown_default="1000: training runs use seeds 0-99, so benchmark seeds are held out")
-    add_flag(bm, "robots", dest="robots", default=argparse.SUPPRESS,
-             shown_default="3; the main setting, the fixed tunnels and the headroom search")
+    add_flags(bm, "out", "model", "trust_model", "trials", "seed", "robots", out=REQUIRED,
+              trials=shown(argparse.SUPPRESS, "200; 8 with --quick"),
+              seed=shown(argparse.SUPPRESS,
+                         "1000: training runs use seeds 0-99, so benchmark seeds are held out"),
+              robots=shown(argparse.SUPPRESS,
+                           "3; the main setting, the fixed tunnels and the headroom search"))
     add_config_flags(bm, BenchmarkConfig, BENCHMARK_FLAGS, only=BENCHMARK_FLAGS)
-    add_flag(bm, "quick")
-    add_flag(bm, "no_progress")
+    add_flags(bm, "quick", "no_progress")
     bm.add_argument("--no-shipped", action="store_true", help="leave out the shipped learned policy")
     add_flag(bm, "ray")
-    bm.set_defaults(func=cmd_benchmark)
 
     ren = _subcommand(
-        sub, "render", "draw one trial of each controller into an animated GIF (or MP4)",
+        sub, "render", cmd_render, "draw one trial of each controller into an animated GIF (or MP4)",
         "Run trial 0 of --seed for each --policy (and --model) with the same random streams "
         "and write their frames (the tunnel, the robots coloured by mode, contacts, the clock, the length "
         "and a 1 BL scale), one panel per controller, to FILE.gif or FILE.mp4 (MP4 needs imageio-ffmpeg).")
     add_policy_flag(ren, action="append", default=[])
-    add_flag(ren, "model")
-    add_flag(ren, "trust_model")
-    add_flag(ren, "seed", default=0, shown_default=0)
-    add_flag(ren, "robots", default=None)
-    add_flag(ren, "param", default=[])
+    add_flags(ren, "model", "trust_model", "seed", "robots", "param", seed=shown(0), robots={"default": None},
+              param={"default": []})
     ren.add_argument("--start", type=float, default=0.0, metavar="SECONDS",
                      help="robot time at which the video starts, s (default 0)")
     window = ren.add_mutually_exclusive_group()
-    add_flag(window, "seconds", default=None, shown_default=f"{RENDER_SECONDS:g}")
-    add_flag(window, "hours", default=None)
+    add_flags(window, "seconds", "hours", seconds=shown(None, f"{RENDER_SECONDS:g}"), hours={"default": None})
     ren.add_argument("--every", type=int, default=RENDER_EVERY, metavar="TICKS",
                      help=f"ticks of the model per frame (default {RENDER_EVERY})")
     ren.add_argument("--fps", type=float, default=RENDER_FPS, metavar="F",
                      help=f"frames per second of the video, {FPS_RANGE[0]:g} to {FPS_RANGE[1]:g} "
                           f"(the fastest a GIF plays; default {RENDER_FPS:g})")
     add_flag(ren, "out", required=True, metavar="FILE")
-    ren.set_defaults(func=cmd_render)
 
     train = _subcommand(
-        sub, "train", "train a learned controller with one of the training recipes (needs the train extra, "
+        sub, "train", cmd_train,
+        "train a learned controller with one of the training recipes (needs the train extra, "
         "or ray for rllib_ppo)",
         f"Train a shared policy with a recipe of tunnel_marl.training.recipes ({', '.join(RECIPE_NAMES)}). "
         "The SB3 recipes write DIR/model.zip, DIR/config.json, DIR/curve.csv, DIR/curve.png, "
@@ -382,10 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
         "configuration.")
     train.add_argument("--recipe", required=True, metavar="NAME",
                        help=f"training recipe: {', '.join(RECIPE_NAMES)}")
-    add_flag(train, "out", required=True, dest="out")
-    add_flag(train, "quick")
-    add_flag(train, "no_progress")
-    train.set_defaults(func=cmd_train, converters=add_train_flags(train))
+    add_flags(train, "out", "quick", "no_progress", out=REQUIRED)
+    train.set_defaults(converters=add_train_flags(train))
     return parser
 
 
