@@ -102,28 +102,24 @@ def trace(rule, b, Q, traces, rec):  # noqa: ARG001
     raise NotImplementedError("trace is called from compiled code only")
 
 
-@overload(decide, inline="always")
-def _decide(rule, b, Q, S, act):
-    found = _rule_of(rule)
-    if found is None:
-        return None
-    fn = found[0]
+def _dispatch(stub: Callable[..., Any], index: int) -> None:
+    """Overload ``stub`` (``decide`` or ``trace``, called as ``stub(rule, b, Q, x, y)``) in compiled
+    code by function ``index`` of the rule registered for ``rule``'s class, inlined."""
 
-    def impl(rule, b, Q, S, act):
-        fn(rule, b, Q, S, act)
-    return impl
+    @overload(stub, inline="always")
+    def typer(rule, b, Q, x, y):
+        found = _rule_of(rule)
+        if found is None:
+            return None
+        fn = found[index]
+
+        def impl(rule, b, Q, x, y):
+            fn(rule, b, Q, x, y)
+        return impl
 
 
-@overload(trace, inline="always")
-def _trace(rule, b, Q, traces, rec):
-    found = _rule_of(rule)
-    if found is None:
-        return None
-    fn = found[1]
-
-    def impl(rule, b, Q, traces, rec):
-        fn(rule, b, Q, traces, rec)
-    return impl
+_dispatch(decide, 0)
+_dispatch(trace, 1)
 
 
 @njit(cache=True, parallel=True)
