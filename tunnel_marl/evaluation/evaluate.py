@@ -56,7 +56,7 @@ from .trials import (
 )
 
 __all__ = ["evaluate", "EvalResult", "Measure", "MEASURES", "MEASURE", "ON_TRIP_MODES", "unsuccessful_trips",
-           "SECONDS_PER_HOUR", "DECISION_LOG_FIELDS"]
+           "SECONDS_PER_HOUR", "DECISION_LOG_FIELDS", "TRIAL_RECORD"]
 
 
 @dataclass
@@ -147,38 +147,37 @@ class EvalResult:
         }
 
     def trial_records(self) -> list[dict[str, Any]]:
-        """One JSON-ready dict per trial (lists per robot; time series under ``*_series``)."""
+        """One JSON-ready dict per trial (:data:`TRIAL_RECORD`: lists per robot; time series under
+        ``*_series``)."""
         records = []
         for k in range(self.num_trials):
-            rec: dict[str, Any] = {
-                "trial": k,
-                "mass_g": float(self.mass_g[k]),
-                "tunnel_length_bl": float(self.tunnel_length_bl[k]),
-                "trips": self.trips[k].tolist(),
-                "successful_trips": self.successful_trips[k].tolist(),
-                "unsuccessful_trips": self.unsuccessful_trips[k].tolist(),
-                "rests": self.rests[k].tolist(),
-                "give_ups": int(self.give_ups[k].sum()),
-                "give_ups_per_robot": self.give_ups[k].tolist(),
-                "drops_per_robot": self.drops[k].tolist(),
-                "contact_decisions": self.contact_decisions[k].tolist(),
-                "gini_trips": float(self.gini_trips[k]),
-                "fraction_outside": self.fraction_outside[k].tolist(),
-                "fraction_in_tunnel": self.fraction_in_tunnel[k].tolist(),
-                "fraction_contact": self.fraction_contact[k].tolist(),
-                "time_outside_s": self.time_outside[k].tolist(),
-                "time_in_tunnel_s": self.time_in_tunnel[k].tolist(),
-                "time_contact_s": self.time_contact[k].tolist(),
-                "trips_per_hour": self.trips_per_hour[k].tolist(),
-                "gini_trips_per_hour": self.gini_trips_per_hour[k].tolist(),
-                "jam_count": self.jam_count[k].tolist(),
-                "jam_time_s": self.jam_time[k].tolist(),
-                "deposited_g": self.deposited[k].tolist(),
-                "mass_series_g": self.mass[k].tolist(),
-                "length_series_bl": self.length[k].tolist(),
-            }
+            rec: dict[str, Any] = {"trial": k}
+            for key, name in TRIAL_RECORD.items():
+                value = getattr(self, name)[k]
+                if key == "give_ups":
+                    rec[key] = int(value.sum())
+                else:
+                    rec[key] = value.tolist() if np.ndim(value) else float(value)
             records.append(rec)
         return records
+
+
+TRIAL_RECORD: dict[str, str] = {
+    "mass_g": "mass_g", "tunnel_length_bl": "tunnel_length_bl", "trips": "trips",
+    "successful_trips": "successful_trips", "unsuccessful_trips": "unsuccessful_trips", "rests": "rests",
+    "give_ups": "give_ups", "give_ups_per_robot": "give_ups", "drops_per_robot": "drops",
+    "contact_decisions": "contact_decisions", "gini_trips": "gini_trips",
+    "fraction_outside": "fraction_outside", "fraction_in_tunnel": "fraction_in_tunnel",
+    "fraction_contact": "fraction_contact", "time_outside_s": "time_outside",
+    "time_in_tunnel_s": "time_in_tunnel", "time_contact_s": "time_contact",
+    "trips_per_hour": "trips_per_hour",
+    "gini_trips_per_hour": "gini_trips_per_hour", "jam_count": "jam_count", "jam_time_s": "jam_time",
+    "deposited_g": "deposited", "mass_series_g": "mass", "length_series_bl": "length",
+}
+"""The keys of a trial's record (:meth:`EvalResult.trial_records`) after ``trial``, in order, and the
+:class:`EvalResult` field of each: the value is trial k's entry of the field, a float for a per-trial
+number and a list otherwise, except ``give_ups``: the trial's total over the robots
+(``give_ups_per_robot`` lists them)."""
 
 
 @dataclass(frozen=True)
