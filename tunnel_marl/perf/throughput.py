@@ -51,6 +51,7 @@ __all__ = ["CORE_SIZES", "WALL_S", "QUICK_WALL_S", "TARGETS", "run_bench", "form
 CORE_SIZES: tuple[int, ...] = (1, 64, 1024)
 """Batch sizes (tunnels stepped at once) of the core measurements."""
 N_ROBOTS = 3
+"""Robots per tunnel in every throughput measurement, of the core and of training (the paper's 3)."""
 P_REVERSE = 0.8
 """Give-up probability of the Reversal rule (the paper's value)."""
 WALL_S = 1.5

@@ -59,7 +59,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from ..model.limits import SLOT_BYTES, check_memory, rollout_bytes, tunnels_bytes
 from ..model.params import TunnelParams, make_params
 from ..model.spaces import OBS_DIM
-from .throughput import format_targets, judge_targets
+from .throughput import N_ROBOTS, format_targets, judge_targets
 
 __all__ = ["SETUPS", "PPO_KWARGS", "DEFAULT_TIMESTEPS", "DEFAULT_NUM_ENVS", "ObservationOnly",
            "run_train_bench", "format_table", "check_dependencies", "check_train_bench_memory",
@@ -71,7 +71,6 @@ ALGOS = {"native": "PPO", "supersuit": "PPO", "native_maskable": "MaskablePPO"}
 PPO_KWARGS: dict[str, Any] = {"n_steps": 64, "batch_size": 512, "n_epochs": 10,
                               "policy_kwargs": {"net_arch": [64, 64]}, "device": "cpu"}
 """Hyperparameters shared by every setup (the rest are SB3's defaults)."""
-N_ROBOTS = 3
 DEFAULT_NUM_ENVS = 16
 """Tunnels B of the default run (x 3 robots = 48 slots)."""
 DEFAULT_TIMESTEPS = 12_288
