@@ -2,7 +2,7 @@
 
 Contract:
 
-* :func:`evaluate_protocols` evaluates named controllers with one seed (common random
+* :func:`evaluate_policies` evaluates named controllers with one seed (common random
   numbers) and keeps every :class:`~tunnel_marl.evaluation.evaluate.EvalResult` in an in-process
   cache keyed on (protocol, params, trials, seed, record_every, and for ``adaptive``
   its keyword arguments). Scripts run in one process with the same settings (the
@@ -17,7 +17,7 @@ Contract:
   (:func:`tunnel_marl.util.outputs.check_out_dir`). A bad input, there or later, is one line
   ``<script>.py: error: <message>`` and exit status 2; a failed write exit status 1, Ctrl-C
   130; none prints a traceback (the ``tunnel-marl`` command's rules).
-  :data:`PROTOCOL_LABELS`, :data:`PROTOCOL_COLORS`, :func:`pyplot` and :func:`save_plot` (how
+  :data:`POLICY_LABELS`, :data:`POLICY_COLORS`, :func:`pyplot` and :func:`save_plot` (how
   every figure ends: title, tight layout, atomic write) are :mod:`tunnel_marl.evaluation.plotting`'s
   and :func:`field_docs` is :mod:`tunnel_marl.util.dataclass_docs`' (the library uses them too),
   re-exported.
@@ -31,13 +31,13 @@ Contract:
   :class:`~tunnel_marl.model.params.TunnelParams` (defaults for everything else).
 * Every figure script's ``Config`` derives from :class:`ScriptConfig` (``out``, ``seed``,
   ``trials``, ``hours``, ``robots`` and ``quick()``, the smoke run of its ``QUICK`` settings);
-  :class:`ProtocolRunConfig` holds the settings of the protocol figures (fig5, fig6, fig8, fig9,
+  :class:`PaperFigureConfig` holds the settings of the protocol figures (fig5, fig6, fig8, fig9,
   diagnostics). The end of a figure script's ``main`` is :func:`finish_figure` (the JSON written,
-  the findings printed), and :func:`protocol_figure` is the whole ``main`` of a protocol figure.
+  the findings printed), and :func:`paper_figure` is the whole ``main`` of a protocol figure.
 * Where the trials run is the config's: every script config that evaluates (fig7's records
   every tick in this process, so it has none) derives from :class:`RunsOnConfig`, whose ``backend``
   (None: in this process; a :class:`~tunnel_marl.evaluation.ray_backend.RayBackend`: as Ray
-  tasks, the same numbers) the script passes to each evaluation (:func:`evaluate_protocols`,
+  tasks, the same numbers) the script passes to each evaluation (:func:`evaluate_policies`,
   :func:`figure_inputs` and its own ``evaluate`` calls). It is set by the script's
   ``--ray [ADDRESS]`` flag (the address checked while parsing, before any work) or by
   ``tunnel-marl reproduce --ray``; :func:`local_workers` keeps a script's variants in this
@@ -59,7 +59,7 @@ import numpy as np
 
 from tunnel_marl._version import provenance
 from tunnel_marl.evaluation.evaluate import EvalResult, evaluate
-from tunnel_marl.evaluation.plotting import PROTOCOL_COLORS, PROTOCOL_LABELS, pyplot, save_plot
+from tunnel_marl.evaluation.plotting import POLICY_COLORS, POLICY_LABELS, pyplot, save_plot
 from tunnel_marl.evaluation.ray_backend import RayBackend
 from tunnel_marl.model.limits import MAX_TRIALS, check_count, check_seed
 from tunnel_marl.model.overrides import option, params_from_overrides
@@ -81,14 +81,14 @@ from tunnel_marl.util.outputs import (
 from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 __all__ = [
-    "PROTOCOLS", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "SECONDS_PER_HOUR", "ProtocolRunConfig", "RunsOn",
+    "PROTOCOLS", "POLICY_COLORS", "POLICY_LABELS", "SECONDS_PER_HOUR", "PaperFigureConfig", "RunsOn",
     "RunsOnConfig", "ScriptConfig",
     "check_workers", "local_workers",
-    "evaluate_protocols", "figure_inputs", "clear_cache", "cache_info", "model_params", "script_options",
+    "evaluate_policies", "figure_inputs", "clear_cache", "cache_info", "model_params", "script_options",
     "adaptive_policy",
     "jsonable",
     "write_json_atomic", "write_text_atomic", "save_figure_atomic", "pyplot", "save_plot", "parse_config",
-    "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "protocol_figure",
+    "parse_float_overrides", "field_docs", "time_hours", "payload", "finish_figure", "paper_figure",
     "run_main",
     "config_dict", "final_path", "check_config",
 ]
@@ -114,8 +114,8 @@ def adaptive_policy(adaptive_kwargs: dict[str, Any] | None = None):
     return make_policy("adaptive", **dict(adaptive_kwargs or {}))
 
 
-def evaluate_protocols(params: TunnelParams, trials: int, seed: int,
-                       protocols: Sequence[str] = PROTOCOLS,
+def evaluate_policies(params: TunnelParams, trials: int, seed: int,
+                      policies: Sequence[str] = PROTOCOLS,
                        adaptive_kwargs: dict[str, Any] | None = None,
                        record_every: float = 60.0, progress: bool = True,
                        backend: RayBackend | None = None) -> dict[str, EvalResult]:
@@ -127,7 +127,7 @@ def evaluate_protocols(params: TunnelParams, trials: int, seed: int,
     (``backend``, as in :func:`~tunnel_marl.evaluation.evaluate.evaluate`: the same numbers).
     """
     out: dict[str, EvalResult] = {}
-    for name in protocols:
+    for name in policies:
         key_name = str(name).strip().lower()
         kw = dict(adaptive_kwargs or {}) if key_name == "adaptive" else {}
         key: _CacheKey = (key_name, params, int(trials), int(seed), float(record_every), _kwargs_key(kw))
@@ -142,15 +142,15 @@ def evaluate_protocols(params: TunnelParams, trials: int, seed: int,
     return out
 
 
-def figure_inputs(cfg: Any, protocols: Sequence[str] = PROTOCOLS) -> tuple[Path, TunnelParams,
+def figure_inputs(cfg: Any, policies: Sequence[str] = PROTOCOLS) -> tuple[Path, TunnelParams,
                                                                           dict[str, EvalResult]]:
     """What a protocol figure script starts from: ``cfg.out`` (created), the parameters of ``cfg``
-    (:func:`model_params`) and ``protocols`` evaluated on them (:func:`evaluate_protocols`, with
+    (:func:`model_params`) and ``policies`` evaluated on them (:func:`evaluate_policies`, with
     ``cfg``'s trials, seed, Adaptive kwargs, record interval, progress setting and backend)."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     params = model_params(cfg)
-    results = evaluate_protocols(params, cfg.trials, cfg.seed, protocols, adaptive_kwargs=cfg.adaptive,
+    results = evaluate_policies(params, cfg.trials, cfg.seed, policies, adaptive_kwargs=cfg.adaptive,
                                  record_every=cfg.record_every, progress=cfg.progress, backend=cfg.backend)
     return out, params, results
 
@@ -333,7 +333,7 @@ class RunsOnConfig(ScriptConfig, RunsOn):
 
 
 @dataclasses.dataclass
-class ProtocolRunConfig(RunsOnConfig):
+class PaperFigureConfig(RunsOnConfig):
     """Settings shared by the figure scripts that evaluate the protocols on growing tunnels
     (fig5, fig6, fig8, fig9): the same defaults, so that ``reproduce`` evaluates each protocol
     once and every figure reads the same trials."""
@@ -408,7 +408,7 @@ def finish_figure(data: dict[str, Any], out: Path, figure: str, data_name: str, 
     return data
 
 
-def protocol_figure(cfg: Any, script: str, protocols: Sequence[str], figure: str, data_name: str,
+def paper_figure(cfg: Any, script: str, protocols: Sequence[str], figure: str, data_name: str,
                     analyse: Any, plot: Any, annotate: Any = None) -> dict[str, Any]:
     """The ``main`` of a figure script that plots evaluations of the protocols (fig5, fig6, fig8, fig9,
     diagnostics): ``protocols`` evaluated on ``cfg`` (:func:`figure_inputs`, cached), ``analyse(params,

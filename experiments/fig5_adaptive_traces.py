@@ -45,7 +45,7 @@ TRACES = (("length_estimate", "A. estimated tunnel length L(k)", "tunnel length 
 
 
 @dataclass
-class Config(common.ProtocolRunConfig):
+class Config(common.PaperFigureConfig):
     """Settings of the Fig. 5 run: Adaptive trials as in fig6; finding 8 is measured over all
     of them and the median-mass trial is drawn."""
 
@@ -117,7 +117,7 @@ def main(cfg: Config) -> dict[str, Any]:
         measured = [findings.finding_8(result, alpha=policy.alpha, L0=policy.L0)]
         return traces(result, policy.alpha, policy.L0), measured
 
-    return common.protocol_figure(cfg, "fig5_adaptive_traces", ("adaptive",), FIGURE, DATA, analyse, plot)
+    return common.paper_figure(cfg, "fig5_adaptive_traces", ("adaptive",), FIGURE, DATA, analyse, plot)
 
 
 if __name__ == "__main__":

@@ -32,11 +32,11 @@ from tunnel_marl.experiments import common
 
 FIGURE = "fig6.png"
 DATA = "fig6.json"
-PROTOCOLS = ("active", "reversal", "adaptive")
+PROTOCOLS = common.PROTOCOLS
 
 
 @dataclass
-class Config(common.ProtocolRunConfig):
+class Config(common.PaperFigureConfig):
     """Settings of the Fig. 6 run."""
 
     out: str = "runs/fig6"
@@ -72,7 +72,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
     t = np.asarray(d["time_h"])
     fig, (ax_a, ax_b, ax_c) = plt.subplots(1, 3, figsize=(15, 4.6))
     for name, s in d["protocols"].items():
-        color, label = common.PROTOCOL_COLORS[name], common.PROTOCOL_LABELS[name]
+        color, label = common.POLICY_COLORS[name], common.POLICY_LABELS[name]
         for i in range(len(s["single_trials"])):
             ax_a.plot(t, s["single_mass_g"][i], color=color, lw=0.9, alpha=0.85,
                       label=label if i == 0 else None)
@@ -103,7 +103,7 @@ def main(cfg: Config) -> dict[str, Any]:
         measured = [findings.finding_1(results), findings.finding_2(results), findings.finding_3(results)]
         return series(results, cfg.single_trials), measured
 
-    return common.protocol_figure(cfg, "fig6_excavation", PROTOCOLS, FIGURE, DATA, analyse, plot)
+    return common.paper_figure(cfg, "fig6_excavation", PROTOCOLS, FIGURE, DATA, analyse, plot)
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ class Config(common.ScriptConfig):
     """Output directory for fig7.png and fig7.json (created if needed)."""
     trials: int = 1
     """Trials per protocol; the occupancy is summed over them (the paper shows one trial)."""
-    protocols: tuple[str, ...] = ("active", "reversal", "adaptive")
+    policies: tuple[str, ...] = common.PROTOCOLS
     """Controllers, one panel each (``tunnel_marl.policies.POLICY_NAMES``)."""
     bin_minutes: float = 1.0
     """Time bin of the occupancy grid, minutes."""
@@ -152,7 +152,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
         ax.set_xlim(x_edges[-1], x_edges[0])        # face side left, home (x = 0) right
         ax.set_ylim(t_edges[-1], t_edges[0])        # time runs downwards
         sm = p["summary"]
-        ax.set_title(f"{common.PROTOCOL_LABELS.get(name, name)}\n{sm['fraction_time_2plus_in_tunnel']:.0%} "
+        ax.set_title(f"{common.POLICY_LABELS.get(name, name)}\n{sm['fraction_time_2plus_in_tunnel']:.0%} "
                      f"of time with 2+ robots in the tunnel", fontsize=9)
     axes[0][0].set_ylabel("time (min)")
     fig.supxlabel("position along the tunnel, BL (digging area left, entrance and home right)", fontsize=9)
@@ -172,11 +172,11 @@ def main(cfg: Config) -> dict[str, Any]:
     params = common.model_params(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    names = list(cfg.protocols)
+    names = list(cfg.policies)
     if cfg.progress:
         from tqdm.auto import tqdm
 
-        names = tqdm(names, desc="fig7 protocols", unit="protocol")
+        names = tqdm(names, desc="fig7 policies", unit="policy")
     sims = {name: simulate(params, name, cfg.trials, cfg.seed) for name in names}
 
     bin_s = cfg.bin_minutes * SECONDS_PER_MINUTE

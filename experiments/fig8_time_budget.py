@@ -32,7 +32,7 @@ from tunnel_marl.experiments import common
 
 FIGURE = "fig8.png"
 DATA = "fig8.json"
-PROTOCOLS = ("active", "reversal", "adaptive")
+PROTOCOLS = common.PROTOCOLS
 MEASURES = (("fraction_outside", "A. time outside the tunnel (resting + deposit)",
              "time outside the tunnel (% of trial time)"),
             ("fraction_contact", "B. time in contact while in the tunnel",
@@ -41,7 +41,7 @@ MEASURES = (("fraction_outside", "A. time outside the tunnel (resting + deposit)
 
 
 @dataclass
-class Config(common.ProtocolRunConfig):
+class Config(common.PaperFigureConfig):
     """Settings of the Fig. 8 run (as fig6): every robot of every trial is a box-plot point, and
     the seed also seeds the jitter of the points."""
 
@@ -79,13 +79,13 @@ def plot(data: dict[str, Any], path: Path, seed: int) -> None:
                          medianprops={"color": "black", "lw": 1.5},
                          meanprops={"marker": "x", "markeredgecolor": "black", "markersize": 9, "mew": 2})
         for patch, name in zip(box["boxes"], names, strict=True):
-            patch.set_facecolor(common.PROTOCOL_COLORS[name])
+            patch.set_facecolor(common.POLICY_COLORS[name])
             patch.set_alpha(0.35)
         for i, (name, v) in enumerate(zip(names, values, strict=True), start=1):
             x = i + rng.uniform(-0.18, 0.18, v.size)
-            ax.scatter(x, v, s=7, facecolors="none", edgecolors=common.PROTOCOL_COLORS[name], linewidths=0.5,
+            ax.scatter(x, v, s=7, facecolors="none", edgecolors=common.POLICY_COLORS[name], linewidths=0.5,
                        alpha=0.5, zorder=3)
-        ax.set_xticks(range(1, len(names) + 1), [common.PROTOCOL_LABELS[n] for n in names])
+        ax.set_xticks(range(1, len(names) + 1), [common.POLICY_LABELS[n] for n in names])
         ax.set_xlabel("protocol")
         ax.set_ylabel(ylabel)
         ax.set_title(title, fontsize=10)
@@ -107,7 +107,7 @@ def main(cfg: Config) -> dict[str, Any]:
         measured = [findings.finding_4(results), findings.finding_5(results)]
         return budget(results), measured
 
-    return common.protocol_figure(cfg, "fig8_time_budget", PROTOCOLS, FIGURE, DATA, analyse,
+    return common.paper_figure(cfg, "fig8_time_budget", PROTOCOLS, FIGURE, DATA, analyse,
                                   lambda data, path: plot(data, path, cfg.seed))
 
 

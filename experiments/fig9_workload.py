@@ -45,7 +45,7 @@ CURVE = ("mean Lorenz curve over trials (each trial's robots sorted by that hour
 
 
 @dataclass
-class Config(common.ProtocolRunConfig):
+class Config(common.PaperFigureConfig):
     """Settings of the Fig. 9 run (as fig6): one Lorenz curve per started hour, the curves and
     Gini are means over the trials."""
 
@@ -96,7 +96,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
         ax.set_aspect("equal")
         ax.set_xlabel("cumulative fraction of robots (fewest trips first)")
         ax.set_ylabel("cumulative fraction of trips")
-        ax.set_title(f"{common.PROTOCOL_LABELS[name]}: mean Lorenz curve over {data['trials']} trials",
+        ax.set_title(f"{common.POLICY_LABELS[name]}: mean Lorenz curve over {data['trials']} trials",
                      fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", fontsize=8, title="Gini: mean ± 95% CI", title_fontsize=8)
@@ -111,7 +111,7 @@ def main(cfg: Config) -> dict[str, Any]:
         measured = [findings.finding_6(results)]
         return workload(results), measured
 
-    return common.protocol_figure(cfg, "fig9_workload", PROTOCOLS, FIGURE, DATA, analyse, plot)
+    return common.paper_figure(cfg, "fig9_workload", PROTOCOLS, FIGURE, DATA, analyse, plot)
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ from tunnel_marl.util.units import SECONDS_PER_HOUR
 
 FIGURE = "diagnostics.png"
 DATA = "diagnostics.json"
-PROTOCOLS = ("active", "reversal", "adaptive")
+PROTOCOLS = common.PROTOCOLS
 SIZES = (2, 3)
 """Jam sizes k whose episodes (a cluster of at least k robots) panel A shows."""
 ACTIVITY_COLORS = {Activity.TRAVEL: "tab:green", Activity.WAITING: "tab:red", Activity.HEAD_ON: "tab:orange",
@@ -51,7 +51,7 @@ MIN_HOURS_AT_LENGTH = 0.5
 
 
 @dataclass
-class Config(common.ProtocolRunConfig):
+class Config(common.PaperFigureConfig):
     """Settings of the diagnostics run: the protocols as in fig6, plus a sweep of fixed entrance
     probabilities and runs on fixed-length tunnels."""
 
@@ -68,7 +68,7 @@ class Config(common.ProtocolRunConfig):
     clog_size: int = 3
     """Robots of a clog (panel C counts episodes of a cluster of at least this many)."""
 
-    QUICK: ClassVar[dict[str, Any]] = {**common.ProtocolRunConfig.QUICK, "sweep_trials": 4,
+    QUICK: ClassVar[dict[str, Any]] = {**common.PaperFigureConfig.QUICK, "sweep_trials": 4,
                                        "entrance_probs": (0.2, 0.7), "fixed_lengths": (2.0, 6.0)}
     """A smoke run of a few seconds: 6 trials of 1 h per protocol, 4 per sweep point, 2 lengths."""
 
@@ -181,7 +181,7 @@ def table(data: dict[str, Any]) -> str:
         tl = data["time_lost"][name]
         share = {k: 100.0 * v / tl["total_s"] for k, v in tl["activity_s"].items()}
         two, three = d.get("2", {}), d.get("3", {})
-        cells = [common.PROTOCOL_LABELS.get(name, name), f"{np.mean(fd['excavation_g_per_h']):.0f}",
+        cells = [common.POLICY_LABELS.get(name, name), f"{np.mean(fd['excavation_g_per_h']):.0f}",
                  f"{np.mean(fd['robots_in_tunnel']):.2f}",
                  _fmt(two.get("begun_per_hour", {}).get("mean"), ".1f"),
                  _fmt(two.get("mean_lifetime_s"), ".1f"),
@@ -217,7 +217,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
     for name, per_size in d["dissolution"].items():
         for k, style in zip(d["sizes"], ("-", "--"), strict=False):
             ax.step(edges, per_size[str(k)]["ended_per_trial_by_bin"], where="post", ls=style,
-                    color=common.PROTOCOL_COLORS[name], label=f"{common.PROTOCOL_LABELS[name]}, size >= {k}")
+                    color=common.POLICY_COLORS[name], label=f"{common.POLICY_LABELS[name]}, size >= {k}")
     ax.set_xscale("log")
     ax.set_yscale("symlog", linthresh=0.1)
     ax.set_ylim(bottom=0.0)
@@ -229,7 +229,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
                     fontsize=7)
     for name, fd in d["flux_density"].items():
         ax.scatter(fd["robots_in_tunnel"], fd["excavation_g_per_h"], s=8, alpha=0.6,
-                   color=common.PROTOCOL_COLORS[name], label=common.PROTOCOL_LABELS[name])
+                   color=common.POLICY_COLORS[name], label=common.POLICY_LABELS[name])
     _label(ax, "mean robots in the tunnel", "excavation rate (g/h)",
            "B. flux against density (one point per trial; grey: fixed P_e)")
     ax = axes[1, 0]
@@ -237,11 +237,11 @@ def plot(data: dict[str, Any], path: Path) -> None:
         keep = [i for i, h in enumerate(c["hours"])
                 if h >= MIN_HOURS_AT_LENGTH and c["per_hour"][i] is not None]
         ax.plot([c["length_bl"][i] + 0.5 for i in keep], [c["per_hour"][i] for i in keep], "-",
-                color=common.PROTOCOL_COLORS[name], label=f"{common.PROTOCOL_LABELS[name]}, growing")
+                color=common.POLICY_COLORS[name], label=f"{common.POLICY_LABELS[name]}, growing")
     for name, rows in d["clogs_fixed"].items():
         ax.errorbar([r["length_bl"] for r in rows], [r["per_hour"]["mean"] for r in rows],
                     yerr=[r["per_hour"]["ci95"] for r in rows], fmt="o", ms=4, capsize=2,
-                    color=common.PROTOCOL_COLORS[name], label=f"{common.PROTOCOL_LABELS[name]}, fixed")
+                    color=common.POLICY_COLORS[name], label=f"{common.POLICY_LABELS[name]}, fixed")
     _label(ax, "tunnel length (BL)", f"clogs (>= {d['clog_size']} robots) begun per hour",
            "C. clog frequency against tunnel length")
     ax = axes[1, 1]
@@ -254,7 +254,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
         bottom += v
     gu = np.array([d["time_lost"][n]["give_up_trip_s"] for n in names]) / SECONDS_PER_HOUR
     ax.bar(np.arange(len(names)) + 0.38, gu, width=0.18, color="black", label="give-up trips (in tunnel)")
-    ax.set_xticks(range(len(names)), [common.PROTOCOL_LABELS[n] for n in names])
+    ax.set_xticks(range(len(names)), [common.POLICY_LABELS[n] for n in names])
     _label(ax, None, "hours per robot", "D. where the time goes, per robot", loc="upper left",
            bbox_to_anchor=(1.0, 1.0))
     common.save_plot(fig, path,
@@ -271,7 +271,7 @@ def main(cfg: Config) -> dict[str, Any]:
     def analyse(params: Any, results: dict[str, Any]) -> tuple[dict[str, Any], list[Any]]:
         return diagnostics(cfg, params, results), []
 
-    return common.protocol_figure(cfg, "fig_diagnostics", PROTOCOLS, FIGURE, DATA, analyse, plot, annotate)
+    return common.paper_figure(cfg, "fig_diagnostics", PROTOCOLS, FIGURE, DATA, analyse, plot, annotate)
 
 
 if __name__ == "__main__":

@@ -174,7 +174,7 @@ def sweep(cfg: Config, variant: Variant) -> findings.Measured:
 
 def measure(cfg: Config, variant: Variant) -> dict[str, Any]:
     """One variant's row: its measures, each finding's value and whether it holds."""
-    results = common.evaluate_protocols(variant_params(cfg, variant), cfg.trials, cfg.seed,
+    results = common.evaluate_policies(variant_params(cfg, variant), cfg.trials, cfg.seed,
                                         record_every=300.0, progress=False, backend=cfg.backend)
     measured = findings.protocol_measures(results)
     rows = findings.protocol_findings(results)

@@ -108,7 +108,7 @@ def measure(job: tuple[Config, tuple[str, dict[str, Any], dict[str, float]]]) ->
     robots = int(model.pop("n_robots", cfg.robots))
     params = params_from_overrides({**cfg.params, **model},
                                    set_by=common.script_options(dataclasses.replace(cfg, robots=robots)))
-    results = common.evaluate_protocols(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
+    results = common.evaluate_policies(params, cfg.trials, cfg.seed, adaptive_kwargs=adaptive or None,
                                         record_every=300.0, progress=False, backend=cfg.backend)
     measured = F.protocol_measures(results)
     checked = F.protocol_findings(results)

@@ -575,9 +575,9 @@ def test_model_labels_name_generic_run_files_after_their_directory():
 def test_every_controller_of_the_registry_has_a_label_and_a_colour():
     from tunnel_marl.evaluation import plotting
 
-    assert list(plotting.PROTOCOL_LABELS) == list(plotting.PROTOCOL_COLORS) == list(POLICY_NAMES)
-    assert plotting.PROTOCOL_LABELS["adaptive"] == "Adaptive"
-    assert plotting.PROTOCOL_COLORS["adaptive"] == "tab:red"
-    assert plotting.protocol_label("a_new_rule") == "A new rule"   # a controller the table does not know:
-    assert plotting.protocol_color("a_new_rule") == plotting.DEFAULT_COLOR   # drawn, in the default colour
-    assert len(set(plotting.PROTOCOL_COLORS.values())) == len(POLICY_NAMES)   # the table's are distinct
+    assert list(plotting.POLICY_LABELS) == list(plotting.POLICY_COLORS) == list(POLICY_NAMES)
+    assert plotting.POLICY_LABELS["adaptive"] == "Adaptive"
+    assert plotting.POLICY_COLORS["adaptive"] == "tab:red"
+    assert plotting.policy_label("a_new_rule") == "A new rule"   # a controller the table does not know:
+    assert plotting.policy_color("a_new_rule") == plotting.DEFAULT_COLOR   # drawn, in the default colour
+    assert len(set(plotting.POLICY_COLORS.values())) == len(POLICY_NAMES)   # the table's are distinct

@@ -25,6 +25,7 @@ from tunnel_marl.experiments import fig6_excavation as fig6
 from tunnel_marl.experiments import fig8_time_budget as fig8
 from tunnel_marl.experiments import fig9_workload as fig9
 from tunnel_marl.model.params import make_params
+from tunnel_marl.util.formatting import shown_path
 
 WAIT_S = 600
 """s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
@@ -81,7 +82,8 @@ def test_outputs_and_json(runs, key):
     data = json.loads(js.read_text())
     assert data == run["result"]                        # main returns exactly the JSON
     assert data["figure"] == mod.FIGURE
-    assert data["config"] == json.loads(json.dumps(dataclasses.asdict(run["cfg"])))
+    written = {**dataclasses.asdict(run["cfg"]), "out": shown_path(run["cfg"].out)}   # no machine path
+    assert data["config"] == json.loads(json.dumps(written))
     assert data["seed"] == run["cfg"].seed == 0
     params = data["params"]
     assert params == common.model_params(run["cfg"]).to_dict()
@@ -199,15 +201,15 @@ def test_fig9_hour_windows(tmp_path):
 def test_cache_key():
     common.clear_cache()
     params = make_params(trial_duration=120.0)
-    first = common.evaluate_protocols(params, 2, 0, ("reversal", "adaptive"), progress=False)
-    again = common.evaluate_protocols(params, 2, 0, ("adaptive", "reversal"), progress=False)
+    first = common.evaluate_policies(params, 2, 0, ("reversal", "adaptive"), progress=False)
+    again = common.evaluate_policies(params, 2, 0, ("adaptive", "reversal"), progress=False)
     assert again["adaptive"] is first["adaptive"] and again["reversal"] is first["reversal"]
     assert list(again) == ["adaptive", "reversal"]
-    other = common.evaluate_protocols(params, 2, 0, ("reversal", "adaptive"),
+    other = common.evaluate_policies(params, 2, 0, ("reversal", "adaptive"),
                                       adaptive_kwargs={"eta": 0.5}, progress=False)
     assert other["reversal"] is first["reversal"]                 # adaptive kwargs only key Adaptive
     assert other["adaptive"] is not first["adaptive"] and "eta=0.5" in other["adaptive"].policy_repr
-    seeded = common.evaluate_protocols(params, 2, 1, ("reversal",), progress=False)
+    seeded = common.evaluate_policies(params, 2, 1, ("reversal",), progress=False)
     assert seeded["reversal"] is not first["reversal"]
     assert common.cache_info() == {"size": 4, "hits": 3, "misses": 4}
     common.clear_cache()

@@ -723,13 +723,13 @@ RENDER_SECONDS, RENDER_EVERY, RENDER_FPS = 600.0, 5, 12.0
 
 
 def cmd_render(args: argparse.Namespace, argv: list[str]) -> int:
-    from .evaluation.plotting import PROTOCOL_LABELS
+    from .evaluation.plotting import POLICY_LABELS
     from .evaluation.video import check_render, render_video
 
     params = params_from_overrides(parse_overrides(args.param), set_by=flag_options(args.robots))
     check_seed(args.seed, "--seed")
     names = args.policy or ([] if args.model else ["adaptive"])
-    runs = [(PROTOCOL_LABELS.get(policy.name, policy.name), policy)
+    runs = [(POLICY_LABELS.get(policy.name, policy.name), policy)
             for policy in (build_policy(name, {}) for name in names)]
     if args.hours is not None:
         seconds = args.hours * SECONDS_PER_HOUR

@@ -9,7 +9,7 @@ progress flag set on both, and ``backend`` (where the trials run: None in this p
 :class:`~tunnel_marl.evaluation.ray_backend.RayBackend` on Ray, as ``--ray`` gives) on every
 config that has that field (fig7 has none: it records every tick in this process), one after the
 other in one process (so fig5, fig6, fig8 and fig9
-share the protocol evaluations through ``common.evaluate_protocols``' cache; the
+share the protocol evaluations through ``common.evaluate_policies``' cache; the
 sensitivity study and ``misses`` measure their variants in child processes), and writes
 into ``out`` (flat):
 

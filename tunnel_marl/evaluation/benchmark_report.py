@@ -9,7 +9,7 @@ Contract
   ``learned_behaviour.png``. A report can so be rebuilt from a ``benchmark.json`` at any time.
 * A policy's source is listed as the payload names it (a path relative to the repository or the
   current directory, or ``shipped``: :func:`tunnel_marl.policies.catalog.model_source`).
-* Colours: each controller its own (:func:`tunnel_marl.evaluation.plotting.protocol_color`),
+* Colours: each controller its own (:func:`tunnel_marl.evaluation.plotting.policy_color`),
   ``best_unequal`` gold, the learned policies in turn from a fixed list.
 * :func:`write_outputs` writes the four files, each atomically, into a directory (the benchmark
   gives it its staging directory).
@@ -31,7 +31,7 @@ from ..util.outputs import write_json_atomic, write_text_atomic
 from ..util.units import SECONDS_PER_HOUR
 from .benchmark_config import GROWING, HEADROOM_POLICY
 from .evaluate import MEASURE
-from .plotting import protocol_color, pyplot, save_plot
+from .plotting import policy_color, pyplot, save_plot
 
 __all__ = ["BEHAVIOUR_PNG", "HEADROOM_SHOWN", "JSON_NAME", "MASS_PNG", "MD_NAME", "RATIO_DECIMALS",
            "generalization_table", "headroom_table", "main_table", "markdown_report", "plot_behaviour",
@@ -241,12 +241,12 @@ _BEST_COLOR = "goldenrod"
 
 def _colors(payload: dict[str, Any]) -> dict[str, str]:
     """A colour per policy of the payload: a controller's own
-    (:func:`~tunnel_marl.evaluation.plotting.protocol_color`), gold for ``best_unequal``, the learned
+    (:func:`~tunnel_marl.evaluation.plotting.policy_color`), gold for ``best_unequal``, the learned
     ones in turn."""
     out, i = {}, 0
     for p in payload["policies"]:
         if p["kind"] == "scripted" and p["policy"] in POLICY_NAMES:
-            out[p["policy"]] = protocol_color(p["policy"])
+            out[p["policy"]] = policy_color(p["policy"])
         elif p["policy"] == HEADROOM_POLICY:
             out[p["policy"]] = _BEST_COLOR
         else:

@@ -4,10 +4,10 @@ on the non-interactive Agg backend (used by the benchmark's figures and the figu
 Contract
 --------
 * The controllers are those of the registry (:data:`tunnel_marl.policies.POLICY_NAMES`):
-  :data:`PROTOCOL_LABELS` and :data:`PROTOCOL_COLORS` hold an entry for each of them. A label is
-  the name written as a word (:func:`protocol_label`); a colour comes from :data:`COLORS`, the
+  :data:`POLICY_LABELS` and :data:`POLICY_COLORS` hold an entry for each of them. A label is
+  the name written as a word (:func:`policy_label`); a colour comes from :data:`COLORS`, the
   one table of the paper's colours, and a controller missing from it gets :data:`DEFAULT_COLOR`
-  (:func:`protocol_color`), so a controller added to the registry is drawn, never a KeyError.
+  (:func:`policy_color`), so a controller added to the registry is drawn, never a KeyError.
 * :func:`save_plot` is how every figure ends: its title, the layout tightened, the file written
   atomically (:func:`tunnel_marl.util.outputs.save_figure_atomic`).
 """
@@ -20,8 +20,8 @@ from typing import Any
 from ..policies import POLICY_NAMES
 from ..util.outputs import save_figure_atomic
 
-__all__ = ["COLORS", "DEFAULT_COLOR", "PROTOCOL_COLORS", "PROTOCOL_LABELS", "protocol_color",
-           "protocol_label", "pyplot", "save_plot"]
+__all__ = ["COLORS", "DEFAULT_COLOR", "POLICY_COLORS", "POLICY_LABELS", "policy_color",
+           "policy_label", "pyplot", "save_plot"]
 
 COLORS: dict[str, str] = {"active": "tab:gray", "reversal": "tab:blue", "adaptive": "tab:red",
                           "lorenz": "tab:purple", "random": "tab:brown"}
@@ -30,19 +30,19 @@ DEFAULT_COLOR = "dimgray"
 """The colour of a controller :data:`COLORS` does not name."""
 
 
-def protocol_label(name: str) -> str:
+def policy_label(name: str) -> str:
     """How figures and tables name the controller ``name``: ``adaptive`` -> ``Adaptive``."""
     return str(name).replace("_", " ").capitalize()
 
 
-def protocol_color(name: str) -> str:
+def policy_color(name: str) -> str:
     """The colour of the controller ``name`` (:data:`COLORS`, else :data:`DEFAULT_COLOR`)."""
     return COLORS.get(str(name), DEFAULT_COLOR)
 
 
-PROTOCOL_LABELS: dict[str, str] = {name: protocol_label(name) for name in POLICY_NAMES}
+POLICY_LABELS: dict[str, str] = {name: policy_label(name) for name in POLICY_NAMES}
 """The label of every controller of the registry."""
-PROTOCOL_COLORS: dict[str, str] = {name: protocol_color(name) for name in POLICY_NAMES}
+POLICY_COLORS: dict[str, str] = {name: policy_color(name) for name in POLICY_NAMES}
 """The colour of every controller of the registry."""
 
 

@@ -21,6 +21,12 @@ Contract
   fused), so a seed gives the same trial on every machine.
 * Both functions are cached (they are called once per parameter set by the core, per
   tick by the reference).
+* Code that needs ``exp`` at run time inside compiled code (the compiled network policies'
+  ``tanh`` and logistic, :mod:`tunnel_marl.policies.mlp`) uses :func:`det_exp` and
+  :func:`det_tanh`: fdlibm's ``exp`` (range reduction by ln 2 and a degree-5 minimax
+  polynomial, within 1 ulp of the correctly rounded value) written in +, -, x, /, ``floor`` and
+  ``ldexp`` only, so it too gives the same bits on every machine, in numba and in plain Python
+  (``det_exp.py_func``).
 """
 
 from __future__ import annotations
@@ -29,7 +35,9 @@ import decimal
 import functools
 import math
 
-__all__ = ["DIGITS", "one_minus_exp", "power"]
+from numba import njit
+
+__all__ = ["DIGITS", "one_minus_exp", "power", "det_exp", "det_tanh", "det_sigmoid"]
 
 DIGITS = 40
 """Significant decimal digits of the intermediate results (float64 needs 17)."""
@@ -67,3 +75,49 @@ def power(base: float, exponent: float) -> float:
     if result.adjusted() > 308:
         raise ValueError(f"power({base!r}, {exponent!r}) overflows float64")
     return float(result)
+
+
+# ---------------------------------------------------------------------------
+# exp at run time, in basic IEEE arithmetic (fdlibm's e_exp.c)
+# ---------------------------------------------------------------------------
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_INV_LN2 = 1.44269504088896338700e+00
+_P1, _P2, _P3 = 1.66666666666666019037e-01, -2.77777777770155933842e-03, 6.61375632143793436117e-05
+_P4, _P5 = -1.65339022054652515390e-06, 4.13813679705723846039e-08
+
+
+@njit(cache=True, inline="always")
+def det_exp(x):
+    """``exp(x)`` (float64) within 1 ulp, the same bits on every machine (module docstring)."""
+    if x != x:
+        return x
+    if x > 709.78:
+        return math.inf
+    if x < -745.2:
+        return 0.0
+    k = math.floor(x * _INV_LN2 + 0.5)
+    hi = x - k * _LN2_HI
+    lo = k * _LN2_LO
+    r = hi - lo
+    t = r * r
+    c = r - t * (_P1 + t * (_P2 + t * (_P3 + t * (_P4 + t * _P5))))
+    y = 1.0 - ((lo - (r * c) / (2.0 - c)) - hi)
+    return math.ldexp(y, int(k))
+
+
+@njit(cache=True, inline="always")
+def det_tanh(x):
+    """``tanh(x)`` from :func:`det_exp` (absolute error below 4e-16), the same bits everywhere."""
+    if x > 20.0:
+        return 1.0
+    if x < -20.0:
+        return -1.0
+    e = det_exp(2.0 * x)
+    return (e - 1.0) / (e + 1.0)
+
+
+@njit(cache=True, inline="always")
+def det_sigmoid(x):
+    """``1 / (1 + exp(-x))`` from :func:`det_exp`, the same bits everywhere."""
+    return 1.0 / (1.0 + det_exp(-x))

@@ -713,34 +713,40 @@ OBSERVED_FIELDS: tuple[int, ...] = (F_T, F_MODE, F_DECISION, F_CONTACT, F_WALL, 
 reads no other field of the state)."""
 
 
+@kjit_inline
+def observe_robot(S, b, i, duration, o):
+    """Write robot i of tunnel b's observation into ``o`` (OBS_DIM,) float32 (zeroed by the caller),
+    in the layout of :data:`tunnel_marl.model.spaces.OBS_FIELDS` (the one writer of the
+    observation: :func:`observe_rows` and the compiled network policies call it)."""
+    o[O_MODE + S[F_MODE][b, i]] = 1.0
+    d = S[F_DECISION][b, i]
+    o[O_DECISION] = 1.0 if d == D_ENTER else 0.0
+    o[O_DECISION + 1] = 1.0 if d == D_CONTACT else 0.0
+    o[O_CONTACT] = 1.0 if S[F_CONTACT][b, i] else 0.0
+    o[O_WALL] = 1.0 if S[F_WALL][b, i] else 0.0
+    o[O_CARRYING] = 1.0 if S[F_CARRYING][b, i] else 0.0
+    o[O_ODO] = S[F_ODO][b, i]
+    o[O_MEAS] = S[F_LENGTH_MEAS][b, i]
+    o[O_MEASURED] = 1.0 if S[F_MEASURED][b, i] else 0.0
+    lo = S[F_OUTCOME][b, i]
+    if lo == O_SUCCESS or lo == O_UNSUCCESSFUL or lo == O_RESTED:
+        o[O_OUTCOME + lo - O_SUCCESS] = 1.0
+    o[O_TRIPS] = S[F_TRIPS][b, i]
+    o[O_SUCCESSES] = S[F_SUCCESSES][b, i]
+    o[O_RESTS] = S[F_RESTS][b, i]
+    o[O_TIME] = min(S[F_T][b] / duration, 1.0)
+
+
 @kjit
 def observe_rows(S, duration, obs, mask):
-    """Fill ``obs`` (B, N, OBS_DIM) float32 (zeroed by the caller) and ``mask`` (B, N, 2) int8, in
-    the layout of :data:`tunnel_marl.model.spaces.OBS_FIELDS`."""
+    """Fill ``obs`` (B, N, OBS_DIM) float32 (zeroed by the caller) and ``mask`` (B, N, 2) int8
+    (:func:`observe_robot` for every robot; the mask is [1, 1] where a decision is pending)."""
     B, N = S[F_MODE].shape
     for b in range(B):
-        frac = min(S[F_T][b] / duration, 1.0)
         for i in range(N):
-            o = obs[b, i]
-            o[O_MODE + S[F_MODE][b, i]] = 1.0
-            d = S[F_DECISION][b, i]
-            o[O_DECISION] = 1.0 if d == D_ENTER else 0.0
-            o[O_DECISION + 1] = 1.0 if d == D_CONTACT else 0.0
-            o[O_CONTACT] = 1.0 if S[F_CONTACT][b, i] else 0.0
-            o[O_WALL] = 1.0 if S[F_WALL][b, i] else 0.0
-            o[O_CARRYING] = 1.0 if S[F_CARRYING][b, i] else 0.0
-            o[O_ODO] = S[F_ODO][b, i]
-            o[O_MEAS] = S[F_LENGTH_MEAS][b, i]
-            o[O_MEASURED] = 1.0 if S[F_MEASURED][b, i] else 0.0
-            lo = S[F_OUTCOME][b, i]
-            if lo == O_SUCCESS or lo == O_UNSUCCESSFUL or lo == O_RESTED:
-                o[O_OUTCOME + lo - O_SUCCESS] = 1.0
-            o[O_TRIPS] = S[F_TRIPS][b, i]
-            o[O_SUCCESSES] = S[F_SUCCESSES][b, i]
-            o[O_RESTS] = S[F_RESTS][b, i]
-            o[O_TIME] = frac
+            observe_robot(S, b, i, duration, obs[b, i])
             mask[b, i, GO] = 1
-            mask[b, i, YIELD] = 1 if d != D_NONE else 0
+            mask[b, i, YIELD] = 1 if S[F_DECISION][b, i] != D_NONE else 0
 
 
 ensure_fresh(advance)   # this module's cache holds code of other files too (model/jit_cache.py)
