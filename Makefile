@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev,train,render,ray]'
+	$(PY) -m pip install --quiet -e '.[dev,train,render,ray,es]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -9,15 +9,15 @@ in Ray workers; neither of those modules is imported here. Contract:
 * Randomness: trial k runs the model's stream of (``seed``, k) and the controller's
   stream of (``seed``, k) (:mod:`tunnel_marl.model.stream`; the two use different counters).
   So trial k's result is the same whatever chunk it is in and wherever the chunk runs.
-* Scripted controllers (those with ``compiled_controller()``, see
-  :mod:`tunnel_marl.policies`) run whole trials in compiled code
+* Controllers with a compiled form (``compiled_controller()`` and a state with ``arrays()``: the
+  scripted ones and the network policies of :mod:`tunnel_marl.policies.mlp`) run whole trials in compiled code
   (:func:`tunnel_marl.policies.compiled.run_trials`, called by :func:`run_compiled`), a slice of
   ticks at a time: each call resumes the state where the last one stopped and takes about
   :data:`SLICE_SECONDS`, so Ctrl-C (``KeyboardInterrupt``, raised between calls) lands within
   about a second and the progress bar moves; the slices change no number (a trial's random
   numbers are keyed by its tick count, and a slice ends where a record tick would stop the
   loop anyway). ``compiled=False`` forces the Python loop (:func:`run_python`), which gives the
-  same numbers. Any other policy (learned ones) runs in the Python loop: the policy is called
+  same numbers. Any other policy (a torch network) runs in the Python loop: the policy is called
   whenever some robot of the chunk has a decision pending (it sees the whole batch; robots
   without a decision get ``Action.GO``, which the core ignores), and between decisions the
   core steps event-driven (:func:`core.step_until_decision`, stopping at the record times too).
@@ -63,7 +63,7 @@ import numpy as np
 from ..model import core
 from ..model.params import TunnelParams
 from ..model.spaces import Action, Decision, Mode
-from ..policies import Policy, ScriptedState, compiled
+from ..policies import Policy, compiled
 
 __all__ = ["DECISION_LOG_FIELDS", "FIRST_SLICE", "ON_TRIP_MODES", "Progress", "Recorder", "SLICE_SECONDS",
            "SLICE_TICKS", "initial_policy_state", "record_times", "run_chunk",
@@ -118,8 +118,8 @@ def run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarra
     B, N = trials.size, params.n_robots
     state = core.init_state(params, B, seed, trials)
     pstate = initial_policy_state(policy, B, N, seed, trials)
-    scripted = callable(getattr(policy, "compiled_controller", None)) and isinstance(pstate, ScriptedState)
-    if compiled and scripted:
+    has_rule = callable(getattr(policy, "compiled_controller", None)) and callable(getattr(pstate, "arrays", None))
+    if compiled and has_rule:
         out = run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions,
                             progress)
     else:
@@ -159,10 +159,10 @@ def sorted_log(kind, action, length, length_measurement, time, trial, robot) -> 
             for (name, dtype), col in zip(DECISION_LOG_FIELDS.items(), cols, strict=True)}
 
 
-def run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: ScriptedState,
+def run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: Any,
                  n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
                  log_decisions: bool, progress: Progress | None = None) -> dict[str, Any]:
-    """Whole trials of a scripted controller in compiled code, in slices of ticks (:func:`slices`), each
+    """Whole trials of a controller with a compiled form in compiled code, in slices of ticks (:func:`slices`), each
     call resuming the state of the last (two passes with the decision log: one counts each trial's
     decisions, the second, from the same start, writes them)."""
     B, N = state.num_envs, state.n_robots
@@ -173,7 +173,7 @@ def run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState, 
     M = core.model_arrays(params)
     passes = 2 if log_decisions else 1
 
-    def run(s: core.TunnelState, q: ScriptedState, log_at: np.ndarray, logs: tuple, pass_: int) -> tuple:
+    def run(s: core.TunnelState, q: Any, log_at: np.ndarray, logs: tuple, pass_: int) -> tuple:
         """One pass; ``log_at`` (B,): where each trial's next decision is written (empty: none)."""
         mass, length = np.zeros((B, T)), np.zeros((B, T))
         traces = compiled.new_traces(rule, B, T, N)

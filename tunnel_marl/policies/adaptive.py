@@ -106,7 +106,7 @@ def learn(rule, b, i, Q, S):
 
 
 @kjit_inline
-def decide(rule, b, Q, S, act):
+def decide(rule, b, M, Q, S, act):
     """The adaptive rule's actions ``act`` (N,) for tunnel b: learn at an entry decision, then
     enter iff u < P_e, give up iff u < P_r (GO where no decision is pending)."""
     decision = S[F_DECISION]
@@ -121,7 +121,7 @@ def decide(rule, b, Q, S, act):
 
 
 @kjit_inline
-def trace(rule, b, Q, traces, rec):
+def trace(rule, b, M, Q, traces, rec):
     """The traces of tunnel b at record ``rec``: L, P_r and P_e of each robot (:data:`TRACE_NAMES`)."""
     for i in range(traces.shape[3]):
         traces[0, b, rec, i] = Q[Q_LENGTH][b, i]

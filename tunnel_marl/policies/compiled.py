@@ -9,11 +9,12 @@ Contract
   class (numbers and arrays); the class names the rule. :func:`register_rule` files the rule's
   two functions under that class:
 
-  - ``decide(rule, b, Q, S, act)``: write ``act`` (N,) int64, the actions of tunnel ``b``'s
-    pending decisions (``Action.GO`` for robots without one); ``Q`` is the controller's state
+  - ``decide(rule, b, M, Q, S, act)``: write ``act`` (N,) int64, the actions of tunnel ``b``'s
+    pending decisions (``Action.GO`` for robots without one); ``M`` is the model's parameter
+    tuple (read, e.g. the trial's duration for the time a robot observes); ``Q`` is the controller's state
     (a tuple of ``(B, N)`` arrays, :meth:`tunnel_marl.policies.base.ScriptedState.arrays` for the
     scripted ones), ``S`` the core's state tuple (read only what the robot observes);
-  - ``trace(rule, b, Q, traces, rec)``: write the rule's per-robot traces of tunnel ``b`` into
+  - ``trace(rule, b, M, Q, traces, rec)``: write the rule's per-robot traces of tunnel ``b`` into
     ``traces[:, b, rec, :]`` (``traces`` is (n_traces, B, T, N) float64; nothing for a rule
     without traces).
 
@@ -92,29 +93,29 @@ def _rule_of(rule: Any) -> tuple[Callable[..., Any], Callable[..., Any]] | None:
     return _RULES.get(getattr(rule, "instance_class", None))
 
 
-def decide(rule, b, Q, S, act):  # noqa: ARG001 - the compiled versions are below
+def decide(rule, b, M, Q, S, act):  # noqa: ARG001 - the compiled versions are below
     """``act`` (N,) for tunnel ``b``'s pending decisions, by the rule of ``rule``'s class."""
     raise NotImplementedError("decide is called from compiled code only")
 
 
-def trace(rule, b, Q, traces, rec):  # noqa: ARG001
+def trace(rule, b, M, Q, traces, rec):  # noqa: ARG001
     """The rule's traces of tunnel ``b`` into ``traces[:, b, rec]``."""
     raise NotImplementedError("trace is called from compiled code only")
 
 
 def _dispatch(stub: Callable[..., Any], index: int) -> None:
-    """Overload ``stub`` (``decide`` or ``trace``, called as ``stub(rule, b, Q, x, y)``) in compiled
+    """Overload ``stub`` (``decide`` or ``trace``, called as ``stub(rule, b, M, Q, x, y)``) in compiled
     code by function ``index`` of the rule registered for ``rule``'s class, inlined."""
 
     @overload(stub, inline="always")
-    def typer(rule, b, Q, x, y):
+    def typer(rule, b, M, Q, x, y):
         found = _rule_of(rule)
         if found is None:
             return None
         fn = found[index]
 
-        def impl(rule, b, Q, x, y):
-            fn(rule, b, Q, x, y)
+        def impl(rule, b, M, Q, x, y):
+            fn(rule, b, M, Q, x, y)
         return impl
 
 
@@ -158,7 +159,7 @@ def _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length
         if rec < record_ticks.size and k == record_ticks[rec]:
             mass[b, rec] = S[F_MASS][b]
             length[b, rec] = S[F_LENGTH][b]
-            trace(rule, b, Q, traces, rec)
+            trace(rule, b, M, Q, traces, rec)
             rec += 1
         if hour < hour_ticks.size and k == hour_ticks[hour]:
             for i in range(N):
@@ -167,7 +168,7 @@ def _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length
         if k >= n_ticks:
             break
         if pending(b, S):
-            decide(rule, b, Q, S, actions)
+            decide(rule, b, M, Q, S, actions)
             for i in range(N):
                 d = S[F_DECISION][b, i]
                 if d != D_NONE:

@@ -57,7 +57,7 @@ def draw_and_choose(b, i, d, p_enter, p_reverse, Q):
 
 
 @kjit_inline
-def decide(rule, b, Q, S, act):
+def decide(rule, b, M, Q, S, act):
     """The fixed rule's actions ``act`` (N,) for tunnel b (GO where no decision is pending)."""
     decision = S[F_DECISION]
     for i in range(decision.shape[1]):
@@ -66,7 +66,7 @@ def decide(rule, b, Q, S, act):
 
 
 @kjit_inline
-def trace(rule, b, Q, traces, rec):
+def trace(rule, b, M, Q, traces, rec):
     """The fixed rule has no traces."""
     return
 

@@ -26,6 +26,7 @@ from typing import Any
 from ..model.limits import MAX_LATENT_DIM, check_count
 from ..model.spaces import OBS_DIM
 from .driver import RecipeConfig, train
+from .es import ESConfig
 from .rllib_config import RLlibConfig
 
 __all__ = ["RECIPES", "RECIPE_NAMES", "MaskablePPOConfig", "PPOConfig", "RLlibConfig", "Recipe",
@@ -161,8 +162,17 @@ class Recipe:
         """Whether the recipe trains with RLlib (the ``ray`` extra) rather than SB3 (the ``train`` extra)."""
         return self.config is RLlibConfig
 
+    @property
+    def evolution(self) -> bool:
+        """Whether the recipe is the evolution-strategies search (the ``es`` extra)."""
+        return self.config is ESConfig
+
     def check_dependencies(self) -> None:
         """``ValueError`` naming the missing package and the extra to install, when one is missing."""
+        if self.evolution:
+            if importlib.util.find_spec("cmaes") is None:
+                raise ValueError(f"training with {self.name} needs cmaes: pip install -e '.[es]'")
+            return
         if self.on_ray:
             missing = [m for m in ("ray", "torch") if importlib.util.find_spec(m) is None]
             if missing:
@@ -174,7 +184,12 @@ class Recipe:
         algorithm_class(self.name, purpose="training")
 
     def main(self, cfg: Any) -> str:
-        """Train (or resume) ``cfg``; the path of the final ``out/model.zip`` (RLlib: ``out/checkpoint``)."""
+        """Train (or resume) ``cfg``; the path of the final ``out/model.zip`` (RLlib: ``out/checkpoint``;
+        es: ``out/model.json``)."""
+        if self.evolution:
+            from .es import train as train_es
+
+            return train_es(cfg)
         if self.on_ray:
             from .rllib_ppo import train as train_rllib
 
@@ -192,6 +207,9 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("rllib_ppo", RLlibConfig,
            "Train one shared PPO policy for every robot with RLlib over the PettingZoo env, locally or on a "
            "Ray cluster.", budget="iterations"),
+    Recipe("es", ESConfig,
+           "Search a compiled network policy (tunnel_marl.policies.mlp) with CMA-ES on a mix of robot counts and "
+           "tunnels, against the Adaptive rule on the same trials.", budget="generations"),
 )}
 RECIPE_NAMES: tuple[str, ...] = tuple(RECIPES)
 """Names of the recipes, in the order of :data:`RECIPES`."""
