@@ -16,6 +16,10 @@ Contract
   model that is missing or cannot be loaded, or a shipped file that exists but cannot be loaded,
   is a one-line ``ValueError`` naming it, raised before any policy is evaluated (all the paths
   are checked before anything slow is loaded).
+* Speed (:func:`compiled_form`): a loaded SB3 model whose actor is a plain ``MlpPolicy`` acting
+  by argmax runs as its export :func:`tunnel_marl.policies.mlp.from_sb3`, inside the compiled
+  trial loop (the same actions on the same observations, to float32 rounding: the tests); any
+  other network runs through torch.
 * Names of files (:func:`model_source`): a policy records where it came from as ``"shipped"``
   for the shipped policy, and any other model by its path relative to the repository (or to
   the current directory outside it; :func:`tunnel_marl.util.formatting.shown_path`), never by
@@ -34,11 +38,13 @@ from ..util.formatting import shown_path
 from . import POLICY_NAMES, make_policy
 from .load import load_policy
 
-__all__ = ["GENERIC_MODEL_STEMS", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy", "fixed_robot_count",
-           "load_model_file", "model_label", "model_source", "resolve_policies", "train_extra_installed"]
+__all__ = ["GENERIC_MODEL_STEMS", "SB3_EXAMPLE", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy", "fixed_robot_count",
+           "compiled_form", "load_model_file", "model_label", "model_source", "resolve_policies", "train_extra_installed"]
 
 SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.zip"
 """The learned policy shipped as package data (run as ``"shipped"`` when present)."""
+SB3_EXAMPLE = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.zip"
+"""A trained MaskablePPO model shipped as package data: the examples and tests of SB3 loading."""
 SHIPPED_LABEL = "shipped"
 """The name of the shipped policy, in the records and as its source."""
 GENERIC_MODEL_STEMS: tuple[str, ...] = ("model", "best", "checkpoint")
@@ -71,11 +77,27 @@ def train_extra_installed() -> bool:
     return all(importlib.util.find_spec(m) is not None for m in ("torch", "stable_baselines3"))
 
 
-def load_model_file(path: Path, what: str, trust: bool = False) -> Any:
-    """The policy of the model file ``path`` (:func:`~tunnel_marl.policies.load.load_policy`); any
-    failure is a one-line ValueError starting with ``what`` and the path."""
+def compiled_form(policy: Any) -> Any:
+    """``policy`` as a compiled :class:`~tunnel_marl.policies.mlp.MLPPolicy` when it is an SB3
+    model with a plain MLP actor acting by argmax (module docstring), else ``policy`` itself."""
+    model = getattr(policy, "model", None)
+    if model is None or getattr(policy, "recurrent", True) or getattr(policy, "layout", None) is not None \
+            or not getattr(policy, "deterministic", False):
+        return policy
+    from .mlp import from_sb3
+
     try:
-        return load_policy(path, trust=trust)
+        return from_sb3(model, policy.name, sample=False)
+    except ValueError:   # a network the compiled family cannot hold
+        return policy
+
+
+def load_model_file(path: Path, what: str, trust: bool = False) -> Any:
+    """The policy of the model file ``path`` (:func:`~tunnel_marl.policies.load.load_policy`), in
+    its compiled form when it has one (:func:`compiled_form`); any failure is a one-line
+    ValueError starting with ``what`` and the path."""
+    try:
+        return compiled_form(load_policy(path, trust=trust))
     except ValueError as exc:
         raise ValueError(f"{what} {path}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - a corrupt zip may raise anything inside SB3
@@ -117,7 +139,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
     for p in paths:   # check them all before loading anything slow
         if not (p.is_file() or p.is_dir()):   # a zip of SB3, or a checkpoint directory of RLlib
             raise ValueError(f"--model {p}: no such file or RLlib checkpoint directory")
-    if paths and not train_extra_installed():
+    if any(p.suffix.lower() != ".json" for p in paths) and not train_extra_installed():
         raise ValueError("--model needs the train extra (torch, stable-baselines3): "
                          "pip install -e '.[train]'")
     scripted = [BenchPolicy(name, make_policy(name), "scripted") for name in POLICY_NAMES]

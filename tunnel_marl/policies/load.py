@@ -2,6 +2,8 @@
 
 Contract
 --------
+* A ``.json`` file is a compiled network policy (:func:`tunnel_marl.policies.mlp.load_mlp`, an
+  :class:`~tunnel_marl.policies.mlp.MLPPolicy`, which needs neither torch nor SB3).
 * A directory is an RLlib checkpoint
   (:func:`tunnel_marl.policies.rllib_policy.load_rllib_policy`, an
   :class:`~tunnel_marl.policies.rllib_policy.RLlibPolicy`; that module, and torch with it, is
@@ -22,14 +24,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .network import NetworkPolicy, check_load_args
+from typing import Any
+
+from .mlp import load_mlp
+from .network import check_load_args
 from .sb3_model import load_sb3_policy
 
 __all__ = ["load_policy"]
 
 
-def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool = False) -> NetworkPolicy:
-    """The model at ``path`` as a batched policy: an SB3 zip as an ``SB3Policy`` named
+def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool = False) -> Any:
+    """The model at ``path`` as a batched policy: a ``.json`` network policy as an ``MLPPolicy``
+    (``deterministic`` True or False overrides its sampling), an SB3 zip as an ``SB3Policy`` named
     ``learned:<stem>``, an RLlib checkpoint directory as an ``RLlibPolicy`` named ``rllib:<run>``
     (module docstring).
 
@@ -39,6 +45,11 @@ def load_policy(path: str | Path, deterministic: bool | None = None, trust: bool
     ``trust=True`` lets the framework unpickle the file, which runs any code it holds.
     """
     p = check_load_args(path, deterministic, trust)
+    if p.suffix.lower() == ".json" and p.is_file():
+        policy = load_mlp(p)
+        if deterministic is not None:
+            policy.sample = not deterministic
+        return policy
     if p.is_dir():
         from .rllib_policy import load_rllib_policy  # imports torch
 

@@ -6,7 +6,7 @@ Contract
   :class:`~tunnel_marl.policies.mlp.MLPPolicy` of :attr:`ESConfig.hidden` layers reading
   :attr:`ESConfig.senses`. ``cmaes`` because it is small (numpy only), maintained, the CMA
   backend of Optuna, and its whole optimizer state is plain numbers and arrays
-  (``__getstate__``), so a run's checkpoint is a JSON file that resuming reads as data.
+  (its attributes), so a run's checkpoint is a JSON file that resuming reads as data.
 * A generation: the population's candidates and the search mean (for the curve only) play the
   **same trials** (common random numbers: the same tunnels, the same model and controller
   streams; the rows of one compiled call, :meth:`MLPPolicy.initial_state`'s ``which``), in
@@ -264,7 +264,7 @@ def save_state(path: Path, optimizer: Any, generation: int, trials: int, wall: f
                journal: RunJournal) -> None:
     import json
 
-    state = {k: _to_json(v) for k, v in optimizer.__getstate__().items()}
+    state = {k: _to_json(v) for k, v in vars(optimizer).items() if k != "_rng"}   # reseeded per generation
     text = json.dumps(jsonable({"format": "tunnel-marl-es-state", "generation": generation, "trials": trials,
                                 "wall_s": wall, "optimizer": state}), allow_nan=False)
     with atomic_path(path) as tmp:
@@ -282,10 +282,20 @@ def load_state(path: Path, n_dim: int) -> tuple[Any, int, int, float]:
         data = json.loads(path.read_text(encoding="utf-8"))
         state = {str(k): _from_json(v) for k, v in data["optimizer"].items()}
         generation, trials, wall = int(data["generation"]), int(data["trials"]), float(data["wall_s"])
-        if data.get("format") != "tunnel-marl-es-state" or state.get("_n_dim") != n_dim:
-            raise ValueError(f"not the state of a search over {n_dim} parameters")
-        optimizer = CMA.__new__(CMA)
-        optimizer.__setstate__(state)
+        popsize = state.get("_popsize")
+        if isinstance(popsize, bool) or not isinstance(popsize, int) or not 2 <= popsize <= 100_000:
+            raise ValueError("no population size")
+        fresh = CMA(mean=np.zeros(n_dim), sigma=1.0, population_size=popsize)
+        want = set(vars(fresh)) - {"_rng"}
+        if data.get("format") != "tunnel-marl-es-state" or state.get("_n_dim") != n_dim or set(state) != want:
+            raise ValueError(f"not the state of a search over {n_dim} parameters by this version of cmaes")
+        for key, value in state.items():
+            ref = vars(fresh)[key]
+            if isinstance(ref, np.ndarray) and isinstance(value, np.ndarray) and ref.shape != value.shape \
+                    or isinstance(ref, (int, float)) and not isinstance(value, (int, float)):
+                raise ValueError(f"field {key} has the wrong kind or shape")
+        vars(fresh).update(state)
+        optimizer = fresh
     except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a readable ES state ({exc})") from None
     return optimizer, generation, trials, wall
@@ -359,7 +369,7 @@ def train(cfg: ESConfig) -> str:
         journal = RunJournal.start(out, RECIPE, run_settings(cfg))
     else:
         journal.write()
-    rows = [r for r in read_curve(out / "curve.csv") if r["generation"] < start] if start else []
+    rows = [r for r in read_curve(out / "curve.csv") if r["generation"] <= start] if start else []
     complete = start >= cfg.generations and journal.finished == start and all((out / f).is_file() for f in FILES)
     if start:
         print(f"resuming from {STATE_NAME} at generation {start}")
