@@ -2,16 +2,22 @@
 
 CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags::
 
-    python experiments/methods.py --runs runs/methods-train --out docs/methods   # ~1.5 h on 2 cores
+    python experiments/methods.py --runs runs/methods-train --out docs/methods   # hours on 2 cores
+    python experiments/methods.py --methods es_index es_idfree --keep docs/methods/methods.json \
+        --runs runs/methods-train --out docs/methods                               # ~1 h: ES only
     python experiments/methods.py --quick --out /tmp/methods                       # a minute
 
 Robots that share one policy and start alike have nothing in their observations that tells
 them apart, while the best fixed split of the work (one robot idle, two that never give
 up) digs far more than the Adaptive rule (the benchmark's ``best_unequal`` row). Each
-method of :data:`METHODS` is one training recipe with its flags, every one trained with the
-same budget (``timesteps``) and seed; a method whose run directory already holds a
-finished run is not trained again (and a killed run resumes, as ``tunnel-marl train``
-does). Nothing is selected: the model of a method is its final ``model.zip``.
+method of :data:`METHODS` is one training recipe with its flags, trained once per seed of
+``seeds`` with the same budget (``timesteps`` for the SB3 recipes, ``generations`` for
+``es``); a run directory (``runs/<method>-s<seed>``) that already holds a finished run is not
+trained again (and a killed run resumes, as ``tunnel-marl train`` does). Nothing is selected:
+the model of a method and seed is its final model. A row gives the mean over the seeds and
+their spread (the sample standard deviation of the per-seed ratios), and each seed's ratio.
+``--keep FILE`` keeps the rows (and model files) of an earlier ``methods.json`` for the
+methods not run this time, each with the seeds it was measured over.
 
 Every final model then plays ``trials`` trials of 3 h on the held-out ``eval_seed``
 (the benchmark's), beside the Adaptive rule and the best fixed unequal workload found on
@@ -21,7 +27,8 @@ Directories are recorded relative to the repository (or the current directory): 
 path. Writes into ``--out``: ``methods.json`` (config, for each
 method its recipe, flags, training wall time, training curve and held-out measures),
 ``methods.md`` (the table, generated from the JSON by :func:`render`), ``curves.png``
-(every method's training curve) and ``models/<method>.zip`` (each final model, a copy).
+(every method's training curve) and ``models/<method>-s<seed>.<zip|json>`` (each final model,
+a copy).
 """
 
 from __future__ import annotations
@@ -82,6 +89,14 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "latent, central critic and sampled actions together"),
     Method("separate_networks", "maskable_ppo", {"separate_networks": True},
            "heterogeneous: one actor network per robot index (not one shared policy)", shared=False),
+    Method("es_index", "es", {"senses": ("decision", "carrying", "length_measurement", "robot_index"),
+                              "hidden": (4,)},
+           "CMA-ES over a compiled shared network (4 tanh units) reading its decision, load, L' and its robot "
+           "index, trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples its actions"),
+    Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome", "trips",
+                                          "successful_trips", "rests"), "hidden": (4,)},
+           "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
+           "load, L', last outcome, its trip, success and rest counts), no index"),
 )}
 """The methods, in the order of the table."""
 
@@ -97,9 +112,13 @@ class Config(common.RunsOn):
     methods: tuple[str, ...] = tuple(METHODS)
     """Methods to train and measure (names of METHODS)."""
     timesteps: int = 2_000_000
-    """Training budget of every method, timesteps."""
-    seed: int = 0
-    """Training seed of every method."""
+    """Training budget of every SB3 method, timesteps."""
+    generations: int = 300
+    """Training budget of every evolution-strategies method, generations."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds of every method (one run and one final model per seed)."""
+    keep: str = ""
+    """An earlier methods.json whose rows of the methods not run now are kept (with its model files)."""
     trials: int = 200
     """Held-out trials per row."""
     eval_seed: int = 1000
@@ -119,7 +138,7 @@ class Config(common.RunsOn):
     def quick(cls, out: str | None = None) -> Config:
         """A smoke run: every method's recipe in its tiny ``--quick`` form, 4 trials of 10 minutes."""
         return cls(out=out or "runs/methods-quick", runs=f"{out or 'runs/methods-quick'}-train",
-                   timesteps=300, trials=4, headroom_trials=2, hours=1 / 6, train_overrides={"quick": True},
+                   timesteps=300, generations=2, seeds=(0, 1), trials=4, headroom_trials=2, hours=1 / 6, train_overrides={"quick": True},
                    progress=False)
 
 
@@ -129,7 +148,12 @@ def check(cfg: Config) -> None:
     if unknown or not cfg.methods:
         raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; "
                          f"methods: {', '.join(METHODS)}")
-    for name in ("timesteps", "trials", "headroom_trials", "robots"):
+    if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds) or \
+            not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in cfg.seeds):
+        raise ValueError(f"seeds must be distinct integers >= 0, got {list(cfg.seeds)}")
+    if cfg.keep and not Path(cfg.keep).is_file():
+        raise ValueError(f"--keep {cfg.keep}: no such file")
+    for name in ("timesteps", "generations", "trials", "headroom_trials", "robots"):
         value = getattr(cfg, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -145,31 +169,46 @@ def headroom_config(cfg: Config) -> BenchmarkConfig:
     return BenchmarkConfig.quick_config(**kw) if cfg.train_overrides.get("quick") else BenchmarkConfig(**kw)
 
 
-def recipe_config(cfg: Config, method: Method) -> Any:
-    """The recipe config of ``method`` under ``cfg`` (the quick form for a quick run)."""
+def budget(cfg: Config, method: Method) -> tuple[str, int]:
+    """The budget field of ``method``'s recipe and its value under ``cfg``."""
+    name = get_recipe(method.recipe).budget
+    return name, int(getattr(cfg, name))
+
+
+def recipe_config(cfg: Config, method: Method, seed: int) -> Any:
+    """The recipe config of ``method`` and ``seed`` under ``cfg`` (the quick form for a quick run)."""
     recipe = get_recipe(method.recipe)
     extra = dict(cfg.train_overrides)
     quick = extra.pop("quick", False)
-    kw = {**method.flags, **extra, "timesteps": cfg.timesteps, "seed": cfg.seed, "n_robots": cfg.robots,
-          "out": str(Path(cfg.runs) / method.name), "select_trials": 0, "progress": cfg.progress}
+    field_, value = budget(cfg, method)
+    kw = {**method.flags, **extra, field_: value, "seed": seed, "n_robots": cfg.robots,
+          "out": str(Path(cfg.runs) / f"{method.name}-s{seed}"), "progress": cfg.progress}
+    if recipe.budget == "timesteps":
+        kw["select_trials"] = 0
     return recipe.config.quick(**kw) if quick else recipe.config(**kw)
 
 
-def train_method(cfg: Config, method: Method) -> Path:
-    """Train ``method`` unless its run directory holds a finished run of this budget; its model.zip.
+def _jsonish(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def train_method(cfg: Config, method: Method, seed: int) -> Path:
+    """Train ``method`` with ``seed`` unless its run directory holds a finished run of this budget;
+    its final model file.
 
     A run directory trained with another recipe, seed, robot count or method flags is a ValueError."""
-    rc = recipe_config(cfg, method)
-    final = Path(rc.out) / "model.zip"
+    rc = recipe_config(cfg, method, seed)
+    final = Path(rc.out) / ("model.json" if method.recipe == "es" else "model.zip")
     done = Path(rc.out) / "config.json"
     if done.is_file():
         info = json.loads(done.read_text())
-        wanted = {k: getattr(rc, k) for k in ("seed", "n_robots", *method.flags)}
+        wanted = {k: _jsonish(getattr(rc, k)) for k in ("seed", "n_robots", *method.flags)}
         found = {k: info.get("config", {}).get(k) for k in wanted}
         if info.get("recipe") != method.recipe or found != wanted:
             raise ValueError(f"{rc.out} holds a {info.get('recipe')} run with {found}, not the method "
                              f"{method.name} ({method.recipe}, {wanted}): use another --runs directory")
-        if final.is_file() and info.get("timesteps") == rc.timesteps:
+        field_, value = budget(cfg, method)
+        if final.is_file() and info.get(field_) == value:
             return final
     return Path(get_recipe(method.recipe).main(rc))
 
@@ -187,20 +226,32 @@ def moving_mean(values: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
 
 
 def training_record(run_dir: Path) -> dict[str, Any]:
-    """Wall time, timesteps and curve of a finished run, and how its last tenth compares with its peak."""
+    """Wall time, budget and curve of a finished run, and how the end of its curve compares with its
+    peak. SB3 runs: mass per finished training trial against timesteps; ES runs
+    (``es_state.json`` present): the search mean's mass ratio to Adaptive on the training trials
+    of the main scenario, against generations."""
     info = json.loads((run_dir / "config.json").read_text())
-    rows = read_curve(run_dir / "curve.csv")
-    t = np.array([r["timesteps"] for r in rows], float)
-    m = np.array([r["mass_g_mean"] for r in rows], float)
-    w = np.array([r["episodes"] for r in rows], float)
-    record: dict[str, Any] = {"wall_time_s": info["wall_time_s"], "timesteps": info["num_timesteps"],
-                              "curve": {"timesteps": t.tolist(), "mass_g_mean": m.tolist(),
-                                        "episodes": w.tolist()}}
+    if (run_dir / "es_state.json").is_file():
+        from tunnel_marl.training.es import read_curve as read_es_curve
+
+        rows = read_es_curve(run_dir / "curve.csv")
+        x = np.array([r["generation"] for r in rows], float)
+        m = np.array([r["mean_ratio_main"] for r in rows], float)
+        w = np.ones_like(m)
+        record: dict[str, Any] = {"wall_time_s": info["wall_time_s"], "generations": info["generations"],
+                                  "curve": {"generation": x.tolist(), "ratio_main": m.tolist()}}
+    else:
+        rows = read_curve(run_dir / "curve.csv")
+        t = np.array([r["timesteps"] for r in rows], float)
+        m = np.array([r["mass_g_mean"] for r in rows], float)
+        w = np.array([r["episodes"] for r in rows], float)
+        record = {"wall_time_s": info["wall_time_s"], "timesteps": info["num_timesteps"],
+                  "curve": {"timesteps": t.tolist(), "mass_g_mean": m.tolist(), "episodes": w.tolist()}}
     if rows:
         k = max(len(rows) // 10, 1)
         smooth = moving_mean(m, w, k)
-        record["curve_peak_g"] = float(smooth.max())
-        record["curve_last_g"] = float(smooth[-1])
+        record["curve_peak"] = float(smooth.max())
+        record["curve_last"] = float(smooth[-1])
     return record
 
 
@@ -254,13 +305,61 @@ def measure_all(cfg: Config, chosen: list[Method], paths: dict[str, Path]) -> tu
                  **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base})
     rows.append(random_roles(cfg, params, duration, base))
     for m in chosen:
-        r = evaluate(load_policy(paths[m.name]), params, cfg.trials, cfg.eval_seed, duration=duration,
-                     backend=cfg.backend)
+        seeds = []
+        for seed, path in paths[m.name].items():
+            r = evaluate(load_policy(path), params, cfg.trials, cfg.eval_seed, duration=duration,
+                         backend=cfg.backend)
+            seeds.append({"seed": seed, **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base,
+                          "model": f"{MODELS}/{m.name}-s{seed}{path.suffix}",
+                          "training": training_record(path.parent)})
         rows.append({"name": m.name, "what": m.what, "kind": "shared" if m.shared else "separate",
-                     "recipe": m.recipe, "flags": m.flags, **measures(r),
-                     "ratio_to_adaptive": float(r.mass_g.mean()) / base,
-                     "training": training_record(paths[m.name].parent)})
+                     "recipe": m.recipe, "flags": m.flags, "budget": dict([budget(cfg, m)]),
+                     **over_seeds(seeds)})
     return rows, headroom
+
+
+def over_seeds(seeds: list[dict[str, Any]]) -> dict[str, Any]:
+    """A method's row from its per-seed measures: each measure's mean over the seeds (``ci95``:
+    None; ``spread``: the sample standard deviation over the seeds, None for one seed), the mean
+    ratio, its spread and range, and the seeds' records."""
+    n = len(seeds)
+
+    def cell(values: list[float]) -> dict[str, Any]:
+        v = np.asarray(values, float)
+        return {"mean": float(v.mean()), "ci95": None, "spread": float(v.std(ddof=1)) if n > 1 else None}
+
+    out: dict[str, Any] = {k: cell([s[k]["mean"] for s in seeds]) for k in MEASURED}
+    ratios = [s["ratio_to_adaptive"] for s in seeds]
+    out.update(ratio_to_adaptive=float(np.mean(ratios)), ratio=cell(ratios), ratio_min=float(min(ratios)),
+               ratio_max=float(max(ratios)), seeds=seeds)
+    return out
+
+
+def kept_rows(cfg: Config, measured: set[str]) -> tuple[list[dict[str, Any]], Path | None]:
+    """The method rows of the ``--keep`` file for methods not measured now, each with its seeds (a row
+    of a one-seed page becomes a one-seed row), and the directory of its model files; a file measured
+    on other trials is a ValueError."""
+    if not cfg.keep:
+        return [], None
+    path = Path(cfg.keep)
+    data = json.loads(path.read_text())
+    old = data.get("config", {})
+    for key in ("trials", "eval_seed", "hours", "robots"):
+        if old.get(key) != getattr(cfg, key):
+            raise ValueError(f"--keep {cfg.keep}: measured with {key}={old.get(key)!r}, not {getattr(cfg, key)!r}")
+    rows = []
+    for r in data.get("rows", []):
+        if r.get("recipe") is None or r["name"] in measured or r["name"] not in METHODS:
+            continue
+        if "seeds" not in r:   # a page of one seed per method
+            seed = {k: r[k] for k in (*MEASURED, "ratio_to_adaptive", "training") if k in r}
+            seed.update(seed=old.get("seed", 0), model=f"{MODELS}/{r['name']}.zip")
+            r = {"name": r["name"], "what": r["what"], "kind": r["kind"], "recipe": r["recipe"],
+                 "flags": r["flags"], "budget": {"timesteps": old.get("timesteps")}, **over_seeds([seed])}
+            for k in MEASURED:   # one seed: its CI over trials
+                r[k] = seed[k]
+        rows.append(r)
+    return rows, path.parent
 
 
 def main(cfg: Config) -> dict[str, Any]:
@@ -270,16 +369,25 @@ def main(cfg: Config) -> dict[str, Any]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     chosen = [METHODS[m] for m in cfg.methods]
-    paths = {m.name: train_method(cfg, m) for m in chosen}
+    kept, kept_dir = kept_rows(cfg, {m.name for m in chosen})
+    paths = {m.name: {seed: train_method(cfg, m, seed) for seed in cfg.seeds} for m in chosen}
     import torch  # noqa: F401 - loaded now, so that the evaluations below run it on one thread
 
     with torch_single_thread():
         rows, headroom = measure_all(cfg, chosen, paths)
+    order = list(METHODS)
+    rows = rows[:3] + sorted(kept + rows[3:], key=lambda r: order.index(r["name"]))
 
     (out / MODELS).mkdir(exist_ok=True)
     for m in chosen:   # each final model beside the table, for `tunnel-marl benchmark --model`
-        with atomic_path(out / MODELS / f"{m.name}.zip") as tmp:
-            shutil.copyfile(paths[m.name], tmp)
+        for seed, path in paths[m.name].items():
+            with atomic_path(out / MODELS / f"{m.name}-s{seed}{path.suffix}") as tmp:
+                shutil.copyfile(path, tmp)
+    for r in kept:
+        for s in r["seeds"]:
+            if kept_dir is not None and (kept_dir / s["model"]).is_file():
+                with atomic_path(out / s["model"]) as tmp:
+                    shutil.copyfile(kept_dir / s["model"], tmp)
     config = common.config_dict(cfg)
     config.update(runs=shown_path(config["runs"]))
     data = common.jsonable({"script": "methods", **provenance(), "config": config, "rows": rows,
@@ -295,9 +403,16 @@ def main(cfg: Config) -> dict[str, Any]:
 def _ci(cell: dict[str, Any] | None, digits: int) -> str:
     if cell is None:
         return ""
-    if cell.get("ci95") is None:
-        return f"{cell['mean']:.{digits}f}"
-    return f"{cell['mean']:.{digits}f} ± {cell['ci95']:.{digits}f}"
+    if cell.get("ci95") is not None:
+        return f"{cell['mean']:.{digits}f} ± {cell['ci95']:.{digits}f}"
+    if cell.get("spread") is not None:
+        return f"{cell['mean']:.{digits}f} ± {cell['spread']:.{digits}f}"
+    return f"{cell['mean']:.{digits}f}"
+
+
+def _budget(r: dict[str, Any]) -> str:
+    b = r.get("budget") or {}
+    return ", ".join(f"{v:,} {k}" for k, v in b.items() if v is not None)
 
 
 def render(data: dict[str, Any]) -> str:
@@ -307,60 +422,77 @@ def render(data: dict[str, Any]) -> str:
         "# Methods for breaking the robots' symmetry",
         "",
         *([provenance_line(data), ""] if provenance_line(data) else []),
-        f"Every method trained for {cfg['timesteps']:,} timesteps with seed {cfg['seed']} and measured "
-        "by its "
-        f"final model (no checkpoint selection) on {cfg['trials']} held-out trials of {cfg['hours']:g} h "
-        f"(seed {cfg['eval_seed']}), {cfg['robots']} robots, growing tunnel; mean ± 95% CI over trials. "
-        "`best_unequal` is the best fixed unequal workload of a grid searched on another seed: the headroom "
-        "that robots telling themselves apart could reach.",
+        "Every method is trained with its budget, once per training seed, and measured by its final models "
+        f"(no checkpoint selection) on {cfg['trials']} held-out trials of {cfg['hours']:g} h "
+        f"(seed {cfg['eval_seed']}), {cfg['robots']} robots, growing tunnel, paired with the Adaptive rule "
+        "(common random numbers). A method's row is the mean over its seeds ± the standard deviation over "
+        "the seeds (a method of one seed: ± the 95% CI over trials); `ratio per seed` lists each final "
+        "model's ratio. `best_unequal` is the best fixed unequal workload of a grid searched on another seed: "
+        "the headroom that robots telling themselves apart could reach.",
         "",
-        "| method | kind | mass at end (g) | ratio to Adaptive | Gini of trips | rests per robot "
-        "| give-ups per trial | training wall time (min) | curve: last / peak |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| method | kind | seeds | mass at end (g) | ratio to Adaptive | ratio per seed | Gini of trips "
+        "| rests per robot | give-ups per trial | budget | training wall time (min) | curve: last / peak |",
+        "|---|---|---:|---:|---:|---|---:|---:|---:|---|---:|---:|",
     ]
     for r in data["rows"]:
-        tr = r.get("training")
-        wall = f"{tr['wall_time_s'] / 60:.1f}" if tr else ""
-        drift = (f"{tr['curve_last_g'] / tr['curve_peak_g']:.3f}" if tr and tr.get("curve_peak_g") else "")
-        lines.append(f"| `{r['name']}` | {r['kind']} | {_ci(r['mass_g'], 0)} | "
-                     f"{r['ratio_to_adaptive']:.3f} | "
-                     f"{_ci(r.get('gini_trips'), 3)} | {_ci(r.get('rests_per_robot'), 1)} | "
-                     f"{_ci(r.get('give_ups_per_trial'), 0)} | {wall} | {drift} |")
+        seeds = r.get("seeds") or []
+        walls = [s["training"]["wall_time_s"] / 60 for s in seeds if s.get("training")]
+        drifts = [s["training"]["curve_last"] / s["training"]["curve_peak"] for s in seeds
+                  if s.get("training") and s["training"].get("curve_peak")]
+        ratio = (f"{r['ratio']['mean']:.3f} ± {r['ratio']['spread']:.3f}" if r.get("ratio", {}).get("spread")
+                 is not None else f"{r['ratio_to_adaptive']:.3f}")
+        per_seed = ", ".join(f"{s['ratio_to_adaptive']:.3f}" for s in seeds)
+        lines.append(f"| `{r['name']}` | {r['kind']} | {len(seeds) or ''} | {_ci(r['mass_g'], 0)} | {ratio} | "
+                     f"{per_seed} | {_ci(r.get('gini_trips'), 3)} | {_ci(r.get('rests_per_robot'), 1)} | "
+                     f"{_ci(r.get('give_ups_per_trial'), 0)} | {_budget(r)} | "
+                     f"{f'{np.mean(walls):.1f}' if walls else ''} | {f'{np.mean(drifts):.3f}' if drifts else ''} |")
     lines += ["", "What each row is:", ""]
     lines += [f"* `{r['name']}`: {r['what']}" + (f" (recipe `{r['recipe']}`, flags `{r['flags']}`)"
                                                   if r.get("recipe") else "") for r in data["rows"]]
-    lines += ["", f"Each method's final model is `{MODELS}/<method>.zip` beside this page "
+    lines += ["", f"Each method's final model of seed k is `{MODELS}/<method>-s<k>.zip` (SB3) or `.json` "
+              "(a compiled network) beside this page, a one-seed method's `{MODELS}/<method>.zip` "
               "(`tunnel-marl benchmark --model ...` runs it in every setting).", "",
-              "Curve: the training curve's moving mean (a tenth of its rows) at the end, over its peak; "
-              "1 means no drift down from the best point of training.", "",
+              "Curve: the training curve's moving mean (a tenth of its rows) at the end, over its peak "
+              "(SB3: mass per training trial; ES: the search mean's ratio to Adaptive on the training "
+              "trials); 1 means no drift down from the best point of training.", "",
               f"![training curves]({FIGURE})", "",
-              f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}`", ""]
+              f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}`"
+              + (" (the methods " + ", ".join(f"`{m}`" for m in cfg["methods"]) + f", rows of the others kept "
+                 "from the earlier page with `--keep`)" if cfg.get("keep") else ""), ""]
     return "\n".join(lines)
 
 
 def plot(data: dict[str, Any], path: Path) -> None:
-    """Every method's training curve (mass per finished training trial, moving mean) and Adaptive's level."""
+    """Every method's training curves: the SB3 methods' mass per finished training trial (moving mean)
+    against timesteps, with Adaptive's level; the ES methods' ratio of the search mean against generations."""
     plt = common.pyplot()
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11.0, 4.2))
     for r in data["rows"]:
-        tr = r.get("training")
-        if tr is None and r["kind"] == "scripted":
+        if r["kind"] == "scripted":
             ax.axhline(r["mass_g"]["mean"], ls="--" if r["name"] == "adaptive" else ":", color="grey",
                        lw=1, label=f"{r['name']} (held-out)")
             continue
-        if tr is None:
-            continue
-        c = tr["curve"]
-        m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])
-        if m.size:
-            k = max(m.size // 20, 1)
-            smooth = moving_mean(m, w, k)
-            ax.plot(np.asarray(c["timesteps"])[k - 1:], smooth, lw=1.3, label=r["name"])
+        for j, s in enumerate(r.get("seeds") or []):
+            c = (s.get("training") or {}).get("curve") or {}
+            label = r["name"] if j == 0 else None
+            if "generation" in c and c["generation"]:
+                ax2.plot(c["generation"], moving_mean(np.asarray(c["ratio_main"]), np.ones(len(c["generation"])),
+                                                      1), lw=1.0, label=label,
+                         color="C0" if r["name"] == "es_index" else "C1", alpha=0.8)
+            elif c.get("mass_g_mean"):
+                m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])
+                k = max(m.size // 20, 1)
+                ax.plot(np.asarray(c["timesteps"])[k - 1:], moving_mean(m, w, k), lw=1.3, label=label)
     ax.set_xlabel("timesteps")
     ax.set_ylabel("excavated mass per training trial (g)")
-    ax.set_title("Training curves of the methods (moving mean over finished trials)", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("SB3 methods (moving mean over finished trials)", fontsize=10)
+    ax2.axhline(1.0, color="grey", ls="--", lw=1)
+    ax2.set_xlabel("generation")
+    ax2.set_ylabel("search mean / Adaptive (training trials, 3 robots)")
+    ax2.set_title("ES methods, every seed", fontsize=10)
+    for a in (ax, ax2):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, ncol=2)
     common.save_plot(fig, path)
 
 

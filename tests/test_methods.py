@@ -3,6 +3,7 @@ critic, separate networks), the AugmentInputs wrapper, and their models loaded s
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -194,28 +195,51 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     from tunnel_marl.experiments import methods
 
     cfg = methods.Config.quick(out=str(tmp_path / "out"))
-    cfg.methods = ("shared", "separate_networks")
+    cfg.methods = ("shared", "es_index")
     data = methods.main(cfg)
     names = [r["name"] for r in data["rows"]]
-    assert names == ["adaptive", "best_unequal", "random_roles", "shared", "separate_networks"]
+    assert names == ["adaptive", "best_unequal", "random_roles", "shared", "es_index"]
     bound = data["rows"][2]
     assert bound["mass_g"]["mean"] >= max(bound["mass_k_working_g"][-1], 0.0) - 1e-9   # a = 1 is on the grid
+    base = data["rows"][0]["mass_g"]["mean"]
     for r in data["rows"][3:]:
-        run = Path(cfg.runs) / r["name"]
-        assert not (run / "best.zip").exists()            # no checkpoint selection
-        again = evaluate(load_policy(run / "model.zip"), methods.make_params(), cfg.trials, cfg.eval_seed,
-                         duration=cfg.hours * 3600)
-        assert r["mass_g"]["mean"] == pytest.approx(float(again.mass_g.mean()))
-        base = data["rows"][0]["mass_g"]["mean"]
-        assert r["ratio_to_adaptive"] == pytest.approx(r["mass_g"]["mean"] / base)
-        assert r["training"]["timesteps"] >= cfg.timesteps
+        assert [s["seed"] for s in r["seeds"]] == list(cfg.seeds)
+        for s in r["seeds"]:
+            run = Path(cfg.runs) / f"{r['name']}-s{s['seed']}"
+            assert not (run / "best.zip").exists()            # no checkpoint selection
+            model = run / ("model.json" if r["recipe"] == "es" else "model.zip")
+            again = evaluate(load_policy(model), methods.make_params(), cfg.trials, cfg.eval_seed,
+                             duration=cfg.hours * 3600)
+            assert s["mass_g"]["mean"] == pytest.approx(float(again.mass_g.mean()))
+            assert s["ratio_to_adaptive"] == pytest.approx(s["mass_g"]["mean"] / base)
+        ratios = [s["ratio_to_adaptive"] for s in r["seeds"]]
+        assert r["ratio_to_adaptive"] == pytest.approx(np.mean(ratios))
+        assert r["ratio"]["spread"] == pytest.approx(np.std(ratios, ddof=1))
+    assert data["rows"][3]["seeds"][0]["training"]["timesteps"] >= cfg.timesteps
+    assert data["rows"][4]["seeds"][0]["training"]["generations"] == cfg.generations
     assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
     assert {k: data[k] for k in provenance()} == provenance() and provenance_line(data) in data["table"]
     copies = sorted(p.name for p in (tmp_path / "out" / methods.MODELS).iterdir())
-    assert copies == ["separate_networks.zip", "shared.zip"]
-    assert methods.main(cfg)["rows"][3]["training"] == data["rows"][3]["training"]   # finished runs are kept
+    assert copies == ["es_index-s0.json", "es_index-s1.json", "shared-s0.zip", "shared-s1.zip"]
+    again = methods.main(cfg)
+    assert again["rows"][3]["seeds"] == data["rows"][3]["seeds"]   # finished runs are kept, not retrained
+
+    # a run of one method keeps the other rows of an earlier page, with their model files
+    keep = tmp_path / "kept.json"
+    keep.write_text((tmp_path / "out" / methods.DATA).read_text())
+    (tmp_path / "models").mkdir()
+    for name in copies:
+        (tmp_path / "models" / name).write_bytes((tmp_path / "out" / methods.MODELS / name).read_bytes())
+    cfg2 = methods.Config.quick(out=str(tmp_path / "out2"))
+    cfg2.runs, cfg2.methods, cfg2.keep = cfg.runs, ("es_index",), str(keep)
+    merged = methods.main(cfg2)
+    assert [r["name"] for r in merged["rows"]] == names
+    assert merged["rows"][3] == json.loads(keep.read_text())["rows"][3]
+    assert sorted(p.name for p in (tmp_path / "out2" / methods.MODELS).iterdir()) == copies
     with pytest.raises(ValueError, match="unknown method"):
         methods.check(methods.Config(methods=("nope",)))
+    with pytest.raises(ValueError, match="seeds"):
+        methods.check(methods.Config(seeds=(0, 0)))
 
 
 def test_methods_script_refuses_a_run_of_another_method(tmp_path: Path) -> None:
@@ -223,7 +247,7 @@ def test_methods_script_refuses_a_run_of_another_method(tmp_path: Path) -> None:
 
     cfg = methods.Config.quick(out=str(tmp_path / "out"))
     cfg.methods = ("latent",)
-    run = Path(cfg.runs) / "latent"
+    run = Path(cfg.runs) / "latent-s0"
     get_recipe("maskable_ppo").main(MaskablePPOConfig.quick(out=str(run), timesteps=cfg.timesteps))
     with pytest.raises(ValueError, match="not the method latent"):
         methods.main(cfg)

@@ -65,8 +65,7 @@ CURVE_COLUMNS = ("generation", "trials", "wall_s", "fitness_mean", "fitness_best
 mean's fitness and its mass ratio to Adaptive in the main scenario (all on that generation's
 training trials)."""
 FILES = [MODEL_NAME, STATE_NAME, "curve.csv", "curve.png", "config.json"]
-DEFAULT_SENSES = ("decision", "robot_contact", "carrying", "odometry", "length_measurement",
-                  "last_outcome", "robot_index")
+DEFAULT_SENSES = ("decision", "carrying", "length_measurement", "robot_index")
 
 
 @dataclass(frozen=True)
@@ -99,25 +98,29 @@ class ESConfig(TrainingConfig):
     """Candidates per generation (0: CMA's default, 4 + 3 ln(parameters))."""
     sigma: float = 1.0
     """Initial step size of the search (the weights start at 0: every probability 0.5)."""
-    hidden: tuple[int, ...] = (8,)
+    hidden: tuple[int, ...] = (4,)
     """Hidden layer widths of the network (none: a logistic policy)."""
     activation: str = "tanh"
     """Hidden activation: tanh or relu."""
     senses: tuple[str, ...] = DEFAULT_SENSES
     """What the policy reads: fields of its observation ('observation' for all of it) and, with
-    'robot_index', its robot's index. The default leaves out the clock and the counters, whose
-    meaning depends on the trial's length."""
+    'robot_index', its robot's index. The default: the pending decision, its load, its length
+    estimate L' and its index (few inputs, a small search; the clock and the counters, whose
+    meaning depends on the trial's length, are left out)."""
     robot_counts: tuple[int, ...] = (2, 3, 5, 8)
     """Robot counts of the growing-tunnel scenarios."""
     fixed_lengths: tuple[float, ...] = (5.0, 15.0)
     """Fixed tunnel lengths (BL) of the fixed scenarios, with n_robots robots."""
     trials: int = 8
-    """Trials per scenario and generation (the main scenario plays twice as many)."""
+    """Trials per generation of every scenario but the main one."""
+    main_trials: int = 32
+    """Trials per generation of the main scenario (n_robots robots, growing tunnel, 3 h): the
+    benchmark's headline setting, where a change of a few percent must stand out of the noise."""
     hours: float = 2.0
     """Hours per trial of the growing scenarios (the main scenario plays 3 h, the benchmark's)."""
     fixed_hours: float = 1.0
     """Hours per trial of the fixed-length scenarios."""
-    main_weight: float = 2.0
+    main_weight: float = 5.0
     """Weight of the main scenario (n_robots robots, growing tunnel) in the fitness; the others 1."""
     checkpoint_every: int = 10
     """Generations between two writes of es_state.json (and the last one)."""
@@ -130,14 +133,14 @@ class ESConfig(TrainingConfig):
     @classmethod
     def quick(cls, **kw: Any) -> ESConfig:
         """A smoke run of seconds: 3 generations, tiny trials."""
-        base = dict(generations=3, population=4, hidden=(2,), robot_counts=(2, 3), fixed_lengths=(5.0,), trials=2,
+        base = dict(generations=3, population=4, hidden=(2,), robot_counts=(2, 3), fixed_lengths=(5.0,), trials=2, main_trials=2,
                     hours=0.05, fixed_hours=0.05, progress=False)
         base.update(kw)
         return cls(**base)
 
     def scenarios(self) -> list[Scenario]:
         main_hours = 3.0 if self.hours >= 2.0 else self.hours
-        out = [Scenario(self.n_robots, None, 2 * self.trials, main_hours, self.main_weight)]
+        out = [Scenario(self.n_robots, None, self.main_trials, main_hours, self.main_weight)]
         out += [Scenario(n, None, self.trials, self.hours, 1.0) for n in self.robot_counts if n != self.n_robots]
         out += [Scenario(self.n_robots, float(L), self.trials, self.fixed_hours, 1.0) for L in self.fixed_lengths]
         return out
@@ -154,6 +157,7 @@ class ESConfig(TrainingConfig):
         if self.population == 1:
             raise ValueError("population must be 0 (CMA's default) or at least 2, got 1")
         check_count("trials", self.trials, 100_000)
+        check_count("main_trials", self.main_trials, 100_000)
         check_count("checkpoint_every", self.checkpoint_every, 10**7)
         check_real("sigma", self.sigma, 1e-6, 1e3)
         check_real("main_weight", self.main_weight, 0.0, 1e3)
