@@ -84,8 +84,8 @@ def test_training_trials_are_disjoint_from_the_benchmark_and_headroom_seeds() ->
     (dict(hidden=(0,)), "hidden"),
     (dict(senses=("telepathy",)), "senses"),
     (dict(robot_counts=()), "robot_counts"),
-    (dict(fixed_lengths=(0.5,)), "fixed_lengths"),
-    (dict(hours=-1.0), "hours"),
+    (dict(scenario_lengths=(0.5,)), "scenario_lengths"),
+    (dict(scenario_hours=-1.0), "scenario_hours"),
     (dict(sigma=0.0), "sigma"),
 ])
 def test_bad_settings_are_one_line_errors_before_any_work(tmp_path, change, message) -> None:

@@ -14,7 +14,8 @@ Contract
 * Evaluation: :func:`tunnel_marl.evaluation.evaluate.evaluate` with the same ``seed`` for every
   policy and setting (common random numbers: every policy meets the same tunnels'
   random streams), on the config's ``backend`` (this process, or Ray: the same numbers). The
-  default seed 1000 is held out: training runs use seeds 0-99. The settings are
+  default seed 1000 is held out: SB3 training runs use seeds 0-99, ES training trials seeds
+  of 10,000 and more. The settings are
   :func:`tunnel_marl.evaluation.benchmark_config.settings`; ``best_unequal`` is evaluated only
   in those with ``robots`` robots (its ``probs`` has one entry per robot): it has no record in
   the others, nor has a learned policy with separate networks for another robot count.

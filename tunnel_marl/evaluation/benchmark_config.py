@@ -79,7 +79,8 @@ class BenchmarkConfig:
     trials: int = 200
     """Trials per policy in the main setting."""
     seed: int = 1000
-    """Seed of every evaluation (training runs use seeds 0-99, so this one is held out)."""
+    """Seed of every evaluation (SB3 training runs use seeds 0-99, ES training trials seeds of
+    10,000 and more, so this one is held out)."""
     robots: int = 3
     """Robots per tunnel in the main setting, the fixed tunnels and the headroom search."""
     duration_s: float | None = None

@@ -206,8 +206,8 @@ def markdown_report(payload: dict[str, Any]) -> str:
                   if p.get("robots") is not None and p["policy"] != HEADROOM_POLICY)
     lines = [
         "# tunnel-marl benchmark", "", *([provenance_line(payload), ""] if provenance_line(payload) else []),
-        f"Every policy on the same seed {c['seed']} (common random numbers; training runs use seeds 0-99, "
-        f"so these are held out), trials of {c['hours']:g} h, mean ± 95% CI over trials.",
+        f"Every policy on the same seed {c['seed']} (common random numbers; SB3 training runs use seeds "
+        f"0-99 and ES training trials seeds of 10,000 and more, so these are held out), trials of {c['hours']:g} h, mean ± 95% CI over trials.",
         "",
         f"## Main setting: growing tunnel, {c['robots']} robots, {c['trials']} trials", "",
         main_table(records), "",

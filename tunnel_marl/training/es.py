@@ -11,7 +11,7 @@ Contract
   **same trials** (common random numbers: the same tunnels, the same model and controller
   streams; the rows of one compiled call, :meth:`MLPPolicy.initial_state`'s ``which``), in
   every scenario of :meth:`ESConfig.scenarios`: growing tunnels with each of
-  :attr:`ESConfig.robot_counts` robots and fixed tunnels of :attr:`ESConfig.fixed_lengths` BL with
+  :attr:`ESConfig.robot_counts` robots and fixed tunnels of :attr:`ESConfig.scenario_lengths` BL with
   ``n_robots`` robots. The Adaptive rule plays the same trials. A candidate's fitness is the
   weighted mean over the scenarios of ``log(mean mass / Adaptive's mean mass)`` (the
   ``n_robots`` growing scenario weighs :attr:`ESConfig.main_weight`), so every robot count
@@ -97,7 +97,13 @@ class ESConfig(TrainingConfig):
     population: int = 0
     """Candidates per generation (0: CMA's default, 4 + 3 ln(parameters))."""
     sigma: float = 1.0
-    """Initial step size of the search (the weights start at 0: every probability 0.5)."""
+    """Initial step size of the search."""
+    start_logit: float = -3.0
+    """logit P(YIELD) of the search's starting network at every input (its weights 0, its output
+    biases -+start_logit/2): -3 (P = 0.05) starts near the Active protocol (enter, rarely give up),
+    the robots' behaviour before any rule. A start at 0 (P = 0.5) sits where the model's
+    give-up trade-off is at its worst (medium P_r, docs/model.md), from which a search falls to
+    either side by chance."""
     hidden: tuple[int, ...] = (4,)
     """Hidden layer widths of the network (none: a logistic policy)."""
     activation: str = "tanh"
@@ -109,15 +115,15 @@ class ESConfig(TrainingConfig):
     meaning depends on the trial's length, are left out)."""
     robot_counts: tuple[int, ...] = (2, 3, 5, 8)
     """Robot counts of the growing-tunnel scenarios."""
-    fixed_lengths: tuple[float, ...] = (5.0, 15.0)
-    """Fixed tunnel lengths (BL) of the fixed scenarios, with n_robots robots."""
-    trials: int = 8
+    scenario_lengths: tuple[float, ...] = (5.0, 15.0)
+    """Fixed tunnel lengths (BL) of the fixed-tunnel scenarios, with n_robots robots."""
+    scenario_trials: int = 8
     """Trials per generation of every scenario but the main one."""
     main_trials: int = 32
     """Trials per generation of the main scenario (n_robots robots, growing tunnel, 3 h): the
     benchmark's headline setting, where a change of a few percent must stand out of the noise."""
-    hours: float = 2.0
-    """Hours per trial of the growing scenarios (the main scenario plays 3 h, the benchmark's)."""
+    scenario_hours: float = 2.0
+    """Hours per trial of the growing scenarios but the main one (which plays 3 h, the benchmark's)."""
     fixed_hours: float = 1.0
     """Hours per trial of the fixed-length scenarios."""
     main_weight: float = 5.0
@@ -133,16 +139,16 @@ class ESConfig(TrainingConfig):
     @classmethod
     def quick(cls, **kw: Any) -> ESConfig:
         """A smoke run of seconds: 3 generations, tiny trials."""
-        base = dict(generations=3, population=4, hidden=(2,), robot_counts=(2, 3), fixed_lengths=(5.0,), trials=2, main_trials=2,
-                    hours=0.05, fixed_hours=0.05, progress=False)
+        base = dict(generations=3, population=4, hidden=(2,), robot_counts=(2, 3), scenario_lengths=(5.0,),
+                    scenario_trials=2, main_trials=2, scenario_hours=0.05, fixed_hours=0.05, progress=False)
         base.update(kw)
         return cls(**base)
 
     def scenarios(self) -> list[Scenario]:
-        main_hours = 3.0 if self.hours >= 2.0 else self.hours
+        main_hours = 3.0 if self.scenario_hours >= 2.0 else self.scenario_hours
         out = [Scenario(self.n_robots, None, self.main_trials, main_hours, self.main_weight)]
-        out += [Scenario(n, None, self.trials, self.hours, 1.0) for n in self.robot_counts if n != self.n_robots]
-        out += [Scenario(self.n_robots, float(L), self.trials, self.fixed_hours, 1.0) for L in self.fixed_lengths]
+        out += [Scenario(n, None, self.scenario_trials, self.scenario_hours, 1.0) for n in self.robot_counts if n != self.n_robots]
+        out += [Scenario(self.n_robots, float(L), self.scenario_trials, self.fixed_hours, 1.0) for L in self.scenario_lengths]
         return out
 
     def sizes(self) -> tuple[int, ...]:
@@ -156,21 +162,22 @@ class ESConfig(TrainingConfig):
         check_count("population", self.population, 100_000, low=0)
         if self.population == 1:
             raise ValueError("population must be 0 (CMA's default) or at least 2, got 1")
-        check_count("trials", self.trials, 100_000)
+        check_count("scenario_trials", self.scenario_trials, 100_000)
         check_count("main_trials", self.main_trials, 100_000)
         check_count("checkpoint_every", self.checkpoint_every, 10**7)
         check_real("sigma", self.sigma, 1e-6, 1e3)
         check_real("main_weight", self.main_weight, 0.0, 1e3)
+        check_real("start_logit", self.start_logit, -30.0, 30.0)
         duration = PARAM_BOUNDS["trial_duration"]
-        for name in ("hours", "fixed_hours"):
+        for name in ("scenario_hours", "fixed_hours"):
             check_real(name, getattr(self, name), duration.low / 3600.0, duration.high / 3600.0,
                        low_open=duration.low_open, unit="h")
         if not self.robot_counts:
             raise ValueError("robot_counts must name at least one robot count")
         for n in self.robot_counts:
             check_count("robot_counts", n, MAX_ROBOTS)
-        for L in self.fixed_lengths:
-            check_real("fixed_lengths", L, PARAM_BOUNDS["fixed_length"].low, PARAM_BOUNDS["fixed_length"].high)
+        for L in self.scenario_lengths:
+            check_real("scenario_lengths", L, PARAM_BOUNDS["fixed_length"].low, PARAM_BOUNDS["fixed_length"].high)
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if len(self.hidden) > MAX_LAYERS or not all(isinstance(h, int) and 1 <= h <= MAX_WIDTH
@@ -179,6 +186,12 @@ class ESConfig(TrainingConfig):
         observation_columns(self.senses)   # ValueError for unknown senses
         for s in self.scenarios():
             s.params(self.param_overrides)   # ValueError for a bad override
+
+    def start_weights(self) -> np.ndarray:
+        """The search's starting mean: zeros, the output biases (GO, YIELD) = (-1, 1) x start_logit / 2."""
+        w = np.zeros(n_params(self.sizes()))
+        w[-2:] = (-self.start_logit / 2.0, self.start_logit / 2.0)
+        return w
 
     def policy_name(self) -> str:
         """``es-index`` or ``es-idfree``: the name says whether the policy reads its robot's index."""
@@ -366,7 +379,7 @@ def train(cfg: ESConfig) -> str:
         optimizer, start, trials_done, wall0 = load_state(state_path, P)
     else:
         check_recipe(out, RECIPE, cfg)
-        optimizer = CMA(mean=np.zeros(P), sigma=cfg.sigma, seed=0, population_size=cfg.population or None)
+        optimizer = CMA(mean=cfg.start_weights(), sigma=cfg.sigma, seed=0, population_size=cfg.population or None)
         start, trials_done, wall0 = 0, 0, 0.0
     out.mkdir(parents=True, exist_ok=True)
     if journal is None:
