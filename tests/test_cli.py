@@ -268,6 +268,21 @@ def test_bench_quick_json(capsys):
             assert r["robot_ticks_per_s"] >= r["env_steps_per_s"] * r["n_robots"] * (1 - 1e-9)
     per_tick = next(r for r in records if r.get("mode") == "per_tick")
     assert per_tick["ticks"] == per_tick["env_steps"]   # one step is one tick
+    pair = {r["policy"]: r for r in records if r.get("pair")}
+    assert set(pair) == {"adaptive", "shipped"} and pair["shipped"]["num_envs"] == pair["adaptive"]["num_envs"]
+
+
+def test_bench_learned_target_is_the_wall_time_ratio_of_the_pair():
+    from tunnel_marl.perf import throughput as bench
+
+    def rec(policy, wall, pair=True, n=bench.LEARNED_TRIALS):
+        return {"impl": "evaluate", "policy": policy, "pair": pair, "num_envs": n, "hours": 1.0, "wall_s": wall}
+
+    rows = {t["name"]: t for t in bench.check_targets([rec("adaptive", 9.0, pair=False, n=200),
+                                                        rec("adaptive", 0.2), rec("shipped", 1.2)])}
+    assert rows["learned_over_adaptive"]["value"] == pytest.approx(6.0)
+    assert rows["learned_over_adaptive"]["met"] is False
+    assert rows["evaluate_s"]["value"] == 9.0   # the 200 x 3 h record, not the pair
 
 
 def test_bench_out_writes_a_page_generated_from_its_data(tmp_path, capsys):
@@ -308,6 +323,7 @@ def test_bench_table_has_ratio_and_targets():
     assert set(targets) == set(bench.TARGETS)
     assert targets["core_over_reference"]["value"] == pytest.approx(ratio)
     assert targets["evaluate_s"]["value"] is None   # the quick run is not the 200 x 3 h figure
+    assert targets["learned_over_adaptive"]["value"] is None   # nor the 64 x 1 h pair
     assert all(t["what"] in text for t in targets.values())
     assert ("met" in text) or ("MISSED" in text)
 

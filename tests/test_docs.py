@@ -166,8 +166,9 @@ def test_readme_python_runs_top_down_as_one_session(tmp_path):
     """Every ```python block and every inline Python span, in the README's order, in one fresh
     interpreter (as a reader pasting them in turn; a fresh one, so that nothing this test process
     has imported hides a missing import). ``runs/mppo/model.zip``, which the README trains with
-    ``tunnel-marl train``, is the shipped policy here."""
-    from tunnel_marl.policies.catalog import SHIPPED_POLICY
+    ``tunnel-marl train``, is the package's MaskablePPO example here, and ``runs/es/model.json``
+    the shipped policy."""
+    from tunnel_marl.policies.catalog import SB3_EXAMPLE, SHIPPED_POLICY
 
     snippets: list[tuple[str, str]] = []
     spans = _python_spans()
@@ -182,7 +183,9 @@ def test_readme_python_runs_top_down_as_one_session(tmp_path):
     snippets += [(f"inline `{s}`", s) for s in spans if f"`{s}`" in README[pos:]]
     assert sum(1 for name, _ in snippets if name.startswith("inline")) >= len(set(spans))
     (tmp_path / "runs" / "mppo").mkdir(parents=True)
-    (tmp_path / "runs" / "mppo" / "model.zip").write_bytes(SHIPPED_POLICY.read_bytes())
+    (tmp_path / "runs" / "mppo" / "model.zip").write_bytes(SB3_EXAMPLE.read_bytes())
+    (tmp_path / "runs" / "es").mkdir(parents=True)
+    (tmp_path / "runs" / "es" / "model.json").write_bytes(SHIPPED_POLICY.read_bytes())
     (tmp_path / "snippets.json").write_text(json.dumps(snippets))
     runner = (
         "import inspect, json, traceback\n"
@@ -385,7 +388,7 @@ def test_readme_inline_names_and_values_are_the_projects():
 def test_load_policy_is_reached_from_a_bare_import_without_torch():
     """``tunnel_marl.load_policy`` and ``tunnel_marl.policies.learned.load_policy`` work after a bare
     ``import tunnel_marl``; importing them needs no torch (an SB3 zip then says what to install)."""
-    from tunnel_marl.policies.catalog import SHIPPED_POLICY
+    from tunnel_marl.policies.catalog import SB3_EXAMPLE, SHIPPED_POLICY
 
     code = (
         "import sys\n"
@@ -394,7 +397,7 @@ def test_load_policy_is_reached_from_a_bare_import_without_torch():
         "from tunnel_marl.policies.learned import load_policy\n"
         "assert tunnel_marl.policies.learned.load_policy is load_policy\n"
         "try:\n"
-        f"    tunnel_marl.load_policy({str(SHIPPED_POLICY)!r})\n"
+        f"    tunnel_marl.load_policy({str(SB3_EXAMPLE)!r})\n"
         "except ValueError as e:\n"
         "    print('REFUSED', e)\n"
     )
@@ -402,6 +405,10 @@ def test_load_policy_is_reached_from_a_bare_import_without_torch():
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("REFUSED loading a learned policy with maskable_ppo needs torch"), res.stdout
     assert res.stdout.count("\n") == 1
+    shipped = subprocess.run([sys.executable, "-c", code.replace(repr(str(SB3_EXAMPLE)), repr(str(SHIPPED_POLICY)))
+                              .replace("print('REFUSED', e)", "raise")], capture_output=True, text=True,
+                             timeout=WAIT_S)
+    assert shipped.returncode == 0, shipped.stderr   # the shipped policy is a compiled network: no torch
 
 
 # ---------------------------------------------------------------------------

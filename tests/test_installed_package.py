@@ -51,7 +51,8 @@ def test_wheel_holds_the_layers_the_data_and_the_scripts(site: Path) -> None:
     pkg = site / "tunnel_marl"
     for sub in ("util", "model", "envs", "policies", "evaluation", "training", "perf", "experiments"):
         assert (pkg / sub / "__init__.py").is_file(), sub
-    assert (pkg / "training" / "recipes.py").is_file() and (pkg / "data" / "shipped_policy.zip").is_file()
+    assert (pkg / "training" / "recipes.py").is_file() and (pkg / "data" / "shipped_policy.json").is_file() \
+        and (pkg / "data" / "maskable_ppo.zip").is_file()
     for name in ("rllib_ppo.py", "rllib_config.py", "journal.py"):
         assert (pkg / "training" / name).is_file(), name
     assert not (site / "baselines").exists()

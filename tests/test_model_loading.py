@@ -21,7 +21,7 @@ import cloudpickle  # noqa: E402
 import tunnel_marl  # noqa: E402
 from tunnel_marl import cli  # noqa: E402
 from tunnel_marl.model.spaces import OBS_DIM  # noqa: E402
-from tunnel_marl.policies.catalog import SHIPPED_POLICY  # noqa: E402
+from tunnel_marl.policies.catalog import SB3_EXAMPLE  # noqa: E402
 from tunnel_marl.policies.learned import load_policy  # noqa: E402
 
 
@@ -62,8 +62,8 @@ def _probs(policy: Any, obs: np.ndarray) -> np.ndarray:
 OBS = np.random.default_rng(0).random((40, OBS_DIM)).astype(np.float32) * 3
 
 
-def test_shipped_policy_loads_without_unpickling_and_acts_as_the_trusted_load(monkeypatch) -> None:
-    trusted = load_policy(SHIPPED_POLICY, trust=True)
+def test_the_sb3_example_loads_without_unpickling_and_acts_as_the_trusted_load(monkeypatch) -> None:
+    trusted = load_policy(SB3_EXAMPLE, trust=True)
 
     def refuse(*args: Any, **kwargs: Any) -> None:
         raise AssertionError("unpickled an entry of the model file")
@@ -71,7 +71,7 @@ def test_shipped_policy_loads_without_unpickling_and_acts_as_the_trusted_load(mo
     with monkeypatch.context() as m:
         m.setattr(cloudpickle, "loads", refuse)
         m.setattr(pickle, "loads", refuse)
-        safe = load_policy(SHIPPED_POLICY)
+        safe = load_policy(SB3_EXAMPLE)
     assert safe.maskable and type(safe.model).__name__ == "MaskablePPO"
     np.testing.assert_array_equal(_probs(safe, OBS), _probs(trusted, OBS))
 
@@ -119,13 +119,13 @@ def _plant(key: str, marker: Path):
 def test_pickled_code_in_a_model_zip_does_not_run_unless_trusted(tmp_path: Path, key: str) -> None:
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.zip"
-    _rewrite_data(SHIPPED_POLICY, evil, _plant(key, marker))
+    _rewrite_data(SB3_EXAMPLE, evil, _plant(key, marker))
     try:
         policy = load_policy(evil)
     except ValueError as exc:
         assert "trust" in str(exc) and "\n" not in str(exc)
     else:
-        np.testing.assert_array_equal(_probs(policy, OBS), _probs(load_policy(SHIPPED_POLICY), OBS))
+        np.testing.assert_array_equal(_probs(policy, OBS), _probs(load_policy(SB3_EXAMPLE), OBS))
     assert not marker.exists()
     with contextlib.suppress(ValueError):   # the planted object may break the load after its code ran
         load_policy(evil, trust=True)
@@ -135,7 +135,7 @@ def test_pickled_code_in_a_model_zip_does_not_run_unless_trusted(tmp_path: Path,
 def test_benchmark_refuses_a_pickled_payload_unless_trust_model(tmp_path: Path, capsys) -> None:
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.zip"
-    _rewrite_data(SHIPPED_POLICY, evil, _plant("an_extra_entry", marker))
+    _rewrite_data(SB3_EXAMPLE, evil, _plant("an_extra_entry", marker))
     code = cli.main(["benchmark", "--quick", "--no-shipped", "--no-progress", "--model", str(evil),
                      "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
@@ -157,12 +157,12 @@ def test_benchmark_refuses_a_pickled_payload_unless_trust_model(tmp_path: Path, 
 def test_corrupt_or_foreign_zip_is_a_one_line_error(tmp_path: Path, content: Any) -> None:
     bad = tmp_path / "bad.zip"
     if content == "truncated":
-        bad.write_bytes(SHIPPED_POLICY.read_bytes()[:5000])
+        bad.write_bytes(SB3_EXAMPLE.read_bytes()[:5000])
     elif content == "data is not json":
         with zipfile.ZipFile(bad, "w") as zf:
             zf.writestr("data", b"\x80\x04garbage")
     elif content == "no weights":
-        with zipfile.ZipFile(SHIPPED_POLICY) as zin, zipfile.ZipFile(bad, "w") as zout:
+        with zipfile.ZipFile(SB3_EXAMPLE) as zin, zipfile.ZipFile(bad, "w") as zout:
             zout.writestr("data", zin.read("data"))
     else:
         bad.write_bytes(content)
@@ -176,7 +176,7 @@ def test_policy_class_must_be_the_algorithms_mlp_policy(tmp_path: Path) -> None:
     bad = tmp_path / "other_class.zip"
     fake = io.BytesIO()
     pickle.dump(dict, fake)   # a pickled reference to builtins.dict
-    _rewrite_data(SHIPPED_POLICY, bad, lambda d: d["policy_class"].update(
+    _rewrite_data(SB3_EXAMPLE, bad, lambda d: d["policy_class"].update(
         {":serialized:": base64.b64encode(fake.getvalue()).decode()}))
     with pytest.raises(ValueError, match="builtins.*dict.*not the sb3_contrib"):
         load_policy(bad)
@@ -383,8 +383,8 @@ def _assert_refused(path: Path, trust: bool) -> None:
 @pytest.mark.parametrize("trust", [False, True], ids=["safe", "trusted"])
 def test_every_tampered_zip_is_refused_in_one_line_or_acts_as_the_original(tmp_path: Path,
                                                                            trust: bool) -> None:
-    original = _probs(load_policy(SHIPPED_POLICY, trust=trust), OBS)
-    raw = SHIPPED_POLICY.read_bytes()
+    original = _probs(load_policy(SB3_EXAMPLE, trust=trust), OBS)
+    raw = SB3_EXAMPLE.read_bytes()
     cuts = {f"file cut to {n} bytes": raw[:n]
             for n in (0, 1, 21, 100, len(raw) // 2, len(raw) - 22, len(raw) - 1)}
     for name, content in cuts.items():
@@ -395,7 +395,7 @@ def test_every_tampered_zip_is_refused_in_one_line_or_acts_as_the_original(tmp_p
     _assert_refused(tmp_path / "a directory.zip", trust)
     for name, change in {**ZIP_TAMPERING, **SAFE_REFUSES, **HARMLESS}.items():
         bad = tmp_path / f"{name}.zip"
-        _rewrite_entries(SHIPPED_POLICY, bad, change)
+        _rewrite_entries(SB3_EXAMPLE, bad, change)
         if name in ZIP_TAMPERING or (name in SAFE_REFUSES and not trust):
             _assert_refused(bad, trust)
             continue
@@ -422,7 +422,7 @@ def test_tampered_weights_are_refused_for_every_algorithm(saved_models, tmp_path
 def test_non_finite_weights_are_refused_naming_the_file_and_the_tensor(tmp_path: Path, value: float,
                                                                        trust: bool) -> None:
     bad = tmp_path / "nan.zip"
-    _rewrite_entries(SHIPPED_POLICY, bad, _change_weights(_poke("action_net.weight", value)))
+    _rewrite_entries(SB3_EXAMPLE, bad, _change_weights(_poke("action_net.weight", value)))
     with pytest.raises(ValueError, match=r"nan\.zip.*action_net\.weight.*(NaN|inf)") as err:
         load_policy(bad, trust=trust)
     assert "\n" not in str(err.value)
@@ -431,7 +431,7 @@ def test_non_finite_weights_are_refused_naming_the_file_and_the_tensor(tmp_path:
 @pytest.mark.parametrize("trust", [[], ["--trust-model"]], ids=["safe", "trusted"])
 def test_render_refuses_a_model_with_nan_weights_before_any_work(tmp_path: Path, capsys, trust) -> None:
     bad = tmp_path / "nan.zip"
-    _rewrite_entries(SHIPPED_POLICY, bad, _change_weights(_poke("mlp_extractor.policy_net.0.weight",
+    _rewrite_entries(SB3_EXAMPLE, bad, _change_weights(_poke("mlp_extractor.policy_net.0.weight",
                                                                 float("nan"))))
     out = tmp_path / "robots.gif"
     code = cli.main(["render", "--model", str(bad), *trust, "--seconds", "60", "--out", str(out)])
@@ -448,7 +448,7 @@ def test_render_refuses_a_model_with_nan_weights_before_any_work(tmp_path: Path,
 def test_load_policy_checks_the_type_of_every_argument(kwargs: dict[str, Any]) -> None:
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=f"^{name} must be") as err:
-        load_policy(SHIPPED_POLICY, **kwargs)
+        load_policy(SB3_EXAMPLE, **kwargs)
     assert "\n" not in str(err.value)
 
 
@@ -461,7 +461,7 @@ def test_load_policy_checks_the_path_type(path: Any) -> None:
 def test_a_network_whose_outputs_overflow_cannot_act_and_says_so_in_one_line(tmp_path: Path) -> None:
     """Finite weights pass the load; outputs that overflow to inf stop ``act`` with one line."""
     huge = tmp_path / "huge.zip"
-    _rewrite_entries(SHIPPED_POLICY, huge, _change_weights(_set("action_net.weight",
+    _rewrite_entries(SB3_EXAMPLE, huge, _change_weights(_set("action_net.weight",
                                                                 lambda t: t.sign() * 3e38)))
     policy = load_policy(huge)
     obs = np.broadcast_to(OBS[:3], (2, 3, OBS_DIM))
@@ -475,9 +475,9 @@ def test_a_shared_features_extractor_saved_once_loads(tmp_path: Path, trust: boo
     """SB3 before 1.7 saved a shared features extractor once (no pi_/vf_features_extractor entries);
     SB3 loads such a file, and so does load_policy: the weights are all there."""
     old = tmp_path / "old_sb3.zip"
-    _rewrite_entries(SHIPPED_POLICY, old, _change_weights(
+    _rewrite_entries(SB3_EXAMPLE, old, _change_weights(
         lambda s: {k: v for k, v in s.items() if not k.startswith(("pi_features", "vf_features"))},
         replace=True))
     with pytest.warns(UserWarning, match="SB3 < 1.7.0"):
         policy = load_policy(old, trust=trust)
-    np.testing.assert_array_equal(_probs(policy, OBS), _probs(load_policy(SHIPPED_POLICY), OBS))
+    np.testing.assert_array_equal(_probs(policy, OBS), _probs(load_policy(SB3_EXAMPLE), OBS))

@@ -54,7 +54,7 @@ def _policy(workload: str) -> Any:
     from ..policies.catalog import SHIPPED_POLICY, train_extra_installed
     from ..policies.load import load_policy
 
-    if not (SHIPPED_POLICY.is_file() and train_extra_installed()):
+    if not (SHIPPED_POLICY.is_file() and (SHIPPED_POLICY.suffix == ".json" or train_extra_installed())):
         return None
     return load_policy(SHIPPED_POLICY)
 

@@ -13,6 +13,10 @@ Contract
   measured in interleaved rounds and each keeps its best round.
 * ``impl="evaluate"``: :func:`tunnel_marl.evaluation.evaluate.evaluate` of the Adaptive rule,
   :data:`EVAL_TRIALS` trials x :data:`EVAL_HOURS` h of the default model (``wall_s``).
+  Then the pair (``pair`` set): the Adaptive rule and the shipped network policy
+  (``policy="shipped"``, compiled) on :data:`LEARNED_TRIALS` trials x :data:`LEARNED_HOURS` h
+  each, in interleaved rounds, the best of each; their ratio is the ``learned_over_adaptive``
+  target.
 * ``impl="pettingzoo"``: :func:`tunnel_marl.parallel_env` with random legal actions,
   ``mode="event_driven"`` (one step per decision) and ``mode="per_tick"``.
 * ``impl="mpe2"``: the Farama MPE ``simple_spread`` ParallelEnv (package ``mpe2``, the
@@ -74,12 +78,17 @@ REFERENCE_TUNNELS = 8
 QUICK_START_S, QUICK_WINDOW_TICKS, QUICK_REFERENCE_TICKS = 300.0, 20, 20
 EVAL_TRIALS, EVAL_HOURS = 200, 3.0
 QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS = 4, 0.1
+LEARNED_TRIALS, LEARNED_HOURS = 64, 1.0
+"""The learned-against-scripted pair: the shipped network and the Adaptive rule, each through
+``evaluate`` (compiled), the best of :data:`ROUNDS` interleaved rounds."""
 
 TARGETS: dict[str, tuple[str, float, str]] = {
     "core_robot_ticks_per_s": (">=", 50e6, "core robot-ticks/s at B = 1024 x 3 robots"),
     "core_over_reference": (">=", 1000.0, "core (B = 1024) / reference, robot-ticks/s"),
     "evaluate_s": ("<=", 3.0, f"{EVAL_TRIALS} trials x {EVAL_HOURS:g} h of Adaptive through evaluate, s"),
     "pettingzoo_over_mpe2": (">=", 2.0, "PettingZoo env event-driven steps/s / MPE simple_spread steps/s"),
+    "learned_over_adaptive": ("<=", 5.0, f"shipped network / Adaptive, wall time of {LEARNED_TRIALS} trials x "
+                                         f"{LEARNED_HOURS:g} h through evaluate"),
 }
 """name -> (comparison, target, what is measured): the speed goals set for the compiled core."""
 
@@ -169,16 +178,24 @@ def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int,
             "ticks_per_s": ticks / elapsed, "robot_ticks_per_s": ticks * N / elapsed}
 
 
-def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int | None) -> dict[str, Any]:
-    """Wall seconds of :func:`evaluate` of the Adaptive rule on ``trials`` trials of ``hours`` h."""
+def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int | None,
+                   policy: str = "adaptive") -> dict[str, Any]:
+    """Wall seconds of :func:`evaluate` of ``policy`` (a controller's name, or ``"shipped"``: the
+    shipped network policy, compiled) on ``trials`` trials of ``hours`` h."""
     from ..evaluation.evaluate import evaluate
 
+    runs: Any = policy
+    if policy == "shipped":
+        from ..policies.catalog import SHIPPED_POLICY
+        from ..policies.load import load_policy
+
+        runs = load_policy(SHIPPED_POLICY)
     duration = min(hours * SECONDS_PER_HOUR, params.trial_duration)
     t0 = time.perf_counter()
-    r = evaluate("adaptive", params, trials, seed=0, duration=duration, threads=threads)
+    r = evaluate(runs, params, trials, seed=0, duration=duration, threads=threads)
     elapsed = time.perf_counter() - t0
     ticks = int(np.ceil(duration / params.dt - 1e-9))
-    return {"impl": "evaluate", "policy": "adaptive", "num_envs": trials, "n_robots": params.n_robots,
+    return {"impl": "evaluate", "policy": policy, "num_envs": trials, "n_robots": params.n_robots,
             "hours": duration / SECONDS_PER_HOUR, "ticks": ticks, "wall_s": elapsed,
             "robot_ticks_per_s": ticks * trials * params.n_robots / elapsed,
             "mass_g_mean": float(r.mass_g.mean())}
@@ -325,6 +342,16 @@ def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int
         trials, hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (EVAL_TRIALS, EVAL_HOURS)
         note(f"evaluate adaptive, {trials} trials x {hours:g} h")
         records.append(bench_evaluate(params, trials, hours, threads))
+        pair_trials, pair_hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (LEARNED_TRIALS, LEARNED_HOURS)
+        pair: dict[str, dict[str, Any]] = {}
+        for k in range(rounds):   # interleaved, the best round of each counts
+            for name in ("adaptive", "shipped"):
+                note(f"evaluate {name}, {pair_trials} trials x {pair_hours:g} h (round {k + 1}/{rounds})")
+                rec = bench_evaluate(params, pair_trials, pair_hours, threads, policy=name)
+                rec["pair"] = True
+                if name not in pair or rec["wall_s"] < pair[name]["wall_s"]:
+                    pair[name] = rec
+        records += [pair["adaptive"], pair["shipped"]]
         for event_driven in (True, False):
             note(f"pettingzoo {'event_driven' if event_driven else 'per_tick'}")
             records.append(bench_pettingzoo(params, event_driven, wall, warmup))
@@ -351,7 +378,10 @@ def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per :data:`TARGETS` entry: ``name``, ``what``, ``value`` (None if not measured),
     ``op``, ``target``, ``met`` (None if not measured)."""
     c = _find(records, "core", num_envs=1024)
-    ev = _find(records, "evaluate")
+    ev = next((r for r in records if r["impl"] == "evaluate" and not r.get("pair")), None)
+    pa, ps = _find(records, "evaluate", pair=True, policy="adaptive"), _find(records, "evaluate", pair=True,
+                                                                            policy="shipped")
+    full_pair = pa is not None and ps is not None and pa["num_envs"] == LEARNED_TRIALS
     pz, mpe = _find(records, "pettingzoo", mode="event_driven"), _find(records, "mpe2")
     full_eval = ev is not None and ev["num_envs"] == EVAL_TRIALS and abs(ev["hours"] - EVAL_HOURS) < 1e-9
     values = {
@@ -360,6 +390,7 @@ def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         "evaluate_s": ev["wall_s"] if full_eval else None,
         "pettingzoo_over_mpe2": (pz["env_steps_per_s"] / mpe["env_steps_per_s"]
                                  if pz is not None and mpe is not None and not mpe.get("missing") else None),
+        "learned_over_adaptive": ps["wall_s"] / pa["wall_s"] if full_pair else None,
     }
     return judge_targets(TARGETS, values)
 

@@ -41,10 +41,12 @@ from .load import load_policy
 __all__ = ["GENERIC_MODEL_STEMS", "SB3_EXAMPLE", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy", "fixed_robot_count",
            "compiled_form", "load_model_file", "model_label", "model_source", "resolve_policies", "train_extra_installed"]
 
-SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.zip"
-"""The learned policy shipped as package data (run as ``"shipped"`` when present)."""
-SB3_EXAMPLE = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.zip"
-"""A trained MaskablePPO model shipped as package data: the examples and tests of SB3 loading."""
+SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.json"
+"""The learned policy shipped as package data (run as ``"shipped"`` when present): a compiled
+network policy (:class:`~tunnel_marl.policies.mlp.MLPPolicy`), which needs no extra."""
+SB3_EXAMPLE = Path(__file__).resolve().parent.parent / "data" / "maskable_ppo.zip"
+"""A trained MaskablePPO model shipped as package data (the shipped policy before the compiled
+networks): the examples and tests of SB3 loading and of the SB3 export."""
 SHIPPED_LABEL = "shipped"
 """The name of the shipped policy, in the records and as its source."""
 GENERIC_MODEL_STEMS: tuple[str, ...] = ("model", "best", "checkpoint")
@@ -158,7 +160,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
     if shipped:
         if not SHIPPED_POLICY.is_file():
             note(f"note: no shipped learned policy at {SHIPPED_POLICY}; benchmarking without it")
-        elif not train_extra_installed():
+        elif SHIPPED_POLICY.suffix != ".json" and not train_extra_installed():
             note("note: the shipped learned policy needs the train extra (torch, stable-baselines3): "
                  "pip install -e '.[train]'; benchmarking without it")
         else:

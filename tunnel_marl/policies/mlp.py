@@ -31,7 +31,8 @@ Contract
   a one-line ``ValueError`` naming the file and the field otherwise.
 * :func:`from_sb3` turns a trained SB3 ``MlpPolicy`` (PPO, MaskablePPO; the actor's MLP and
   action head, tanh or ReLU) into an :class:`MLPPolicy` with the same actions on the same
-  observations (float32 in torch, float64 here: logits agree to about 1e-6, ``tests``).
+  observations (float32 in torch, float64 here: logits agree to a few 1e-6, ``tests/test_mlp.py``
+  allows 1e-5 and checks equal actions and equal trials).
 """
 
 from __future__ import annotations
