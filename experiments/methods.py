@@ -92,7 +92,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("es_index", "es", {"senses": ("decision", "carrying", "length_measurement", "robot_index"),
                               "hidden": (4,)},
            "CMA-ES over a compiled shared network (4 tanh units) reading its decision, load, L' and its robot "
-           "index, trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples its actions"),
+           "index (one-hot), trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples its actions"),
     Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome", "trips",
                                           "successful_trips", "rests"), "hidden": (4,)},
            "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
@@ -113,7 +113,7 @@ class Config(common.RunsOn):
     """Methods to train and measure (names of METHODS)."""
     timesteps: int = 2_000_000
     """Training budget of every SB3 method, timesteps."""
-    generations: int = 500
+    generations: int = 300
     """Training budget of every evolution-strategies method, generations."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds of every method (one run and one final model per seed)."""

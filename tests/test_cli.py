@@ -275,10 +275,11 @@ def test_bench_quick_json(capsys):
 def test_bench_learned_target_is_the_wall_time_ratio_of_the_pair():
     from tunnel_marl.perf import throughput as bench
 
-    def rec(policy, wall, pair=True, n=bench.LEARNED_TRIALS):
-        return {"impl": "evaluate", "policy": policy, "pair": pair, "num_envs": n, "hours": 1.0, "wall_s": wall}
+    def rec(policy, wall, pair=True, n=bench.LEARNED_TRIALS, hours=bench.LEARNED_HOURS):
+        return {"impl": "evaluate", "policy": policy, "pair": pair, "num_envs": n, "hours": hours, "wall_s": wall}
 
-    rows = {t["name"]: t for t in bench.check_targets([rec("adaptive", 9.0, pair=False, n=200),
+    rows = {t["name"]: t for t in bench.check_targets([rec("adaptive", 9.0, pair=False, n=bench.EVAL_TRIALS,
+                                                            hours=bench.EVAL_HOURS),
                                                         rec("adaptive", 0.2), rec("shipped", 1.2)])}
     assert rows["learned_over_adaptive"]["value"] == pytest.approx(6.0)
     assert rows["learned_over_adaptive"]["met"] is False

@@ -12,13 +12,13 @@ from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.model.params import make_params
 from tunnel_marl.model.spaces import OBS_DIM
 from tunnel_marl.policies import MLPPolicy, load_mlp
-from tunnel_marl.policies.mlp import n_params, observation_columns
+from tunnel_marl.policies.mlp import INDEX_WIDTH, n_params, observation_columns
 
 PARAMS = make_params(trial_duration=900.0)
 
 
 def _policy(senses, hidden=(6,), sample=True, activation="tanh", seed=0):
-    cols = observation_columns(senses).size + int("robot_index" in senses)
+    cols = observation_columns(senses).size + (INDEX_WIDTH if "robot_index" in senses else 0)
     sizes = (cols, *hidden, 2)
     w = np.random.default_rng(seed).normal(0.0, 0.8, n_params(sizes))
     return MLPPolicy(sizes, w, senses, activation, sample=sample)

@@ -7,7 +7,9 @@ Contract
   observation, :data:`tunnel_marl.model.spaces.OBS_FIELDS`) or the names of some of its fields
   (e.g. ``decision``, ``length_measurement``), each multiplied by its factor of
   :func:`~tunnel_marl.model.spaces.observation_scale`, in the table's order; and, with the sense
-  ``"robot_index"``, the robot's index i (0, 1, ...; ``x INDEX_SCALE``) as the last input. A
+  ``"robot_index"``, the robot's index i as the last :data:`INDEX_WIDTH` inputs, one-hot (the
+  agent indication of MAPPO: each index its own weights; robots of index INDEX_WIDTH and more
+  read zeros there, as if they had no index). A
   policy without ``robot_index`` is ID-free: robots tell themselves apart only by what they sense. Its layers are
   ``sizes`` = (inputs, hidden..., 2): each hidden layer ``tanh(W h + b)`` (or ``relu``), the
   last one two logits (GO, YIELD). No hidden layer is a logistic policy: the probability of
@@ -56,14 +58,14 @@ from ..model.stream import POLICY_USE, keys_for, uniform
 from .base import check_obs, check_shape, contact_pending, draw, entry_pending
 from .compiled import CompiledRule, register_rule
 
-__all__ = ["ACTIVATIONS", "INDEX_SCALE", "MAX_WIDTH", "MLPPolicy", "MLPRule", "MLPState", "SENSES",
+__all__ = ["ACTIVATIONS", "INDEX_WIDTH", "MAX_WIDTH", "MLPPolicy", "MLPRule", "MLPState", "SENSES",
            "FORMAT", "from_sb3", "load_mlp", "n_params", "observation_columns"]
 
 SENSES: tuple[str, ...] = ("observation", *(f.name for f in OBS_FIELDS), "robot_index")
 """What a network may read: its whole observation, or some of its fields, and its robot's index."""
 ACTIVATIONS: tuple[str, ...] = ("tanh", "relu")
-INDEX_SCALE = 0.25
-"""Factor of the robot index as an input (indices 0-7 become 0-1.75)."""
+INDEX_WIDTH = 8
+"""Inputs of the one-hot robot index (robots 0-7 each have one; the others read zeros)."""
 MAX_WIDTH = 256
 """Widest layer a compiled network may have (its work row is 2 x this per tunnel)."""
 MAX_LAYERS = 4
@@ -78,8 +80,8 @@ class MLPRule(NamedTuple):
     weights: np.ndarray   # (K, P) float64: the candidates' flat parameters (layer by layer: W row-major, b)
     sizes: np.ndarray     # (L + 1,) int64: input width, hidden widths, 2
     columns: np.ndarray   # (D_obs,) int64: the observation's columns read, in order
-    scale: np.ndarray     # (D,) float64: input factors (observation_scale of those columns, then INDEX_SCALE)
-    use_index: int        # 1: the robot's index is the last input
+    scale: np.ndarray     # (D_obs,) float64: input factors (observation_scale of those columns)
+    use_index: int        # 1: the one-hot robot index is the last INDEX_WIDTH inputs
     sample: int           # 1: sample the action, 0: the most probable
     relu: int             # 1: ReLU hidden layers, 0: tanh
 
@@ -184,7 +186,9 @@ def decide(rule, b, M, Q, S, act):
         for j in range(rule.columns.size):
             h[j] = np.float64(o[rule.columns[j]]) * rule.scale[j]
         if rule.use_index:
-            h[D - 1] = np.float64(i) * rule.scale[D - 1]
+            at = rule.columns.size
+            for j in range(INDEX_WIDTH):
+                h[at + j] = 1.0 if j == i else 0.0
         z = yield_logit(rule, Q[Q_WHICH][b], h, h)
         if rule.sample:
             u = uniform(Q[Q_KEY][b], Q[Q_DRAWS][b, i], i, POLICY_USE)
@@ -215,7 +219,7 @@ class MLPPolicy:
         self.senses = tuple(str(x) for x in senses)
         self.columns = observation_columns(self.senses)
         self.use_index = "robot_index" in self.senses
-        inputs = self.columns.size + int(self.use_index)
+        inputs = self.columns.size + (INDEX_WIDTH if self.use_index else 0)
         self.sizes = tuple(int(s) for s in sizes)
         if len(self.sizes) < 2 or self.sizes[0] != inputs or self.sizes[-1] != 2 or \
                 len(self.sizes) - 2 > MAX_LAYERS or not all(1 <= s <= MAX_WIDTH for s in self.sizes):
@@ -237,8 +241,7 @@ class MLPPolicy:
         self.sample = bool(sample)
         self.name = str(name)
         self.meta = dict(meta or {})
-        self.scale = np.concatenate([observation_scale().astype(np.float64)[self.columns],
-                                     [INDEX_SCALE] if self.use_index else []])
+        self.scale = observation_scale().astype(np.float64)[self.columns]
 
     # -- the compiled form -------------------------------------------------
     def compiled_controller(self) -> CompiledRule:
@@ -275,8 +278,8 @@ class MLPPolicy:
                 x = np.zeros(2 * MAX_WIDTH)
                 D = self.columns.size
                 x[:D] = obs[b, i, self.columns].astype(np.float64) * self.scale[:D]
-                if self.use_index:
-                    x[D] = float(i) * self.scale[D]
+                if self.use_index and i < INDEX_WIDTH:
+                    x[D + i] = 1.0
                 out[b, i] = fn(rule, k, x, h)
         return out
 
@@ -332,7 +335,7 @@ def load_mlp(path: str | Path) -> MLPPolicy:
                       ("sample", bool), ("name", str)):
         if not isinstance(data.get(key), kind):
             raise ValueError(f"{p}: field {key!r} must be a {kind.__name__}")
-    if len(data["weights"]) > n_params([OBS_DIM + 1, *[MAX_WIDTH] * MAX_LAYERS, 2]) or \
+    if len(data["weights"]) > n_params([OBS_DIM + INDEX_WIDTH, *[MAX_WIDTH] * MAX_LAYERS, 2]) or \
             not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                     for v in data["weights"]):
         raise ValueError(f"{p}: field 'weights' must be finite numbers, no more than a network of the "

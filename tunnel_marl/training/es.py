@@ -46,7 +46,7 @@ from ..evaluation.trials import run_chunk
 from ..model.limits import MAX_ROBOTS, MAX_TRAINING_SEED, PARAM_BOUNDS, check_count, check_real, check_seed
 from ..model.params import TunnelParams, make_params
 from ..policies.adaptive import Adaptive
-from ..policies.mlp import ACTIVATIONS, MAX_LAYERS, MAX_WIDTH, MLPPolicy, n_params, observation_columns
+from ..policies.mlp import ACTIVATIONS, INDEX_WIDTH, MAX_LAYERS, MAX_WIDTH, MLPPolicy, n_params, observation_columns
 from ..util.outputs import atomic_path, check_out_dir, jsonable, remove_stale_temp_files, write_json_atomic, \
     write_manifest, write_text_atomic
 from .config import TrainingConfig
@@ -152,7 +152,7 @@ class ESConfig(TrainingConfig):
         return out
 
     def sizes(self) -> tuple[int, ...]:
-        inputs = observation_columns(self.senses).size + int("robot_index" in self.senses)
+        inputs = observation_columns(self.senses).size + (INDEX_WIDTH if "robot_index" in self.senses else 0)
         return (inputs, *self.hidden, 2)
 
     def validate(self) -> None:
