@@ -113,7 +113,7 @@ class Config(common.RunsOn):
     """Methods to train and measure (names of METHODS)."""
     timesteps: int = 2_000_000
     """Training budget of every SB3 method, timesteps."""
-    generations: int = 300
+    generations: int = 200
     """Training budget of every evolution-strategies method, generations."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds of every method (one run and one final model per seed)."""

@@ -126,8 +126,13 @@ class ESConfig(TrainingConfig):
     """Hours per trial of the growing scenarios but the main one (which plays 3 h, the benchmark's)."""
     fixed_hours: float = 1.0
     """Hours per trial of the fixed-length scenarios."""
-    main_weight: float = 5.0
-    """Weight of the main scenario (n_robots robots, growing tunnel) in the fitness; the others 1."""
+    main_weight: float = 20.0
+    """Weight of the main scenario (n_robots robots, growing tunnel) in the fitness; the others 1.
+    The robots' speeds are spread by index relative to the robot count (``speed_spread``: robot 0
+    the slowest), so no rule of the index is best at every count: which robot should rest
+    differs between 3 and 5 robots. The weight says which count the rule is for (the others
+    keep it from failing there); at 5 the search settles on 'the two slowest work', well below
+    what 3 robots can reach."""
     checkpoint_every: int = 10
     """Generations between two writes of es_state.json (and the last one)."""
     out: str = "runs/es"
