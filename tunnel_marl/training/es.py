@@ -130,9 +130,10 @@ class ESConfig(TrainingConfig):
     """Weight of the main scenario (n_robots robots, growing tunnel) in the fitness; the others 1.
     The robots' speeds are spread by index relative to the robot count (``speed_spread``: robot 0
     the slowest), so no rule of the index is best at every count: which robot should rest
-    differs between 3 and 5 robots. The weight says which count the rule is for (the others
-    keep it from failing there); at 5 the search settles on 'the two slowest work', well below
-    what 3 robots can reach."""
+    differs between 3 and 5 robots. The weight says which count the rule is for, the other
+    scenarios keep it from failing elsewhere. (With weight 5 the search settled on robots 0 and 1
+    working, the two slowest at every count: about 1.14x Adaptive with 3 robots, where resting
+    robot 0 instead reaches about 1.19x.)"""
     checkpoint_every: int = 10
     """Generations between two writes of es_state.json (and the last one)."""
     out: str = "runs/es"
