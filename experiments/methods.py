@@ -91,10 +91,11 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "heterogeneous: one actor network per robot index (not one shared policy)", shared=False),
     Method("es_index", "es", {"senses": ("decision", "carrying", "length_measurement", "robot_index"),
                               "hidden": (4,)},
-           "CMA-ES over a compiled shared network (4 tanh units) reading its decision, load, L' and its robot "
-           "index (one-hot), trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples its actions"),
-    Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome", "trips",
-                                          "successful_trips", "rests"), "hidden": (4,)},
+           "CMA-ES over a compiled shared network (4 tanh units) reading its decision, load, L' and its "
+           "robot index (one-hot), trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples "
+           "its actions"),
+    Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome",
+                                          "trips", "successful_trips", "rests"), "hidden": (4,)},
            "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
            "load, L', last outcome, its trip, success and rest counts), no index"),
 )}
@@ -138,7 +139,8 @@ class Config(common.RunsOn):
     def quick(cls, out: str | None = None) -> Config:
         """A smoke run: every method's recipe in its tiny ``--quick`` form, 4 trials of 10 minutes."""
         return cls(out=out or "runs/methods-quick", runs=f"{out or 'runs/methods-quick'}-train",
-                   timesteps=300, generations=2, seeds=(0, 1), trials=4, headroom_trials=2, hours=1 / 6, train_overrides={"quick": True},
+                   timesteps=300, generations=2, seeds=(0, 1), trials=4, headroom_trials=2, hours=1 / 6,
+                   train_overrides={"quick": True},
                    progress=False)
 
 
@@ -346,7 +348,8 @@ def kept_rows(cfg: Config, measured: set[str]) -> tuple[list[dict[str, Any]], Pa
     old = data.get("config", {})
     for key in ("trials", "eval_seed", "hours", "robots"):
         if old.get(key) != getattr(cfg, key):
-            raise ValueError(f"--keep {cfg.keep}: measured with {key}={old.get(key)!r}, not {getattr(cfg, key)!r}")
+            raise ValueError(f"--keep {cfg.keep}: measured with {key}={old.get(key)!r}, "
+                             f"not {getattr(cfg, key)!r}")
     rows = []
     for r in data.get("rows", []):
         if r.get("recipe") is None or r["name"] in measured or r["name"] not in METHODS:
@@ -427,8 +430,8 @@ def render(data: dict[str, Any]) -> str:
         f"(seed {cfg['eval_seed']}), {cfg['robots']} robots, growing tunnel, paired with the Adaptive rule "
         "(common random numbers). A method's row is the mean over its seeds ± the standard deviation over "
         "the seeds (a method of one seed: ± the 95% CI over trials); `ratio per seed` lists each final "
-        "model's ratio. `best_unequal` is the best fixed unequal workload of a grid searched on another seed: "
-        "the headroom that robots telling themselves apart could reach.",
+        "model's ratio. `best_unequal` is the best fixed unequal workload of a grid searched on another "
+        "seed: the headroom that robots telling themselves apart could reach.",
         "",
         "| method | kind | seeds | mass at end (g) | ratio to Adaptive | ratio per seed | Gini of trips "
         "| rests per robot | give-ups per trial | budget | training wall time (min) | curve: last / peak |",
@@ -442,10 +445,12 @@ def render(data: dict[str, Any]) -> str:
         ratio = (f"{r['ratio']['mean']:.3f} ± {r['ratio']['spread']:.3f}" if r.get("ratio", {}).get("spread")
                  is not None else f"{r['ratio_to_adaptive']:.3f}")
         per_seed = ", ".join(f"{s['ratio_to_adaptive']:.3f}" for s in seeds)
-        lines.append(f"| `{r['name']}` | {r['kind']} | {len(seeds) or ''} | {_ci(r['mass_g'], 0)} | {ratio} | "
+        wall = f"{np.mean(walls):.1f}" if walls else ""
+        drift = f"{np.mean(drifts):.3f}" if drifts else ""
+        lines.append(f"| `{r['name']}` | {r['kind']} | {len(seeds) or ''} | {_ci(r['mass_g'], 0)} | "
+                     f"{ratio} | "
                      f"{per_seed} | {_ci(r.get('gini_trips'), 3)} | {_ci(r.get('rests_per_robot'), 1)} | "
-                     f"{_ci(r.get('give_ups_per_trial'), 0)} | {_budget(r)} | "
-                     f"{f'{np.mean(walls):.1f}' if walls else ''} | {f'{np.mean(drifts):.3f}' if drifts else ''} |")
+                     f"{_ci(r.get('give_ups_per_trial'), 0)} | {_budget(r)} | {wall} | {drift} |")
     lines += ["", "What each row is:", ""]
     lines += [f"* `{r['name']}`: {r['what']}" + (f" (recipe `{r['recipe']}`, flags `{r['flags']}`)"
                                                   if r.get("recipe") else "") for r in data["rows"]]
@@ -457,7 +462,7 @@ def render(data: dict[str, Any]) -> str:
               "trials); 1 means no drift down from the best point of training.", "",
               f"![training curves]({FIGURE})", "",
               f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}`"
-              + (" (the methods " + ", ".join(f"`{m}`" for m in cfg["methods"]) + f", rows of the others kept "
+              + (" (the methods " + ", ".join(f"`{m}`" for m in cfg["methods"]) + ", rows of the others kept "
                  "from the earlier page with `--keep`)" if cfg.get("keep") else ""), ""]
     return "\n".join(lines)
 
@@ -476,8 +481,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
             c = (s.get("training") or {}).get("curve") or {}
             label = r["name"] if j == 0 else None
             if "generation" in c and c["generation"]:
-                ax2.plot(c["generation"], moving_mean(np.asarray(c["ratio_main"]), np.ones(len(c["generation"])),
-                                                      1), lw=1.0, label=label,
+                ax2.plot(c["generation"], c["ratio_main"], lw=1.0, label=label,
                          color="C0" if r["name"] == "es_index" else "C1", alpha=0.8)
             elif c.get("mass_g_mean"):
                 m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])

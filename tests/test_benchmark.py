@@ -529,7 +529,8 @@ def test_model_and_shipped_policy_add_records(tmp_path, monkeypatch, capsys):
     # absolute path of this machine
     assert {p["policy"]: p["source"] for p in data["policies"] if p["kind"] == "learned"} == \
         {"shipped": "shipped", "learned:tiny": "models/tiny.zip"}
-    assert "* `learned:tiny`: `MLPPolicy(" in md   # run through its compiled export and "from `models/tiny.zip`" in md
+    assert "* `learned:tiny`: `MLPPolicy(" in md   # run through its compiled export
+    assert "from `models/tiny.zip`" in md
     assert "(shipped with the package)" in md
     listed = md[md.index("## Policies"):md.index("Command: ")]   # the command is recorded as typed
     assert str(tmp_path) not in listed and str(tmp_path) not in json.dumps(data["policies"])

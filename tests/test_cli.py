@@ -269,14 +269,16 @@ def test_bench_quick_json(capsys):
     per_tick = next(r for r in records if r.get("mode") == "per_tick")
     assert per_tick["ticks"] == per_tick["env_steps"]   # one step is one tick
     pair = {r["policy"]: r for r in records if r.get("pair")}
-    assert set(pair) == {"adaptive", "shipped"} and pair["shipped"]["num_envs"] == pair["adaptive"]["num_envs"]
+    assert set(pair) == {"adaptive", "shipped"}
+    assert pair["shipped"]["num_envs"] == pair["adaptive"]["num_envs"]
 
 
 def test_bench_learned_target_is_the_wall_time_ratio_of_the_pair():
     from tunnel_marl.perf import throughput as bench
 
     def rec(policy, wall, pair=True, n=bench.LEARNED_TRIALS, hours=bench.LEARNED_HOURS):
-        return {"impl": "evaluate", "policy": policy, "pair": pair, "num_envs": n, "hours": hours, "wall_s": wall}
+        return {"impl": "evaluate", "policy": policy, "pair": pair, "num_envs": n, "hours": hours,
+                "wall_s": wall}
 
     rows = {t["name"]: t for t in bench.check_targets([rec("adaptive", 9.0, pair=False, n=bench.EVAL_TRIALS,
                                                             hours=bench.EVAL_HOURS),

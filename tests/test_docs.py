@@ -405,9 +405,9 @@ def test_load_policy_is_reached_from_a_bare_import_without_torch():
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("REFUSED loading a learned policy with maskable_ppo needs torch"), res.stdout
     assert res.stdout.count("\n") == 1
-    shipped = subprocess.run([sys.executable, "-c", code.replace(repr(str(SB3_EXAMPLE)), repr(str(SHIPPED_POLICY)))
-                              .replace("print('REFUSED', e)", "raise")], capture_output=True, text=True,
-                             timeout=WAIT_S)
+    plain = code.replace(repr(str(SB3_EXAMPLE)), repr(str(SHIPPED_POLICY)))
+    plain = plain.replace("print('REFUSED', e)", "raise")
+    shipped = subprocess.run([sys.executable, "-c", plain], capture_output=True, text=True, timeout=WAIT_S)
     assert shipped.returncode == 0, shipped.stderr   # the shipped policy is a compiled network: no torch
 
 

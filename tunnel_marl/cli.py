@@ -346,8 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_flags(bm, "out", "model", "trust_model", "trials", "seed", "robots", out=REQUIRED,
               trials=shown(argparse.SUPPRESS, "200; 8 with --quick"),
               seed=shown(argparse.SUPPRESS,
-                         "1000: SB3 training runs use seeds 0-99 and ES training trials seeds of 10,000 and more, so "
-                         "benchmark seeds are held out"),
+                         "1000: SB3 training runs use seeds 0-99 and ES training trials seeds of 10,000 "
+                         "and more, so benchmark seeds are held out"),
               robots=shown(argparse.SUPPRESS,
                            "3; the main setting, the fixed tunnels and the headroom search"))
     add_config_flags(bm, BenchmarkConfig, BENCHMARK_FLAGS, only=BENCHMARK_FLAGS)

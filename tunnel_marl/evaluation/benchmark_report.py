@@ -207,7 +207,8 @@ def markdown_report(payload: dict[str, Any]) -> str:
     lines = [
         "# tunnel-marl benchmark", "", *([provenance_line(payload), ""] if provenance_line(payload) else []),
         f"Every policy on the same seed {c['seed']} (common random numbers; SB3 training runs use seeds "
-        f"0-99 and ES training trials seeds of 10,000 and more, so these are held out), trials of {c['hours']:g} h, mean ± 95% CI over trials.",
+        f"0-99 and ES training trials seeds of 10,000 and more, so these are held out), trials of "
+        f"{c['hours']:g} h, mean ± 95% CI over trials.",
         "",
         f"## Main setting: growing tunnel, {c['robots']} robots, {c['trials']} trials", "",
         main_table(records), "",

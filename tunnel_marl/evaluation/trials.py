@@ -118,7 +118,8 @@ def run_chunk(policy: Policy, params: TunnelParams, seed: int, trials: np.ndarra
     B, N = trials.size, params.n_robots
     state = core.init_state(params, B, seed, trials)
     pstate = initial_policy_state(policy, B, N, seed, trials)
-    has_rule = callable(getattr(policy, "compiled_controller", None)) and callable(getattr(pstate, "arrays", None))
+    has_rule = callable(getattr(policy, "compiled_controller", None)) and \
+        callable(getattr(pstate, "arrays", None))
     if compiled and has_rule:
         out = run_compiled(policy, params, state, pstate, n_ticks, record_ticks, hour_ticks, log_decisions,
                             progress)
@@ -162,7 +163,8 @@ def sorted_log(kind, action, length, length_measurement, time, trial, robot) -> 
 def run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState, pstate: Any,
                  n_ticks: int, record_ticks: np.ndarray, hour_ticks: np.ndarray,
                  log_decisions: bool, progress: Progress | None = None) -> dict[str, Any]:
-    """Whole trials of a controller with a compiled form in compiled code, in slices of ticks (:func:`slices`), each
+    """Whole trials of a controller with a compiled form in compiled code, in slices of ticks
+    (:func:`slices`), each
     call resuming the state of the last (two passes with the decision log: one counts each trial's
     decisions, the second, from the same start, writes them)."""
     B, N = state.num_envs, state.n_robots

@@ -87,8 +87,8 @@ TARGETS: dict[str, tuple[str, float, str]] = {
     "core_over_reference": (">=", 1000.0, "core (B = 1024) / reference, robot-ticks/s"),
     "evaluate_s": ("<=", 3.0, f"{EVAL_TRIALS} trials x {EVAL_HOURS:g} h of Adaptive through evaluate, s"),
     "pettingzoo_over_mpe2": (">=", 2.0, "PettingZoo env event-driven steps/s / MPE simple_spread steps/s"),
-    "learned_over_adaptive": ("<=", 5.0, f"shipped network / Adaptive, wall time of {LEARNED_TRIALS} trials x "
-                                         f"{LEARNED_HOURS:g} h through evaluate"),
+    "learned_over_adaptive": ("<=", 5.0, f"shipped network / Adaptive, wall time of {LEARNED_TRIALS} "
+                                         f"trials x {LEARNED_HOURS:g} h through evaluate"),
 }
 """name -> (comparison, target, what is measured): the speed goals set for the compiled core."""
 
@@ -342,7 +342,8 @@ def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int
         trials, hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (EVAL_TRIALS, EVAL_HOURS)
         note(f"evaluate adaptive, {trials} trials x {hours:g} h")
         records.append(bench_evaluate(params, trials, hours, threads))
-        pair_trials, pair_hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (LEARNED_TRIALS, LEARNED_HOURS)
+        pair_trials, pair_hours = ((QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else
+                                   (LEARNED_TRIALS, LEARNED_HOURS))
         pair: dict[str, dict[str, Any]] = {}
         for k in range(rounds):   # interleaved, the best round of each counts
             for name in ("adaptive", "shipped"):

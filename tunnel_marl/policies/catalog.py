@@ -38,8 +38,9 @@ from ..util.formatting import shown_path
 from . import POLICY_NAMES, make_policy
 from .load import load_policy
 
-__all__ = ["GENERIC_MODEL_STEMS", "SB3_EXAMPLE", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy", "fixed_robot_count",
-           "compiled_form", "load_model_file", "model_label", "model_source", "resolve_policies", "train_extra_installed"]
+__all__ = ["GENERIC_MODEL_STEMS", "SB3_EXAMPLE", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy",
+           "compiled_form", "fixed_robot_count", "load_model_file", "model_label", "model_source",
+           "resolve_policies", "train_extra_installed"]
 
 SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.json"
 """The learned policy shipped as package data (run as ``"shipped"`` when present): a compiled

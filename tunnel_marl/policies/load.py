@@ -23,7 +23,6 @@ Contract
 from __future__ import annotations
 
 from pathlib import Path
-
 from typing import Any
 
 from .mlp import load_mlp

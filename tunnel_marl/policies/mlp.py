@@ -9,10 +9,10 @@ Contract
   :func:`~tunnel_marl.model.spaces.observation_scale`, in the table's order; and, with the sense
   ``"robot_index"``, the robot's index i as the last :data:`INDEX_WIDTH` inputs, one-hot (the
   agent indication of MAPPO: each index its own weights; robots of index INDEX_WIDTH and more
-  read zeros there, as if they had no index). A
-  policy without ``robot_index`` is ID-free: robots tell themselves apart only by what they sense. Its layers are
-  ``sizes`` = (inputs, hidden..., 2): each hidden layer ``tanh(W h + b)`` (or ``relu``), the
-  last one two logits (GO, YIELD). No hidden layer is a logistic policy: the probability of
+  read zeros there, as if they had no index). A policy without ``robot_index`` is ID-free:
+  robots tell themselves apart only by what they sense. Its layers are ``sizes`` = (inputs,
+  hidden..., 2): each hidden layer ``tanh(W h + b)`` (or ``relu``), the last one two logits
+  (GO, YIELD). No hidden layer is a logistic policy: the probability of
   YIELD is ``sigmoid(w . x + c)`` with ``w, c`` the difference of the two output rows.
 * At a pending decision the robot takes the most probable action (``sample=False``; a tie is
   GO, as ``torch.argmax`` takes the first) or samples it (``sample=True``): YIELD iff
@@ -174,7 +174,6 @@ def decide(rule, b, M, Q, S, act):
     N = S[F_MODE].shape[1]
     o = Q[Q_OBS][b]
     h = Q[Q_WORK][b]
-    D = rule.sizes[0]
     for i in range(N):
         d = decision[b, i]
         if d == D_NONE:

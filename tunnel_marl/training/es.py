@@ -46,9 +46,24 @@ from ..evaluation.trials import run_chunk
 from ..model.limits import MAX_ROBOTS, MAX_TRAINING_SEED, PARAM_BOUNDS, check_count, check_real, check_seed
 from ..model.params import TunnelParams, make_params
 from ..policies.adaptive import Adaptive
-from ..policies.mlp import ACTIVATIONS, INDEX_WIDTH, MAX_LAYERS, MAX_WIDTH, MLPPolicy, n_params, observation_columns
-from ..util.outputs import atomic_path, check_out_dir, jsonable, remove_stale_temp_files, write_json_atomic, \
-    write_manifest, write_text_atomic
+from ..policies.mlp import (
+    ACTIVATIONS,
+    INDEX_WIDTH,
+    MAX_LAYERS,
+    MAX_WIDTH,
+    MLPPolicy,
+    n_params,
+    observation_columns,
+)
+from ..util.outputs import (
+    atomic_path,
+    check_out_dir,
+    jsonable,
+    remove_stale_temp_files,
+    write_json_atomic,
+    write_manifest,
+    write_text_atomic,
+)
 from .config import TrainingConfig
 from .journal import RunJournal, check_recipe, check_resume, run_settings
 
@@ -153,8 +168,10 @@ class ESConfig(TrainingConfig):
     def scenarios(self) -> list[Scenario]:
         main_hours = 3.0 if self.scenario_hours >= 2.0 else self.scenario_hours
         out = [Scenario(self.n_robots, None, self.main_trials, main_hours, self.main_weight)]
-        out += [Scenario(n, None, self.scenario_trials, self.scenario_hours, 1.0) for n in self.robot_counts if n != self.n_robots]
-        out += [Scenario(self.n_robots, float(L), self.scenario_trials, self.fixed_hours, 1.0) for L in self.scenario_lengths]
+        out += [Scenario(n, None, self.scenario_trials, self.scenario_hours, 1.0)
+                for n in self.robot_counts if n != self.n_robots]
+        out += [Scenario(self.n_robots, float(L), self.scenario_trials, self.fixed_hours, 1.0)
+                for L in self.scenario_lengths]
         return out
 
     def sizes(self) -> tuple[int, ...]:
@@ -183,12 +200,14 @@ class ESConfig(TrainingConfig):
         for n in self.robot_counts:
             check_count("robot_counts", n, MAX_ROBOTS)
         for L in self.scenario_lengths:
-            check_real("scenario_lengths", L, PARAM_BOUNDS["fixed_length"].low, PARAM_BOUNDS["fixed_length"].high)
+            bound = PARAM_BOUNDS["fixed_length"]
+            check_real("scenario_lengths", L, bound.low, bound.high)
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if len(self.hidden) > MAX_LAYERS or not all(isinstance(h, int) and 1 <= h <= MAX_WIDTH
                                                     for h in self.hidden):
-            raise ValueError(f"hidden must be up to {MAX_LAYERS} widths in [1, {MAX_WIDTH}], got {list(self.hidden)}")
+            raise ValueError(f"hidden must be up to {MAX_LAYERS} widths in [1, {MAX_WIDTH}], "
+                             f"got {list(self.hidden)}")
         observation_columns(self.senses)   # ValueError for unknown senses
         for s in self.scenarios():
             s.params(self.param_overrides)   # ValueError for a bad override
@@ -215,7 +234,8 @@ def generation_seed(seed: int, generation: int) -> int:
 
 
 def _cma_rng(seed: int, generation: int) -> np.random.RandomState:
-    return np.random.RandomState(np.random.SeedSequence([int(seed), int(generation), 0x434D41]).generate_state(4))
+    entropy = np.random.SeedSequence([int(seed), int(generation), 0x434D41]).generate_state(4)
+    return np.random.RandomState(entropy)
 
 
 class _Candidates:
@@ -385,7 +405,8 @@ def train(cfg: ESConfig) -> str:
         optimizer, start, trials_done, wall0 = load_state(state_path, P)
     else:
         check_recipe(out, RECIPE, cfg)
-        optimizer = CMA(mean=cfg.start_weights(), sigma=cfg.sigma, seed=0, population_size=cfg.population or None)
+        optimizer = CMA(mean=cfg.start_weights(), sigma=cfg.sigma, seed=0,
+                        population_size=cfg.population or None)
         start, trials_done, wall0 = 0, 0, 0.0
     out.mkdir(parents=True, exist_ok=True)
     if journal is None:
@@ -393,7 +414,8 @@ def train(cfg: ESConfig) -> str:
     else:
         journal.write()
     rows = [r for r in read_curve(out / "curve.csv") if r["generation"] <= start] if start else []
-    complete = start >= cfg.generations and journal.finished == start and all((out / f).is_file() for f in FILES)
+    complete = (start >= cfg.generations and journal.finished == start
+                and all((out / f).is_file() for f in FILES))
     if start:
         print(f"resuming from {STATE_NAME} at generation {start}")
     lam = optimizer.population_size
@@ -412,7 +434,8 @@ def train(cfg: ESConfig) -> str:
         while g < cfg.generations:
             optimizer._rng = _cma_rng(cfg.seed, g)
             xs = np.array([optimizer.ask() for _ in range(lam)])
-            fit, main_ratio = fitness(cfg, np.vstack([optimizer.mean[None], xs]), generation_seed(cfg.seed, g))
+            candidates = np.vstack([optimizer.mean[None], xs])
+            fit, main_ratio = fitness(cfg, candidates, generation_seed(cfg.seed, g))
             optimizer.tell([(x, -float(f)) for x, f in zip(xs, fit[1:], strict=True)])
             g += 1
             trials_done += per_gen

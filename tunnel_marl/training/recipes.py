@@ -208,8 +208,8 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
            "Train one shared PPO policy for every robot with RLlib over the PettingZoo env, locally or on a "
            "Ray cluster.", budget="iterations"),
     Recipe("es", ESConfig,
-           "Search a compiled network policy (tunnel_marl.policies.mlp) with CMA-ES on a mix of robot counts and "
-           "tunnels, against the Adaptive rule on the same trials.", budget="generations"),
+           "Search a compiled network policy (tunnel_marl.policies.mlp) with CMA-ES on a mix of robot counts "
+           "and tunnels, against the Adaptive rule on the same trials.", budget="generations"),
 )}
 RECIPE_NAMES: tuple[str, ...] = tuple(RECIPES)
 """Names of the recipes, in the order of :data:`RECIPES`."""
