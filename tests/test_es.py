@@ -87,6 +87,7 @@ def test_training_trials_are_disjoint_from_the_benchmark_and_headroom_seeds() ->
     (dict(scenario_lengths=(0.5,)), "scenario_lengths"),
     (dict(scenario_hours=-1.0), "scenario_hours"),
     (dict(sigma=0.0), "sigma"),
+    (dict(population=100_000, main_trials=100_000), "memory"),
 ])
 def test_bad_settings_are_one_line_errors_before_any_work(tmp_path, change, message) -> None:
     with pytest.raises(ValueError, match=message) as err:

@@ -43,8 +43,18 @@ import numpy as np
 from .._version import provenance
 from ..evaluation.plotting import save_plot
 from ..evaluation.trials import run_chunk
-from ..model.limits import MAX_ROBOTS, MAX_TRAINING_SEED, PARAM_BOUNDS, check_count, check_real, check_seed
+from ..model.limits import (
+    MAX_ROBOTS,
+    MAX_TRAINING_SEED,
+    PARAM_BOUNDS,
+    check_count,
+    check_memory,
+    check_real,
+    check_seed,
+    tunnels_bytes,
+)
 from ..model.params import TunnelParams, make_params
+from ..model.spaces import OBS_DIM
 from ..policies.adaptive import Adaptive
 from ..policies.mlp import (
     ACTIVATIONS,
@@ -211,6 +221,10 @@ class ESConfig(TrainingConfig):
         observation_columns(self.senses)   # ValueError for unknown senses
         for s in self.scenarios():
             s.params(self.param_overrides)   # ValueError for a bad override
+        lam = self.population or 4 + int(3 * math.log(n_params(self.sizes())))
+        work = 8 * (2 * MAX_WIDTH + OBS_DIM)   # a tunnel's rows of the network's state
+        largest = max(tunnels_bytes((lam + 1) * s.trials, s.robots, per_slot=work) for s in self.scenarios())
+        check_memory(largest, f"es generations of {lam} candidates")
 
     def start_weights(self) -> np.ndarray:
         """The search's starting mean: zeros, the output biases (GO, YIELD) = (-1, 1) x start_logit / 2."""
