@@ -94,6 +94,11 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "CMA-ES over a compiled shared network (4 tanh units) reading its decision, load, L' and its "
            "robot index (one-hot), trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples "
            "its actions"),
+    Method("mappo_index", "mappo", {"robot_index": True},
+           "PPO the MAPPO way (one sample per robot decision, discount per second of robot time, value "
+           "normalisation, time-aware trial end) with the robot index one-hot as agent indication"),
+    Method("mappo_idfree", "mappo", {"robot_index": False},
+           "ID-free MAPPO: the same trainer, the network reads only the robot's own observation"),
     Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome",
                                           "trips", "successful_trips", "rests"), "hidden": (4,)},
            "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
@@ -116,6 +121,8 @@ class Config(common.RunsOn):
     """Training budget of every SB3 method, timesteps."""
     generations: int = 200
     """Training budget of every evolution-strategies method, generations."""
+    updates: int = 600
+    """Training budget of every MAPPO-style method, PPO updates."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds of every method (one run and one final model per seed)."""
     keep: str = ""
@@ -139,7 +146,7 @@ class Config(common.RunsOn):
     def quick(cls, out: str | None = None) -> Config:
         """A smoke run: every method's recipe in its tiny ``--quick`` form, 4 trials of 10 minutes."""
         return cls(out=out or "runs/methods-quick", runs=f"{out or 'runs/methods-quick'}-train",
-                   timesteps=300, generations=2, seeds=(0, 1), trials=4, headroom_trials=2, hours=1 / 6,
+                   timesteps=300, generations=2, updates=2, seeds=(0, 1), trials=4, headroom_trials=2, hours=1 / 6,
                    train_overrides={"quick": True},
                    progress=False)
 
@@ -200,7 +207,7 @@ def train_method(cfg: Config, method: Method, seed: int) -> Path:
 
     A run directory trained with another recipe, seed, robot count or method flags is a ValueError."""
     rc = recipe_config(cfg, method, seed)
-    final = Path(rc.out) / ("model.json" if method.recipe == "es" else "model.zip")
+    final = Path(rc.out) / ("model.json" if method.recipe in ("es", "mappo") else "model.zip")
     done = Path(rc.out) / "config.json"
     if done.is_file():
         info = json.loads(done.read_text())
@@ -233,14 +240,24 @@ def training_record(run_dir: Path) -> dict[str, Any]:
     (``es_state.json`` present): the search mean's mass ratio to Adaptive on the training trials
     of the main scenario, against generations."""
     info = json.loads((run_dir / "config.json").read_text())
-    if (run_dir / "es_state.json").is_file():
+    record: dict[str, Any]
+    if info.get("recipe") == "mappo":
+        from tunnel_marl.training.mappo import read_curve as read_mappo_curve
+
+        rows = [r for r in read_mappo_curve(run_dir / "curve.csv") if r["trials"] > 0]
+        x = np.array([r["update"] for r in rows], float)
+        m = np.array([r["mass_g_mean"] for r in rows], float)
+        w = np.array([r["trials"] for r in rows], float)
+        record = {"wall_time_s": info["wall_time_s"], "updates": info["updates"],
+                  "curve": {"update": x.tolist(), "mass_g_mean": m.tolist(), "trials": w.tolist()}}
+    elif (run_dir / "es_state.json").is_file():
         from tunnel_marl.training.es import read_curve as read_es_curve
 
         rows = read_es_curve(run_dir / "curve.csv")
         x = np.array([r["generation"] for r in rows], float)
         m = np.array([r["mean_ratio_main"] for r in rows], float)
         w = np.ones_like(m)
-        record: dict[str, Any] = {"wall_time_s": info["wall_time_s"], "generations": info["generations"],
+        record = {"wall_time_s": info["wall_time_s"], "generations": info["generations"],
                                   "curve": {"generation": x.tolist(), "ratio_main": m.tolist()}}
     else:
         rows = read_curve(run_dir / "curve.csv")
@@ -471,7 +488,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
     """Every method's training curves: the SB3 methods' mass per finished training trial (moving mean)
     against timesteps, with Adaptive's level; the ES methods' ratio of the search mean against generations."""
     plt = common.pyplot()
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11.0, 4.2))
+    fig, (ax, ax3, ax2) = plt.subplots(1, 3, figsize=(15.0, 4.2))
     for r in data["rows"]:
         if r["kind"] == "scripted":
             ax.axhline(r["mass_g"]["mean"], ls="--" if r["name"] == "adaptive" else ":", color="grey",
@@ -483,6 +500,9 @@ def plot(data: dict[str, Any], path: Path) -> None:
             if "generation" in c and c["generation"]:
                 ax2.plot(c["generation"], c["ratio_main"], lw=1.0, label=label,
                          color="C0" if r["name"] == "es_index" else "C1", alpha=0.8)
+            elif "update" in c and c["update"]:
+                ax3.plot(c["update"], c["mass_g_mean"], lw=1.0, label=label,
+                         color="C2" if r["name"] == "mappo_index" else "C3", alpha=0.8)
             elif c.get("mass_g_mean"):
                 m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])
                 k = max(m.size // 20, 1)
@@ -490,11 +510,17 @@ def plot(data: dict[str, Any], path: Path) -> None:
     ax.set_xlabel("timesteps")
     ax.set_ylabel("excavated mass per training trial (g)")
     ax.set_title("SB3 methods (moving mean over finished trials)", fontsize=10)
+    adaptive = next((r["mass_g"]["mean"] for r in data["rows"] if r["name"] == "adaptive"), None)
+    if adaptive is not None:
+        ax3.axhline(adaptive, ls="--", color="grey", lw=1, label="adaptive (held-out)")
+    ax3.set_xlabel("update")
+    ax3.set_ylabel("mass per finished training trial (g)")
+    ax3.set_title("MAPPO methods, every seed", fontsize=10)
     ax2.axhline(1.0, color="grey", ls="--", lw=1)
     ax2.set_xlabel("generation")
     ax2.set_ylabel("search mean / Adaptive (training trials, 3 robots)")
     ax2.set_title("ES methods, every seed", fontsize=10)
-    for a in (ax, ax2):
+    for a in (ax, ax3, ax2):
         a.grid(alpha=0.3)
         a.legend(fontsize=7, ncol=2)
     common.save_plot(fig, path)

@@ -27,6 +27,7 @@ from ..model.limits import MAX_LATENT_DIM, check_count
 from ..model.spaces import OBS_DIM
 from .driver import RecipeConfig, train
 from .es import ESConfig
+from .mappo import MAPPOConfig
 from .rllib_config import RLlibConfig
 
 __all__ = ["RECIPES", "RECIPE_NAMES", "MaskablePPOConfig", "PPOConfig", "RLlibConfig", "Recipe",
@@ -167,11 +168,22 @@ class Recipe:
         """Whether the recipe is the evolution-strategies search (the ``es`` extra)."""
         return self.config is ESConfig
 
+    @property
+    def single_file(self) -> bool:
+        """Whether the recipe is the single-file MAPPO-style trainer (torch, the ``train`` extra)."""
+        return self.config is MAPPOConfig
+
     def check_dependencies(self) -> None:
         """``ValueError`` naming the missing package and the extra to install, when one is missing."""
         if self.evolution:
             if importlib.util.find_spec("cmaes") is None:
                 raise ValueError(f"training with {self.name} needs cmaes: pip install -e '.[es]'")
+            return
+        if self.single_file:
+            missing = [m for m in ("torch", "stable_baselines3") if importlib.util.find_spec(m) is None]
+            if missing:
+                raise ValueError(f"training with {self.name} needs torch and stable-baselines3 (for the VecEnv; "
+                                 f"{missing[0]} is missing): pip install -e '.[train]'")
             return
         if self.on_ray:
             missing = [m for m in ("ray", "torch") if importlib.util.find_spec(m) is None]
@@ -190,6 +202,10 @@ class Recipe:
             from .es import train as train_es
 
             return train_es(cfg)
+        if self.single_file:
+            from .mappo import train as train_mappo
+
+            return train_mappo(cfg)
         if self.on_ray:
             from .rllib_ppo import train as train_rllib
 
@@ -210,6 +226,9 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("es", ESConfig,
            "Search a compiled network policy (tunnel_marl.policies.mlp) with CMA-ES on a mix of robot counts "
            "and tunnels, against the Adaptive rule on the same trials.", budget="generations"),
+    Recipe("mappo", MAPPOConfig,
+           "PPO the MAPPO way in one file: one sample per robot decision, semi-MDP discount per second, value "
+           "normalisation, optional one-hot robot index; exports a compiled network policy.", budget="updates"),
 )}
 RECIPE_NAMES: tuple[str, ...] = tuple(RECIPES)
 """Names of the recipes, in the order of :data:`RECIPES`."""
