@@ -523,6 +523,7 @@ def test_model_and_shipped_policy_add_records(tmp_path, monkeypatch, capsys):
     for name in bm.BEHAVIOUR_CURVES:
         assert set(data["behaviour"][name]) == {"adaptive", *learned}
     assert set(data["behaviour"]["gini_per_hour"]) == {"adaptive", bc.HEADROOM_POLICY, *learned}
+    assert set(data["behaviour"]["give_up_short_long"]) == {"adaptive", *learned}
     md = (out / report.MD_NAME).read_text()
     assert "| learned:tiny |" in md
     # the shipped policy is named "shipped", a model by its path from the current directory, never an
@@ -582,3 +583,18 @@ def test_every_controller_of_the_registry_has_a_label_and_a_colour():
     assert plotting.policy_label("a_new_rule") == "A new rule"   # a controller the table does not know:
     assert plotting.policy_color("a_new_rule") == plotting.DEFAULT_COLOR   # drawn, in the default colour
     assert len(set(plotting.POLICY_COLORS.values())) == len(POLICY_NAMES)   # the table's are distinct
+
+
+def test_give_up_by_estimate_counts_contact_decisions_by_their_estimate():
+    from tunnel_marl.model.spaces import Action, Decision
+
+    C, E, Y, G = int(Decision.CONTACT), int(Decision.ENTER), int(Action.YIELD), int(Action.GO)
+    log = {"kind": np.array([C, C, C, C, E, C, C]),
+           "action": np.array([Y, Y, G, G, Y, G, Y]),
+           "length_measurement": np.array([1.0, 3.9, 2.0, 8.0, 2.0, 12.0, 4.0])}
+    r = bm.give_up_by_estimate(log)
+    assert (r["n_short"], r["p_short"]) == (3, pytest.approx(2 / 3))   # 1.0, 3.9, 2.0 (4.0 is not short)
+    assert (r["n_long"], r["p_long"]) == (2, 0.0)
+    assert r["drop"] == pytest.approx(2 / 3)
+    none = bm.give_up_by_estimate({k: v[4:5] for k, v in log.items()})
+    assert none["p_short"] is None and none["drop"] is None

@@ -153,11 +153,34 @@ def yield_curve(decisions: dict[str, np.ndarray], kind: Decision, by: str, min_c
     return {"length_bl": lengths, "decisions": counts, "p_yield": p}
 
 
+SHORT_BL, LONG_BL = (1.0, 4.0), 8.0
+"""The length estimates of :func:`give_up_by_estimate`: short L' in [1, 4) BL, long L' >= 8 BL."""
+
+
+def give_up_by_estimate(decisions: dict[str, np.ndarray]) -> dict[str, Any]:
+    """P(give up) at the contact decisions with a short and with a long length estimate L'
+    (:data:`SHORT_BL`, :data:`LONG_BL`; None where there is none), their counts and the drop
+    ``p_short - p_long``: whether a policy uses its length estimate."""
+    contact = decisions["kind"] == Decision.CONTACT
+    est, gave_up = decisions["length_measurement"], decisions["action"] == Action.YIELD
+    out: dict[str, Any] = {"short_bl": list(SHORT_BL), "long_bl": LONG_BL}
+    for name, sel in (("short", contact & (est >= SHORT_BL[0]) & (est < SHORT_BL[1])),
+                      ("long", contact & (est >= LONG_BL))):
+        n = int(sel.sum())
+        out[f"n_{name}"] = n
+        out[f"p_{name}"] = float(gave_up[sel].mean()) if n else None
+    ok = out["p_short"] is not None and out["p_long"] is not None
+    out["drop"] = out["p_short"] - out["p_long"] if ok else None
+    return out
+
+
 def behaviour_curves(decisions: dict[str, np.ndarray], min_count: int,
                      bin_width: float = 1.0) -> dict[str, dict[str, list]]:
-    """Every curve of :data:`BEHAVIOUR_CURVES` (:func:`yield_curve`) of one decision log."""
-    return {name: yield_curve(decisions, kind, by, min_count, bin_width)
-            for name, (kind, by) in BEHAVIOUR_CURVES.items()}
+    """Every curve of :data:`BEHAVIOUR_CURVES` (:func:`yield_curve`) of one decision log, and its
+    :func:`give_up_by_estimate` as ``give_up_short_long``."""
+    return {**{name: yield_curve(decisions, kind, by, min_count, bin_width)
+               for name, (kind, by) in BEHAVIOUR_CURVES.items()},
+            "give_up_short_long": give_up_by_estimate(decisions)}
 
 
 def gini_series(result: EvalResult) -> dict[str, list[float | None]]:
@@ -176,6 +199,7 @@ def behaviour_payload(cfg: BenchmarkConfig, curves: dict[str, dict[str, dict[str
     return {"setting": GROWING, "robots": cfg.robots, "trials": cfg.trials, "bin_width_bl": 1.0,
             "min_bin_decisions": cfg.min_bin_decisions,
             **{name: {label: c[name] for label, c in curves.items()} for name in BEHAVIOUR_CURVES},
+            "give_up_short_long": {label: c["give_up_short_long"] for label, c in curves.items()},
             "gini_per_hour": gini}
 
 

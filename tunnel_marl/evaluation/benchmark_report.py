@@ -182,7 +182,30 @@ def _behaviour_lines(payload: dict[str, Any]) -> list[str]:
             f"the deciding robot's length estimate L' (its observation `length_measurement`); (b) the "
             f"fraction of entry decisions that rested, per bin of L' (solid) and of the true tunnel length "
             f"(dashed); bins with >= {b['min_bin_decisions']} decisions; (c) the Gini of the trips over the "
-            f"robots in each hour of the trial, mean ± 95% CI over trials."]
+            f"robots in each hour of the trial, mean ± 95% CI over trials.",
+            *_give_up_table(b)]
+
+
+def _give_up_table(b: dict[str, Any]) -> list[str]:
+    """Whether each logged policy uses its length estimate: P(give up) at contact decisions with a
+    short and a long L' (nothing for a payload without it)."""
+    rows = b.get("give_up_short_long") or {}
+    if not rows:
+        return []
+    first = next(iter(rows.values()))
+    lo, hi = first["short_bl"]
+
+    def cell(p: float | None, n: int) -> str:
+        return "n/a" if p is None else f"{p:.3f} ({n:,})"
+
+    lines = ["", f"Give-up probability at contact decisions by the deciding robot's L' (main setting; "
+                 "decisions in brackets):", "",
+             f"| policy | L' in [{lo:g}, {hi:g}) BL | L' >= {first['long_bl']:g} BL | drop |",
+             "|---|---:|---:|---:|"]
+    for label, r in rows.items():
+        drop = "n/a" if r["drop"] is None else f"{r['drop']:.3f}"
+        lines.append(f"| {label} | {cell(r['p_short'], r['n_short'])} | {cell(r['p_long'], r['n_long'])} | {drop} |")
+    return lines
 
 
 def _source(source: str | None) -> str:
