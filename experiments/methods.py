@@ -146,7 +146,8 @@ class Config(common.RunsOn):
     def quick(cls, out: str | None = None) -> Config:
         """A smoke run: every method's recipe in its tiny ``--quick`` form, 4 trials of 10 minutes."""
         return cls(out=out or "runs/methods-quick", runs=f"{out or 'runs/methods-quick'}-train",
-                   timesteps=300, generations=2, updates=2, seeds=(0, 1), trials=4, headroom_trials=2, hours=1 / 6,
+                   timesteps=300, generations=2, updates=2, seeds=(0, 1), trials=4, headroom_trials=2,
+                   hours=1 / 6,
                    train_overrides={"quick": True},
                    progress=False)
 

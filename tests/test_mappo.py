@@ -30,7 +30,8 @@ def test_chain_advantages_discount_per_second_and_stop_at_the_trial_end() -> Non
     d1 = 0.0 + g**100 * 0.3 - 0.4
     d0 = 1.0 + g**10 * 0.4 - 0.5
     d3 = 0.5 + g**20 * 0.7 - 0.2
-    np.testing.assert_allclose(adv, [d0 + g**10 * lam * (d1 + g**100 * lam * d2), d1 + g**100 * lam * d2, d2, d3])
+    a1 = d1 + g**100 * lam * d2
+    np.testing.assert_allclose(adv, [d0 + g**10 * lam * a1, a1, d2, d3])
 
 
 def test_inputs_are_what_the_exported_policy_reads() -> None:

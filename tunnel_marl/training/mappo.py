@@ -186,7 +186,8 @@ def export(actor: Any, cfg: MAPPOConfig, meta: dict[str, Any]) -> MLPPolicy:
 class _Buffer:
     """The decisions of a rollout (and those carried from the last one), as growing lists."""
 
-    FIELDS = ("x", "action", "logp", "value", "reward", "dt", "next_value", "terminal", "next_index", "closed")
+    FIELDS = ("x", "action", "logp", "value", "reward", "dt", "next_value", "terminal", "next_index",
+              "closed")
 
     def __init__(self) -> None:
         for f in self.FIELDS:
@@ -293,7 +294,8 @@ def train(cfg: MAPPOConfig) -> str:
                 remap = {}
                 for k in np.flatnonzero(open_k >= 0):
                     old = int(open_k[k])
-                    remap[old] = buf.add(carried.x[old], carried.action[old], carried.logp[old], carried.value[old])
+                    remap[old] = buf.add(carried.x[old], carried.action[old], carried.logp[old],
+                                         carried.value[old])
                     open_k[k] = remap[old]
             finished: list[float] = []
             for _ in range(cfg.steps):

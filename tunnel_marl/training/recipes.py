@@ -182,7 +182,7 @@ class Recipe:
         if self.single_file:
             missing = [m for m in ("torch", "stable_baselines3") if importlib.util.find_spec(m) is None]
             if missing:
-                raise ValueError(f"training with {self.name} needs torch and stable-baselines3 (for the VecEnv; "
+                raise ValueError(f"training with {self.name} needs torch and stable-baselines3 (the VecEnv; "
                                  f"{missing[0]} is missing): pip install -e '.[train]'")
             return
         if self.on_ray:
@@ -227,8 +227,9 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
            "Search a compiled network policy (tunnel_marl.policies.mlp) with CMA-ES on a mix of robot counts "
            "and tunnels, against the Adaptive rule on the same trials.", budget="generations"),
     Recipe("mappo", MAPPOConfig,
-           "PPO the MAPPO way in one file: one sample per robot decision, semi-MDP discount per second, value "
-           "normalisation, optional one-hot robot index; exports a compiled network policy.", budget="updates"),
+           "PPO the MAPPO way in one file: one sample per robot decision, semi-MDP discount per second, "
+           "value normalisation, optional one-hot robot index; exports a compiled network policy.",
+           budget="updates"),
 )}
 RECIPE_NAMES: tuple[str, ...] = tuple(RECIPES)
 """Names of the recipes, in the order of :data:`RECIPES`."""
