@@ -94,15 +94,15 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "CMA-ES over a compiled shared network (4 tanh units) reading its decision, load, L' and its "
            "robot index (one-hot), trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples "
            "its actions"),
+    Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome",
+                                          "trips", "successful_trips", "rests"), "hidden": (4,)},
+           "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
+           "load, L', last outcome, its trip, success and rest counts), no index"),
     Method("mappo_index", "mappo", {"robot_index": True},
            "PPO the MAPPO way (one sample per robot decision, discount per second of robot time, value "
            "normalisation, time-aware trial end) with the robot index one-hot as agent indication"),
     Method("mappo_idfree", "mappo", {"robot_index": False},
            "ID-free MAPPO: the same trainer, the network reads only the robot's own observation"),
-    Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome",
-                                          "trips", "successful_trips", "rests"), "hidden": (4,)},
-           "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
-           "load, L', last outcome, its trip, success and rest counts), no index"),
 )}
 """The methods, in the order of the table."""
 
@@ -431,6 +431,13 @@ def _ci(cell: dict[str, Any] | None, digits: int) -> str:
     return f"{cell['mean']:.{digits}f}"
 
 
+def _drift(training: dict[str, Any]) -> float | None:
+    """The end of a training curve over its peak (runs of one seed recorded them in grams)."""
+    peak = training.get("curve_peak", training.get("curve_peak_g"))
+    last = training.get("curve_last", training.get("curve_last_g"))
+    return None if not peak or last is None else last / peak
+
+
 def _budget(r: dict[str, Any]) -> str:
     b = r.get("budget") or {}
     return ", ".join(f"{v:,} {k}" for k, v in b.items() if v is not None)
@@ -458,8 +465,7 @@ def render(data: dict[str, Any]) -> str:
     for r in data["rows"]:
         seeds = r.get("seeds") or []
         walls = [s["training"]["wall_time_s"] / 60 for s in seeds if s.get("training")]
-        drifts = [s["training"]["curve_last"] / s["training"]["curve_peak"] for s in seeds
-                  if s.get("training") and s["training"].get("curve_peak")]
+        drifts = [_drift(s["training"]) for s in seeds if s.get("training") and _drift(s["training"])]
         ratio = (f"{r['ratio']['mean']:.3f} ± {r['ratio']['spread']:.3f}" if r.get("ratio", {}).get("spread")
                  is not None else f"{r['ratio_to_adaptive']:.3f}")
         per_seed = ", ".join(f"{s['ratio_to_adaptive']:.3f}" for s in seeds)
