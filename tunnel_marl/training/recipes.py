@@ -45,7 +45,8 @@ class MaskablePPOConfig(RecipeConfig):
     the observation scaled to O(1) inside the network, a learning rate decaying linearly to
     0, and the best of the checkpoints on 48 held-out trials copied to ``best.zip``.
 
-    ``tunnel_marl/data/shipped_policy.zip`` is the final ``model.zip`` (no checkpoint
+    ``tunnel_marl/data/maskable_ppo.zip`` (the shipped policy before the compiled networks) is the
+    final ``model.zip`` (no checkpoint
     selection) of ``tunnel-marl train --recipe maskable_ppo --timesteps 2000000 --out DIR --seed 0``
     (docs/training/maskable_ppo: its curve, config, and the checkpoints' scores, the last one
     the best). The flags ``latent_dim``, ``separate_networks``, ``central_critic`` and
