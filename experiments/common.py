@@ -239,13 +239,19 @@ def script_options(cfg: Any, **fixed: Any) -> dict[str, Any]:
 # ---------------------------------------------------------------------------
 def check_config(cfg: Any) -> None:
     """The fields the scripts share, checked before any work; ``ValueError`` naming the flag: the
-    seeds (``seed``, ``eval_seed``), ``trials``, ``hours`` and ``record_every`` > 0, the Adaptive
+    seeds (``seed``, ``eval_seed``, each of ``seeds``), ``trials``, ``hours`` and ``record_every`` > 0, the Adaptive
     controller's arguments (``adaptive``) and the model parameters of ``robots``, ``hours`` and
     ``params`` (:func:`model_params`)."""
     fields = {f.name for f in dataclasses.fields(cfg)}
     for name in ("seed", "eval_seed"):
         if name in fields:
             check_seed(getattr(cfg, name), "--" + name.replace("_", "-"))
+    if "seeds" in fields:   # several training seeds (methods)
+        seeds = list(cfg.seeds)
+        if not seeds or len(set(map(str, seeds))) != len(seeds):
+            raise ValueError(f"--seeds must be distinct seeds, at least one, got {seeds}")
+        for value in seeds:
+            check_seed(value, "--seeds")
     if "trials" in fields:
         check_count("--trials", cfg.trials, MAX_TRIALS)
     for name in ("hours", "record_every"):

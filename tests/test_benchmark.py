@@ -414,7 +414,7 @@ def test_behaviour_curves():
          "length": np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 2.0]),
          "length_measurement": np.array([1.0, 1.0, 2.5, 2.0, 0.9, 1.2, 1.9, 2.2])}
     c = bm.behaviour_curves(d, min_count=2)
-    assert set(c) == set(bm.BEHAVIOUR_CURVES)
+    assert set(c) == {*bm.BEHAVIOUR_CURVES, "give_up_short_long"}
     assert c["rest_vs_length"] == {"length_bl": [1.0, 2.0], "decisions": [3, 2],
                                    "p_yield": [pytest.approx(1 / 3), 1.0]}
     assert c["rest_vs_estimate"] == {"length_bl": [1.0, 2.0], "decisions": [2, 3],

@@ -172,6 +172,8 @@ def bad_script_inputs(tmp_path: Path, script: Path) -> dict[str, tuple[list[str]
              "negative hours": (["--hours", "-1"], "--hours"), "no robots": (["--robots", "0"], "--robots")}
     if "params" in fields:
         cases["unknown parameter"] = (["--param", "no_such_param=1"], "no_such_param")
+    if "seeds" in fields:   # several training seeds instead of one
+        cases["negative seed"] = (["--seeds", "0", "-1"], "--seeds")
     return cases
 
 

@@ -196,14 +196,14 @@ def _give_up_table(b: dict[str, Any]) -> list[str]:
     lo, hi = first["short_bl"]
 
     def cell(p: float | None, n: int) -> str:
-        return "n/a" if p is None else f"{p:.3f} ({n:,})"
+        return "no decision" if p is None else f"{p:.3f} ({n:,})"
 
     lines = ["", "Give-up probability at contact decisions by the deciding robot's L' (main setting; "
                  "decisions in brackets):", "",
              f"| policy | L' in [{lo:g}, {hi:g}) BL | L' >= {first['long_bl']:g} BL | drop |",
              "|---|---:|---:|---:|"]
     for label, r in rows.items():
-        drop = "n/a" if r["drop"] is None else f"{r['drop']:.3f}"
+        drop = "" if r["drop"] is None else f"{r['drop']:.3f}"
         short, long_ = cell(r["p_short"], r["n_short"]), cell(r["p_long"], r["n_long"])
         lines.append(f"| {label} | {short} | {long_} | {drop} |")
     return lines
