@@ -240,9 +240,8 @@ def script_options(cfg: Any, **fixed: Any) -> dict[str, Any]:
 def check_config(cfg: Any) -> None:
     """The fields the scripts share, checked before any work; ``ValueError`` naming the flag: the
     seeds (``seed``, ``eval_seed``, each of ``seeds``), ``trials``, ``hours`` and ``record_every`` > 0,
-    the Adaptive
-    controller's arguments (``adaptive``) and the model parameters of ``robots``, ``hours`` and
-    ``params`` (:func:`model_params`)."""
+    the Adaptive controller's arguments (``adaptive``) and the model parameters of ``robots``,
+    ``hours`` and ``params`` (:func:`model_params`)."""
     fields = {f.name for f in dataclasses.fields(cfg)}
     for name in ("seed", "eval_seed"):
         if name in fields:
