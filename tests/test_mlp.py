@@ -58,23 +58,12 @@ def test_a_policy_without_the_index_is_the_same_for_every_robot() -> None:
 def test_candidates_run_side_by_side_as_alone() -> None:
     a, b = _policy(("observation",), (4,), seed=1), _policy(("observation",), (4,), seed=2)
     both = MLPPolicy(a.sizes, np.vstack([a.weights, b.weights]), a.senses)
-    from tunnel_marl.training.es import final_mass
+    from tunnel_marl.training.es import _Candidates, final_mass
 
     trials = np.arange(3)
-    together = final_mass(_Which(both, 3), PARAMS, 5, np.tile(trials, 2))
+    together = final_mass(_Candidates(both, 3), PARAMS, 5, np.tile(trials, 2))
     np.testing.assert_array_equal(together[:3], final_mass(a, PARAMS, 5, trials))
     np.testing.assert_array_equal(together[3:], final_mass(b, PARAMS, 5, trials))
-
-
-class _Which:
-    def __init__(self, policy, T):
-        self.policy, self.T = policy, T
-
-    def compiled_controller(self):
-        return self.policy.compiled_controller()
-
-    def initial_state(self, B, N, seed=None, trials=None):
-        return self.policy.initial_state(B, N, seed=seed, trials=trials, which=np.arange(B) // self.T)
 
 
 def test_save_and_load_round_trip(tmp_path) -> None:

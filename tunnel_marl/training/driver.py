@@ -70,8 +70,6 @@ Contract
 
 from __future__ import annotations
 
-import csv
-import io
 import os
 import re
 import time
@@ -83,10 +81,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from tunnel_marl._version import provenance
-from tunnel_marl.evaluation.plotting import save_plot
 from tunnel_marl.model.limits import MAX_TRAINING_SEED, check_memory, check_real, check_seed, rollout_bytes
 from tunnel_marl.model.spaces import N_ACTIONS, OBS_DIM
 from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, load_model, saved_algorithm
+from tunnel_marl.training import curves
 from tunnel_marl.training.config import TrainingConfig
 from tunnel_marl.training.journal import (
     JOURNAL_NAME,
@@ -102,7 +100,6 @@ from tunnel_marl.util.outputs import (
     remove_stale_temp_files,
     write_json_atomic,
     write_manifest,
-    write_text_atomic,
 )
 
 __all__ = ["ALGOS", "CHECKPOINT_PREFIX", "CURVE_COLUMNS", "REWARD_SCALE", "RecipeConfig",  # noqa: F822
@@ -349,38 +346,19 @@ def save_checkpoint(model: Any, ckpt_dir: Path, journal: RunJournal | None = Non
 
 
 def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
-    buf = io.StringIO(newline="")
-    w = csv.writer(buf)
-    w.writerow(CURVE_COLUMNS)
-    for r in rows:
-        w.writerow([int(r["timesteps"]), f"{r['wall_s']:.3f}", int(r["episodes"]),
-                    repr(float(r["mass_g_mean"])), repr(float(r["mass_g_std"]))])
-    write_text_atomic(path, buf.getvalue())
+    curves.write_curve(path, CURVE_COLUMNS, rows, ints=("timesteps", "episodes"), fixed=("wall_s",))
 
 
 def read_curve(path: str | Path) -> list[dict[str, float]]:
     """Rows of a ``curve.csv`` (empty if absent); ``timesteps`` and ``episodes`` as int."""
-    path = Path(path)
-    if not path.is_file():
-        return []
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        if tuple(reader.fieldnames or ()) != CURVE_COLUMNS:
-            raise ValueError(f"{path} is not a training curve (columns {reader.fieldnames})")
-        return [{k: (int(v) if k in ("timesteps", "episodes") else float(v)) for k, v in row.items()}
-                for row in reader]
+    return curves.read_curve(path, CURVE_COLUMNS, "a training curve", ints=("timesteps", "episodes"))
 
 
 def plot_curve(out_dir: str | Path, title: str | None = None) -> Path:
     """Draw ``out_dir/curve.csv`` (mass vs timesteps, mean +- std band) into ``out_dir/curve.png``."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     out_dir = Path(out_dir)
     rows = read_curve(out_dir / "curve.csv")
-    fig = Figure(figsize=(6.0, 3.6), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
+    fig, ax = curves.curve_axes()
     if rows:
         t = np.array([r["timesteps"] for r in rows], float)
         m = np.array([r["mass_g_mean"] for r in rows])
@@ -390,13 +368,8 @@ def plot_curve(out_dir: str | Path, title: str | None = None) -> Path:
         ax.legend(loc="lower right", fontsize=8)
     else:
         ax.text(0.5, 0.5, "no trial finished yet", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xlabel("timesteps (slot-steps)")
-    ax.set_ylabel("excavated mass per trial (g)")
-    ax.set_title(title or f"training curve: {out_dir.name}", fontsize=10)
-    ax.grid(alpha=0.3)
-    png = out_dir / "curve.png"
-    save_plot(fig, png, dpi=110)
-    return png
+    return curves.save_curve(fig, ax, out_dir / "curve.png", "timesteps (slot-steps)",
+                             "excavated mass per trial (g)", title or f"training curve: {out_dir.name}")
 
 
 # ---------------------------------------------------------------------------

@@ -30,8 +30,6 @@ Contract
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -41,7 +39,6 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .._version import provenance
-from ..evaluation.plotting import save_plot
 from ..evaluation.trials import run_chunk
 from ..model.limits import (
     MAX_ROBOTS,
@@ -72,8 +69,8 @@ from ..util.outputs import (
     remove_stale_temp_files,
     write_json_atomic,
     write_manifest,
-    write_text_atomic,
 )
+from . import curves
 from .config import TrainingConfig
 from .journal import RunJournal, check_recipe, check_resume, run_settings
 
@@ -358,32 +355,17 @@ def load_state(path: Path, n_dim: int) -> tuple[Any, int, int, float]:
     return optimizer, generation, trials, wall
 
 
-def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
-    buf = io.StringIO(newline="")
-    w = csv.writer(buf)
-    w.writerow(CURVE_COLUMNS)
-    for r in rows:
-        w.writerow([int(r["generation"]), int(r["trials"]), *(repr(float(r[c])) for c in CURVE_COLUMNS[2:])])
-    write_text_atomic(path, buf.getvalue())
-
-
 def read_curve(path: Path) -> list[dict[str, float]]:
-    if not path.is_file():
-        return []
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        if tuple(reader.fieldnames or ()) != CURVE_COLUMNS:
-            raise ValueError(f"{path} is not an ES curve (columns {reader.fieldnames})")
-        return [{k: float(v) for k, v in row.items()} for row in reader]
+    """The rows of an ES run's ``curve.csv`` (every column as float; empty if absent)."""
+    return curves.read_curve(path, CURVE_COLUMNS, "an ES curve")
+
+
+def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
+    curves.write_curve(path, CURVE_COLUMNS, rows, ints=("generation", "trials"))
 
 
 def plot_curve(out: Path, rows: list[dict[str, float]], title: str) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.0, 3.6), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
+    fig, ax = curves.curve_axes()
     if rows:
         g = [r["generation"] for r in rows]
         ax.plot(g, [math.exp(r["fitness_mean"]) for r in rows], label="population mean", alpha=0.7)
@@ -391,11 +373,7 @@ def plot_curve(out: Path, rows: list[dict[str, float]], title: str) -> None:
         ax.plot(g, [r["mean_ratio_main"] for r in rows], label="search mean, main scenario", alpha=0.7)
         ax.axhline(1.0, color="k", lw=0.8, ls=":")
         ax.legend(loc="lower right", fontsize=8)
-    ax.set_xlabel("generation")
-    ax.set_ylabel("mass / Adaptive's (training trials)")
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    save_plot(fig, out / "curve.png", dpi=110)
+    curves.save_curve(fig, ax, out / "curve.png", "generation", "mass / Adaptive's (training trials)", title)
 
 
 # ---------------------------------------------------------------------------

@@ -35,8 +35,6 @@ Contract
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -46,11 +44,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .._version import provenance
-from ..evaluation.plotting import save_plot
 from ..model.limits import MAX_ROBOTS, MAX_TRAINING_SEED, check_count, check_real, check_seed
-from ..model.spaces import OBS_DIM, OBS_FIELDS, observation_scale
+from ..model.spaces import OBS, OBS_DIM, observation_scale
 from ..policies.mlp import INDEX_WIDTH, MLPPolicy
-from ..util.outputs import check_out_dir, write_json_atomic, write_manifest, write_text_atomic
+from ..util.outputs import check_out_dir, write_json_atomic, write_manifest
+from . import curves
 from .config import TrainingConfig
 
 __all__ = ["CURVE_COLUMNS", "MAPPOConfig", "chain_advantages", "train"]
@@ -58,9 +56,8 @@ __all__ = ["CURVE_COLUMNS", "MAPPOConfig", "chain_advantages", "train"]
 RECIPE = "mappo"
 CURVE_COLUMNS = ("update", "decisions", "trials", "wall_s", "mass_g_mean")
 FILES = ["model.json", "curve.csv", "curve.png", "config.json"]
-TIME_COLUMN = sum(f.width for f in OBS_FIELDS[:-1])
-"""The observation's column of the clock (the last field, ``time``)."""
-assert OBS_FIELDS[-1].name == "time"
+TIME_COLUMN = OBS["time"].start
+"""The observation's column of the clock."""
 
 
 @dataclass
@@ -212,41 +209,20 @@ class _Buffer:
 
 
 def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
-    buf = io.StringIO(newline="")
-    w = csv.writer(buf)
-    w.writerow(CURVE_COLUMNS)
-    for r in rows:
-        w.writerow([int(r["update"]), int(r["decisions"]), int(r["trials"]), f"{r['wall_s']:.3f}",
-                    repr(float(r["mass_g_mean"]))])
-    write_text_atomic(path, buf.getvalue())
+    curves.write_curve(path, CURVE_COLUMNS, rows, ints=("update", "decisions", "trials"), fixed=("wall_s",))
 
 
 def read_curve(path: Path) -> list[dict[str, float]]:
-    """Rows of a run's ``curve.csv`` (empty if absent)."""
-    if not Path(path).is_file():
-        return []
-    with Path(path).open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        if tuple(reader.fieldnames or ()) != CURVE_COLUMNS:
-            raise ValueError(f"{path} is not a MAPPO curve (columns {reader.fieldnames})")
-        return [{k: float(v) for k, v in row.items()} for row in reader]
+    """Rows of a run's ``curve.csv`` (every column as float; empty if absent)."""
+    return curves.read_curve(path, CURVE_COLUMNS, "a MAPPO curve")
 
 
 def _plot(out: Path, rows: list[dict[str, float]], title: str) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.0, 3.6), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
+    fig, ax = curves.curve_axes()
     done = [r for r in rows if r["trials"] > 0]
     if done:
         ax.plot([r["update"] for r in done], [r["mass_g_mean"] for r in done], lw=1.2)
-    ax.set_xlabel("update")
-    ax.set_ylabel("mass per finished training trial (g)")
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    save_plot(fig, out / "curve.png", dpi=110)
+    curves.save_curve(fig, ax, out / "curve.png", "update", "mass per finished training trial (g)", title)
 
 
 def train(cfg: MAPPOConfig) -> str:
@@ -291,12 +267,10 @@ def train(cfg: MAPPOConfig) -> str:
         for update in range(1, cfg.updates + 1):
             buf = _Buffer()
             if carried is not None:   # the decisions still open at the end of the last rollout
-                remap = {}
                 for k in np.flatnonzero(open_k >= 0):
                     old = int(open_k[k])
-                    remap[old] = buf.add(carried.x[old], carried.action[old], carried.logp[old],
-                                         carried.value[old])
-                    open_k[k] = remap[old]
+                    open_k[k] = buf.add(carried.x[old], carried.action[old], carried.logp[old],
+                                        carried.value[old])
             finished: list[float] = []
             for _ in range(cfg.steps):
                 pending = np.flatnonzero(venv.action_masks()[:, 1])
