@@ -30,6 +30,7 @@ Contract
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -316,8 +317,6 @@ def _from_json(value: Any) -> Any:
 
 def save_state(path: Path, optimizer: Any, generation: int, trials: int, wall: float,
                journal: RunJournal) -> None:
-    import json
-
     state = {k: _to_json(v) for k, v in vars(optimizer).items() if k != "_rng"}   # reseeded per generation
     text = json.dumps(jsonable({"format": "tunnel-marl-es-state", "generation": generation, "trials": trials,
                                 "wall_s": wall, "optimizer": state}), allow_nan=False)
@@ -328,8 +327,6 @@ def save_state(path: Path, optimizer: Any, generation: int, trials: int, wall: f
 
 def load_state(path: Path, n_dim: int) -> tuple[Any, int, int, float]:
     """The optimizer, generation, trials and wall seconds of ``es_state.json`` (read as data)."""
-    import json
-
     from cmaes import CMA
 
     try:
