@@ -16,8 +16,9 @@ method of :data:`METHODS` is one training recipe with its flags, trained once pe
 trained again (and a killed run resumes, as ``tunnel-marl train`` does). Nothing is selected:
 the model of a method and seed is its final model. A row gives the mean over the seeds and
 their spread (the sample standard deviation of the per-seed ratios), and each seed's ratio.
-``--keep FILE`` keeps the rows (and model files) of an earlier ``methods.json`` for the
-methods not run this time, each with the seeds it was measured over.
+``--keep FILE ...`` keeps the measured seeds (and model files) of earlier ``methods.json`` files
+that are not measured this time: the other methods' rows, and a rerun method's other seeds, so
+that seeds trained in separate runs (on separate machines) make one row.
 
 Every final model then plays ``trials`` trials of 3 h on the held-out ``eval_seed``
 (the benchmark's), beside the Adaptive rule and the best fixed unequal workload found on
@@ -49,6 +50,7 @@ from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.evaluation.headroom import best_unequal, run_headroom
 from tunnel_marl.experiments import common
 from tunnel_marl.model.params import make_params
+from tunnel_marl.policies.catalog import compiled_form
 from tunnel_marl.policies.load import load_policy
 from tunnel_marl.training.driver import read_curve
 from tunnel_marl.training.recipes import get_recipe
@@ -125,8 +127,9 @@ class Config(common.RunsOn):
     """Training budget of every MAPPO-style method, PPO updates."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds of every method (one run and one final model per seed)."""
-    keep: str = ""
-    """An earlier methods.json whose rows of the methods not run now are kept (with its model files)."""
+    keep: tuple[str, ...] = ()
+    """Earlier methods.json files whose seeds not measured now are kept, with their model files (a
+    later file's seed replaces an earlier one's)."""
     trials: int = 200
     """Held-out trials per row."""
     eval_seed: int = 1000
@@ -161,8 +164,9 @@ def check(cfg: Config) -> None:
     if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds) or \
             not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in cfg.seeds):
         raise ValueError(f"seeds must be distinct integers >= 0, got {list(cfg.seeds)}")
-    if cfg.keep and not Path(cfg.keep).is_file():
-        raise ValueError(f"--keep {cfg.keep}: no such file")
+    for name in cfg.keep:
+        if not Path(name).is_file():
+            raise ValueError(f"--keep {name}: no such file")
     for name in ("timesteps", "generations", "trials", "headroom_trials", "robots"):
         value = getattr(cfg, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -327,14 +331,14 @@ def measure_all(cfg: Config, chosen: list[Method], paths: dict[str, Path]) -> tu
     for m in chosen:
         seeds = []
         for seed, path in paths[m.name].items():
-            r = evaluate(load_policy(path), params, cfg.trials, cfg.eval_seed, duration=duration,
-                         backend=cfg.backend)
+            r = evaluate(compiled_form(load_policy(path)), params, cfg.trials, cfg.eval_seed,
+                         duration=duration, backend=cfg.backend)
             seeds.append({"seed": seed, **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base,
                           "model": f"{MODELS}/{m.name}-s{seed}{path.suffix}",
                           "training": training_record(path.parent)})
-        rows.append({"name": m.name, "what": m.what, "kind": "shared" if m.shared else "separate",
-                     "recipe": m.recipe, "flags": m.flags, "budget": dict([budget(cfg, m)]),
-                     **over_seeds(seeds)})
+        head = {"name": m.name, "what": m.what, "kind": "shared" if m.shared else "separate",
+                "recipe": m.recipe, "flags": m.flags, "budget": dict([budget(cfg, m)])}
+        rows.append(method_row(head, seeds))
     return rows, headroom
 
 
@@ -355,32 +359,48 @@ def over_seeds(seeds: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def kept_rows(cfg: Config, measured: set[str]) -> tuple[list[dict[str, Any]], Path | None]:
-    """The method rows of the ``--keep`` file for methods not measured now, each with its seeds (a row
-    of a one-seed page becomes a one-seed row), and the directory of its model files; a file measured
-    on other trials is a ValueError."""
-    if not cfg.keep:
-        return [], None
-    path = Path(cfg.keep)
-    data = json.loads(path.read_text())
-    old = data.get("config", {})
-    for key in ("trials", "eval_seed", "hours", "robots"):
-        if old.get(key) != getattr(cfg, key):
-            raise ValueError(f"--keep {cfg.keep}: measured with {key}={old.get(key)!r}, "
-                             f"not {getattr(cfg, key)!r}")
-    rows = []
-    for r in data.get("rows", []):
-        if r.get("recipe") is None or r["name"] in measured or r["name"] not in METHODS:
-            continue
-        if "seeds" not in r:   # a page of one seed per method
-            seed = {k: r[k] for k in (*MEASURED, "ratio_to_adaptive", "training") if k in r}
-            seed.update(seed=old.get("seed", 0), model=f"{MODELS}/{r['name']}.zip")
-            r = {"name": r["name"], "what": r["what"], "kind": r["kind"], "recipe": r["recipe"],
-                 "flags": r["flags"], "budget": {"timesteps": old.get("timesteps")}, **over_seeds([seed])}
-            for k in MEASURED:   # one seed: its CI over trials
-                r[k] = seed[k]
-        rows.append(r)
-    return rows, path.parent
+def kept_seeds(cfg: Config) -> dict[str, dict[str, Any]]:
+    """The methods of the ``--keep`` files, each as ``{"row": its description, "seeds": {seed: (record,
+    directory of its model file)}}``; a later file's seed replaces an earlier one's. A row of a
+    one-seed page becomes one seed (its model ``models/<method>.zip``). A file measured on other trials,
+    or a seed trained with other flags or another budget than the method's now, is a ValueError."""
+    kept: dict[str, dict[str, Any]] = {}
+    for name in cfg.keep:
+        path = Path(name)
+        data = json.loads(path.read_text())
+        old = data.get("config", {})
+        for key in ("trials", "eval_seed", "hours", "robots"):
+            if old.get(key) != getattr(cfg, key):
+                raise ValueError(f"--keep {name}: measured with {key}={old.get(key)!r}, "
+                                 f"not {getattr(cfg, key)!r}")
+        for r in data.get("rows", []):
+            if r.get("recipe") is None or r["name"] not in METHODS:
+                continue
+            m = METHODS[r["name"]]
+            if "seeds" not in r:   # a page of one seed per method
+                seed = {k: r[k] for k in (*MEASURED, "ratio_to_adaptive", "training") if k in r}
+                seed.update(seed=old.get("seed", 0), model=f"{MODELS}/{r['name']}.zip")
+                r = {**{k: r[k] for k in ("name", "what", "kind", "recipe", "flags")},
+                     "budget": {"timesteps": old.get("timesteps")}, "seeds": [seed]}
+            if r["flags"] != common.jsonable(m.flags) or r["budget"] != dict([budget(cfg, m)]):
+                raise ValueError(f"--keep {name}: {m.name} was trained with flags {r['flags']} and budget "
+                                 f"{r['budget']}, not {m.flags} and {dict([budget(cfg, m)])}")
+            entry = kept.setdefault(m.name, {"row": {k: r[k] for k in ("name", "what", "kind", "recipe",
+                                                                       "flags", "budget")}, "seeds": {}})
+            for s in r["seeds"]:
+                entry["seeds"][int(s["seed"])] = (s, path.parent)
+    return kept
+
+
+def method_row(head: dict[str, Any], seeds: list[dict[str, Any]]) -> dict[str, Any]:
+    """A method's row: its description ``head`` and its seeds' records, in seed order (one seed: each
+    measure with its 95% CI over trials)."""
+    seeds = sorted(seeds, key=lambda s: s["seed"])
+    row = {**head, **over_seeds(seeds)}
+    if len(seeds) == 1:
+        for k in MEASURED:
+            row[k] = seeds[0][k]
+    return row
 
 
 def main(cfg: Config) -> dict[str, Any]:
@@ -390,27 +410,36 @@ def main(cfg: Config) -> dict[str, Any]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     chosen = [METHODS[m] for m in cfg.methods]
-    kept, kept_dir = kept_rows(cfg, {m.name for m in chosen})
+    kept = kept_seeds(cfg)
     paths = {m.name: {seed: train_method(cfg, m, seed) for seed in cfg.seeds} for m in chosen}
     import torch  # noqa: F401 - loaded now, so that the evaluations below run it on one thread
 
     with torch_single_thread():
         rows, headroom = measure_all(cfg, chosen, paths)
-    order = list(METHODS)
-    rows = rows[:3] + sorted(kept + rows[3:], key=lambda r: order.index(r["name"]))
-
     (out / MODELS).mkdir(exist_ok=True)
     for m in chosen:   # each final model beside the table, for `tunnel-marl benchmark --model`
         for seed, path in paths[m.name].items():
             with atomic_path(out / MODELS / f"{m.name}-s{seed}{path.suffix}") as tmp:
                 shutil.copyfile(path, tmp)
-    for r in kept:
-        for s in r["seeds"]:
-            if kept_dir is not None and (kept_dir / s["model"]).is_file():
-                with atomic_path(out / s["model"]) as tmp:
-                    shutil.copyfile(kept_dir / s["model"], tmp)
+    by_name = {r["name"]: r for r in rows[3:]}
+    for name, entry in kept.items():   # the kept seeds of every method, beside the ones measured now
+        now = by_name.get(name)
+        seeds = list(now["seeds"]) if now else []
+        for seed, (record, source) in entry["seeds"].items():
+            if any(s["seed"] == seed for s in seeds):
+                continue
+            model = f"{MODELS}/{name}-s{seed}{Path(record['model']).suffix}"
+            if (source / record["model"]).is_file() and (source / record["model"]).resolve() != \
+                    (out / model).resolve():
+                with atomic_path(out / model) as tmp:
+                    shutil.copyfile(source / record["model"], tmp)
+            seeds.append({**record, "model": model})
+        head = {k: v for k, v in now.items() if k in entry["row"]} if now else entry["row"]
+        by_name[name] = method_row(head, seeds)
+    order = list(METHODS)
+    rows = rows[:3] + sorted(by_name.values(), key=lambda r: order.index(r["name"]))
     config = common.config_dict(cfg)
-    config.update(runs=shown_path(config["runs"]))
+    config.update(runs=shown_path(config["runs"]), keep=[shown_path(k) for k in cfg.keep])
     data = common.jsonable({"script": "methods", **provenance(), "config": config, "rows": rows,
                             "headroom": headroom, "wall_time_s": time.perf_counter() - started})
     data["table"] = render(data)
@@ -479,16 +508,24 @@ def render(data: dict[str, Any]) -> str:
     lines += [f"* `{r['name']}`: {r['what']}" + (f" (recipe `{r['recipe']}`, flags `{r['flags']}`)"
                                                   if r.get("recipe") else "") for r in data["rows"]]
     lines += ["", f"Each method's final model of seed k is `{MODELS}/<method>-s<k>.zip` (SB3) or `.json` "
-              "(a compiled network) beside this page, a one-seed method's `{MODELS}/<method>.zip` "
-              "(`tunnel-marl benchmark --model ...` runs it in every setting).", "",
+              "(a compiled network) beside this page (`tunnel-marl benchmark --model ...` runs it in every "
+              "setting).", "",
               "Curve: the training curve's moving mean (a tenth of its rows) at the end, over its peak "
               "(SB3: mass per training trial; ES: the search mean's ratio to Adaptive on the training "
               "trials); 1 means no drift down from the best point of training.", "",
               f"![training curves]({FIGURE})", "",
-              f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}`"
-              + (" (the methods " + ", ".join(f"`{m}`" for m in cfg["methods"]) + ", rows of the others kept "
-                 "from the earlier page with `--keep`)" if cfg.get("keep") else ""), ""]
+              f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}` (trains "
+              "what the runs directory lacks, then measures every method)"
+              + (". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
+                 + ", ".join(str(x) for x in cfg["seeds"]) + ") and kept the other seeds from "
+                 + ", ".join(f"`{k}`" for k in _files(cfg["keep"])) + " (`--keep`)"
+                 if cfg.get("keep") else ""),
+              ""]
     return "\n".join(lines)
+
+
+def _files(keep: str | list[str]) -> list[str]:
+    return [keep] if isinstance(keep, str) else list(keep)   # a page of one --keep file names it as a string
 
 
 def plot(data: dict[str, Any], path: Path) -> None:

@@ -231,11 +231,23 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     for name in copies:
         (tmp_path / "models" / name).write_bytes((tmp_path / "out" / methods.MODELS / name).read_bytes())
     cfg2 = methods.Config.quick(out=str(tmp_path / "out2"))
-    cfg2.runs, cfg2.methods, cfg2.keep = cfg.runs, ("es_index",), str(keep)
+    cfg2.runs, cfg2.methods, cfg2.keep = cfg.runs, ("es_index",), (str(keep),)
     merged = methods.main(cfg2)
     assert [r["name"] for r in merged["rows"]] == names
     assert merged["rows"][3] == json.loads(keep.read_text())["rows"][3]
     assert sorted(p.name for p in (tmp_path / "out2" / methods.MODELS).iterdir()) == copies
+
+    # seeds measured in separate runs make one row: seed 1 now, seed 0 kept
+    cfg3 = methods.Config.quick(out=str(tmp_path / "out3"))
+    cfg3.runs, cfg3.methods, cfg3.seeds, cfg3.keep = cfg.runs, ("shared",), (1,), (str(keep),)
+    joined = methods.main(cfg3)
+    assert joined["rows"][3] == data["rows"][3] and joined["rows"][4] == data["rows"][4]
+    assert "kept the other seeds from `" in joined["table"] and "kept.json` (`--keep`)" in joined["table"]
+    wrong = json.loads(keep.read_text())
+    wrong["rows"][3]["flags"] = {"latent_dim": 4}
+    keep.write_text(json.dumps(wrong))
+    with pytest.raises(ValueError, match="shared was trained with flags"):
+        methods.main(cfg3)
     with pytest.raises(ValueError, match="unknown method"):
         methods.check(methods.Config(methods=("nope",)))
     with pytest.raises(ValueError, match="seeds"):
