@@ -598,3 +598,17 @@ def test_give_up_by_estimate_counts_contact_decisions_by_their_estimate():
     assert r["drop"] == pytest.approx(2 / 3)
     none = bm.give_up_by_estimate({k: v[4:5] for k, v in log.items()})
     assert none["p_short"] is None and none["drop"] is None
+
+
+def test_behaviour_figure_gives_one_colour_and_one_legend_entry_per_method() -> None:
+    from tunnel_marl.evaluation import benchmark_report as rep
+
+    assert rep.policy_family("learned:es_index-s12") == "es_index"
+    assert rep.policy_family("adaptive") == "adaptive" and rep.policy_family("learned:m-s1x") == "m-s1x"
+    payload = {"policies": [{"policy": p, "kind": "learned"} for p in
+                            ("learned:a-s0", "learned:a-s1", "learned:b-s0")]}
+    colors = rep._colors(payload)
+    assert colors["learned:a-s0"] == colors["learned:a-s1"] != colors["learned:b-s0"]
+    names = rep._legend_labels(["adaptive", "learned:a-s0", "learned:a-s1", "learned:b-s0"])
+    assert names == {"adaptive": "adaptive", "learned:a-s0": "a (2 models)", "learned:a-s1": "_nolegend_",
+                     "learned:b-s0": "b"}

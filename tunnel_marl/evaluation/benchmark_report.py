@@ -17,6 +17,7 @@ Contract
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -264,19 +265,43 @@ _LEARNED_COLORS = ("tab:green", "tab:orange", "tab:cyan", "tab:olive", "tab:pink
 _BEST_COLOR = "goldenrod"
 
 
+def policy_family(label: str) -> str:
+    """The method a learned policy's label names: ``learned:es_index-s1`` -> ``es_index`` (the models
+    of one method's training seeds share a colour); other labels are their own family."""
+    return re.sub(r"-s\d+$", "", label.removeprefix("learned:"))
+
+
 def _colors(payload: dict[str, Any]) -> dict[str, str]:
     """A colour per policy of the payload: a controller's own
     (:func:`~tunnel_marl.evaluation.plotting.policy_color`), gold for ``best_unequal``, the learned
-    ones in turn."""
-    out, i = {}, 0
+    ones one per family (:func:`policy_family`), in turn."""
+    out: dict[str, str] = {}
+    family: dict[str, str] = {}
     for p in payload["policies"]:
         if p["kind"] == "scripted" and p["policy"] in POLICY_NAMES:
             out[p["policy"]] = policy_color(p["policy"])
         elif p["policy"] == HEADROOM_POLICY:
             out[p["policy"]] = _BEST_COLOR
         else:
-            out[p["policy"]] = _LEARNED_COLORS[i % len(_LEARNED_COLORS)]
-            i += 1
+            f = policy_family(p["policy"])
+            out[p["policy"]] = family.setdefault(f, _LEARNED_COLORS[len(family) % len(_LEARNED_COLORS)])
+    return out
+
+
+def _legend_labels(labels: Sequence[str]) -> dict[str, str]:
+    """The legend entry of each label: a family's first member stands for all of them
+    (``es_index (2 models)``), the others get none."""
+    counts: dict[str, int] = {}
+    for label in labels:
+        counts[policy_family(label)] = counts.get(policy_family(label), 0) + 1
+    out, seen = {}, set()
+    for label in labels:
+        f = policy_family(label)
+        if f in seen:
+            out[label] = "_nolegend_"
+        else:
+            seen.add(f)
+            out[label] = f"{f} ({counts[f]} models)" if counts[f] > 1 else f
     return out
 
 
@@ -311,39 +336,54 @@ def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
     plt = pyplot()
     b, colors = payload["behaviour"], _colors(payload)
     width = b["bin_width_bl"]
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    fig, axes = plt.subplots(1, 3, figsize=(17, 4.8))
+    # the true-length curves of the references only: one per learned model would hide the rest
+    references = {p["policy"] for p in payload["policies"] if p["kind"] != "learned"} | {SHIPPED_LABEL}
     panels = ((axes[0], "(a) P(give up) at a contact decision", (("give_up_vs_estimate", "-", ""),)),
               (axes[1], "(b) P(rest) at an entry decision",
                (("rest_vs_estimate", "-", ""), ("rest_vs_length", "--", ", true length"))))
+    names = _legend_labels(list(b["give_up_vs_estimate"]) + [k for k in b["gini_per_hour"]
+                                                             if k not in b["give_up_vs_estimate"]])
+    handles: dict[str, Any] = {}
     for ax, title, curves in panels:
         for name, style, suffix in curves:
             for label, cur in b[name].items():
-                ax.plot(cur["length_bl"], cur["p_yield"], marker="o", ms=3, ls=style, color=colors[label],
-                        label=label + suffix)
+                if suffix and label not in references:
+                    continue
+                learned = label.startswith("learned:")
+                (line,) = ax.plot(cur["length_bl"], cur["p_yield"], marker="o", ms=2.5 if learned else 3,
+                                  ls=style, color=colors[label], lw=0.9 if learned else 1.6,
+                                  alpha=0.75 if learned else 1.0)
+                if not suffix and names.get(label, label) != "_nolegend_":
+                    handles.setdefault(names.get(label, label), line)
         ax.set_xlabel(f"robot's length estimate L' (BL; bin [L', L' + {width:g}))"
-                      + ("; dashed: true length L" if len(curves) > 1 else ""))
+                      + ("; dashed: true length L (references)" if len(curves) > 1 else ""))
         ax.set_ylabel("probability")
         ax.set_ylim(-0.03, 1.03)
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
     ax = axes[2]
     end = max((max(g["hour_end_h"], default=0.0) for g in b["gini_per_hour"].values()), default=0.0)
     ax.set_xlim(0.0, end or 1.0)
     for label, g in b["gini_per_hour"].items():
         mid = (np.asarray(g["hour_start_h"]) + np.asarray(g["hour_end_h"])) / 2
-        ax.errorbar(mid, _array(g["mean"]), yerr=np.nan_to_num(_array(g["ci95"])), marker="o", ms=4,
-                    capsize=3, color=colors[label], label=label)
+        learned = label.startswith("learned:")
+        line = ax.errorbar(mid, _array(g["mean"]), yerr=np.nan_to_num(_array(g["ci95"])), marker="o",
+                           ms=3 if learned else 4, capsize=3, color=colors[label], lw=0.9 if learned else 1.6,
+                           alpha=0.75 if learned else 1.0)
+        if names.get(label, label) != "_nolegend_":
+            handles.setdefault(names.get(label, label), line)
     ax.set_xlabel("hour of the trial (h)")
     ax.set_ylabel("Gini of the trips over the robots")
     ax.set_ylim(-0.03, 1.03)
     ax.set_title("(c) workload Gini per hour, mean ± 95% CI", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    fig.legend(list(handles.values()), list(handles), loc="center right", fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0.0, 0.0, 0.89, 0.95))
     learned = [p["policy"] for p in payload["policies"] if p["kind"] == "learned"]
     none = "" if learned else " (no learned policy evaluated)"
     save_plot(fig, path, f"decisions and workload, main setting ({b['robots']} robots, {b['trials']} "
-              f"trials), bins with >= {b['min_bin_decisions']} decisions{none}", fontsize=10)
+              f"trials), bins with >= {b['min_bin_decisions']} decisions{none}", fontsize=10, tight=False)
 
 
 def write_outputs(out: str | Path, payload: dict[str, Any]) -> None:
