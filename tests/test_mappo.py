@@ -4,6 +4,7 @@ robot's chain of decisions, its export acting as the trained actor, and a run's 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,3 +71,37 @@ def test_bad_settings_are_one_line_errors(tmp_path, change, message) -> None:
     with pytest.raises(ValueError, match=message):
         mappo.train(mappo.MAPPOConfig.quick(out=str(tmp_path / "x"), **change))
     assert not (tmp_path / "x").exists()
+
+
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, capsys) -> None:
+    """Stopped after 2 of 4 updates (its state written at update 2), then resumed: the same model, the
+    same curve as one run of 4 updates; every robot count's tunnels are trained."""
+    settings = dict(updates=4, checkpoint_every=2, robot_counts=(2, 5), steps=24)
+    whole = mappo.train(mappo.MAPPOConfig.quick(out=str(tmp_path / "whole"), **settings))
+    part = tmp_path / "part"
+    mappo.train(mappo.MAPPOConfig.quick(out=str(part), **{**settings, "updates": 2}))
+    (part / "model.json").unlink()    # as if killed after the checkpoint of update 2
+    resumed = mappo.train(mappo.MAPPOConfig.quick(out=str(part), **settings))
+    assert "resuming from mappo_state.npz at update 2" in capsys.readouterr().out
+    assert Path(resumed).read_bytes() == Path(whole).read_bytes()
+    cols = [r.split(",") for r in (part / "curve.csv").read_text().splitlines()[1:]]
+    ref = [r.split(",") for r in (tmp_path / "whole" / "curve.csv").read_text().splitlines()[1:]]
+    assert [(c[0], c[1], c[2], c[4]) for c in cols] == [(c[0], c[1], c[2], c[4]) for c in ref]
+    info = json.loads((part / "config.json").read_text())
+    assert info["groups"] == [[3, 2], [2, 1], [5, 1]]
+
+
+def test_a_resume_refuses_a_changed_state_and_other_settings(tmp_path) -> None:
+    run = tmp_path / "r"
+    mappo.train(mappo.MAPPOConfig.quick(out=str(run), updates=2, checkpoint_every=1))
+    (run / "model.json").unlink()
+    with pytest.raises(ValueError, match="hidden"):
+        mappo.train(mappo.MAPPOConfig.quick(out=str(run), updates=3, hidden=6))
+    state = run / mappo.STATE_NAME
+    data = bytearray(state.read_bytes())
+    data[len(data) // 2] ^= 1
+    state.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="mappo_state.npz does not match the sha256"):
+        mappo.train(mappo.MAPPOConfig.quick(out=str(run), updates=3))
+    with pytest.raises(ValueError, match="cannot be resumed"):    # trusted, still read as data only
+        mappo.train(mappo.MAPPOConfig.quick(out=str(run), updates=3, trust_model=True))

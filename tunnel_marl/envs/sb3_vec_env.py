@@ -43,8 +43,9 @@ Contract
 
 from __future__ import annotations
 
+import dataclasses
 import secrets
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import gymnasium
@@ -153,6 +154,38 @@ class TunnelVecEnv(VecEnv):
         if self._stream_seed is None:
             raise RuntimeError("call reset() first")
         return self._stream_seed
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """The running episodes as plain arrays (every core state field, the episode counters and the
+        stream seed), for a trainer's checkpoint: :meth:`restore` continues them exactly."""
+        state = self.core_state
+        out = {f"state.{f.name}": np.array(getattr(state, f.name)) for f in dataclasses.fields(state)}
+        out["episodes"] = self._episodes.copy()
+        out["stream_seed"] = np.array(self.stream_seed, np.uint64)
+        return out
+
+    def restore(self, snap: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Continue the episodes of a :meth:`snapshot` of a vec env with the same parameters and
+        sizes; the observations. A snapshot of other sizes or fields is a ValueError."""
+        fresh = core.init_state(self.params, self.num_tunnels)
+        names = {f"state.{f.name}" for f in dataclasses.fields(fresh)} | {"episodes", "stream_seed"}
+        if set(snap) != names:
+            raise ValueError(f"not a snapshot of this vec env: fields {sorted(set(snap) ^ names)} differ")
+        for f in dataclasses.fields(fresh):
+            ref, value = getattr(fresh, f.name), np.asarray(snap[f"state.{f.name}"])
+            if value.shape != ref.shape or value.dtype != ref.dtype:
+                raise ValueError(f"not a snapshot of this vec env: {f.name} is "
+                                 f"{value.dtype}{list(value.shape)}, not {ref.dtype}{list(ref.shape)}")
+        episodes = np.asarray(snap["episodes"])
+        if episodes.shape != self._episodes.shape or episodes.dtype.kind not in "iu":
+            raise ValueError("not a snapshot of this vec env: its episode counters differ in shape")
+        self.seed(int(np.asarray(snap["stream_seed"])))
+        self.reset()
+        for f in dataclasses.fields(fresh):   # in place: the stepper keeps its views of the arrays
+            getattr(self._state, f.name)[...] = snap[f"state.{f.name}"]
+        self._episodes[:] = episodes
+        self._refresh_views()
+        return self._obs.copy()
 
     def trials(self, tunnels: np.ndarray | None = None) -> np.ndarray:
         """Trial index of the current episode of each tunnel (all, or ``tunnels``): e * B + b."""

@@ -14,7 +14,21 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["TrainingConfig"]
+import numpy as np
+
+__all__ = ["TRAIN_SEED_BASE", "TrainingConfig", "training_stream_seed"]
+
+TRAIN_SEED_BASE = 10_000
+"""Every trainer's own trials draw from model seeds of at least this: disjoint from the benchmark's
+and the experiments' seeds (all below it)."""
+
+
+def training_stream_seed(seed: int, index: int, tag: int) -> int:
+    """The model seed (>= :data:`TRAIN_SEED_BASE`) of the trials numbered ``index`` (a generation, a
+    group of tunnels) of a run of ``seed``, for the trainer named by ``tag``: distinct per (seed,
+    index, tag) but for a 2^-62 chance."""
+    state = np.random.SeedSequence([int(seed), int(index), int(tag)]).generate_state(2, np.uint32)
+    return TRAIN_SEED_BASE + (int(state[0]) << 31 | int(state[1]) >> 1) % (2**62)
 
 
 @dataclass

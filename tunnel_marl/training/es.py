@@ -72,13 +72,14 @@ from ..util.outputs import (
     write_manifest,
 )
 from . import curves
-from .config import TrainingConfig
+from .config import TRAIN_SEED_BASE, TrainingConfig, training_stream_seed
 from .journal import RunJournal, check_recipe, check_resume, run_settings
 
 __all__ = ["CURVE_COLUMNS", "ESConfig", "TRAIN_SEED_BASE", "Scenario", "generation_seed", "train"]
 
 RECIPE = "es"
-TRAIN_SEED_BASE = 10_000
+ES_TAG = 0x45535F
+"""The evolution strategies' tag in :func:`~tunnel_marl.training.config.training_stream_seed`."""
 """Smallest model seed a training generation plays (the benchmark plays 1000, the headroom 999)."""
 STATE_NAME = "es_state.json"
 MODEL_NAME = "model.json"
@@ -241,8 +242,7 @@ class ESConfig(TrainingConfig):
 
 def generation_seed(seed: int, generation: int) -> int:
     """The model seed of generation ``generation``'s trials in a run of ``seed`` (>= TRAIN_SEED_BASE)."""
-    state = np.random.SeedSequence([int(seed), int(generation), 0x45535F]).generate_state(2, np.uint32)
-    return TRAIN_SEED_BASE + (int(state[0]) << 31 | int(state[1]) >> 1) % (2**62)
+    return training_stream_seed(seed, generation, ES_TAG)
 
 
 def _cma_rng(seed: int, generation: int) -> np.random.RandomState:
