@@ -102,9 +102,11 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "load, L', last outcome, its trip, success and rest counts), no index"),
     Method("mappo_index", "mappo", {"robot_index": True},
            "PPO the MAPPO way (one sample per robot decision, discount per second of robot time, value "
-           "normalisation, time-aware trial end) with the robot index one-hot as agent indication"),
+           "normalisation, time-aware trial end) with the robot index one-hot as agent indication, trained "
+           "on 2, 3, 5 and 8 robots"),
     Method("mappo_idfree", "mappo", {"robot_index": False},
-           "ID-free MAPPO: the same trainer, the network reads only the robot's own observation"),
+           "ID-free MAPPO: the same trainer and robot counts, the network reads only the robot's own "
+           "observation"),
 )}
 """The methods, in the order of the table."""
 
