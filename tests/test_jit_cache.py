@@ -29,3 +29,21 @@ def test_the_fingerprint_covers_every_file_with_compiled_code():
     for module in (kernel, compiled, fixed, adaptive):
         assert module.__file__.rsplit("/", 1)[-1] in names
     assert "stream.py" in names and "learned.py" not in names
+
+
+def test_a_compilation_is_announced_on_stderr_and_a_cache_load_is_silent(tmp_path):
+    """A fresh process with an empty numba cache compiles the stream's keys and says so, with the
+    duration; a second process loads them from the cache and says nothing."""
+    import os
+    import subprocess
+    import sys
+
+    code = "from tunnel_marl.model.stream import keys_for; print(int(keys_for(3, [0, 1])[1]))"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr
+    lines = first.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tunnel-marl: compiling model.stream.stream_keys for this "
+                                                   "machine (first use; cached afterwards) ... done in ")
+    second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0 and second.stderr == "" and second.stdout == first.stdout

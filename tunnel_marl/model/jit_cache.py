@@ -8,6 +8,11 @@ hold the old code, silently. :func:`ensure_fresh`, called by each compiled modul
 imported, compares a fingerprint of all compiled sources (every ``.py`` file of the package that
 holds numba code) with the one stamped in the cache directory, and on a difference empties that
 directory's numba files first, so everything compiles again from the current sources.
+
+While numba compiles a function of the package (a first use, or the first after an edit or an
+upgrade; later runs load it from the cache), :func:`install_compile_notice` (installed by
+:func:`ensure_fresh`) tells the user on stderr: one line per top-level compilation, naming the
+function, ended by its duration, so that a cold start of a minute or more is never silent.
 """
 
 from __future__ import annotations
@@ -15,10 +20,12 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["STAMP_NAME", "compiled_sources", "ensure_fresh", "sources_fingerprint"]
+__all__ = ["STAMP_NAME", "compiled_sources", "ensure_fresh", "install_compile_notice", "sources_fingerprint"]
 
 STAMP_NAME = "tunnel-marl-sources.sha256"
 """The file in a cache directory that holds the fingerprint its cached code was compiled from."""
@@ -41,9 +48,43 @@ def sources_fingerprint() -> str:
     return h.hexdigest()
 
 
+@functools.lru_cache(maxsize=1)
+def install_compile_notice() -> None:
+    """Register (once per process) numba's ``numba:compile`` listener of the module docstring: a
+    compilation of a function of this package that no other compilation encloses writes
+    ``tunnel-marl: compiling NAME for this machine (first use; cached afterwards) ...`` on
+    stderr, and `` done in S s`` when it ends. Loads from the cache fire no such event."""
+    from numba.core import event
+
+    class Notice(event.Listener):
+        def __init__(self) -> None:
+            self.depth, self.start = 0, 0.0
+
+        def on_start(self, ev: Any) -> None:
+            self.depth += 1
+            func = getattr(ev.data.get("dispatcher"), "py_func", None)
+            if self.depth == 1 and str(getattr(func, "__module__", "")).startswith("tunnel_marl."):
+                self.start = time.perf_counter()
+                name = f"{func.__module__.removeprefix('tunnel_marl.')}.{func.__name__}"
+                print(f"tunnel-marl: compiling {name} for this machine (first use; cached afterwards) ...",
+                      end="", file=sys.stderr, flush=True)
+            elif self.depth == 1:
+                self.start = 0.0
+
+        def on_end(self, ev: Any) -> None:
+            self.depth -= 1
+            if self.depth == 0 and self.start:
+                print(f" done in {time.perf_counter() - self.start:.0f} s", file=sys.stderr, flush=True)
+                self.start = 0.0
+
+    event.register("numba:compile", Notice())
+
+
 def ensure_fresh(dispatcher: Any) -> None:
     """Empty the cache directory of ``dispatcher`` (a ``numba`` function with ``cache=True``) of its
-    numba files unless it was stamped with the current :func:`sources_fingerprint`; then stamp it."""
+    numba files unless it was stamped with the current :func:`sources_fingerprint`; then stamp it.
+    Installs the compile notice (:func:`install_compile_notice`)."""
+    install_compile_notice()
     cache = getattr(dispatcher, "_cache", None)
     directory = getattr(cache, "_cache_path", None)
     if directory is None:   # caching off (e.g. NUMBA_DISABLE_JIT)
