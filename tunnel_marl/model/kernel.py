@@ -630,7 +630,7 @@ def _tick_chunk(c, M, S, actions, active, W):
     B = S[F_MODE].shape[0]
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         if active[b]:
-            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W, False)   # stops after one tick
+            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W, np.bool_(False))   # stops after one tick
 
 
 @njit(cache=True)
@@ -649,7 +649,11 @@ def advance(b, M, S, act, limit, W, stop_at_end):
     tick count reaches ``limit`` or, with ``stop_at_end``, its trial ends; returns the ticks done.
 
     The one place where the tick is inlined into a loop: the event-driven stepping and the
-    whole-trial loop both call it (once per decision, not once per tick)."""
+    whole-trial loop both call it (once per decision, not once per tick). Every caller passes the
+    same argument types (``b`` int64, ``stop_at_end`` a runtime ``np.bool_``, not a literal), so that
+    numba compiles it once per process for all of them: a literal ``True``/``False``, or the
+    unsigned index of a ``prange`` loop, would each make a separate specialisation of the whole
+    tick, a minute of a cold start each."""
     n = 0
     while True:
         tick_row(b, M, S, act, W)
@@ -668,7 +672,7 @@ def _step_chunk(c, M, S, actions, active, limit, ticks, W):
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         ticks[b] = 0
         if active[b] and not _over(b, M, S) and S[F_TICK][b] < limit[b]:
-            ticks[b] = advance(b, M, S, actions[b], limit[b], W, True)
+            ticks[b] = advance(b, M, S, actions[b], limit[b], W, np.bool_(True))
 
 
 @njit(cache=True, parallel=True)
@@ -676,7 +680,7 @@ def step_rows(M, S, actions, active, limit, ticks):
     """Event-driven stepping of every tunnel (:func:`_step_chunk`), ``limit`` (B,) int64, ``ticks``
     (B,) int64 out; chunks of tunnels on threads."""
     for c in prange((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
-        _step_chunk(c, M, S, actions, active, limit, ticks, scratch(S[F_MODE].shape[1]))
+        _step_chunk(np.int64(c), M, S, actions, active, limit, ticks, scratch(S[F_MODE].shape[1]))
 
 
 @njit(cache=True)

@@ -137,8 +137,8 @@ def run_trials(M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, t
     length; ``log_meas``: the deciding robot's L').
     """
     B, N = S[F_MODE].shape
-    for b in prange(B):
-        _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
+    for b in prange(B):   # b as int64: prange's own index type would specialise _run_trial a second time
+        _run_trial(np.int64(b), M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
                    trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time,
                    log_robot, counts, scratch(N), np.zeros(N, np.int64))
 
@@ -186,7 +186,7 @@ def _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length
             stop = min(stop, record_ticks[rec])
         if hour < hour_ticks.size:
             stop = min(stop, hour_ticks[hour])
-        advance(b, M, S, actions, t0 + stop, W, False)
+        advance(b, M, S, actions, t0 + stop, W, np.bool_(False))   # one specialisation (kernel.advance)
     counts[b] = n_log
 
 
