@@ -535,6 +535,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
     against timesteps, with Adaptive's level; the ES methods' ratio of the search mean against generations."""
     plt = common.pyplot()
     fig, (ax, ax3, ax2) = plt.subplots(1, 3, figsize=(15.0, 4.2))
+    sb3 = [r["name"] for r in data["rows"] if r.get("budget", {}).get("timesteps")]
     for r in data["rows"]:
         if r["kind"] == "scripted":
             ax.axhline(r["mass_g"]["mean"], ls="--" if r["name"] == "adaptive" else ":", color="grey",
@@ -552,10 +553,11 @@ def plot(data: dict[str, Any], path: Path) -> None:
             elif c.get("mass_g_mean"):
                 m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])
                 k = max(m.size // 20, 1)
-                ax.plot(np.asarray(c["timesteps"])[k - 1:], moving_mean(m, w, k), lw=1.3, label=label)
+                ax.plot(np.asarray(c["timesteps"])[k - 1:], moving_mean(m, w, k), lw=1.1, label=label,
+                        color=f"C{sb3.index(r['name']) % 10}", alpha=0.85)   # a method's seeds in one colour
     ax.set_xlabel("timesteps")
     ax.set_ylabel("excavated mass per training trial (g)")
-    ax.set_title("SB3 methods (moving mean over finished trials)", fontsize=10)
+    ax.set_title("SB3 methods, every seed (moving mean over finished trials)", fontsize=10)
     adaptive = next((r["mass_g"]["mean"] for r in data["rows"] if r["name"] == "adaptive"), None)
     if adaptive is not None:
         ax3.axhline(adaptive, ls="--", color="grey", lw=1, label="adaptive (held-out)")

@@ -630,7 +630,7 @@ def _tick_chunk(c, M, S, actions, active, W):
     B = S[F_MODE].shape[0]
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         if active[b]:
-            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W, np.bool_(False))   # stops after one tick
+            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W)   # stops after one tick
 
 
 @njit(cache=True)
@@ -644,21 +644,21 @@ def tick_rows(M, S, actions, active):
 
 
 @kjit
-def advance(b, M, S, act, limit, W, stop_at_end):
+def advance(b, M, S, act, limit, W):
     """Tick tunnel b (the first tick applies ``act`` (N,)) until one of its robots must decide, its
-    tick count reaches ``limit`` or, with ``stop_at_end``, its trial ends; returns the ticks done.
+    tick count reaches ``limit`` or its trial ends; returns the ticks done (at least one).
 
     The one place where the tick is inlined into a loop: the event-driven stepping and the
     whole-trial loop both call it (once per decision, not once per tick). Every caller passes the
-    same argument types (``b`` int64, ``stop_at_end`` a runtime ``np.bool_``, not a literal), so that
-    numba compiles it once per process for all of them: a literal ``True``/``False``, or the
-    unsigned index of a ``prange`` loop, would each make a separate specialisation of the whole
-    tick, a minute of a cold start each."""
+    same argument types (``b`` int64), so that numba compiles it once per process for all of
+    them: the unsigned index of a ``prange`` loop, or a literal flag argument, would each make a
+    separate specialisation of the whole tick, a minute of a cold start each. (A trial loop that
+    goes on past the trial's end calls it again and gets one tick per call: the same ticks.)"""
     n = 0
     while True:
         tick_row(b, M, S, act, W)
         n += 1
-        if pending(b, S) or S[F_TICK][b] >= limit or (stop_at_end and _over(b, M, S)):
+        if pending(b, S) or S[F_TICK][b] >= limit or _over(b, M, S):
             return n
 
 
@@ -672,7 +672,7 @@ def _step_chunk(c, M, S, actions, active, limit, ticks, W):
     for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
         ticks[b] = 0
         if active[b] and not _over(b, M, S) and S[F_TICK][b] < limit[b]:
-            ticks[b] = advance(b, M, S, actions[b], limit[b], W, np.bool_(True))
+            ticks[b] = advance(b, M, S, actions[b], limit[b], W)
 
 
 @njit(cache=True, parallel=True)

@@ -186,7 +186,7 @@ def _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length
             stop = min(stop, record_ticks[rec])
         if hour < hour_ticks.size:
             stop = min(stop, hour_ticks[hour])
-        advance(b, M, S, actions, t0 + stop, W, np.bool_(False))   # one specialisation (kernel.advance)
+        advance(b, M, S, actions, t0 + stop, W)
     counts[b] = n_log
 
 
