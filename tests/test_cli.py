@@ -286,6 +286,10 @@ def test_bench_learned_target_is_the_wall_time_ratio_of_the_pair():
     assert rows["learned_over_adaptive"]["value"] == pytest.approx(6.0)
     assert rows["learned_over_adaptive"]["met"] is False
     assert rows["evaluate_s"]["value"] == 9.0   # the 200 x 3 h record, not the pair
+    assert rows["cold_s"]["value"] is None and rows["cold_s"]["met"] is None   # no start-up record
+    cold = {t["name"]: t for t in bench.check_targets([{"impl": "startup", "cold_s": 61.0, "warm_s": 1.0,
+                                                        "import_s": 0.1}])}["cold_s"]
+    assert cold["value"] == 61.0 and cold["met"] is False
 
 
 def test_bench_out_writes_a_page_generated_from_its_data(tmp_path, capsys):

@@ -40,10 +40,15 @@ def test_a_compilation_is_announced_on_stderr_and_a_cache_load_is_silent(tmp_pat
 
     code = "from tunnel_marl.model.stream import keys_for; print(int(keys_for(3, [0, 1])[1]))"
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
-    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+
+    def run() -> subprocess.CompletedProcess:
+        argv = [sys.executable, "-c", code]
+        return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600)
+
+    first = run()
     assert first.returncode == 0, first.stderr
     lines = first.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("tunnel-marl: compiling model.stream.stream_keys for this "
                                                    "machine (first use; cached afterwards) ... done in ")
-    second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    second = run()
     assert second.returncode == 0 and second.stderr == "" and second.stdout == first.stdout

@@ -84,11 +84,12 @@ LEARNED_TRIALS, LEARNED_HOURS = 64, 1.0
 
 TARGETS: dict[str, tuple[str, float, str]] = {
     "core_robot_ticks_per_s": (">=", 50e6, "core robot-ticks/s at B = 1024 x 3 robots"),
-    "core_over_reference": (">=", 1000.0, "core (B = 1024) / reference, robot-ticks/s"),
-    "evaluate_s": ("<=", 3.0, f"{EVAL_TRIALS} trials x {EVAL_HOURS:g} h of Adaptive through evaluate, s"),
+    "core_over_reference": (">=", 3000.0, "core (B = 1024) / reference, robot-ticks/s"),
+    "evaluate_s": ("<=", 0.1, f"{EVAL_TRIALS} trials x {EVAL_HOURS:g} h of Adaptive through evaluate, s"),
     "pettingzoo_over_mpe2": (">=", 2.0, "PettingZoo env event-driven steps/s / MPE simple_spread steps/s"),
     "learned_over_adaptive": ("<=", 5.0, f"shipped network / Adaptive, wall time of {LEARNED_TRIALS} "
                                          f"trials x {LEARNED_HOURS:g} h through evaluate"),
+    "cold_s": ("<=", 60.0, "first use in a fresh process with an empty numba cache (everything compiles), s"),
 }
 """name -> (comparison, target, what is measured): the speed goals set for the compiled core."""
 
@@ -384,6 +385,7 @@ def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                                                                             policy="shipped")
     full_pair = pa is not None and ps is not None and pa["num_envs"] == LEARNED_TRIALS
     pz, mpe = _find(records, "pettingzoo", mode="event_driven"), _find(records, "mpe2")
+    up = next((r for r in records if r["impl"] == "startup"), None)
     full_eval = ev is not None and ev["num_envs"] == EVAL_TRIALS and abs(ev["hours"] - EVAL_HOURS) < 1e-9
     values = {
         "core_robot_ticks_per_s": None if c is None else c["robot_ticks_per_s"],
@@ -392,6 +394,7 @@ def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         "pettingzoo_over_mpe2": (pz["env_steps_per_s"] / mpe["env_steps_per_s"]
                                  if pz is not None and mpe is not None and not mpe.get("missing") else None),
         "learned_over_adaptive": ps["wall_s"] / pa["wall_s"] if full_pair else None,
+        "cold_s": None if up is None else up["cold_s"],
     }
     return judge_targets(TARGETS, values)
 
