@@ -4,6 +4,8 @@ pays for the first compilation (one to two minutes on a clean clone)."""
 
 from __future__ import annotations
 
+import signal
+
 import pytest
 
 
@@ -69,3 +71,14 @@ def immutable():
     yield lock
     for path in locked:
         subprocess.run(["chattr", "-i", str(path)], check=True)
+
+
+@pytest.fixture(autouse=True)
+def ctrl_c_reaches_subprocesses():
+    """Every test starts with SIGINT handled as Python's default (KeyboardInterrupt), as in a user's
+    shell. A library loaded earlier in the same worker may leave SIGINT ignored, and an ignored
+    signal stays ignored across exec: a subprocess that a test interrupts with SIGINT would then
+    ignore it and finish, as if the program had no Ctrl-C handling."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
