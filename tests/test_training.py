@@ -968,3 +968,20 @@ def test_a_safe_resume_trains_as_the_trusted_one(quick_dir: Path, tmp_path: Path
     for key in weights[0]:
         assert torch.equal(weights[0][key], weights[1][key]), key
 
+
+
+def test_a_model_file_names_no_path_of_the_machine_that_trained_it(tmp_path: Path) -> None:
+    """With TensorBoard logging on, model.zip and every checkpoint leave out the run's absolute
+    ``tensorboard_log``; a resume logs to the run's own directory again."""
+    pytest.importorskip("tensorboard")
+    from tunnel_marl.training.recipes import MaskablePPOConfig, get_recipe
+
+    out = tmp_path / "r"
+    get_recipe("maskable_ppo").main(MaskablePPOConfig.quick(out=str(out), tensorboard=True))
+    files = [out / "model.zip", *sorted((out / "checkpoints").glob("*.zip"))]
+    assert len(files) >= 2
+    for f in files:
+        with zipfile.ZipFile(f) as z:
+            data = z.read("data").decode()
+        assert "tensorboard_log" not in json.loads(data) and str(tmp_path) not in data, f.name
+    assert (out / "tb").is_dir()

@@ -328,9 +328,11 @@ def latest_checkpoint(ckpt_dir: Path) -> Path | None:
 
 
 def save_model(model: Any, path: Path, journal: RunJournal | None = None) -> None:
-    """Save ``model`` to ``path`` atomically, its digest recorded in ``journal`` before the move."""
+    """Save ``model`` to ``path`` atomically, its digest recorded in ``journal`` before the move.
+    The file leaves out ``tensorboard_log``, an absolute path of the machine that trained it (a
+    resume passes the run's own, :func:`train`)."""
     with atomic_path(path) as tmp:
-        model.save(str(tmp))
+        model.save(str(tmp), exclude=["tensorboard_log"])
         if journal is not None:
             journal.record(path.relative_to(journal.out).as_posix(), tmp)
 
