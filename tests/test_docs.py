@@ -444,7 +444,9 @@ def test_no_tracker_numbers_anywhere_in_the_tree():
              for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
              if TRACKER.search(line) and "TRACKER" not in line]
     assert not found, found[:20]
-    assert TRACKER.search("targets (issue 0)") and TRACKER.search("see #00")   # the check can fail
+    # the check can fail: samples of a tracker number, put together here so that this file names none
+    word, mark = "issue", "#"
+    assert TRACKER.search(f"targets ({word} 0)") and TRACKER.search(f"see {mark}00")
     assert not any(TRACKER.search(p.as_posix()) for p in (ROOT / "docs").rglob("*"))
 
 
