@@ -359,7 +359,6 @@ def save_state(path: Path, journal: RunJournal, update: int, wall: float, rows: 
             arrays[f"group{j}.{k}"] = v
         for f in _Group.SLOT_FIELDS:
             arrays[f"group{j}.{f}"] = getattr(g, f).copy()
-        arrays[f"group{j}.obs"] = g.obs.copy()
         open_rows = g.open_k[g.open_k >= 0]
         arrays[f"group{j}.open.x"] = np.asarray([carried.x[k] for k in open_rows], np.float32).reshape(
             open_rows.size, actor[0].in_features)
@@ -405,14 +404,13 @@ def load_state(path: Path, torch: Any, actor: Any, critic: Any, opt: Any, norm: 
         for j, g in enumerate(groups):
             prefix = f"group{j}."
             mine = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
-            g.venv.restore({k: v for k, v in mine.items() if k.split(".")[0] in ("state", "episodes",
-                                                                                  "stream_seed")})
+            g.obs = g.venv.restore({k: v for k, v in mine.items()   # the observations of the state
+                                    if k.split(".")[0] in ("state", "episodes", "stream_seed")})
             for f in _Group.SLOT_FIELDS:
                 value = arrays[prefix + f]
                 if value.shape != getattr(g, f).shape:
                     raise ValueError(f"its group {j} has other sizes")
                 getattr(g, f)[...] = value
-            g.obs = arrays[prefix + "obs"].astype(np.float32)
             rows_open = np.flatnonzero(g.open_k >= 0)
             xs, acts = arrays[prefix + "open.x"], arrays[prefix + "open.action"]
             logps, values = arrays[prefix + "open.logp"], arrays[prefix + "open.value"]
