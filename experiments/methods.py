@@ -61,6 +61,8 @@ DATA = "methods.json"
 TABLE = "methods.md"
 FIGURE = "curves.png"
 MODELS = "models"
+HEAD = ("name", "what", "kind", "recipe", "flags", "budget")
+"""The keys of a method's row that describe it (the rest are its measures and seeds)."""
 MEASURED = ("mass_g", "gini_trips", "rests_per_robot", "give_ups_per_trial", "fraction_contact")
 """Held-out measures of each row (keys of :data:`tunnel_marl.evaluation.evaluate.MEASURES`)."""
 
@@ -387,8 +389,7 @@ def kept_seeds(cfg: Config) -> dict[str, dict[str, Any]]:
             if r["flags"] != common.jsonable(m.flags) or r["budget"] != dict([budget(cfg, m)]):
                 raise ValueError(f"--keep {name}: {m.name} was trained with flags {r['flags']} and budget "
                                  f"{r['budget']}, not {m.flags} and {dict([budget(cfg, m)])}")
-            entry = kept.setdefault(m.name, {"row": {k: r[k] for k in ("name", "what", "kind", "recipe",
-                                                                       "flags", "budget")}, "seeds": {}})
+            entry = kept.setdefault(m.name, {"row": {k: r[k] for k in HEAD}, "seeds": {}})
             for s in r["seeds"]:
                 entry["seeds"][int(s["seed"])] = (s, path.parent)
     return kept
@@ -436,7 +437,7 @@ def main(cfg: Config) -> dict[str, Any]:
                 with atomic_path(out / model) as tmp:
                     shutil.copyfile(source / record["model"], tmp)
             seeds.append({**record, "model": model})
-        head = {k: v for k, v in now.items() if k in entry["row"]} if now else entry["row"]
+        head = {k: now[k] for k in HEAD} if now else entry["row"]
         by_name[name] = method_row(head, seeds)
     order = list(METHODS)
     rows = rows[:3] + sorted(by_name.values(), key=lambda r: order.index(r["name"]))
@@ -520,14 +521,10 @@ def render(data: dict[str, Any]) -> str:
               "what the runs directory lacks, then measures every method)"
               + (". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
                  + ", ".join(str(x) for x in cfg["seeds"]) + ") and kept the other seeds from "
-                 + ", ".join(f"`{k}`" for k in _files(cfg["keep"])) + " (`--keep`)"
+                 + ", ".join(f"`{k}`" for k in cfg["keep"]) + " (`--keep`)"
                  if cfg.get("keep") else ""),
               ""]
     return "\n".join(lines)
-
-
-def _files(keep: str | list[str]) -> list[str]:
-    return [keep] if isinstance(keep, str) else list(keep)   # a page of one --keep file names it as a string
 
 
 def plot(data: dict[str, Any], path: Path) -> None:
