@@ -18,6 +18,7 @@ Contract
 from __future__ import annotations
 
 import re
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -291,9 +292,7 @@ def _colors(payload: dict[str, Any]) -> dict[str, str]:
 def _legend_labels(labels: Sequence[str]) -> dict[str, str]:
     """The legend entry of each label: a family's first member stands for all of them
     (``es_index (2 models)``), the others get none."""
-    counts: dict[str, int] = {}
-    for label in labels:
-        counts[policy_family(label)] = counts.get(policy_family(label), 0) + 1
+    counts = Counter(policy_family(label) for label in labels)
     out, seen = {}, set()
     for label in labels:
         f = policy_family(label)
@@ -303,6 +302,11 @@ def _legend_labels(labels: Sequence[str]) -> dict[str, str]:
             seen.add(f)
             out[label] = f"{f} ({counts[f]} models)" if counts[f] > 1 else f
     return out
+
+
+def _weight(label: str) -> dict[str, float]:
+    """Line width and opacity of a curve: a learned model's thin and light, a reference's bold."""
+    return {"lw": 0.9, "alpha": 0.75} if label.startswith("learned:") else {"lw": 1.6, "alpha": 1.0}
 
 
 def _array(values: Sequence[float | None]) -> np.ndarray:
@@ -350,11 +354,10 @@ def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
             for label, cur in b[name].items():
                 if suffix and label not in references:
                     continue
-                learned = label.startswith("learned:")
-                (line,) = ax.plot(cur["length_bl"], cur["p_yield"], marker="o", ms=2.5 if learned else 3,
-                                  ls=style, color=colors[label], lw=0.9 if learned else 1.6,
-                                  alpha=0.75 if learned else 1.0)
-                if not suffix and names.get(label, label) != "_nolegend_":
+                (line,) = ax.plot(cur["length_bl"], cur["p_yield"], marker="o",
+                                  ms=2.5 if label.startswith("learned:") else 3, ls=style,
+                                  color=colors[label], **_weight(label))
+                if not suffix:
                     handles.setdefault(names.get(label, label), line)
         ax.set_xlabel(f"robot's length estimate L' (BL; bin [L', L' + {width:g}))"
                       + ("; dashed: true length L (references)" if len(curves) > 1 else ""))
@@ -367,17 +370,16 @@ def plot_behaviour(payload: dict[str, Any], path: Path) -> None:
     ax.set_xlim(0.0, end or 1.0)
     for label, g in b["gini_per_hour"].items():
         mid = (np.asarray(g["hour_start_h"]) + np.asarray(g["hour_end_h"])) / 2
-        learned = label.startswith("learned:")
         line = ax.errorbar(mid, _array(g["mean"]), yerr=np.nan_to_num(_array(g["ci95"])), marker="o",
-                           ms=3 if learned else 4, capsize=3, color=colors[label], lw=0.9 if learned else 1.6,
-                           alpha=0.75 if learned else 1.0)
-        if names.get(label, label) != "_nolegend_":
-            handles.setdefault(names.get(label, label), line)
+                           ms=3 if label.startswith("learned:") else 4, capsize=3, color=colors[label],
+                           **_weight(label))
+        handles.setdefault(names.get(label, label), line)
     ax.set_xlabel("hour of the trial (h)")
     ax.set_ylabel("Gini of the trips over the robots")
     ax.set_ylim(-0.03, 1.03)
     ax.set_title("(c) workload Gini per hour, mean ± 95% CI", fontsize=10)
     ax.grid(alpha=0.3)
+    handles.pop("_nolegend_", None)   # a family's other models
     fig.legend(list(handles.values()), list(handles), loc="center right", fontsize=8, frameon=False)
     fig.tight_layout(rect=(0.0, 0.0, 0.89, 0.95))
     learned = [p["policy"] for p in payload["policies"] if p["kind"] == "learned"]
