@@ -210,7 +210,6 @@ DRIVER = textwrap.dedent("""
     from pathlib import Path
 
     sig, when = int(sys.argv[1]), sys.argv[2]
-    signal.signal(signal.SIGINT, signal.default_int_handler)   # Ctrl-C as a shell gives it
     real_replace = os.replace
 
     def replace(src, dst, *args, **kwargs):   # every result file goes through os.replace
