@@ -299,12 +299,14 @@ def test_compiled_trials_in_slices_of_ticks_equal_one_call(protocol, ticks, monk
 
 
 def count_calls(monkeypatch) -> list[int]:
-    """The ticks of each call of the compiled whole-trial loop from now on."""
+    """The ticks of each slice of ticks run by the compiled whole-trial loop from now on (one
+    entry per slice, however many threads share its tunnels)."""
     calls: list[int] = []
     real = compiled.run_trials
 
     def counted(*args):
-        calls.append(args[4])   # n_ticks
+        if args[-2] == 0:   # the thread with the first tunnels (lo = 0)
+            calls.append(args[4])   # n_ticks
         return real(*args)
 
     monkeypatch.setattr(compiled, "run_trials", counted)

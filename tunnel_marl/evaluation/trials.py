@@ -190,8 +190,8 @@ def run_compiled(policy: Policy, params: TunnelParams, state: core.TunnelState, 
             tr = compiled.new_traces(rule, B, r1 - r0, N)
             e = np.zeros((h1 - h0, B, N), np.int64)
             c = np.zeros(B, np.int64)
-            compiled.run_trials(M, S, rule.params, Q, int(b - a), record_ticks[r0:r1] - a,
-                                hour_ticks[h0:h1] - a, m, ln, tr, e, log_at, *logs, c)
+            core.on_threads(compiled.run_trials, B, M, S, rule.params, Q, int(b - a),
+                            record_ticks[r0:r1] - a, hour_ticks[h0:h1] - a, m, ln, tr, e, log_at, *logs, c)
             mass[:, r0:r1], length[:, r0:r1], edges[h0:h1] = m, ln, e
             traces[:, :, r0:r1] = tr
             counts += c

@@ -3,13 +3,13 @@
 Contract
 --------
 * This module imports neither gymnasium, pettingzoo nor torch; the rules run in
-  :mod:`tunnel_marl.model.kernel` (numba, compiled on first use and cached on disk), one
-  tunnel per loop iteration, tunnels spread over threads (``NUMBA_NUM_THREADS``, or
-  :func:`threads` around a call). The cache goes to ``tunnel_marl/model/__pycache__`` (an
-  editable install), or, where the package directory is not writable, to numba's
-  user-wide cache directory; ``NUMBA_CACHE_DIR`` overrides both. The first use with an
-  empty cache compiles for one to two minutes (``tunnel-marl bench`` reports it); later
-  processes load the cache in about a second.
+  :mod:`tunnel_marl.model.kernel` (numba, compiled on first use and cached on disk), one tunnel per
+  loop iteration, slices of a batch on threads (:func:`on_threads`: numba's thread count,
+  ``NUMBA_NUM_THREADS``, or :func:`threads` around a call). The cache goes to
+  ``tunnel_marl/model/__pycache__`` (an editable install), or, where the package directory is not
+  writable, to numba's user-wide cache directory; ``NUMBA_CACHE_DIR`` overrides both. The first use
+  with an empty cache compiles for about a minute (``tunnel-marl bench`` reports it; a line on
+  stderr names each function while it compiles); later processes load the cache in about a second.
 * State is a struct of arrays shaped ``(B,)`` or ``(B, N)`` (:class:`TunnelState`); it is
   updated in place.
 * Randomness: every tunnel (row) has its own stream, named by ``state.key`` (B,) uint64,
@@ -33,11 +33,13 @@ same order in the kernel and in the reference implementation.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, fields
 from enum import IntEnum
+from typing import Any
 
 import numba
 import numpy as np
@@ -338,8 +340,28 @@ def threads(n: int | None) -> Iterator[None]:
 # ---------------------------------------------------------------------------
 # stepping
 # ---------------------------------------------------------------------------
-PARALLEL_MIN = 2 * kernel.CHUNK
-"""Batches of fewer tunnels run on the calling thread (starting threads would cost more)."""
+PARALLEL_MIN = kernel.PARALLEL_MIN
+"""Batches of fewer tunnels run on the calling thread (handing work to threads would cost more)."""
+_POOL: list[concurrent.futures.ThreadPoolExecutor] = []
+
+
+def on_threads(fn: Callable[..., Any], B: int, *args: Any) -> None:
+    """``fn(*args, lo, hi)`` over the tunnels ``[0, B)``: one slice per thread of numba's thread
+    count (:func:`threads`), each on a worker thread (``fn`` is a compiled function that
+    releases the GIL); a batch of fewer than :data:`PARALLEL_MIN` tunnels, or one thread, runs
+    as one call on the calling thread. The tunnels never read each other, so the slices do not
+    change the results. The worker threads are started once per process."""
+    n = min(numba.get_num_threads(), B) if B >= PARALLEL_MIN else 1
+    if n <= 1:
+        fn(*args, 0, B)
+        return
+    if not _POOL:
+        _POOL.append(concurrent.futures.ThreadPoolExecutor(int(numba.config.NUMBA_NUM_THREADS),
+                                                           thread_name_prefix="tunnel-marl"))
+    edges = [B * k // n for k in range(n + 1)]
+    futures = [_POOL[0].submit(fn, *args, lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    for f in futures:
+        f.result()
 
 
 def _active_mask(state: TunnelState, active: np.ndarray | None) -> np.ndarray:
@@ -376,10 +398,10 @@ def step_until_decision(params: TunnelParams, state: TunnelState, actions: np.nd
     B = state.num_envs
     a = check_actions(actions, state.mode.shape)
     limit = np.full(B, kernel.NEVER, np.int64) if until is None else \
-        np.ascontiguousarray(np.broadcast_to(np.asarray(until, np.int64), (B,)))
+        np.array(np.broadcast_to(np.asarray(until, np.int64), (B,)))   # a writable copy: one signature
     ticks = np.zeros(B, np.int64)
-    step = kernel.step_rows if B >= PARALLEL_MIN else kernel.step_rows_serial
-    step(model_arrays(params), state.arrays(), a, _active_mask(state, active), limit, ticks)
+    on_threads(kernel.step_rows, B, model_arrays(params), state.arrays(), a, _active_mask(state, active),
+               limit, ticks)
     return ticks
 
 

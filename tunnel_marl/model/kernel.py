@@ -4,9 +4,10 @@ Contract
 --------
 * Each function works on one tunnel ``b`` of the state tuple ``S`` (the arrays of
   :class:`tunnel_marl.model.core.TunnelState` in field order, indexed by the ``F_*``
-  constants) and writes it in place; the batched entry points spread the tunnels over
-  threads with ``prange``. Tunnels never read each other, so a tunnel's result does not
-  depend on the batch, the thread count or the order the threads take the tunnels in.
+  constants) and writes it in place; the threaded entry points step a slice ``[lo, hi)`` of the
+  tunnels with the GIL released, and :func:`tunnel_marl.model.core.on_threads` gives the slices
+  of a batch to threads. Tunnels never read each other, so a tunnel's result does not depend on
+  the batch, the thread count or the order the threads take the tunnels in.
 * ``M = (P, vin, vout, p_attempt_end, p_wall)`` holds the model parameters, built once per
   :class:`~tunnel_marl.model.params.TunnelParams` by :func:`tunnel_marl.model.core.model_arrays`:
   ``P`` float64 scalars indexed by the ``P_*`` constants, ``vin``/``vout`` (N,) BL per
@@ -28,7 +29,7 @@ Contract
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from .jit_cache import ensure_fresh
 from .spaces import LIFETIME_EDGES, N_LENGTH_BINS, OBS, Action, Activity, Decision, Mode, Outcome
@@ -42,8 +43,8 @@ more than a whole tick of one tunnel; these functions never allocate, so they ne
 
 kjit_inline = njit(cache=True, _nrt=False, inline="always")
 """:data:`kjit` for the phases of a tick and their helpers, inlined (in numba's IR) into
-:func:`tick_row`: a call that passes the state tuple passes its arrays' ~300 fields one by one,
-so the tick makes one such call, not one per phase and per random number. The controllers'
+:func:`advance`'s loop: a call that passes the state tuple passes its arrays' ~300 fields one by one,
+so a tick makes no such call (none per phase, none per random number). The controllers'
 compiled rules use it too (:mod:`tunnel_marl.policies.compiled` inlines them into its trial
 loop), for the same reason."""
 
@@ -106,12 +107,12 @@ def _u(S, b, i, use):
     return uniform(S[F_KEY][b], S[F_TICK][b], i, use)
 
 
-@kjit_inline
+@kjit
 def _in_tunnel(m):
     return m == GOING_IN or m == DIGGING or m == EXIT_FACE or m == GOING_OUT
 
 
-@kjit_inline
+@kjit
 def _at_face(m):
     return m == DIGGING or m == EXIT_FACE
 
@@ -127,7 +128,7 @@ ATTEMPT = 1.0
 has no drawn duration, it ends by the hazard of :func:`_attempt_ends`)."""
 
 
-@kjit_inline
+@kjit
 def _attempt_ends(M, size, u):
     """A head-on attempt in a cluster of ``size`` robots ends this tick: ``u`` below the per-tick
     end probability of that size (memoryless, so a cluster that shrinks dissolves faster at once)."""
@@ -148,16 +149,9 @@ def scratch(n):
 # one tick of one tunnel
 # ---------------------------------------------------------------------------
 @kjit_inline
-def tick_row(b, M, S, act, W):
-    """Advance tunnel ``b`` by one tick; ``act`` (N,) int64 actions are read where a decision is pending."""
-    P = M[0]
-    dt = P[P_DT]
-    _decide(b, M, S, act)
-    _timers(b, M, S)
-    _enter(b, M, S)
-    _move(b, M, S, W)
-    _contacts(b, M, S, W)
-    # Phase 6: time accounting, by where the robot is at the end of the tick
+def _account(b, M, S, W):
+    """Phase 6: time accounting, by where the robot is at the end of the tick."""
+    dt = M[0][P_DT]
     mode = S[F_MODE]
     for i in range(mode.shape[1]):
         if _in_tunnel(mode[b, i]):
@@ -168,9 +162,6 @@ def tick_row(b, M, S, act, W):
             S[F_TIME_CONTACT][b, i] += dt
         S[F_ACTIVITY][b, i, _activity(b, S, W, i)] += dt
     S[F_TIME_AT_LENGTH][b, _length_bin(S, b)] += dt
-    _grow(b, M, S)
-    S[F_T][b] += dt
-    S[F_TICK][b] += 1
 
 
 @kjit_inline
@@ -194,7 +185,7 @@ def _activity(b, S, W, i):
     return a
 
 
-@kjit_inline
+@kjit
 def _lifetime_bin(life):
     """Bin of a jam lifetime (s) in EDGES: the last edge <= life (bin 0 for shorter ones)."""
     k = 0
@@ -620,27 +611,17 @@ def _over(b, M, S):
 # ---------------------------------------------------------------------------
 # batched entry points
 # ---------------------------------------------------------------------------
-CHUNK = 16
-"""Tunnels per unit of work given to a thread (they share one scratch allocation)."""
-
-
-@kjit
-def _tick_chunk(c, M, S, actions, active, W):
-    """One tick of the active tunnels of chunk c (W: scratch)."""
-    B = S[F_MODE].shape[0]
-    for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
-        if active[b]:
-            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W)   # stops after one tick
+PARALLEL_MIN = 32
+"""Batches of fewer tunnels run on the calling thread (handing work to threads would cost more)."""
 
 
 @njit(cache=True)
 def tick_rows(M, S, actions, active):
-    """One tick of every tunnel with ``active`` (B,) bool True, on the calling thread (the
-    event-driven :func:`step_rows` and :func:`tunnel_marl.policies.compiled.run_trials` are the
-    threaded loops)."""
+    """One tick of every tunnel with ``active`` (B,) bool True, on the calling thread."""
     W = scratch(S[F_MODE].shape[1])
-    for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
-        _tick_chunk(c, M, S, actions, active, W)
+    for b in range(S[F_MODE].shape[0]):
+        if active[b]:
+            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W)   # stops after one tick
 
 
 @kjit
@@ -651,56 +632,50 @@ def advance(b, M, S, act, limit, W):
     The one place where the tick is inlined into a loop: the event-driven stepping and the
     whole-trial loop both call it (once per decision, not once per tick). Every caller passes the
     same argument types (``b`` int64), so that numba compiles it once per process for all of
-    them: the unsigned index of a ``prange`` loop, or a literal flag argument, would each make a
-    separate specialisation of the whole tick, a minute of a cold start each. (A trial loop that
+    them: a literal flag argument, or another integer type of ``b``, would each make a separate
+    specialisation of the whole tick, half a minute of a cold start each. (A trial loop that
     goes on past the trial's end calls it again and gets one tick per call: the same ticks.)"""
+    dt = M[0][P_DT]
     n = 0
-    while True:
-        tick_row(b, M, S, act, W)
+    while True:   # one tick: the phases of docs/model.md, each inlined here (not via a tick function
+        # inlined in turn, whose whole inlined body numba would copy again: ~10 s of a cold start)
+        _decide(b, M, S, act)
+        _timers(b, M, S)
+        _enter(b, M, S)
+        _move(b, M, S, W)
+        _contacts(b, M, S, W)
+        _account(b, M, S, W)
+        _grow(b, M, S)
+        S[F_T][b] += dt
+        S[F_TICK][b] += 1
         n += 1
         if pending(b, S) or S[F_TICK][b] >= limit or _over(b, M, S):
             return n
 
 
-@kjit
-def _step_chunk(c, M, S, actions, active, limit, ticks, W):
-    """Event-driven stepping of the tunnels of chunk c: each one that is active, whose trial is not
-    over and whose tick count is below ``limit[b]`` ticks (the first tick applies ``actions[b]``)
-    until one of its robots must decide, its trial ends or its tick count reaches ``limit[b]``;
-    ``ticks[b]`` receives the ticks advanced; W: scratch."""
-    B = S[F_MODE].shape[0]
-    for b in range(c * CHUNK, min((c + 1) * CHUNK, B)):
+@njit(cache=True, nogil=True)
+def step_rows(M, S, actions, active, limit, ticks, lo, hi):
+    """Event-driven stepping of tunnels ``lo`` to ``hi - 1``: each one that is active, whose trial is
+    not over and whose tick count is below ``limit[b]`` ticks (the first tick applies
+    ``actions[b]``) until one of its robots must decide, its trial ends or its tick count reaches
+    ``limit[b]``; ``ticks[b]`` receives the ticks advanced (``limit`` (B,) int64, ``ticks`` (B,)
+    int64 out). Releases the GIL: :func:`tunnel_marl.model.core.on_threads` runs slices of a batch
+    on threads."""
+    W = scratch(S[F_MODE].shape[1])
+    for b in range(lo, hi):
         ticks[b] = 0
         if active[b] and not _over(b, M, S) and S[F_TICK][b] < limit[b]:
             ticks[b] = advance(b, M, S, actions[b], limit[b], W)
 
 
-@njit(cache=True, parallel=True)
-def step_rows(M, S, actions, active, limit, ticks):
-    """Event-driven stepping of every tunnel (:func:`_step_chunk`), ``limit`` (B,) int64, ``ticks``
-    (B,) int64 out; chunks of tunnels on threads."""
-    for c in prange((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
-        _step_chunk(np.int64(c), M, S, actions, active, limit, ticks, scratch(S[F_MODE].shape[1]))
-
-
-@njit(cache=True)
-def step_rows_serial(M, S, actions, active, limit, ticks):
-    """:func:`step_rows` on the calling thread (no thread start-up: for a few tunnels)."""
-    W = scratch(S[F_MODE].shape[1])
-    for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
-        _step_chunk(c, M, S, actions, active, limit, ticks, W)
-
-
 @njit(cache=True)
 def step_observe_rows(M, S, actions, active, limit, ticks, tick_only, duration, obs, mask):
-    """:func:`step_rows_serial` (or, with ``tick_only``, one tick of the active tunnels), then
-    :func:`observe_rows`: one call (one conversion of the state's arrays) per env step."""
-    W = scratch(S[F_MODE].shape[1])
-    for c in range((S[F_MODE].shape[0] + CHUNK - 1) // CHUNK):
-        if tick_only:
-            _tick_chunk(c, M, S, actions, active, W)
-        else:
-            _step_chunk(c, M, S, actions, active, limit, ticks, W)
+    """:func:`step_rows` of every tunnel (or, with ``tick_only``, :func:`tick_rows`) on the calling
+    thread, then :func:`observe_rows`: one call (one conversion of the state's arrays) per env step."""
+    if tick_only:
+        tick_rows(M, S, actions, active)
+    else:
+        step_rows(M, S, actions, active, limit, ticks, 0, S[F_MODE].shape[0])
     observe_rows(S, duration, obs, mask)
 
 

@@ -65,7 +65,7 @@ _SHIFT_COUNTER, _SHIFT_ROBOT = np.uint64(ROBOT_BITS + USE_BITS), np.uint64(USE_B
 # ---------------------------------------------------------------------------
 # compiled
 # ---------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def mix64(z):
     """SplitMix64's output function on a uint64 (a bijection)."""
     z = (z ^ (z >> _S30)) * _MIX1
@@ -73,7 +73,7 @@ def mix64(z):
     return z ^ (z >> _S31)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def uniform(key, counter, robot, use):
     """float64 uniform on [0, 1): the number of (key, counter, robot, use); key uint64, others int."""
     word = (np.uint64(counter) << _SHIFT_COUNTER) | (np.uint64(robot) << _SHIFT_ROBOT) | np.uint64(use)

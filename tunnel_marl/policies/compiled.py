@@ -20,11 +20,12 @@ Contract
 
   :class:`CompiledRule` is what ``policy.compiled_controller()`` returns: the parameters and
   the names of the traces.
-* :func:`run_trials` runs whole trials (every tunnel of a state for ``n_ticks`` ticks, tunnels on
-  threads) with the rule chosen by the class of ``rule``: numba compiles one loop per rule,
-  on first use, with the rule's ``decide`` inlined; the tick between decisions is the model's
-  :func:`tunnel_marl.model.kernel.advance`. Calling it again continues from the state's tick
-  count, so a long run can be cut into slices with the same result.
+* :func:`run_trials` runs whole trials (a slice of the tunnels of a state for ``n_ticks`` ticks;
+  :func:`tunnel_marl.model.core.on_threads` gives the slices of a batch to threads) with the rule
+  chosen by the class of ``rule``: numba compiles one loop per rule, on first use, with the rule's
+  ``decide`` inlined; the tick between decisions is the model's
+  :func:`tunnel_marl.model.kernel.advance`. Calling it again continues from the state's tick count,
+  so a long run can be cut into slices with the same result.
 * Adding a controller: its module (the Python ``act``, the ``namedtuple``, ``decide``,
   ``trace``, one :func:`register_rule` call) and one line in
   :mod:`tunnel_marl.policies.registry`.
@@ -37,7 +38,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from numba.extending import overload
 
 from ..model.jit_cache import ensure_fresh
@@ -123,11 +124,13 @@ _dispatch(decide, 0)
 _dispatch(trace, 1)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def run_trials(M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
                trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
-               counts):
-    """Whole trials of a compiled rule, every tunnel for ``n_ticks`` ticks from its tick count now.
+               counts, lo, hi):
+    """Whole trials of a compiled rule, tunnels ``lo`` to ``hi - 1`` for ``n_ticks`` ticks from their
+    tick count now (the GIL released: :func:`tunnel_marl.model.core.on_threads` gives the slices
+    of a batch to threads).
 
     Records at the ticks ``record_ticks`` (T,) (ticks done in this call, before that tick's
     decisions): ``mass``, ``length`` (B, T) and the rule's traces ``traces`` (n_traces, B, T, N);
@@ -136,11 +139,12 @@ def run_trials(M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, t
     are written from ``log_offsets[b]`` into the ``log_*`` arrays (``log_length``: the true
     length; ``log_meas``: the deciding robot's L').
     """
-    B, N = S[F_MODE].shape
-    for b in prange(B):   # b as int64: prange's own index type would specialise _run_trial a second time
-        _run_trial(np.int64(b), M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
+    N = S[F_MODE].shape[1]
+    W, actions = scratch(N), np.zeros(N, np.int64)
+    for b in range(lo, hi):
+        _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
                    trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time,
-                   log_robot, counts, scratch(N), np.zeros(N, np.int64))
+                   log_robot, counts, W, actions)
 
 
 @kjit
@@ -149,6 +153,8 @@ def _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length
                counts, W, actions):
     """Trial b of :func:`run_trials` (W: the kernel's scratch, actions: (N,) int64 work array)."""
     N = S[F_MODE].shape[1]
+    for i in range(N):   # the work array holds nothing of the previous trial
+        actions[i] = 0
     log = log_offsets.size > 0
     rec = 0
     hour = 0
