@@ -9,8 +9,10 @@ N in {1, 3, 7, 16}) make axis mix-ups fail.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import fields
 
+import numba
 import numpy as np
 import pytest
 
@@ -960,3 +962,28 @@ def test_head_on_attempt_ends_by_the_hazard_of_its_cluster_now(third_in_cluster)
     assert core.model_arrays(p)[3][n] == expected
     half = 4.0 * math.sqrt(expected * (1 - expected) / K)
     assert abs(ended.mean() - expected) < half, (ended.mean(), expected)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs 2 threads")
+def test_on_threads_hands_out_each_tunnel_once() -> None:
+    """One slice per thread, covering every tunnel once, on worker threads; a small batch is one
+    call on the calling thread; an error in a slice reaches the caller."""
+    seen: list[tuple[int, int, str]] = []
+
+    def record(tag, lo, hi):
+        seen.append((lo, hi, threading.current_thread().name))
+
+    with core.threads(2):
+        core.on_threads(record, 101, "x")
+        slices = sorted(seen)
+        assert [(lo, hi) for lo, hi, _ in slices] == [(0, 50), (50, 101)]
+        assert all(name.startswith("tunnel-marl") for _, _, name in slices)
+        seen.clear()
+        core.on_threads(record, core.PARALLEL_MIN - 1, "x")
+        assert seen == [(0, core.PARALLEL_MIN - 1, threading.current_thread().name)]
+
+    def fail(lo, hi):
+        raise RuntimeError(f"slice {lo}:{hi}")
+
+    with core.threads(2), pytest.raises(RuntimeError, match="slice 0:32"):
+        core.on_threads(fail, 64)
