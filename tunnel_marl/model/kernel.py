@@ -250,12 +250,14 @@ def _decide(b, M, S, act):
 
 @kjit_inline
 def _timers(b, M, S):
-    """Phase 2: timed modes count down and end; in-tunnel maneuvers count down and resolve."""
+    """Phase 2: timed modes count down and end; in-tunnel maneuvers count down and resolve. Returns
+    whether a robot dumped its pellets (the tunnel's mass changed)."""
     P = M[0]
     dt = P[P_DT]
     mode, decision, timer, x = S[F_MODE], S[F_DECISION], S[F_TIMER], S[F_X]
     carrying, load = S[F_CARRYING], S[F_LOAD]
     N = mode.shape[1]
+    dumped = False
     for i in range(N):
         m = mode[b, i]
         if not (m == RESTING or m == DIGGING or m == EXIT_FACE or m == DUMPING or m == EXIT_HOME):
@@ -298,6 +300,7 @@ def _timers(b, M, S):
             if not busy:
                 mode[b, i] = GOING_OUT
         else:   # DUMPING
+            dumped = True
             S[F_MASS][b] += load[b, i]
             S[F_DEPOSITED][b, i] += load[b, i]
             S[F_SUCCESSES][b, i] += 1
@@ -339,6 +342,7 @@ def _timers(b, M, S):
             carrying[b, j] = False
             load[b, j] = 0.0
             S[F_DROPS][b, j] += 1
+    return dumped
 
 
 @kjit_inline
@@ -640,12 +644,13 @@ def advance(b, M, S, act, limit, W):
     while True:   # one tick: the phases of docs/model.md, each inlined here (not via a tick function
         # inlined in turn, whose whole inlined body numba would copy again: ~10 s of a cold start)
         _decide(b, M, S, act)
-        _timers(b, M, S)
+        dumped = _timers(b, M, S)
         _enter(b, M, S)
         _move(b, M, S, W)
         _contacts(b, M, S, W)
         _account(b, M, S, W)
-        _grow(b, M, S)
+        if dumped or n == 0:   # the length follows the mass, which changes only at a dump
+            _grow(b, M, S)
         S[F_T][b] += dt
         S[F_TICK][b] += 1
         n += 1
