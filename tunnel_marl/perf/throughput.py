@@ -12,7 +12,8 @@ Contract
   same work, one tunnel at a time, the same rule in Python. Core and reference are
   measured in interleaved rounds and each keeps its best round.
 * ``impl="evaluate"``: :func:`tunnel_marl.evaluation.evaluate.evaluate` of the Adaptive rule,
-  :data:`EVAL_TRIALS` trials x :data:`EVAL_HOURS` h of the default model (``wall_s``).
+  :data:`EVAL_TRIALS` trials x :data:`EVAL_HOURS` h of the default model (``wall_s``), the best
+  of :data:`ROUNDS` runs.
   Then the pair (``pair`` set): the Adaptive rule and the shipped network policy
   (``policy="shipped"``, compiled) on :data:`LEARNED_TRIALS` trials x :data:`LEARNED_HOURS` h
   each, in interleaved rounds, the best of each; their ratio is the ``learned_over_adaptive``
@@ -341,8 +342,10 @@ def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int
             keep("reference", bench_reference(params, start, ref_tunnels, ref_window, seed=k))
         records += [best[("core", int(B))] for B in sizes] + [best["reference"]]
         trials, hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (EVAL_TRIALS, EVAL_HOURS)
-        note(f"evaluate adaptive, {trials} trials x {hours:g} h")
-        records.append(bench_evaluate(params, trials, hours, threads))
+        for k in range(rounds):   # the best run counts, as for the core
+            note(f"evaluate adaptive, {trials} trials x {hours:g} h (run {k + 1}/{rounds})")
+            keep("evaluate", bench_evaluate(params, trials, hours, threads))
+        records.append(best["evaluate"])
         pair_trials, pair_hours = ((QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else
                                    (LEARNED_TRIALS, LEARNED_HOURS))
         pair: dict[str, dict[str, Any]] = {}
