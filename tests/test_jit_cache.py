@@ -50,5 +50,9 @@ def test_a_compilation_is_announced_on_stderr_and_a_cache_load_is_silent(tmp_pat
     lines = first.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("tunnel-marl: compiling model.stream.stream_keys for this "
                                                    "machine (first use; cached afterwards) ... done in ")
+    # the bench's cold start reads these lines back (perf/throughput.py)
+    from tunnel_marl.perf.throughput import _COMPILED
+
+    assert [name for name, _ in _COMPILED.findall(first.stderr)] == ["model.stream.stream_keys"]
     second = run()
     assert second.returncode == 0 and second.stderr == "" and second.stdout == first.stdout

@@ -36,6 +36,7 @@ compares the figures with :data:`TARGETS`; :func:`format_table` prints both.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -285,22 +286,28 @@ def first_use() -> None:
     env.step({})
 
 
-def _fresh_process_s(code: str, env: dict[str, str]) -> float:
-    """Seconds printed by ``code`` run in a fresh interpreter with ``env``."""
+_COMPILED = re.compile(r"tunnel-marl: compiling (\S+) for this machine .*? done in (\d+) s")
+
+
+def _fresh_process(code: str, env: dict[str, str]) -> tuple[float, list[list[Any]]]:
+    """Seconds printed by ``code`` run in a fresh interpreter with ``env``, and the compilations
+    its compile notice reported on stderr, ``[name, s]`` each (whole seconds)."""
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+    return (float(out.stdout.strip().splitlines()[-1]),
+            [[name, int(s)] for name, s in _COMPILED.findall(out.stderr)])
 
 
 def bench_startup() -> dict[str, Any]:
-    """Cold (empty NUMBA_CACHE_DIR) and warm first-use times and the import time, fresh processes."""
+    """Cold (empty NUMBA_CACHE_DIR) and warm first-use times and the import time, fresh processes;
+    ``compiled``: what the cold run compiled, in order, with the seconds of each."""
     timed = ("import time; t = time.perf_counter(); {body}; print(time.perf_counter() - t)")
     use = timed.format(body="from tunnel_marl.perf.throughput import first_use; first_use()")
     with tempfile.TemporaryDirectory(prefix="tunnel-marl-numba-") as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
-        cold = _fresh_process_s(use, env)
-        warm = _fresh_process_s(use, env)
-    imp = _fresh_process_s(timed.format(body="import tunnel_marl"), dict(os.environ))
-    return {"impl": "startup", "cold_s": cold, "warm_s": warm, "import_s": imp}
+        cold, compiled = _fresh_process(use, env)
+        warm, _ = _fresh_process(use, env)
+    imp, _ = _fresh_process(timed.format(body="import tunnel_marl"), dict(os.environ))
+    return {"impl": "startup", "cold_s": cold, "warm_s": warm, "import_s": imp, "compiled": compiled}
 
 
 def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int, ...] = CORE_SIZES,
@@ -452,5 +459,10 @@ def format_table(records: list[dict[str, Any]]) -> str:
         lines.append(f"first use in a fresh process: cold {up['cold_s']:.1f} s (empty numba cache: "
                      f"compiles the kernels), warm {up['warm_s']:.2f} s (cached); "
                      f"import tunnel_marl {up['import_s']:.2f} s")
+        if up.get("compiled"):   # the compile notice's lines, longest first
+            big = [f"{name} {s}" for name, s in sorted(up["compiled"], key=lambda c: -c[1]) if s >= 1]
+            small = len(up["compiled"]) - len(big)
+            lines.append("  compiled in the cold run (s): " + ", ".join(big)
+                         + (f"; {small} more under 1 s each" if small else ""))
     lines += format_targets(check_targets(records))
     return "\n".join(lines)
