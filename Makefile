@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e '.[dev,train,render,ray,es]'
+	$(VENV)/bin/tunnel-marl compile
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -494,3 +494,13 @@ def test_installed_executable(tmp_path):
     assert bad.returncode == 2
     assert bad.stderr.startswith("tunnel-marl: error:") and "grab_success" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_compile_names_what_it_compiled(capsys) -> None:
+    """`tunnel-marl compile` (warm here: the install ran it) names every part it compiled or loaded."""
+    from tunnel_marl.policies.registry import POLICY_NAMES
+
+    assert cli.main(["compile"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("compiled for this machine and cached: ")
+    assert all(name in out for name in POLICY_NAMES) and "the shipped network policy" in out

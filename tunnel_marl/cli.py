@@ -307,6 +307,15 @@ def build_parser() -> argparse.ArgumentParser:
         "script's Config.quick() (seconds per script).")
     add_flags(rep, "out", "quick", "seed", "no_progress", "ray", out=REQUIRED, seed=shown(0))
 
+    _subcommand(
+        sub, "compile", cmd_compile, "compile the kernels for this machine now (cached on disk)",
+        "Compile every compiled function a session uses (the trial loop of each controller and of "
+        "the shipped network policy, batched stepping, the PettingZoo env) for this machine, into "
+        "numba's disk cache: about a minute the first time, about a second when the cache is "
+        "current. `make` runs it when it installs; run it again after an upgrade, or on each "
+        "machine of a cluster, so that no later run waits for a compile. A line on stderr names "
+        "each function while it compiles.")
+
     info = _subcommand(
         sub, "info", cmd_info, "print the parameters, observation layout, actions and modes",
         "Print every model parameter (value and meaning), the observation layout, "
@@ -579,6 +588,18 @@ def cmd_reproduce(args: argparse.Namespace, argv: list[str]) -> int:
         _error(f"{e['script']} failed: {e['error']}")
     print(f"wrote {out / REPORT_MD} and {out / REPORT_JSON} in {report['wall_time_s']:.1f} s")
     return 0 if report["ok"] else 1
+
+
+# ---------------------------------------------------------------------------
+# compile
+# ---------------------------------------------------------------------------
+def cmd_compile(args: argparse.Namespace, argv: list[str]) -> int:
+    from .perf.throughput import compile_all
+
+    t0 = time.perf_counter()
+    parts = compile_all()
+    print(f"compiled for this machine and cached: {', '.join(parts)} ({time.perf_counter() - t0:.1f} s)")
+    return 0
 
 
 # ---------------------------------------------------------------------------

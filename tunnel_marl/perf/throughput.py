@@ -52,7 +52,7 @@ from ..model.stream import keys_for
 from ..util.units import SECONDS_PER_HOUR
 
 __all__ = ["CORE_SIZES", "WALL_S", "QUICK_WALL_S", "TARGETS", "run_bench", "format_table",
-           "core_reference_ratio", "check_targets", "first_use"]
+           "core_reference_ratio", "check_targets", "first_use", "compile_all"]
 
 CORE_SIZES: tuple[int, ...] = (1, 64, 1024)
 """Batch sizes (tunnels stepped at once) of the core measurements."""
@@ -287,6 +287,28 @@ def first_use() -> None:
 
 
 _COMPILED = re.compile(r"tunnel-marl: compiling (\S+) for this machine .*? done in (\d+) s")
+
+
+def compile_all(note: Any = None) -> list[str]:
+    """Compile, or load from numba's cache, every compiled function a session uses: the trial loop
+    of each registered controller and of the shipped network policy, then :func:`first_use` (the
+    Python loop, batched stepping, a PettingZoo step). ``note`` is called with a label before
+    each part. Returns the parts' labels."""
+    from ..evaluation.evaluate import evaluate
+    from ..policies.catalog import SHIPPED_POLICY
+    from ..policies.load import load_policy
+    from ..policies.registry import POLICY_NAMES
+
+    params = make_params(trial_duration=120.0)
+    parts: list[tuple[str, Any]] = [(name, name) for name in POLICY_NAMES]
+    parts.append(("the shipped network policy", load_policy(SHIPPED_POLICY)))
+    for label, policy in parts:
+        (note or (lambda _: None))(label)
+        evaluate(policy, params, 2, seed=0)
+    parts.append(("stepping and the PettingZoo env", None))
+    (note or (lambda _: None))(parts[-1][0])
+    first_use()
+    return [label for label, _ in parts]
 
 
 def _fresh_process(code: str, env: dict[str, str]) -> tuple[float, list[list[Any]]]:
