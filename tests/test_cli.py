@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 
@@ -324,8 +325,12 @@ def test_bench_table_has_ratio_and_targets():
     assert text.count("\n") >= len(records) + 1
     ratio = bench.core_reference_ratio(records)
     core_1024 = next(r for r in records if r["impl"] == "core" and r["num_envs"] == 1024)
+    assert "mode" not in core_1024   # the targets read the run on every thread
     ref = next(r for r in records if r["impl"] == "reference")
     assert ratio == pytest.approx(core_1024["robot_ticks_per_s"] / ref["robot_ticks_per_s"])
+    one = [r for r in records if r.get("mode") == "1 thread"]
+    assert len(one) == (1 if numba.get_num_threads() > 1 else 0)
+    assert all(r["impl"] == "core" and r["num_envs"] == 1024 and "1 thread" in text for r in one)
     targets = {t["name"]: t for t in bench.check_targets(records)}
     assert set(targets) == set(bench.TARGETS)
     assert targets["core_over_reference"]["value"] == pytest.approx(ratio)

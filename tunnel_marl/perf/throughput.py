@@ -8,6 +8,9 @@ Contract
   tunnel runs :data:`WINDOW_TICKS` ticks from a mid-trial state (t = :data:`START_S`)
   under the Reversal rule (P_r = :data:`P_REVERSE`), in one call of the compiled
   whole-trial loop (:func:`tunnel_marl.policies.compiled.run_trials`), on ``threads`` threads.
+  With more than one thread, the largest batch is measured on one thread too (``mode`` "1
+  thread", in the same rounds): the speed per thread, which a shared machine's load changes
+  less than the speed of two threads.
 * ``impl="reference"``: :class:`tunnel_marl.model.reference.ReferenceTunnel` (plain loops) on the
   same work, one tunnel at a time, the same rule in Python. Core and reference are
   measured in interleaved rounds and each keeps its best round.
@@ -43,6 +46,7 @@ import tempfile
 import time
 from typing import Any
 
+import numba
 import numpy as np
 
 from ..model import core
@@ -363,13 +367,20 @@ def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int
             if key not in best or record["robot_ticks_per_s"] > best[key]["robot_ticks_per_s"]:
                 best[key] = record
 
+        one_thread = numba.get_num_threads() > 1 and max(sizes) >= core.PARALLEL_MIN
         for k in range(rounds):
             for B in sizes:
                 note(f"core B={B} (round {k + 1}/{rounds})")
                 keep(("core", B), bench_core(params, start, int(B), window, seed=k))
+            if one_thread:   # the same work on one thread: the speed per thread, and the threads' gain
+                note(f"core B={max(sizes)} on one thread (round {k + 1}/{rounds})")
+                with core.threads(1):
+                    keep("core1", {**bench_core(params, start, int(max(sizes)), window, seed=k),
+                                   "mode": "1 thread"})
             note(f"reference (round {k + 1}/{rounds})")
             keep("reference", bench_reference(params, start, ref_tunnels, ref_window, seed=k))
-        records += [best[("core", int(B))] for B in sizes] + [best["reference"]]
+        records += [best[("core", int(B))] for B in sizes] + ([best["core1"]] if one_thread else [])
+        records.append(best["reference"])
         trials, hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (EVAL_TRIALS, EVAL_HOURS)
         for k in range(rounds):   # the best run counts, as for the core
             note(f"evaluate adaptive, {trials} trials x {hours:g} h (run {k + 1}/{rounds})")
@@ -404,14 +415,14 @@ def _find(records: list[dict[str, Any]], impl: str, **match: Any) -> dict[str, A
 
 def core_reference_ratio(records: list[dict[str, Any]], num_envs: int = 1024) -> float | None:
     """robot-ticks/s of the core at ``num_envs`` over that of the reference (None if either is missing)."""
-    c, r = _find(records, "core", num_envs=num_envs), _find(records, "reference")
+    c, r = _find(records, "core", num_envs=num_envs, mode=None), _find(records, "reference")
     return None if c is None or r is None else c["robot_ticks_per_s"] / r["robot_ticks_per_s"]
 
 
 def check_targets(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per :data:`TARGETS` entry: ``name``, ``what``, ``value`` (None if not measured),
     ``op``, ``target``, ``met`` (None if not measured)."""
-    c = _find(records, "core", num_envs=1024)
+    c = _find(records, "core", num_envs=1024, mode=None)
     ev = next((r for r in records if r["impl"] == "evaluate" and not r.get("pair")), None)
     pa, ps = _find(records, "evaluate", pair=True, policy="adaptive"), _find(records, "evaluate", pair=True,
                                                                             policy="shipped")
