@@ -51,8 +51,8 @@ def test_a_compilation_is_announced_on_stderr_and_a_cache_load_is_silent(tmp_pat
     assert len(lines) == 1 and lines[0].startswith("tunnel-marl: compiling model.stream.stream_keys for this "
                                                    "machine (first use; cached afterwards) ... done in ")
     # the bench's cold start reads these lines back (perf/throughput.py)
-    from tunnel_marl.perf.throughput import _COMPILED
+    from tunnel_marl.model.jit_cache import compile_notices
 
-    assert [name for name, _ in _COMPILED.findall(first.stderr)] == ["model.stream.stream_keys"]
+    assert [name for name, _ in compile_notices(first.stderr)] == ["model.stream.stream_keys"]
     second = run()
     assert second.returncode == 0 and second.stderr == "" and second.stdout == first.stdout

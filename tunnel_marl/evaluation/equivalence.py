@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -140,18 +141,6 @@ def ks_2samp(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return d, min(max(p, 0.0), 1.0)
 
 
-def _normal_quantile(q: float) -> float:
-    """The standard normal quantile (bisection on erf: no scipy needed)."""
-    lo, hi = -10.0, 10.0
-    for _ in range(100):
-        mid = 0.5 * (lo + hi)
-        if 0.5 * (1.0 + math.erf(mid / math.sqrt(2.0))) < q:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
-
-
 def compare(reference: dict[str, np.ndarray], other: dict[str, np.ndarray],
             alpha: float = 0.01) -> list[dict[str, Any]]:
     """One row per quantity of ``reference``: the means, the difference and its Welch standard
@@ -161,7 +150,7 @@ def compare(reference: dict[str, np.ndarray], other: dict[str, np.ndarray],
     if missing:
         raise KeyError(f"the samples lack {', '.join(missing)}")
     per_test = alpha / max(len(reference), 1)
-    z_max = _normal_quantile(1.0 - per_test / 2.0)
+    z_max = statistics.NormalDist().inv_cdf(1.0 - per_test / 2.0)
     rows = []
     for k, a in reference.items():
         b = other[k]

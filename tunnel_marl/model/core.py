@@ -340,9 +340,15 @@ def threads(n: int | None) -> Iterator[None]:
 # ---------------------------------------------------------------------------
 # stepping
 # ---------------------------------------------------------------------------
-PARALLEL_MIN = kernel.PARALLEL_MIN
+PARALLEL_MIN = 32
 """Batches of fewer tunnels run on the calling thread (handing work to threads would cost more)."""
-_POOL: list[concurrent.futures.ThreadPoolExecutor] = []
+
+
+@functools.lru_cache(maxsize=1)
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    """The worker threads of :func:`on_threads`, started on first use (NUMBA_NUM_THREADS of them)."""
+    return concurrent.futures.ThreadPoolExecutor(int(numba.config.NUMBA_NUM_THREADS),
+                                                 thread_name_prefix="tunnel-marl")
 
 
 def on_threads(fn: Callable[..., Any], B: int, *args: Any) -> None:
@@ -355,11 +361,8 @@ def on_threads(fn: Callable[..., Any], B: int, *args: Any) -> None:
     if n <= 1:
         fn(*args, 0, B)
         return
-    if not _POOL:
-        _POOL.append(concurrent.futures.ThreadPoolExecutor(int(numba.config.NUMBA_NUM_THREADS),
-                                                           thread_name_prefix="tunnel-marl"))
     edges = [B * k // n for k in range(n + 1)]
-    futures = [_POOL[0].submit(fn, *args, lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    futures = [_pool().submit(fn, *args, lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
     for f in futures:
         f.result()
 

@@ -20,12 +20,14 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import re
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["STAMP_NAME", "compiled_sources", "ensure_fresh", "install_compile_notice", "sources_fingerprint"]
+__all__ = ["STAMP_NAME", "compile_notices", "compiled_sources", "ensure_fresh", "install_compile_notice",
+           "sources_fingerprint"]
 
 STAMP_NAME = "tunnel-marl-sources.sha256"
 """The file in a cache directory that holds the fingerprint its cached code was compiled from."""
@@ -78,6 +80,15 @@ def install_compile_notice() -> None:
                 self.start = 0.0
 
     event.register("numba:compile", Notice())
+
+
+_NOTICE = re.compile(r"tunnel-marl: compiling (\S+) for this machine .*? done in (\d+) s")
+"""A whole line of the notice of :func:`install_compile_notice` (name, whole seconds)."""
+
+
+def compile_notices(text: str) -> list[tuple[str, str]]:
+    """The (name, seconds) of every compile notice in ``text`` (a process's stderr)."""
+    return _NOTICE.findall(text)
 
 
 def ensure_fresh(dispatcher: Any) -> None:

@@ -617,10 +617,6 @@ def _over(b, M, S):
 # ---------------------------------------------------------------------------
 # batched entry points
 # ---------------------------------------------------------------------------
-PARALLEL_MIN = 32
-"""Batches of fewer tunnels run on the calling thread (handing work to threads would cost more)."""
-
-
 @njit(cache=True)
 def tick_rows(M, S, actions, active):
     """One tick of every tunnel with ``active`` (B,) bool True, on the calling thread."""

@@ -39,7 +39,6 @@ compares the figures with :data:`TARGETS`; :func:`format_table` prints both.
 from __future__ import annotations
 
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -50,6 +49,7 @@ import numba
 import numpy as np
 
 from ..model import core
+from ..model.jit_cache import compile_notices
 from ..model.params import TunnelParams, make_params
 from ..model.spaces import Action, Decision
 from ..model.stream import keys_for
@@ -290,29 +290,20 @@ def first_use() -> None:
     env.step({})
 
 
-_COMPILED = re.compile(r"tunnel-marl: compiling (\S+) for this machine .*? done in (\d+) s")
-
-
-def compile_all(note: Any = None) -> list[str]:
+def compile_all() -> list[str]:
     """Compile, or load from numba's cache, every compiled function a session uses: the trial loop
     of each registered controller and of the shipped network policy, then :func:`first_use` (the
-    Python loop, batched stepping, a PettingZoo step). ``note`` is called with a label before
-    each part. Returns the parts' labels."""
+    Python loop, batched stepping, a PettingZoo step). Returns the parts' labels."""
     from ..evaluation.evaluate import evaluate
     from ..policies.catalog import SHIPPED_POLICY
     from ..policies.load import load_policy
     from ..policies.registry import POLICY_NAMES
 
     params = make_params(trial_duration=120.0)
-    parts: list[tuple[str, Any]] = [(name, name) for name in POLICY_NAMES]
-    parts.append(("the shipped network policy", load_policy(SHIPPED_POLICY)))
-    for label, policy in parts:
-        (note or (lambda _: None))(label)
+    for policy in (*POLICY_NAMES, load_policy(SHIPPED_POLICY)):
         evaluate(policy, params, 2, seed=0)
-    parts.append(("stepping and the PettingZoo env", None))
-    (note or (lambda _: None))(parts[-1][0])
     first_use()
-    return [label for label, _ in parts]
+    return [*POLICY_NAMES, "the shipped network policy", "stepping and the PettingZoo env"]
 
 
 def _fresh_process(code: str, env: dict[str, str]) -> tuple[float, list[list[Any]]]:
@@ -320,7 +311,7 @@ def _fresh_process(code: str, env: dict[str, str]) -> tuple[float, list[list[Any
     its compile notice reported on stderr, ``[name, s]`` each (whole seconds)."""
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     return (float(out.stdout.strip().splitlines()[-1]),
-            [[name, int(s)] for name, s in _COMPILED.findall(out.stderr)])
+            [[name, int(s)] for name, s in compile_notices(out.stderr)])
 
 
 def bench_startup() -> dict[str, Any]:
