@@ -233,3 +233,30 @@ def test_exact_values_are_the_correctly_rounded_ones() -> None:
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError):
             exact.one_minus_exp(bad)
+
+
+@pytest.mark.parametrize("n_robots, case", [(1, 0), (2, 1), (3, 2), (3, 3), (5, 4), (8, 5)])
+def test_event_driven_stepping_equals_ticking(n_robots: int, case: int) -> None:
+    """Stepping until a decision (which glides over the ticks between events) ends in the state that
+    ticking one tick at a time gives, field for field, over whole trials of wide-ranging
+    parameters: the ticks the kernel glides over are ticks of the model (the reference test above
+    checks ticking against the reference)."""
+    rng = np.random.default_rng(500 + case)
+    params = random_params(rng, n_robots)
+    if case % 2:
+        params = params.replace(one_decision_per_contact=True)
+    B = 8
+    stepped, ticked = core.init_state(params, B, seed=case), core.init_state(params, B, seed=case)
+    p_yield = rng.uniform(0.0, 0.9, size=B)
+    multi = 0
+    while not core.truncated(params, stepped).all():
+        actions = (rng.random((B, n_robots)) < p_yield[:, None]).astype(np.int64)
+        until = stepped.tick + rng.integers(1, 400, B) if rng.random() < 0.3 else None
+        ticks = core.step_until_decision(params, stepped, actions, until=until)
+        multi += int((ticks > 1).sum())
+        for k in range(int(ticks.max())):
+            core.tick(params, ticked, actions if k == 0 else np.zeros_like(actions), active=ticks > k)
+        for f in fields(core.TunnelState):
+            got, want = getattr(stepped, f.name), getattr(ticked, f.name)
+            assert np.array_equal(got, want), f"{f.name} differs between stepping and ticking"
+    assert multi > 0 and stepped.successes.sum() > 0

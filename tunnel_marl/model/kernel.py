@@ -140,11 +140,15 @@ def _attempt_ends(M, size, u):
 @njit(cache=True)
 def scratch(n):
     """(order, inside, size) int64, (x0, new) float64, (inward, outward, arrived, exited, contact, ask)
-    bool, each (N,)."""
+    bool, each (N,); then the glide's (:func:`_glide_bound`): (kind, activity, jams) int64 and
+    (velocity) float64, each (N,), ``meta`` (2,) int64: the number of robots in the tunnel
+    (written by the contact phase) and of jams (clusters of 2 or more), and (leader) int64 (N,)."""
     return (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
             np.empty(n), np.empty(n),
             np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_),
-            np.empty(n, np.bool_), np.empty(n, np.bool_))
+            np.empty(n, np.bool_), np.empty(n, np.bool_),
+            np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n),
+            np.zeros(2, np.int64), np.empty(n, np.int64))
 
 
 # ---------------------------------------------------------------------------
@@ -154,16 +158,21 @@ def scratch(n):
 def _account(b, M, S, W):
     """Phase 6: time accounting, by where the robot is at the end of the tick."""
     dt = M[0][P_DT]
-    mode = S[F_MODE]
-    for i in range(mode.shape[1]):
-        if _in_tunnel(mode[b, i]):
-            S[F_TIME_IN][b, i] += dt
-        else:
-            S[F_TIME_OUTSIDE][b, i] += dt
-        if S[F_CONTACT][b, i]:
-            S[F_TIME_CONTACT][b, i] += dt
-        S[F_ACTIVITY][b, i, _activity(b, S, W, i)] += dt
+    for i in range(S[F_MODE].shape[1]):
+        _account_robot(b, S, i, _activity(b, S, W, i), dt)
     S[F_TIME_AT_LENGTH][b, _length_bin(S, b)] += dt
+
+
+@kjit_inline
+def _account_robot(b, S, i, a, dt):
+    """Robot i's share of phase 6: a tick of dt s in or outside the tunnel, in contact, at activity a."""
+    if _in_tunnel(S[F_MODE][b, i]):
+        S[F_TIME_IN][b, i] += dt
+    else:
+        S[F_TIME_OUTSIDE][b, i] += dt
+    if S[F_CONTACT][b, i]:
+        S[F_TIME_CONTACT][b, i] += dt
+    S[F_ACTIVITY][b, i, a] += dt
 
 
 @kjit_inline
@@ -408,6 +417,13 @@ def _order(b, S, order):
 
 
 @kjit_inline
+def _odometry(b, M, S, i, dx):
+    """Robot i's odometry counts a move of dx BL with this tick's relative error."""
+    odo = S[F_ODO]
+    odo[b, i] = odo[b, i] + dx * (1.0 + M[0][P_ODO_NOISE] * SQRT12 * (_u(S, b, i, U_ODOMETRY) - 0.5))
+
+
+@kjit_inline
 def _move(b, M, S, W):
     """Phase 4: travel along the tunnel with single-file blocking."""
     P, vin, vout = M[0], M[1], M[2]
@@ -476,8 +492,7 @@ def _move(b, M, S, W):
     for k in range(n):
         i = order[k]
         if inward[i] or outward[i]:
-            dx = new[i] - x0[i]
-            odo[b, i] = odo[b, i] + dx * (1.0 + P[P_ODO_NOISE] * SQRT12 * (_u(S, b, i, U_ODOMETRY) - 0.5))
+            _odometry(b, M, S, i, new[i] - x0[i])
             x[b, i] = new[i]
         if arrived[i]:
             mode[b, i] = DIGGING
@@ -502,7 +517,7 @@ def _contacts(b, M, S, W):
     order, inside, size = W[0], W[1], W[2]
     contact_new, ask = W[9], W[10]
     mode, x, timer, stall, partner = S[F_MODE], S[F_X], S[F_TIMER], S[F_STALL], S[F_PARTNER]
-    contact, cluster, odo = S[F_CONTACT], S[F_CLUSTER], S[F_ODO]
+    contact, cluster = S[F_CONTACT], S[F_CLUSTER]
     N = mode.shape[1]
     n = 0
     for k in range(N):   # same order as the move phase
@@ -566,19 +581,25 @@ def _contacts(b, M, S, W):
             stall[b, i] = ATTEMPT
             stall[b, j] = ATTEMPT
     # robot-wall contacts and wheel slip
-    p_move, p_man = M[4][0], M[4][1]
     for i in range(N):
-        m = mode[b, i]
-        if not _in_tunnel(m):
+        if _in_tunnel(mode[b, i]):
+            _wall(b, M, S, i)
+        else:
             S[F_WALL][b, i] = False
-            continue
-        maneuvering = stall[b, i] > 0.0 or partner[b, i] >= 0 or m == EXIT_FACE
-        p_wall = p_man if maneuvering else p_move
-        uw = _u(S, b, i, U_WALL)
-        hit = uw < p_wall
-        S[F_WALL][b, i] = hit
-        if hit:   # the slip error reuses the wall draw: u / p_wall is uniform given a contact
-            odo[b, i] += P[P_SLIP_NOISE] * SQRT12 * (uw / p_wall - 0.5)
+    W[15][0] = n
+
+
+@kjit_inline
+def _wall(b, M, S, i):
+    """Robot i (in the tunnel) touches a wall this tick or not, by its hazard travelling or
+    maneuvering; a contact adds the wheel slip's error to its odometry."""
+    maneuvering = S[F_STALL][b, i] > 0.0 or S[F_PARTNER][b, i] >= 0 or S[F_MODE][b, i] == EXIT_FACE
+    p_wall = M[4][1] if maneuvering else M[4][0]
+    uw = _u(S, b, i, U_WALL)
+    hit = uw < p_wall
+    S[F_WALL][b, i] = hit
+    if hit:   # the slip error reuses the wall draw: u / p_wall is uniform given a contact
+        S[F_ODO][b, i] += M[0][P_SLIP_NOISE] * SQRT12 * (uw / p_wall - 0.5)
 
 
 @kjit_inline
@@ -596,6 +617,312 @@ def _grow(b, M, S):
                 S[F_X][b, i] += grown
                 S[F_ODO][b, i] += grown
         S[F_LENGTH][b] = new
+
+
+# ---------------------------------------------------------------------------
+# gliding: the ticks between events, with the arithmetic of a tick and none of its decisions
+# ---------------------------------------------------------------------------
+G_TIMED, G_ENTERING, G_TURN, G_ATTEMPT_IN, G_ATTEMPT_OUT, G_FREE, G_IN, G_OUT, G_WAIT, G_FOLLOW = range(10)
+"""What a robot does in a glide (:func:`_glide_bound`): counts its mode's timer down; waits to
+enter; turns (counts its stall down); is the robot going in, or the one coming out, of a head-on
+attempt (the one going in draws the attempt's end each tick); travels in or out at its full
+speed; is free in the lane but blocked where it is (``G_FREE``: not yet classified); or
+follows a slower robot travelling at its full speed the same way, follow_gap behind it."""
+FOLLOWING = 1e-9
+"""BL: a robot this close to follow_gap behind the robot ahead (of the last tick's rounding) follows it."""
+GLIDE_TOL = 1e-7
+"""BL (or s): the margin by which a glide stops short of a threshold (float error is ~1e-13)."""
+GLIDE_MAX = 1 << 40
+
+
+@kjit
+def _span(d, rate):
+    """The most whole ticks j >= 0 with j x rate <= d - GLIDE_TOL (rate > 0); -1 when d < GLIDE_TOL."""
+    if d < GLIDE_TOL:
+        return -1
+    q = (d - GLIDE_TOL) / rate
+    return GLIDE_MAX if q >= GLIDE_MAX else int(np.floor(q))
+
+
+@kjit
+def _behind(kind, leader, i, a, g, v, va, fg, travel, K):
+    """Robot i, free, travelling the way ``travel`` (G_IN or G_OUT) at v BL per tick, g BL behind
+    robot a that travels the same way at va: i follows a (G_FOLLOW) when it is follow_gap behind
+    a that travels at full speed and a is the slower; else it travels at full speed, as long as
+    it stays more than follow_gap behind. Returns the bound K lowered to that, -1 when i may
+    not glide (closer than follow_gap, or following a robot that itself follows)."""
+    if kind[a] == travel and abs(g - 1.0 - fg) <= FOLLOWING and v - va > GLIDE_TOL and fg > TOUCH + GLIDE_TOL:
+        kind[i] = G_FOLLOW
+        leader[i] = a
+        return K
+    if g - 1.0 - fg < GLIDE_TOL:
+        return -1
+    kind[i] = travel
+    return min(K, _span(g - 1.0 - fg, v - va)) if v > va else K
+
+
+@kjit_inline
+def _glide_bound(b, M, S, W):
+    """After a tick with no decision pending: the number of ticks from now in which, for certain,
+    no event happens but a head-on attempt's end (a draw, which :func:`_glide` checks each tick):
+    no timer or turn ends, no robot arrives at the face, leaves the tunnel, enters or is asked, no
+    contact starts or ends, every robot of the lane travels at its full speed or stays where it
+    is, and a robot waiting to enter finds the first BL occupied. 0 when the next tick may hold
+    one. Fills the glide's scratch: each robot's kind and activity, the travellers' velocities
+    (BL per tick, signed), and the sizes of the jams in the order of the contact phase."""
+    P, vin, vout = M[0], M[1], M[2]
+    dt = P[P_DT]
+    mode, timer, stall, partner, x = S[F_MODE], S[F_TIMER], S[F_STALL], S[F_PARTNER], S[F_X]
+    contact = S[F_CONTACT]
+    inside, kind, act, jams, vel, meta = W[1], W[11], W[12], W[13], W[14], W[15]
+    N = mode.shape[1]
+    K = GLIDE_MAX
+    entering = False
+    at_face = 0
+    for i in range(N):
+        m = mode[b, i]
+        vel[i] = 0.0
+        act[i] = MODE_ACTIVITY[m]
+        if m == RESTING or m == DIGGING or m == EXIT_FACE or m == DUMPING or m == EXIT_HOME:
+            if timer[b, i] <= 1e-9:   # a robot at the face waiting for a clear lane
+                return 0
+            kind[i] = G_TIMED
+            K = min(K, _span(timer[b, i] - 1e-9, dt))
+            if _at_face(m):
+                at_face += 1
+        elif m == ENTERING:
+            kind[i] = G_ENTERING
+            entering = True
+        elif m == GOING_IN or m == GOING_OUT:
+            if partner[b, i] >= 0:
+                if stall[b, i] <= 0.0:   # an attempt that ended (resolved in the next tick)
+                    return 0
+                kind[i] = G_ATTEMPT_IN if m == GOING_IN else G_ATTEMPT_OUT
+                act[i] = A_HEAD_ON
+            elif stall[b, i] > 0.0:
+                kind[i] = G_TURN
+                act[i] = A_TURN
+                K = min(K, _span(stall[b, i] - 1e-9, dt))
+            else:
+                kind[i] = G_FREE
+        else:   # at home, deciding
+            return 0
+    if K <= 0:
+        return 0
+    n = meta[0]   # inside[:n]: the robots in the tunnel by position (the lane's, then the face's)
+    nc = 0
+    while nc < n and (mode[b, inside[nc]] == GOING_IN or mode[b, inside[nc]] == GOING_OUT):
+        nc += 1
+    xf = S[F_LENGTH][b] - 0.5
+    room = at_face < P[P_FACE_CAPACITY]
+    fg = P[P_FOLLOW_GAP]
+    # the lane's free robots going in, the one nearest the face first (the move phase's pass A)
+    for k in range(nc - 1, -1, -1):
+        i = inside[k]
+        if kind[i] != G_FREE or mode[b, i] != GOING_IN:
+            continue
+        xi, v = x[b, i], vin[i]
+        if k + 1 < nc:
+            a = inside[k + 1]
+            g = x[b, a] - xi
+            if kind[a] == G_IN or kind[a] == G_FOLLOW:   # travelling in
+                K = _behind(kind, W[16], i, a, g, v, vel[a], fg, G_IN, K)
+                if K < 0:
+                    return 0
+            elif kind[a] == G_FREE:   # coming out, free: head-on, each may close half the gap
+                K = min(K, _span(g - 1.0 - 2.0 * max(v, vout[a]), v + vout[a]) + 1)
+                kind[i] = G_IN
+            elif x[b, a] - 1.0 <= xi:   # blocked by a robot that stays
+                kind[i] = G_WAIT
+            else:
+                K = min(K, _span(g - 1.0 - TOUCH, v))
+                kind[i] = G_IN
+        else:
+            limit = xf if room else xf - 1.0
+            if limit <= xi:
+                kind[i] = G_WAIT
+            else:
+                K = min(K, _span(limit - TOUCH - xi, v))
+                kind[i] = G_IN
+        if kind[i] == G_IN:
+            vel[i] = v
+        elif kind[i] == G_FOLLOW:
+            vel[i] = vin[W[16][i]]
+        else:
+            act[i] = A_WAITING
+    # the lane's free robots coming out, the one nearest the entrance first (pass B)
+    for k in range(nc):
+        i = inside[k]
+        if kind[i] != G_FREE:
+            continue
+        xi, v = x[b, i], vout[i]
+        if k >= 1:
+            a = inside[k - 1]
+            g = xi - x[b, a]
+            if kind[a] == G_OUT or (kind[a] == G_FOLLOW and mode[b, a] == GOING_OUT):   # travelling out
+                K = _behind(kind, W[16], i, a, g, v, -vel[a], fg, G_OUT, K)
+                if K < 0:
+                    return 0
+            elif kind[a] == G_IN:   # going in: head-on (bounded in pass A)
+                kind[i] = G_OUT
+            elif x[b, a] + 1.0 >= xi:
+                kind[i] = G_WAIT
+            else:
+                K = min(K, _span(g - 1.0 - TOUCH, v))
+                kind[i] = G_OUT
+        else:
+            K = min(K, _span(xi - TOUCH, v))
+            kind[i] = G_OUT
+        if kind[i] == G_OUT:
+            vel[i] = -v
+        elif kind[i] == G_FOLLOW:
+            vel[i] = -vout[W[16][i]]
+        else:
+            act[i] = A_WAITING
+    if K <= 0:
+        return 0
+    # contacts: touching neighbours stay where they are, the others do not close in to touch; the
+    # runs of touching robots must be the clusters the contact phase found (a tick that grew the
+    # tunnel moved the face's robots after it), and give the jams in that phase's order
+    nj = 0
+    start = 0
+    for k in range(1, n + 1):
+        touch = False
+        if k < n:
+            p, i = inside[k - 1], inside[k]
+            g = x[b, i] - x[b, p]
+            touch = g <= 1.0 + TOUCH
+            if touch:
+                if vel[i] != 0.0 or vel[p] != 0.0:
+                    return 0
+            elif vel[p] > vel[i]:
+                K = min(K, _span(g - 1.0 - TOUCH, vel[p] - vel[i]))
+        if not touch:   # the run inside[start:k] ends
+            c = k - start
+            for q in range(start, k):
+                if S[F_CLUSTER][b, inside[q]] != c or contact[b, inside[q]] != (c >= 2):
+                    return 0
+            if c >= 2:
+                jams[nj] = c
+                nj += 1
+            start = k
+    meta[1] = nj
+    # a free robot going in, blocked in contact, is asked again after contact_time s
+    if P[P_ONCE] == 0.0:
+        for i in range(N):
+            if kind[i] == G_WAIT and mode[b, i] == GOING_IN and contact[b, i]:
+                K = min(K, _span(P[P_CONTACT_TIME] - 1e-9 - timer[b, i], dt))
+    if entering:   # the first BL stays occupied: by a robot that does not go in, or until it is past
+        stays = False
+        occupied = 0   # ticks that a robot going in keeps it occupied (0: no one is in it)
+        for k in range(n):
+            i = inside[k]
+            if x[b, i] < 1.0 - TOUCH:
+                if vel[i] <= 0.0:
+                    stays = True
+                else:
+                    occupied = max(occupied, _span(1.0 - TOUCH - x[b, i], vel[i]) + 1)
+        if not stays:
+            K = min(K, occupied)
+    return max(K, 0)
+
+
+@kjit_inline
+def _glide(b, M, S, W, k):
+    """Up to ``k`` ticks of tunnel b in which :func:`_glide_bound` found no event: each does what
+    a tick does then, the same arithmetic in the same order (timers count, travellers move and
+    their odometry counts, walls are touched, time is accounted), and none of its decisions.
+    Ends with the trial, and before a tick in which a head-on attempt ends; returns the ticks
+    done. Robots do not read each other in a glide, so each runs all its ticks at once, its
+    fields held in locals."""
+    P = M[0]
+    dt, duration = P[P_DT], P[P_DURATION]
+    mode, timer, stall, x, odo = S[F_MODE], S[F_TIMER], S[F_STALL], S[F_X], S[F_ODO]
+    kind, act, jams, vel, meta = W[11], W[12], W[13], W[14], W[15]
+    N = mode.shape[1]
+    key, tick0 = S[F_KEY][b], S[F_TICK][b]
+    t = S[F_T][b]
+    n = 0   # the ticks to go: to the trial's end at most
+    while n < k:
+        t += dt
+        n += 1
+        if t >= duration - 1e-9:
+            break
+    for i in range(N):   # and before a head-on attempt ends
+        if kind[i] == G_ATTEMPT_IN:
+            size = S[F_CLUSTER][b, i]
+            for j in range(n):
+                if _attempt_ends(M, size, uniform(key, tick0 + j, i, U_MANEUVER)):
+                    n = j
+                    break
+    if n == 0:
+        return 0
+    odo_noise, slip_noise = P[P_ODO_NOISE] * SQRT12, P[P_SLIP_NOISE] * SQRT12
+    for i in range(N):   # the start positions, for the followers' leaders
+        W[3][i] = x[b, i]
+    for i in range(N):
+        c = kind[i]
+        m = mode[b, i]
+        moving = c == G_IN or c == G_OUT
+        following = c == G_FOLLOW
+        v = vel[i]
+        xa, back, gap = 0.0, 0.0, 0.0
+        if following:   # the leader's track: it travels at its full speed (v), follow_gap ahead or behind
+            xa = W[3][W[16][i]]
+            back = 1.0 if m == GOING_IN else -1.0
+            gap = P[P_FOLLOW_GAP] if m == GOING_IN else -P[P_FOLLOW_GAP]
+        in_contact = S[F_CONTACT][b, i]
+        count = (-dt if c == G_TIMED else
+                 dt if c == G_ENTERING or (c == G_WAIT and m == GOING_IN and in_contact) else 0.0)
+        turning = c == G_TURN
+        walls = _in_tunnel(m)
+        maneuvering = S[F_STALL][b, i] > 0.0 or S[F_PARTNER][b, i] >= 0 or m == EXIT_FACE
+        p_wall = M[4][1] if maneuvering else M[4][0]
+        xi, oi, ti, si = x[b, i], odo[b, i], timer[b, i], stall[b, i]
+        where = S[F_TIME_IN][b, i] if walls else S[F_TIME_OUTSIDE][b, i]
+        touching, doing = S[F_TIME_CONTACT][b, i], S[F_ACTIVITY][b, i, act[i]]
+        hit = False
+        for j in range(n):
+            if moving:   # the move phase's arithmetic (_move, _odometry)
+                x1 = xi + v
+                oi = oi + (x1 - xi) * (1.0 + odo_noise * (uniform(key, tick0 + j, i, U_ODOMETRY) - 0.5))
+                xi = x1
+            elif following:   # pass A's (B's) limit: new[a] - 1 - follow_gap (new[a] + 1 + follow_gap)
+                xa = xa + v
+                x1 = xa - back - gap
+                oi = oi + (x1 - xi) * (1.0 + odo_noise * (uniform(key, tick0 + j, i, U_ODOMETRY) - 0.5))
+                xi = x1
+            if count != 0.0:
+                ti += count
+            if turning:
+                si -= dt
+            if walls:   # the contact phase's (_wall)
+                uw = uniform(key, tick0 + j, i, U_WALL)
+                hit = uw < p_wall
+                if hit:
+                    oi += slip_noise * (uw / p_wall - 0.5)
+            where += dt   # phase 6's (_account_robot)
+            if in_contact:
+                touching += dt
+            doing += dt
+        x[b, i], odo[b, i], timer[b, i], stall[b, i] = xi, oi, ti, si
+        if walls:
+            S[F_WALL][b, i] = hit
+            S[F_TIME_IN][b, i] = where
+        else:
+            S[F_TIME_OUTSIDE][b, i] = where
+        S[F_TIME_CONTACT][b, i] = touching
+        S[F_ACTIVITY][b, i, act[i]] = doing
+    length_bin = _length_bin(S, b)
+    t = S[F_T][b]
+    for _ in range(n):
+        S[F_TIME_AT_LENGTH][b, length_bin] += dt
+        for q in range(meta[1]):
+            S[F_JAM_TIME][b, jams[q]] += dt
+        t += dt
+    S[F_T][b] = t
+    S[F_TICK][b] = tick0 + n
+    return n
 
 
 @kjit_inline
@@ -654,6 +981,11 @@ def advance(b, M, S, act, limit, W):
         n += 1
         if pending(b, S) or S[F_TICK][b] >= limit or _over(b, M, S):
             return n
+        glide = min(_glide_bound(b, M, S, W), limit - S[F_TICK][b])
+        if glide > 0:
+            n += _glide(b, M, S, W, glide)
+            if S[F_TICK][b] >= limit or _over(b, M, S):
+                return n
 
 
 @njit(cache=True, nogil=True)
