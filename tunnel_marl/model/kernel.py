@@ -956,7 +956,9 @@ def tick_rows(M, S, actions, active):
 @kjit
 def advance(b, M, S, act, limit, W):
     """Tick tunnel b (the first tick applies ``act`` (N,)) until one of its robots must decide, its
-    tick count reaches ``limit`` or its trial ends; returns the ticks done (at least one).
+    tick count reaches ``limit`` or its trial ends; returns the ticks done (at least one). After
+    each tick it glides over the ticks that :func:`_glide_bound` finds free of events
+    (:func:`_glide`): the same ticks, done with their arithmetic only.
 
     The one place where the tick is inlined into a loop: the event-driven stepping and the
     whole-trial loop both call it (once per decision, not once per tick). Every caller passes the
