@@ -76,7 +76,7 @@ MODEL_RANGES: dict[str, tuple[float, float, bool]] = {
     "pass_success": (0.1, 0.9, False),
     "jam_exponent": (1.0, 4.0, False),    # MODEL.md: jam resolution grows steeply with size (3-robot >= 2x)
     "follow_gap": (0.0, 0.5, False),      # BL
-    "drop_prob": (0.0, 0.5, False),       # pellets lost per head-on attempt of a loaded robot
+    "face_push": (0.0, 0.9, False),       # a grab spoiled per robot queued in contact behind the digger
     "speed_spread": (0.0, 0.3, False),    # hardware spread of the robots' speeds
 }
 POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
@@ -87,7 +87,8 @@ PROTOCOLS = common.PROTOCOLS   # the paper's three controllers
 WEIGHTS = {"1_ordering": 100.0, "7_sweep": 100.0, "3_adaptive_length": 10.0, "6_gini": 10.0,
            "8_traces": 10.0, "7_shape": 10.0, "5_contact": 1.0, "2_early_alike": 1.0, "4_outside": 1.0}
 """MODEL.md's priority in three tiers, a factor 10 apart: findings 1 and 7 (the ordering and the
-trade-off behind Eq. 1) first; then 3, 6, 8 and the shape of finding 7 (steeper below 5 BL);
+trade-off behind Eq. 1) first; then 3, 6, 8 and the shape of finding 7 (steeper below 5 BL, low
+but not zero at 10 BL);
 then 5, 2 and 4. (The first search, seed 30, weighted 1 and 7 by 3, 3, 6 and 8 by 1 and 2, 4
 and 5 by 0.5, on squared losses: findings 4 and 5, which no candidate came near, drove it.)"""
 
@@ -99,7 +100,7 @@ class Fidelity:
     trials: int = 16
     """Trials of ``hours`` per protocol on the growing tunnel (findings 1-6, 8)."""
     hours: float = 3.0
-    sweep_lengths: tuple[float, ...] = (2.0, 3.0, 5.0, 8.0, 12.0, 15.0)
+    sweep_lengths: tuple[float, ...] = (2.0, 3.0, 5.0, 8.0, 10.0, 12.0, 15.0)
     """Fixed tunnel lengths (BL) of the finding-7 sweep."""
     sweep_p: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
     """Reversal probabilities swept at each length."""
@@ -193,8 +194,10 @@ def losses_of(measured: list[F.Measured]) -> dict[str, float]:
     i_short = int(np.argmin(np.abs(lengths - F.SHORT_BL)))
     i_long = int(np.argmin(np.abs(lengths - F.LONG_BL)))
     rise = float(np.maximum(np.diff(best), 0.0).sum())
+    i_mid = int(np.argmin(np.abs(lengths - F.MID_BL)))
     sweep = (relu(F.SHORT_MIN_P - best[i_short]) / 0.2 + relu(best[i_long] - F.LONG_MAX_P) / 0.2
-             + rise / 0.2 + (0.0 if n7["falls_beyond_noise"] else 0.5))
+             + rise / 0.2 + (0.0 if n7["falls_beyond_noise"] else 0.5) + 0.5 * len(n7["valleys_at"]))
+    mid = relu(F.MID_P[0] - best[i_mid]) / 0.2 + relu(best[i_mid] - F.MID_P[1]) / 0.2
     return {
         "1_ordering": ordering,
         "2_early_alike": relu(m[2]["early_spread"] - F.EARLY_SPREAD) / 0.1,
@@ -208,7 +211,7 @@ def losses_of(measured: list[F.Measured]) -> dict[str, float]:
         "6_gini": (off(n6["reversal"][0], F.GINI_REVERSAL_TARGET, F.GINI_REVERSAL_TOL)
                    + off(n6["adaptive_last_hour"][0], F.GINI_ADAPTIVE_TARGET, F.GINI_ADAPTIVE_TOL)),
         "7_sweep": sweep,
-        "7_shape": 0.0 if n7["steeper_below_5"] else 1.0,
+        "7_shape": (0.0 if n7["steeper_below_5"] else 1.0) + mid,
         "8_traces": (relu(n8["relative_error"][0] - 0.25) / 0.1
                      + relu(n8["pe_spread_start"][0] - n8["pe_spread_end"][0] + 0.01) / 0.05),
     }
@@ -284,10 +287,16 @@ def _study(out: Path, search: Search, create: bool):
 
 def scored(out: Path) -> dict[int, dict[str, Any]]:
     """Every candidate scored so far in ``out``, by trial number (the last line of each file may be
-    cut by an interruption and is skipped)."""
+    cut by an interruption and is skipped); a finished search kept without its per-worker files
+    (as in ``docs/calibration``) is read from its ``candidates.jsonl.gz``."""
     found: dict[int, dict[str, Any]] = {}
-    for path in sorted(out.glob("candidates-*.jsonl")):
-        for line in path.read_text(encoding="utf-8").splitlines():
+    paths = sorted(out.glob("candidates-*.jsonl"))
+    packed = out / "candidates.jsonl.gz"
+    texts = [path.read_text(encoding="utf-8") for path in paths]
+    if not paths and packed.exists():
+        texts = [gzip.decompress(packed.read_bytes()).decode("utf-8")]
+    for text in texts:
+        for line in text.splitlines():
             try:
                 rec = json.loads(line)
             except ValueError:

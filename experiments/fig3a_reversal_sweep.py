@@ -206,6 +206,49 @@ def plot(data: dict[str, Any], path: Path) -> None:
                      f"cell, {data['params']['n_robots']} robots, seed {data['seed']}", fontsize=11)
 
 
+def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: float) -> str:
+    """The shape checks of Fig. 3A (from finding 7's numbers) as a markdown table, then the best P_r
+    per length beside Eq. 1, and what pellet loss the tunnels had."""
+    lengths = np.asarray(numbers["lengths"], np.float64)
+    best = np.asarray(numbers["best_p_reverse"], np.float64)
+
+    def at(target: float) -> tuple[float, float]:
+        i = int(np.argmin(np.abs(lengths - target)))
+        return float(lengths[i]), float(best[i])
+
+    (l2, b2), (l10, b10), (l15, b15) = at(findings.SHORT_BL), at(findings.MID_BL), at(findings.LONG_BL)
+    lo, hi = findings.MID_P
+    dips = numbers["valleys_at"]
+    rows = [
+        ("the rate is single-peaked in P_r at every length (no mix worse than both sides beyond noise)",
+         "single-peaked" if not dips else "a valley at " + ", ".join(f"{v:g}" for v in dips) + " BL",
+         not dips),
+        (f"best P_r >= {findings.SHORT_MIN_P:g} near {findings.SHORT_BL:g} BL", f"{b2:.1f} at {l2:g} BL",
+         b2 >= findings.SHORT_MIN_P - 1e-12),
+        (f"best P_r in [{lo:g}, {hi:g}] near {findings.MID_BL:g} BL", f"{b10:.1f} at {l10:g} BL",
+         bool(numbers["mid_holds"])),
+        (f"best P_r <= {findings.LONG_MAX_P:g} near {findings.LONG_BL:g} BL", f"{b15:.1f} at {l15:g} BL",
+         b15 <= findings.LONG_MAX_P + 1e-12),
+        ("it falls faster per BL below 5 BL than beyond",
+         f"{numbers['slope_below_5']:+.3f}/BL up to 5 BL, {numbers['slope_above_5']:+.3f}/BL beyond",
+         bool(numbers["steeper_below_5"])),
+    ]
+    lines = ["Shape of Fig. 3A (the checks of `tunnel_marl.evaluation.findings.finding_7`):", "",
+             "| check | simulator | holds |", "|---|---|:---:|"]
+    lines += [f"| {a} | {b} | {'✓' if c else '✗'} |" for a, b, c in rows]
+    eq = eq1(lengths, alpha, L0)
+    lines += ["", f"Best P_r per length beside Eq. 1 (P_r = {alpha:g} sqrt({L0:g} / L)); RMS distance "
+                  f"{numbers['eq1_rms']:.2f}, largest {numbers['eq1_max']:.2f}, over the lengths where P_r "
+                  "makes a difference:", "",
+              "| L (BL) | " + " | ".join(f"{v:g}" for v in lengths) + " |",
+              "|---|" + "---:|" * lengths.size,
+              "| best P_r | " + " | ".join(f"{v:.1f}" for v in best) + " |",
+              "| Eq. 1 | " + " | ".join(f"{v:.2f}" for v in eq) + " |", ""]
+    off = " (off): what the sweep shows is carried by the time that collisions cost, not by lost pellets."
+    lines.append(f"Pellet loss in these tunnels: drop_prob = {drop_prob:g}{off if drop_prob == 0 else '.'}")
+    return "\n".join(lines)
+
+
 def main(cfg: Config) -> dict[str, Any]:
     """Run the sweep, write fig3a.png and fig3a.json; returns fig3a.json's content."""
     start = time.perf_counter()
@@ -229,6 +272,7 @@ def main(cfg: Config) -> dict[str, Any]:
     data = common.payload("fig3a_reversal_sweep", FIGURE, cfg, params, {}, plotted, [f7], 0.0)
     data["policies"] = {PerTunnelReversal.name: "always enter; give up on contact with the tunnel's P_r"}
     data["params_note"] = "fixed_length takes each value of data.lengths_bl"
+    data["table"] = shape_table(f7.numbers, params.drop_prob, cfg.alpha, cfg.L0)
     plot(data, out / FIGURE)
     return common.finish_figure(data, out, FIGURE, DATA, [f7], start)
 

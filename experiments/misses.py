@@ -6,9 +6,10 @@ CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags:
     python experiments/misses.py --quick --out /tmp/misses   # seconds
 
 Each variant moves the defaults along one trade-off: the collision costs behind finding 7
-(no pellet loss, dearer maneuvers with more or no pellet loss, one decision per contact),
-longer home maneuvers for finding 4 (more time outside), slower robots for finding 2 (a
-tunnel that stays short longer). Every
+(no or more push at the face, a decision after every failed attempt, dearer maneuvers, pellet
+loss), longer rests for finding 5 (Adaptive robots rest twice as long, so fewer are in the tunnel
+at once; T_r is the paper's 60 s, so this variant leaves the paper), longer home maneuvers for
+finding 4 (more time outside), slower robots for finding 2 (a tunnel that stays short longer). Every
 variant runs Active, Reversal and Adaptive on growing tunnels, scored with the report's
 own tests of findings 1-6 (``findings.protocol_findings``), and the collision-cost
 variants also run a small fixed-length sweep scored with finding 7's test
@@ -137,14 +138,17 @@ def variants(cfg: Config) -> list[Variant]:
     slower = rescaled(time_and_speed, 1.0 / cfg.slower)
     return [
         Variant("defaults", None, {}, True),
-        # finding 7: pushing past a robot should cost a fixed time, not a trip (pellet loss)
-        Variant("no pellet loss", 7, {"drop_prob": 0.0}, True),
-        Variant("maneuvers 8 s, pellet loss 0.3", 7, {"contact_time": 8.0, "drop_prob": 0.3}, True),
-        Variant("maneuvers 25 s, no pellet loss", 7, {"contact_time": 25.0, "drop_prob": 0.0}, True),
-        # ... and a robot that is not asked again after each failed attempt or bump
-        Variant("one decision per contact", 7, {"one_decision_per_contact": True}, True),
-        Variant("one decision per contact, maneuvers 6 s, pellet loss 0.2", 7,
-                {"one_decision_per_contact": True, "contact_time": 6.0, "drop_prob": 0.2}, True),
+        # finding 7: what carries the trade-off: the queue's push at the face, one decision per
+        # collision event, dearer maneuvers, or pellet loss
+        Variant("no push at the face", 7, {"face_push": 0.0}, True),
+        Variant("push at the face x1.5", 7, {"face_push": min(1.5 * base.face_push, 0.9)}, True),
+        Variant("asked after every failed attempt", 7,
+                {"one_decision_per_contact": not base.one_decision_per_contact}, True),
+        Variant("maneuvers x2", 7,
+                {"contact_time": calibrate.in_range("contact_time", 2.0 * base.contact_time)}, True),
+        Variant("pellet loss 0.2", 7, {"drop_prob": 0.2}, True),
+        # finding 5: less contact for Adaptive robots, which rest longer between trips
+        Variant("Adaptive rests x2", 5, {"rest_time": 2.0 * base.rest_time}, False),
         # finding 4: more time outside the tunnel
         Variant("home maneuvers x5", 4, {"dump_time": 5.0 * base.dump_time,
                                          "exit_home_time": 5.0 * base.exit_home_time}, False),

@@ -2,7 +2,9 @@
 
 One parameter at a time is moved away from the calibrated defaults (eta and xi halved
 and doubled, alpha 0.4 and 0.8, the jam exponent -1 and +1, no and twice the pellet loss
-in collisions and identical robots when the defaults have them, 2 and 5 robots); for each
+in collisions when the defaults have it (a loss of 0.1 when they do not), no and half the push
+at the face, a contact decision once per contact or after every failed attempt (the other of the
+defaults' choice), identical robots when the defaults have unequal ones, 2 and 5 robots); for each
 variant Active, Reversal and Adaptive run on the same seeds and findings 1-6 are checked
 by the report's own functions (``experiments/findings.py``). Writes ``sensitivity.md`` (the
 table), ``sensitivity.json`` and ``sensitivity.png``.
@@ -71,6 +73,14 @@ def variants(cfg: Config) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
     if model.drop_prob > 0.0:   # what the pellet loss in collisions contributes
         out.append(("no pellet loss", {"drop_prob": 0.0}, {}))
         out.append(("pellet loss x2", {"drop_prob": min(2.0 * model.drop_prob, 1.0)}, {}))
+    else:                       # what a small pellet loss would change
+        out.append(("pellet loss 0.1", {"drop_prob": 0.1}, {}))
+    if model.face_push > 0.0:   # what the queue's pushing at the face contributes
+        out.append(("no push at the face", {"face_push": 0.0}, {}))
+        out.append(("push at the face x0.5", {"face_push": 0.5 * model.face_push}, {}))
+    once = model.one_decision_per_contact   # P_r per contact, or again after every failed attempt
+    out.append(("asked once per contact" if not once else "asked after every failed attempt",
+                {"one_decision_per_contact": not once}, {}))
     if model.speed_spread > 0.0:
         out.append(("identical robots", {"speed_spread": 0.0}, {}))
     for n in (2, 5):

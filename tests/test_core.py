@@ -928,6 +928,36 @@ def test_one_decision_per_contact_asks_only_when_a_contact_starts(once):
         assert elsewhere > 50
 
 
+def test_robots_queued_behind_a_digger_spoil_its_grabs():
+    """A grab succeeds with grab_success x (1 - face_push)^(n - 1) for a digger in a cluster of n:
+    counted over the grabs of Active robots on a fixed tunnel of 8 BL, where robots queue at the face."""
+    params = TunnelParams(fixed_length=8.0, trial_duration=7200.0, grab_success=0.8, face_push=0.5)
+    expected = {1: 0.8, 2: 0.4, 3: 0.2}
+    assert core.model_arrays(params)[5].tolist() == [0.8, 0.8, 0.4, 0.2]
+    assert core.model_arrays(params.replace(face_push=0.0))[5].tolist() == [0.8] * 4
+    B, N = 16, params.n_robots
+    state = core.init_state(params, B, seed=3)
+    go = np.zeros((B, N), np.int64)
+    grabs = {n: [0, 0] for n in expected}    # cluster size -> [attempts ending, successes]
+    for _ in range(6000):
+        ending = (state.mode == core.Mode.DIGGING) & (state.timer - params.dt <= 1e-9)
+        size = np.maximum(state.cluster, 1)
+        core.tick(params, state, go)
+        for n in expected:
+            sel = ending & (size == n)
+            grabs[n][0] += int(sel.sum())
+            grabs[n][1] += int((sel & state.carrying).sum())
+    for n, p in expected.items():
+        tries, wins = grabs[n]
+        assert tries > 200, (n, tries)
+        assert abs(wins / tries - p) < 4.0 * np.sqrt(p * (1.0 - p) / tries), (n, wins, tries)
+
+
+def test_face_push_must_leave_a_grab_possible():
+    with pytest.raises(ValueError, match="face_push must be in"):
+        TunnelParams(face_push=1.0)
+
+
 def test_one_decision_per_contact_must_be_a_bool():
     with pytest.raises(ValueError, match="one_decision_per_contact must be True or False"):
         TunnelParams(one_decision_per_contact=1)

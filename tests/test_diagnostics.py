@@ -28,10 +28,12 @@ OUTSIDE = [Activity.ENTRANCE, Activity.REST, Activity.HOME]
 # mass_g, trips and give-ups per trial at fixed parameters (the defaults of tunnel_marl_v1), pinned
 # on tunnel_marl_v2 (the head-on hazard): the diagnostics counters are never read by the rules, so
 # adding or changing a counter leaves these exactly equal; a change of the rules changes them
-# (and docs/model.md says so).
+# (and docs/model.md says so). tunnel_marl_v3's mechanisms are switched off here (no push at the
+# face, a contact decision after every failed attempt), which gives v2's trials exactly.
 PINNED = dict(speed_in=0.175, speed_out=0.175, dig_time=12.0, grab_success=0.52, load_mean=28.0,
               exit_face_time=3.0, dump_time=12.6, exit_home_time=5.0, turn_time=2.9, contact_time=2.0,
-              pass_success=0.73, jam_exponent=2.0, drop_prob=0.46, follow_gap=0.2, speed_spread=0.3)
+              pass_success=0.73, jam_exponent=2.0, drop_prob=0.46, follow_gap=0.2, speed_spread=0.3,
+              face_push=0.0, one_decision_per_contact=False)
 PINNED_ADAPTIVE = {"eta": 0.88, "xi": 0.007}
 PINNED_1H_SEED_123 = {
     "active": ([947.071803775578, 1059.1560607702172, 1322.700455828976, 1049.0205882579896],

@@ -49,6 +49,7 @@ def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:
         wall_rate_maneuver=float(rng.uniform(0.0, 0.5)),
         odometry_noise=float(rng.uniform(0.0, 0.2)),
         slip_noise=float(rng.uniform(0.0, 0.3)),
+        face_push=float(rng.uniform(0.0, 0.8)) if rng.random() < 0.5 else 0.0,
     )
 
 
@@ -183,7 +184,7 @@ def test_kernel_and_reference_take_their_transcendental_numbers_from_one_functio
     monkeypatch.setattr(exact, "one_minus_exp", ome)
     monkeypatch.setattr(exact, "power", pw)
     try:
-        _, _, _, p_end, p_wall = core.model_arrays(params)
+        _, _, _, p_end, p_wall, _ = core.model_arrays(params)
         assert p_end[3] == real_ome(params.dt / (params.contact_time * real_pow(2.0, params.jam_exponent)
                                                  * 1.5)) * 0.75
         assert p_wall[1] == real_ome(params.wall_rate_maneuver * params.dt) * 0.75

@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from typing import Any
 
 __version__ = "0.1.0"
-ENV_VERSION = 2
+ENV_VERSION = 3
 """The environment's version: 0 the first release, 1 the compiled core's per-trial random
 streams, 2 the head-on hazard and the second calibration's defaults (docs/history.md)."""
 ENV_NAME = f"tunnel_marl_v{ENV_VERSION}"

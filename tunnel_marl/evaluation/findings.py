@@ -47,8 +47,8 @@ FINDINGS: dict[int, Finding] = {f.id: f for f in (
     Finding(6, "Workload Gini: ~0.06 for Reversal; ~0.3 for Adaptive once the tunnel is long", "Fig. 9",
             "Reversal ~0.06; Adaptive ~0.3"),
     Finding(7, "Fixed length: the best reversal probability falls as the tunnel gets longer, "
-               "steeply below 5 BL, gradually beyond", "Fig. 3A",
-            "falling; >= 0.6 at 2 BL, <= 0.4 at 15 BL; steep < 5 BL"),
+               "steeply below 5 BL, gradually beyond; the rate is single-peaked in P_r", "Fig. 3A",
+            "falling; >= 0.6 at 2 BL, <= 0.4 at 15 BL; one peak"),
     Finding(8, "Adaptive traces: length estimates track the true length; P_r follows Eq. 1; "
                "P_e starts equal and spreads", "Fig. 5", "tracks; Eq. 1; spreads"),
 )}
@@ -211,9 +211,25 @@ def finding_8(result: EvalResult, alpha: float = 0.6, L0: float = 1.0) -> Measur
 # ---------------------------------------------------------------------------
 SHORT_BL, SHORT_MIN_P = 2.0, 0.6   # finding 7: the best P_r is at least 0.6 at 2 BL ...
 LONG_BL, LONG_MAX_P = 15.0, 0.4    # ... and at most 0.4 at 15 BL, and does not rise with length
+MID_BL, MID_P = 10.0, (0.1, 0.5)   # the shape of Fig. 3A: low but not zero at 10 BL ("low ... for long")
 
 
-def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray) -> Measured:
+def valleys(mean: np.ndarray, half: np.ndarray) -> list[tuple[int, int, int]]:
+    """(i, j, k) with i < j < k where the mean rate at j is below both the rates at i and k beyond
+    noise (by more than the sum of j's 95% half-width and the larger of i's and k's): a mix of P_r
+    worse than two choices on either side of it, so the rate is not single-peaked in P_r."""
+    out = []
+    n = mean.size
+    for j in range(1, n - 1):
+        i = int(np.argmax(mean[:j]))
+        k = j + 1 + int(np.argmax(mean[j + 1:]))
+        if min(mean[i], mean[k]) - mean[j] > half[j] + max(half[i], half[k]):
+            out.append((i, j, k))
+    return out
+
+
+def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray, alpha: float = 0.6,
+              L0: float = 1.0) -> Measured:
     """``rate`` (n_lengths, n_p, K): excavation rate per trial. Best P_r per length and its trend.
 
     The best P_r of a length is the P_r with the highest mean rate; its 95% band is the
@@ -224,8 +240,13 @@ def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray) -> M
     the swept length nearest 2 BL and at most 0.4 at the one nearest 15 BL, (b) it does not
     rise with length beyond noise (no length's best P_r is above the band of a shorter
     length's), and (c) it falls beyond noise (the bands of the two longest lengths lie below
-    those of the two shortest). Whether the fall is steeper per BL below 5 BL than above
-    (the paper's shape) is measured and reported, not required.
+    those of the two shortest), and (d) at every length the mean rate is single-peaked in P_r
+    (no :func:`valleys`: "high to medium reversal probabilities give the highest excavation rate
+    for short tunnels, while low reversal probabilities give the highest excavation rates for long
+    tunnels", §2.3). The shape of Fig. 3A is measured and reported beside it
+    (``shape_holds``): (a) and (d), the best P_r between 0.1 and 0.5 at the length nearest 10 BL,
+    and a fall steeper per BL below 5 BL than above; and how far the best P_r lies from Eq. 1,
+    alpha sqrt(L0 / L) (``eq1_rms``, ``eq1_max``, over the lengths where P_r matters).
     """
     lengths = np.asarray(lengths, np.float64)
     p_reverse = np.asarray(p_reverse, np.float64)
@@ -251,22 +272,36 @@ def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray) -> M
     slope_short = _slope(L[L <= 5.0], b[L <= 5.0])
     slope_long = _slope(L[L >= 5.0], b[L >= 5.0])
     steep = bool(slope_short < 0 and abs(slope_short) > abs(slope_long))
-    holds = bool(ends and not rises and falls)
+    dips = [float(lengths[a]) for a in range(lengths.size) if valleys(mean[a], half[a])]
+    i_mid = int(np.argmin(np.abs(lengths - MID_BL)))
+    mid = bool(MID_P[0] - 1e-12 <= best[i_mid] <= MID_P[1] + 1e-12)
+    off_eq1 = best[used] - alpha * np.sqrt(L0 / lengths[used])
+    eq1_rms = float(np.sqrt(np.mean(off_eq1 ** 2))) if used.size else float("nan")
+    eq1_max = float(np.abs(off_eq1).max()) if used.size else float("nan")
+    holds = bool(ends and not rises and falls and not dips)
+    shape = bool(ends and not dips and mid and steep)
     at5 = int(np.argmin(np.abs(lengths - 5)))
     skipped = ", ".join(f"{v:g}" for v in lengths[~matters]) or "none"
+    at = ", ".join(f"{v:g}" for v in dips)
+    peaks = "single-peaked" if not dips else f"a mix worse than both sides at {at} BL"
     value = (f"best P_r {best[i_short]:.2f} at {lengths[i_short]:g} BL, {best[at5]:.2f} at "
-             f"{lengths[at5]:g} BL, {best[i_long]:.2f} at {lengths[i_long]:g} BL"
+             f"{lengths[at5]:g} BL, {best[i_mid]:.2f} at {lengths[i_mid]:g} BL, {best[i_long]:.2f} at "
+             f"{lengths[i_long]:g} BL"
              f"{'' if i_long == lengths.size - 1 else f', {best[-1]:.2f} at {lengths[-1]:g} BL'}; "
-             f"{'no rise' if not rises else f'rises beyond noise {len(rises)} times'}; slope "
-             f"{slope_short:+.3f}/BL up to 5 BL, {slope_long:+.3f}/BL beyond "
-             f"({'steeper' if steep else 'not steeper'} below 5 BL; lengths where P_r makes no "
-             f"difference: {skipped})")
+             f"{'no rise' if not rises else f'rises beyond noise {len(rises)} times'}; "
+             f"{peaks}; "
+             f"slope {slope_short:+.3f}/BL up to 5 BL, {slope_long:+.3f}/BL beyond "
+             f"({'steeper' if steep else 'not steeper'} below 5 BL); RMS distance to Eq. 1 {eq1_rms:.2f} "
+             f"(lengths where P_r makes no difference: {skipped})")
     return Measured(FINDINGS[7], value, holds, {"lengths": lengths, "best_p_reverse": best,
                                                 "best_ci95": np.stack([lo, hi], axis=1),
                                                 "p_reverse_matters": matters, "ends_hold": ends,
                                                 "rises": rises, "falls_beyond_noise": falls,
                                                 "steeper_below_5": steep,
-                                                "slope_below_5": slope_short, "slope_above_5": slope_long})
+                                                "slope_below_5": slope_short, "slope_above_5": slope_long,
+                                                "valleys_at": dips, "single_peaked": not dips,
+                                                "mid_holds": mid, "shape_holds": shape,
+                                                "eq1_rms": eq1_rms, "eq1_max": eq1_max})
 
 
 def _slope(x: np.ndarray, y: np.ndarray) -> float:

@@ -188,6 +188,18 @@ def attempt_end_probability(p: TunnelParams, size: int) -> np.float64:
     return np.float64(exact.one_minus_exp(np.float64(p.dt) / attempt_mean(p, size)))
 
 
+def grab_probability(p: TunnelParams, size: int) -> np.float64:
+    """Probability that a grab attempt succeeds for a digger in a cluster of ``size`` robots:
+    grab_success x (1 - face_push)^(size - 1), each of the size - 1 robots queued in contact
+    behind it spoiling the grab with probability face_push (by repeated products, so
+    face_push = 0 gives grab_success exactly)."""
+    f64 = np.float64
+    g = f64(p.grab_success)
+    for _ in range(max(int(size), 1) - 1):
+        g = g * (f64(1.0) - f64(p.face_push))
+    return g
+
+
 def wall_probability(p: TunnelParams, maneuvering: bool) -> np.float64:
     """Probability per tick of a wall contact, 1 - exp(-rate dt), with ``rate`` the
     maneuvering or the travelling one (:func:`tunnel_marl.model.exact.one_minus_exp`)."""
@@ -199,15 +211,17 @@ def wall_probability(p: TunnelParams, maneuvering: bool) -> np.float64:
 def _build_model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     """The kernel's view of the parameters, built once per TunnelParams (read-only arrays).
 
-    ``(P, vin, vout, p_attempt_end, p_wall)``: ``P`` float64 by :data:`kernel.PARAM_SLOTS`;
+    ``(P, vin, vout, p_attempt_end, p_wall, p_grab)``: ``P`` float64 by :data:`kernel.PARAM_SLOTS`;
     ``vin``, ``vout`` (N,) BL travelled per tick going in / out, by robot; ``p_attempt_end``
     (N+1,) probability per tick that a head-on attempt in a cluster of that size ends,
     1 - exp(-dt / mean) with mean = contact_time x (max(size, 2) - 1)^jam_exponent s (the
     attempt lasts a geometric number of ticks with about that mean); ``p_wall`` (2,)
     probability of a wall contact per
-    tick travelling and maneuvering, 1 - exp(-rate dt). Both by the functions the reference
-    calls (:func:`attempt_end_probability`, :func:`wall_probability`), so the kernel and the
-    reference share these numbers exactly, on every machine.
+    tick travelling and maneuvering, 1 - exp(-rate dt); ``p_grab`` (N+1,) probability that a
+    grab attempt succeeds, by the size of the digger's cluster. All by the functions the
+    reference calls (:func:`attempt_end_probability`, :func:`wall_probability`,
+    :func:`grab_probability`), so the kernel and the reference share these numbers exactly, on
+    every machine.
     """
     values = {name: getattr(p, name) for name in kernel.PARAM_SLOTS if hasattr(p, name)}
     values["growing"] = p.growing
@@ -216,7 +230,8 @@ def _build_model_arrays(p: TunnelParams) -> tuple[np.ndarray, ...]:
     vin, vout = p.speed_in * p.dt * factor, p.speed_out * p.dt * factor
     p_attempt_end = np.array([attempt_end_probability(p, size) for size in range(p.n_robots + 1)])
     p_wall = np.array([wall_probability(p, False), wall_probability(p, True)])
-    out = (P, vin, vout, p_attempt_end, p_wall)
+    p_grab = np.array([grab_probability(p, size) for size in range(p.n_robots + 1)])
+    out = (P, vin, vout, p_attempt_end, p_wall, p_grab)
     for a in out:
         a.flags.writeable = False
     return out

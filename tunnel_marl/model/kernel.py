@@ -8,12 +8,13 @@ Contract
   tunnels with the GIL released, and :func:`tunnel_marl.model.core.on_threads` gives the slices
   of a batch to threads. Tunnels never read each other, so a tunnel's result does not depend on
   the batch, the thread count or the order the threads take the tunnels in.
-* ``M = (P, vin, vout, p_attempt_end, p_wall)`` holds the model parameters, built once per
+* ``M = (P, vin, vout, p_attempt_end, p_wall, p_grab)`` holds the model parameters, built once per
   :class:`~tunnel_marl.model.params.TunnelParams` by :func:`tunnel_marl.model.core.model_arrays`:
   ``P`` float64 scalars indexed by the ``P_*`` constants, ``vin``/``vout`` (N,) BL per
   tick by robot, ``p_attempt_end`` (N+1,) the per-tick probability that a head-on attempt
   ends, by the size of the cluster it is in,
-  ``p_wall`` (2,) the per-tick wall-contact probability travelling / maneuvering.
+  ``p_wall`` (2,) the per-tick wall-contact probability travelling / maneuvering,
+  ``p_grab`` (N+1,) the probability that a grab succeeds, by the size of the digger's cluster.
 * Random numbers are drawn on demand from the tunnel's stream
   (:func:`tunnel_marl.model.stream.uniform` of the row's key, its tick count, the robot and a
   column of :class:`tunnel_marl.model.core.R`).
@@ -68,10 +69,10 @@ STATE_FIELDS: tuple[str, ...] = (
 # --- scalar parameters in P ---------------------------------------------------------------
 PARAM_SLOTS: tuple[str, ...] = (
     "dt", "trial_duration", "initial_length", "grams_per_bl", "growing", "face_capacity",
-    "follow_gap", "dig_time", "grab_success", "load_mean", "load_spread", "exit_face_time",
+    "follow_gap", "dig_time", "load_mean", "load_spread", "exit_face_time",
     "dump_time", "exit_home_time", "turn_time", "rest_time", "contact_time", "pass_success",
     "drop_prob", "one_decision_per_contact", "odometry_noise", "slip_noise")
-(P_DT, P_DURATION, P_L0, P_GRAMS_PER_BL, P_GROWING, P_FACE_CAPACITY, P_FOLLOW_GAP, P_DIG, P_GRAB,
+(P_DT, P_DURATION, P_L0, P_GRAMS_PER_BL, P_GROWING, P_FACE_CAPACITY, P_FOLLOW_GAP, P_DIG,
  P_LOAD_MEAN, P_LOAD_SPREAD, P_EXIT_FACE, P_DUMP, P_EXIT_HOME, P_TURN, P_REST, P_CONTACT_TIME,
  P_PASS, P_DROP, P_ONCE, P_ODO_NOISE, P_SLIP_NOISE) = range(len(PARAM_SLOTS))
 
@@ -288,9 +289,10 @@ def _timers(b, M, S):
             timer[b, i] = 0.0
         elif m == DIGGING:
             ug = _u(S, b, i, U_GRAB)
-            if ug < P[P_GRAB]:
+            p_grab = M[5][S[F_CLUSTER][b, i]]   # robots queued in contact behind it push
+            if ug < p_grab:
                 carrying[b, i] = True
-                u_load = ug / P[P_GRAB]   # uniform given the grab succeeded
+                u_load = ug / p_grab   # uniform given the grab succeeded
                 spread = P[P_LOAD_SPREAD] * (2.0 * u_load - 1.0)
                 load[b, i] = P[P_LOAD_MEAN] * (1.0 + spread)
                 S[F_LENGTH_MEAS][b, i] = S[F_ODO][b, i] + 0.5

@@ -101,6 +101,7 @@ PARAM_BOUNDS: dict[str, Bound] = {
     "follow_gap": Bound(0.0, 1.0, "BL"),
     "dig_time": _DURATION,
     "grab_success": Bound(0.0, 1.0, low_open=True),
+    "face_push": Bound(0.0, 1.0, high_open=True),
     "load_mean": Bound(0.0, 1e6, "g", low_open=True),
     "load_spread": _UNIT,
     "exit_face_time": _DURATION,

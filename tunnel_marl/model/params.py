@@ -57,6 +57,10 @@ class TunnelParams:
     """Mean duration of one grab attempt at the face, s (uniform on [0.5, 1.5] x mean)."""
     grab_success: float = 0.72
     """Probability that a grab attempt gets pellets; a failed grab is retried."""
+    face_push: float = 0.5
+    """Probability that one robot queued in contact behind a digger spoils its grab attempt (pushing
+    disturbs the force-feedback grab): with n - 1 robots in its cluster a grab succeeds with
+    probability grab_success x (1 - face_push)^(n - 1)."""
     load_mean: float = 26.2
     """Mean mass of pellets carried out per successful trip, g."""
     load_spread: float = 0.5
@@ -79,10 +83,11 @@ class TunnelParams:
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
     jam_exponent: float = 1.65
     """Jam cost: an attempt in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
-    drop_prob: float = 0.2
-    """Probability that a loaded robot loses its pellets in one head-on maneuver attempt."""
-    one_decision_per_contact: bool = False
-    """Ask the robot going in once per contact, not again after failed attempts or while blocked."""
+    drop_prob: float = 0.0
+    """Probability that a loaded robot loses its pellets in one head-on maneuver attempt (off by default)."""
+    one_decision_per_contact: bool = True
+    """Ask the robot going in once per contact (P_r is one draw per collision event); False asks again
+    after every failed head-on attempt and every contact_time s it stays blocked."""
     speed_spread: float = 0.17
     """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 

@@ -24,6 +24,7 @@ from .core import (
     R,
     TunnelState,
     attempt_end_probability,
+    grab_probability,
     wall_probability,
 )
 from .params import TunnelParams
@@ -234,9 +235,10 @@ class ReferenceTunnel:
             elif mode == Mode.EXIT_HOME:
                 r.mode, r.decision, r.timer = Mode.HOME, Decision.ENTER, 0.0
             elif mode == Mode.DIGGING:
-                if u[i, R.GRAB] < p.grab_success:
+                p_grab = grab_probability(p, r.cluster)   # robots queued in contact behind it push
+                if u[i, R.GRAB] < p_grab:
                     r.carrying = True
-                    u_load = u[i, R.GRAB] / f64(p.grab_success)   # uniform given the grab succeeded
+                    u_load = u[i, R.GRAB] / p_grab   # uniform given the grab succeeded
                     spread = f64(p.load_spread) * (f64(2.0) * u_load - 1.0)
                     r.load = f64(p.load_mean) * (f64(1.0) + spread)
                     r.length_meas = r.odo + f64(0.5)
