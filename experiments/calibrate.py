@@ -59,6 +59,7 @@ from tunnel_marl.experiments import common
 from tunnel_marl.model.params import TunnelParams, make_params
 from tunnel_marl.policies import Adaptive, make_policy
 from tunnel_marl.util.config_flags import usage_error
+from tunnel_marl.util.formatting import shown_path
 from tunnel_marl.util.outputs import atomic_path, check_out_dir, replace_dir
 
 # (low, high, log scale) of each searched model parameter; the paper's fixed values
@@ -435,13 +436,35 @@ def summarize(out: str, top: int = 50, elapsed_s: float | None = None) -> dict[s
 # ---------------------------------------------------------------------------
 # validation on a seed no search used
 # ---------------------------------------------------------------------------
-def finalists(paths: list[str], top: int) -> list[dict[str, Any]]:
-    """The ``top`` candidates with the lowest current score over the searches (directories or their
-    calibration.json files; each holds its best 50 by its own score)."""
+TIERS = ((1, 7), (3, 6, 8), (2, 4, 5))
+"""MODEL.md's priority of the findings, tier by tier (the order in which conflicts are decided)."""
+RANKS = ("score", "priority")
+
+
+def priority_key(rec: dict[str, Any]) -> tuple[float, ...]:
+    """Sort key of a candidate by MODEL.md's priority: more findings of the first tier held, then of
+    the second, then of the third; ties by the current score."""
+    held = set(rec["holds"])
+    return (*(-float(sum(k in held for k in tier)) for tier in TIERS), score(current_losses(rec)))
+
+
+def finalists(paths: list[str], top: int, rank: str = "score") -> list[dict[str, Any]]:
+    """The ``top`` candidates over the searches (directories or their calibration.json files), by
+    ``rank``: ``"score"``, the lowest current score (each calibration.json holds its best 50 by its
+    own score); ``"priority"``, :func:`priority_key` over every candidate a search directory holds
+    (its candidates files)."""
+    if rank not in RANKS:
+        raise ValueError(f"rank must be one of {', '.join(RANKS)}, got {rank!r}")
     pool = []
     for path in paths:
         p = Path(path)
         file = p / "calibration.json" if p.is_dir() else p
+        if rank == "priority":
+            if not p.is_dir():
+                raise ValueError(f"--rank priority reads every candidate of a search directory; "
+                                 f"{p} is not one")
+            pool += [dict(c, source=str(file)) for c in scored(p).values()]
+            continue
         try:
             saved = json.loads(file.read_text(encoding="utf-8"))
             pool += [dict(c, source=str(file)) for c in saved["best"]]
@@ -450,22 +473,23 @@ def finalists(paths: list[str], top: int) -> list[dict[str, Any]]:
                              f"({type(exc).__name__}: {exc})") from None
     if not pool:
         raise ValueError(f"no candidates in {', '.join(map(str, paths))}")
-    return sorted(pool, key=lambda c: score(current_losses(c)))[:top]
+    key = (lambda c: score(current_losses(c))) if rank == "score" else priority_key
+    return sorted(pool, key=key)[:top]
 
 
 def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
              out: str = "runs/calibration-validation", progress: bool = True,
-             fidelity: Fidelity | None = None) -> dict[str, Any]:
-    """Re-score the best candidates of finished searches on ``seed`` (which no search used), with all
-    eight findings measured as the report measures them (``fidelity``; default the report's, with
-    ``trials`` trials per protocol). Writes ``validation.json`` after each finalist into a staging
-    directory that replaces ``out`` as one step at the end
-    (:class:`tunnel_marl.util.outputs.replace_dir`), ``out`` checked first."""
+             fidelity: Fidelity | None = None, rank: str = "score") -> dict[str, Any]:
+    """Re-score the best candidates of finished searches (:func:`finalists` by ``rank``) on ``seed``
+    (which no search used), with all eight findings measured as the report measures them
+    (``fidelity``; default the report's, with ``trials`` trials per protocol). Writes
+    ``validation.json`` after each finalist into a staging directory that replaces ``out`` as one
+    step at the end (:class:`tunnel_marl.util.outputs.replace_dir`), ``out`` checked first."""
     target = check_out_dir(out, kind="calibrate-validate")
     fid = fidelity or replace(REPORT_FIDELITY, trials=trials)
-    chosen = finalists(paths, top)
+    chosen = finalists(paths, top, rank)
     report: dict[str, Any] = {**provenance(), "sources": [str(p) for p in paths], "seed": seed,
-                              "fidelity": asdict(fid), "finalists": []}
+                              "rank": rank, "fidelity": asdict(fid), "finalists": []}
     with replace_dir(target, "calibrate-validate") as tx:
         for cand in chosen:
             measured = measure(cand["model"], cand["adaptive"], fid, seed)
@@ -618,7 +642,7 @@ def run_search(argv: list[str]) -> dict[str, Any]:
         ap.error("--sweep-hours must be in (0, 3]")
     settings = QUICK if a.quick else Search(
         candidates=a.candidates, seed=a.seed, startup=a.startup,
-        start_from=tuple(str(Path(p).resolve()) for p in a.start_from), start_top=a.start_top,
+        start_from=tuple(shown_path(p) for p in a.start_from), start_top=a.start_top,
         fidelity=replace(fd, trials=a.trials, sweep_trials=a.sweep_trials, sweep_hours=a.sweep_hours))
     summary = _or_usage_error(ap, run, a.out, settings, workers=a.workers, progress=not a.no_progress)
     print(f"{summary['scored']} candidates in {a.out}; findings held (of 8) by count: "
@@ -646,10 +670,12 @@ def run_validate(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--trials", type=int, default=200, help="trials per protocol per finalist")
     ap.add_argument("--seed", type=int, default=100, help="seed no search used")
     ap.add_argument("--out", default="runs/calibration-validation", help="output directory")
+    ap.add_argument("--rank", choices=RANKS, default="score",
+                    help="finalists by score, or by MODEL.md's priority of the findings they hold")
     a = ap.parse_args(argv)
     if a.top < 1 or a.trials < 2:
         ap.error("--top must be >= 1 and --trials >= 2")
-    return _or_usage_error(ap, validate, a.paths, a.top, a.trials, a.seed, a.out)
+    return _or_usage_error(ap, validate, a.paths, a.top, a.trials, a.seed, a.out, rank=a.rank)
 
 
 COMMANDS = {"search": run_search, "summarize": run_summarize, "validate": run_validate}

@@ -79,7 +79,10 @@ def test_variants_move_the_defaults_as_labelled():
     assert slow["speed_in"] == pytest.approx(base.speed_in / 1.75)
     assert slow["dig_time"] == pytest.approx(min(base.dig_time * 1.75, calibrate.MODEL_RANGES["dig_time"][1]))
     assert "load_mean" not in slow                      # the same load per trip
-    assert {v.aims_at for v in by_label.values()} == {None, 2, 4, 7}
+    assert by_label["no push at the face"].model == {"face_push": 0.0}
+    assert by_label["asked after every failed attempt"].model == {"one_decision_per_contact": False}
+    assert by_label["Adaptive rests x2"].model == {"rest_time": pytest.approx(2 * base.rest_time)}
+    assert {v.aims_at for v in by_label.values()} == {None, 2, 4, 5, 7}
     assert all(v.sweep for v in by_label.values() if v.aims_at in (None, 7))
 
 

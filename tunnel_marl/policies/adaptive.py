@@ -159,19 +159,18 @@ class Adaptive:
     an estimate below L0 would otherwise give P_r > alpha and a spurious large dPe).
     The raw estimate L is kept and reported by :meth:`traces`.
 
-    Defaults for eta and xi (the paper does not give them): ``eta = 0.74`` and ``xi = 0.008``,
-    chosen by the calibration (``experiments/calibrate.py``, which searched eta in
-    [0.05, 1] and xi in [0.005, 0.2] together with the model's free parameters; results
+    Defaults for eta and xi (the paper does not give them): ``eta = 0.94`` and ``xi = 0.005``,
+    chosen by the calibration of tunnel_marl_v3 (``experiments/calibrate.py``, which searched eta
+    in [0.05, 1] and xi in [0.005, 0.2] together with the model's free parameters; results
     in ``docs/calibration/``). Their roles:
 
     * eta sets how fast an unsuccessful robot retreats to rest in a long tunnel, where
-      dPe -> 1 (dPe = 0.25 at 2 BL, 0.64 at 5 BL, 0.81 at 10 BL). With 0.74 one failed trip
-      (a give-up, or pellets lost in a collision) in a 5 BL tunnel costs 0.47 of P_e, so a
-      robot that keeps meeting the others soon rests most of the time, while in a 2 BL
-      tunnel a failure costs 0.19 and the workload stays nearly equal, as the paper wants
-      (§2.3).
+      dPe -> 1 (dPe = 0.25 at 2 BL, 0.64 at 5 BL, 0.81 at 10 BL). With 0.94 one failed trip
+      (a give-up) in a 5 BL tunnel costs 0.60 of P_e, so a robot that keeps meeting the others
+      soon rests most of the time, while in a 2 BL tunnel a failure costs 0.24 and the workload
+      stays nearly equal, as the paper wants (§2.3).
     * xi is how fast a rester returns: each 60 s rest adds xi, so from the floor (0.01) a
-      sidelined robot tries again after about 14 min on average: it keeps exploring (the
+      sidelined robot tries again after about 16 min on average: it keeps exploring (the
       paper's purpose for xi, and its estimate of the length stays fresh) without undoing
       eta's retreat.
 
@@ -181,7 +180,7 @@ class Adaptive:
 
     name = "adaptive"
 
-    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 0.74, xi: float = 0.008,
+    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 0.94, xi: float = 0.005,
                  L0: float = 1.0, pe_init: float = 1.0, pe_floor: float | None = None) -> None:
         self.alpha = check_real("alpha", alpha, 0.0, 1.0)
         self.gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True)
