@@ -47,12 +47,14 @@ COUNTERS = ("trips", "successes", "rests", "give_ups", "contact_decisions", "dep
 
 def fast_params(n_robots: int, *, face_capacity: int = 1, growing: bool = True, duration: float = 1500.0,
                 **changes) -> TunnelParams:
-    """Short timed modes and a quickly growing (or a short fixed) tunnel, so every mechanism fires."""
+    """Short timed modes and a quickly growing (or a short fixed) tunnel, so every mechanism fires; with
+    v2's collision rules (no push at the face, a decision after every failed attempt), which these
+    tests of the mechanisms pin (tests/test_reference.py steps v3's against the reference)."""
     kw = dict(n_robots=n_robots, face_capacity=face_capacity, dt=1.0, trial_duration=duration,
               speed_in=0.2, speed_out=0.2, follow_gap=0.25, dig_time=10.0, grab_success=0.7, load_mean=15.0,
               load_spread=0.5, exit_face_time=5.0, dump_time=5.0, exit_home_time=5.0, turn_time=4.0,
               rest_time=20.0, contact_time=5.0, pass_success=0.5, jam_exponent=2.0, drop_prob=0.1,
-              speed_spread=0.2)
+              speed_spread=0.2, face_push=0.0, one_decision_per_contact=False)   # v2's collision rules
     if growing:
         kw.update(grams_per_bl=40.0, fixed_length=None)
     else:
@@ -844,7 +846,7 @@ def head_on_pair(drop_prob: float, want=lambda u: True) -> tuple[TunnelParams, c
     """Robot 0 going in and robot 1 coming out loaded, in a head-on maneuver that ends this tick;
     the tunnel runs the first trial whose first-tick draws satisfy ``want``."""
     p = make_params(n_robots=2, fixed_length=6.0, pass_success=0.5, drop_prob=drop_prob,
-                    wall_rate_move=0.0, wall_rate_maneuver=0.0)
+                    wall_rate_move=0.0, wall_rate_maneuver=0.0, one_decision_per_contact=False)
     ends = core.model_arrays(p)[3][2]   # the attempt of a pair ends this tick: robot 0's MANEUVER draw
 
     def ending(u):
@@ -971,7 +973,8 @@ def test_head_on_attempt_ends_by_the_hazard_of_its_cluster_now(third_in_cluster)
     """A head-on attempt has no drawn duration: each tick it ends with probability
     1 - exp(-dt / (contact_time (n - 1)^jam_exponent)) for the size n of its cluster at that
     moment, so a jam whose third member has left dissolves at the pair's rate at once."""
-    p = make_params(n_robots=3, fixed_length=10.0, contact_time=4.0, jam_exponent=2.0, dt=1.0)
+    p = make_params(n_robots=3, fixed_length=10.0, contact_time=4.0, jam_exponent=2.0, dt=1.0,
+                    one_decision_per_contact=False)
     K = 20000
     s = core.init_state(p, K, seed=3)
     s.decision[:] = Decision.NONE

@@ -58,9 +58,7 @@ class TunnelParams:
     grab_success: float = 0.72
     """Probability that a grab attempt gets pellets; a failed grab is retried."""
     face_push: float = 0.66
-    """Probability that one robot queued in contact behind a digger spoils its grab attempt (pushing
-    disturbs the force-feedback grab): with n - 1 robots in its cluster a grab succeeds with
-    probability grab_success x (1 - face_push)^(n - 1)."""
+    """Probability that each robot queued in contact behind a digger spoils its grab attempt."""
     load_mean: float = 17.7
     """Mean mass of pellets carried out per successful trip, g."""
     load_spread: float = 0.5
@@ -86,8 +84,7 @@ class TunnelParams:
     drop_prob: float = 0.0
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt (off by default)."""
     one_decision_per_contact: bool = True
-    """Ask the robot going in once per contact (P_r is one draw per collision event); False asks again
-    after every failed head-on attempt and every contact_time s it stays blocked."""
+    """Ask a robot going in once per contact (P_r per collision event), not after each failed attempt."""
     speed_spread: float = 0.09
     """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 
