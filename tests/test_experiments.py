@@ -71,7 +71,9 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
     validation = json.loads((tmp_path / "val" / "validation.json").read_text())
     assert {k: validation[k] for k in provenance()} == provenance()
     (entry,) = validation["finalists"]
-    assert entry["number"] == saved["best"][0]["number"]
+    # the best of the search as it stands now (3 candidates; the resumed run may have found a better one)
+    current = json.loads((out / "calibration.json").read_text())
+    assert entry["number"] == current["best"][0]["number"]
     assert entry == json.loads(json.dumps(val["finalists"][0]))
     assert [f["id"] for f in entry["findings"]] == list(range(1, 9))
     assert entry["holds"] == [f["id"] for f in entry["findings"] if f["holds"]]
