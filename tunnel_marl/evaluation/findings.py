@@ -267,7 +267,9 @@ def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray, alph
              if best[c] > hi[a] + 1e-12]
     i_short = int(np.argmin(np.abs(lengths - SHORT_BL)))
     i_long = int(np.argmin(np.abs(lengths - LONG_BL)))
-    ends = bool(best[i_short] >= SHORT_MIN_P - 1e-12 and best[i_long] <= LONG_MAX_P + 1e-12)
+    short_ok = bool(best[i_short] >= SHORT_MIN_P - 1e-12)
+    long_ok = bool(best[i_long] <= LONG_MAX_P + 1e-12)
+    ends = short_ok and long_ok
     L, b = lengths[used], best[used]
     slope_short = _slope(L[L <= 5.0], b[L <= 5.0])
     slope_long = _slope(L[L >= 5.0], b[L >= 5.0])
@@ -296,6 +298,7 @@ def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray, alph
     return Measured(FINDINGS[7], value, holds, {"lengths": lengths, "best_p_reverse": best,
                                                 "best_ci95": np.stack([lo, hi], axis=1),
                                                 "p_reverse_matters": matters, "ends_hold": ends,
+                                                "short_holds": short_ok, "long_holds": long_ok,
                                                 "rises": rises, "falls_beyond_noise": falls,
                                                 "steeper_below_5": steep,
                                                 "slope_below_5": slope_short, "slope_above_5": slope_long,
