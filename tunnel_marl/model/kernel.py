@@ -156,12 +156,23 @@ def scratch(n):
 # one tick of one tunnel
 # ---------------------------------------------------------------------------
 @kjit_inline
-def _account(b, M, S, W):
-    """Phase 6: time accounting, by where the robot is at the end of the tick."""
+def _walls_account(b, M, S, W):
+    """The wall contacts of phase 5, then phase 6 (time accounting, by where the robot is at the end
+    of the tick), robot by robot in one pass: neither reads what the other writes. Returns whether
+    a robot has a decision pending."""
     dt = M[0][P_DT]
-    for i in range(S[F_MODE].shape[1]):
+    mode, decision = S[F_MODE], S[F_DECISION]
+    asked = False
+    for i in range(mode.shape[1]):
+        if _in_tunnel(mode[b, i]):   # robot-wall contacts and wheel slip
+            _wall(b, M, S, i)
+        else:
+            S[F_WALL][b, i] = False
         _account_robot(b, S, i, _activity(b, S, W, i), dt)
+        if decision[b, i] != D_NONE:
+            asked = True
     S[F_TIME_AT_LENGTH][b, _length_bin(S, b)] += dt
+    return asked
 
 
 @kjit_inline
@@ -513,7 +524,8 @@ def _move(b, M, S, W):
 
 @kjit_inline
 def _contacts(b, M, S, W):
-    """Phase 5: contact flags, clusters, jams, contact decisions, head-on maneuvers, wall contacts."""
+    """Phase 5 but its wall contacts (:func:`_walls_account`): contact flags, clusters, jams, contact
+    decisions, head-on maneuvers."""
     P = M[0]
     dt = P[P_DT]
     order, inside, size = W[0], W[1], W[2]
@@ -526,9 +538,8 @@ def _contacts(b, M, S, W):
         if _in_tunnel(mode[b, order[k]]):
             inside[n] = order[k]
             n += 1
-    for i in range(N):
-        contact_new[i] = False
-        size[i] = 0
+        contact_new[k] = False   # (k as a robot index)
+        size[k] = 0
     # clusters: runs of touching robots (touch: the next one is within 1 BL + TOUCH)
     start = 0
     biggest = 0
@@ -582,12 +593,6 @@ def _contacts(b, M, S, W):
             partner[b, j] = i
             stall[b, i] = ATTEMPT
             stall[b, j] = ATTEMPT
-    # robot-wall contacts and wheel slip
-    for i in range(N):
-        if _in_tunnel(mode[b, i]):
-            _wall(b, M, S, i)
-        else:
-            S[F_WALL][b, i] = False
     W[15][0] = n
 
 
@@ -843,20 +848,22 @@ def _glide(b, M, S, W, k):
     kind, act, jams, vel, meta = W[11], W[12], W[13], W[14], W[15]
     N = mode.shape[1]
     key, tick0 = S[F_KEY][b], S[F_TICK][b]
-    t = S[F_T][b]
-    n = 0   # the ticks to go: to the trial's end at most
-    while n < k:
-        t += dt
-        n += 1
-        if t >= duration - 1e-9:
-            break
-    for i in range(N):   # and before a head-on attempt ends
+    n = k   # the ticks to go: before a head-on attempt ends (most glides of an attempt are short)
+    for i in range(N):
         if kind[i] == G_ATTEMPT_IN:
             size = S[F_CLUSTER][b, i]
             for j in range(n):
                 if _attempt_ends(M, size, uniform(key, tick0 + j, i, U_MANEUVER)):
                     n = j
                     break
+    t = S[F_T][b]
+    m = 0   # and to the trial's end at most (t summed tick by tick, as the ticks sum it)
+    while m < n:
+        t += dt
+        m += 1
+        if t >= duration - 1e-9:
+            break
+    n = m
     if n == 0:
         return 0
     odo_noise, slip_noise = P[P_ODO_NOISE] * SQRT12, P[P_SLIP_NOISE] * SQRT12
@@ -977,13 +984,13 @@ def advance(b, M, S, act, limit, W):
         _enter(b, M, S)
         _move(b, M, S, W)
         _contacts(b, M, S, W)
-        _account(b, M, S, W)
+        asked = _walls_account(b, M, S, W)
         if dumped or n == 0:   # the length follows the mass, which changes only at a dump
             _grow(b, M, S)
         S[F_T][b] += dt
         S[F_TICK][b] += 1
         n += 1
-        if pending(b, S) or S[F_TICK][b] >= limit or _over(b, M, S):
+        if asked or S[F_TICK][b] >= limit or _over(b, M, S):
             return n
         glide = min(_glide_bound(b, M, S, W), limit - S[F_TICK][b])
         if glide > 0:
