@@ -287,15 +287,14 @@ def _study(out: Path, search: Search, create: bool):
 
 
 def scored(out: Path) -> dict[int, dict[str, Any]]:
-    """Every candidate scored so far in ``out``, by trial number (the last line of each file may be
-    cut by an interruption and is skipped); a finished search kept without its per-worker files
-    (as in ``docs/calibration``) is read from its ``candidates.jsonl.gz``."""
+    """Every candidate scored so far in ``out``, by trial number: those of its packed
+    ``candidates.jsonl.gz`` (all a finished search holds, or a kept one as in ``docs/calibration``)
+    and of its per-worker files (the last line of each may be cut by an interruption and is
+    skipped)."""
     found: dict[int, dict[str, Any]] = {}
-    paths = sorted(out.glob("candidates-*.jsonl"))
     packed = out / "candidates.jsonl.gz"
-    texts = [path.read_text(encoding="utf-8") for path in paths]
-    if not paths and packed.exists():
-        texts = [gzip.decompress(packed.read_bytes()).decode("utf-8")]
+    texts = [gzip.decompress(packed.read_bytes()).decode("utf-8")] if packed.exists() else []
+    texts += [path.read_text(encoding="utf-8") for path in sorted(out.glob("candidates-*.jsonl"))]
     for text in texts:
         for line in text.splitlines():
             try:
@@ -352,8 +351,49 @@ def _worker(args: tuple[str, Search, int, int]) -> int:
     return worker
 
 
+def _lines(path: Path) -> int:
+    """Complete lines in ``path`` (the progress bar's cheap count of scored candidates)."""
+    return path.read_bytes().count(b"\n")
+
+
+def candidate_values(rec: dict[str, Any]) -> dict[str, float]:
+    """A scored candidate as a point of the search space (the inverse of :func:`split`)."""
+    values = {k: float(v) for k, v in rec["model"].items() if k in MODEL_RANGES}
+    values["speed"] = float(rec["model"]["speed_in"])
+    values.update({k: float(v) for k, v in rec["adaptive"].items() if k in POLICY_RANGES})
+    return values
+
+
+def replay(study: Any, records: dict[int, dict[str, Any]]) -> None:
+    """Give a new study the scored candidates of a search kept without its journal (as
+    ``docs/calibration`` keeps them), as complete trials of the same numbers and scores, so that
+    TPE goes on from their history and new candidates are numbered after them (a number no record
+    holds becomes a failed trial)."""
+    import optuna
+    from optuna.distributions import FloatDistribution
+
+    space = {**MODEL_RANGES, **POLICY_RANGES}
+    dists = {name: FloatDistribution(lo, hi, log=lg) for name, (lo, hi, lg) in space.items()}
+    trials = []
+    for number in range(max(records, default=-1) + 1):
+        rec = records.get(number)
+        if rec is None:
+            trials.append(optuna.trial.create_trial(state=optuna.trial.TrialState.FAIL))
+            continue
+        values = candidate_values(rec)
+        if set(values) != set(space):
+            raise ValueError(f"candidate {number} does not have this search's parameters")
+        params = {k: in_range(k, values[k]) for k in space}
+        trials.append(optuna.trial.create_trial(params=params, distributions=dists,
+                                                value=float(rec["score"])))
+    study.add_trials(trials)
+
+
 def search(out: str, settings: Search, workers: int = 2, progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) a search in ``out`` until ``settings.candidates`` candidates are scored."""
+    """Run (or resume) a search in ``out`` until ``settings.candidates`` candidates are scored. A
+    search directory kept without its journal (``search.json`` and ``candidates.jsonl.gz``, as in
+    ``docs/calibration``, copied elsewhere) resumes too: its candidates are replayed into a new
+    journal first (:func:`replay`)."""
     import optuna
 
     check_out_dir(out, kind="calibrate", replaced=False)   # a search resumes in place
@@ -371,14 +411,15 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
         raise ValueError(f"--out {outdir} exists and holds no calibration search: choose another directory")
     outdir.mkdir(parents=True, exist_ok=True)
     common.write_json_atomic(stored, {"settings": asdict(settings), "fingerprint": settings.fingerprint()})
+    rebuild = stored.exists() and not (outdir / JOURNAL).exists()
     study = _study(outdir, settings, create=True)
+    if rebuild:
+        replay(study, scored(outdir))
     done = {t.number for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE}
     if not done:
         study.enqueue_trial(defaults_as_values(), skip_if_exists=True)   # the current defaults first
         for rec in earlier_best(settings.start_from, settings.start_top):
-            values = {k: v for k, v in rec["model"].items() if k in MODEL_RANGES}
-            values["speed"] = rec["model"]["speed_in"]
-            values.update({k: v for k, v in rec["adaptive"].items() if k in POLICY_RANGES})
+            values = candidate_values(rec)
             study.enqueue_trial({k: in_range(k, v) for k, v in values.items()}, skip_if_exists=True)
     # trials cut by an interruption never completed: mark them failed so they are not counted
     storage = _storage(outdir)
@@ -399,9 +440,10 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
             else:
                 with common.process_pool(workers) as pool:
                     futures = [pool.submit(_worker, j) for j in jobs]
+                    kept = len(done) - sum(_lines(path) for path in outdir.glob("candidates-*.jsonl"))
                     while not all(f.done() for f in futures):
                         time.sleep(2.0)
-                        n = len(scored(outdir))
+                        n = kept + sum(_lines(path) for path in outdir.glob("candidates-*.jsonl"))
                         bar.update(max(0, n - bar.n))
                     for f in futures:
                         f.result()

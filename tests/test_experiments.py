@@ -45,6 +45,24 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
         f.write('{"number": 99, "sco')
     assert len(C.scored(out)) == 3
 
+    # a search kept without its journal (search.json and candidates.jsonl.gz, as docs/calibration
+    # keeps it) resumes: its candidates are replayed into a new journal, the new ones numbered after
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for name in (C.SETTINGS, "candidates.jsonl.gz"):
+        (kept / name).write_bytes((out / name).read_bytes())
+    C.search(str(kept), dataclasses.replace(quick, candidates=4), workers=1, progress=False)
+    extended = C.scored(kept)
+    assert sorted(extended) == [0, 1, 2, 3]
+    assert {n: extended[n]["score"] for n in after} == {n: r["score"] for n, r in after.items()}
+    import optuna
+    study = optuna.load_study(study_name="calibration", storage=C._storage(kept))
+    complete = {t.number: t for t in study.get_trials() if t.state == optuna.trial.TrialState.COMPLETE}
+    assert sorted(complete) == [0, 1, 2, 3]
+    assert complete[1].value == after[1]["score"]
+    assert C.split(complete[1].params)[0] == pytest.approx(after[1]["model"])
+    assert json.loads((kept / "calibration.json").read_text())["scored"] == 4
+
     # a search started from an earlier one scores the defaults, then the earlier best candidate
     refine = dataclasses.replace(quick, candidates=2, seed=2, start_from=(str(out),), start_top=1)
     C.search(str(tmp_path / "refine"), refine, workers=1, progress=False)
