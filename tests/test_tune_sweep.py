@@ -85,6 +85,20 @@ def _lines(path: Path) -> list[str]:
     return path.read_text().splitlines() if path.exists() else []
 
 
+def _recorded(sweep: Path) -> int:
+    """Candidates that the driver's saved experiment state holds as finished (what a resume keeps).
+    A candidate whose objective has returned is finished for the driver only once the driver has
+    processed its result, which on a busy machine can come after a Ctrl-C sent at once."""
+    best = 0
+    for state in sweep.glob("experiment_state-*.json"):
+        try:
+            trials = json.loads(state.read_text())["trial_data"]
+        except (OSError, ValueError, KeyError):
+            continue   # being written
+        best = max(best, sum(json.loads(t[0]).get("status") == "TERMINATED" for t in trials))
+    return best
+
+
 @pytest.mark.xdist_group("ray")
 def test_sweep_of_4_runs_stops_and_resumes(local_ray, tmp_path):
     address = local_ray.get_runtime_context().gcs_address
@@ -95,8 +109,9 @@ def test_sweep_of_4_runs_stops_and_resumes(local_ray, tmp_path):
     first = subprocess.Popen(cmd, env=dict(os.environ, SWEEP_HOLD="1"), stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + WAIT_S
-    while len(_lines(tmp_path / "finished")) < 2 and time.monotonic() < deadline and first.poll() is None:
-        time.sleep(0.2)   # until two candidates finished (the others are held, see SCRIPT)
+    while ((len(_lines(tmp_path / "finished")) < 2 or _recorded(tmp_path / "store" / "sweep") < 2)
+           and time.monotonic() < deadline and first.poll() is None):
+        time.sleep(0.2)   # until two candidates finished, as the driver saved them (the others are held)
     first.send_signal(signal.SIGINT)             # Ctrl-C: Tune saves its state and stops
     out, _ = first.communicate(timeout=WAIT_S)
     done_first = _lines(tmp_path / "finished")
