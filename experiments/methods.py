@@ -102,6 +102,11 @@ METHODS: dict[str, Method] = {m.name: m for m in (
                                           "trips", "successful_trips", "rests"), "hidden": (4,)},
            "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
            "load, L', last outcome, its trip, success and rest counts), no index"),
+    Method("es_floor", "es", {"senses": ("decision", "carrying", "length_measurement", "robot_index"),
+                              "hidden": (4,), "floor_weight": 20.0},
+           "es_index's search with a floor in its fitness: a shortfall below Adaptive with 2, 5 or 8 robots "
+           "or on a fixed tunnel weighs 20 times a gain there (floor_weight 20), so the main scenario's gain "
+           "is sought among rules that lose nowhere"),
     Method("mappo_index", "mappo", {"robot_index": True},
            "PPO the MAPPO way (one sample per robot decision, discount per second of robot time, value "
            "normalisation, time-aware trial end) with the robot index one-hot as agent indication, trained "

@@ -11,7 +11,14 @@ import pytest
 pytest.importorskip("cmaes")
 
 from tunnel_marl.policies import load_mlp  # noqa: E402
-from tunnel_marl.training.es import FILES, TRAIN_SEED_BASE, ESConfig, generation_seed, train  # noqa: E402
+from tunnel_marl.training.es import (  # noqa: E402
+    FILES,
+    TRAIN_SEED_BASE,
+    ESConfig,
+    fitness,
+    generation_seed,
+    train,
+)
 
 
 def _cfg(out, **kw) -> ESConfig:
@@ -77,6 +84,23 @@ def test_training_trials_are_disjoint_from_the_benchmark_and_headroom_seeds() ->
     seeds = {generation_seed(s, g) for s in range(3) for g in range(500)}
     assert len(seeds) == 1500 and min(seeds) >= TRAIN_SEED_BASE
     assert 1000 not in seeds and 999 not in seeds
+
+
+def test_the_floor_weight_charges_only_shortfalls_below_adaptive_outside_the_main_scenario() -> None:
+    # the main scenario (3 robots), then 2 robots
+    two = dict(scenario_trials=3, main_trials=3, robot_counts=(2, 3), scenario_lengths=())
+    rng = np.random.default_rng(0)
+    start = ESConfig.quick(**two).start_weights()
+    weights = np.vstack([start, rng.normal(0.0, 2.0, (7, start.size))])
+    plain, main = fitness(ESConfig.quick(**two), weights, seed=TRAIN_SEED_BASE)
+    floored, main_floored = fitness(ESConfig.quick(**two, floor_weight=5.0), weights, seed=TRAIN_SEED_BASE)
+    assert main_floored == main   # the same trials: only the weighing differs
+    # the 2-robot scenario alone (the same trials as the main scenario of a 2-robot run): its log ratio
+    alone = ESConfig.quick(**{**two, "robot_counts": (2,)}, n_robots=2, main_weight=1.0)
+    log_two, _ = fitness(alone, weights, seed=TRAIN_SEED_BASE)
+    weight_sum = ESConfig.quick().main_weight + 1.0
+    assert floored == pytest.approx(plain - 5.0 * np.maximum(-log_two, 0.0) / weight_sum)
+    assert np.any(log_two < 0) and np.any(floored < plain)   # the check can fail: some net digs less
 
 
 @pytest.mark.parametrize("change,message", [

@@ -15,7 +15,8 @@ Contract
   ``n_robots`` robots. The Adaptive rule plays the same trials. A candidate's fitness is the
   weighted mean over the scenarios of ``log(mean mass / Adaptive's mean mass)`` (the
   ``n_robots`` growing scenario weighs :attr:`ESConfig.main_weight`), so every robot count
-  counts by its ratio, not its grams.
+  counts by its ratio, not its grams; :attr:`ESConfig.floor_weight` weighs a shortfall below
+  Adaptive in the other scenarios more than a gain.
 * Seeds: generation g of a run of seed s plays the trials of model seed
   :func:`generation_seed` (s, g), at least :data:`TRAIN_SEED_BASE` (10,000): disjoint from the
   benchmark's (1000) and the headroom search's (999). CMA's own sampling is reseeded from (s, g)
@@ -158,6 +159,11 @@ class ESConfig(TrainingConfig):
     scenarios keep it from failing elsewhere. (With weight 5 the search settled on robots 0 and 1
     working, the two slowest at every count: about 1.14x Adaptive with 3 robots, where resting
     robot 0 instead reaches about 1.19x.)"""
+    floor_weight: float = 0.0
+    """Weight of each other scenario's shortfall below the Adaptive rule, ``max(0, -log ratio)``,
+    added to its weight in the fitness: 0 weighs a shortfall like a gain; a large weight asks for
+    at least Adaptive's mass in every scenario first (the shipped policy's bar at 2, 5 and 8
+    robots and on fixed tunnels) and for the main scenario's gain within that."""
     checkpoint_every: int = 10
     """Generations between two writes of es_state.json (and the last one)."""
     out: str = "runs/es"
@@ -199,6 +205,7 @@ class ESConfig(TrainingConfig):
         check_count("checkpoint_every", self.checkpoint_every, 10**7)
         check_real("sigma", self.sigma, 1e-6, 1e3)
         check_real("main_weight", self.main_weight, 0.0, 1e3)
+        check_real("floor_weight", self.floor_weight, 0.0, 1e3)
         check_real("start_logit", self.start_logit, -30.0, 30.0)
         duration = PARAM_BOUNDS["trial_duration"]
         for name in ("scenario_hours", "fixed_hours"):
@@ -275,7 +282,9 @@ def final_mass(policy: Any, params: TunnelParams, seed: int, trials: np.ndarray)
 
 def fitness(cfg: ESConfig, weights: np.ndarray, seed: int) -> tuple[np.ndarray, float]:
     """(K,) fitness of the candidates ``weights`` (K, P) on the trials of model seed ``seed``, and
-    the mass ratio of candidate 0 to Adaptive in the main scenario."""
+    the mass ratio of candidate 0 to Adaptive in the main scenario: the weighted mean of the
+    scenarios' log mass ratios, less :attr:`ESConfig.floor_weight` times each other scenario's
+    shortfall below Adaptive (over the same sum of weights)."""
     K = weights.shape[0]
     policy = cfg.make_policy(weights)
     total = np.zeros(K)
@@ -287,7 +296,10 @@ def fitness(cfg: ESConfig, weights: np.ndarray, seed: int) -> tuple[np.ndarray, 
         base = final_mass(Adaptive(), params, seed, trials).mean()
         mass = final_mass(_Candidates(policy, sc.trials), params, seed, np.tile(trials, K))
         ratio = mass.reshape(K, sc.trials).mean(axis=1) / max(base, 1e-9)
-        total += sc.weight * np.log(np.maximum(ratio, 1e-9))
+        log_ratio = np.log(np.maximum(ratio, 1e-9))
+        total += sc.weight * log_ratio
+        if j > 0:
+            total -= cfg.floor_weight * np.maximum(-log_ratio, 0.0)
         weight_sum += sc.weight
         if j == 0:
             main_ratio = float(ratio[0])
