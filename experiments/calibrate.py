@@ -23,7 +23,10 @@ Ray or the cluster at ADDRESS (:func:`search_on_ray`, whose section below says w
 ``search`` stores its trials in an Optuna journal (``OUT/study.journal``) and every scored
 candidate as one JSON line (``OUT/candidates-<worker>.jsonl``, appended and flushed per
 candidate): run the same command again after an interruption and it resumes, counting only
-the candidates that were scored; a search with other settings in OUT is refused. At the
+the candidates that were scored; a search with other settings in OUT is refused. A search
+directory kept without its journal (``search.json`` and ``candidates.jsonl.gz``, as in
+``docs/calibration``, copied to OUT) resumes too: its candidates are replayed into a new
+journal first (:func:`replay`). At the
 end it writes ``OUT/calibration.json`` (the settings, how many candidates hold each finding,
 the best candidates) and ``OUT/candidates.jsonl.gz`` (every candidate). ``validate``
 re-scores the best candidates of finished searches on a seed no search used, with more
