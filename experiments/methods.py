@@ -107,6 +107,10 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "es_index's search with a floor in its fitness: a shortfall below Adaptive with 2, 5 or 8 robots "
            "or on a fixed tunnel weighs 20 times a gain there (floor_weight 20), so the main scenario's gain "
            "is sought among rules that lose nowhere"),
+    Method("es_idfree_floor", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome",
+                                                "trips", "successful_trips", "rests"), "hidden": (4,),
+                                     "floor_weight": 20.0},
+           "es_idfree's ID-free search with es_floor's floor in its fitness (floor_weight 20)"),
     Method("mappo_index", "mappo", {"robot_index": True},
            "PPO the MAPPO way (one sample per robot decision, discount per second of robot time, value "
            "normalisation, time-aware trial end) with the robot index one-hot as agent indication, trained "
