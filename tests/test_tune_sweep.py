@@ -7,7 +7,6 @@ test session's local Ray (xdist group "ray", fixture ``local_ray``)."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -30,9 +29,11 @@ LOG = Path(sys.argv[1])
 
 
 def hold():
-    """With SWEEP_HOLD set (the first run), the candidates after the first two wait until the driver
-    is stopped, so that exactly two finish however slow the machine is."""
-    if not os.environ.get("SWEEP_HOLD"):
+    """While the file LOG/hold exists (the first run), the candidates after the first two wait until
+    the driver is stopped, so that exactly two finish however slow the machine is. (A file, not an
+    environment variable: the objective runs in the workers of the test's Ray, which do not see
+    the driver's environment.)"""
+    if not (LOG / "hold").exists():
         return
     k = 0
     while True:   # claim the next slot, one file each, whichever process gets there first
@@ -106,8 +107,8 @@ def test_sweep_of_4_runs_stops_and_resumes(local_ray, tmp_path):
     script.write_text(SCRIPT)
     cmd = [sys.executable, str(script), str(tmp_path), address]
 
-    first = subprocess.Popen(cmd, env=dict(os.environ, SWEEP_HOLD="1"), stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True)
+    (tmp_path / "hold").touch()
+    first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + WAIT_S
     while ((len(_lines(tmp_path / "finished")) < 2 or _recorded(tmp_path / "store" / "sweep") < 2)
            and time.monotonic() < deadline and first.poll() is None):
@@ -119,6 +120,7 @@ def test_sweep_of_4_runs_stops_and_resumes(local_ray, tmp_path):
     saved = json.loads((tmp_path / "store" / "sweep" / SWEEP_JSON).read_text())
     assert len(saved["candidates"]) == len(done_first) and saved["unfinished"] == 4 - len(done_first)
 
+    (tmp_path / "hold").unlink()
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=WAIT_S)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
     assert "SWEEP 4 0" in second.stdout
