@@ -354,9 +354,10 @@ def _worker(args: tuple[str, Search, int, int]) -> int:
     return worker
 
 
-def _lines(path: Path) -> int:
-    """Complete lines in ``path`` (the progress bar's cheap count of scored candidates)."""
-    return path.read_bytes().count(b"\n")
+def _logged(out: Path) -> int:
+    """Complete lines in the per-worker candidate files of ``out`` (the progress bar's cheap count
+    of scored candidates)."""
+    return sum(path.read_bytes().count(b"\n") for path in out.glob("candidates-*.jsonl"))
 
 
 def candidate_values(rec: dict[str, Any]) -> dict[str, float]:
@@ -414,9 +415,9 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
         raise ValueError(f"--out {outdir} exists and holds no calibration search: choose another directory")
     outdir.mkdir(parents=True, exist_ok=True)
     common.write_json_atomic(stored, {"settings": asdict(settings), "fingerprint": settings.fingerprint()})
-    rebuild = stored.exists() and not (outdir / JOURNAL).exists()
+    journal_missing = not (outdir / JOURNAL).exists()   # a new search, or a kept one to replay
     study = _study(outdir, settings, create=True)
-    if rebuild:
+    if journal_missing:
         replay(study, scored(outdir))
     done = {t.number for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE}
     if not done:
@@ -443,11 +444,10 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
             else:
                 with common.process_pool(workers) as pool:
                     futures = [pool.submit(_worker, j) for j in jobs]
-                    kept = len(done) - sum(_lines(path) for path in outdir.glob("candidates-*.jsonl"))
+                    kept = len(done) - _logged(outdir)
                     while not all(f.done() for f in futures):
                         time.sleep(2.0)
-                        n = kept + sum(_lines(path) for path in outdir.glob("candidates-*.jsonl"))
-                        bar.update(max(0, n - bar.n))
+                        bar.update(max(0, kept + _logged(outdir) - bar.n))
                     for f in futures:
                         f.result()
             bar.update(max(0, len(scored(outdir)) - bar.n))

@@ -53,6 +53,7 @@ from tunnel_marl.model.params import make_params
 from tunnel_marl.policies.catalog import compiled_form
 from tunnel_marl.policies.load import load_policy
 from tunnel_marl.training.driver import read_curve
+from tunnel_marl.training.es import DEFAULT_SENSES
 from tunnel_marl.training.recipes import get_recipe
 from tunnel_marl.util.formatting import shown_path
 from tunnel_marl.util.outputs import atomic_path
@@ -79,6 +80,16 @@ class Method:
     """One policy for every robot (False: separate networks, a different claim)."""
 
 
+INDEX_SENSES = DEFAULT_SENSES
+"""What the ES methods with the robot index read: the recipe's default senses."""
+IDFREE_SENSES = ("decision", "carrying", "length_measurement", "last_outcome", "trips", "successful_trips",
+                 "rests")
+"""What the ID-free ES methods read: the robot's own senses and history, no index."""
+
+ES_FLOOR_WHAT = ("es_index's search with a floor in its fitness: a shortfall below Adaptive with 2, 5 or 8 "
+                 "robots or on a fixed tunnel counts 21 times a gain there (floor_weight 20 on top of its "
+                 "weight 1), so the main scenario's gain is sought among rules that lose nowhere")
+
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("shared", "maskable_ppo", {}, "one shared MLP, argmax actions (the recipe's defaults)"),
     Method("entropy", "maskable_ppo", {"sample_actions": True, "ent_coef": 0.03},
@@ -93,23 +104,16 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "latent, central critic and sampled actions together"),
     Method("separate_networks", "maskable_ppo", {"separate_networks": True},
            "heterogeneous: one actor network per robot index (not one shared policy)", shared=False),
-    Method("es_index", "es", {"senses": ("decision", "carrying", "length_measurement", "robot_index"),
-                              "hidden": (4,)},
+    Method("es_index", "es", {"senses": INDEX_SENSES, "hidden": (4,)},
            "CMA-ES over a compiled shared network (4 tanh units) reading its decision, load, L' and its "
            "robot index (one-hot), trained on 2, 3, 5 and 8 robots and fixed 5 and 15 BL tunnels; samples "
            "its actions"),
-    Method("es_idfree", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome",
-                                          "trips", "successful_trips", "rests"), "hidden": (4,)},
+    Method("es_idfree", "es", {"senses": IDFREE_SENSES, "hidden": (4,)},
            "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
            "load, L', last outcome, its trip, success and rest counts), no index"),
-    Method("es_floor", "es", {"senses": ("decision", "carrying", "length_measurement", "robot_index"),
-                              "hidden": (4,), "floor_weight": 20.0},
-           "es_index's search with a floor in its fitness: a shortfall below Adaptive with 2, 5 or 8 robots "
-           "or on a fixed tunnel weighs 20 times a gain there (floor_weight 20), so the main scenario's gain "
-           "is sought among rules that lose nowhere"),
-    Method("es_idfree_floor", "es", {"senses": ("decision", "carrying", "length_measurement", "last_outcome",
-                                                "trips", "successful_trips", "rests"), "hidden": (4,),
-                                     "floor_weight": 20.0},
+    Method("es_floor", "es", {"senses": INDEX_SENSES, "hidden": (4,), "floor_weight": 20.0},
+           ES_FLOOR_WHAT),
+    Method("es_idfree_floor", "es", {"senses": IDFREE_SENSES, "hidden": (4,), "floor_weight": 20.0},
            "es_idfree's ID-free search with es_floor's floor in its fitness (floor_weight 20)"),
     Method("mappo_index", "mappo", {"robot_index": True},
            "PPO the MAPPO way (one sample per robot decision, discount per second of robot time, value "
