@@ -238,10 +238,9 @@ def test_exact_values_are_the_correctly_rounded_ones() -> None:
 
 @pytest.mark.parametrize("n_robots, case", [(1, 0), (2, 1), (3, 2), (3, 3), (5, 4), (8, 5)])
 def test_event_driven_stepping_equals_ticking(n_robots: int, case: int) -> None:
-    """Stepping until a decision (which glides over the ticks between events) ends in the state that
-    ticking one tick at a time gives, field for field, over whole trials of wide-ranging
-    parameters: the ticks the kernel glides over are ticks of the model (the reference test above
-    checks ticking against the reference)."""
+    """Stepping until a decision ends in the state that ticking one tick at a time gives, field for
+    field, over whole trials of wide-ranging parameters (the reference test above checks ticking
+    against the reference)."""
     rng = np.random.default_rng(500 + case)
     params = random_params(rng, n_robots)
     if case % 2:
@@ -261,3 +260,28 @@ def test_event_driven_stepping_equals_ticking(n_robots: int, case: int) -> None:
             got, want = getattr(stepped, f.name), getattr(ticked, f.name)
             assert np.array_equal(got, want), f"{f.name} differs between stepping and ticking"
     assert multi > 0 and stepped.successes.sum() > 0
+
+
+@pytest.mark.parametrize("n_robots, case", [(1, 0), (2, 1), (3, 2), (3, 3), (5, 4), (8, 5)])
+def test_gliding_whole_trials_equal_ticking(n_robots: int, case: int) -> None:
+    """Whole trials in compiled code, which glide over the ticks between events, end in the state of
+    the Python loop, which does every tick, field for field, over wide-ranging parameters: the ticks
+    the kernel glides over are ticks of the model."""
+    from tunnel_marl.evaluation.trials import run_chunk
+    from tunnel_marl.policies import Reversal
+
+    rng = np.random.default_rng(700 + case)
+    params = random_params(rng, n_robots)
+    if case % 2:
+        params = params.replace(one_decision_per_contact=True)
+    policy = Reversal(float(rng.uniform(0.1, 0.9)))
+    n_ticks = int(round(params.trial_duration / params.dt))
+    trials = np.arange(6)
+    ticks = np.array([n_ticks // 3, n_ticks], np.int64)
+    glided, ticked = (run_chunk(policy, params, case, trials, n_ticks, ticks, ticks[:1], compiled=c)
+                      for c in (True, False))
+    for f in fields(core.TunnelState):
+        got, want = getattr(glided["state"], f.name), getattr(ticked["state"], f.name)
+        assert np.array_equal(got, want), f"{f.name} differs between gliding and ticking"
+    np.testing.assert_array_equal(glided["mass"], ticked["mass"])
+    assert glided["state"].successes.sum() > 0 and (n_robots == 1 or glided["state"].give_ups.sum() > 0)

@@ -24,7 +24,7 @@ Contract
 * No allocation inside the tick: the per-tunnel scratch ``W`` (:func:`scratch`) is
   allocated once per tunnel per call.
 * The model only: the controllers' decisions (Python and compiled) and the compiled trial loop
-  that calls them between ticks (:func:`advance`) live in :mod:`tunnel_marl.policies`.
+  that calls them between ticks (:func:`advance_gliding`) live in :mod:`tunnel_marl.policies`.
 """
 
 from __future__ import annotations
@@ -44,8 +44,9 @@ more than a whole tick of one tunnel; these functions never allocate, so they ne
 
 kjit_inline = njit(cache=True, _nrt=False, inline="always")
 """:data:`kjit` for the phases of a tick and their helpers that take the state tuple, inlined (in
-numba's IR) into :func:`advance`'s loop: a call that passes the state tuple passes its arrays' ~300
-fields one by one, so a tick makes no such call (none per phase, none per random number). The
+numba's IR) into the tick loop (:func:`advance`, :func:`advance_gliding`): a call that passes the
+state tuple passes its arrays' ~350 fields one by one, so a tick makes no such call (none per
+phase, none per random number). The
 controllers' compiled rules use it too (:mod:`tunnel_marl.policies.compiled` inlines them into its
 trial loop), for the same reason. Helpers of a few numbers (:func:`_in_tunnel`, the stream's
 ``uniform``) are plain :data:`kjit` functions, which LLVM inlines by itself: numba's IR inlining
@@ -962,41 +963,60 @@ def tick_rows(M, S, actions, active):
             advance(b, M, S, actions[b], S[F_TICK][b] + 1, W)   # stops after one tick
 
 
-@kjit
-def advance(b, M, S, act, limit, W):
-    """Tick tunnel b (the first tick applies ``act`` (N,)) until one of its robots must decide, its
-    tick count reaches ``limit`` or its trial ends; returns the ticks done (at least one). After
-    each tick it glides over the ticks that :func:`_glide_bound` finds free of events
-    (:func:`_glide`): the same ticks, done with their arithmetic only.
+def _tick_loop(gliding):
+    """The loop of ticks until a decision: :func:`advance` (``gliding`` False) or
+    :func:`advance_gliding` (True). One source for both; ``gliding`` is a constant of the compiled
+    code, so the loop without it compiles none of the glide."""
 
-    The one place where the tick is inlined into a loop: the event-driven stepping and the
-    whole-trial loop both call it (once per decision, not once per tick). Every caller passes the
-    same argument types (``b`` int64), so that numba compiles it once per process for all of
-    them: a literal flag argument, or another integer type of ``b``, would each make a separate
-    specialisation of the whole tick, half a minute of a cold start each. (A trial loop that
-    goes on past the trial's end calls it again and gets one tick per call: the same ticks.)"""
-    dt = M[0][P_DT]
-    n = 0
-    while True:   # one tick: the phases of docs/model.md, each inlined here (not via a tick function
-        # inlined in turn, whose whole inlined body numba would copy again: ~10 s of a cold start)
-        _decide(b, M, S, act)
-        dumped = _timers(b, M, S)
-        _enter(b, M, S)
-        _move(b, M, S, W)
-        _contacts(b, M, S, W)
-        asked = _walls_account(b, M, S, W)
-        if dumped or n == 0:   # the length follows the mass, which changes only at a dump
-            _grow(b, M, S)
-        S[F_T][b] += dt
-        S[F_TICK][b] += 1
-        n += 1
-        if asked or S[F_TICK][b] >= limit or _over(b, M, S):
-            return n
-        glide = min(_glide_bound(b, M, S, W), limit - S[F_TICK][b])
-        if glide > 0:
-            n += _glide(b, M, S, W, glide)
-            if S[F_TICK][b] >= limit or _over(b, M, S):
+    def loop(b, M, S, act, limit, W):
+        dt = M[0][P_DT]
+        n = 0
+        while True:   # one tick: the phases of docs/model.md, each inlined here (not via a tick function
+            # inlined in turn, whose whole inlined body numba would copy again: ~10 s of a cold start)
+            _decide(b, M, S, act)
+            dumped = _timers(b, M, S)
+            _enter(b, M, S)
+            _move(b, M, S, W)
+            _contacts(b, M, S, W)
+            asked = _walls_account(b, M, S, W)
+            if dumped or n == 0:   # the length follows the mass, which changes only at a dump
+                _grow(b, M, S)
+            S[F_T][b] += dt
+            S[F_TICK][b] += 1
+            n += 1
+            if asked or S[F_TICK][b] >= limit or _over(b, M, S):
                 return n
+            if gliding:
+                glide = min(_glide_bound(b, M, S, W), limit - S[F_TICK][b])
+                if glide > 0:
+                    n += _glide(b, M, S, W, glide)
+                    if S[F_TICK][b] >= limit or _over(b, M, S):
+                        return n
+
+    return loop
+
+
+advance = kjit(_tick_loop(False))
+"""``advance(b, M, S, act, limit, W)``: tick tunnel b (the first tick applies ``act`` (N,)) until one
+of its robots must decide, its tick count reaches ``limit`` or its trial ends; returns the ticks
+done (at least one). Every tick is done in full.
+
+The event-driven stepping's loop (:func:`step_rows`, :func:`tick_rows`), called once per tunnel
+per env step. Every caller passes the same argument types (``b`` int64), so that numba compiles it
+once per process for all of them: a literal flag argument, or another integer type of ``b``, would
+each make a separate specialisation of the whole tick, seconds of a cold start each. (A loop that
+goes on past the trial's end calls it again and gets one tick per call: the same ticks.) It does
+not glide: an env step takes ~16 us, ~2 us of it here, so gliding would save the env a few per
+cent and cost its compilation several seconds of a cold start."""
+
+advance_gliding = kjit_inline(_tick_loop(True))
+""":func:`advance` that, after each tick, glides over the ticks that :func:`_glide_bound` finds free
+of events (:func:`_glide`): the same ticks, done with their arithmetic only, so the same state bit
+for bit. The whole-trial loop of the compiled controllers
+(:func:`tunnel_marl.policies.compiled.run_trials`) inlines it (numba IR). A call that passes the
+state tuple, the model's arrays and the scratch (~500 fields) costs ~150 ns, more than a tick,
+once per decision; inlined, 200 trials of 3 h of the Adaptive rule run in about half the time.
+The price: it compiles once per controller (rule class), not once per process."""
 
 
 @njit(cache=True, nogil=True)

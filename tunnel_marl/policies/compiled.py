@@ -23,9 +23,9 @@ Contract
 * :func:`run_trials` runs whole trials (a slice of the tunnels of a state for ``n_ticks`` ticks;
   :func:`tunnel_marl.model.core.on_threads` gives the slices of a batch to threads) with the rule
   chosen by the class of ``rule``: numba compiles one loop per rule, on first use, with the rule's
-  ``decide`` inlined; the tick between decisions is the model's
-  :func:`tunnel_marl.model.kernel.advance`. Calling it again continues from the state's tick count,
-  so a long run can be cut into slices with the same result.
+  ``decide`` inlined; the ticks between decisions are the model's
+  :func:`tunnel_marl.model.kernel.advance_gliding`, inlined too. Calling it again continues from
+  the state's tick count, so a long run can be cut into slices with the same result.
 * Adding a controller: its module (the Python ``act``, the ``namedtuple``, ``decide``,
   ``trace``, one :func:`register_rule` call) and one line in
   :mod:`tunnel_marl.policies.registry`.
@@ -52,7 +52,7 @@ from ..model.kernel import (
     F_T,
     F_TICK,
     F_TRIPS,
-    advance,
+    advance_gliding,
     kjit,
     pending,
     scratch,
@@ -192,7 +192,7 @@ def _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length
             stop = min(stop, record_ticks[rec])
         if hour < hour_ticks.size:
             stop = min(stop, hour_ticks[hour])
-        advance(b, M, S, actions, t0 + stop, W)
+        advance_gliding(b, M, S, actions, t0 + stop, W)
     counts[b] = n_log
 
 
