@@ -963,10 +963,10 @@ def tick_rows(M, S, actions, active):
             advance(b, M, S, actions[b], S[F_TICK][b] + 1, W)   # stops after one tick
 
 
-def _tick_loop(gliding):
-    """The loop of ticks until a decision: :func:`advance` (``gliding`` False) or
-    :func:`advance_gliding` (True). One source for both; ``gliding`` is a constant of the compiled
-    code, so the loop without it compiles none of the glide."""
+def _tick_loop(name, gliding, doc):
+    """The loop of ticks until a decision, named ``name`` with docstring ``doc``: :func:`advance`
+    (``gliding`` False) or :func:`advance_gliding` (True). One source for both; ``gliding`` is a
+    constant of the compiled code, so the loop without it compiles none of the glide."""
 
     def loop(b, M, S, act, limit, W):
         dt = M[0][P_DT]
@@ -993,30 +993,32 @@ def _tick_loop(gliding):
                     if S[F_TICK][b] >= limit or _over(b, M, S):
                         return n
 
+    loop.__name__ = loop.__qualname__ = name
+    loop.__doc__ = doc
     return loop
 
 
-advance = kjit(_tick_loop(False))
-"""``advance(b, M, S, act, limit, W)``: tick tunnel b (the first tick applies ``act`` (N,)) until one
-of its robots must decide, its tick count reaches ``limit`` or its trial ends; returns the ticks
-done (at least one). Every tick is done in full.
+advance = kjit(_tick_loop("advance", False, """Tick tunnel b (the first tick applies ``act`` (N,))
+    until one of its robots must decide, its tick count reaches ``limit`` or its trial ends; returns
+    the ticks done (at least one). Every tick is done in full.
 
-The event-driven stepping's loop (:func:`step_rows`, :func:`tick_rows`), called once per tunnel
-per env step. Every caller passes the same argument types (``b`` int64), so that numba compiles it
-once per process for all of them: a literal flag argument, or another integer type of ``b``, would
-each make a separate specialisation of the whole tick, seconds of a cold start each. (A loop that
-goes on past the trial's end calls it again and gets one tick per call: the same ticks.) It does
-not glide: an env step takes ~16 us, ~2 us of it here, so gliding would save the env a few per
-cent and cost its compilation several seconds of a cold start."""
+    The event-driven stepping's loop (:func:`step_rows`, :func:`tick_rows`), called once per tunnel
+    per env step. Every caller passes the same argument types (``b`` int64), so that numba compiles
+    it once per process for all of them: a literal flag argument, or another integer type of ``b``,
+    would each make a separate specialisation of the whole tick, seconds of a cold start each. (A
+    loop that goes on past the trial's end calls it again and gets one tick per call: the same
+    ticks.) It does not glide: an env step takes ~16 us, ~2 us of it here, so gliding would save the
+    env a few per cent and cost its compilation several seconds of a cold start."""))
 
-advance_gliding = kjit_inline(_tick_loop(True))
-""":func:`advance` that, after each tick, glides over the ticks that :func:`_glide_bound` finds free
-of events (:func:`_glide`): the same ticks, done with their arithmetic only, so the same state bit
-for bit. The whole-trial loop of the compiled controllers
-(:func:`tunnel_marl.policies.compiled.run_trials`) inlines it (numba IR). A call that passes the
-state tuple, the model's arrays and the scratch (~500 fields) costs ~150 ns, more than a tick,
-once per decision; inlined, 200 trials of 3 h of the Adaptive rule run in about half the time.
-The price: it compiles once per controller (rule class), not once per process."""
+advance_gliding = kjit_inline(_tick_loop("advance_gliding", True, """:func:`advance` that, after each
+    tick, glides over the ticks that :func:`_glide_bound` finds free of events (:func:`_glide`): the
+    same ticks, done with their arithmetic only, so the same state bit for bit.
+
+    The whole-trial loop of the compiled controllers (:func:`tunnel_marl.policies.compiled.run_trials`)
+    inlines it (numba IR). A call that passes the state tuple, the model's arrays and the scratch
+    (~500 fields) costs ~150 ns, more than a tick, once per decision; inlined, 200 trials of 3 h of
+    the Adaptive rule run in about half the time. The price: it compiles once per controller (rule
+    class), not once per process."""))
 
 
 @njit(cache=True, nogil=True)
