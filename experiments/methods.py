@@ -86,10 +86,6 @@ IDFREE_SENSES = ("decision", "carrying", "length_measurement", "last_outcome", "
                  "rests")
 """What the ID-free ES methods read: the robot's own senses and history, no index."""
 
-ES_FLOOR_WHAT = ("es_index's search with a floor in its fitness: a shortfall below Adaptive with 2, 5 or 8 "
-                 "robots or on a fixed tunnel counts 21 times a gain there (floor_weight 20 on top of its "
-                 "weight 1), so the main scenario's gain is sought among rules that lose nowhere")
-
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("shared", "maskable_ppo", {}, "one shared MLP, argmax actions (the recipe's defaults)"),
     Method("entropy", "maskable_ppo", {"sample_actions": True, "ent_coef": 0.03},
@@ -112,7 +108,9 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            "ID-free CMA-ES: the same search, the network reads only its own senses and history (decision, "
            "load, L', last outcome, its trip, success and rest counts), no index"),
     Method("es_floor", "es", {"senses": INDEX_SENSES, "hidden": (4,), "floor_weight": 20.0},
-           ES_FLOOR_WHAT),
+           "es_index's search with a floor in its fitness: a shortfall below Adaptive with 2, 5 or 8 robots "
+           "or on a fixed tunnel counts 21 times a gain there (floor_weight 20 on top of its weight 1), so "
+           "the main scenario's gain is sought among rules that lose nowhere"),
     Method("es_idfree_floor", "es", {"senses": IDFREE_SENSES, "hidden": (4,), "floor_weight": 20.0},
            "es_idfree's ID-free search with es_floor's floor in its fitness (floor_weight 20)"),
     Method("mappo_index", "mappo", {"robot_index": True},

@@ -236,15 +236,23 @@ def test_exact_values_are_the_correctly_rounded_ones() -> None:
             exact.one_minus_exp(bad)
 
 
-@pytest.mark.parametrize("n_robots, case", [(1, 0), (2, 1), (3, 2), (3, 3), (5, 4), (8, 5)])
+CASES = [(1, 0), (2, 1), (3, 2), (3, 3), (5, 4), (8, 5)]
+"""(robots, case) of the whole-trial comparisons: each case draws its own parameters."""
+
+
+def case_params(rng: np.random.Generator, n_robots: int, case: int) -> TunnelParams:
+    """:func:`random_params` of a case; the odd cases decide once per contact."""
+    params = random_params(rng, n_robots)
+    return params.replace(one_decision_per_contact=True) if case % 2 else params
+
+
+@pytest.mark.parametrize("n_robots, case", CASES)
 def test_event_driven_stepping_equals_ticking(n_robots: int, case: int) -> None:
     """Stepping until a decision ends in the state that ticking one tick at a time gives, field for
     field, over whole trials of wide-ranging parameters (the reference test above checks ticking
     against the reference)."""
     rng = np.random.default_rng(500 + case)
-    params = random_params(rng, n_robots)
-    if case % 2:
-        params = params.replace(one_decision_per_contact=True)
+    params = case_params(rng, n_robots, case)
     B = 8
     stepped, ticked = core.init_state(params, B, seed=case), core.init_state(params, B, seed=case)
     p_yield = rng.uniform(0.0, 0.9, size=B)
@@ -262,7 +270,7 @@ def test_event_driven_stepping_equals_ticking(n_robots: int, case: int) -> None:
     assert multi > 0 and stepped.successes.sum() > 0
 
 
-@pytest.mark.parametrize("n_robots, case", [(1, 0), (2, 1), (3, 2), (3, 3), (5, 4), (8, 5)])
+@pytest.mark.parametrize("n_robots, case", CASES)
 def test_gliding_whole_trials_equal_ticking(n_robots: int, case: int) -> None:
     """Whole trials in compiled code, which glide over the ticks between events, end in the state of
     the Python loop, which does every tick, field for field, over wide-ranging parameters: the ticks
@@ -271,9 +279,7 @@ def test_gliding_whole_trials_equal_ticking(n_robots: int, case: int) -> None:
     from tunnel_marl.policies import Reversal
 
     rng = np.random.default_rng(700 + case)
-    params = random_params(rng, n_robots)
-    if case % 2:
-        params = params.replace(one_decision_per_contact=True)
+    params = case_params(rng, n_robots, case)
     policy = Reversal(float(rng.uniform(0.1, 0.9)))
     n_ticks = int(round(params.trial_duration / params.dt))
     trials = np.arange(6)

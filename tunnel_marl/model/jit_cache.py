@@ -2,8 +2,8 @@
 
 numba checks a cached function against the source file that defines it only. The compiled code of
 the package calls across files (the trial loop of :mod:`tunnel_marl.policies.compiled` inlines the
-controllers' rules and inlines :func:`tunnel_marl.model.kernel.advance_gliding`, which inlines the stream of
-:mod:`tunnel_marl.model.stream`), so after an edit of one file the cache of another would still
+controllers' rules and :func:`tunnel_marl.model.kernel.advance_gliding`, which inlines the stream
+of :mod:`tunnel_marl.model.stream`), so after an edit of one file the cache of another would still
 hold the old code, silently. :func:`ensure_fresh`, called by each compiled module when it is
 imported, compares a fingerprint of all compiled sources (every ``.py`` file of the package that
 holds numba code) with the one stamped in the cache directory, and on a difference empties that

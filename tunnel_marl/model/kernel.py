@@ -46,11 +46,11 @@ kjit_inline = njit(cache=True, _nrt=False, inline="always")
 """:data:`kjit` for the phases of a tick and their helpers that take the state tuple, inlined (in
 numba's IR) into the tick loop (:func:`advance`, :func:`advance_gliding`): a call that passes the
 state tuple passes its arrays' ~350 fields one by one, so a tick makes no such call (none per
-phase, none per random number). The
-controllers' compiled rules use it too (:mod:`tunnel_marl.policies.compiled` inlines them into its
-trial loop), for the same reason. Helpers of a few numbers (:func:`_in_tunnel`, the stream's
-``uniform``) are plain :data:`kjit` functions, which LLVM inlines by itself: numba's IR inlining
-copies the callee at every call site, which costs compile time and buys no speed there."""
+phase, none per random number). The controllers' compiled rules use it too
+(:mod:`tunnel_marl.policies.compiled` inlines them into its trial loop), for the same reason.
+Helpers of a few numbers (:func:`_in_tunnel`, the stream's ``uniform``) are plain :data:`kjit`
+functions, which LLVM inlines by itself: numba's IR inlining copies the callee at every call site,
+which costs compile time and buys no speed there."""
 
 # --- state fields (order of TunnelState) -------------------------------------------------
 STATE_FIELDS: tuple[str, ...] = (
