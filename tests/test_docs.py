@@ -426,8 +426,16 @@ def _text_files(*roots: str) -> list[Path]:
         base = ROOT / root
         paths = [base] if base.is_file() else base.rglob("*")
         out += [p for p in paths if p.is_file() and "__pycache__" not in p.parts
+                and not any(_in_progress(part) for part in p.parts)
                 and p.suffix in (".md", ".json", ".csv", ".py", ".toml", ".txt")]
     return sorted(out)
+
+
+def _in_progress(name: str) -> bool:
+    """A running command's staging directory or temporary file (``.<name>.tmp-<pid>-<hex>``,
+    tunnel_marl/util/outputs.py): work in progress, not a page; its manifest names the target's
+    absolute path so that an interrupted run can be resumed or cleaned up."""
+    return name.startswith(".") and ".tmp-" in name
 
 
 def test_no_generated_page_or_json_names_a_path_of_the_machine_that_made_it():
@@ -435,6 +443,11 @@ def test_no_generated_page_or_json_names_a_path_of_the_machine_that_made_it():
              for m in ABSOLUTE_PATH.finditer(p.read_text(encoding="utf-8"))]
     assert not found, found[:10]
     assert ABSOLUTE_PATH.search('"out": "/work/main/docs/report"')   # the check can fail
+    from tunnel_marl.util.outputs import replace_dir
+
+    # it skips only a run's staging, named as runs name it
+    assert _in_progress(replace_dir(ROOT / "docs" / "methods", "methods").path.name)
+    assert not any(_in_progress(part) for part in Path("docs/methods/methods.json").parts)
 
 
 def test_no_tracker_numbers_anywhere_in_the_tree():
