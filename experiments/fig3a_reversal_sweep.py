@@ -206,9 +206,41 @@ def plot(data: dict[str, Any], path: Path) -> None:
                      f"cell, {data['params']['n_robots']} robots, seed {data['seed']}", fontsize=11)
 
 
-def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: float) -> str:
-    """The shape checks of Fig. 3A (from finding 7's numbers) as a markdown table, then the best P_r
-    per length beside Eq. 1, and what pellet loss the tunnels had."""
+def mid_band_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray) -> str:
+    """Why the best P_r near 10 BL lies outside finding 7's band, from the rates (n_L, n_P, trials):
+    the best cell against the best cell in the band, their difference with its 95% CI (Welch;
+    the cells are independent trials), and where the best P_r leaves the band on the way there."""
+    i = int(np.argmin(np.abs(lengths - findings.MID_BL)))
+    lo, hi = findings.MID_P
+    means = rate[i].mean(axis=1)
+    best = int(np.argmax(means))
+    band = np.flatnonzero((p_grid >= lo - 1e-9) & (p_grid <= hi + 1e-9))
+    if band.size == 0:
+        return f"no P_r of the grid lies in [{lo:g}, {hi:g}]."
+    alt = int(band[np.argmax(means[band])])
+    n = rate.shape[2]
+    se = np.sqrt((rate[i, best].var(ddof=1) + rate[i, alt].var(ddof=1)) / n) if n > 1 else float("nan")
+    diff = means[best] - means[alt]
+    noise = "beyond noise" if diff > 1.96 * se else "within noise"
+    tops = p_grid[np.argmax(rate.mean(axis=2), axis=1)]
+    side = tops > hi if p_grid[best] > hi else tops < lo
+    run = i
+    while run > 0 and side[run - 1]:
+        run -= 1
+    where = (f"; the best P_r is outside the band from {lengths[run]:g} BL on "
+             f"({tops[run - 1]:.1f} at {lengths[run - 1]:g} BL, {tops[run]:.1f} at {lengths[run]:g} BL)"
+             if run > 0 else "")
+    return (f"at {lengths[i]:g} BL the best P_r, {p_grid[best]:.1f}, digs {means[best]:.0f} g/h, and the "
+            f"best P_r in the band, {p_grid[alt]:.1f}, digs {means[alt]:.0f} g/h, "
+            f"{diff:.0f} ± {1.96 * se:.0f} g/h less (95% CI, {noise}){where}.")
+
+
+def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: float,
+                rates: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> str:
+    """The shape checks of Fig. 3A (from finding 7's numbers) as a markdown table, with the measured
+    reason of a miss of the 10 BL band (:func:`mid_band_reason`, given ``rates``: the sweep's
+    lengths, P_r grid and rates), then the best P_r per length beside Eq. 1, and what pellet loss
+    the tunnels had."""
     lengths = np.asarray(numbers["lengths"], np.float64)
     best = np.asarray(numbers["best_p_reverse"], np.float64)
 
@@ -236,6 +268,8 @@ def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: flo
     lines = ["Shape of Fig. 3A (the checks of `tunnel_marl.evaluation.findings.finding_7`):", "",
              "| check | simulator | holds |", "|---|---|:---:|"]
     lines += [f"| {a} | {b} | {'✓' if c else '✗'} |" for a, b, c in rows]
+    if rates is not None and not numbers["mid_holds"]:
+        lines += ["", f"Why the {findings.MID_BL:g} BL check misses: {mid_band_reason(*rates)}"]
     eq = eq1(lengths, alpha, L0)
     lines += ["", f"Best P_r per length beside Eq. 1 (P_r = {alpha:g} sqrt({L0:g} / L)); RMS distance "
                   f"{numbers['eq1_rms']:.2f}, largest {numbers['eq1_max']:.2f}, over the lengths where P_r "
@@ -272,7 +306,7 @@ def main(cfg: Config) -> dict[str, Any]:
     data = common.payload("fig3a_reversal_sweep", FIGURE, cfg, params, {}, plotted, [f7], 0.0)
     data["policies"] = {PerTunnelReversal.name: "always enter; give up on contact with the tunnel's P_r"}
     data["params_note"] = "fixed_length takes each value of data.lengths_bl"
-    data["table"] = shape_table(f7.numbers, params.drop_prob, cfg.alpha, cfg.L0)
+    data["table"] = shape_table(f7.numbers, params.drop_prob, cfg.alpha, cfg.L0, (lengths, p_grid, rate))
     plot(data, out / FIGURE)
     return common.finish_figure(data, out, FIGURE, DATA, [f7], start)
 

@@ -75,6 +75,26 @@ def test_fig3a_tunnel_layout_round_trips():
     assert np.array_equal(cells, np.repeat(p_grid[:, None], 5, axis=1))
 
 
+def test_fig3a_names_the_measured_reason_of_a_miss_of_the_10_bl_band():
+    lengths, p_grid = np.arange(1.0, 13.0), np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
+    best = np.where(lengths < 8, 0.8, 0.0)   # giving up pays up to 7 BL, insisting from 8 BL on
+    spread = np.array([-3.0, -1.0, 1.0, 3.0])   # sd of a cell 2.58 g/h, the same in every cell
+    rate = 100.0 - 50.0 * np.abs(p_grid[None, :, None] - best[:, None, None]) + spread
+    text = fig3a.mid_band_reason(lengths, p_grid, rate)
+    # at 10 BL: P_r 0 digs 100 g/h, the band's best (0.2) 90 g/h; 1.96 x sqrt(2 x 2.58^2 / 4) = 3.6
+    assert text == ("at 10 BL the best P_r, 0.0, digs 100 g/h, and the best P_r in the band, 0.2, digs "
+                    "90 g/h, 10 ± 4 g/h less (95% CI, beyond noise); the best P_r is outside the band "
+                    "from 8 BL on (0.8 at 7 BL, 0.0 at 8 BL).")
+    numbers = {"lengths": lengths, "best_p_reverse": best, "valleys_at": [], "short_holds": True,
+               "mid_holds": False, "long_holds": True, "steeper_below_5": False,
+               "slope_below_5": 0.0, "slope_above_5": -0.1,
+               "eq1_rms": 0.3, "eq1_max": 0.6}
+    table = fig3a.shape_table(numbers, 0.0, 0.6, 1.0, (lengths, p_grid, rate))
+    assert "Why the 10 BL check misses: " + text in table
+    assert "Why the" not in fig3a.shape_table({**numbers, "mid_holds": True}, 0.0, 0.6, 1.0,
+                                              (lengths, p_grid, rate))
+
+
 def synthetic_obs(B: int, N: int, contact: np.ndarray, entry: np.ndarray) -> np.ndarray:
     obs = np.zeros((B, N, OBS_DIM), np.float32)
     d = OBS["decision"].start
