@@ -92,6 +92,9 @@ class Variant:
     """Model parameter overrides on top of ``Config.params``."""
     sweep: bool
     """Also run the fixed-length sweep (finding 7)."""
+    departs: str = ""
+    """Where the variant leaves what the paper states ("": nowhere it states): why a variant
+    that holds more findings is not the defaults."""
 
 
 def check(cfg: Config) -> None:
@@ -148,7 +151,8 @@ def variants(cfg: Config) -> list[Variant]:
                 {"contact_time": calibrate.in_range("contact_time", 2.0 * base.contact_time)}, True),
         Variant("pellet loss 0.2", 7, {"drop_prob": 0.2}, True),
         # finding 5: less contact for Adaptive robots, which rest longer between trips
-        Variant("Adaptive rests x2", 5, {"rest_time": 2.0 * base.rest_time}, False),
+        Variant("Adaptive rests x2", 5, {"rest_time": 2.0 * base.rest_time}, False,
+                f"T_r = {2.0 * base.rest_time:g} s, twice the paper's 1 minute of rest, §3"),
         # finding 4: more time outside the tunnel
         Variant("home maneuvers x5", 4, {"dump_time": 5.0 * base.dump_time,
                                          "exit_home_time": 5.0 * base.exit_home_time}, False),
@@ -189,7 +193,8 @@ def measure(cfg: Config, variant: Variant) -> dict[str, Any]:
         measured["best_p_reverse"] = dict(zip(cfg.sweep_lengths, f7.numbers["best_p_reverse"].tolist(),
                                               strict=True))
         measured["rate_longest_g_per_h"] = f7.numbers["rate_mean_longest"]
-    return {"variant": variant.label, "aims_at": variant.aims_at, "model": variant.model,
+    return {"variant": variant.label, "aims_at": variant.aims_at, "departs": variant.departs,
+            "model": variant.model,
             "measured": measured, "holds": {m.finding.id: bool(m.holds) for m in rows},
             "values": {m.finding.id: m.value for m in rows}}
 
@@ -207,7 +212,8 @@ def _measure(job: tuple[Config, Variant]) -> dict[str, Any]:
 
 def explain(rows: list[dict[str, Any]]) -> dict[int, str]:
     """For each finding the defaults miss: the variants aimed at it, whether it holds in each,
-    and which findings held by the defaults each one loses. Built from ``rows`` only."""
+    and which findings held by the defaults each one loses; a variant that holds it with all of
+    those is named with where it leaves the paper (``departs``). Built from ``rows`` only."""
     holds = [{int(f): bool(h) for f, h in r["holds"].items()} for r in rows]   # JSON keys are strings
     kept = [f for f, h in holds[0].items() if h]
     out = {}
@@ -221,7 +227,8 @@ def explain(rows: list[dict[str, Any]]) -> dict[int, str]:
             cost = f"loses {_ids(lost)}" if lost else "keeps every finding the defaults hold"
             if r["aims_at"] == fid or held[fid]:
                 parts.append(f"{r['variant']}: finding {fid} {verdict}, and it {cost}")
-        together = [r["variant"] for r, held in zip(rows[1:], holds[1:], strict=True)
+        together = [r["variant"] + (f" ({r['departs']})" if r.get("departs") else "")
+                    for r, held in zip(rows[1:], holds[1:], strict=True)
                     if held.get(fid) and all(held.get(f, True) for f in kept)]
         summary = (f"Holding finding {fid} together with every finding the defaults hold: "
                    + (", ".join(together) if together else "no variant") + ".")

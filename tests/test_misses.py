@@ -86,8 +86,8 @@ def test_variants_move_the_defaults_as_labelled():
     assert all(v.sweep for v in by_label.values() if v.aims_at in (None, 7))
 
 
-def _row(label, aims_at, holds):
-    return {"variant": label, "aims_at": aims_at, "holds": holds}
+def _row(label, aims_at, holds, departs=""):
+    return {"variant": label, "aims_at": aims_at, "holds": holds, "departs": departs}
 
 
 def test_explain_names_what_each_variant_gains_and_loses():
@@ -105,6 +105,10 @@ def test_explain_names_what_each_variant_gains_and_loses():
     assert "fast" not in why[7]                           # it neither aims at 7 nor measures it
     rows[0]["holds"][2] = True
     assert 2 not in misses.explain(rows)
+    rows[0]["holds"][2] = False
+    rows[3]["departs"] = "T_r = 120 s, where the paper's robots rest 1 minute"
+    assert misses.explain(rows)[7].endswith(
+        "every finding the defaults hold: free (T_r = 120 s, where the paper's robots rest 1 minute).")
 
 
 def test_report_lists_the_explanations_of_the_missed_findings_only():

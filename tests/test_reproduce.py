@@ -420,3 +420,17 @@ def test_fingerprint_changes_with_the_model_defaults(monkeypatch):
 
     monkeypatch.setattr(params_module, "TunnelParams", Faster)
     assert reproduce.fingerprint("fig6_excavation", cfg) != before
+
+
+@pytest.mark.parametrize("changed", ["misses.py", "findings.py", "common.py"])
+def test_fingerprint_changes_with_the_code_of_the_scripts(monkeypatch, changed):
+    """A figure measured by other code (a script's own, the findings' tests, the scripts' helpers)
+    is never reused by a resumed reproduce: the fingerprint covers their sources."""
+    from tunnel_marl import reproduce
+    from tunnel_marl.experiments import misses
+
+    cfg = misses.Config.quick()
+    before = reproduce.fingerprint("misses", cfg)
+    read = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda self: read(self) + (b"#" if self.name == changed else b""))
+    assert reproduce.fingerprint("misses", cfg) != before

@@ -167,17 +167,19 @@ def _check_findings(data: Any) -> list[dict[str, Any]]:
     return rows
 
 
-def model_identity() -> str:
-    """16 hex digits identifying the model a script runs: the default parameters, the Adaptive
-    rule's defaults and the source of the model and of the scripted controllers, so that a
-    figure computed before a change of the defaults or of the rules is never reused."""
+def code_identity() -> str:
+    """16 hex digits identifying the model a script runs and the code that measures it: the
+    default parameters, the Adaptive rule's defaults and the source of the package and of the
+    figure scripts (``experiments/``), so that a figure computed before a change of the defaults,
+    of the rules or of a script's own measurement is never reused."""
+    from . import experiments
     from .model.jit_cache import compiled_sources
     from .model.params import TunnelParams
     from .policies import Adaptive
 
     root = Path(__file__).resolve().parent
-    controllers = [root / "policies" / name for name in ("base.py", "fixed.py", "adaptive.py", "registry.py")]
-    sources = sorted({*(root / "model").glob("*.py"), *compiled_sources(), *controllers})
+    scripts = Path(experiments.__file__).resolve().parent
+    sources = sorted({*root.rglob("*.py"), *scripts.glob("*.py"), *compiled_sources()})
     h = hashlib.sha256()
     adaptive = Adaptive()
     h.update(json.dumps({"params": jsonable(dataclasses.asdict(TunnelParams())),
@@ -191,10 +193,10 @@ def model_identity() -> str:
 
 def fingerprint(script: str, cfg: Any) -> str:
     """16 hex digits identifying what a script computes: its module, the package version, the
-    model (:func:`model_identity`) and its config without ``out``, ``progress`` and ``backend``, which
-    change no number (seed, trials, hours, params, quick budgets ...)."""
+    model and the code (:func:`code_identity`) and its config without ``out``, ``progress`` and
+    ``backend``, which change no number (seed, trials, hours, params, quick budgets ...)."""
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "progress", "backend")}
-    blob = json.dumps({"script": script, "version": __version__, "model": model_identity(),
+    blob = json.dumps({"script": script, "version": __version__, "code": code_identity(),
                        "config": jsonable(settings)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
