@@ -23,7 +23,8 @@ Ray or the cluster at ADDRESS (:func:`search_on_ray`, whose section below says w
 ``search`` stores its trials in an Optuna journal (``OUT/study.journal``) and every scored
 candidate as one JSON line (``OUT/candidates-<worker>.jsonl``, appended and flushed per
 candidate): run the same command again after an interruption and it resumes, counting only
-the candidates that were scored; a search with other settings in OUT is refused. A search
+the candidates that were scored; a search with other settings in OUT, or scored on another
+version of the environment (search.json records it), is refused. A search
 directory kept without its journal (``search.json`` and ``candidates.jsonl.gz``, as in
 ``docs/calibration``, copied to OUT) resumes too: its candidates are replayed into a new
 journal first (:func:`replay`). At the
@@ -272,6 +273,20 @@ SETTINGS = "search.json"
 JOURNAL = "study.journal"
 
 
+def _check_model(saved: dict[str, Any], outdir: Path) -> None:
+    """A stored search resumes only on the environment version its candidates were scored on
+    (``saved``: its search.json; one written before search.json held the version passes)."""
+    stored, current = saved.get("env_version"), provenance()["env_version"]
+    if stored is not None and stored != current:
+        raise ValueError(f"{outdir} holds a search scored on tunnel_marl_v{stored}, not on the installed "
+                         f"tunnel_marl_v{current}: its candidates would mix two models; use another --out")
+
+
+def _settings_record(settings: Search, **extra: Any) -> dict[str, Any]:
+    """search.json's content: the settings, their fingerprint and the environment version."""
+    return {"settings": asdict(settings), "fingerprint": settings.fingerprint(), **provenance(), **extra}
+
+
 def _storage(out: Path):
     import optuna
     from optuna.storages.journal import JournalFileBackend
@@ -411,10 +426,11 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
         if saved.get("fingerprint") != settings.fingerprint():
             raise ValueError(f"{outdir} holds a search with other settings ({saved.get('settings')}); "
                              f"use another --out or the same settings to resume it")
+        _check_model(saved, outdir)
     elif outdir.exists() and any(outdir.iterdir()):
         raise ValueError(f"--out {outdir} exists and holds no calibration search: choose another directory")
     outdir.mkdir(parents=True, exist_ok=True)
-    common.write_json_atomic(stored, {"settings": asdict(settings), "fingerprint": settings.fingerprint()})
+    common.write_json_atomic(stored, _settings_record(settings))
     journal_missing = not (outdir / JOURNAL).exists()   # a new search, or a kept one to replay
     study = _study(outdir, settings, create=True)
     if journal_missing:
@@ -606,6 +622,8 @@ def _check_ray_out(outdir: Path, settings: Search) -> None:
     if saved is not None and saved.get("fingerprint") != settings.fingerprint():
         raise ValueError(f"{outdir} holds a search with other settings; use another --out or the same "
                          "settings to resume it")
+    if saved is not None:
+        _check_model(saved, outdir)
     if saved is None and outdir.is_dir() and any(outdir.iterdir()):
         raise ValueError(f"--out {outdir} exists and holds no calibration search: choose another directory")
 
@@ -621,8 +639,7 @@ def search_on_ray(out: str, settings: Search, workers: int = 2, progress: bool =
     address = check_ready(address)   # an unreachable cluster fails before any file is written
     started = time.time()
     outdir.mkdir(parents=True, exist_ok=True)
-    common.write_json_atomic(outdir / SETTINGS, {"settings": asdict(settings),
-                                                   "fingerprint": settings.fingerprint(), "backend": "ray"})
+    common.write_json_atomic(outdir / SETTINGS, _settings_record(settings, backend="ray"))
     # the scoring function of this file under its installed name: run as a script, this module is
     # __main__, which a Ray worker cannot import by name
     installed = importlib.import_module("tunnel_marl.experiments.calibrate")

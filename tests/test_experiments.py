@@ -74,6 +74,12 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
     # other settings in the same directory, or a directory that holds something else: refused
     with pytest.raises(ValueError, match="other settings"):
         C.search(str(out), dataclasses.replace(quick, seed=1), workers=1, progress=False)
+    stored = json.loads((out / C.SETTINGS).read_text())   # scored on another model version: refused
+    assert stored["env_version"] == provenance()["env_version"]
+    (out / C.SETTINGS).write_text(json.dumps({**stored, "env_version": stored["env_version"] - 1}))
+    with pytest.raises(ValueError, match=f"scored on tunnel_marl_v{stored['env_version'] - 1}, not on"):
+        C.search(str(out), dataclasses.replace(quick, candidates=5), workers=1, progress=False)
+    (out / C.SETTINGS).write_text(json.dumps(stored))
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="holds no calibration search"):

@@ -372,6 +372,10 @@ def test_calibrate_search_on_ray_tune_writes_the_search_files(local_ray, tmp_pat
     assert C.scored(out) == records and again["scored"] == summary["scored"]
     with pytest.raises(ValueError, match="other settings"):
         C.search_on_ray(str(out), dataclasses.replace(C.QUICK, seed=5), progress=False)
+    stored = json.loads((out / C.SETTINGS).read_text())   # scored on another model version: refused
+    (out / C.SETTINGS).write_text(json.dumps({**stored, "env_version": stored["env_version"] + 1}))
+    with pytest.raises(ValueError, match="its candidates would mix two models"):
+        C.search_on_ray(str(out), C.QUICK, progress=False)
     (tmp_path / "optuna").mkdir()
     (tmp_path / "optuna" / C.JOURNAL).write_text("")
     with pytest.raises(ValueError, match="holds a search run without --ray"):
