@@ -248,6 +248,16 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     keep.write_text(json.dumps(wrong))
     with pytest.raises(ValueError, match="shared was trained with flags"):
         methods.main(cfg3)
+    # a page or a run of another environment version is refused, before any work
+    page = json.loads((tmp_path / "out" / methods.DATA).read_text())
+    keep.write_text(json.dumps({**page, "env_version": 1}))
+    with pytest.raises(ValueError, match=r"kept.json: measured on tunnel_marl_v1, not on the installed"):
+        methods.main(cfg3)
+    info = Path(cfg.runs) / "shared-s1" / "config.json"
+    info.write_text(json.dumps({**json.loads(info.read_text()), "env_version": 1}))
+    cfg3.keep = ()
+    with pytest.raises(ValueError, match=r"shared-s1 holds a run trained on tunnel_marl_v1, not on the"):
+        methods.main(cfg3)
     with pytest.raises(ValueError, match="unknown method"):
         methods.check(methods.Config(methods=("nope",)))
     with pytest.raises(ValueError, match="seeds"):

@@ -873,6 +873,26 @@ def test_resume_with_other_settings_is_refused_naming_them(quick_dir: Path, tmp_
                      "--out", str(out)]) == 0, capsys.readouterr().err
 
 
+def test_resume_of_a_run_of_another_environment_version_is_refused(
+        quick_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tunnel_marl._version import ENV_VERSION
+    from tunnel_marl.training.journal import JOURNAL_NAME
+
+    out = _copy_run(quick_dir, tmp_path / "run")
+    journal = json.loads((out / JOURNAL_NAME).read_text())
+    assert journal["env_version"] == ENV_VERSION
+    (out / JOURNAL_NAME).write_text(json.dumps({**journal, "env_version": ENV_VERSION - 1}))
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    for trust in ([], ["--trust-model"]):   # trust vouches for the files, not for the model they trained on
+        assert cli.main([*QUICK_TRAIN, "--timesteps", "900", *trust, "--out", str(out)]) == 2
+        assert f"trained on tunnel_marl_v{ENV_VERSION - 1}, not on the installed" in _one_error_line(capsys)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    legacy = {k: v for k, v in journal.items() if k != "env_version"}   # a journal from before: resumes
+    (out / JOURNAL_NAME).write_text(json.dumps(legacy))
+    assert cli.main([*QUICK_TRAIN, "--timesteps", "500", "--out", str(out)]) == 0, capsys.readouterr().err
+    assert json.loads((out / JOURNAL_NAME).read_text())["env_version"] == ENV_VERSION
+
+
 def test_a_run_interrupted_before_its_config_finishes_on_rerun(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"

@@ -19,8 +19,9 @@ Contract
   raises a one-line ``ValueError`` naming the file when a checkpoint to resume is not
   recorded (no journal, an unknown file) or does not match its recorded digest
   (tampered with); with ``trust`` it records them instead (the user vouches for them).
-  Either way it refuses a run of another recipe and a resume whose settings differ from
-  the run's, naming each differing setting with both values. It writes nothing: the
+  Either way it refuses a run of another recipe, a run trained on another environment version
+  (``env_version``, recorded by journals since they hold it) and a resume whose settings
+  differ from the run's, naming each differing setting with both values. It writes nothing: the
   caller writes the journal once the rest of its input is checked.
 * The digests tell what the run wrote from what it did not; they are no protection against
   someone who crafts a whole run directory, journal included. That is the job of the loads
@@ -36,6 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .._version import ENV_VERSION
 from ..util.outputs import MANIFEST_NAME, jsonable, write_json_atomic
 
 __all__ = ["JOURNAL_NAME", "KEEP_DIGESTS", "RunJournal", "check_recipe", "check_resume", "digest",
@@ -87,6 +89,8 @@ class RunJournal:
     """Path relative to ``out`` -> the digests recorded for it, oldest first."""
     finished: int | None = None
     """Timesteps (iterations) at which all the final files were last written; None while training."""
+    env_version: int | None = ENV_VERSION
+    """The environment version the run trains on (None: a journal written before journals held it)."""
 
     @property
     def path(self) -> Path:
@@ -103,7 +107,8 @@ class RunJournal:
             data = json.loads(path.read_text(encoding="utf-8"))
             journal = cls(Path(out), str(data["recipe"]), dict(data["settings"]),
                           {str(k): [str(d) for d in v] for k, v in dict(data["saved"]).items()},
-                          None if data.get("finished") is None else int(data["finished"]))
+                          None if data.get("finished") is None else int(data["finished"]),
+                          None if data.get("env_version") is None else int(data["env_version"]))
         except (OSError, ValueError, TypeError, KeyError, AttributeError) as exc:
             raise ValueError(f"{path} is not the journal of a training run ({type(exc).__name__}: "
                              f"{' '.join(str(exc).split())[:200]})") from None
@@ -118,8 +123,8 @@ class RunJournal:
 
     def write(self) -> None:
         """Write the journal atomically."""
-        write_json_atomic(self.path, {"recipe": self.recipe, "settings": self.settings,
-                                      "saved": self.saved, "finished": self.finished})
+        write_json_atomic(self.path, {"recipe": self.recipe, "settings": self.settings, "saved": self.saved,
+                                      "finished": self.finished, "env_version": self.env_version})
 
     def record(self, rel: str, path: str | Path) -> None:
         """Record the digest of the file or directory ``path`` as what the run saved at ``rel``; written."""
@@ -191,6 +196,11 @@ def check_resume(out: Path, recipe: str, cfg: Any, resumed: Iterable[Path],
             raise ValueError(f"{where}: {rels[-1]} was not recorded by this run (no {JOURNAL_NAME}: "
                              f"written by another program or an older version); {TRUST_HINT}")
         journal = RunJournal(out, recipe, settings if legacy is None else run_settings(cfg, legacy))
+    if journal.env_version is not None and journal.env_version != ENV_VERSION:
+        raise ValueError(f"{where}: holds a run trained on tunnel_marl_v{journal.env_version}, not on the "
+                         f"installed tunnel_marl_v{ENV_VERSION}: a resume would train one model on two; "
+                         f"give another {flag} directory")
+    journal.env_version = ENV_VERSION   # a journal from before journals held the version adopts it
     differ = _differences(journal.settings, settings)
     if differ:
         allowed = ", ".join(sorted(getattr(cfg, "RESUME_MAY_DIFFER", ())))
