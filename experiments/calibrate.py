@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl._version import provenance
+from tunnel_marl._version import provenance, require_env_version
 from tunnel_marl.evaluation import findings as F
 from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
 from tunnel_marl.experiments import common
@@ -276,10 +276,8 @@ JOURNAL = "study.journal"
 def _check_model(saved: dict[str, Any], outdir: Path) -> None:
     """A stored search resumes only on the environment version its candidates were scored on
     (``saved``: its search.json; one written before search.json held the version passes)."""
-    stored, current = saved.get("env_version"), provenance()["env_version"]
-    if stored is not None and stored != current:
-        raise ValueError(f"{outdir} holds a search scored on tunnel_marl_v{stored}, not on the installed "
-                         f"tunnel_marl_v{current}: its candidates would mix two models; use another --out")
+    require_env_version(saved.get("env_version"), f"{outdir} holds a search scored",
+                        "its candidates would mix two models; use another --out", unrecorded_ok=True)
 
 
 def _settings_record(settings: Search, **extra: Any) -> dict[str, Any]:

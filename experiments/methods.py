@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from tunnel_marl._version import provenance, provenance_line
+from tunnel_marl._version import provenance, provenance_line, require_env_version
 from tunnel_marl.evaluation.benchmark import torch_single_thread
 from tunnel_marl.evaluation.benchmark_config import BenchmarkConfig
 from tunnel_marl.evaluation.evaluate import evaluate
@@ -221,15 +221,6 @@ def _jsonish(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
-def _same_environment(data: dict[str, Any], what: str, flag: str) -> None:
-    """ValueError unless ``data`` (a run's config.json, a methods.json) was made on the installed
-    environment version: a model trained, or a row measured, on another model is not this page's."""
-    made, current = data.get("env_version"), provenance()["env_version"]
-    if made != current:
-        raise ValueError(f"{what} on tunnel_marl_v{made}, not on the installed tunnel_marl_v{current}: "
-                         f"use another {flag}")
-
-
 def train_method(cfg: Config, method: Method, seed: int) -> Path:
     """Train ``method`` with ``seed`` unless its run directory holds a finished run of this budget;
     its final model file.
@@ -245,7 +236,8 @@ def train_method(cfg: Config, method: Method, seed: int) -> Path:
         if info.get("recipe") != method.recipe or found != wanted:
             raise ValueError(f"{rc.out} holds a {info.get('recipe')} run with {found}, not the method "
                              f"{method.name} ({method.recipe}, {wanted}): use another --runs directory")
-        _same_environment(info, f"{rc.out} holds a run trained", "--runs")
+        # a model trained on another model version is not this page's
+        require_env_version(info.get("env_version"), f"{rc.out} holds a run trained", "use another --runs")
         field_, value = budget(cfg, method)
         if final.is_file() and info.get(field_) == value:
             return final
@@ -393,7 +385,7 @@ def kept_seeds(cfg: Config) -> dict[str, dict[str, Any]]:
     for name in cfg.keep:
         path = Path(name)
         data = json.loads(path.read_text())
-        _same_environment(data, f"--keep {name}: measured", "--keep file")
+        require_env_version(data.get("env_version"), f"--keep {name}: measured", "use another --keep file")
         old = data.get("config", {})
         for key in ("trials", "eval_seed", "hours", "robots"):
             if old.get(key) != getattr(cfg, key):

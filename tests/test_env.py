@@ -192,6 +192,18 @@ def test_env_name_carries_the_environment_version() -> None:
     assert ENV_NAME in (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
 
 
+def test_results_of_another_environment_version_are_refused_in_one_line() -> None:
+    from tunnel_marl._version import ENV_VERSION, require_env_version
+
+    require_env_version(ENV_VERSION, "a run trained", "use another --out")
+    require_env_version(None, "a run trained", "use another --out", unrecorded_ok=True)
+    for made, ok in ((ENV_VERSION - 1, False), (None, False), (ENV_VERSION - 1, True)):
+        with pytest.raises(ValueError) as err:
+            require_env_version(made, "a run trained", "use another --out", unrecorded_ok=ok)
+        assert str(err.value) == (f"a run trained on tunnel_marl_v{made}, not on the installed "
+                                  f"tunnel_marl_v{ENV_VERSION}: use another --out")
+
+
 def test_per_tick_time_advances_by_dt() -> None:
     env = parallel_env(event_driven=False, dt=0.5, **SHORT)
     env.reset(seed=0)

@@ -8,6 +8,8 @@ Contract
   defaults or its random numbers), as PettingZoo names its environments (``pursuit_v4``).
   docs/history.md lists what each version changed. :data:`ENV_NAME`
   (``tunnel_marl_v<ENV_VERSION>``) is the PettingZoo env's ``metadata["name"]``.
+* :func:`require_env_version` is the one-line ``ValueError`` of whatever would mix versions: a
+  resumed training run or calibration search, a finished run or a kept page reused.
 * :func:`provenance` is what every results file records (``summary.json``,
   ``benchmark.json``, ``report.json``, ``speed.json``, ``methods.json``, the figure scripts'
   and calibration's JSON, a training run's ``config.json``); :func:`provenance_line` is the
@@ -22,7 +24,9 @@ from typing import Any
 __version__ = "0.1.0"
 ENV_VERSION = 3
 """The environment's version: 0 the first release, 1 the compiled core's per-trial random
-streams, 2 the head-on hazard and the second calibration's defaults (docs/history.md)."""
+streams, 2 the head-on hazard and the second calibration's defaults, 3 the collision mechanics
+in which jams cost time (the queue's push at the face, one decision per collision event) and
+the third calibration's defaults (docs/history.md)."""
 ENV_NAME = f"tunnel_marl_v{ENV_VERSION}"
 """The environment's versioned name (the PettingZoo env's ``metadata["name"]``)."""
 
@@ -39,3 +43,13 @@ def provenance_line(record: Mapping[str, Any]) -> str:
     if "environment" not in record:
         return ""
     return f"environment {record['environment']}, tunnel-marl {record.get('tunnel_marl_version', '?')}"
+
+
+def require_env_version(made: Any, what: str, remedy: str, unrecorded_ok: bool = False) -> None:
+    """ValueError ``"<what> on tunnel_marl_v<made>, not on the installed tunnel_marl_v<N>:
+    <remedy>"`` unless ``made`` (the version a stored result records) is :data:`ENV_VERSION`:
+    results of two models must never mix. ``unrecorded_ok``: a record from before such files
+    held the version (``made`` None) passes."""
+    if made == ENV_VERSION or (made is None and unrecorded_ok):
+        return
+    raise ValueError(f"{what} on tunnel_marl_v{made}, not on the installed {ENV_NAME}: {remedy}")

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .._version import ENV_VERSION
+from .._version import ENV_VERSION, require_env_version
 from ..util.outputs import MANIFEST_NAME, jsonable, write_json_atomic
 
 __all__ = ["JOURNAL_NAME", "KEEP_DIGESTS", "RunJournal", "check_recipe", "check_resume", "digest",
@@ -196,10 +196,9 @@ def check_resume(out: Path, recipe: str, cfg: Any, resumed: Iterable[Path],
             raise ValueError(f"{where}: {rels[-1]} was not recorded by this run (no {JOURNAL_NAME}: "
                              f"written by another program or an older version); {TRUST_HINT}")
         journal = RunJournal(out, recipe, settings if legacy is None else run_settings(cfg, legacy))
-    if journal.env_version is not None and journal.env_version != ENV_VERSION:
-        raise ValueError(f"{where}: holds a run trained on tunnel_marl_v{journal.env_version}, not on the "
-                         f"installed tunnel_marl_v{ENV_VERSION}: a resume would train one model on two; "
-                         f"give another {flag} directory")
+    require_env_version(journal.env_version, f"{where}: holds a run trained",
+                        f"a resume would train one model on two; give another {flag} directory",
+                        unrecorded_ok=True)
     journal.env_version = ENV_VERSION   # a journal from before journals held the version adopts it
     differ = _differences(journal.settings, settings)
     if differ:
