@@ -40,8 +40,9 @@ step at the end (:class:`tunnel_marl.util.outputs.replace_dir`), so ``out`` alwa
 complete run: the report never describes figures of other settings. An interrupted run
 (Ctrl-C, a kill) leaves ``out`` as it was and its staging directory, which a rerun with
 the same quick/seed settings adopts. A script whose record, in that staging directory or
-in ``out``'s ``completed.json``, has the fingerprint of the current settings is not run
-again (its files are reused and one line says so).
+in ``out``'s ``completed.json``, has the fingerprint of the current settings and code
+(:func:`fingerprint`: the model's defaults and the source of the package and of the
+scripts) is not run again (its files are reused and one line says so).
 """
 
 from __future__ import annotations
