@@ -546,7 +546,10 @@ def plot(data: dict[str, Any], path: Path) -> None:
     against timesteps, with Adaptive's level; the ES methods' ratio of the search mean against generations."""
     plt = common.pyplot()
     fig, (ax, ax3, ax2) = plt.subplots(1, 3, figsize=(15.0, 4.2))
-    sb3 = [r["name"] for r in data["rows"] if r.get("budget", {}).get("timesteps")]
+    colour = {}   # a method's seeds in one colour, a colour per method of each panel
+    for unit in ("timesteps", "updates", "generations"):
+        names = [r["name"] for r in data["rows"] if r.get("budget", {}).get(unit)]
+        colour.update({name: f"C{i % 10}" for i, name in enumerate(names)})
     for r in data["rows"]:
         if r["kind"] == "scripted":
             ax.axhline(r["mass_g"]["mean"], ls="--" if r["name"] == "adaptive" else ":", color="grey",
@@ -556,16 +559,16 @@ def plot(data: dict[str, Any], path: Path) -> None:
             c = (s.get("training") or {}).get("curve") or {}
             label = r["name"] if j == 0 else None
             if "generation" in c and c["generation"]:
-                ax2.plot(c["generation"], c["ratio_main"], lw=1.0, label=label,
-                         color="C0" if r["name"] == "es_index" else "C1", alpha=0.8)
+                ax2.plot(c["generation"], c["ratio_main"], lw=1.0, label=label, color=colour.get(r["name"]),
+                         alpha=0.8)
             elif "update" in c and c["update"]:
-                ax3.plot(c["update"], c["mass_g_mean"], lw=1.0, label=label,
-                         color="C2" if r["name"] == "mappo_index" else "C3", alpha=0.8)
+                ax3.plot(c["update"], c["mass_g_mean"], lw=1.0, label=label, color=colour.get(r["name"]),
+                         alpha=0.8)
             elif c.get("mass_g_mean"):
                 m, w = np.asarray(c["mass_g_mean"]), np.asarray(c["episodes"])
                 k = max(m.size // 20, 1)
                 ax.plot(np.asarray(c["timesteps"])[k - 1:], moving_mean(m, w, k), lw=1.1, label=label,
-                        color=f"C{sb3.index(r['name']) % 10}", alpha=0.85)   # a method's seeds in one colour
+                        color=colour.get(r["name"]), alpha=0.85)
     ax.set_xlabel("timesteps")
     ax.set_ylabel("excavated mass per training trial (g)")
     ax.set_title("SB3 methods, every seed (moving mean over finished trials)", fontsize=10)
