@@ -483,6 +483,31 @@ def test_shipped_policy_absent_gives_a_note(tmp_path, monkeypatch):
     assert notes == []
 
 
+def test_a_model_of_another_environment_version_gets_a_note(tmp_path):
+    from tunnel_marl._version import ENV_NAME
+
+    shipped = json.loads(catalog.SHIPPED_POLICY.read_text())
+    assert shipped["environment"] == ENV_NAME
+    old, same = tmp_path / "old.json", tmp_path / "same.json"
+    old.write_text(json.dumps({**shipped, "environment": "tunnel_marl_v2"}))
+    same.write_text(json.dumps(shipped))
+    notes: list[str] = []
+    labels = [b.label for b in catalog.resolve_policies([same, old], shipped=False, note=notes.append)]
+    assert labels[-2:] == ["learned:same", "learned:old"]
+    assert notes == [f"note: --model {catalog.model_source(old)} was trained on tunnel_marl_v2, not on the "
+                     f"installed {ENV_NAME}: its rows measure it on {ENV_NAME}"]
+    # a zip or a checkpoint directory: the config.json of its run; a copied-out zip records none
+    run = tmp_path / "run"
+    (run / "ckpt").mkdir(parents=True)
+    (run / "model.zip").write_bytes(b"")
+    assert catalog.model_environment(run / "model.zip") is None
+    (run / "config.json").write_text(json.dumps({"environment": "tunnel_marl_v1"}))
+    assert catalog.model_environment(run / "model.zip") == "tunnel_marl_v1"
+    assert catalog.model_environment(run / "ckpt") == "tunnel_marl_v1"
+    (run / "config.json").write_text("not json")
+    assert catalog.model_environment(run / "model.zip") is None
+
+
 def test_model_and_shipped_policy_add_records(tmp_path, monkeypatch, capsys):
     pytest.importorskip("stable_baselines3")
     sb3_contrib = pytest.importorskip("sb3_contrib")

@@ -20,6 +20,9 @@ Contract
   by argmax runs as its export :func:`tunnel_marl.policies.mlp.from_sb3`, inside the compiled
   trial loop (the same actions on the same observations, to float32 rounding: the tests); any
   other network runs through torch.
+* A model file that records another environment version than the installed one
+  (:func:`model_environment`: a JSON model's ``environment``, or the ``config.json`` of the
+  training run beside it) gets a note naming both: its rows measure it on the installed model.
 * Names of files (:func:`model_source`): a policy records where it came from as ``"shipped"``
   for the shipped policy, and any other model by its path relative to the repository (or to
   the current directory outside it; :func:`tunnel_marl.util.formatting.shown_path`), never by
@@ -29,17 +32,20 @@ Contract
 from __future__ import annotations
 
 import importlib.util
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .._version import ENV_NAME
 from ..util.formatting import shown_path
 from . import POLICY_NAMES, make_policy
 from .load import load_policy
 
 __all__ = ["GENERIC_MODEL_STEMS", "SB3_EXAMPLE", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy",
-           "compiled_form", "fixed_robot_count", "load_model_file", "model_label", "model_source",
+           "compiled_form", "fixed_robot_count", "load_model_file", "model_environment", "model_label",
+           "model_source",
            "resolve_policies", "train_extra_installed"]
 
 SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.json"
@@ -124,6 +130,27 @@ def model_source(path: Path) -> str:
     return shown_path(path)
 
 
+def model_environment(path: Path) -> str | None:
+    """The environment (``tunnel_marl_vN``) that the model file ``path`` records it was trained on:
+    a JSON model's ``environment``; for a zip or an RLlib checkpoint directory, that of the
+    training run's ``config.json`` beside it (or in the checkpoint's parent). None when none is
+    recorded (a model copied out of its run directory) or readable."""
+    path = Path(path)
+    if path.suffix.lower() == ".json":
+        sources = [path]
+    else:
+        sources = ([path / "config.json"] if path.is_dir() else []) + [path.parent / "config.json"]
+    for source in sources:
+        try:
+            data = json.loads(source.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        env = data.get("environment") if isinstance(data, dict) else None
+        if isinstance(env, str):
+            return env
+    return None
+
+
 def fixed_robot_count(policy: Any) -> int | None:
     """The one robot count a learned policy can act for (separate networks per robot), else None."""
     layout = getattr(policy, "layout", None)
@@ -148,6 +175,7 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
     scripted = [BenchPolicy(name, make_policy(name), "scripted") for name in POLICY_NAMES]
     labels = {b.label for b in scripted} | {SHIPPED_LABEL}
     models_ = []
+    versions = []
     for p in paths:   # the user's models first: their errors come before any note
         base = label = f"learned:{model_label(p)}"
         i = 2
@@ -157,6 +185,12 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
         loaded = load_model_file(p, "--model", trust=trust_models)
         models_.append(BenchPolicy(label, loaded, "learned", model_source(p),
                                    robots=fixed_robot_count(loaded)))
+        trained_on = model_environment(p)
+        if trained_on is not None and trained_on != ENV_NAME:
+            versions.append(f"note: --model {model_source(p)} was trained on {trained_on}, not on the "
+                            f"installed {ENV_NAME}: its rows measure it on {ENV_NAME}")
+    for line in versions:
+        note(line)
     ship: list[BenchPolicy] = []
     if shipped:
         if not SHIPPED_POLICY.is_file():
