@@ -236,11 +236,11 @@ def mid_band_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray) -
 
 
 def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: float,
-                rates: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> str:
+                rates: tuple[np.ndarray, np.ndarray, np.ndarray]) -> str:
     """The shape checks of Fig. 3A (from finding 7's numbers) as a markdown table, with the measured
-    reason of a miss of the 10 BL band (:func:`mid_band_reason`, given ``rates``: the sweep's
-    lengths, P_r grid and rates), then the best P_r per length beside Eq. 1, and what pellet loss
-    the tunnels had."""
+    reason of a miss of the 10 BL band (:func:`mid_band_reason` of ``rates``: the sweep's lengths,
+    P_r grid and rates), then the best P_r per length beside Eq. 1, and what pellet loss the
+    tunnels had."""
     lengths = np.asarray(numbers["lengths"], np.float64)
     best = np.asarray(numbers["best_p_reverse"], np.float64)
 
@@ -268,7 +268,7 @@ def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: flo
     lines = ["Shape of Fig. 3A (the checks of `tunnel_marl.evaluation.findings.finding_7`):", "",
              "| check | simulator | holds |", "|---|---|:---:|"]
     lines += [f"| {a} | {b} | {'✓' if c else '✗'} |" for a, b, c in rows]
-    if rates is not None and not numbers["mid_holds"]:
+    if not numbers["mid_holds"]:
         lines += ["", f"Why the {findings.MID_BL:g} BL check misses: {mid_band_reason(*rates)}"]
     eq = eq1(lengths, alpha, L0)
     lines += ["", f"Best P_r per length beside Eq. 1 (P_r = {alpha:g} sqrt({L0:g} / L)); RMS distance "

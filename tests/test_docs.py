@@ -27,6 +27,7 @@ from tunnel_marl.model.params import PARAM_NAMES
 from tunnel_marl.model.spaces import OBS_DIM, OBS_FIELDS, observation_markdown
 from tunnel_marl.perf import pages, throughput, training_throughput
 from tunnel_marl.reproduce import render_markdown
+from tunnel_marl.util.outputs import in_progress, replace_dir
 
 WAIT_S = 600
 """s a subprocess of a test may take: about 10 s alone, generous for a busy 2-core machine."""
@@ -425,17 +426,12 @@ def _text_files(*roots: str) -> list[Path]:
     for root in roots:
         base = ROOT / root
         paths = [base] if base.is_file() else base.rglob("*")
+        # a running command's staging directory or temporary file is work in progress, not a page
+        # (a staging manifest names the target's absolute path, for a resume or a clean-up)
         out += [p for p in paths if p.is_file() and "__pycache__" not in p.parts
-                and not any(_in_progress(part) for part in p.parts)
+                and not any(in_progress(part) for part in p.parts)
                 and p.suffix in (".md", ".json", ".csv", ".py", ".toml", ".txt")]
     return sorted(out)
-
-
-def _in_progress(name: str) -> bool:
-    """A running command's staging directory or temporary file (``.<name>.tmp-<pid>-<hex>``,
-    tunnel_marl/util/outputs.py): work in progress, not a page; its manifest names the target's
-    absolute path so that an interrupted run can be resumed or cleaned up."""
-    return name.startswith(".") and ".tmp-" in name
 
 
 def test_no_generated_page_or_json_names_a_path_of_the_machine_that_made_it():
@@ -443,11 +439,9 @@ def test_no_generated_page_or_json_names_a_path_of_the_machine_that_made_it():
              for m in ABSOLUTE_PATH.finditer(p.read_text(encoding="utf-8"))]
     assert not found, found[:10]
     assert ABSOLUTE_PATH.search('"out": "/work/main/docs/report"')   # the check can fail
-    from tunnel_marl.util.outputs import replace_dir
-
     # it skips only a run's staging, named as runs name it
-    assert _in_progress(replace_dir(ROOT / "docs" / "methods", "methods").path.name)
-    assert not any(_in_progress(part) for part in Path("docs/methods/methods.json").parts)
+    assert in_progress(replace_dir(ROOT / "docs" / "methods", "methods").path.name)
+    assert not any(in_progress(part) for part in Path("docs/methods/methods.json").parts)
 
 
 def test_no_tracker_numbers_anywhere_in_the_tree():

@@ -174,13 +174,12 @@ def code_identity() -> str:
     figure scripts (``experiments/``), so that a figure computed before a change of the defaults,
     of the rules or of a script's own measurement is never reused."""
     from . import experiments
-    from .model.jit_cache import compiled_sources
     from .model.params import TunnelParams
     from .policies import Adaptive
 
     root = Path(__file__).resolve().parent
-    scripts = Path(experiments.__file__).resolve().parent
-    sources = sorted({*root.rglob("*.py"), *scripts.glob("*.py"), *compiled_sources()})
+    scripts = Path(experiments.__file__).resolve().parent   # installed inside the package, or experiments/
+    sources = sorted({*root.rglob("*.py"), *scripts.glob("*.py")})
     h = hashlib.sha256()
     adaptive = Adaptive()
     h.update(json.dumps({"params": jsonable(dataclasses.asdict(TunnelParams())),

@@ -45,8 +45,7 @@ from .load import load_policy
 
 __all__ = ["GENERIC_MODEL_STEMS", "SB3_EXAMPLE", "SHIPPED_LABEL", "SHIPPED_POLICY", "BenchPolicy",
            "compiled_form", "fixed_robot_count", "load_model_file", "model_environment", "model_label",
-           "model_source",
-           "resolve_policies", "train_extra_installed"]
+           "model_source", "resolve_policies", "train_extra_installed"]
 
 SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "data" / "shipped_policy.json"
 """The learned policy shipped as package data (run as ``"shipped"`` when present): a compiled
@@ -183,11 +182,11 @@ def resolve_policies(models: Sequence[str | Path] = (), shipped: bool = True,
             label, i = f"{base}-{i}", i + 1
         labels.add(label)
         loaded = load_model_file(p, "--model", trust=trust_models)
-        models_.append(BenchPolicy(label, loaded, "learned", model_source(p),
-                                   robots=fixed_robot_count(loaded)))
+        source = model_source(p)
+        models_.append(BenchPolicy(label, loaded, "learned", source, robots=fixed_robot_count(loaded)))
         trained_on = model_environment(p)
         if trained_on is not None and trained_on != ENV_NAME:
-            versions.append(f"note: --model {model_source(p)} was trained on {trained_on}, not on the "
+            versions.append(f"note: --model {source} was trained on {trained_on}, not on the "
                             f"installed {ENV_NAME}: its rows measure it on {ENV_NAME}")
     for line in versions:
         note(line)

@@ -63,7 +63,7 @@ from .formatting import shown_path
 
 __all__ = ["MANIFEST_NAME", "atomic_path", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
            "jsonable", "finite_or_none", "check_out_dir", "check_out_file", "read_manifest", "write_manifest",
-           "replace_dir", "final_path", "config_dict", "remove_stale_temp_files"]
+           "replace_dir", "final_path", "config_dict", "remove_stale_temp_files", "in_progress"]
 
 MANIFEST_NAME = ".tunnel-marl-manifest.json"
 """The manifest of a result (or staging) directory: who wrote it and which entries it owns."""
@@ -149,6 +149,12 @@ def _pid_alive(pid: int) -> bool:
     except (PermissionError, OverflowError):
         return True
     return True
+
+
+def in_progress(name: str) -> bool:
+    """``name`` is that of a write under way: a temporary file of :func:`atomic_path` or a staging
+    directory of :class:`replace_dir` (``.<name>.tmp-<pid>-<hex>[<suffix>]``)."""
+    return _TMP_FILE_RE.match(name) is not None
 
 
 def remove_stale_temp_files(directory: str | os.PathLike[str]) -> list[str]:
