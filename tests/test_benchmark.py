@@ -508,6 +508,44 @@ def test_a_model_of_another_environment_version_gets_a_note(tmp_path):
     assert catalog.model_environment(run / "model.zip") is None
 
 
+def test_a_zip_saved_by_training_records_its_environment(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    sb3_contrib = pytest.importorskip("sb3_contrib")
+    import tunnel_marl
+    from tunnel_marl._version import ENV_NAME
+    from tunnel_marl.policies import sb3_model
+    from tunnel_marl.policies.load import load_policy
+    from tunnel_marl.training.driver import save_model
+
+    model = sb3_contrib.MaskablePPO("MlpPolicy", tunnel_marl.vec_env(num_envs=2), n_steps=16,
+                                    batch_size=32, n_epochs=1, seed=0, verbose=0, device="cpu",
+                                    policy_kwargs={"net_arch": [8]})
+    run = tmp_path / "run"
+    run.mkdir()
+    save_model(model, run / "model.zip")
+    copied = tmp_path / "copied.zip"   # out of its run: no config.json beside it
+    copied.write_bytes((run / "model.zip").read_bytes())
+    assert sb3_model.saved_environment(copied) == ENV_NAME
+    assert catalog.model_environment(copied) == ENV_NAME
+    loaded = load_policy(copied)   # the record is plain JSON: the safe load takes it, and keeps it
+    assert getattr(loaded.model, sb3_model.ENVIRONMENT_ATTRIBUTE) == ENV_NAME
+    # the zip's own record comes before its run's config.json, and an old one gets the note
+    setattr(model, sb3_model.ENVIRONMENT_ATTRIBUTE, "tunnel_marl_v2")
+    model.save(str(run / "old.zip"))
+    (run / "config.json").write_text(json.dumps({"environment": ENV_NAME}))
+    assert catalog.model_environment(run / "old.zip") == "tunnel_marl_v2"
+    notes: list[str] = []
+    catalog.resolve_policies([run / "old.zip"], shipped=False, note=notes.append)
+    assert len(notes) == 1 and "trained on tunnel_marl_v2" in notes[0]
+    # a zip saved without the project's training, or not a zip, records nothing
+    model.__dict__.pop(sb3_model.ENVIRONMENT_ATTRIBUTE)
+    model.save(str(copied))
+    (tmp_path / "bad.zip").write_bytes(b"not a zip")
+    assert sb3_model.saved_environment(copied) is None
+    assert sb3_model.saved_environment(tmp_path / "bad.zip") is None
+    assert catalog.model_environment(copied) is None
+
+
 def test_model_and_shipped_policy_add_records(tmp_path, monkeypatch, capsys):
     pytest.importorskip("stable_baselines3")
     sb3_contrib = pytest.importorskip("sb3_contrib")

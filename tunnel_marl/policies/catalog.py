@@ -21,8 +21,9 @@ Contract
   trial loop (the same actions on the same observations, to float32 rounding: the tests); any
   other network runs through torch.
 * A model file that records another environment version than the installed one
-  (:func:`model_environment`: a JSON model's ``environment``, or the ``config.json`` of the
-  training run beside it) gets a note naming both: its rows measure it on the installed model.
+  (:func:`model_environment`: a JSON model's ``environment``, an SB3 zip's own record, or the
+  ``config.json`` of the training run beside it) gets a note naming both: its rows measure it on
+  the installed model.
 * Names of files (:func:`model_source`): a policy records where it came from as ``"shipped"``
   for the shipped policy, and any other model by its path relative to the repository (or to
   the current directory outside it; :func:`tunnel_marl.util.formatting.shown_path`), never by
@@ -131,13 +132,21 @@ def model_source(path: Path) -> str:
 
 def model_environment(path: Path) -> str | None:
     """The environment (``tunnel_marl_vN``) that the model file ``path`` records it was trained on:
-    a JSON model's ``environment``; for a zip or an RLlib checkpoint directory, that of the
-    training run's ``config.json`` beside it (or in the checkpoint's parent). None when none is
-    recorded (a model copied out of its run directory) or readable."""
+    a JSON model's ``environment``; for an SB3 zip the one it records itself
+    (:func:`tunnel_marl.policies.sb3_model.saved_environment`), else, as for an RLlib checkpoint
+    directory, that of the training run's ``config.json`` beside it (or in the checkpoint's
+    parent). None when none is recorded (a zip saved elsewhere and copied out of its run
+    directory) or readable."""
     path = Path(path)
     if path.suffix.lower() == ".json":
         sources = [path]
     else:
+        if path.is_file():
+            from .sb3_model import saved_environment
+
+            recorded = saved_environment(path)
+            if recorded is not None:
+                return recorded
         sources = ([path / "config.json"] if path.is_dir() else []) + [path.parent / "config.json"]
     for source in sources:
         try:

@@ -71,8 +71,9 @@ from ..model.spaces import N_ACTIONS
 from ..util.formatting import one_line
 from .network import TRUST_HINT, NetworkPolicy, check_load_args, check_weights
 
-__all__ = ["ALGORITHM_CLASSES", "MOVED_MODULES", "POLICY_KWARG_CLASSES", "SB3Policy", "algorithm_class",
-           "load_model", "load_sb3_policy", "safe_custom_objects", "saved_algorithm"]
+__all__ = ["ALGORITHM_CLASSES", "ENVIRONMENT_ATTRIBUTE", "MOVED_MODULES", "POLICY_KWARG_CLASSES", "SB3Policy",
+           "algorithm_class", "load_model", "load_sb3_policy", "safe_custom_objects", "saved_algorithm",
+           "saved_environment"]
 
 ALGORITHM_CLASSES: dict[str, tuple[str, str]] = {
     "maskable_ppo": ("sb3_contrib", "MaskablePPO"),
@@ -120,6 +121,28 @@ _ACTING_ONLY: dict[str, Any] = {
 }
 """Pickled entries a safe load replaces by constants or empties (``lr_schedule`` is rebuilt too)."""
 _CLASS_REPR = re.compile(r"^<class '([\w.]+)'>$")
+ENVIRONMENT_ATTRIBUTE = "tunnel_marl_environment"
+"""The model attribute in which the project's training records the environment (``tunnel_marl_vN``)
+it trained on (:func:`tunnel_marl.training.driver.save_model`); SB3 stores a string attribute as
+plain JSON in the zip's ``data`` entry, so :func:`saved_environment` reads it without unpickling."""
+
+
+def _zip_data(p: Path) -> Any:
+    """The parsed JSON of the SB3 zip ``p``'s ``data`` entry (exceptions of zipfile and json pass on)."""
+    with zipfile.ZipFile(p) as zf:
+        return json.loads(zf.read("data"))
+
+
+def saved_environment(path: str | Path) -> str | None:
+    """The environment the SB3 zip at ``path`` records it was trained on (:data:`ENVIRONMENT_ATTRIBUTE`),
+    read without unpickling anything; None when it records none (a zip saved outside the project's
+    training, or before it recorded one) or is not a readable zip."""
+    try:
+        data = _zip_data(Path(path))
+    except Exception:  # noqa: BLE001 - an unreadable file records nothing; loading it reports why
+        return None
+    env = data.get(ENVIRONMENT_ATTRIBUTE) if isinstance(data, dict) else None
+    return env if isinstance(env, str) else None
 
 
 def saved_algorithm(path: str | Path) -> str:
@@ -133,8 +156,7 @@ def saved_algorithm(path: str | Path) -> str:
     if not p.is_file():
         raise ValueError(f"no model file (or RLlib checkpoint directory) at {p}")
     try:
-        with zipfile.ZipFile(p) as zf:
-            data = json.loads(zf.read("data"))
+        data = _zip_data(p)
     except (zipfile.BadZipFile, KeyError, ValueError, OSError) as exc:
         raise ValueError(f"{p} is not a Stable-Baselines3 model zip ({type(exc).__name__}: {exc})") from None
     policy_class = data.get("policy_class") if isinstance(data, dict) else None
@@ -261,8 +283,7 @@ def load_model(path: str | Path, algo: str, trust: bool = False, training: dict[
     cls = algorithm_class(algo)
     saved = _saved_weights(p, cls)
     try:
-        with zipfile.ZipFile(p) as zf:
-            data = json.loads(zf.read("data"))
+        data = _zip_data(p)
     except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt file
         raise ValueError(one_line(f"cannot load a {cls.__name__} model from {p} (its data entry is "
                                    f"not readable JSON: {type(exc).__name__}: {exc})")) from None

@@ -80,10 +80,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tunnel_marl._version import provenance
+from tunnel_marl._version import ENV_NAME, provenance
 from tunnel_marl.model.limits import MAX_TRAINING_SEED, check_memory, check_real, check_seed, rollout_bytes
 from tunnel_marl.model.spaces import N_ACTIONS, OBS_DIM
 from tunnel_marl.policies.learned import ALGORITHM_CLASSES, algorithm_class, load_model, saved_algorithm
+from tunnel_marl.policies.sb3_model import ENVIRONMENT_ATTRIBUTE
 from tunnel_marl.training import curves
 from tunnel_marl.training.config import TrainingConfig
 from tunnel_marl.training.journal import (
@@ -329,8 +330,11 @@ def latest_checkpoint(ckpt_dir: Path) -> Path | None:
 
 def save_model(model: Any, path: Path, journal: RunJournal | None = None) -> None:
     """Save ``model`` to ``path`` atomically, its digest recorded in ``journal`` before the move.
-    The file leaves out ``tensorboard_log``, an absolute path of the machine that trained it (a
-    resume passes the run's own, :func:`train`)."""
+    The file records the installed environment (``tunnel_marl_vN``) as the model's
+    :data:`~tunnel_marl.policies.sb3_model.ENVIRONMENT_ATTRIBUTE`, so that a zip copied out of its
+    run still says what it was trained on; it leaves out ``tensorboard_log``, an absolute path of
+    the machine that trained it (a resume passes the run's own, :func:`train`)."""
+    setattr(model, ENVIRONMENT_ATTRIBUTE, ENV_NAME)
     with atomic_path(path) as tmp:
         model.save(str(tmp), exclude=["tensorboard_log"])
         if journal is not None:
