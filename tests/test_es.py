@@ -68,6 +68,9 @@ def test_a_resume_refuses_a_state_it_did_not_record_and_other_settings(tmp_path)
     train(_cfg(tmp_path / "b", generations=2))
     with pytest.raises(ValueError, match="sigma"):
         train(_cfg(tmp_path / "b", generations=3, sigma=0.3))
+    # the rule the fitness compares with is a setting too: a changed default does not mix two rules
+    with pytest.raises(ValueError, match="baseline_xi"):
+        train(_cfg(tmp_path / "b", generations=3, baseline_xi=0.005))
 
 
 def test_a_trusted_resume_still_reads_the_state_as_data(tmp_path) -> None:
@@ -103,6 +106,25 @@ def test_the_floor_weight_charges_only_shortfalls_below_adaptive_outside_the_mai
     assert np.any(log_two < 0) and np.any(floored < plain)   # the check can fail: some net digs less
 
 
+def test_the_fitness_compares_with_the_adaptive_rule_of_the_runs_baseline_xi(monkeypatch) -> None:
+    from tunnel_marl.policies.adaptive import DEFAULT_XI, Adaptive
+    from tunnel_marl.training import es
+
+    made: list[float] = []
+
+    def recording(**kw):
+        rule = Adaptive(**kw)
+        made.append(rule.xi)
+        return rule
+
+    monkeypatch.setattr(es, "Adaptive", recording)
+    cfg = ESConfig.quick(scenario_trials=2, main_trials=2, robot_counts=(3,), scenario_lengths=())
+    weights = cfg.start_weights()[None]
+    fitness(cfg, weights, seed=TRAIN_SEED_BASE)
+    fitness(ESConfig.quick(**{**cfg.__dict__, "baseline_xi": 0.05}), weights, seed=TRAIN_SEED_BASE)
+    assert made == [DEFAULT_XI, 0.05]
+
+
 @pytest.mark.parametrize("change,message", [
     (dict(population=1), "population"),
     (dict(hidden=(0,)), "hidden"),
@@ -111,6 +133,7 @@ def test_the_floor_weight_charges_only_shortfalls_below_adaptive_outside_the_mai
     (dict(scenario_lengths=(0.5,)), "scenario_lengths"),
     (dict(scenario_hours=-1.0), "scenario_hours"),
     (dict(sigma=0.0), "sigma"),
+    (dict(baseline_xi=1.5), "baseline_xi"),
     (dict(population=100_000, main_trials=100_000), "memory"),
 ])
 def test_bad_settings_are_one_line_errors_before_any_work(tmp_path, change, message) -> None:

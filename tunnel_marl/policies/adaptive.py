@@ -56,11 +56,13 @@ from .base import (
 from .compiled import CompiledRule, register_rule
 from .fixed import draw_and_choose
 
-__all__ = ["Adaptive", "AdaptiveRule", "TRACE_NAMES"]
+__all__ = ["Adaptive", "AdaptiveRule", "DEFAULT_XI", "TRACE_NAMES"]
 
 TRACE_NAMES: tuple[str, ...] = ("length_estimate", "p_reverse", "p_enter")
 """The per-robot traces of the rule (:meth:`Adaptive.traces`, the compiled :func:`trace`), in order."""
 _TRACE_FIELDS = ("length", "p_reverse", "p_enter")
+DEFAULT_XI = 0.001
+"""The Adaptive rule's default xi, the P_e a rest adds (:class:`Adaptive`'s docstring says why)."""
 """The :class:`~tunnel_marl.policies.base.ScriptedState` field of each trace (the compiled
 :func:`trace` writes the same three, in this order)."""
 
@@ -159,10 +161,14 @@ class Adaptive:
     an estimate below L0 would otherwise give P_r > alpha and a spurious large dPe).
     The raw estimate L is kept and reported by :meth:`traces`.
 
-    Defaults for eta and xi (the paper does not give them): ``eta = 0.94`` and ``xi = 0.005``,
-    chosen by the calibration of tunnel_marl_v3 (``experiments/calibrate.py``, which searched eta
-    in [0.05, 1] and xi in [0.005, 0.2] together with the model's free parameters; results
-    in ``docs/calibration/``). Their roles:
+    Defaults for eta and xi (the paper does not give them): ``eta = 0.94`` and ``xi = 0.001``.
+    eta was chosen by the calibration of tunnel_marl_v3 (``experiments/calibrate.py``, which
+    searched eta in [0.05, 1] and xi in [0.005, 0.2] together with the model's free parameters;
+    results in ``docs/calibration/``). The calibration put xi at the lower edge of its range,
+    0.005, where no finalist held finding 6 (the Adaptive Gini of about 0.3 in the last hour):
+    xi was then scanned below the range at the calibrated model (0.005 to 0, 200 trials on seeds
+    0, 100 and 123) and set to 0.001, the largest value that holds findings 1, 2, 3, 6 and 8 on all
+    three seeds, and validated on seeds 200, 300 and 400 (docs/model.md). Their roles:
 
     * eta sets how fast an unsuccessful robot retreats to rest in a long tunnel, where
       dPe -> 1 (dPe = 0.25 at 2 BL, 0.64 at 5 BL, 0.81 at 10 BL). With 0.94 one failed trip
@@ -170,9 +176,10 @@ class Adaptive:
       soon rests most of the time, while in a 2 BL tunnel a failure costs 0.24 and the workload
       stays nearly equal, as the paper wants (§2.3).
     * xi is how fast a rester returns: each 60 s rest adds xi, so from the floor (0.01) a
-      sidelined robot tries again after about 16 min on average: it keeps exploring (the
-      paper's purpose for xi, and its estimate of the length stays fresh) without undoing
-      eta's retreat.
+      sidelined robot tries again after about 31 rests (31 min) on average (16 with xi = 0.005):
+      it keeps exploring (the paper's purpose for xi, and its estimate of the length stays
+      fresh) without undoing eta's retreat, and the robots that eta sidelined stay sidelined
+      long enough for the workload to become unequal (finding 6).
 
     The sensitivity of the findings to eta, xi and alpha is measured by
     ``experiments/sensitivity.py`` (in the ``tunnel-marl reproduce`` report).
@@ -180,7 +187,7 @@ class Adaptive:
 
     name = "adaptive"
 
-    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 0.94, xi: float = 0.005,
+    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 0.94, xi: float = DEFAULT_XI,
                  L0: float = 1.0, pe_init: float = 1.0, pe_floor: float | None = None) -> None:
         self.alpha = check_real("alpha", alpha, 0.0, 1.0)
         self.gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True)

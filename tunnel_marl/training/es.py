@@ -54,7 +54,7 @@ from ..model.limits import (
 )
 from ..model.params import TunnelParams, make_params
 from ..model.spaces import OBS_DIM
-from ..policies.adaptive import Adaptive
+from ..policies.adaptive import DEFAULT_XI, Adaptive
 from ..policies.mlp import (
     ACTIVATIONS,
     INDEX_WIDTH,
@@ -164,6 +164,10 @@ class ESConfig(TrainingConfig):
     added to its weight in the fitness: 0 weighs a shortfall like a gain; a large weight asks for
     at least Adaptive's mass in every scenario first (the shipped policy's bar at 2, 5 and 8
     robots and on fixed tunnels) and for the main scenario's gain within that."""
+    baseline_xi: float = DEFAULT_XI
+    """xi of the Adaptive rule that the fitness compares with (its default; the other parameters
+    are the rule's defaults). A setting of the run, recorded in ``config.json``, so that a resume
+    cannot compare the generations of one search with two rules."""
     checkpoint_every: int = 10
     """Generations between two writes of es_state.json (and the last one)."""
     out: str = "runs/es"
@@ -206,6 +210,7 @@ class ESConfig(TrainingConfig):
         check_real("sigma", self.sigma, 1e-6, 1e3)
         check_real("main_weight", self.main_weight, 0.0, 1e3)
         check_real("floor_weight", self.floor_weight, 0.0, 1e3)
+        check_real("baseline_xi", self.baseline_xi, 0.0, 1.0)
         check_real("start_logit", self.start_logit, -30.0, 30.0)
         duration = PARAM_BOUNDS["trial_duration"]
         for name in ("scenario_hours", "fixed_hours"):
@@ -293,7 +298,7 @@ def fitness(cfg: ESConfig, weights: np.ndarray, seed: int) -> tuple[np.ndarray, 
     for j, sc in enumerate(cfg.scenarios()):
         params = sc.params(cfg.param_overrides)
         trials = np.arange(sc.trials, dtype=np.int64)
-        base = final_mass(Adaptive(), params, seed, trials).mean()
+        base = final_mass(Adaptive(xi=cfg.baseline_xi), params, seed, trials).mean()
         mass = final_mass(_Candidates(policy, sc.trials), params, seed, np.tile(trials, K))
         ratio = mass.reshape(K, sc.trials).mean(axis=1) / max(base, 1e-9)
         log_ratio = np.log(np.maximum(ratio, 1e-9))
