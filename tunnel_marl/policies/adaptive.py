@@ -167,8 +167,9 @@ class Adaptive:
     results in ``docs/calibration/``). The calibration put xi at the lower edge of its range,
     0.005, where no finalist held finding 6 (the Adaptive Gini of about 0.3 in the last hour):
     xi was then scanned below the range at the calibrated model (0.005 to 0, 200 trials on seeds
-    0, 100 and 123) and set to 0.001, the largest value that holds findings 1, 2, 3, 6 and 8 on all
-    three seeds, and validated on seeds 200, 300 and 400 (docs/model.md). Their roles:
+    0, 100 and 123). Of the values that hold findings 1, 2, 3, 6 and 8 on all three seeds (0.002,
+    0.0015 and 0.001), 0.001 gives the Gini nearest the paper's 0.3; it was validated on seeds
+    200, 300 and 400 (docs/model.md). Their roles:
 
     * eta sets how fast an unsuccessful robot retreats to rest in a long tunnel, where
       dPe -> 1 (dPe = 0.25 at 2 BL, 0.64 at 5 BL, 0.81 at 10 BL). With 0.94 one failed trip
