@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 ENV_VERSION = 3
 """The environment's version: 0 the first release, 1 the compiled core's per-trial random
 streams, 2 the head-on hazard and the second calibration's defaults, 3 the collision mechanics
