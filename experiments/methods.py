@@ -5,6 +5,8 @@ CleanRL-style single file: the config dataclass below, ``main(cfg)``, and flags:
     python experiments/methods.py --runs runs/methods-train --out docs/methods   # hours on 2 cores
     python experiments/methods.py --methods es_index es_idfree --keep docs/methods/methods.json \
         --runs runs/methods-train --out docs/methods                               # ~1 h: ES only
+    python experiments/methods.py --measure-only --keep docs/methods/methods.json \
+        --out docs/methods                                                        # minutes: no training
     python experiments/methods.py --quick --out /tmp/methods                       # a minute
 
 Robots that share one policy and start alike have nothing in their observations that tells
@@ -16,9 +18,12 @@ method of :data:`METHODS` is one training recipe with its flags, trained once pe
 trained again (and a killed run resumes, as ``tunnel-marl train`` does). Nothing is selected:
 the model of a method and seed is its final model. A row gives the mean over the seeds and
 their spread (the sample standard deviation of the per-seed ratios), and each seed's ratio.
-``--keep FILE ...`` keeps the measured seeds (and model files) of earlier ``methods.json`` files
-that are not measured this time: the other methods' rows, and a rerun method's other seeds, so
-that seeds trained in separate runs (on separate machines) make one row.
+``--keep FILE ...`` keeps the trained seeds (model files and training records) of earlier
+``methods.json`` files that are not trained this time: the other methods' rows, and a rerun
+method's other seeds, so that seeds trained in separate runs (on separate machines) make one row.
+A kept model is measured again beside this run's Adaptive rule, never shown with numbers measured
+against another one; ``--measure-only`` trains nothing and measures the kept seeds again (after a
+change of the Adaptive rule, or of the held-out trials' code).
 
 Every final model then plays ``trials`` trials of 3 h on the held-out ``eval_seed``
 (the benchmark's), beside the Adaptive rule and the best fixed unequal workload found on
@@ -143,8 +148,12 @@ class Config(common.RunsOn):
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds of every method (one run and one final model per seed)."""
     keep: tuple[str, ...] = ()
-    """Earlier methods.json files whose seeds not measured now are kept, with their model files (a
-    later file's seed replaces an earlier one's)."""
+    """Earlier methods.json files whose seeds not trained now are kept, with their model files and
+    training records (a later file's seed replaces an earlier one's); each kept model is measured
+    again, beside the Adaptive rule of this run."""
+    measure_only: bool = False
+    """Train nothing: measure the seeds of the ``--keep`` files again (every seed of the chosen
+    methods must be among them)."""
     trials: int = 200
     """Held-out trials per row."""
     eval_seed: int = 1000
@@ -182,6 +191,8 @@ def check(cfg: Config) -> None:
     for name in cfg.keep:
         if not Path(name).is_file():
             raise ValueError(f"--keep {name}: no such file")
+    if cfg.measure_only and not cfg.keep:
+        raise ValueError("--measure-only measures the seeds of --keep files: give at least one --keep FILE")
     for name in ("timesteps", "generations", "trials", "headroom_trials", "robots"):
         value = getattr(cfg, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -327,10 +338,14 @@ def random_roles(cfg: Config, params: Any, duration: float, base: float) -> dict
                      + ", ".join(f"k={k}: {m:.0f} g" for k, m in enumerate(m_k) if k))}
 
 
-def measure_all(cfg: Config, chosen: list[Method], paths: dict[str, Path]) -> tuple[list[dict[str, Any]],
-                                                                                   dict[str, Any]]:
+def measure_all(cfg: Config, chosen: list[Method], paths: dict[str, Path],
+                kept: dict[str, dict[str, Any]] | None = None) -> tuple[list[dict[str, Any]],
+                                                                      dict[str, Any],
+                                                                      dict[str, list[dict[str, Any]]]]:
     """Adaptive, the best fixed unequal workload, the random-roles bound and every method's final model on
-    the held-out trials; the rows of the table and the headroom search."""
+    the held-out trials; the rows of the table, the headroom search, and the records of the ``kept``
+    seeds (:func:`kept_seeds`) not trained now, each measured again from its model file (its training
+    record kept), so that every ratio compares with the Adaptive rule measured here."""
     params = make_params(n_robots=cfg.robots)
     duration = cfg.hours * common.SECONDS_PER_HOUR
     adaptive = evaluate(common.adaptive_policy(), params, cfg.trials, cfg.eval_seed, duration=duration,
@@ -345,18 +360,23 @@ def measure_all(cfg: Config, chosen: list[Method], paths: dict[str, Path]) -> tu
                  "kind": "scripted",
                  **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base})
     rows.append(random_roles(cfg, params, duration, base))
+
+    def measured(name: str, seed: int, path: Path) -> dict[str, Any]:
+        r = evaluate(compiled_form(load_policy(path)), params, cfg.trials, cfg.eval_seed,
+                     duration=duration, backend=cfg.backend)
+        return {"seed": seed, **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base,
+                "model": f"{MODELS}/{name}-s{seed}{path.suffix}"}
+
     for m in chosen:
-        seeds = []
-        for seed, path in paths[m.name].items():
-            r = evaluate(compiled_form(load_policy(path)), params, cfg.trials, cfg.eval_seed,
-                         duration=duration, backend=cfg.backend)
-            seeds.append({"seed": seed, **measures(r), "ratio_to_adaptive": float(r.mass_g.mean()) / base,
-                          "model": f"{MODELS}/{m.name}-s{seed}{path.suffix}",
-                          "training": training_record(path.parent)})
+        seeds = [{**measured(m.name, seed, path), "training": training_record(path.parent)}
+                 for seed, path in paths[m.name].items()]
         head = {"name": m.name, "what": m.what, "kind": "shared" if m.shared else "separate",
                 "recipe": m.recipe, "flags": m.flags, "budget": dict([budget(cfg, m)])}
         rows.append(method_row(head, seeds))
-    return rows, headroom
+    again = {name: [{**record, **measured(name, seed, source / record["model"])}
+                    for seed, (record, source) in entry["seeds"].items() if seed not in paths.get(name, {})]
+             for name, entry in (kept or {}).items()}
+    return rows, headroom, again
 
 
 def over_seeds(seeds: list[dict[str, Any]]) -> dict[str, Any]:
@@ -380,7 +400,8 @@ def kept_seeds(cfg: Config) -> dict[str, dict[str, Any]]:
     """The methods of the ``--keep`` files, each as ``{"row": its description, "seeds": {seed: (record,
     directory of its model file)}}``; a later file's seed replaces an earlier one's. A row of a
     one-seed page becomes one seed (its model ``models/<method>.zip``). A file measured on other trials,
-    or a seed trained with other flags or another budget than the method's now, is a ValueError."""
+    a seed trained with other flags or another budget than the method's now, or a seed whose model
+    file is missing (it is measured again), is a ValueError."""
     kept: dict[str, dict[str, Any]] = {}
     for name in cfg.keep:
         path = Path(name)
@@ -405,6 +426,9 @@ def kept_seeds(cfg: Config) -> dict[str, dict[str, Any]]:
                                  f"{r['budget']}, not {m.flags} and {dict([budget(cfg, m)])}")
             entry = kept.setdefault(m.name, {"row": {k: r[k] for k in HEAD}, "seeds": {}})
             for s in r["seeds"]:
+                if not (path.parent / s["model"]).is_file():
+                    raise ValueError(f"--keep {name}: the model file {s['model']} of {m.name} seed "
+                                     f"{s['seed']} is missing beside it (kept seeds are measured again)")
                 entry["seeds"][int(s["seed"])] = (s, path.parent)
     return kept
 
@@ -428,29 +452,32 @@ def main(cfg: Config) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     chosen = [METHODS[m] for m in cfg.methods]
     kept = kept_seeds(cfg)
+    if cfg.measure_only:
+        absent = [f"{m.name} seed {seed}" for m in chosen for seed in cfg.seeds
+                  if seed not in kept.get(m.name, {}).get("seeds", {})]
+        if absent:
+            raise ValueError(f"--measure-only trains nothing, and the --keep files lack {', '.join(absent)}")
+        chosen = []
     paths = {m.name: {seed: train_method(cfg, m, seed) for seed in cfg.seeds} for m in chosen}
     import torch  # noqa: F401 - loaded now, so that the evaluations below run it on one thread
 
     with torch_single_thread():
-        rows, headroom = measure_all(cfg, chosen, paths)
+        rows, headroom, again = measure_all(cfg, chosen, paths, kept)
     (out / MODELS).mkdir(exist_ok=True)
     for m in chosen:   # each final model beside the table, for `tunnel-marl benchmark --model`
         for seed, path in paths[m.name].items():
             with atomic_path(out / MODELS / f"{m.name}-s{seed}{path.suffix}") as tmp:
                 shutil.copyfile(path, tmp)
     by_name = {r["name"]: r for r in rows[3:]}
-    for name, entry in kept.items():   # the kept seeds of every method, beside the ones measured now
+    for name, entry in kept.items():   # the kept seeds of every method, beside the ones trained now
         now = by_name.get(name)
         seeds = list(now["seeds"]) if now else []
-        for seed, (record, source) in entry["seeds"].items():
-            if any(s["seed"] == seed for s in seeds):
-                continue
-            model = f"{MODELS}/{name}-s{seed}{Path(record['model']).suffix}"
-            if (source / record["model"]).is_file() and (source / record["model"]).resolve() != \
-                    (out / model).resolve():
-                with atomic_path(out / model) as tmp:
-                    shutil.copyfile(source / record["model"], tmp)
-            seeds.append({**record, "model": model})
+        for record in again[name]:   # measured again; its model file copied beside this page
+            given = entry["seeds"][record["seed"]][1] / entry["seeds"][record["seed"]][0]["model"]
+            if given.resolve() != (out / record["model"]).resolve():
+                with atomic_path(out / record["model"]) as tmp:
+                    shutil.copyfile(given, tmp)
+            seeds.append(record)
         head = {k: now[k] for k in HEAD} if now else entry["row"]
         by_name[name] = method_row(head, seeds)
     order = list(METHODS)
@@ -533,9 +560,12 @@ def render(data: dict[str, Any]) -> str:
               f"![training curves]({FIGURE})", "",
               f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}` (trains "
               "what the runs directory lacks, then measures every method)"
-              + (". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
-                 + ", ".join(str(x) for x in cfg["seeds"]) + ") and kept the other seeds from "
+              + (". This page trained no method (`--measure-only`) and measured again the seeds kept from "
                  + ", ".join(f"`{k}`" for k in cfg["keep"]) + " (`--keep`)"
+                 if cfg.get("measure_only") else
+                 ". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
+                 + ", ".join(str(x) for x in cfg["seeds"]) + ") and kept the other seeds from "
+                 + ", ".join(f"`{k}`" for k in cfg["keep"]) + " (`--keep`; measured again)"
                  if cfg.get("keep") else ""),
               ""]
     return "\n".join(lines)

@@ -242,7 +242,35 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     cfg3.runs, cfg3.methods, cfg3.seeds, cfg3.keep = cfg.runs, ("shared",), (1,), (str(keep),)
     joined = methods.main(cfg3)
     assert joined["rows"][3] == data["rows"][3] and joined["rows"][4] == data["rows"][4]
-    assert "kept the other seeds from `" in joined["table"] and "kept.json` (`--keep`)" in joined["table"]
+    assert "kept the other seeds from `" in joined["table"] and \
+        "kept.json` (`--keep`; measured again)" in joined["table"]
+    # a kept seed is measured again: numbers measured against another Adaptive rule never reach the page
+    page = json.loads(keep.read_text())
+    stale = json.loads(keep.read_text())
+    for r in stale["rows"]:
+        for s in r.get("seeds", []):
+            s["mass_g"]["mean"] *= 0.5
+            s["ratio_to_adaptive"] *= 0.5
+    stale["rows"][0]["mass_g"]["mean"] *= 0.9
+    keep.write_text(json.dumps(stale))
+    runs = tmp_path / "no-training"
+    cfg4 = methods.Config.quick(out=str(tmp_path / "out4"))
+    cfg4.runs, cfg4.methods, cfg4.keep = str(runs), ("shared", "es_index"), (str(keep),)
+    cfg4.measure_only = True
+    remeasured = methods.main(cfg4)
+    assert not runs.exists()   # --measure-only trains nothing
+    assert remeasured["rows"][3:] == data["rows"][3:]
+    assert "trained no method (`--measure-only`)" in remeasured["table"]
+    keep.write_text(json.dumps(page))
+    cfg4.seeds = (0, 1, 2)
+    with pytest.raises(ValueError, match="lack shared seed 2, es_index seed 2"):
+        methods.main(cfg4)
+    with pytest.raises(ValueError, match="give at least one --keep FILE"):
+        methods.check(methods.Config(measure_only=True))
+    (tmp_path / "models" / "shared-s0.zip").rename(tmp_path / "models" / "moved.zip")
+    with pytest.raises(ValueError, match=r"the model file models/shared-s0.zip of shared seed 0 is missing"):
+        methods.main(cfg3)
+    (tmp_path / "models" / "moved.zip").rename(tmp_path / "models" / "shared-s0.zip")
     wrong = json.loads(keep.read_text())
     wrong["rows"][3]["flags"] = {"latent_dim": 4}
     keep.write_text(json.dumps(wrong))
