@@ -558,15 +558,18 @@ def render(data: dict[str, Any]) -> str:
               "(SB3: mass per training trial; ES: the search mean's ratio to Adaptive on the training "
               "trials); 1 means no drift down from the best point of training.", "",
               f"![training curves]({FIGURE})", "",
-              f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}` (trains "
-              "what the runs directory lacks, then measures every method)"
-              + (". This page trained no method (`--measure-only`) and measured again the seeds kept from "
-                 + ", ".join(f"`{k}`" for k in cfg["keep"]) + " (`--keep`)"
-                 if cfg.get("measure_only") else
-                 ". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
+              ("Command: `python experiments/methods.py --measure-only "
+               + " ".join(f"--keep {k}" for k in cfg["keep"]) + f" --out {cfg['out']}`: this page trained "
+               "no method and measured again every seed of the kept pages (`--keep`); "
+               "`python experiments/methods.py --runs DIR --out DIR` trains what a runs directory lacks, "
+               "then measures every method"
+               if cfg.get("measure_only") else
+               f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}` (trains "
+               "what the runs directory lacks, then measures every method)"
+               + (". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
                  + ", ".join(str(x) for x in cfg["seeds"]) + ") and kept the other seeds from "
                  + ", ".join(f"`{k}`" for k in cfg["keep"]) + " (`--keep`; measured again)"
-                 if cfg.get("keep") else ""),
+                 if cfg.get("keep") else "")),
               ""]
     return "\n".join(lines)
 

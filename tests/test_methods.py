@@ -260,7 +260,7 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     remeasured = methods.main(cfg4)
     assert not runs.exists()   # --measure-only trains nothing
     assert remeasured["rows"][3:] == data["rows"][3:]
-    assert "trained no method (`--measure-only`)" in remeasured["table"]
+    assert "--measure-only --keep " in remeasured["table"] and "trained no method" in remeasured["table"]
     keep.write_text(json.dumps(page))
     cfg4.seeds = (0, 1, 2)
     with pytest.raises(ValueError, match="lack shared seed 2, es_index seed 2"):
