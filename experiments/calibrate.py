@@ -49,6 +49,7 @@ import importlib
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -136,14 +137,36 @@ def split(values: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]
     return model, policy
 
 
-def defaults_as_values() -> dict[str, float]:
-    """The current defaults as a point of the search space."""
+def _defaults() -> dict[str, float]:
     d = TunnelParams()
     values = {name: float(getattr(d, name)) for name in MODEL_RANGES if name != "speed"}
     values["speed"] = float(d.speed_in)
     a = Adaptive()
     values.update(eta=float(a.eta), xi=float(a.xi))
-    return {k: in_range(k, v) for k, v in values.items()}
+    return values
+
+
+def defaults_as_values() -> dict[str, float]:
+    """The current defaults as a point of the search space: each clipped to its searched range
+    (:func:`defaults_outside_ranges` names the ones that are)."""
+    return {k: in_range(k, v) for k, v in _defaults().items()}
+
+
+def defaults_outside_ranges() -> str:
+    """``""``, or a line naming every default that lies outside its searched range and the value the
+    search's first candidate (the defaults) takes instead; printed when a search starts, so that the
+    first candidate is never taken for the defaults themselves."""
+    clipped = [f"{k} = {v:g} (searched {lo:g}-{hi:g}; the candidate takes {in_range(k, v):g})"
+               for k, v in _defaults().items()
+               for lo, hi, _ in [{**MODEL_RANGES, **POLICY_RANGES}[k]] if in_range(k, v) != v]
+    return ("calibrate: defaults outside the searched ranges, clipped in the first candidate: "
+            + "; ".join(clipped)) if clipped else ""
+
+
+def _note_clipped_defaults() -> None:
+    note = defaults_outside_ranges()
+    if note:
+        print(note, file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------
@@ -435,6 +458,7 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
         replay(study, scored(outdir))
     done = {t.number for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE}
     if not done:
+        _note_clipped_defaults()
         study.enqueue_trial(defaults_as_values(), skip_if_exists=True)   # the current defaults first
         for rec in earlier_best(settings.start_from, settings.start_top):
             values = candidate_values(rec)
@@ -599,6 +623,7 @@ def ray_trial_score(fidelity: Fidelity, seed: int, values: dict[str, float]) -> 
 
 def _first_points(settings: Search) -> list[dict[str, float]]:
     """The current defaults, then the earlier searches' best candidates, as points of the space."""
+    _note_clipped_defaults()
     points = [defaults_as_values()]
     for rec in earlier_best(settings.start_from, settings.start_top):
         model, adaptive = rec["model"], rec["adaptive"]

@@ -11,6 +11,19 @@ from pathlib import Path
 import pytest
 
 
+def test_calibration_names_the_defaults_its_first_candidate_clips(monkeypatch):
+    from tunnel_marl.experiments import calibrate as C
+    from tunnel_marl.policies import Adaptive
+
+    lo, hi, _ = C.POLICY_RANGES["xi"]
+    assert Adaptive().xi < lo   # the default xi lies below the searched range
+    note = C.defaults_outside_ranges()
+    assert f"xi = {Adaptive().xi:g} (searched {lo:g}-{hi:g}; the candidate takes {lo:g})" in note
+    assert C.defaults_as_values()["xi"] == lo
+    monkeypatch.setitem(C.POLICY_RANGES, "xi", (Adaptive().xi, hi, True))
+    assert C.defaults_outside_ranges() == "" and C.defaults_as_values()["xi"] == Adaptive().xi
+
+
 def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
     from tunnel_marl._version import provenance
     from tunnel_marl.experiments import calibrate as C
