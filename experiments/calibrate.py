@@ -115,10 +115,10 @@ class Fidelity:
 
 
 REPORT_FIDELITY = Fidelity(trials=200, sweep_lengths=tuple(float(v) for v in range(1, 21)),
-                           sweep_p=tuple(round(0.1 * i, 10) for i in range(11)), sweep_trials=32,
+                           sweep_p=tuple(round(0.1 * i, 10) for i in range(11)), sweep_trials=200,
                            sweep_hours=1.0)
-"""What ``tunnel-marl reproduce`` measures (200 trials of 3 h; Fig. 3A, 1-20 BL x 11 P_r x 32 trials
-of 1 h): ``validate`` uses it, with its own trial counts."""
+"""What ``tunnel-marl reproduce`` measures (200 trials of 3 h; Fig. 3A, 1-20 BL x 11 P_r x 200
+trials of 1 h): ``validate`` uses it, with its own trial count for the growing tunnel."""
 
 
 def in_range(name: str, value: float) -> float:

@@ -51,9 +51,10 @@ class Config(common.RunsOnConfig):
     """Output directory for fig3a.png and fig3a.json (created if needed)."""
     seed: int = 0
     """Seed of the run; the batch of length ``lengths[i]`` is evaluated with seed ``seed + i``."""
-    trials: int = 32
-    """Independent trials per (length, P_r) cell. The default sweep (20 lengths x 11 P_r x 32
-    trials of 1 h) takes ~95 s of one core (16 trials: ~70 s; the batch is vectorized)."""
+    trials: int = 200
+    """Independent trials per (length, P_r) cell: 200, as every protocol of the report (fewer let
+    the bootstrap band of the best P_r pass rises that more trials show beyond noise). The
+    default sweep (20 lengths x 11 P_r x 200 trials of 1 h) takes ~10 s on 2 cores."""
     hours: float = 1.0
     """Length of each trial, hours of robot time; the rate is mass / hours."""
     lengths: tuple[float, ...] = tuple(float(v) for v in range(1, 21))
@@ -206,6 +207,13 @@ def plot(data: dict[str, Any], path: Path) -> None:
                      f"cell, {data['params']['n_robots']} robots, seed {data['seed']}", fontsize=11)
 
 
+def _welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Mean of a less mean of b and the 95% half-width of that difference (Welch; independent trials)."""
+    n_a, n_b = a.size, b.size
+    se = np.sqrt(a.var(ddof=1) / n_a + b.var(ddof=1) / n_b) if min(n_a, n_b) > 1 else float("nan")
+    return float(a.mean() - b.mean()), float(1.96 * se)
+
+
 def mid_band_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray) -> str:
     """Why the best P_r near 10 BL lies outside finding 7's band, from the rates (n_L, n_P, trials):
     the best cell against the best cell in the band, their difference with its 95% CI (Welch;
@@ -218,10 +226,8 @@ def mid_band_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray) -
     if band.size == 0:
         return f"no P_r of the grid lies in [{lo:g}, {hi:g}]."
     alt = int(band[np.argmax(means[band])])
-    n = rate.shape[2]
-    se = np.sqrt((rate[i, best].var(ddof=1) + rate[i, alt].var(ddof=1)) / n) if n > 1 else float("nan")
-    diff = means[best] - means[alt]
-    noise = "beyond noise" if diff > 1.96 * se else "within noise"
+    diff, half = _welch(rate[i, best], rate[i, alt])
+    noise = "beyond noise" if diff > half else "within noise"
     tops = p_grid[np.argmax(rate.mean(axis=2), axis=1)]
     side = tops > hi if p_grid[best] > hi else tops < lo
     run = i
@@ -232,14 +238,55 @@ def mid_band_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray) -
              if run > 0 else "")
     return (f"at {lengths[i]:g} BL the best P_r, {p_grid[best]:.1f}, digs {means[best]:.0f} g/h, and the "
             f"best P_r in the band, {p_grid[alt]:.1f}, digs {means[alt]:.0f} g/h, "
-            f"{diff:.0f} ± {1.96 * se:.0f} g/h less (95% CI, {noise}){where}.")
+            f"{diff:.0f} ± {half:.0f} g/h less (95% CI, {noise}){where}.")
+
+
+def rise_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray, rise: tuple[float, float]) -> str:
+    """Why finding 7 sees its best P_r rise from the shorter length a to the longer length c of ``rise``
+    (a, c), from the rates (n_L, n_P, trials): at each of the two lengths, what its best P_r digs
+    against the other length's best P_r, with the difference's 95% CI."""
+    ia = int(np.argmin(np.abs(lengths - rise[0])))
+    ic = int(np.argmin(np.abs(lengths - rise[1])))
+    pa = int(np.argmax(rate[ia].mean(axis=1)))
+    pc = int(np.argmax(rate[ic].mean(axis=1)))
+    parts = []
+    for i, own, other in ((ia, pa, pc), (ic, pc, pa)):
+        d, h = _welch(rate[i, own], rate[i, other])
+        parts.append(f"at {lengths[i]:g} BL P_r {p_grid[own]:.1f} digs {rate[i, own].mean():.0f} g/h, "
+                     f"{d:.0f} ± {h:.0f} g/h more than {p_grid[other]:.1f} ({rate[i, other].mean():.0f} g/h)")
+    return "; ".join(parts) + "."
+
+
+def miss_reason(numbers: dict[str, Any], rates: tuple[np.ndarray, np.ndarray, np.ndarray]) -> str:
+    """Why finding 7 misses, from its numbers and the sweep's (lengths, P_r grid, rates): each of its
+    parts that fails, the first rise with :func:`rise_reason`'s measured rates. "" when it holds."""
+    parts = []
+    if not numbers["short_holds"]:
+        parts.append(f"the best P_r near {findings.SHORT_BL:g} BL is below {findings.SHORT_MIN_P:g}")
+    if not numbers["long_holds"]:
+        parts.append(f"the best P_r near {findings.LONG_BL:g} BL is above {findings.LONG_MAX_P:g}")
+    rises = [(float(a), float(c)) for a, c in numbers["rises"]]
+    if rises:
+        a, c = rises[0]
+        more = f" ({len(rises)} rises in all)" if len(rises) > 1 else ""
+        parts.append(f"the best P_r rises from {a:g} to {c:g} BL beyond noise{more}: "
+                     f"{rise_reason(*rates, rises[0])}")
+    if not numbers["falls_beyond_noise"]:
+        parts.append("the best P_r of the two longest lengths is not below that of the two shortest "
+                     "beyond noise")
+    if numbers["valleys_at"]:
+        parts.append("a mix of P_r digs less than both sides at " +
+                     ", ".join(f"{v:g}" for v in numbers["valleys_at"]) + " BL")
+    text = "; ".join(parts)
+    return text[:1].upper() + text[1:]
 
 
 def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: float,
                 rates: tuple[np.ndarray, np.ndarray, np.ndarray]) -> str:
-    """The shape checks of Fig. 3A (from finding 7's numbers) as a markdown table, with the measured
-    reason of a miss of the 10 BL band (:func:`mid_band_reason` of ``rates``: the sweep's lengths,
-    P_r grid and rates), then the best P_r per length beside Eq. 1, and what pellet loss the
+    """The checks of finding 7 and the shape of Fig. 3A (from finding 7's numbers) as a markdown
+    table, with the measured reasons of a rise (:func:`rise_reason`, the first) and of a miss of
+    the 10 BL band (:func:`mid_band_reason`), both of ``rates``: the sweep's lengths, P_r grid and
+    rates; then the best P_r per length beside Eq. 1, and what pellet loss the
     tunnels had."""
     lengths = np.asarray(numbers["lengths"], np.float64)
     best = np.asarray(numbers["best_p_reverse"], np.float64)
@@ -251,6 +298,7 @@ def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: flo
     (l2, b2), (l10, b10), (l15, b15) = at(findings.SHORT_BL), at(findings.MID_BL), at(findings.LONG_BL)
     lo, hi = findings.MID_P
     dips = numbers["valleys_at"]
+    rises = [(float(a), float(c)) for a, c in numbers["rises"]]
     rows = [
         ("the rate is single-peaked in P_r at every length (no mix worse than both sides beyond noise)",
          "single-peaked" if not dips else "a valley at " + ", ".join(f"{v:g}" for v in dips) + " BL",
@@ -261,6 +309,11 @@ def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: flo
          bool(numbers["mid_holds"])),
         (f"best P_r <= {findings.LONG_MAX_P:g} near {findings.LONG_BL:g} BL", f"{b15:.1f} at {l15:g} BL",
          bool(numbers["long_holds"])),
+        ("it does not rise with length beyond noise (no best P_r above the 95% band of a shorter length's)",
+         "no rise" if not rises else ", ".join(f"{a:g} -> {c:g} BL" for a, c in rises), not rises),
+        ("it falls beyond noise (the bands of the two longest lengths lie below those of the two shortest)",
+         "falls" if numbers["falls_beyond_noise"] else "no fall beyond noise",
+         bool(numbers["falls_beyond_noise"])),
         ("it falls faster per BL below 5 BL than beyond",
          f"{numbers['slope_below_5']:+.3f}/BL up to 5 BL, {numbers['slope_above_5']:+.3f}/BL beyond",
          bool(numbers["steeper_below_5"])),
@@ -268,6 +321,9 @@ def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: flo
     lines = ["Shape of Fig. 3A (the checks of `tunnel_marl.evaluation.findings.finding_7`):", "",
              "| check | simulator | holds |", "|---|---|:---:|"]
     lines += [f"| {a} | {b} | {'✓' if c else '✗'} |" for a, b, c in rows]
+    if rises:
+        lines += ["", f"Why the best P_r rises from {rises[0][0]:g} to {rises[0][1]:g} BL: "
+                      f"{rise_reason(*rates, rises[0])}"]
     if not numbers["mid_holds"]:
         lines += ["", f"Why the {findings.MID_BL:g} BL check misses: {mid_band_reason(*rates)}"]
     eq = eq1(lengths, alpha, L0)
@@ -307,6 +363,8 @@ def main(cfg: Config) -> dict[str, Any]:
     data["policies"] = {PerTunnelReversal.name: "always enter; give up on contact with the tunnel's P_r"}
     data["params_note"] = "fixed_length takes each value of data.lengths_bl"
     data["table"] = shape_table(f7.numbers, params.drop_prob, cfg.alpha, cfg.L0, (lengths, p_grid, rate))
+    if not f7.holds:   # the report lists it under "Why the misses"
+        data["explanations"] = {7: miss_reason(f7.numbers, (lengths, p_grid, rate))}
     plot(data, out / FIGURE)
     return common.finish_figure(data, out, FIGURE, DATA, [f7], start)
 

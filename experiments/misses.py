@@ -56,8 +56,9 @@ class Config(common.RunsOnConfig):
     to separate Adaptive from Reversal at the defaults (with 20 it does not)."""
     hours: float = 3.0
     """Length of each growing-tunnel trial, hours."""
-    sweep_trials: int = 16
-    """Trials per (length, P_r) cell of the fixed-length sweep of the collision-cost variants."""
+    sweep_trials: int = 200
+    """Trials per (length, P_r) cell of the fixed-length sweep of the collision-cost variants: the
+    report's Fig. 3A count, so that a variant's finding 7 is measured as the report measures it."""
     sweep_hours: float = 1.0
     """Length of each fixed-length trial, hours."""
     sweep_lengths: tuple[float, ...] = (2.0, 3.0, 5.0, 8.0, 12.0, 15.0)
@@ -256,7 +257,9 @@ def render(cfg: Config, rows: list[dict[str, Any]], why: dict[int, str]) -> str:
             + " (g/h) | holds |")
     lines = [f"Trade-offs: {cfg.trials} trials x {cfg.hours:g} h per protocol per variant; fixed-length "
              f"sweep {cfg.sweep_trials} trials x {cfg.sweep_hours:g} h per cell; seed {cfg.seed}; means "
-             "over trials; holds: the report's tests of findings 1-6 and, where the sweep ran, 7.", "",
+             "over trials; holds: the report's tests of findings 1-6 and, where the sweep ran, 7 on this "
+             f"sweep's {len(cfg.sweep_lengths)} lengths x {len(cfg.sweep_p)} P_r (coarser than the report's "
+             "Fig. 3A, whose finding 7 is the report's).", "",
              head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         m = r["measured"]

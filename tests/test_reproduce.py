@@ -11,6 +11,7 @@ import pytest
 
 from tunnel_marl import cli, reproduce
 from tunnel_marl._version import provenance, provenance_line
+from tunnel_marl.evaluation import findings
 from tunnel_marl.evaluation.evaluate import evaluate
 from tunnel_marl.evaluation.findings import FINDINGS
 from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
@@ -86,13 +87,38 @@ def test_fig3a_names_the_measured_reason_of_a_miss_of_the_10_bl_band():
                     "90 g/h, 10 ± 4 g/h less (95% CI, beyond noise); the best P_r is outside the band "
                     "from 8 BL on (0.8 at 7 BL, 0.0 at 8 BL).")
     numbers = {"lengths": lengths, "best_p_reverse": best, "valleys_at": [], "short_holds": True,
-               "mid_holds": False, "long_holds": True, "steeper_below_5": False,
+               "mid_holds": False, "long_holds": True, "steeper_below_5": False, "rises": [],
+               "falls_beyond_noise": True,
                "slope_below_5": 0.0, "slope_above_5": -0.1,
                "eq1_rms": 0.3, "eq1_max": 0.6}
     table = fig3a.shape_table(numbers, 0.0, 0.6, 1.0, (lengths, p_grid, rate))
     assert "Why the 10 BL check misses: " + text in table
     assert "Why the" not in fig3a.shape_table({**numbers, "mid_holds": True}, 0.0, 0.6, 1.0,
                                               (lengths, p_grid, rate))
+
+
+def test_finding_7_names_a_rise_of_the_best_reversal_probability_and_its_measured_reason():
+    lengths, p_grid = np.arange(1.0, 13.0), np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
+    best = np.where(lengths < 8, 0.8, 0.0)
+    best[2] = 1.0   # 3 BL: insisting less than at 2 BL
+    spread = np.array([-3.0, -1.0, 1.0, 3.0])   # the same in every cell: every resample's argmax is the best
+    rate = 100.0 - 50.0 * np.abs(p_grid[None, :, None] - best[:, None, None]) + spread
+    f7 = findings.finding_7(lengths, p_grid, rate)
+    assert not f7.holds
+    assert f7.numbers["rises"] == [(1.0, 3.0), (2.0, 3.0)]
+    assert "rises beyond noise: 0.8 at 1 BL -> 1.0 at 3 BL, 0.8 at 2 BL -> 1.0 at 3 BL;" in f7.value
+    assert f7.numbers["short_holds"] and f7.numbers["long_holds"] and f7.numbers["falls_beyond_noise"]
+    reason = fig3a.rise_reason(lengths, p_grid, rate, (2.0, 3.0))
+    # 1.96 x sqrt(2 x var(spread) / 4) = 3.6 g/h
+    assert reason == ("at 2 BL P_r 0.8 digs 100 g/h, 10 ± 4 g/h more than 1.0 (90 g/h); "
+                      "at 3 BL P_r 1.0 digs 100 g/h, 10 ± 4 g/h more than 0.8 (90 g/h).")
+    why = fig3a.miss_reason(f7.numbers, (lengths, p_grid, rate))
+    assert why.startswith("The best P_r rises from 1 to 3 BL beyond noise (2 rises in all): at 1 BL")
+    table = fig3a.shape_table(f7.numbers, 0.0, 0.6, 1.0, (lengths, p_grid, rate))
+    assert "| 1 -> 3 BL, 2 -> 3 BL | ✗ |" in table
+    assert "Why the best P_r rises from 1 to 3 BL: at 1 BL" in table
+    without = findings.finding_7(np.delete(lengths, 2), p_grid, np.delete(rate, 2, axis=0))   # no 3 BL
+    assert without.holds and fig3a.miss_reason(without.numbers, ()) == ""
 
 
 def synthetic_obs(B: int, N: int, contact: np.ndarray, entry: np.ndarray) -> np.ndarray:

@@ -290,7 +290,7 @@ def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray, alph
              f"{lengths[at5]:g} BL, {best[i_mid]:.2f} at {lengths[i_mid]:g} BL, {best[i_long]:.2f} at "
              f"{lengths[i_long]:g} BL"
              f"{'' if i_long == lengths.size - 1 else f', {best[-1]:.2f} at {lengths[-1]:g} BL'}; "
-             f"{'no rise' if not rises else f'rises beyond noise {len(rises)} times'}; "
+             f"{_rises_text(lengths, best, rises)}; "
              f"{peaks}; "
              f"slope {slope_short:+.3f}/BL up to 5 BL, {slope_long:+.3f}/BL beyond "
              f"({'steeper' if steep else 'not steeper'} below 5 BL); RMS distance to Eq. 1 {eq1_rms:.2f} "
@@ -305,6 +305,17 @@ def finding_7(lengths: np.ndarray, p_reverse: np.ndarray, rate: np.ndarray, alph
                                                 "valleys_at": dips, "single_peaked": not dips,
                                                 "mid_holds": mid, "shape_holds": shape,
                                                 "eq1_rms": eq1_rms, "eq1_max": eq1_max})
+
+
+def _rises_text(lengths: np.ndarray, best: np.ndarray, rises: list[tuple[float, float]]) -> str:
+    """Finding 7's rises for its value: "no rise", or each (up to three) as "best P_r X at a BL ->
+    Y at c BL"."""
+    if not rises:
+        return "no rise"
+    at = {float(v): float(b) for v, b in zip(lengths, best, strict=True)}
+    shown = ", ".join(f"{at[a]:.1f} at {a:g} BL -> {at[c]:.1f} at {c:g} BL" for a, c in rises[:3])
+    more = f" and {len(rises) - 3} more" if len(rises) > 3 else ""
+    return f"rises beyond noise: {shown}{more}"
 
 
 def _slope(x: np.ndarray, y: np.ndarray) -> float:
