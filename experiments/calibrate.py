@@ -562,25 +562,31 @@ def finalists(paths: list[str], top: int, rank: str = "score") -> list[dict[str,
 
 def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
              out: str = "runs/calibration-validation", progress: bool = True,
-             fidelity: Fidelity | None = None, rank: str = "score") -> dict[str, Any]:
+             fidelity: Fidelity | None = None, rank: str = "score",
+             xi: float | None = None) -> dict[str, Any]:
     """Re-score the best candidates of finished searches (:func:`finalists` by ``rank``) on ``seed``
     (which no search used), with all eight findings measured as the report measures them
-    (``fidelity``; default the report's, with ``trials`` trials per protocol). Writes
+    (``fidelity``; default the report's, with ``trials`` trials per protocol); ``xi``, when given,
+    replaces every finalist's Adaptive xi (as the defaults' xi was set below the searched range),
+    and each entry records the Adaptive settings measured. Writes
     ``validation.json`` after each finalist into a staging directory that replaces ``out`` as one
     step at the end (:class:`tunnel_marl.util.outputs.replace_dir`), ``out`` checked first."""
+    if xi is not None and not 0.0 <= xi <= 1.0:
+        raise ValueError(f"xi must be in [0, 1], got {xi:g}")
     target = check_out_dir(out, kind="calibrate-validate")
     fid = fidelity or replace(REPORT_FIDELITY, trials=trials)
     chosen = finalists(paths, top, rank)
     report: dict[str, Any] = {**provenance(), "sources": [str(p) for p in paths], "seed": seed,
-                              "rank": rank, "fidelity": asdict(fid), "finalists": []}
+                              "rank": rank, "xi": xi, "fidelity": asdict(fid), "finalists": []}
     with replace_dir(target, "calibrate-validate") as tx:
         for cand in chosen:
-            measured = measure(cand["model"], cand["adaptive"], fid, seed)
+            adaptive = cand["adaptive"] if xi is None else {**cand["adaptive"], "xi": float(xi)}
+            measured = measure(cand["model"], adaptive, fid, seed)
             losses = losses_of(measured)
             entry = {"number": cand["number"], "source": cand["source"],
                      "search_score": score(current_losses(cand)),
                      "search_holds": cand["holds"], "score": score(losses), "losses": losses,
-                     "model": cand["model"], "adaptive": cand["adaptive"],
+                     "model": cand["model"], "adaptive": adaptive,
                      "holds": sorted(m.finding.id for m in measured if m.holds),
                      "findings": F.as_dicts(measured)}
             report["finalists"].append(entry)
@@ -757,10 +763,12 @@ def run_validate(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--out", default="runs/calibration-validation", help="output directory")
     ap.add_argument("--rank", choices=RANKS, default="score",
                     help="finalists by score, or by MODEL.md's priority of the findings they hold")
+    ap.add_argument("--xi", type=float, default=None,
+                    help="the Adaptive rule's xi for every finalist (default: each finalist's own)")
     a = ap.parse_args(argv)
     if a.top < 1 or a.trials < 2:
         ap.error("--top must be >= 1 and --trials >= 2")
-    return _or_usage_error(ap, validate, a.paths, a.top, a.trials, a.seed, a.out, rank=a.rank)
+    return _or_usage_error(ap, validate, a.paths, a.top, a.trials, a.seed, a.out, rank=a.rank, xi=a.xi)
 
 
 COMMANDS = {"search": run_search, "summarize": run_summarize, "validate": run_validate}

@@ -114,6 +114,16 @@ def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
     assert entry == json.loads(json.dumps(val["finalists"][0]))
     assert [f["id"] for f in entry["findings"]] == list(range(1, 9))
     assert entry["holds"] == [f["id"] for f in entry["findings"] if f["holds"]]
+    assert validation["xi"] is None and entry["adaptive"] == current["best"][0]["adaptive"]
+    # --xi measures every finalist with that Adaptive xi and records it; a wrong one is refused first
+    with_xi = C.validate([str(out)], top=1, seed=5, out=str(tmp_path / "val-xi"), progress=False,
+                         fidelity=fid, xi=0.0123)
+    assert with_xi["xi"] == 0.0123 and with_xi["finalists"][0]["adaptive"]["xi"] == 0.0123
+    assert {k: v for k, v in with_xi["finalists"][0]["adaptive"].items() if k != "xi"} == \
+        {k: v for k, v in entry["adaptive"].items() if k != "xi"}
+    with pytest.raises(ValueError, match=r"xi must be in \[0, 1\], got 1.5"):
+        C.validate([str(out)], top=1, seed=5, out=str(tmp_path / "val-bad"), progress=False, xi=1.5)
+    assert not (tmp_path / "val-bad").exists()
 
 
 def test_calibrate_losses_and_bad_inputs(tmp_path, capsys):
@@ -269,3 +279,12 @@ def test_calibrate_bad_out_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys,
     assert err.startswith(f"calibrate.py {argv[0]}: error: --out"), err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_calibrate_validate_bad_xi_is_one_line_and_exit_2_before_any_work(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = ["validate", "cal", "--xi", "2", "--out", "val"]
+    assert run_script(ROOT / "experiments" / "calibrate.py", argv, monkeypatch) == 2
+    err = capsys.readouterr().err
+    assert err == "calibrate.py validate: error: xi must be in [0, 1], got 2\n", err
+    assert list(tmp_path.iterdir()) == []
