@@ -207,17 +207,16 @@ def plot(data: dict[str, Any], path: Path) -> None:
                      f"cell, {data['params']['n_robots']} robots, seed {data['seed']}", fontsize=11)
 
 
-def _welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """Mean of a less mean of b and the 95% half-width of that difference (Welch; independent trials)."""
-    n_a, n_b = a.size, b.size
-    se = np.sqrt(a.var(ddof=1) / n_a + b.var(ddof=1) / n_b) if min(n_a, n_b) > 1 else float("nan")
-    return float(a.mean() - b.mean()), float(1.96 * se)
+def _rises(numbers: dict[str, Any]) -> list[tuple[float, float]]:
+    """Finding 7's rises, (shorter, longer) length pairs, from its numbers (lists after a JSON trip)."""
+    return [(float(a), float(c)) for a, c in numbers["rises"]]
 
 
 def mid_band_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray) -> str:
     """Why the best P_r near 10 BL lies outside finding 7's band, from the rates (n_L, n_P, trials):
-    the best cell against the best cell in the band, their difference with its 95% CI (Welch;
-    the cells are independent trials), and where the best P_r leaves the band on the way there."""
+    the best cell against the best cell in the band, their difference with its 95% CI
+    (:func:`tunnel_marl.evaluation.findings.diff_ci`; the cells are independent trials), and where
+    the best P_r leaves the band on the way there."""
     i = int(np.argmin(np.abs(lengths - findings.MID_BL)))
     lo, hi = findings.MID_P
     means = rate[i].mean(axis=1)
@@ -226,7 +225,7 @@ def mid_band_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray) -
     if band.size == 0:
         return f"no P_r of the grid lies in [{lo:g}, {hi:g}]."
     alt = int(band[np.argmax(means[band])])
-    diff, half = _welch(rate[i, best], rate[i, alt])
+    diff, half = findings.diff_ci(rate[i, best], rate[i, alt])
     noise = "beyond noise" if diff > half else "within noise"
     tops = p_grid[np.argmax(rate.mean(axis=2), axis=1)]
     side = tops > hi if p_grid[best] > hi else tops < lo
@@ -251,7 +250,7 @@ def rise_reason(lengths: np.ndarray, p_grid: np.ndarray, rate: np.ndarray, rise:
     pc = int(np.argmax(rate[ic].mean(axis=1)))
     parts = []
     for i, own, other in ((ia, pa, pc), (ic, pc, pa)):
-        d, h = _welch(rate[i, own], rate[i, other])
+        d, h = findings.diff_ci(rate[i, own], rate[i, other])
         parts.append(f"at {lengths[i]:g} BL P_r {p_grid[own]:.1f} digs {rate[i, own].mean():.0f} g/h, "
                      f"{d:.0f} ± {h:.0f} g/h more than {p_grid[other]:.1f} ({rate[i, other].mean():.0f} g/h)")
     return "; ".join(parts) + "."
@@ -265,7 +264,7 @@ def miss_reason(numbers: dict[str, Any], rates: tuple[np.ndarray, np.ndarray, np
         parts.append(f"the best P_r near {findings.SHORT_BL:g} BL is below {findings.SHORT_MIN_P:g}")
     if not numbers["long_holds"]:
         parts.append(f"the best P_r near {findings.LONG_BL:g} BL is above {findings.LONG_MAX_P:g}")
-    rises = [(float(a), float(c)) for a, c in numbers["rises"]]
+    rises = _rises(numbers)
     if rises:
         a, c = rises[0]
         more = f" ({len(rises)} rises in all)" if len(rises) > 1 else ""
@@ -298,7 +297,7 @@ def shape_table(numbers: dict[str, Any], drop_prob: float, alpha: float, L0: flo
     (l2, b2), (l10, b10), (l15, b15) = at(findings.SHORT_BL), at(findings.MID_BL), at(findings.LONG_BL)
     lo, hi = findings.MID_P
     dips = numbers["valleys_at"]
-    rises = [(float(a), float(c)) for a, c in numbers["rises"]]
+    rises = _rises(numbers)
     rows = [
         ("the rate is single-peaked in P_r at every length (no mix worse than both sides beyond noise)",
          "single-peaked" if not dips else "a valley at " + ", ".join(f"{v:g}" for v in dips) + " BL",
