@@ -1,7 +1,7 @@
 """Sensitivity of the findings to eta, xi, alpha, the collision costs and the number of robots.
 
 One parameter at a time is moved away from the calibrated defaults (eta and xi halved
-and doubled, alpha 0.4 and 0.8, the jam exponent -1 and +1, no and twice the pellet loss
+and doubled, a value the range [0, 1] would clip to the default's left out, alpha 0.4 and 0.8, the jam exponent -1 and +1, no and twice the pellet loss
 in collisions when the defaults have it (a loss of 0.1 when they do not), no and half the push
 at the face, a contact decision once per contact or after every failed attempt (the other of the
 defaults' choice), identical robots when the defaults have unequal ones, 2 and 5 robots); for each
@@ -62,10 +62,11 @@ def variants(cfg: Config) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
     model = make_params(**cfg.params)
     jam = model.jam_exponent
     out: list[tuple[str, dict[str, Any], dict[str, float]]] = [("baseline", {}, {})]
-    for f in (0.5, 2.0):
-        out.append((f"eta x{f:g}", {}, {"eta": min(base.eta * f, 1.0)}))
-    for f in (0.5, 2.0):
-        out.append((f"xi x{f:g}", {}, {"xi": min(base.xi * f, 1.0)}))
+    for name, value in (("eta", base.eta), ("xi", base.xi)):
+        for f in (0.5, 2.0):
+            moved = min(value * f, 1.0)
+            if moved != value:      # eta = 1 doubled is eta = 1, the baseline again
+                out.append((f"{name} x{f:g}", {}, {name: moved}))
     for a in (0.4, 0.8):
         out.append((f"alpha {a:g}", {}, {"alpha": a}))
     for d in (-1.0, 1.0):

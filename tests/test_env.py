@@ -183,7 +183,7 @@ def test_env_name_carries_the_environment_version() -> None:
     docs/history.md has a section on every version up to the current one."""
     from tunnel_marl._version import ENV_NAME, ENV_VERSION
 
-    assert ENV_VERSION == 3 and ENV_NAME == "tunnel_marl_v3"
+    assert ENV_VERSION == 4 and ENV_NAME == "tunnel_marl_v4"
     for make in (parallel_env, aec_env):
         assert make(**SHORT).metadata["name"] == ENV_NAME
     history = (Path(__file__).resolve().parents[1] / "docs" / "history.md").read_text(encoding="utf-8")

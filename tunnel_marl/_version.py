@@ -22,11 +22,12 @@ from collections.abc import Mapping
 from typing import Any
 
 __version__ = "0.2.0"
-ENV_VERSION = 3
+ENV_VERSION = 4
 """The environment's version: 0 the first release, 1 the compiled core's per-trial random
 streams, 2 the head-on hazard and the second calibration's defaults, 3 the collision mechanics
 in which jams cost time (the queue's push at the face, one decision per collision event) and
-the third calibration's defaults (docs/history.md)."""
+the third calibration's defaults, 4 the defaults of that calibration's finalist that holds the
+most findings at the report's protocol (docs/history.md)."""
 ENV_NAME = f"tunnel_marl_v{ENV_VERSION}"
 """The environment's versioned name (the PettingZoo env's ``metadata["name"]``)."""
 

@@ -46,46 +46,46 @@ class TunnelParams:
     face_capacity: int = 1
     """How many robots can dig at the face at once."""
 
-    speed_in: float = 0.29
+    speed_in: float = 0.289
     """Travel speed into the tunnel, BL/s."""
-    speed_out: float = 0.29
+    speed_out: float = 0.289
     """Travel speed out of the tunnel, BL/s."""
-    follow_gap: float = 0.49
+    follow_gap: float = 0.483
     """Distance a robot keeps behind a robot moving the same way, BL (it touches only a stopped one)."""
 
-    dig_time: float = 8.4
+    dig_time: float = 7.22
     """Mean duration of one grab attempt at the face, s (uniform on [0.5, 1.5] x mean)."""
-    grab_success: float = 0.72
+    grab_success: float = 0.602
     """Probability that a grab attempt gets pellets; a failed grab is retried."""
-    face_push: float = 0.66
+    face_push: float = 0.636
     """Probability that each robot queued in contact behind a digger spoils its grab attempt."""
-    load_mean: float = 17.7
+    load_mean: float = 18.07
     """Mean mass of pellets carried out per successful trip, g."""
     load_spread: float = 0.5
     """Relative half-width of the uniform load distribution (load in mean x [1 -/+ spread])."""
 
-    exit_face_time: float = 26.9
+    exit_face_time: float = 24.44
     """Mean duration of the turning maneuver that leaves the face, s."""
-    dump_time: float = 5.0
+    dump_time: float = 5.23
     """Mean duration of dumping the pellets in the bin at home, s."""
-    exit_home_time: float = 8.3
+    exit_home_time: float = 8.63
     """Mean duration of the maneuver that leaves the deposit area, s."""
-    turn_time: float = 2.7
+    turn_time: float = 2.96
     """Mean duration of the turn-around when a robot gives up in the tunnel, s."""
     rest_time: float = 60.0
     """T_r: time spent in the resting bay after deciding to rest, s (paper Alg. 1)."""
 
-    contact_time: float = 2.7
+    contact_time: float = 3.83
     """Mean head-on attempt of two robots alone, s (ends each tick with probability 1 - exp(-dt / mean))."""
-    pass_success: float = 0.56
+    pass_success: float = 0.574
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
-    jam_exponent: float = 1.03
+    jam_exponent: float = 1.163
     """Jam cost: an attempt in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
     drop_prob: float = 0.0
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt (off by default)."""
     one_decision_per_contact: bool = True
     """Ask a robot going in once per contact (P_r per collision event), not after each failed attempt."""
-    speed_spread: float = 0.09
+    speed_spread: float = 0.092
     """Hardware spread of the robots' speeds: robot i moves at speed x (1 + spread x (2i/(N-1) - 1))."""
 
     wall_rate_move: float = 0.01

@@ -161,20 +161,21 @@ class Adaptive:
     an estimate below L0 would otherwise give P_r > alpha and a spurious large dPe).
     The raw estimate L is kept and reported by :meth:`traces`.
 
-    Defaults for eta and xi (the paper does not give them): ``eta = 0.94`` and ``xi = 0.001``.
+    Defaults for eta and xi (the paper does not give them): ``eta = 1.0`` and ``xi = 0.001``.
     eta was chosen by the calibration of tunnel_marl_v3 (``experiments/calibrate.py``, which
     searched eta in [0.05, 1] and xi in [0.005, 0.2] together with the model's free parameters;
-    results in ``docs/calibration/``). The calibration put xi at the lower edge of its range,
+    results in ``docs/calibration/``): the defaults of tunnel_marl_v4 are its candidate 7730,
+    whose eta is 0.9995, rounded. The calibration put xi at the lower edge of its range,
     0.005, where no finalist held finding 6 (the Adaptive Gini of about 0.3 in the last hour):
     xi was then scanned below the range at the calibrated model (0.005 to 0, 200 trials on seeds
     0, 100 and 123). Of the values that hold findings 1, 2, 3, 6 and 8 on all three seeds (0.002,
     0.0015 and 0.001), 0.001 gives the Gini nearest the paper's 0.3; it was validated on seeds
-    200, 300 and 400 (docs/model.md). Their roles:
+    200, 300 and 400, and the finalists were validated again with it (docs/model.md). Their roles:
 
     * eta sets how fast an unsuccessful robot retreats to rest in a long tunnel, where
-      dPe -> 1 (dPe = 0.25 at 2 BL, 0.64 at 5 BL, 0.81 at 10 BL). With 0.94 one failed trip
-      (a give-up) in a 5 BL tunnel costs 0.60 of P_e, so a robot that keeps meeting the others
-      soon rests most of the time, while in a 2 BL tunnel a failure costs 0.24 and the workload
+      dPe -> 1 (dPe = 0.25 at 2 BL, 0.64 at 5 BL, 0.81 at 10 BL). With 1.0 one failed trip
+      (a give-up) in a 5 BL tunnel costs 0.64 of P_e, so a robot that keeps meeting the others
+      soon rests most of the time, while in a 2 BL tunnel a failure costs 0.25 and the workload
       stays nearly equal, as the paper wants (§2.3).
     * xi is how fast a rester returns: each 60 s rest adds xi, so from the floor (0.01) a
       sidelined robot tries again after about 31 rests (31 min) on average (16 with xi = 0.005):
@@ -188,7 +189,7 @@ class Adaptive:
 
     name = "adaptive"
 
-    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 0.94, xi: float = DEFAULT_XI,
+    def __init__(self, alpha: float = 0.6, gamma: float = 0.9, eta: float = 1.0, xi: float = DEFAULT_XI,
                  L0: float = 1.0, pe_init: float = 1.0, pe_floor: float | None = None) -> None:
         self.alpha = check_real("alpha", alpha, 0.0, 1.0)
         self.gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True)
