@@ -516,6 +516,12 @@ def _budget(r: dict[str, Any]) -> str:
     return ", ".join(f"{v:,} {k}" for k, v in b.items() if v is not None)
 
 
+def _methods_flag(cfg: dict[str, Any]) -> str:
+    """`` --methods A B`` when the page's run chose some of :data:`METHODS`, ``""`` for all of them."""
+    chosen = list(cfg.get("methods", METHODS))
+    return "" if chosen == list(METHODS) else " --methods " + " ".join(chosen)
+
+
 def render(data: dict[str, Any]) -> str:
     """``methods.md`` from ``methods.json``'s content (nothing else)."""
     cfg = data["config"]
@@ -564,8 +570,9 @@ def render(data: dict[str, Any]) -> str:
                "`python experiments/methods.py --runs DIR --out DIR` trains what a runs directory lacks, "
                "then measures every method"
                if cfg.get("measure_only") else
-               f"Command: `python experiments/methods.py --runs {cfg['runs']} --out {cfg['out']}` (trains "
-               "what the runs directory lacks, then measures every method)"
+               f"Command: `python experiments/methods.py{_methods_flag(cfg)} --runs {cfg['runs']} --out "
+               f"{cfg['out']}` (trains what the runs directory lacks, then measures "
+               f"{'every method' if not _methods_flag(cfg) else 'these methods'})"
                + (". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
                  + ", ".join(str(x) for x in cfg["seeds"]) + ") and kept the other seeds from "
                  + ", ".join(f"`{k}`" for k in cfg["keep"]) + " (`--keep`; measured again)"
