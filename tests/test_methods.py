@@ -220,7 +220,8 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
     # the page's command makes this page: the methods it chose, not every method
     assert "Command: `python experiments/methods.py --methods shared es_index --runs " in data["table"]
-    assert "--methods" not in methods.render({**data, "config": {**data["config"], "methods": list(methods.METHODS)}})
+    every = {**data, "config": {**data["config"], "methods": list(methods.METHODS)}}
+    assert "--methods" not in methods.render(every)
     assert {k: data[k] for k in provenance()} == provenance() and provenance_line(data) in data["table"]
     copies = sorted(p.name for p in (tmp_path / "out" / methods.MODELS).iterdir())
     assert copies == ["es_index-s0.json", "es_index-s1.json", "shared-s0.zip", "shared-s1.zip"]
