@@ -1,13 +1,14 @@
 """Sensitivity of the findings to eta, xi, alpha, the collision costs and the number of robots.
 
-One parameter at a time is moved away from the calibrated defaults (eta and xi halved
-and doubled, a value the range [0, 1] would clip to the default's left out, alpha 0.4 and
-0.8, the jam exponent -1 and +1, no and twice the pellet loss in collisions when the
-defaults have it (a loss of 0.1 when they do not), no and half the push at the face, a contact decision once per contact or after every failed attempt (the other of the
-defaults' choice), identical robots when the defaults have unequal ones, 2 and 5 robots); for each
-variant Active, Reversal and Adaptive run on the same seeds and findings 1-6 are checked
-by the report's own functions (``experiments/findings.py``). Writes ``sensitivity.md`` (the
-table), ``sensitivity.json`` and ``sensitivity.png``.
+One parameter at a time is moved away from the calibrated defaults (eta and xi halved and
+doubled, a value the range [0, 1] would clip to the default's left out, alpha 0.4 and 0.8, the
+jam exponent -1 and +1, no and twice the pellet loss in collisions when the defaults have it (a
+loss of 0.1 when they do not), no and half the push at the face, a contact decision once per
+contact or after every failed attempt (the other of the defaults' choice), identical robots
+when the defaults have unequal ones, 2 and 5 robots); for each variant Active, Reversal and
+Adaptive run on the same seeds and findings 1-6 are checked by the report's own functions
+(``experiments/findings.py``). Writes ``sensitivity.md`` (the table), ``sensitivity.json`` and
+``sensitivity.png``.
 
     python experiments/sensitivity.py --out runs/sensitivity
 """
