@@ -45,11 +45,11 @@ def test_alike_early_and_the_workload_gini(protocols):
 
 
 def test_the_best_reversal_probability_falls_with_length():
-    """The parts of finding 7 that the defaults hold, on a sweep no calibration or report ran (seed
-    123, 200 trials per cell as the report's): at least 0.6 at 2 BL, at most 0.4 at 15 BL, a fall
-    beyond noise, one peak in P_r at every length. Its "no rise" part is not asserted: the best
-    P_r rises from 2 to 3 BL (0.9 to 1.0 on the report's grid) beyond noise at 200 trials, which
-    the report shows as finding 7's miss."""
+    """Finding 7 on a sweep no calibration or report ran (seed 123, 200 trials per cell as the
+    report's): at least 0.6 at 2 BL, at most 0.4 at 15 BL, no rise with length beyond noise, a
+    fall beyond noise, one peak in P_r at every length. On this grid it held on every one of
+    seeds 120 to 139 at the defaults of tunnel_marl_v4; at v3's the best P_r rose from 2 to 3 BL
+    beyond noise on 8 of them."""
     from tunnel_marl.experiments import fig3a_reversal_sweep as fig3a
 
     cfg = fig3a.Config(seed=123, trials=200, hours=1.0, lengths=(2.0, 3.0, 5.0, 8.0, 12.0, 15.0),
@@ -57,8 +57,10 @@ def test_the_best_reversal_probability_falls_with_length():
     n = F.finding_7(*fig3a.run_sweep(cfg))
     m = n.numbers
     assert m["short_holds"] and m["long_holds"], n.value
+    assert not m["rises"], n.value
     assert m["falls_beyond_noise"], n.value
     assert m["single_peaked"], n.value
+    assert n.holds, n.value
 
 
 def test_reversal_beats_active_on_a_growing_tunnel(protocols):
