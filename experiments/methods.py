@@ -570,9 +570,11 @@ def render(data: dict[str, Any]) -> str:
                "`python experiments/methods.py --runs DIR --out DIR` trains what a runs directory lacks, "
                "then measures every method"
                if cfg.get("measure_only") else
-               f"Command: `python experiments/methods.py{_methods_flag(cfg)} --runs {cfg['runs']} --out "
-               f"{cfg['out']}` (trains what the runs directory lacks, then measures "
-               f"{'every method' if not _methods_flag(cfg) else 'these methods'})"
+               f"Command: `python experiments/methods.py{_methods_flag(cfg)}"
+               + "".join(f" --keep {k}" for k in cfg.get("keep") or ())
+               + f" --runs {cfg['runs']} --out "
+               f"{cfg['out']}` (trains what the runs directory lacks, then measures every method of the "
+               "page)"
                + (". This page measured " + ", ".join(f"`{m}`" for m in cfg["methods"]) + " (seeds "
                  + ", ".join(str(x) for x in cfg["seeds"]) + ") and kept the other seeds from "
                  + ", ".join(f"`{k}`" for k in cfg["keep"]) + " (`--keep`; measured again)"

@@ -220,6 +220,8 @@ def test_methods_script_measures_every_method_from_its_final_model(tmp_path: Pat
     assert (tmp_path / "out" / methods.TABLE).read_text() == methods.render(data)
     # the page's command makes this page: the methods it chose, not every method
     assert "Command: `python experiments/methods.py --methods shared es_index --runs " in data["table"]
+    kept = {**data, "config": {**data["config"], "keep": ["docs/methods/methods.json"]}}
+    assert "--methods shared es_index --keep docs/methods/methods.json --runs " in methods.render(kept)
     every = {**data, "config": {**data["config"], "methods": list(methods.METHODS)}}
     assert "--methods" not in methods.render(every)
     assert {k: data[k] for k in provenance()} == provenance() and provenance_line(data) in data["table"]
