@@ -61,6 +61,7 @@ from tunnel_marl._version import provenance, require_env_version
 from tunnel_marl.evaluation import findings as F
 from tunnel_marl.evaluation.evaluate import SECONDS_PER_HOUR, EvalResult, evaluate
 from tunnel_marl.experiments import common
+from tunnel_marl.model.limits import check_real
 from tunnel_marl.model.params import TunnelParams, make_params
 from tunnel_marl.policies import Adaptive, make_policy
 from tunnel_marl.util.config_flags import usage_error
@@ -571,8 +572,7 @@ def validate(paths: list[str], top: int = 5, trials: int = 200, seed: int = 100,
     and each entry records the Adaptive settings measured. Writes
     ``validation.json`` after each finalist into a staging directory that replaces ``out`` as one
     step at the end (:class:`tunnel_marl.util.outputs.replace_dir`), ``out`` checked first."""
-    if xi is not None and not 0.0 <= xi <= 1.0:
-        raise ValueError(f"xi must be in [0, 1], got {xi:g}")
+    xi = None if xi is None else check_real("xi", xi, 0.0, 1.0)   # Adaptive's own check, before any work
     target = check_out_dir(out, kind="calibrate-validate")
     fid = fidelity or replace(REPORT_FIDELITY, trials=trials)
     chosen = finalists(paths, top, rank)

@@ -286,5 +286,5 @@ def test_calibrate_validate_bad_xi_is_one_line_and_exit_2_before_any_work(tmp_pa
     argv = ["validate", "cal", "--xi", "2", "--out", "val"]
     assert run_script(ROOT / "experiments" / "calibrate.py", argv, monkeypatch) == 2
     err = capsys.readouterr().err
-    assert err == "calibrate.py validate: error: xi must be in [0, 1], got 2\n", err
+    assert err == "calibrate.py validate: error: xi must be in [0, 1], got 2.0\n", err
     assert list(tmp_path.iterdir()) == []
