@@ -1,13 +1,14 @@
 """numba's disk cache kept in step with every compiled source file of the package.
 
 numba checks a cached function against the source file that defines it only. The compiled code of
-the package calls across files (the trial loop of :mod:`tunnel_marl.policies.compiled` inlines the
-controllers' rules and :func:`tunnel_marl.model.kernel.advance_gliding`, which inlines the stream
-of :mod:`tunnel_marl.model.stream`), so after an edit of one file the cache of another would still
-hold the old code, silently. :func:`ensure_fresh`, called by each compiled module when it is
-imported, compares a fingerprint of all compiled sources (every ``.py`` file of the package that
-holds numba code) with the one stamped in the cache directory, and on a difference empties that
-directory's numba files first, so everything compiles again from the current sources.
+the package calls across files (the trial loop of :mod:`tunnel_marl.policies.compiled` is the
+kernel's :func:`tunnel_marl.model.kernel.tick_loop` with the controllers' rules inlined, and it
+inlines the stream of :mod:`tunnel_marl.model.stream`), so after an edit of one file the cache of
+another would still hold the old code, silently. :func:`ensure_fresh`, called by each compiled
+module when it is imported, compares a fingerprint of all compiled sources (every ``.py`` file of
+the package that holds numba code) with the one stamped in the cache directory, and on a
+difference empties that directory's numba files first, so everything compiles again from the
+current sources.
 
 While numba compiles a function of the package (a first use, or the first after an edit or an
 upgrade; later runs load it from the cache), :func:`install_compile_notice` (installed by

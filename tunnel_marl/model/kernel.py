@@ -24,7 +24,7 @@ Contract
 * No allocation inside the tick: the per-tunnel scratch ``W`` (:func:`scratch`) is
   allocated once per tunnel per call.
 * The model only: the controllers' decisions (Python and compiled) and the compiled trial loop
-  that calls them between ticks (:func:`advance_gliding`) live in :mod:`tunnel_marl.policies`.
+  that calls them at the stops of a gliding :func:`tick_loop` live in :mod:`tunnel_marl.policies`.
 """
 
 from __future__ import annotations
@@ -44,10 +44,10 @@ more than a whole tick of one tunnel; these functions never allocate, so they ne
 
 kjit_inline = njit(cache=True, _nrt=False, inline="always")
 """:data:`kjit` for the phases of a tick and their helpers that take the state tuple, inlined (in
-numba's IR) into the tick loop (:func:`advance`, :func:`advance_gliding`): a call that passes the
-state tuple passes its arrays' ~350 fields one by one, so a tick makes no such call (none per
-phase, none per random number). The controllers' compiled rules use it too
-(:mod:`tunnel_marl.policies.compiled` inlines them into its trial loop), for the same reason.
+numba's IR) into the loops of ticks (:func:`tick_loop`): a call that passes the state tuple passes
+its arrays' ~350 fields one by one, so a tick makes no such call (none per phase, none per random
+number). The compiled trial loop's stop, with the controller's rule in it, uses it too
+(:mod:`tunnel_marl.policies.compiled` inlines it into its loop of ticks), for the same reason.
 Helpers of a few numbers (:func:`_in_tunnel`, the stream's ``uniform``) are plain :data:`kjit`
 functions, which LLVM inlines by itself: numba's IR inlining copies the callee at every call site,
 which costs compile time and buys no speed there."""
@@ -960,47 +960,83 @@ def tick_rows(M, S, actions, active):
     W = scratch(S[F_MODE].shape[1])
     for b in range(S[F_MODE].shape[0]):
         if active[b]:
-            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W)   # stops after one tick
+            advance(b, M, S, actions[b], S[F_TICK][b] + 1, W, 0)   # stops after one tick
 
 
-def _tick_loop(name, gliding, doc):
-    """The loop of ticks until a decision, named ``name`` with docstring ``doc``: :func:`advance`
-    (``gliding`` False) or :func:`advance_gliding` (True). One source for both; ``gliding`` is a
-    constant of the compiled code, so the loop without it compiles none of the glide."""
+@kjit_inline
+def _no_stop(b, M, S, act, C):   # noqa: ARG001 - the stop of a loop without one (never compiled)
+    return -1
 
-    def loop(b, M, S, act, limit, W):
+
+def tick_loop(name, gliding, at_stop, doc):
+    """The loop of ticks, named ``name`` with docstring ``doc``, called as
+    ``loop(b, M, S, act, limit, W, C)``; one source for every loop of ticks, the phases of
+    ``docs/model.md`` inlined in it. ``gliding`` (bool) and ``at_stop`` are constants of the
+    compiled code: a loop without them compiles none of their code.
+
+    * ``at_stop`` None: tick tunnel b (the first tick applies ``act`` (N,)) until one of its robots
+      must decide, its tick count reaches ``limit`` or its trial ends; return the ticks done (at
+      least one). ``C`` is not read.
+    * ``at_stop`` a :data:`kjit_inline` function ``at_stop(b, M, S, act, C) -> int``, called before
+      the first tick and at every stop (a robot must decide, the tick count reached the limit,
+      the trial ended) with the loop's context ``C`` (any value): it writes ``act`` and returns the
+      next limit tick, or a negative number to end the loop, which then returns the ticks done;
+      ``limit`` is not read. This is how a whole trial under a compiled rule runs in one function
+      (:func:`tunnel_marl.policies.compiled.run_trials`): the stop, small, is inlined (numba IR)
+      into the loop, instead of the loop, large, into the trial. numba's IR inlining copies the
+      callee's inlined body block by block, the scope with every block, so inlining the loop of
+      every phase cost ~20 s of each rule's compilation; and a call per decision that passes the
+      state tuple, the model's arrays and the scratch (~500 fields) costs ~150 ns, more than a tick.
+    * ``gliding``: after each tick, glide over the ticks that :func:`_glide_bound` finds free of
+      events (:func:`_glide`): the same ticks, done with their arithmetic only, so the same state
+      bit for bit.
+    """
+    stops = at_stop is not None
+    once = not stops
+    stop = at_stop if stops else _no_stop
+
+    def loop(b, M, S, act, limit, W, C):
         dt = M[0][P_DT]
         n = 0
-        while True:   # one tick: the phases of docs/model.md, each inlined here (not via a tick function
-            # inlined in turn, whose whole inlined body numba would copy again: ~10 s of a cold start)
-            _decide(b, M, S, act)
-            dumped = _timers(b, M, S)
-            _enter(b, M, S)
-            _move(b, M, S, W)
-            _contacts(b, M, S, W)
-            asked = _walls_account(b, M, S, W)
-            if dumped or n == 0:   # the length follows the mass, which changes only at a dump
-                _grow(b, M, S)
-            S[F_T][b] += dt
-            S[F_TICK][b] += 1
-            n += 1
-            if asked or S[F_TICK][b] >= limit or _over(b, M, S):
+        while True:
+            if stops:
+                limit = stop(b, M, S, act, C)
+                if limit < 0:
+                    return n
+            first = True
+            while True:   # one tick: the phases of docs/model.md, each inlined here (not via a tick
+                # function inlined in turn, whose whole inlined body numba would copy again)
+                _decide(b, M, S, act)
+                dumped = _timers(b, M, S)
+                _enter(b, M, S)
+                _move(b, M, S, W)
+                _contacts(b, M, S, W)
+                asked = _walls_account(b, M, S, W)
+                if dumped or first:   # the length follows the mass, which changes only at a dump
+                    _grow(b, M, S)
+                first = False
+                S[F_T][b] += dt
+                S[F_TICK][b] += 1
+                n += 1
+                if asked or S[F_TICK][b] >= limit or _over(b, M, S):
+                    break
+                if gliding:
+                    glide = min(_glide_bound(b, M, S, W), limit - S[F_TICK][b])
+                    if glide > 0:
+                        n += _glide(b, M, S, W, glide)
+                        if S[F_TICK][b] >= limit or _over(b, M, S):
+                            break
+            if once:
                 return n
-            if gliding:
-                glide = min(_glide_bound(b, M, S, W), limit - S[F_TICK][b])
-                if glide > 0:
-                    n += _glide(b, M, S, W, glide)
-                    if S[F_TICK][b] >= limit or _over(b, M, S):
-                        return n
 
     loop.__name__ = loop.__qualname__ = name
     loop.__doc__ = doc
     return loop
 
 
-advance = kjit(_tick_loop("advance", False, """Tick tunnel b (the first tick applies ``act`` (N,))
+advance = kjit(tick_loop("advance", False, None, """Tick tunnel b (the first tick applies ``act`` (N,))
     until one of its robots must decide, its tick count reaches ``limit`` or its trial ends; returns
-    the ticks done (at least one). Every tick is done in full.
+    the ticks done (at least one). Every tick is done in full; ``C`` is not read (callers pass 0).
 
     The event-driven stepping's loop (:func:`step_rows`, :func:`tick_rows`), called once per tunnel
     per env step. Every caller passes the same argument types (``b`` int64), so that numba compiles
@@ -1009,16 +1045,6 @@ advance = kjit(_tick_loop("advance", False, """Tick tunnel b (the first tick app
     loop that goes on past the trial's end calls it again and gets one tick per call: the same
     ticks.) It does not glide: an env step takes ~16 us, ~2 us of it here, so gliding would save the
     env a few per cent and cost its compilation several seconds of a cold start."""))
-
-advance_gliding = kjit_inline(_tick_loop("advance_gliding", True, """:func:`advance` that, after each
-    tick, glides over the ticks that :func:`_glide_bound` finds free of events (:func:`_glide`): the
-    same ticks, done with their arithmetic only, so the same state bit for bit.
-
-    The whole-trial loop of the compiled controllers (:func:`tunnel_marl.policies.compiled.run_trials`)
-    inlines it (numba IR). A call that passes the state tuple, the model's arrays and the scratch
-    (~500 fields) costs ~150 ns, more than a tick, once per decision; inlined, 200 trials of 3 h of
-    the Adaptive rule run in about half the time. The price: it compiles once per controller (rule
-    class), not once per process."""))
 
 
 @njit(cache=True, nogil=True)
@@ -1033,7 +1059,7 @@ def step_rows(M, S, actions, active, limit, ticks, lo, hi):
     for b in range(lo, hi):
         ticks[b] = 0
         if active[b] and not _over(b, M, S) and S[F_TICK][b] < limit[b]:
-            ticks[b] = advance(b, M, S, actions[b], limit[b], W)
+            ticks[b] = advance(b, M, S, actions[b], limit[b], W, 0)
 
 
 @njit(cache=True)
@@ -1043,7 +1069,8 @@ def step_observe_rows(M, S, actions, active, limit, ticks, tick_only, duration, 
     if tick_only:
         tick_rows(M, S, actions, active)
     else:
-        step_rows(M, S, actions, active, limit, ticks, 0, S[F_MODE].shape[0])
+        # lo as int64, not a literal 0, which numba would compile a second step_rows for
+        step_rows(M, S, actions, active, limit, ticks, np.int64(0), S[F_MODE].shape[0])
     observe_rows(S, duration, obs, mask)
 
 

@@ -23,9 +23,10 @@ Contract
 * :func:`run_trials` runs whole trials (a slice of the tunnels of a state for ``n_ticks`` ticks;
   :func:`tunnel_marl.model.core.on_threads` gives the slices of a batch to threads) with the rule
   chosen by the class of ``rule``: numba compiles one loop per rule, on first use, with the rule's
-  ``decide`` inlined; the ticks between decisions are the model's
-  :func:`tunnel_marl.model.kernel.advance_gliding`, inlined too. Calling it again continues from
-  the state's tick count, so a long run can be cut into slices with the same result.
+  ``decide`` inlined: a trial is the model's gliding loop of ticks
+  (:func:`tunnel_marl.model.kernel.tick_loop`) with the records, the decisions and their log
+  inlined at its stops. Calling it again continues from the state's tick count, so a long run can
+  be cut into slices with the same result.
 * Adding a controller: its module (the Python ``act``, the ``namedtuple``, ``decide``,
   ``trace``, one :func:`register_rule` call) and one line in
   :mod:`tunnel_marl.policies.registry`.
@@ -52,10 +53,11 @@ from ..model.kernel import (
     F_T,
     F_TICK,
     F_TRIPS,
-    advance_gliding,
     kjit,
+    kjit_inline,
     pending,
     scratch,
+    tick_loop,
 )
 
 __all__ = ["CompiledRule", "new_traces", "register_rule", "rule_functions", "run_trials"]
@@ -140,60 +142,74 @@ def run_trials(M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, t
     length; ``log_meas``: the deciding robot's L').
     """
     N = S[F_MODE].shape[1]
-    W, actions = scratch(N), np.zeros(N, np.int64)
+    W, actions, at = scratch(N), np.zeros(N, np.int64), np.zeros(_AT_SIZE, np.int64)
+    C = (rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces, trips_at_edges, log_offsets,
+         log_kind, log_action, log_length, log_meas, log_time, log_robot, at)
     for b in range(lo, hi):
-        _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-                   trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time,
-                   log_robot, counts, W, actions)
+        for i in range(N):   # the work arrays hold nothing of the previous trial
+            actions[i] = 0
+        at[_REC] = at[_HOUR] = at[_N_LOG] = 0
+        at[_T0] = S[F_TICK][b]
+        _trial(b, M, S, actions, -1, W, C)
+        counts[b] = at[_N_LOG]
 
 
-@kjit
-def _run_trial(b, M, S, rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces,
-               trips_at_edges, log_offsets, log_kind, log_action, log_length, log_meas, log_time, log_robot,
-               counts, W, actions):
-    """Trial b of :func:`run_trials` (W: the kernel's scratch, actions: (N,) int64 work array)."""
+_AT_SIZE = 4
+_REC, _HOUR, _N_LOG, _T0 = range(_AT_SIZE)
+"""Slots of the trial's cursor ``at`` (int64): the next record, the next hour edge, the decisions
+logged, the tick count at the start of the call."""
+
+
+@kjit_inline
+def _at_stop(b, M, S, actions, C):
+    """The stop of :func:`run_trials`'s loop of ticks (:func:`tunnel_marl.model.kernel.tick_loop`),
+    before its first tick and at each stop after: the records due now, then the rule's decisions
+    into ``actions`` (logged); returns the tick to stop at next (the next record or hour edge, or
+    the end), or -1 when the call's ticks are done."""
+    (rule, Q, n_ticks, record_ticks, hour_ticks, mass, length, traces, trips_at_edges, log_offsets,
+     log_kind, log_action, log_length, log_meas, log_time, log_robot, at) = C
     N = S[F_MODE].shape[1]
-    for i in range(N):   # the work array holds nothing of the previous trial
-        actions[i] = 0
-    log = log_offsets.size > 0
-    rec = 0
-    hour = 0
-    n_log = 0
-    t0 = S[F_TICK][b]
-    while True:
-        k = S[F_TICK][b] - t0   # ticks done in this call
-        if rec < record_ticks.size and k == record_ticks[rec]:
-            mass[b, rec] = S[F_MASS][b]
-            length[b, rec] = S[F_LENGTH][b]
-            trace(rule, b, M, Q, traces, rec)
-            rec += 1
-        if hour < hour_ticks.size and k == hour_ticks[hour]:
-            for i in range(N):
-                trips_at_edges[hour, b, i] = S[F_TRIPS][b, i]
-            hour += 1
-        if k >= n_ticks:
-            break
-        if pending(b, S):
-            decide(rule, b, M, Q, S, actions)
-            for i in range(N):
-                d = S[F_DECISION][b, i]
-                if d != D_NONE:
-                    if log:
-                        at = log_offsets[b] + n_log
-                        log_kind[at] = d
-                        log_action[at] = actions[i]
-                        log_length[at] = S[F_LENGTH][b]
-                        log_meas[at] = S[F_LENGTH_MEAS][b, i]
-                        log_time[at] = S[F_T][b]
-                        log_robot[at] = i
-                    n_log += 1
-        stop = n_ticks   # the next record or hour tick, or the end
-        if rec < record_ticks.size:
-            stop = min(stop, record_ticks[rec])
-        if hour < hour_ticks.size:
-            stop = min(stop, hour_ticks[hour])
-        advance_gliding(b, M, S, actions, t0 + stop, W)
-    counts[b] = n_log
+    rec, hour, t0 = at[_REC], at[_HOUR], at[_T0]
+    k = S[F_TICK][b] - t0   # ticks done in this call
+    if rec < record_ticks.size and k == record_ticks[rec]:
+        mass[b, rec] = S[F_MASS][b]
+        length[b, rec] = S[F_LENGTH][b]
+        trace(rule, b, M, Q, traces, rec)
+        rec += 1
+        at[_REC] = rec
+    if hour < hour_ticks.size and k == hour_ticks[hour]:
+        for i in range(N):
+            trips_at_edges[hour, b, i] = S[F_TRIPS][b, i]
+        hour += 1
+        at[_HOUR] = hour
+    if k >= n_ticks:
+        return -1
+    if pending(b, S):
+        decide(rule, b, M, Q, S, actions)
+        for i in range(N):
+            d = S[F_DECISION][b, i]
+            if d != D_NONE:
+                if log_offsets.size > 0:
+                    row = log_offsets[b] + at[_N_LOG]
+                    log_kind[row] = d
+                    log_action[row] = actions[i]
+                    log_length[row] = S[F_LENGTH][b]
+                    log_meas[row] = S[F_LENGTH_MEAS][b, i]
+                    log_time[row] = S[F_T][b]
+                    log_robot[row] = i
+                at[_N_LOG] += 1
+    stop = n_ticks   # the next record or hour tick, or the end
+    if rec < record_ticks.size:
+        stop = min(stop, record_ticks[rec])
+    if hour < hour_ticks.size:
+        stop = min(stop, hour_ticks[hour])
+    return t0 + stop
+
+
+_trial = kjit(tick_loop("_trial", True, _at_stop, """Trial b of :func:`run_trials`: the gliding loop of
+    ticks with :func:`_at_stop` inlined at its stops; ``C`` is the trial's context (the rule, its
+    state and the call's output arrays, see ``run_trials``), ``limit`` is not read. numba compiles
+    one per rule (class of ``rule``), with the rule's ``decide`` inlined."""))
 
 
 def new_traces(rule: CompiledRule, B: int, T: int, N: int) -> np.ndarray:
