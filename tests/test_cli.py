@@ -254,7 +254,7 @@ def test_info_bad_param(capsys):
 def test_bench_quick_json(capsys):
     assert cli.main(["bench", "--quick", "--json", "--threads", "1"]) == 0
     records = json.loads(capsys.readouterr().out)
-    assert {r["impl"] for r in records} == {"core", "reference", "evaluate", "pettingzoo", "mpe2"}
+    assert {r["impl"] for r in records} == {"core", "reference", "events", "evaluate", "pettingzoo", "mpe2"}
     assert sorted(r["num_envs"] for r in records if r["impl"] == "core") == [1, 64, 1024]
     assert sorted(r["mode"] for r in records if r["impl"] == "pettingzoo") == ["event_driven", "per_tick"]
     for r in records:
@@ -262,6 +262,9 @@ def test_bench_quick_json(capsys):
             assert r.get("missing") or r["env_steps_per_s"] > 0
             continue
         assert r["n_robots"] == 3
+        if r["impl"] == "events":   # a count, not a speed
+            assert 0 <= r["event_fraction"] <= 1 and r["ticks"] >= 1
+            continue
         assert isinstance(r["robot_ticks_per_s"], float) and r["robot_ticks_per_s"] > 0
         assert r["ticks"] >= 1
         if r["impl"] == "pettingzoo":
@@ -338,6 +341,30 @@ def test_bench_table_has_ratio_and_targets():
     assert targets["learned_over_adaptive"]["value"] is None   # nor the 64 x 1 h pair
     assert all(t["what"] in text for t in targets.values())
     assert ("met" in text) or ("MISSED" in text)
+    assert "ticks holding an event" in text and "ns per tunnel-tick" in text
+
+
+def test_bench_events_counts_the_ticks_that_hold_an_event():
+    from tunnel_marl.model import core
+    from tunnel_marl.model.params import make_params
+    from tunnel_marl.model.spaces import Decision, Mode
+    from tunnel_marl.perf import throughput as bench
+
+    params = make_params(n_robots=3)
+    busy = bench.bench_events(params, bench.start_state(params, 4, 600.0), tunnels=4, window=100)
+    assert busy["ticks"] == 400 and 0 < busy["event_ticks"] < busy["ticks"]
+    assert set(busy["kinds"]) == set(bench.EVENT_KINDS)
+    # every event tick holds one kind or more, and no kind is in more ticks than there are event ticks
+    assert max(busy["kinds"].values()) <= busy["event_fraction"] <= sum(busy["kinds"].values())
+    # robots resting for 50 s more: 40 ticks without an event, and the tick their rest ends has one
+    rest = core.init_state(params, 1, 0)
+    rest.mode[:] = int(Mode.RESTING)
+    rest.decision[:] = int(Decision.NONE)
+    rest.timer[:] = 50.0
+    quiet = bench.bench_events(params, rest, tunnels=1, window=40)
+    assert quiet["event_ticks"] == 0
+    ends = bench.bench_events(params, rest, tunnels=1, window=50)
+    assert ends["event_ticks"] == 1 and ends["kinds"]["mode changes"] == pytest.approx(1 / 50)
 
 
 def test_bench_reports_a_missing_mpe2(monkeypatch):

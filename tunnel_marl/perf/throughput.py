@@ -14,6 +14,10 @@ Contract
 * ``impl="reference"``: :class:`tunnel_marl.model.reference.ReferenceTunnel` (plain loops) on the
   same work, one tunnel at a time, the same rule in Python. Core and reference are
   measured in interleaved rounds and each keeps its best round.
+* ``impl="events"``: :func:`bench_events`, the share of the core rows' ticks that hold an event
+  (counted on the reference), the floor of the ticks that a core gliding between events does in
+  full; the table prints it beside the core's time per tunnel-tick and the time the ratio
+  target leaves it.
 * ``impl="evaluate"``: :func:`tunnel_marl.evaluation.evaluate.evaluate` of the Adaptive rule,
   :data:`EVAL_TRIALS` trials x :data:`EVAL_HOURS` h of the default model (``wall_s``), the best
   of :data:`ROUNDS` runs.
@@ -51,12 +55,12 @@ import numpy as np
 from ..model import core
 from ..model.jit_cache import compile_notices
 from ..model.params import TunnelParams, make_params
-from ..model.spaces import Action, Decision
+from ..model.spaces import Action, Decision, Mode
 from ..model.stream import keys_for
 from ..util.units import SECONDS_PER_HOUR
 
 __all__ = ["CORE_SIZES", "WALL_S", "QUICK_WALL_S", "TARGETS", "run_bench", "format_table",
-           "core_reference_ratio", "check_targets", "first_use", "compile_all"]
+           "core_reference_ratio", "check_targets", "first_use", "compile_all", "bench_events"]
 
 CORE_SIZES: tuple[int, ...] = (1, 64, 1024)
 """Batch sizes (tunnels stepped at once) of the core measurements."""
@@ -158,12 +162,25 @@ def bench_core(params: TunnelParams, start: core.TunnelState, num_envs: int, win
             "ticks_per_s": window / elapsed, "robot_ticks_per_s": window * B * N / elapsed}
 
 
+def _reversal_tick(tunnel: Any, key: int, draws: list[int]) -> None:
+    """One tick of a reference tunnel under the Reversal rule in Python: the robots asked at a
+    contact give up with probability :data:`P_REVERSE`, their ``draws``-th number of stream ``key``."""
+    from ..model.stream import POLICY_USE, uniform_py
+
+    actions = [_GO] * len(tunnel.robots)
+    for i, robot in enumerate(tunnel.robots):
+        if robot.decision == _CONTACT:
+            actions[i] = _YIELD if uniform_py(key, draws[i], i, POLICY_USE) < P_REVERSE else _GO
+            draws[i] += 1
+    tunnel.tick(actions)
+
+
 def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int, window: int,
                     seed: int = 0) -> dict[str, Any]:
     """Robot-ticks per second of the plain-loop reference: ``tunnels`` rows of ``start``, one
     after the other, each for ``window`` ticks, under the same Reversal rule in Python."""
     from ..model.reference import ReferenceTunnel
-    from ..model.stream import POLICY_USE, stream_key_py, uniform_py
+    from ..model.stream import stream_key_py
 
     N = params.n_robots
     ticks = 0
@@ -173,16 +190,68 @@ def bench_reference(params: TunnelParams, start: core.TunnelState, tunnels: int,
         key, draws = stream_key_py(seed, b), [0] * N
         t0 = time.perf_counter()
         for _ in range(window):
-            actions = [_GO] * N
-            for i, robot in enumerate(tunnel.robots):
-                if robot.decision == _CONTACT:
-                    actions[i] = _YIELD if uniform_py(key, draws[i], i, POLICY_USE) < P_REVERSE else _GO
-                    draws[i] += 1
-            tunnel.tick(actions)
+            _reversal_tick(tunnel, key, draws)
         elapsed += time.perf_counter() - t0
         ticks += window
     return {"impl": "reference", "num_envs": 1, "n_robots": N, "ticks": ticks, "wall_s": elapsed,
             "ticks_per_s": ticks / elapsed, "robot_ticks_per_s": ticks * N / elapsed}
+
+
+EVENT_KINDS: tuple[str, ...] = ("contact starts or ends", "decision asked", "mode changes",
+                                "head-on pair forms or parts", "attempt or turn ends", "dig restarts")
+"""What makes a tick an event tick (:func:`bench_events`), in the order the page lists them."""
+EVENT_TUNNELS, EVENT_TICKS = 16, 600
+"""Reference tunnels (rows of the core's start states) and ticks each, counted by :func:`bench_events`."""
+
+
+def _tick_events(before: tuple[Any, ...], robot: Any) -> set[str]:
+    """The kinds of :data:`EVENT_KINDS` that one robot's tick holds: ``before`` is its
+    (mode, partner, contact, stall > 0, timer) before the tick, ``robot`` the robot after it."""
+    mode, partner, contact, stalled, timer = before
+    kinds = set()
+    if robot.contact != contact:
+        kinds.add("contact starts or ends")
+    if robot.decision != int(Decision.NONE):
+        kinds.add("decision asked")
+    if robot.mode != mode:
+        kinds.add("mode changes")
+    elif robot.mode == int(Mode.DIGGING) and robot.timer > timer:
+        kinds.add("dig restarts")   # a failed grab draws a new dig
+    if robot.partner != partner:
+        kinds.add("head-on pair forms or parts")
+    elif stalled and not robot.stall > 0.0:
+        kinds.add("attempt or turn ends")
+    return kinds
+
+
+def bench_events(params: TunnelParams, start: core.TunnelState, tunnels: int = EVENT_TUNNELS,
+                 window: int = EVENT_TICKS, seed: int = 0) -> dict[str, Any]:
+    """How many ticks of the core rows' work hold an event, counted on the reference (tick by
+    tick, the same work as :func:`bench_reference`): a tick in which some robot's contact flag
+    flips, a decision is asked, its mode changes, a head-on pair forms or parts, an attempt or a
+    turn ends, or a dig restarts after a failed grab. Between two such ticks nothing happens but
+    timers, travel, wall contacts and time accounting, the ticks a gliding core does with their
+    arithmetic only; an event tick it does in full. Returns ``event_fraction`` (event ticks per
+    tick) and ``kinds`` (kind -> the fraction of ticks holding it)."""
+    from ..model.reference import ReferenceTunnel
+    from ..model.stream import stream_key_py
+
+    ticks = event_ticks = 0
+    counts = dict.fromkeys(EVENT_KINDS, 0)
+    for b in range(tunnels):
+        tunnel = ReferenceTunnel.from_state(params, start, b % start.num_envs)
+        key, draws = stream_key_py(seed, b), [0] * params.n_robots
+        for _ in range(window):
+            before = [(r.mode, r.partner, r.contact, r.stall > 0.0, r.timer) for r in tunnel.robots]
+            _reversal_tick(tunnel, key, draws)
+            kinds = set().union(*(_tick_events(was, r) for was, r in zip(before, tunnel.robots, strict=True)))
+            for kind in kinds:
+                counts[kind] += 1
+            event_ticks += bool(kinds)
+            ticks += 1
+    return {"impl": "events", "num_envs": tunnels, "n_robots": params.n_robots, "ticks": ticks,
+            "event_ticks": event_ticks, "event_fraction": event_ticks / ticks,
+            "kinds": {kind: counts[kind] / ticks for kind in EVENT_KINDS}}
 
 
 def bench_evaluate(params: TunnelParams, trials: int, hours: float, threads: int | None,
@@ -372,6 +441,9 @@ def run_bench(quick: bool = False, wall_s: float | None = None, sizes: tuple[int
             keep("reference", bench_reference(params, start, ref_tunnels, ref_window, seed=k))
         records += [best[("core", int(B))] for B in sizes] + ([best["core1"]] if one_thread else [])
         records.append(best["reference"])
+        note("event ticks of the core's work (reference)")
+        event_work = (2, ref_window) if quick else (EVENT_TUNNELS, EVENT_TICKS)
+        records.append(bench_events(params, start, *event_work))
         trials, hours = (QUICK_EVAL_TRIALS, QUICK_EVAL_HOURS) if quick else (EVAL_TRIALS, EVAL_HOURS)
         for k in range(rounds):   # the best run counts, as for the core
             note(f"evaluate adaptive, {trials} trials x {hours:g} h (run {k + 1}/{rounds})")
@@ -456,12 +528,31 @@ def format_targets(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _event_lines(records: list[dict[str, Any]]) -> list[str]:
+    """The lines of the ``events`` record: its fraction of event ticks by kind, and the time per
+    tunnel-tick of the core at B = 1024 beside the time that the ratio target leaves it."""
+    ev = _find(records, "events")
+    if ev is None:
+        return []
+    kinds = ", ".join(f"{kind} {share:.0%}" for kind, share in ev["kinds"].items())
+    lines = [f"ticks holding an event in the core's work (counted on the reference, {ev['ticks']:,} ticks): "
+             f"{ev['event_fraction']:.0%} ({kinds}); a gliding core does these ticks in full"]
+    c, r = _find(records, "core", num_envs=1024, mode=None), _find(records, "reference")
+    if c is not None and r is not None:
+        now = 1e9 * c["n_robots"] / c["robot_ticks_per_s"]
+        goal = TARGETS["core_over_reference"][1]
+        budget = 1e9 * r["n_robots"] / (goal * r["robot_ticks_per_s"])
+        lines.append(f"  core at B = 1024: {now:.1f} ns per tunnel-tick (wall, all threads); "
+                     f"{goal:,.0f}x the reference leaves {budget:.1f} ns")
+    return lines
+
+
 def format_table(records: list[dict[str, Any]]) -> str:
     """A plain-text table of the throughput records, the start-up times and the targets."""
     head = ("impl", "mode", "envs", "robots", "robot-ticks/s", "env steps/s", "ticks", "wall s")
     rows = [head]
     for r in records:
-        if r["impl"] in ("startup",) or r.get("missing"):
+        if r["impl"] in ("startup", "events") or r.get("missing"):
             continue
         steps, rate = r.get("env_steps_per_s"), r.get("robot_ticks_per_s")
         rows.append((r["impl"], r.get("mode", r.get("env", r.get("policy", "-"))), str(r.get("num_envs", 1)),
@@ -475,6 +566,7 @@ def format_table(records: list[dict[str, Any]]) -> str:
     ratio = core_reference_ratio(records)
     if ratio is not None:
         lines.append(f"core (B=1024) / reference: {ratio:,.0f}x robot-ticks/s")
+    lines += _event_lines(records)
     for r in records:
         if r.get("missing"):
             lines.append(f"{r['impl']}: not measured, {r['note']}")
