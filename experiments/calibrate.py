@@ -85,6 +85,7 @@ MODEL_RANGES: dict[str, tuple[float, float, bool]] = {
     "follow_gap": (0.0, 0.5, False),      # BL
     "face_push": (0.0, 0.9, False),       # a grab spoiled per robot queued in contact behind the digger
     "speed_spread": (0.0, 0.3, False),    # hardware spread of the robots' speeds
+    "collision_time": (0.0, 40.0, False),  # s, the Collision state's turning maneuvers (0: none)
 }
 POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
     "eta": (0.05, 1.0, False),

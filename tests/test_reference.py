@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tunnel_marl.model import core
-from tunnel_marl.model.params import TunnelParams
+from tunnel_marl.model.params import TunnelParams, make_params
 from tunnel_marl.model.reference import ReferenceTunnel
 from tunnel_marl.model.stream import stream_key_py
 
@@ -50,6 +50,7 @@ def random_params(rng: np.random.Generator, n_robots: int) -> TunnelParams:
         odometry_noise=float(rng.uniform(0.0, 0.2)),
         slip_noise=float(rng.uniform(0.0, 0.3)),
         face_push=float(rng.uniform(0.0, 0.8)) if rng.random() < 0.5 else 0.0,
+        collision_time=float(rng.uniform(0.5, 15.0)) if rng.random() < 0.5 else 0.0,
     )
 
 
@@ -291,3 +292,35 @@ def test_gliding_whole_trials_equal_ticking(n_robots: int, case: int) -> None:
         assert np.array_equal(got, want), f"{f.name} differs between gliding and ticking"
     np.testing.assert_array_equal(glided["mass"], ticked["mass"])
     assert glided["state"].successes.sum() > 0 and (n_robots == 1 or glided["state"].give_ups.sum() > 0)
+
+
+def test_a_collision_costs_each_robot_in_it_a_maneuver() -> None:
+    """collision_time: a free robot in the lane whose contact starts stands still for
+    collision_time x [0.5, 1.5] s; a digger whose contact starts has its dig lengthened by as much;
+    0 leaves every tick as it was (the kernel equals the reference either way, above)."""
+    from tunnel_marl.model.spaces import Action, Activity, Mode
+
+    params = make_params(n_robots=3, collision_time=10.0, trial_duration=3600.0)
+    ref = ReferenceTunnel(params, key=stream_key_py(5, 0))
+    lane = (Mode.GOING_IN, Mode.GOING_OUT)
+    stalled = interrupted = 0
+    for _ in range(3000):
+        before = [(r.contact, r.free, r.mode, r.timer) for r in ref.robots]
+        ref.tick([int(Action.GO)] * 3)
+        for (contact, free, mode, timer), r in zip(before, ref.robots, strict=True):
+            if contact or not r.contact:
+                continue   # only the robots whose contact starts in this tick
+            if free and mode in lane and r.mode == mode and r.partner < 0:   # (asked or not)
+                assert 5.0 <= r.stall <= 15.0
+                stalled += 1
+            elif mode == Mode.DIGGING and r.mode == Mode.DIGGING:
+                assert r.timer >= timer - params.dt + 5.0 - 1e-9   # this tick's count, then the maneuver
+                interrupted += 1
+    assert stalled > 10 and interrupted > 10
+    # and without it, the same start and stream stand still only for turns and head-on attempts
+    off = ReferenceTunnel(make_params(n_robots=3, trial_duration=3600.0), key=stream_key_py(5, 0))
+    for _ in range(3000):
+        off.tick([int(Action.GO)] * 3)
+    turning = int(Activity.TURN)
+    assert sum(r.activity_time[turning] for r in off.robots) == 0.0   # the Active rule never turns
+    assert sum(r.activity_time[turning] for r in ref.robots) >= 5.0 * stalled

@@ -72,10 +72,10 @@ PARAM_SLOTS: tuple[str, ...] = (
     "dt", "trial_duration", "initial_length", "grams_per_bl", "growing", "face_capacity",
     "follow_gap", "dig_time", "load_mean", "load_spread", "exit_face_time",
     "dump_time", "exit_home_time", "turn_time", "rest_time", "contact_time", "pass_success",
-    "drop_prob", "one_decision_per_contact", "odometry_noise", "slip_noise")
+    "drop_prob", "one_decision_per_contact", "odometry_noise", "slip_noise", "collision_time")
 (P_DT, P_DURATION, P_L0, P_GRAMS_PER_BL, P_GROWING, P_FACE_CAPACITY, P_FOLLOW_GAP, P_DIG,
  P_LOAD_MEAN, P_LOAD_SPREAD, P_EXIT_FACE, P_DUMP, P_EXIT_HOME, P_TURN, P_REST, P_CONTACT_TIME,
- P_PASS, P_DROP, P_ONCE, P_ODO_NOISE, P_SLIP_NOISE) = range(len(PARAM_SLOTS))
+ P_PASS, P_DROP, P_ONCE, P_ODO_NOISE, P_SLIP_NOISE, P_COLLISION) = range(len(PARAM_SLOTS))
 
 # --- named codes as plain ints (compile-time constants) ----------------------------------
 HOME, RESTING, ENTERING, GOING_IN, DIGGING, EXIT_FACE, GOING_OUT, DUMPING, EXIT_HOME = (int(m) for m in Mode)
@@ -142,7 +142,8 @@ def _attempt_ends(M, size, u):
 @njit(cache=True)
 def scratch(n):
     """(order, inside, size) int64, (x0, new) float64, (inward, outward, arrived, exited, contact, ask)
-    bool, each (N,); then the glide's (:func:`_glide_bound`): (kind, activity, jams) int64 and
+    bool, each (N,) (the contact phase reuses ``arrived`` for the robots whose contact starts);
+    then the glide's (:func:`_glide_bound`): (kind, activity, jams) int64 and
     (velocity) float64, each (N,), ``meta`` (2,) int64: the number of robots in the tunnel
     (written by the contact phase) and of jams (clusters of 2 or more), and (leader) int64 (N,)."""
     return (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
@@ -526,11 +527,11 @@ def _move(b, M, S, W):
 @kjit_inline
 def _contacts(b, M, S, W):
     """Phase 5 but its wall contacts (:func:`_walls_account`): contact flags, clusters, jams, contact
-    decisions, head-on maneuvers."""
+    decisions, collision maneuvers, head-on maneuvers."""
     P = M[0]
     dt = P[P_DT]
     order, inside, size = W[0], W[1], W[2]
-    contact_new, ask = W[9], W[10]
+    contact_new, ask, onset = W[9], W[10], W[7]
     mode, x, timer, stall, partner = S[F_MODE], S[F_X], S[F_TIMER], S[F_STALL], S[F_PARTNER]
     contact, cluster = S[F_CONTACT], S[F_CLUSTER]
     N = mode.shape[1]
@@ -567,6 +568,8 @@ def _contacts(b, M, S, W):
     # contact) again every contact_time s that it stays blocked in contact (a new collision)
     once = P[P_ONCE] != 0.0
     for i in range(N):
+        onset[i] = contact_new[i] and not contact[b, i]
+    for i in range(N):
         ask[i] = False
         if mode[b, i] != GOING_IN or not _free(S, b, i):
             continue
@@ -585,6 +588,10 @@ def _contacts(b, M, S, W):
         cluster[b, i] = size[i]
         if ask[i]:
             S[F_DECISION][b, i] = D_CONTACT
+    if P[P_COLLISION] > 0.0:   # a collision costs each robot in it a maneuver (none when 0)
+        for i in range(N):
+            if onset[i]:
+                _collision(b, M, S, i)
     # head-on maneuvers start between a free robot going in (not asked) and a free one coming out
     for k in range(n - 1):
         i, j = inside[k], inside[k + 1]
@@ -595,6 +602,20 @@ def _contacts(b, M, S, W):
             stall[b, i] = ATTEMPT
             stall[b, j] = ATTEMPT
     W[15][0] = n
+
+
+@kjit_inline
+def _collision(b, M, S, i):
+    """Robot i's contact started this tick: it executes the turning maneuvers of a collision,
+    collision_time x (0.5 + u) s with u its maneuver number of the tick. Free in the lane, it
+    stands still for that long (its stall, counted down as a turn's); at the face, its dig or its
+    exit maneuver is interrupted for that long (its timer). A robot already turning or in a head-on
+    attempt does nothing more."""
+    m = S[F_MODE][b, i]
+    if (m == GOING_IN or m == GOING_OUT) and _free(S, b, i):
+        S[F_STALL][b, i] = M[0][P_COLLISION] * (0.5 + _u(S, b, i, U_MANEUVER))
+    elif m == DIGGING or m == EXIT_FACE:
+        S[F_TIMER][b, i] += M[0][P_COLLISION] * (0.5 + _u(S, b, i, U_MANEUVER))
 
 
 @kjit_inline

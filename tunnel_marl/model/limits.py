@@ -112,6 +112,7 @@ PARAM_BOUNDS: dict[str, Bound] = {
     "contact_time": _DURATION,
     "pass_success": Bound(0.0, 1.0, low_open=True),
     "jam_exponent": Bound(0.0, 10.0),
+    "collision_time": Bound(0.0, 1e7, "s"),
     "drop_prob": _UNIT,
     "speed_spread": Bound(0.0, 1.0, high_open=True),
     "wall_rate_move": Bound(0.0, 1000.0, "1/s"),

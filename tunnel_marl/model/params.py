@@ -81,6 +81,8 @@ class TunnelParams:
     """Probability that a head-on maneuver attempt lets the robots pass; else it is retried."""
     jam_exponent: float = 1.163
     """Jam cost: an attempt in a cluster of n robots takes (n - 1)^jam_exponent times longer (>= 0)."""
+    collision_time: float = 0.0
+    """Mean collision maneuver, s: a robot whose contact starts stalls (at the face: pauses) 0.5-1.5 x it."""
     drop_prob: float = 0.0
     """Probability that a loaded robot loses its pellets in one head-on maneuver attempt (off by default)."""
     one_decision_per_contact: bool = True

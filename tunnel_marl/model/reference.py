@@ -445,6 +445,15 @@ class ReferenceTunnel:
                     r.timer, ask[i] = f64(0.0), True
             else:
                 r.timer = f64(0.0)
+        if p.collision_time > 0.0:   # a collision costs each robot in it a maneuver (none when 0)
+            for i, r in enumerate(rs):
+                if not onset[i]:
+                    continue
+                maneuver = f64(p.collision_time) * (f64(0.5) + u[i, R.MANEUVER])
+                if r.mode in (Mode.GOING_IN, Mode.GOING_OUT) and r.free:
+                    r.stall = maneuver
+                elif r.at_face:
+                    r.timer += maneuver
         starts = []
         for k in range(n - 1):
             lo, hi = rs[inside[k]], rs[inside[k + 1]]
