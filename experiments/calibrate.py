@@ -55,6 +55,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 
 from tunnel_marl._version import provenance, require_env_version
@@ -89,7 +90,7 @@ MODEL_RANGES: dict[str, tuple[float, float, bool]] = {
 }
 POLICY_RANGES: dict[str, tuple[float, float, bool]] = {
     "eta": (0.05, 1.0, False),
-    "xi": (0.005, 0.2, True),
+    "xi": (0.0005, 0.2, True),
 }
 PROTOCOLS = common.PROTOCOLS   # the paper's three controllers
 WEIGHTS = {"1_ordering": 100.0, "7_sweep": 100.0, "3_adaptive_length": 10.0, "6_gini": 10.0,
@@ -473,7 +474,9 @@ def search(out: str, settings: Search, workers: int = 2, progress: bool = True) 
     remaining = settings.candidates - len(done)
     started = time.time()
     if remaining > 0:
-        threads = max(1, (os.cpu_count() or 1) // max(1, workers))
+        # the threads numba may use here (an affinity mask or NUMBA_NUM_THREADS may allow fewer
+        # than the machine's CPUs), shared among the workers
+        threads = max(1, int(numba.config.NUMBA_NUM_THREADS) // max(1, workers))
         from tqdm.auto import tqdm
 
         with tqdm(total=settings.candidates, initial=len(done), desc="candidates", unit="cand",
