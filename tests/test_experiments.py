@@ -15,13 +15,13 @@ def test_calibration_names_the_defaults_its_first_candidate_clips(monkeypatch):
     from tunnel_marl.experiments import calibrate as C
     from tunnel_marl.policies import Adaptive
 
-    lo, hi, _ = C.POLICY_RANGES["xi"]
-    assert Adaptive().xi < lo   # the default xi lies below the searched range
+    # every default lies in its searched range: the first candidate is the defaults themselves
+    assert C.defaults_outside_ranges() == "" and C.defaults_as_values()["xi"] == Adaptive().xi
+    lo, hi = 2 * Adaptive().xi, 0.2   # a range that starts above the default xi clips it
+    monkeypatch.setitem(C.POLICY_RANGES, "xi", (lo, hi, True))
     note = C.defaults_outside_ranges()
     assert f"xi = {Adaptive().xi:g} (searched {lo:g}-{hi:g}; the candidate takes {lo:g})" in note
     assert C.defaults_as_values()["xi"] == lo
-    monkeypatch.setitem(C.POLICY_RANGES, "xi", (Adaptive().xi, hi, True))
-    assert C.defaults_outside_ranges() == "" and C.defaults_as_values()["xi"] == Adaptive().xi
 
 
 def test_calibrate_search_scores_every_finding_and_resumes(tmp_path):
