@@ -142,8 +142,7 @@ def _attempt_ends(M, size, u):
 @njit(cache=True)
 def scratch(n):
     """(order, inside, size) int64, (x0, new) float64, (inward, outward, arrived, exited, contact, ask)
-    bool, each (N,) (the contact phase reuses ``arrived`` for the robots whose contact starts);
-    then the glide's (:func:`_glide_bound`): (kind, activity, jams) int64 and
+    bool, each (N,); then the glide's (:func:`_glide_bound`): (kind, activity, jams) int64 and
     (velocity) float64, each (N,), ``meta`` (2,) int64: the number of robots in the tunnel
     (written by the contact phase) and of jams (clusters of 2 or more), and (leader) int64 (N,)."""
     return (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
@@ -531,7 +530,7 @@ def _contacts(b, M, S, W):
     P = M[0]
     dt = P[P_DT]
     order, inside, size = W[0], W[1], W[2]
-    contact_new, ask, onset = W[9], W[10], W[7]
+    contact_new, ask = W[9], W[10]
     mode, x, timer, stall, partner = S[F_MODE], S[F_X], S[F_TIMER], S[F_STALL], S[F_PARTNER]
     contact, cluster = S[F_CONTACT], S[F_CLUSTER]
     N = mode.shape[1]
@@ -568,8 +567,6 @@ def _contacts(b, M, S, W):
     # contact) again every contact_time s that it stays blocked in contact (a new collision)
     once = P[P_ONCE] != 0.0
     for i in range(N):
-        onset[i] = contact_new[i] and not contact[b, i]
-    for i in range(N):
         ask[i] = False
         if mode[b, i] != GOING_IN or not _free(S, b, i):
             continue
@@ -583,15 +580,15 @@ def _contacts(b, M, S, W):
                 ask[i] = True
         else:
             timer[b, i] = 0.0
+    if P[P_COLLISION] > 0.0:   # a collision costs each robot in it a maneuver (none when 0)
+        for i in range(N):
+            if contact_new[i] and not contact[b, i]:   # its contact starts (the flags are last tick's)
+                _collision(b, M, S, i)
     for i in range(N):
         contact[b, i] = contact_new[i]
         cluster[b, i] = size[i]
         if ask[i]:
             S[F_DECISION][b, i] = D_CONTACT
-    if P[P_COLLISION] > 0.0:   # a collision costs each robot in it a maneuver (none when 0)
-        for i in range(N):
-            if onset[i]:
-                _collision(b, M, S, i)
     # head-on maneuvers start between a free robot going in (not asked) and a free one coming out
     for k in range(n - 1):
         i, j = inside[k], inside[k + 1]
